@@ -1,0 +1,15 @@
+add_library(acequia_control
+  src/discretize.cpp
+  src/chain_sim.cpp
+  src/controller.cpp
+  src/metrics.cpp)
+target_include_directories(acequia_control PUBLIC include)
+target_link_libraries(acequia_control PUBLIC Eigen3::Eigen fmt::fmt PRIVATE acequia_warnings)
+# Gains holds fixed-maximum-size matrices (no heap in the loop); they are members of a heap object,
+# never stack variables, so Eigen's guard against big stack objects is raised accordingly.
+target_compile_definitions(acequia_control PUBLIC EIGEN_STACK_ALLOCATION_LIMIT=2097152)
+
+# Offline design: allocates, uses dynamic Eigen and NLopt; never linked into the loop's code path.
+add_library(acequia_design src/design.cpp)
+target_include_directories(acequia_design PUBLIC include)
+target_link_libraries(acequia_design PUBLIC acequia_control Eigen3::Eigen PRIVATE NLopt::nlopt acequia_warnings)

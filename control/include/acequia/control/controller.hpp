@@ -1,0 +1,84 @@
+#pragma once
+// Runtime control laws over static gains: GPC (dynamic-matrix form), GPC + GPI observers, PI.
+// Pure maths: no I/O, no clock, no logging; after init() nothing allocates and nothing throws.
+//
+// Call order per sensor tick (period gains.sensor_period_s):   on_sensor(y)
+// and, every ts_s / sensor_period_s ticks, right after it:       on_control(w, law, u)
+// All values are deviations from the operating point: levels y [m], setpoints w [m], openings u [m].
+//
+// The internal model runs at the sensor rate on the applied (limited) openings, so clipping never
+// winds anything up; the residual r = y - y_model is what the observers and the GPC's disturbance
+// prediction see.
+#include <array>
+#include <cstdint>
+#include <string>
+
+#include "acequia/control/capacity.hpp"
+#include "acequia/control/chain_sim.hpp"
+#include "acequia/control/gains.hpp"
+#include "acequia/control/model.hpp"
+
+namespace acequia::control {
+
+enum class Law : std::uint8_t { kGpcGpi = 0, kGpc = 1, kPi = 2, kHold = 3 };
+const char* law_name(Law l) noexcept;
+
+struct GateLimitsDev {  // gate limits in deviation coordinates
+  double min_m = 0.0;
+  double max_m = 0.0;
+  double max_move_m = 0.0;  // per control period (rate limit x Ts)
+};
+
+class Controller {
+ public:
+  // Start-up: checks the gains against the model and builds the internal model. May allocate.
+  bool init(const PlantModel& model, const Gains& gains, std::string* err);
+
+  // RT-safe. Bumpless (re)initialisation from measured levels and gate openings: the internal model
+  // is put at rest at the measured openings and the residual starts at the measured offset.
+  void reset(const double* y, const double* u_applied) noexcept;
+
+  // RT-safe. One sensor tick. valid[p] == false: that pool's observer holds (a bad value never
+  // enters it) and the residual keeps its last good value.
+  void on_sensor(const double* y, const bool* valid) noexcept;
+
+  // RT-safe. One control tick (right after on_sensor at the same instant). Writes the limited
+  // commands to u and returns them as the applied input of the internal model.
+  void on_control(const double* w, Law law, double* u) noexcept;
+
+  // Per-gate override of the applied opening (manual/hold modes handled by the caller).
+  [[nodiscard]] double residual(int p) const noexcept { return r_[idx(p)]; }
+  [[nodiscard]] double disturbance_rate(int p) const noexcept { return psi_f_[idx(p)]; }
+  [[nodiscard]] double model_level(int p) const noexcept { return model_.level(p); }
+  [[nodiscard]] double applied(int g) const noexcept { return u_applied_[idx(g)]; }
+  [[nodiscard]] const GateLimitsDev& limits(int g) const noexcept { return lim_[idx(g)]; }
+  [[nodiscard]] int sensor_ticks_per_control() const noexcept { return m_; }
+
+ private:
+  static std::size_t idx(int i) noexcept { return static_cast<std::size_t>(i); }
+  void gpc_moves(const double* w, bool use_gpi, double* du) const noexcept;
+  void pi_moves(const double* w, double* du) noexcept;
+
+  const Gains* g_ = nullptr;
+  int n_pools_ = 0;
+  int n_gates_ = 0;
+  int m_ = 1;  // sensor ticks per control period
+  ChainSim model_;  // internal model at the sensor rate
+  std::array<GateLimitsDev, kMaxGates> lim_{};
+  std::array<double, kMaxGates> u_applied_{};
+  // Ts-rate input history per gate, [g][0] = u(k-1).
+  std::array<std::array<double, kMaxHistoryTs>, kMaxGates> u_hist_{};
+  std::array<double, kMaxPools> y_last_{};
+  std::array<double, kMaxPools> r_{};
+  std::array<Eigen::Vector3d, kMaxPools> xo_{};  // observer state per pool
+  std::array<double, kMaxPools> psi_acc_{};      // sum of the rate estimate over the period
+  std::array<int, kMaxPools> psi_n_{};
+  std::array<double, kMaxPools> psi_f_{};        // period-averaged, low-passed rate
+  double lpf_alpha_ = 0.0;
+  std::array<double, kMaxPools> pi_e_prev_{};
+  Law last_law_ = Law::kHold;
+  bool started_ = false;
+  bool fresh_ = false;  // no sensor tick since reset(): the model must not advance yet
+};
+
+}  // namespace acequia::control

@@ -1,0 +1,67 @@
+#pragma once
+// The offline design's result: static matrices the runtime executes, with their provenance.
+// Fixed maximum sizes (Eigen matrices with compile-time maxima): the runtime never allocates.
+// A Gains object is large (the free-response matrix alone is kMaxRows x kMaxStates): create it once
+// at start-up on the heap, never on the stack of the loop.
+#include <Eigen/Core>
+#include <array>
+#include <string>
+
+#include "acequia/control/capacity.hpp"
+
+namespace acequia::control {
+
+inline constexpr int kGainsSchemaVersion = 1;
+
+template <int MaxR, int MaxC>
+using MatMax = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor, MaxR, MaxC>;
+
+struct Gains {
+  // --- provenance ---
+  int schema_version = kGainsSchemaVersion;
+  std::string tool_version;
+  std::string site_name;
+  std::string model_hash;  // sha256 of the canonical plant model (model_hash.hpp)
+  std::string design_name;
+
+  // --- dimensions and timing ---
+  int n_pools = 0;
+  int n_gates = 0;
+  int n_states = 0;  // controller state: pole-group states then per-gate input history
+  int n_groups = 0;
+  int n_elements = 0;
+  std::array<int, kMaxElements> element_group{};   // z[group] = sum of coef * element state
+  std::array<double, kMaxElements> element_coef{};
+  int n_rows = 0;    // stacked prediction rows
+  double ts_s = 0.0;
+  double sensor_period_s = 0.0;
+  std::array<int, kMaxGates> history_len{};  // Ts samples of input history per gate in the state
+
+  // --- GPC ---
+  std::array<int, kMaxPools> n1{};       // first predicted sample per pool
+  std::array<int, kMaxPools> horizon{};  // prediction horizon per pool (samples)
+  std::array<int, kMaxGates> control_horizon{};
+  std::array<double, kMaxPools> delta{};   // output weights
+  std::array<double, kMaxGates> lambda{};  // move weights
+  std::array<int, kMaxRows> row_pool{};
+  std::array<int, kMaxRows> row_j{};
+  MatMax<kMaxGates, kMaxRows> k0;     // first-move gains: du(k) = k0 (w - f - dist)
+  MatMax<kMaxRows, kMaxStates> phi;   // free response: f = phi z(k)
+  std::array<double, kMaxRows> row_decay{};  // residual r(k) * row_decay[row] ...
+  std::array<double, kMaxRows> row_ramp{};   // ... + psi_hat * row_ramp[row]
+
+  // --- GPI observers (per pool, discretised at the sensor period) ---
+  std::array<std::array<double, 3>, kMaxPools> obs_poles{};  // continuous poles [rad/s] (provenance)
+  std::array<double, kMaxPools> residual_pole{};             // a in dr/dt = -a r + psi
+  std::array<Eigen::Matrix3d, kMaxPools> obs_phi{};          // disturbance model transition
+  std::array<Eigen::Vector3d, kMaxPools> obs_l{};            // current-estimator gain
+  double estimate_lpf_tau_s = 60.0;                         // low-pass on the period-averaged rate
+
+  // --- PI baseline (per pool, on its control gate) ---
+  std::array<int, kMaxPools> pi_gate{};
+  std::array<double, kMaxPools> pi_kp{};
+  std::array<double, kMaxPools> pi_ti_s{};
+  std::array<double, kMaxPools> pi_itse{};  // the ITSE value reached (provenance)
+};
+
+}  // namespace acequia::control

@@ -1,0 +1,451 @@
+#include "acequia/control/design.hpp"
+
+#include <fmt/format.h>
+
+#include <Eigen/Eigenvalues>
+#include <algorithm>
+#include <cmath>
+#include <nlopt.hpp>
+
+#include "acequia/control/chain_sim.hpp"
+#include "acequia/control/discretize.hpp"
+
+namespace acequia::control {
+namespace {
+std::size_t us(int i) { return static_cast<std::size_t>(i); }
+Eigen::Index ix(int i) { return static_cast<Eigen::Index>(i); }
+}  // namespace
+
+TsModel build_ts_model(const PlantModel& m, double ts_s) {
+  TsModel tm;
+  struct E {
+    ZohElement z;
+    int pool, gate, group;
+    double a;
+  };
+  std::vector<E> els;
+  // Elements of one pool that share a pole share one state (x = sum of c_e x_e): two integrators
+  // feeding one level are one integrator as far as the level is concerned, and merging them keeps
+  // the realisation minimal (no unobservable modes at 1 in the closed loop).
+  std::vector<std::pair<int, double>> groups;  // (pool, a)
+  for (int p = 0; p < m.n_pools; ++p) {
+    const Pool& pool = m.pools[us(p)];
+    for (int i = 0; i < pool.n_elements; ++i) {
+      const Element& e = pool.elements[us(i)];
+      int gi = -1;
+      for (std::size_t k = 0; k < groups.size(); ++k)
+        if (groups[k].first == p && groups[k].second == e.a) gi = static_cast<int>(k);
+      if (gi < 0) {
+        gi = static_cast<int>(groups.size());
+        groups.emplace_back(p, e.a);
+      }
+      els.push_back(E{discretize(e, ts_s), p, e.gate, gi, e.a});
+      tm.element_group.push_back(gi);
+      tm.element_coef.push_back(els.back().z.c);
+    }
+  }
+  tm.n_elements = static_cast<int>(els.size());
+  tm.n_groups = static_cast<int>(groups.size());
+  tm.hist_len.assign(us(m.n_gates), 1);
+  for (const E& e : els) tm.hist_len[us(e.gate)] = std::max(tm.hist_len[us(e.gate)], e.z.max_lag());
+  int n = tm.n_groups;
+  tm.offset.resize(us(m.n_gates));
+  for (int g = 0; g < m.n_gates; ++g) {
+    tm.offset[us(g)] = n;
+    n += tm.hist_len[us(g)];
+  }
+  tm.A = Eigen::MatrixXd::Zero(n, n);
+  tm.B = Eigen::MatrixXd::Zero(n, m.n_gates);
+  tm.C = Eigen::MatrixXd::Zero(m.n_pools, n);
+  auto hist = [&](int g, int lag) { return ix(tm.offset[us(g)] + lag - 1); };  // u_g(k - lag)
+  for (int k = 0; k < tm.n_groups; ++k) {
+    tm.A(k, k) = std::exp(-groups[us(k)].second * ts_s);
+    tm.C(groups[us(k)].first, k) = 1.0;
+  }
+  for (const E& e : els) {
+    const Eigen::Index s = e.group;
+    tm.A(s, hist(e.gate, e.z.d + 1)) += e.z.c * e.z.gamma1;
+    if (e.z.d == 0)
+      tm.B(s, e.gate) += e.z.c * e.z.gamma2;
+    else
+      tm.A(s, hist(e.gate, e.z.d)) += e.z.c * e.z.gamma2;
+    if (e.z.b0 != 0.0) tm.C(e.pool, hist(e.gate, e.z.ft_lag())) += e.z.b0;
+  }
+  for (int g = 0; g < m.n_gates; ++g) {
+    tm.B(hist(g, 1), g) = 1.0;
+    for (int l = 2; l <= tm.hist_len[us(g)]; ++l) tm.A(hist(g, l), hist(g, l - 1)) = 1.0;
+  }
+  return tm;
+}
+
+std::vector<std::vector<std::vector<double>>> step_responses(const TsModel& tm, int n) {
+  const auto np = static_cast<int>(tm.C.rows());
+  const auto ng = static_cast<int>(tm.B.cols());
+  std::vector<std::vector<std::vector<double>>> S(
+      us(np), std::vector<std::vector<double>>(us(ng), std::vector<double>(us(n + 1), 0.0)));
+  for (int g = 0; g < ng; ++g) {
+    Eigen::VectorXd z = Eigen::VectorXd::Zero(tm.A.rows());
+    for (int j = 0; j <= n; ++j) {
+      Eigen::VectorXd y = tm.C * z;
+      for (int p = 0; p < np; ++p) S[us(p)][us(g)][us(j)] = y(p);
+      z = tm.A * z + tm.B.col(g);
+    }
+  }
+  return S;
+}
+
+GpcProblem build_gpc_problem(const TsModel& tm, const PlantModel& m, const DesignSettings& s,
+                             std::string* err) {
+  GpcProblem pr;
+  int max_h = 0;
+  for (int p = 0; p < m.n_pools; ++p) max_h = std::max(max_h, s.horizon[us(p)]);
+  const int nmax = max_h + 64;
+  auto S = step_responses(tm, nmax);
+  // First sample each level responds in: the prediction window starts there (N1 = d + 1).
+  pr.n1.assign(us(m.n_pools), 0);
+  for (int p = 0; p < m.n_pools; ++p) {
+    for (int j = 1; j <= nmax && pr.n1[us(p)] == 0; ++j)
+      for (int g = 0; g < m.n_gates; ++g)
+        if (std::abs(S[us(p)][us(g)][us(j)]) > 1e-12) pr.n1[us(p)] = j;
+    if (pr.n1[us(p)] == 0) {
+      *err = fmt::format("pool {} does not respond to any gate within {} samples", p + 1, nmax);
+      return pr;
+    }
+  }
+  for (int p = 0; p < m.n_pools; ++p)
+    for (int j = pr.n1[us(p)]; j < pr.n1[us(p)] + s.horizon[us(p)]; ++j) {
+      pr.row_pool.push_back(p);
+      pr.row_j.push_back(j);
+    }
+  for (int g = 0; g < m.n_gates; ++g)
+    for (int l = 0; l < s.control_horizon[us(g)]; ++l) {
+      pr.move_gate.push_back(g);
+      pr.move_l.push_back(l);
+    }
+  const auto rows = static_cast<int>(pr.row_pool.size());
+  const auto moves = static_cast<int>(pr.move_gate.size());
+  pr.G = Eigen::MatrixXd::Zero(rows, moves);
+  for (int r = 0; r < rows; ++r)
+    for (int c = 0; c < moves; ++c) {
+      const int lag = pr.row_j[us(r)] - pr.move_l[us(c)];
+      if (lag >= 1) pr.G(r, c) = S[us(pr.row_pool[us(r)])][us(pr.move_gate[us(c)])][us(lag)];
+    }
+  // Free response: inputs held at u(k-1), i.e. z(k+1) = (A + B E) z with E picking u(k-1).
+  const Eigen::Index n = tm.A.rows();
+  Eigen::MatrixXd E = Eigen::MatrixXd::Zero(m.n_gates, n);
+  for (int g = 0; g < m.n_gates; ++g) E(g, tm.offset[us(g)]) = 1.0;
+  const Eigen::MatrixXd Af = tm.A + tm.B * E;
+  pr.Phi = Eigen::MatrixXd::Zero(rows, n);
+  Eigen::MatrixXd P = Eigen::MatrixXd::Identity(n, n);
+  int j = 0;
+  std::vector<Eigen::MatrixXd> CAj;
+  for (j = 0; j <= nmax; ++j) {
+    CAj.push_back(tm.C * P);
+    P = Af * P;
+  }
+  for (int r = 0; r < rows; ++r) pr.Phi.row(r) = CAj[us(pr.row_j[us(r)])].row(pr.row_pool[us(r)]);
+  pr.q.resize(rows);
+  for (int r = 0; r < rows; ++r) pr.q(r) = s.delta[us(pr.row_pool[us(r)])];
+  pr.r.resize(moves);
+  for (int c = 0; c < moves; ++c) pr.r(c) = s.lambda[us(pr.move_gate[us(c)])];
+  return pr;
+}
+
+// ---------------------------------------------------------------------------------------------
+// PI with ITSE
+
+double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m,
+               double ts_s, double sim_step_s, double* horizon_used_s, bool* converged) {
+  if (converged != nullptr) *converged = false;
+  double tail_max = 0.0;  // largest |e| over the second half of the horizon
+  // SISO plant: the pool's elements from its own gate only.
+  PlantModel siso = m;
+  for (int p = 0; p < siso.n_pools; ++p) {
+    Pool& pl = siso.pools[us(p)];
+    pl.has_offtake = false;
+    int k = 0;
+    for (int i = 0; i < pl.n_elements; ++i)
+      if (p == pool && pl.elements[us(i)].gate == gate) pl.elements[us(k++)] = pl.elements[us(i)];
+    pl.n_elements = k;
+  }
+  ChainSim sim;
+  std::string err;
+  if (!sim.configure(siso, sim_step_s, &err)) return 1e30;
+  const Gate& gt = m.gates[us(gate)];
+  const double umin = gt.min_opening_m - gt.opening_op_m, umax = gt.max_opening_m - gt.opening_op_m;
+  const double max_move = gt.max_rate_m_s * ts_s, step_rate = gt.max_rate_m_s * sim_step_s;
+  const long per = std::lround(ts_s / sim_step_s);
+  std::array<double, kMaxGates> pos{};
+  double target = 0.0, e_prev = 0.0, J = 0.0, J_half = 0.0;
+  double horizon = 4.0 * 3600.0;
+  long k = 0;
+  const double w = step_m;
+  for (;;) {
+    const long n_end = std::lround(horizon / sim_step_s);
+    for (; k < n_end; ++k) {
+      const double t = static_cast<double>(k) * sim_step_s;
+      const double y = sim.level(pool);
+      const double e = w - y;
+      if (!std::isfinite(y) || std::abs(e) > 100.0 * std::abs(step_m) + 10.0) return 1e30;
+      J += t * e * e * sim_step_s;
+      if (2 * k >= n_end) tail_max = std::max(tail_max, std::abs(e));
+      if (k % per == 0) {
+        double du = kp * (e - e_prev) + kp * ts_s / ti_s * e;
+        e_prev = e;
+        du = std::clamp(du, -max_move, max_move);
+        target = std::clamp(target + du, umin, umax);
+      }
+      // As the simulated canal: the plant sees the opening at the start of the step, then the
+      // motor travels towards the target at its rate limit.
+      sim.step(pos.data(), nullptr);
+      pos[us(gate)] += std::clamp(target - pos[us(gate)], -step_rate, step_rate);
+      if (k + 1 == n_end / 2 && horizon <= 4.0 * 3600.0) J_half = J;
+    }
+    // Converged: the integral has stopped growing and the loop has settled (a limit cycle of the
+    // rate-limited loop can keep a small oscillation that ITSE alone would let pass).
+    if (J > 0.0 && std::abs(J - J_half) <= 1e-4 * J) {
+      if (converged != nullptr) *converged = tail_max <= 0.01 * std::abs(step_m);
+      break;
+    }
+    tail_max = 0.0;
+    if (horizon >= 64.0 * 3600.0) break;
+    // Not converged: run on for as long again (the integral so far stays valid).
+    J_half = J;
+    horizon *= 2.0;
+  }
+  if (horizon_used_s != nullptr) *horizon_used_s = horizon;
+  return J;
+}
+
+PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s,
+                      double sim_step_s, double robust_gain_scale, double robust_delay_scale) {
+  PiResult res;
+  const PlantModel worst = perturbed(m, robust_gain_scale, robust_delay_scale);
+  const bool robust = robust_gain_scale != 1.0 || robust_delay_scale != 1.0;
+  struct Ctx {
+    const PlantModel* m;
+    const PlantModel* worst;
+    bool robust;
+    int pool, gate;
+    double step, ts, h;
+    int evals;
+    double best_J;
+    std::vector<double> best_x;
+  } ctx{&m, &worst, robust, pool, gate, step_m, ts_s, sim_step_s, 0, 1e300, {0.0, 0.0}};
+  auto f = [](const std::vector<double>& x, std::vector<double>&, void* d) -> double {
+    auto* c = static_cast<Ctx*>(d);
+    ++c->evals;
+    const double kp = std::exp(x[0]), ti = std::exp(x[1]);
+    const double J = pi_itse(*c->m, c->pool, c->gate, kp, ti, c->step, c->ts, c->h);
+    if (c->robust) {
+      // Admissible only if the same PI also settles on the mismatched plant, and well: within the
+      // base horizon and with an ITSE of the same order as on the nominal plant. (The admissible
+      // set's edge is a limit cycle of the rate-limited loop; the optimiser would sit on it.)
+      bool ok = false;
+      double hz = 0.0;
+      const double Jw = pi_itse(*c->worst, c->pool, c->gate, kp, ti, c->step, c->ts, c->h, &hz, &ok);
+      if (!ok || hz > 4.0 * 3600.0 || Jw > 4.0 * J) return 1e30;
+    }
+    if (J < c->best_J) {  // the optimiser's own answer is not trusted: keep the best point seen
+      c->best_J = J;
+      c->best_x = x;
+    }
+    return J;
+  };
+  // Coarse log grid for a start away from local minima, then Nelder-Mead.
+  std::vector<double> best{0.0, 0.0}, g(0);
+  double best_J = 1e300;
+  for (int i = 0; i < 14; ++i)
+    for (int j = 0; j < 14; ++j) {
+      std::vector<double> x{std::log(0.01) + i * (std::log(20.0 / 0.01) / 13.0),
+                            std::log(10.0) + j * (std::log(2.0e4 / 10.0) / 13.0)};
+      const double J = f(x, g, &ctx);
+      if (J < best_J) {
+        best_J = J;
+        best = x;
+      }
+    }
+  nlopt::opt opt(nlopt::LN_NELDERMEAD, 2);
+  opt.set_lower_bounds({std::log(1e-4), std::log(1.0)});
+  opt.set_upper_bounds({std::log(100.0), std::log(1e6)});
+  opt.set_min_objective(f, &ctx);
+  opt.set_xtol_rel(1e-6);
+  opt.set_maxeval(600);
+  opt.set_initial_step({0.3, 0.3});
+  double J = best_J;
+  try {
+    opt.optimize(best, J);
+  } catch (const std::exception&) {
+    // NLopt reports roundoff-limited stops as exceptions; the best point seen stands.
+  }
+  best = ctx.best_x;
+  res.kp = std::exp(best[0]);
+  res.ti_s = std::exp(best[1]);
+  res.itse = pi_itse(m, pool, gate, res.kp, res.ti_s, step_m, ts_s, sim_step_s, &res.horizon_s, &res.converged);
+  res.evaluations = ctx.evals;
+  return res;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Observer
+
+void design_observer(double a, const std::array<double, 3>& poles, double h, Eigen::Matrix3d* phi,
+                     Eigen::Vector3d* l) {
+  // Disturbance model dr/dt = -a r + psi, dpsi/dt = psi1, dpsi1/dt = 0 (psi locally linear: the
+  // cubic observer of Eq. 32), sampled exactly at h.
+  Eigen::Matrix3d P = Eigen::Matrix3d::Zero();
+  double e = 1.0, g1 = h, g2 = 0.5 * h * h;
+  if (a != 0.0) {
+    e = std::exp(-a * h);
+    g1 = -std::expm1(-a * h) / a;
+    g2 = (h - g1) / a;
+  }
+  P << e, g1, g2, 0.0, 1.0, h, 0.0, 0.0, 1.0;
+  // Current estimator x = xp + L (r - C xp), xp = P x: error e+ = (I - L C) P e. Place the
+  // eigenvalues of P - L (C P) at z_i = exp(s_i h) by Ackermann's formula on the pair (P, C P).
+  Eigen::RowVector3d C(1.0, 0.0, 0.0);
+  Eigen::RowVector3d Cp = C * P;
+  Eigen::Matrix3d O;
+  O.row(0) = Cp;
+  O.row(1) = Cp * P;
+  O.row(2) = Cp * P * P;
+  Eigen::Matrix3d alpha = Eigen::Matrix3d::Identity();
+  for (double s : poles) alpha = alpha * (P - std::exp(s * h) * Eigen::Matrix3d::Identity());
+  *l = alpha * O.inverse() * Eigen::Vector3d(0.0, 0.0, 1.0);
+  *phi = P;
+}
+
+// ---------------------------------------------------------------------------------------------
+
+std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, DesignReport* rep,
+                              std::string* err) {
+  if (!(s.ts_s > 0.0) || !(s.sensor_period_s > 0.0)) {
+    *err = "ts_s and sensor_period_s must be > 0";
+    return nullptr;
+  }
+  const double ratio = s.ts_s / s.sensor_period_s;
+  if (std::abs(ratio - std::round(ratio)) > 1e-9 || ratio < 1.0) {
+    *err = fmt::format("ts_s = {} must be a whole multiple of sensor_period_s = {}", s.ts_s,
+                       s.sensor_period_s);
+    return nullptr;
+  }
+  TsModel tm = build_ts_model(m, s.ts_s);
+  for (int g = 0; g < m.n_gates; ++g)
+    if (tm.hist_len[us(g)] > kMaxHistoryTs) {
+      *err = fmt::format("gate {}: dead time needs {} samples of history, capacity is {}", g + 1,
+                         tm.hist_len[us(g)], kMaxHistoryTs);
+      return nullptr;
+    }
+  for (int p = 0; p < m.n_pools; ++p)
+    if (s.horizon[us(p)] < 1 || s.horizon[us(p)] > kMaxHorizon) {
+      *err = fmt::format("pool {}: prediction horizon {} outside 1..{}", p + 1, s.horizon[us(p)], kMaxHorizon);
+      return nullptr;
+    }
+  GpcProblem pr = build_gpc_problem(tm, m, s, err);
+  if (!err->empty()) return nullptr;
+  const auto rows = static_cast<int>(pr.G.rows());
+  const auto n = static_cast<int>(tm.A.rows());
+  if (rows > kMaxRows || n > kMaxStates) {
+    *err = fmt::format("design too large: {} rows (max {}), {} states (max {})", rows, kMaxRows, n, kMaxStates);
+    return nullptr;
+  }
+  // Unconstrained minimiser of J = |G du + f - w|^2_Q + |du|^2_R: du = (G'QG + R)^-1 G'Q (w - f).
+  const Eigen::MatrixXd GtQ = pr.G.transpose() * pr.q.asDiagonal();
+  Eigen::MatrixXd H = GtQ * pr.G;
+  H.diagonal() += pr.r;
+  Eigen::LLT<Eigen::MatrixXd> llt(H);
+  if (llt.info() != Eigen::Success) {
+    *err = "GPC Hessian is not positive definite (check the weights: lambda must be > 0)";
+    return nullptr;
+  }
+  const Eigen::MatrixXd K = llt.solve(GtQ);
+  auto gains = std::make_unique<Gains>();
+  Gains& G = *gains;
+  G.design_name = s.name;
+  G.site_name = m.site_name;
+  G.n_pools = m.n_pools;
+  G.n_gates = m.n_gates;
+  G.n_states = n;
+  G.n_rows = rows;
+  G.n_groups = tm.n_groups;
+  G.n_elements = tm.n_elements;
+  for (int e = 0; e < tm.n_elements; ++e) {
+    G.element_group[us(e)] = tm.element_group[us(e)];
+    G.element_coef[us(e)] = tm.element_coef[us(e)];
+  }
+  G.ts_s = s.ts_s;
+  G.sensor_period_s = s.sensor_period_s;
+  for (int g = 0; g < m.n_gates; ++g) {
+    G.history_len[us(g)] = tm.hist_len[us(g)];
+    G.control_horizon[us(g)] = s.control_horizon[us(g)];
+    G.lambda[us(g)] = s.lambda[us(g)];
+  }
+  for (int p = 0; p < m.n_pools; ++p) {
+    G.n1[us(p)] = pr.n1[us(p)];
+    G.horizon[us(p)] = s.horizon[us(p)];
+    G.delta[us(p)] = s.delta[us(p)];
+  }
+  G.k0.resize(m.n_gates, rows);
+  int c = 0;
+  for (int g = 0; g < m.n_gates; ++g) {
+    G.k0.row(g) = K.row(c);  // l = 0 is the first move of gate g
+    c += s.control_horizon[us(g)];
+  }
+  G.phi = pr.Phi;
+  for (int r = 0; r < rows; ++r) {
+    const int p = pr.row_pool[us(r)];
+    G.row_pool[us(r)] = p;
+    G.row_j[us(r)] = pr.row_j[us(r)];
+    const double a = s.residual_pole[us(p)];
+    const double t = pr.row_j[us(r)] * s.ts_s;
+    G.row_decay[us(r)] = std::exp(-a * t);
+    G.row_ramp[us(r)] = a == 0.0 ? t : -std::expm1(-a * t) / a;
+  }
+  for (int p = 0; p < m.n_pools; ++p) {
+    G.obs_poles[us(p)] = s.obs_poles[us(p)];
+    G.residual_pole[us(p)] = s.residual_pole[us(p)];
+    design_observer(s.residual_pole[us(p)], s.obs_poles[us(p)], s.sensor_period_s, &G.obs_phi[us(p)],
+                    &G.obs_l[us(p)]);
+  }
+  G.estimate_lpf_tau_s = s.estimate_lpf_tau_s;
+
+  // Report: nominal closed loop of the unconstrained law, u(k) = u(k-1) + K0 (w - Phi z).
+  rep->warnings.clear();
+  Eigen::MatrixXd E = Eigen::MatrixXd::Zero(m.n_gates, n);
+  for (int g = 0; g < m.n_gates; ++g) E(g, tm.offset[us(g)]) = 1.0;
+  const Eigen::MatrixXd K0 = G.k0.topLeftCorner(m.n_gates, rows);
+  const Eigen::MatrixXd Acl = tm.A + tm.B * (E - K0 * pr.Phi);
+  Eigen::EigenSolver<Eigen::MatrixXd> es(Acl, false);
+  rep->spectral_radius = es.eigenvalues().cwiseAbs().maxCoeff();
+  if (rep->spectral_radius >= 1.0)
+    rep->warnings.push_back(fmt::format("UNSTABLE: nominal closed-loop spectral radius {:.6f} >= 1",
+                                        rep->spectral_radius));
+  else if (rep->spectral_radius > 0.995)
+    rep->warnings.push_back(fmt::format("marginal: nominal closed-loop spectral radius {:.6f} > 0.995",
+                                        rep->spectral_radius));
+  rep->unit_step_moves = Eigen::MatrixXd::Zero(m.n_gates, m.n_pools);
+  for (int p = 0; p < m.n_pools; ++p)
+    for (int r = 0; r < rows; ++r)
+      if (pr.row_pool[us(r)] == p) rep->unit_step_moves.col(p) += K0.col(r);
+  for (int p = 0; p < m.n_pools; ++p) {
+    const auto& po = s.obs_poles[us(p)];
+    // (s - p1)(s - p2)(s - p3) = s^3 + l2 s^2 + l1 s + l0 (with the residual pole folded in).
+    rep->obs_lambda[us(p)] = {-(po[0] + po[1] + po[2]) - s.residual_pole[us(p)],
+                              po[0] * po[1] + po[0] * po[2] + po[1] * po[2], -po[0] * po[1] * po[2]};
+    if (s.pi_gate[us(p)] < 0 || s.pi_gate[us(p)] >= m.n_gates) {
+      *err = fmt::format("pool {}: PI gate {} does not exist", p + 1, s.pi_gate[us(p)] + 1);
+      return nullptr;
+    }
+    PiResult pi = tune_pi_itse(m, p, s.pi_gate[us(p)], s.pi_step_m[us(p)], s.ts_s, s.pi_sim_step_s,
+                               s.pi_robust_gain_scale, s.pi_robust_delay_scale);
+    rep->pi[us(p)] = pi;
+    G.pi_gate[us(p)] = s.pi_gate[us(p)];
+    G.pi_kp[us(p)] = pi.kp;
+    G.pi_ti_s[us(p)] = pi.ti_s;
+    G.pi_itse[us(p)] = pi.itse;
+    if (pi.itse >= 1e29) rep->warnings.push_back(fmt::format("pool {}: no stabilising PI found", p + 1));
+  }
+  return gains;
+}
+
+}  // namespace acequia::control

@@ -1,0 +1,17 @@
+add_library(acequia_config config/src/toml_util.cpp config/src/site.cpp config/src/gains_file.cpp)
+target_include_directories(acequia_config PUBLIC config/include)
+target_link_libraries(acequia_config PUBLIC acequia_control acequia_design acequia_sim_hal PkgConfig::TOMLPP
+  PRIVATE fmt::fmt OpenSSL::Crypto acequia_warnings)
+
+add_library(acequia_loop loop/src/control_loop.cpp loop/src/sim_runner.cpp)
+target_include_directories(acequia_loop PUBLIC loop/include)
+target_link_libraries(acequia_loop PUBLIC acequia_control acequia_hal acequia_sim_hal acequia_config
+  PRIVATE fmt::fmt acequia_warnings)
+
+add_executable(acequia-design apps/acequia_design.cpp)
+target_link_libraries(acequia-design PRIVATE acequia_design acequia_config CLI11::CLI11 fmt::fmt acequia_warnings)
+
+add_executable(acequia-sim apps/acequia_sim.cpp)
+target_link_libraries(acequia-sim PRIVATE acequia_loop acequia_config CLI11::CLI11 fmt::fmt acequia_warnings)
+
+install(TARGETS acequia-design acequia-sim RUNTIME DESTINATION bin)

@@ -1,0 +1,176 @@
+// acequia-sim: run a scenario against the simulated canal in virtual time through the firmware's
+// control loop; write trace.csv, metrics.csv and plot.png to an output folder.
+#include <CLI/CLI.hpp>
+#include <fmt/format.h>
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+
+#include "acequia/config/gains_file.hpp"
+#include "acequia/config/site.hpp"
+#include "acequia/config/toml_util.hpp"
+#include "acequia/loop/sim_runner.hpp"
+
+using namespace acequia;
+namespace fs = std::filesystem;
+
+namespace {
+std::size_t us(int i) { return static_cast<std::size_t>(i); }
+
+std::string fmt_or_empty(double v, bool show) {
+  if (!show) return "";
+  if (std::isinf(v)) return "inf";
+  return fmt::format("{:.6g}", v);
+}
+
+void write_metrics(const std::string& path, const std::vector<loop::RunResult>& runs) {
+  std::ofstream f(path);
+  f << "scenario,controller,pool,settling_2pct_s,settling_5pct_s,overshoot_pct,max_abs_dev_m,iae,itse,max_abs_du_m,"
+       "max_abs_u_m\n";
+  for (const auto& r : runs)
+    for (int p = 0; p < r.n_pools; ++p) {
+      const auto& m = r.metrics[us(p)];
+      f << fmt::format("{},{},{},{},{},{},{},{:.6g},{:.6g},{:.6g},{:.6g}\n", r.scenario, control::law_name(r.law), p + 1,
+                       fmt_or_empty(m.settling_2pct_s, m.stepped), fmt_or_empty(m.settling_5pct_s, m.stepped),
+                       fmt_or_empty(m.overshoot_pct, m.stepped), fmt_or_empty(m.max_abs_dev_m, !m.stepped), m.iae,
+                       m.itse, r.max_abs_du_m[us(p)], r.max_abs_u_m[us(p)]);
+    }
+}
+
+void write_trace(const std::string& path, const std::vector<loop::RunResult>& runs, const control::Gains& g) {
+  std::ofstream f(path);
+  f << "controller,t_s";
+  const int np = runs.front().n_pools;
+  for (int p = 1; p <= np; ++p)
+    f << fmt::format(",h{0}_m,w{0}_m,u{0}_cmd_m,u{0}_pos_m,d{0}_est_m_s,mode{0}", p);
+  f << "\n";
+  for (const auto& r : runs)
+    for (const auto& row : r.trace) {
+      f << control::law_name(r.law) << ',' << fmt::format("{:.1f}", row.t_s);
+      for (int p = 0; p < np; ++p) {
+        const int gt = g.pi_gate[us(p)];
+        f << fmt::format(",{:.6f},{:.6f},{:.6f},{:.6f},{:.6g},{}", row.level_m[us(p)], row.setpoint_m[us(p)],
+                         row.command_m[us(gt)], row.position_m[us(gt)], row.dist_rate_m_s[us(p)],
+                         control::law_name(row.law));
+      }
+      f << "\n";
+    }
+}
+
+// One panel per pool (level and setpoint) and per gate (opening), every controller on the same axes.
+bool write_plot(const fs::path& dir, const std::vector<loop::RunResult>& runs, const control::PlantModel& site,
+                const control::Gains& g, const std::string& title) {
+  const int np = site.n_pools;
+  std::ofstream f(dir / "plot.gp");
+  f << "set terminal pngcairo size 1400," << 300 * np << " font 'sans,10'\n";
+  f << "set output 'plot.png'\n";
+  f << "set datafile separator ','\nset key top right\nset grid\n";
+  f << fmt::format("set multiplot layout {},2 title '{}'\n", np, title);
+  const char* colours[] = {"#1f4fd8", "#2ca02c", "#d62728", "#9467bd"};
+  for (int p = 0; p < np; ++p) {
+    const int base = 3 + 6 * p;  // column of h_p (1-based in gnuplot)
+    f << fmt::format("set xlabel 't [min]'\nset ylabel 'level {} [m]'\n", p + 1);
+    f << "plot ";
+    for (std::size_t i = 0; i < runs.size(); ++i) {
+      const char* law = control::law_name(runs[i].law);
+      f << fmt::format("'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines lw 1.5 lc rgb '{}' title "
+                       "'{} h{}', ",
+                       law, base, colours[i % 4], law, p + 1);
+    }
+    f << fmt::format("'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines dt 2 lc rgb 'black' title "
+                     "'reference'\n",
+                     control::law_name(runs[0].law), base + 1);
+    const int gt = g.pi_gate[us(p)];
+    f << fmt::format("set ylabel 'gate {} opening [m]'\n", gt + 1);
+    f << "plot ";
+    for (std::size_t i = 0; i < runs.size(); ++i) {
+      const char* law = control::law_name(runs[i].law);
+      f << fmt::format("'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines lw 1.5 lc rgb '{}' title "
+                       "'{} u{}'{}",
+                       law, base + 3, colours[i % 4], law, gt + 1, i + 1 < runs.size() ? ", " : "\n");
+    }
+  }
+  f << "unset multiplot\n";
+  f.close();
+  const std::string cmd = fmt::format("cd '{}' && gnuplot plot.gp 2> gnuplot.err", dir.string());
+  return std::system(cmd.c_str()) == 0;
+}
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{
+      "acequia-sim: run a scenario against the simulated canal, in virtual time (as fast as possible),\n"
+      "through the same control loop the firmware runs.\n\n"
+      "Writes to --out: trace.csv (every sensor tick: levels, setpoints, gate commands and positions,\n"
+      "disturbance estimates, mode), metrics.csv (one row per controller and pool) and plot.png.\n\n"
+      "Example:\n"
+      "  acequia-sim --scenario deploy/sites/pac-upc/scenarios/s1_pool1_step.toml --controller all --out out/s1\n\n"
+      "Exit status: 0 ran, 2 bad input (the message names the file and the key)."};
+  std::string scenario_path, site_path, gains_path, controller = "all", out_dir;
+  bool no_plot = false;
+  app.add_option("--scenario", scenario_path, "scenario file (TOML)")->required();
+  app.add_option("--site", site_path, "site file; default: the scenario's [scenario].site");
+  app.add_option("--gains", gains_path, "gains file; default: gains.toml beside the site file");
+  app.add_option("--controller", controller, "gpc-gpi, gpc, pi or all")->capture_default_str();
+  app.add_option("--out", out_dir, "output folder (created)")->required();
+  app.add_flag("--no-plot", no_plot, "skip plot.png");
+  CLI11_PARSE(app, argc, argv);
+
+  try {
+    const config::Scenario sc = config::load_scenario(scenario_path);
+    if (site_path.empty()) site_path = sc.site_path;
+    if (site_path.empty())
+      throw config::ConfigError(scenario_path + ": scenario.site is not set; pass --site");
+    const control::PlantModel site = config::load_site(site_path);
+    if (gains_path.empty()) gains_path = (fs::path(site_path).parent_path() / "gains.toml").string();
+    const auto gains = config::load_gains(gains_path, site);
+    std::vector<control::Law> laws;
+    if (controller == "all") {
+      laws = {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi};
+    } else {
+      control::Law l;
+      if (!loop::parse_law(controller, &l) || l == control::Law::kHold)
+        throw config::ConfigError(fmt::format("--controller: '{}' is not one of gpc-gpi, gpc, pi, all", controller));
+      laws = {l};
+    }
+    fs::create_directories(out_dir);
+    fmt::print("acequia-sim: scenario {} ({}), site '{}', gains '{}' ({})\n", sc.name, sc.description, site.site_name,
+               gains->design_name, gains_path);
+    if (sc.gain_scale != 1.0 || sc.delay_scale != 1.0)
+      fmt::print("  plant perturbed: gains x{}, delays x{} against the design model\n", sc.gain_scale, sc.delay_scale);
+    std::vector<loop::RunResult> runs;
+    for (auto l : laws) {
+      fmt::print("  running {} over {:.0f} s of virtual time ...\n", control::law_name(l), sc.duration_s);
+      runs.push_back(loop::run_scenario(site, *gains, sc, l, true));
+    }
+    write_trace((fs::path(out_dir) / "trace.csv").string(), runs, *gains);
+    write_metrics((fs::path(out_dir) / "metrics.csv").string(), runs);
+    fmt::print("\n  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10} {:>10}\n", "ctrl", "pool", "settle2% [s]",
+               "settle5% [s]", "overshoot%", "max|dev| [m]", "max|du| m", "max|u| m");
+    for (const auto& r : runs)
+      for (int p = 0; p < r.n_pools; ++p) {
+        const auto& m = r.metrics[us(p)];
+        fmt::print("  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10.4f} {:>10.4f}\n", control::law_name(r.law), p + 1,
+                   fmt_or_empty(m.settling_2pct_s, m.stepped), fmt_or_empty(m.settling_5pct_s, m.stepped),
+                   fmt_or_empty(m.overshoot_pct, m.stepped), fmt_or_empty(m.max_abs_dev_m, !m.stepped),
+                   r.max_abs_du_m[us(p)], r.max_abs_u_m[us(p)]);
+      }
+    fmt::print("\n  wrote {}/trace.csv and {}/metrics.csv\n", out_dir, out_dir);
+    if (!no_plot) {
+      if (write_plot(out_dir, runs, site, *gains, sc.name + ": " + sc.description))
+        fmt::print("  wrote {}/plot.png\n", out_dir);
+      else
+        fmt::print("  WARNING: gnuplot failed (see {}/gnuplot.err); no plot written\n", out_dir);
+    }
+    return 0;
+  } catch (const config::ConfigError& e) {
+    fmt::print(stderr, "acequia-sim: {}\n", e.what());
+    return 2;
+  } catch (const std::exception& e) {
+    fmt::print(stderr, "acequia-sim: {}\n", e.what());
+    return 2;
+  }
+}

@@ -1,0 +1,133 @@
+#include "acequia/loop/sim_runner.hpp"
+
+#include <fmt/format.h>
+
+#include <algorithm>
+#include <cmath>
+
+#include "acequia/config/toml_util.hpp"
+#include "acequia/loop/control_loop.hpp"
+#include "acequia/sim_hal/sim_canal.hpp"
+
+namespace acequia::loop {
+namespace {
+std::size_t us(int i) { return static_cast<std::size_t>(i); }
+}
+
+bool parse_law(const std::string& s, control::Law* law) noexcept {
+  for (auto l : {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi, control::Law::kHold})
+    if (s == control::law_name(l)) {
+      *law = l;
+      return true;
+    }
+  return false;
+}
+
+RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const config::Scenario& sc,
+                       control::Law law, bool keep_trace) {
+  config::check_scenario(sc, site);
+  const control::PlantModel plant = control::perturbed(site, sc.gain_scale, sc.delay_scale);
+  auto sim = std::make_unique<sim_hal::SimCanal>();
+  std::string err;
+  if (!sim->configure(plant, sc.sim, sc.plant_events, &err)) throw config::ConfigError(sc.path + ": " + err);
+  auto lp = std::make_unique<ControlLoop>();
+  if (!lp->init(site, gains, *sim, law, &err)) throw config::ConfigError(sc.path + ": " + err);
+  if (!lp->start(&err)) throw config::ConfigError(sc.path + ": " + err);
+
+  const double h = sim->step_s();
+  const double ratio = gains.sensor_period_s / h;
+  const long per_sensor = std::lround(ratio);
+  if (per_sensor < 1 || std::abs(ratio - static_cast<double>(per_sensor)) > 1e-9)
+    throw config::ConfigError(fmt::format("{}: sensors.fine_step_s = {} must divide the sensor period {} s", sc.path, h,
+                                          gains.sensor_period_s));
+  const long n_steps = std::lround(sc.duration_s / h);
+
+  RunResult res;
+  res.scenario = sc.name;
+  res.law = law;
+  res.n_pools = site.n_pools;
+  res.n_gates = site.n_gates;
+  std::vector<config::SetpointEvent> sp = sc.setpoints;
+  std::stable_sort(sp.begin(), sp.end(), [](const auto& a, const auto& b) { return a.t_s < b.t_s; });
+  double t0 = sc.duration_s;
+  for (const auto& e : sp) t0 = std::min(t0, e.t_s);
+  for (const auto& e : sc.plant_events) t0 = std::min(t0, e.t_s);
+  if (sp.empty() && sc.plant_events.empty()) t0 = 0.0;
+  std::array<control::MetricsAccumulator, control::kMaxPools> acc{};
+  for (int p = 0; p < site.n_pools; ++p) {
+    double st = 0.0, step = 0.0;
+    for (const auto& e : sp)
+      if (e.pool == p) {
+        st = e.t_s;
+        step = e.step_m;
+      }
+    acc[us(p)].begin(t0, st, step, h);
+  }
+  std::array<double, control::kMaxPools> w_dev{};
+  std::array<double, control::kMaxGates> prev_cmd{}, prev_pos{};
+  for (int g = 0; g < site.n_gates; ++g) prev_cmd[us(g)] = prev_pos[us(g)] = sim->gate_position_m(g);
+  std::array<double, control::kMaxPools> tail_sum{};
+  long tail_n = 0;
+  const double tail_from = sc.duration_s - 300.0;
+  std::size_t next_sp = 0;
+  if (keep_trace) res.trace.reserve(static_cast<std::size_t>(n_steps / per_sensor + 1));
+
+  for (long k = 0; k <= n_steps; ++k) {
+    const double t = static_cast<double>(k) * h;
+    if (k % per_sensor == 0) {
+      while (next_sp < sp.size() && sp[next_sp].t_s <= t + 1e-9) {
+        const auto& e = sp[next_sp++];
+        w_dev[us(e.pool)] = e.step_m;
+        lp->set_setpoint_m(e.pool, site.pools[us(e.pool)].level_op_m + e.step_m);
+      }
+      lp->tick();
+      const Snapshot& s = lp->snapshot();
+      if (s.control_tick)
+        for (int p = 0; p < site.n_pools; ++p) {
+          const int g = gains.pi_gate[us(p)];
+          const double c = s.gates[us(g)].command_m;
+          res.max_abs_du_m[us(p)] = std::max(res.max_abs_du_m[us(p)], std::abs(c - prev_cmd[us(g)]));
+          res.max_abs_u_m[us(p)] = std::max(res.max_abs_u_m[us(p)], std::abs(c - site.gates[us(g)].opening_op_m));
+        }
+      if (s.control_tick)
+        for (int g = 0; g < site.n_gates; ++g) prev_cmd[us(g)] = s.gates[us(g)].command_m;
+      if (keep_trace) {
+        TraceRow row;
+        row.t_s = t;
+        row.law = s.applied_law;
+        for (int p = 0; p < site.n_pools; ++p) {
+          row.level_m[us(p)] = s.pools[us(p)].level_m;
+          row.setpoint_m[us(p)] = s.pools[us(p)].setpoint_m;
+          row.dist_rate_m_s[us(p)] = s.pools[us(p)].disturbance_rate_m_s;
+          row.true_level_m[us(p)] = sim->true_level_m(p);
+        }
+        for (int g = 0; g < site.n_gates; ++g) {
+          row.command_m[us(g)] = s.gates[us(g)].command_m;
+          row.position_m[us(g)] = sim->gate_position_m(g);
+        }
+        res.trace.push_back(row);
+      }
+    }
+    for (int p = 0; p < site.n_pools; ++p) {
+      const double y = sim->true_level_m(p) - site.pools[us(p)].level_op_m;
+      acc[us(p)].add(t, y, w_dev[us(p)]);
+      if (t >= tail_from) tail_sum[us(p)] += std::abs(y - w_dev[us(p)]);
+    }
+    if (t >= tail_from) ++tail_n;
+    for (int g = 0; g < site.n_gates; ++g) {
+      const double pos = sim->gate_position_m(g);
+      res.max_gate_speed_m_s[us(g)] = std::max(res.max_gate_speed_m_s[us(g)], std::abs(pos - prev_pos[us(g)]) / h);
+      res.max_gate_excursion_m[us(g)] =
+          std::max(res.max_gate_excursion_m[us(g)], std::abs(pos - site.gates[us(g)].opening_op_m));
+      prev_pos[us(g)] = pos;
+    }
+    if (k < n_steps) sim->advance();
+  }
+  for (int p = 0; p < site.n_pools; ++p) {
+    res.metrics[us(p)] = acc[us(p)].finish(sc.duration_s);
+    res.final_abs_dev_m[us(p)] = tail_n > 0 ? tail_sum[us(p)] / static_cast<double>(tail_n) : 0.0;
+  }
+  return res;
+}
+
+}  // namespace acequia::loop

@@ -1,0 +1,3 @@
+add_library(acequia_hal INTERFACE)
+target_include_directories(acequia_hal INTERFACE include)
+target_link_libraries(acequia_hal INTERFACE acequia_control)

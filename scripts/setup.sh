@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Install every Debian package acequia needs to build, test and run (idempotent; run as root on Debian 12).
+set -euo pipefail
+PKGS=(
+  build-essential cmake ninja-build pkg-config git
+  libeigen3-dev libspdlog-dev libfmt-dev libmodbus-dev libtomlplusplus-dev libcli11-dev
+  libsystemd-dev libssl-dev libnlopt-cxx-dev libnlopt-dev
+  libgtest-dev libgmock-dev libbenchmark-dev
+  gnuplot-nox clang-format
+  mbpoll python3-pymodbus can-utils
+  qemu-system-x86 busybox-static
+)
+missing=()
+for p in "${PKGS[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed' || missing+=("$p")
+done
+# linux-image-amd64 is only needed by the vcan VM (tools/vcan-vm); install it without an initrd.
+if ! dpkg-query -W -f='${Status}' linux-image-amd64 2>/dev/null | grep -q 'install ok installed'; then
+  missing+=(linux-image-amd64)
+fi
+if [ ${#missing[@]} -eq 0 ]; then
+  echo "setup: all ${#PKGS[@]} packages already installed"
+  exit 0
+fi
+run() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo -E "$@"; fi; }
+echo "setup: installing ${missing[*]}"
+export DEBIAN_FRONTEND=noninteractive INITRD=No
+run apt-get update -qq || echo "setup: apt-get update failed; trying with the cached lists"
+run apt-get install -y -qq --no-install-recommends "${missing[@]}"
+echo "setup: done"

@@ -1,0 +1,100 @@
+#pragma once
+// The simulated canal: a complete HAL over the Eq. 10 plant (ArduPilot SITL style). The plant runs
+// at a fine step (0.1 s by default) exactly for inputs held over each step; gates are motors with a
+// rate-limited travel; sensors add noise and quantisation; unmeasured offtakes and device faults
+// are scheduled events, injected by the simulated devices themselves (a stuck or NaN sensor, a
+// stalled gate), so the controller above needs no test hooks.
+//
+// advance() is called by whoever owns time: the scenario runner in virtual time, a real-time
+// thread in the firmware or the rig.
+#include <array>
+#include <cstdint>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "acequia/control/chain_sim.hpp"
+#include "acequia/control/model.hpp"
+#include "acequia/hal/hal.hpp"
+
+namespace acequia::sim_hal {
+
+enum class EventKind : std::uint8_t {
+  kOfftake,      // pool: unmeasured offtake input = value
+  kSensorStuck,  // pool: the sensor keeps reporting its present value (counter still runs)
+  kSensorNan,    // pool: the sensor reports NaN
+  kSensorSpike,  // pool: one reading off by value [m]
+  kSensorStale,  // pool: the sensor stops updating (value and counter frozen)
+  kSensorOk,     // pool: sensor fault cleared
+  kGateStall,    // gate: the motor stops moving
+  kGateOk,       // gate: stall cleared
+};
+const char* event_kind_name(EventKind k) noexcept;
+bool parse_event_kind(const std::string& s, EventKind* k) noexcept;
+
+struct PlantEvent {
+  double t_s = 0.0;
+  EventKind kind = EventKind::kOfftake;
+  int index = 0;  // 0-based pool or gate
+  double value = 0.0;
+};
+
+struct SimSettings {
+  double fine_step_s = 0.1;
+  double noise_std_m = 0.0;
+  double quantum_m = 0.0;
+  std::uint64_t seed = 1;
+};
+
+inline constexpr int kMaxEvents = 256;
+
+class SimCanal final : public hal::Hal {
+ public:
+  // Start-up. `plant` is the true plant (may differ from the site model the controller uses).
+  bool configure(const control::PlantModel& plant, const SimSettings& s,
+                 const std::vector<PlantEvent>& events, std::string* err);
+
+  // RT-safe. One fine step: due events, gate motors, plant.
+  void advance() noexcept;
+  [[nodiscard]] double time_s() const noexcept { return static_cast<double>(k_) * h_; }
+  [[nodiscard]] std::int64_t time_ns() const noexcept { return k_ * h_ns_; }
+  [[nodiscard]] double step_s() const noexcept { return h_; }
+  [[nodiscard]] double true_level_m(int p) const noexcept;  // absolute, noise-free
+  [[nodiscard]] double gate_position_m(int g) const noexcept { return pos_[idx(g)]; }
+  [[nodiscard]] double gate_target_m(int g) const noexcept { return target_[idx(g)]; }
+  [[nodiscard]] double offtake(int p) const noexcept { return q_[idx(p)]; }
+
+  // hal::Hal
+  [[nodiscard]] int n_pools() const noexcept override { return plant_.n_pools; }
+  [[nodiscard]] int n_gates() const noexcept override { return plant_.n_gates; }
+  [[nodiscard]] hal::Status read_inputs(hal::InputFrame& in) noexcept override;
+  [[nodiscard]] hal::Status write_outputs(const hal::OutputFrame& out) noexcept override;
+  void enter_safe_state() noexcept override;
+  [[nodiscard]] hal::Health health() const noexcept override { return health_; }
+
+ private:
+  static std::size_t idx(int i) noexcept { return static_cast<std::size_t>(i); }
+  enum class SensorFault : std::uint8_t { kNone, kStuck, kNan, kStale };
+  void apply(const PlantEvent& e) noexcept;
+
+  control::PlantModel plant_;
+  control::ChainSim sim_;
+  SimSettings s_;
+  double h_ = 0.1;
+  std::int64_t h_ns_ = 100'000'000;
+  std::int64_t k_ = 0;
+  std::array<double, hal::kMaxGates> pos_{}, target_{};
+  std::array<bool, hal::kMaxGates> enabled_{}, stalled_{};
+  std::array<double, hal::kMaxPools> q_{};
+  std::array<SensorFault, hal::kMaxPools> sfault_{};
+  std::array<double, hal::kMaxPools> frozen_{}, spike_{};
+  std::array<std::uint32_t, hal::kMaxPools> counter_{};
+  std::array<std::int64_t, hal::kMaxPools> stamp_{};
+  std::array<PlantEvent, kMaxEvents> events_{};
+  int n_events_ = 0, next_event_ = 0;
+  std::mt19937_64 rng_;
+  std::normal_distribution<double> noise_{0.0, 1.0};
+  hal::Health health_{};
+};
+
+}  // namespace acequia::sim_hal

@@ -1,0 +1,56 @@
+find_package(GTest REQUIRED)
+include(GoogleTest)
+
+set(ACEQUIA_REFERENCE_DIR "${CMAKE_SOURCE_DIR}/../shared/reference" CACHE PATH "independent reference data")
+set(ACEQUIA_SITE_DIR "${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc")
+
+function(acequia_test name)
+  add_executable(${name} ${ARGN})
+  target_link_libraries(${name} PRIVATE acequia_loop acequia_design acequia_config GTest::gtest GTest::gtest_main fmt::fmt)
+  target_compile_definitions(${name} PRIVATE ACEQUIA_REFERENCE_DIR="${ACEQUIA_REFERENCE_DIR}"
+                                             ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60)
+endfunction()
+
+acequia_test(test_reference test_reference.cpp)
+acequia_test(test_design test_design.cpp)
+acequia_test(test_files test_files.cpp)
+acequia_test(test_closed_loop test_closed_loop.cpp)
+acequia_test(test_sim_hal test_sim_hal.cpp)
+
+# The allocation counter replaces operator new/malloc for its whole binary: its own executable.
+add_executable(test_no_alloc test_no_alloc.cpp)
+target_link_libraries(test_no_alloc PRIVATE acequia_loop acequia_config GTest::gtest fmt::fmt)
+target_compile_definitions(test_no_alloc PRIVATE ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
+add_test(NAME no_alloc_after_init COMMAND test_no_alloc)
+
+# The command-line tools: exit codes and messages on good and bad input.
+set(S ${ACEQUIA_SITE_DIR})
+add_test(NAME cli_design_help COMMAND acequia-design --help)
+set_tests_properties(cli_design_help PROPERTIES PASS_REGULAR_EXPRESSION "gains file")
+add_test(NAME cli_sim_help COMMAND acequia-sim --help)
+set_tests_properties(cli_sim_help PROPERTIES PASS_REGULAR_EXPRESSION "virtual time")
+add_test(NAME cli_design_writes COMMAND acequia-design --site ${S}/site.toml --controller ${S}/controller-paper.toml
+         --out ${CMAKE_CURRENT_BINARY_DIR}/gains-paper-regen.toml)
+set_tests_properties(cli_design_writes PROPERTIES PASS_REGULAR_EXPRESSION "spectral radius[^\n]*0\\.9")
+add_test(NAME cli_sim_runs COMMAND acequia-sim --scenario ${S}/scenarios/s1_pool1_step.toml --controller all
+         --out ${CMAKE_CURRENT_BINARY_DIR}/cli_s1)
+set_tests_properties(cli_sim_runs PROPERTIES PASS_REGULAR_EXPRESSION "wrote .*metrics.csv")
+add_test(NAME cli_sim_bad_controller COMMAND acequia-sim --scenario ${S}/scenarios/s1_pool1_step.toml
+         --controller lqr --out ${CMAKE_CURRENT_BINARY_DIR}/cli_bad)
+set_tests_properties(cli_sim_bad_controller PROPERTIES PASS_REGULAR_EXPRESSION "--controller: 'lqr' is not one of")
+add_test(NAME cli_sim_bad_controller_exit COMMAND acequia-sim --scenario ${S}/scenarios/s1_pool1_step.toml
+         --controller lqr --out ${CMAKE_CURRENT_BINARY_DIR}/cli_bad)
+set_tests_properties(cli_sim_bad_controller_exit PROPERTIES WILL_FAIL TRUE)
+add_test(NAME cli_sim_missing_scenario COMMAND acequia-sim --scenario /nonexistent.toml --out ${CMAKE_CURRENT_BINARY_DIR}/x)
+set_tests_properties(cli_sim_missing_scenario PROPERTIES PASS_REGULAR_EXPRESSION "/nonexistent.toml: cannot open file")
+add_test(NAME cli_design_bad_site COMMAND acequia-design --site ${S}/controller.toml --controller ${S}/controller.toml
+         --out ${CMAKE_CURRENT_BINARY_DIR}/x.toml)
+set_tests_properties(cli_design_bad_site PROPERTIES PASS_REGULAR_EXPRESSION "controller.toml: design is not a known key")
+add_test(NAME cli_design_bad_site_exit COMMAND acequia-design --site ${S}/controller.toml --controller ${S}/controller.toml
+         --out ${CMAKE_CURRENT_BINARY_DIR}/x.toml)
+set_tests_properties(cli_design_bad_site_exit PROPERTIES WILL_FAIL TRUE)
+# The shipped gains files are what the shipped settings produce today (designer deterministic).
+add_test(NAME shipped_gains_up_to_date COMMAND ${CMAKE_COMMAND} -E compare_files
+         ${CMAKE_CURRENT_BINARY_DIR}/gains-paper-regen.toml ${S}/gains-paper.toml)
+set_tests_properties(shipped_gains_up_to_date PROPERTIES DEPENDS cli_design_writes)

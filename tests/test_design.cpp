@@ -1,0 +1,216 @@
+// The offline designer and the runtime laws it feeds.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <memory>
+
+#include "acequia/config/site.hpp"
+#include "acequia/control/chain_sim.hpp"
+#include "acequia/control/controller.hpp"
+#include "acequia/control/design.hpp"
+#include "test_util.hpp"
+
+using namespace acequia;
+
+namespace {
+struct Designed {
+  control::PlantModel site;
+  control::DesignSettings settings;
+  std::unique_ptr<control::Gains> gains;
+  control::DesignReport report;
+};
+Designed design_for(const std::string& controller_file) {
+  Designed d;
+  d.site = config::load_site(test::site_path());
+  d.settings = config::load_design_settings(test::site_file(controller_file), d.site);
+  std::string err;
+  d.gains = control::design(d.site, d.settings, &d.report, &err);
+  EXPECT_TRUE(d.gains) << err;
+  return d;
+}
+std::size_t us(int i) { return static_cast<std::size_t>(i); }
+}  // namespace
+
+// With limits that never bind, the runtime move equals the first move of the GPC cost minimised
+// directly: free response simulated forward on an independent Ts-rate model, forced response from
+// simulated unit steps, and the normal equations solved here.
+TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
+  for (const char* file : {"controller-paper.toml", "controller.toml"}) {
+    Designed d = design_for(file);
+    ASSERT_TRUE(d.gains);
+    control::PlantModel wide = d.site;
+    for (int g = 0; g < wide.n_gates; ++g) {
+      wide.gates[us(g)].min_opening_m = -100;
+      wide.gates[us(g)].max_opening_m = 100;
+      wide.gates[us(g)].max_rate_m_s = 100;
+    }
+    auto ctl = std::make_unique<control::Controller>();
+    std::string err;
+    ASSERT_TRUE(ctl->init(wide, *d.gains, &err)) << err;
+    const int np = wide.n_pools, ng = wide.n_gates;
+    std::array<double, 8> y{}, u{}, w{};
+    ctl->reset(y.data(), u.data());
+    control::ChainSim ts_model;  // independent Ts-rate model of the same plant
+    ASSERT_TRUE(ts_model.configure(wide, d.gains->ts_s, &err)) << err;
+    const int M = ctl->sensor_ticks_per_control();
+    w = {0.05, -0.02, 0.03};
+    const int periods = 30;
+    for (int i = 0; i <= periods * M; ++i) {
+      for (int p = 0; p < np; ++p) y[us(p)] = 0.01 * std::sin(0.07 * i + p) + 0.002 * p;
+      ctl->on_sensor(y.data(), nullptr);
+      if (i % M != 0) continue;
+      if (i == periods * M) {
+        // Direct solve at this instant.
+        Eigen::VectorXd f, wv, q;
+        std::vector<int> rp, rj;
+        for (int p = 0; p < np; ++p) {
+          const double r = y[us(p)] - ts_model.level(p);
+          auto fwd = std::make_unique<control::ChainSim>(ts_model);
+          std::array<double, 8> uh{};
+          for (int g = 0; g < ng; ++g) uh[us(g)] = ctl->applied(g);
+          std::vector<double> fr;
+          for (int j = 1; j <= d.gains->n1[us(p)] + d.gains->horizon[us(p)] - 1; ++j) {
+            fwd->step(uh.data(), nullptr);
+            if (j >= d.gains->n1[us(p)]) {
+              fr.push_back(fwd->level(p) + r);
+              rp.push_back(p);
+              rj.push_back(j);
+            }
+          }
+          const auto n0 = f.size();
+          f.conservativeResize(n0 + static_cast<Eigen::Index>(fr.size()));
+          wv.conservativeResize(f.size());
+          q.conservativeResize(f.size());
+          for (std::size_t k = 0; k < fr.size(); ++k) {
+            f(n0 + static_cast<Eigen::Index>(k)) = fr[k];
+            wv(n0 + static_cast<Eigen::Index>(k)) = w[us(p)];
+            q(n0 + static_cast<Eigen::Index>(k)) = d.settings.delta[us(p)];
+          }
+        }
+        // Step responses of the same model from rest.
+        std::vector<std::vector<std::vector<double>>> S(us(np), std::vector<std::vector<double>>(us(ng)));
+        for (int g = 0; g < ng; ++g) {
+          control::ChainSim s;
+          ASSERT_TRUE(s.configure(wide, d.gains->ts_s, &err));
+          std::array<double, 8> ustep{};
+          ustep[us(g)] = 1.0;
+          for (int j = 0; j <= 80; ++j) {
+            for (int p = 0; p < np; ++p) S[us(p)][us(g)].push_back(s.level(p));
+            s.step(ustep.data(), nullptr);
+          }
+        }
+        int moves = 0;
+        for (int g = 0; g < ng; ++g) moves += d.settings.control_horizon[us(g)];
+        Eigen::MatrixXd G = Eigen::MatrixXd::Zero(f.size(), moves);
+        Eigen::VectorXd rv(moves);
+        int c = 0;
+        std::vector<int> first(us(ng));
+        for (int g = 0; g < ng; ++g) {
+          first[us(g)] = c;
+          for (int l = 0; l < d.settings.control_horizon[us(g)]; ++l, ++c) {
+            rv(c) = d.settings.lambda[us(g)];
+            for (Eigen::Index r = 0; r < f.size(); ++r) {
+              const int lag = rj[us(static_cast<int>(r))] - l;
+              if (lag >= 1) G(r, c) = S[us(rp[us(static_cast<int>(r))])][us(g)][us(lag)];
+            }
+          }
+        }
+        Eigen::MatrixXd H = G.transpose() * q.asDiagonal() * G;
+        H.diagonal() += rv;
+        const Eigen::VectorXd du = H.ldlt().solve(G.transpose() * q.asDiagonal() * (wv - f));
+        std::array<double, 8> before{};
+        for (int g = 0; g < ng; ++g) before[us(g)] = ctl->applied(g);
+        ctl->on_control(w.data(), control::Law::kGpc, u.data());
+        for (int g = 0; g < ng; ++g)
+          EXPECT_NEAR(u[us(g)] - before[us(g)], du(first[us(g)]), 1e-9 * (1.0 + std::abs(du(first[us(g)]))))
+              << file << " gate " << g + 1;
+        break;
+      }
+      ctl->on_control(w.data(), control::Law::kGpc, u.data());
+      ts_model.step(u.data(), nullptr);
+    }
+  }
+}
+
+TEST(Gpc, ShippedDesignsAreStableAtTheNominalModel) {
+  for (const char* file : {"controller-paper.toml", "controller.toml"}) {
+    Designed d = design_for(file);
+    EXPECT_LT(d.report.spectral_radius, 1.0) << file;
+    EXPECT_GT(d.report.spectral_radius, 0.5) << file;  // a real, slow canal loop
+    EXPECT_TRUE(d.report.warnings.empty()) << file;
+  }
+}
+
+// The prediction window starts where each level first responds: pools 1 and 2 within one sample
+// (the 4 s couplings), pool 3 after two samples (25 s).
+TEST(Gpc, PredictionWindowsFollowTheDeadTimes) {
+  Designed d = design_for("controller-paper.toml");
+  EXPECT_EQ(d.gains->n1[0], 1);
+  EXPECT_EQ(d.gains->n1[1], 1);
+  EXPECT_EQ(d.gains->n1[2], 3);
+  EXPECT_EQ(d.gains->n_rows, 15 + 15 + 40);
+}
+
+// Observer: a ramp residual (an unmeasured offtake on an integrating pool) is tracked with zero
+// steady error in level and in rate, and the paper's lambdas come out of (s+0.8)^3.
+TEST(Gpi, TracksRampWithZeroSteadyError) {
+  for (double a : {0.0, 1.0 / 375.0}) {
+    Eigen::Matrix3d P;
+    Eigen::Vector3d L;
+    control::design_observer(a, {-0.8, -0.8, -0.8}, 1.0, &P, &L);
+    // Error dynamics (I - L C) P have the mapped poles exp(-0.8).
+    Eigen::Matrix3d E = P - L * (Eigen::RowVector3d(1, 0, 0) * P);
+    Eigen::EigenSolver<Eigen::Matrix3d> es(E);
+    for (int i = 0; i < 3; ++i) EXPECT_NEAR(std::abs(es.eigenvalues()(i)), std::exp(-0.8), 2e-4);
+    Eigen::Vector3d x(0, 0, 0);
+    const double psi = -1.6e-4;
+    double r = 0.004;
+    for (int k = 0; k < 400; ++k) {
+      const Eigen::Vector3d xp = P * x;
+      x = xp + L * (r - xp(0));
+      // True residual dynamics dr/dt = -a r + psi, exact over 1 s.
+      r = a == 0.0 ? r + psi : r * std::exp(-a) + psi * (1 - std::exp(-a)) / a;
+    }
+    EXPECT_NEAR(x(1), psi, 1e-12) << "a = " << a;
+    EXPECT_NEAR(x(2), 0.0, 1e-12);
+  }
+  Designed d = design_for("controller-paper.toml");
+  EXPECT_NEAR(d.report.obs_lambda[0][0], 2.4, 1e-12);
+  EXPECT_NEAR(d.report.obs_lambda[0][1], 1.92, 1e-12);
+  EXPECT_NEAR(d.report.obs_lambda[0][2], 0.512, 1e-12);
+  EXPECT_NEAR(d.report.obs_lambda[2][0], 3.0, 1e-12);
+}
+
+// ITSE tuning: a real minimum (every neighbour is worse) over a converged horizon.
+TEST(Pi, ItseOptimumIsALocalMinimumWithLimits) {
+  Designed d = design_for("controller-paper.toml");
+  for (int p = 0; p < 3; ++p) {
+    const auto& pi = d.report.pi[us(p)];
+    EXPECT_LT(pi.itse, 1e3) << "pool " << p + 1;
+    for (double fk : {0.95, 1.05})
+      EXPECT_GE(control::pi_itse(d.site, p, p, pi.kp * fk, pi.ti_s, d.settings.pi_step_m[us(p)], 10.0, 1.0) *
+                    (1 + 1e-9),
+                pi.itse)
+          << "pool " << p + 1 << " kp x" << fk;
+    for (double ft : {0.95, 1.05})
+      EXPECT_GE(control::pi_itse(d.site, p, p, pi.kp, pi.ti_s * ft, d.settings.pi_step_m[us(p)], 10.0, 1.0) *
+                    (1 + 1e-9),
+                pi.itse)
+          << "pool " << p + 1 << " ti x" << ft;
+  }
+}
+
+TEST(Design, RefusesWhatDoesNotFit) {
+  Designed d = design_for("controller-paper.toml");
+  control::DesignSettings s = d.settings;
+  s.horizon[0] = control::kMaxHorizon + 1;
+  control::DesignReport rep;
+  std::string err;
+  EXPECT_FALSE(control::design(d.site, s, &rep, &err));
+  EXPECT_NE(err.find("pool 1: prediction horizon"), std::string::npos) << err;
+  s = d.settings;
+  s.sensor_period_s = 3.0;
+  err.clear();
+  EXPECT_FALSE(control::design(d.site, s, &rep, &err));
+  EXPECT_NE(err.find("whole multiple"), std::string::npos) << err;
+}

@@ -1,0 +1,230 @@
+// Site, controller, scenario and gains files: good ones load, every kind of bad one is refused with
+// a message that names the file and the key.
+#include <gtest/gtest.h>
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <regex>
+
+#include "acequia/config/gains_file.hpp"
+#include "acequia/config/site.hpp"
+#include "acequia/config/toml_util.hpp"
+#include "test_util.hpp"
+
+using namespace acequia;
+namespace fs = std::filesystem;
+
+namespace {
+std::string tmp_dir() {
+  static const std::string d = [] {
+    auto p = fs::temp_directory_path() / ("acequia_test_files_" + std::to_string(::getpid()));
+    fs::create_directories(p);
+    return p.string();
+  }();
+  return d;
+}
+std::string write_tmp(const std::string& name, const std::string& text) {
+  const std::string p = tmp_dir() + "/" + name;
+  std::ofstream(p) << text;
+  return p;
+}
+std::string slurp(const std::string& p) { return config::read_file(p); }
+std::string replace_once(std::string s, const std::string& from, const std::string& to) {
+  const auto pos = s.find(from);
+  EXPECT_NE(pos, std::string::npos) << "test setup: '" << from << "' not found";
+  if (pos != std::string::npos) s.replace(pos, from.size(), to);
+  return s;
+}
+// Expects ConfigError whose message contains every fragment.
+template <typename F>
+void expect_refused(F f, std::initializer_list<std::string> fragments) {
+  try {
+    f();
+    ADD_FAILURE() << "accepted, expected a refusal mentioning " << *fragments.begin();
+  } catch (const config::ConfigError& e) {
+    const std::string m = e.what();
+    for (const auto& frag : fragments) EXPECT_NE(m.find(frag), std::string::npos) << "message: " << m;
+  }
+}
+// Rewrites the checksum so that a deliberately edited gains file passes the checksum stage.
+std::string reseal(const std::string& text) {
+  const auto pos = text.rfind("\n[checksum]\n");
+  const std::string body = text.substr(0, pos + 1);
+  return body + "[checksum]\nsha256 = \"" + config::sha256_hex(body) + "\"\n";
+}
+}  // namespace
+
+TEST(Site, ShippedSiteLoads) {
+  const auto m = config::load_site(test::site_path());
+  EXPECT_EQ(m.n_pools, 3);
+  EXPECT_EQ(m.n_gates, 3);
+  EXPECT_EQ(m.pools[1].elements[0].tau_s, 45.0);
+  for (int g = 0; g < 3; ++g) {
+    const auto& gt = m.gates[static_cast<std::size_t>(g)];
+    EXPECT_DOUBLE_EQ(gt.max_rate_m_s, 0.0015);  // 1.5 cm per 10 s
+    EXPECT_NEAR(gt.max_opening_m - gt.opening_op_m, 0.25, 1e-12);
+    EXPECT_NEAR(gt.opening_op_m - gt.min_opening_m, 0.25, 1e-12);
+  }
+}
+
+struct BadSite {
+  const char* what;
+  const char* from;
+  const char* to;
+  std::vector<std::string> expect;
+};
+
+class SiteErrors : public ::testing::TestWithParam<BadSite> {};
+TEST_P(SiteErrors, RefusedNamingTheKey) {
+  const BadSite& b = GetParam();
+  const std::string text = replace_once(slurp(test::site_path()), b.from, b.to);
+  const std::string p = write_tmp(std::string("site_") + b.what + ".toml", text);
+  try {
+    config::load_site(p);
+    ADD_FAILURE() << b.what << ": accepted";
+  } catch (const config::ConfigError& e) {
+    const std::string m = e.what();
+    EXPECT_NE(m.find(p), std::string::npos) << m;
+    for (const auto& f : b.expect) EXPECT_NE(m.find(f), std::string::npos) << b.what << ": " << m;
+  }
+}
+INSTANTIATE_TEST_SUITE_P(
+    Kinds, SiteErrors,
+    ::testing::Values(
+        BadSite{"unknown_key", "max_rate_m_s = 0.0015\n", "max_rate_m_s = 0.0015\nspeed = 3\n", {"gates[0].speed", "not a known key"}},
+        BadSite{"wrong_type", "opening_op_m = 0.30", "opening_op_m = \"open\"", {"gates[0].opening_op_m", "must be a number"}},
+        BadSite{"negative_rate", "max_rate_m_s = 0.0015", "max_rate_m_s = -1", {"gates[0].max_rate_m_s", "must be > 0, got -1"}},
+        BadSite{"negative_delay", "tau_s = 45.0", "tau_s = -45.0", {"pools[1].elements[0].tau_s", "must be >= 0"}},
+        BadSite{"bad_gate_ref", "{ gate = 3, b0 = -0.4", "{ gate = 7, b0 = -0.4", {"pools[1].elements[1].gate", "1..3, got 7"}},
+        BadSite{"missing_key", "level_op_m = 0.80\n", "\n", {"pools[0].level_op_m", "is missing"}},
+        BadSite{"op_outside_range", "min_opening_m = 0.05", "min_opening_m = 0.35", {"gates[0].opening_op_m", "must lie within"}},
+        BadSite{"syntax", "[site]", "[site", {"TOML syntax error"}},
+        BadSite{"nan", "b1 = 0.0035", "b1 = nan", {"pools[0].elements[0].b1", "finite"}},
+        BadSite{"feedthrough_no_delay", "b1 = -0.0055, a = 0.0, tau_s = 4.0", "b1 = -0.0055, a = 0.0, tau_s = 0.0",
+                {"pools[0].elements[1].b0", "needs a dead time"}}),
+    [](const auto& i) { return std::string(i.param.what); });
+
+TEST(Controller, BadSettingsRefused) {
+  const auto site = config::load_site(test::site_path());
+  const std::string base = slurp(test::site_file("controller.toml"));
+  struct Case {
+    const char* from;
+    const char* to;
+    std::vector<std::string> expect;
+  };
+  const std::vector<Case> cases = {
+      {"horizon = [15, 15, 40]", "horizon = [15, 15]", {"gpc.horizon", "must have 3 entries"}},
+      {"lambda = [3000.0, 3000.0, 3000.0]", "lambda = [3000.0, 0.0, 3000.0]", {"gpc.lambda[1]", "must be > 0"}},
+      {"horizon = [15, 15, 40]", "horizon = [15, 15, 400]", {"gpc.horizon[2]", "1..64"}},
+      {"sensor_period_s = 1.0", "sensor_period_s = 3.0", {"design.sensor_period_s", "divide"}},
+      {"[-1.0, -1.0, -1.0]", "[-1.0, 1.0, -1.0]", {"observer.poles_rad_s[2][1]", "stable"}},
+      {"gate = [1, 2, 3]", "gate = [1, 2, 4]", {"pi.gate[2]", "gate number 1..3"}},
+      {"[pi]", "[pid]", {"pid", "not a known key"}},
+  };
+  int i = 0;
+  for (const auto& c : cases) {
+    const std::string p = write_tmp("ctl_" + std::to_string(i++) + ".toml", replace_once(base, c.from, c.to));
+    expect_refused([&] { config::load_design_settings(p, site); }, {c.expect[0], c.expect[1], p});
+  }
+}
+
+TEST(Scenario, ShippedScenariosLoadAndFitTheSite) {
+  const auto site = config::load_site(test::site_path());
+  int n = 0;
+  for (const auto& e : fs::directory_iterator(test::site_file("scenarios"))) {
+    const auto sc = config::load_scenario(e.path().string());
+    EXPECT_NO_THROW(config::check_scenario(sc, site)) << e.path();
+    EXPECT_FALSE(sc.site_path.empty());
+    ++n;
+  }
+  EXPECT_GE(n, 8);
+}
+
+TEST(Scenario, BadScenariosRefused) {
+  const auto site = config::load_site(test::site_path());
+  const std::string base = slurp(test::site_file("scenarios/s1_pool1_step.toml"));
+  const std::string p1 = write_tmp("sc_kind.toml", replace_once(base, "setpoint_step", "flood"));
+  expect_refused([&] { config::load_scenario(p1); }, {"events[0].kind", "unknown event kind 'flood'"});
+  const std::string p2 = write_tmp("sc_time.toml", replace_once(base, "t_s = 60.0", "t_s = 99999.0"));
+  expect_refused([&] { config::load_scenario(p2); }, {"events[0].t_s", "must be within"});
+  const std::string p3 = write_tmp("sc_pool.toml", replace_once(base, "pool = 1", "pool = 9"));
+  const auto sc = config::load_scenario(p3);
+  expect_refused([&] { config::check_scenario(sc, site); }, {"pool 9 does not exist"});
+  const std::string p4 = write_tmp("sc_dur.toml", replace_once(base, "duration_s = 1800", "duration_s = -5"));
+  expect_refused([&] { config::load_scenario(p4); }, {"scenario.duration_s"});
+}
+
+// ---- gains file ----
+
+class GainsFile : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    site = config::load_site(test::site_path());
+    path = test::site_file("gains.toml");
+    text = slurp(path);
+  }
+  control::PlantModel site;
+  std::string path, text;
+};
+
+TEST_F(GainsFile, ShippedGainsLoadAndRoundTripExactly) {
+  auto g = config::load_gains(path, site, 10.0);
+  EXPECT_EQ(g->n_pools, 3);
+  EXPECT_EQ(g->n_rows, 70);
+  EXPECT_EQ(g->model_hash, config::model_hash(site));
+  // Writing what was read reproduces the file byte for byte (%.17g round-trips doubles).
+  EXPECT_EQ(config::gains_to_text(*g), text);
+}
+
+TEST_F(GainsFile, TruncatedRefused) {
+  const std::string t = text.substr(0, text.size() / 2);
+  expect_refused([&] { config::parse_gains("trunc.toml", t, site); }, {"trunc.toml", "checksum", "truncated"});
+}
+
+TEST_F(GainsFile, WrongChecksumRefused) {
+  // One digit changed in the body, checksum left as it was.
+  std::string t = text;
+  const auto pos = t.find("k0 = [\n  [") + 10;
+  t[pos] = t[pos] == '1' ? '2' : '1';
+  expect_refused([&] { config::parse_gains("edited.toml", t, site); }, {"checksum.sha256", "does not match"});
+}
+
+TEST_F(GainsFile, NonFiniteValueRefused) {
+  std::string t = text;
+  const auto pos = t.find("k0 = [\n  [") + 10;
+  const auto end = t.find(',', pos);
+  t.replace(pos, end - pos, "nan");
+  expect_refused([&] { config::parse_gains("nan.toml", reseal(t), site); }, {"gpc.k0[0][0]", "finite"});
+}
+
+TEST_F(GainsFile, WrongDimensionsRefused) {
+  const std::string t = reseal(replace_once(text, "n_rows = 70", "n_rows = 71"));
+  expect_refused([&] { config::parse_gains("dims.toml", t, site); }, {"dimensions.n_rows", "71"});
+  // A site with one pool fewer: the gains do not fit it.
+  control::PlantModel two = site;
+  two.n_pools = 2;
+  expect_refused([&] { config::parse_gains("g.toml", text, two); }, {"provenance.model_hash"});
+  const std::string t2 = reseal(replace_once(text, "n_pools = 3", "n_pools = 2"));
+  expect_refused([&] { config::parse_gains("g.toml", t2, site); }, {"dimensions.n_pools", "the site has 3 pools"});
+}
+
+TEST_F(GainsFile, WrongModelHashRefused) {
+  control::PlantModel other = site;
+  other.pools[1].elements[0].tau_s = 46.0;
+  expect_refused([&] { config::parse_gains("g.toml", text, other); }, {"provenance.model_hash", "another plant model"});
+}
+
+TEST_F(GainsFile, WrongTsRefused) {
+  expect_refused([&] { config::parse_gains("g.toml", text, site, 5.0); }, {"dimensions.ts_s", "5 s"});
+}
+
+TEST_F(GainsFile, WrongSchemaRefused) {
+  const std::string t = reseal(replace_once(text, "schema_version = 1", "schema_version = 9"));
+  expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"provenance.schema_version", "is 9"});
+}
+
+TEST_F(GainsFile, UnknownKeyRefused) {
+  const std::string t = reseal(replace_once(text, "[pi]\n", "[pi]\nkd = [1, 2, 3]\n"));
+  expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"pi.kd", "not a known key"});
+}

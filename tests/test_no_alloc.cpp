@@ -1,0 +1,118 @@
+// Proof that the real-time path allocates nothing after init: malloc, calloc, realloc and every
+// operator new are counted while the loop runs 10^5 sensor ticks against the simulated canal, with
+// sensor and gate faults, an offtake, setpoint changes and law switches on the way. Expected: 0.
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <cstdlib>
+#include <new>
+
+#include "acequia/config/gains_file.hpp"
+#include "acequia/config/site.hpp"
+#include "acequia/loop/control_loop.hpp"
+#include "acequia/sim_hal/sim_canal.hpp"
+
+extern "C" void* __libc_malloc(std::size_t);
+extern "C" void* __libc_calloc(std::size_t, std::size_t);
+extern "C" void* __libc_realloc(void*, std::size_t);
+
+namespace {
+std::atomic<bool> g_counting{false};
+std::atomic<long> g_allocs{0};
+inline void note() {
+  if (g_counting.load(std::memory_order_relaxed)) g_allocs.fetch_add(1, std::memory_order_relaxed);
+}
+}  // namespace
+
+extern "C" void* malloc(std::size_t n) {
+  note();
+  return __libc_malloc(n);
+}
+extern "C" void* calloc(std::size_t a, std::size_t b) {
+  note();
+  return __libc_calloc(a, b);
+}
+extern "C" void* realloc(void* p, std::size_t n) {
+  note();
+  return __libc_realloc(p, n);
+}
+void* operator new(std::size_t n) {
+  note();
+  if (void* p = __libc_malloc(n == 0 ? 1 : n)) return p;
+  throw std::bad_alloc();
+}
+void* operator new[](std::size_t n) { return operator new(n); }
+void* operator new(std::size_t n, std::align_val_t a) {
+  note();
+  void* p = nullptr;
+  if (posix_memalign(&p, static_cast<std::size_t>(a), n == 0 ? 1 : n) != 0) throw std::bad_alloc();
+  return p;
+}
+void* operator new[](std::size_t n, std::align_val_t a) { return operator new(n, a); }
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete[](void* p) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
+void operator delete(void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+
+using namespace acequia;
+using sim_hal::EventKind;
+
+TEST(RealTime, NoAllocationAfterInit) {
+  // The counter itself works (a test that cannot fail proves nothing).
+  g_counting = true;
+  auto* probe = new int(3);
+  g_counting = false;
+  delete probe;
+  ASSERT_EQ(g_allocs.load(), 1);
+  g_allocs = 0;
+
+  const std::string dir = ACEQUIA_SITE_DIR;
+  const auto site = config::load_site(dir + "/site.toml");
+  const auto gains = config::load_gains(dir + "/gains.toml", site);
+  std::vector<sim_hal::PlantEvent> ev;
+  for (int c = 0; c < 20; ++c) {
+    const double t = 2000.0 + 4000.0 * c;
+    ev.push_back({t, EventKind::kSensorNan, c % 3, 0});
+    ev.push_back({t + 60, EventKind::kSensorOk, c % 3, 0});
+    ev.push_back({t + 500, EventKind::kSensorStale, (c + 1) % 3, 0});
+    ev.push_back({t + 700, EventKind::kSensorOk, (c + 1) % 3, 0});
+    ev.push_back({t + 900, EventKind::kSensorSpike, (c + 2) % 3, 0.2});
+    ev.push_back({t + 1200, EventKind::kGateStall, c % 3, 0});
+    ev.push_back({t + 1500, EventKind::kGateOk, c % 3, 0});
+    ev.push_back({t + 1800, EventKind::kSensorStuck, c % 3, 0});
+    ev.push_back({t + 2100, EventKind::kSensorOk, c % 3, 0});
+    ev.push_back({t + 2500, EventKind::kOfftake, 1, (c % 2) * 0.05});
+  }
+  sim_hal::SimSettings st;
+  st.noise_std_m = 0.0005;
+  st.quantum_m = 0.0001;
+  auto sim = std::make_unique<sim_hal::SimCanal>();
+  std::string err;
+  ASSERT_TRUE(sim->configure(site, st, ev, &err)) << err;
+  auto lp = std::make_unique<loop::ControlLoop>();
+  ASSERT_TRUE(lp->init(site, *gains, *sim, control::Law::kGpcGpi, &err)) << err;
+  ASSERT_TRUE(lp->start(&err)) << err;
+
+  const long ticks = 100000;
+  const control::Law laws[] = {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi, control::Law::kHold};
+  g_counting = true;
+  for (long i = 0; i < ticks; ++i) {
+    if (i % 3000 == 0) lp->set_setpoint_m(static_cast<int>((i / 3000) % 3), 0.8 + 0.05 * static_cast<double>((i / 3000) % 2));
+    if (i % 7000 == 0) lp->set_law(laws[(i / 7000) % 4]);
+    lp->tick();
+    for (int k = 0; k < 10; ++k) sim->advance();
+  }
+  g_counting = false;
+  EXPECT_EQ(g_allocs.load(), 0) << "allocations in " << ticks << " ticks";
+  EXPECT_EQ(lp->snapshot().tick, static_cast<std::uint64_t>(ticks));
+  EXPECT_GT(lp->snapshot().invalid_samples, 0u);  // the faults did happen
+}
+
+int main(int argc, char** argv) {
+  ::testing::InitGoogleTest(&argc, argv);
+  return RUN_ALL_TESTS();
+}

@@ -2,6 +2,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <map>
 #include <memory>
 
 #include "acequia/config/site.hpp"
@@ -19,8 +20,11 @@ struct Designed {
   std::unique_ptr<control::Gains> gains;
   control::DesignReport report;
 };
-Designed design_for(const std::string& controller_file) {
-  Designed d;
+Designed& design_for(const std::string& controller_file) {
+  static std::map<std::string, Designed> cache;
+  auto it = cache.find(controller_file);
+  if (it != cache.end()) return it->second;
+  Designed& d = cache[controller_file];
   d.site = config::load_site(test::site_path());
   d.settings = config::load_design_settings(test::site_file(controller_file), d.site);
   std::string err;
@@ -36,7 +40,7 @@ std::size_t us(int i) { return static_cast<std::size_t>(i); }
 // simulated unit steps, and the normal equations solved here.
 TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
   for (const char* file : {"controller-paper.toml", "controller.toml"}) {
-    Designed d = design_for(file);
+    Designed& d = design_for(file);
     ASSERT_TRUE(d.gains);
     control::PlantModel wide = d.site;
     for (int g = 0; g < wide.n_gates; ++g) {
@@ -134,7 +138,7 @@ TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
 
 TEST(Gpc, ShippedDesignsAreStableAtTheNominalModel) {
   for (const char* file : {"controller-paper.toml", "controller.toml"}) {
-    Designed d = design_for(file);
+    Designed& d = design_for(file);
     EXPECT_LT(d.report.spectral_radius, 1.0) << file;
     EXPECT_GT(d.report.spectral_radius, 0.5) << file;  // a real, slow canal loop
     EXPECT_TRUE(d.report.warnings.empty()) << file;
@@ -144,7 +148,7 @@ TEST(Gpc, ShippedDesignsAreStableAtTheNominalModel) {
 // The prediction window starts where each level first responds: pools 1 and 2 within one sample
 // (the 4 s couplings), pool 3 after two samples (25 s).
 TEST(Gpc, PredictionWindowsFollowTheDeadTimes) {
-  Designed d = design_for("controller-paper.toml");
+  Designed& d = design_for("controller-paper.toml");
   EXPECT_EQ(d.gains->n1[0], 1);
   EXPECT_EQ(d.gains->n1[1], 1);
   EXPECT_EQ(d.gains->n1[2], 3);
@@ -174,34 +178,45 @@ TEST(Gpi, TracksRampWithZeroSteadyError) {
     EXPECT_NEAR(x(1), psi, 1e-12) << "a = " << a;
     EXPECT_NEAR(x(2), 0.0, 1e-12);
   }
-  Designed d = design_for("controller-paper.toml");
+  Designed& d = design_for("controller-paper.toml");
   EXPECT_NEAR(d.report.obs_lambda[0][0], 2.4, 1e-12);
   EXPECT_NEAR(d.report.obs_lambda[0][1], 1.92, 1e-12);
   EXPECT_NEAR(d.report.obs_lambda[0][2], 0.512, 1e-12);
   EXPECT_NEAR(d.report.obs_lambda[2][0], 3.0, 1e-12);
 }
 
-// ITSE tuning: a real minimum (every neighbour is worse) over a converged horizon.
-TEST(Pi, ItseOptimumIsALocalMinimumWithLimits) {
-  Designed d = design_for("controller-paper.toml");
+// ITSE tuning: the result is admissible (settles on the S5 plant) and no admissible neighbour has
+// a lower ITSE; the plain ITSE optimum (no robustness demand) is a true local minimum.
+TEST(Pi, RobustItseOptimumIsAConstrainedLocalMinimum) {
+  Designed& d = design_for("controller-paper.toml");
+  const control::PlantModel worst =
+      control::perturbed(d.site, d.settings.pi_robust_gain_scale, d.settings.pi_robust_delay_scale);
+  ASSERT_GT(d.settings.pi_robust_delay_scale, 1.0);
   for (int p = 0; p < 3; ++p) {
     const auto& pi = d.report.pi[us(p)];
-    EXPECT_LT(pi.itse, 1e3) << "pool " << p + 1;
-    for (double fk : {0.95, 1.05})
-      EXPECT_GE(control::pi_itse(d.site, p, p, pi.kp * fk, pi.ti_s, d.settings.pi_step_m[us(p)], 10.0, 1.0) *
-                    (1 + 1e-9),
-                pi.itse)
-          << "pool " << p + 1 << " kp x" << fk;
-    for (double ft : {0.95, 1.05})
-      EXPECT_GE(control::pi_itse(d.site, p, p, pi.kp, pi.ti_s * ft, d.settings.pi_step_m[us(p)], 10.0, 1.0) *
-                    (1 + 1e-9),
-                pi.itse)
-          << "pool " << p + 1 << " ti x" << ft;
+    const double step = d.settings.pi_step_m[us(p)];
+    EXPECT_TRUE(pi.converged) << "pool " << p + 1;
+    EXPECT_TRUE(control::pi_admissible(worst, p, p, pi.kp, pi.ti_s, step, 10.0, d.settings.pi_sim_step_s, pi.itse));
+    for (auto [fk, ft] : {std::pair{0.97, 1.0}, {1.03, 1.0}, {1.0, 0.97}, {1.0, 1.03}}) {
+      const double kp = pi.kp * fk, ti = pi.ti_s * ft;
+      const double J = control::pi_itse(d.site, p, p, kp, ti, step, 10.0, d.settings.pi_sim_step_s);
+      if (control::pi_admissible(worst, p, p, kp, ti, step, 10.0, d.settings.pi_sim_step_s, J))
+        EXPECT_GE(J * (1 + 1e-9), pi.itse) << "pool " << p + 1 << " kp x" << fk << " ti x" << ft;
+    }
   }
 }
 
+TEST(Pi, PlainItseOptimumIsALocalMinimum) {
+  Designed& d = design_for("controller-paper.toml");
+  const auto pi = control::tune_pi_itse(d.site, 1, 1, 0.10, 10.0, 1.0);  // pool 2, plain ITSE
+  for (double fk : {0.97, 1.03})
+    EXPECT_GE(control::pi_itse(d.site, 1, 1, pi.kp * fk, pi.ti_s, 0.10, 10.0, 1.0) * (1 + 1e-9), pi.itse);
+  for (double ft : {0.97, 1.03})
+    EXPECT_GE(control::pi_itse(d.site, 1, 1, pi.kp, pi.ti_s * ft, 0.10, 10.0, 1.0) * (1 + 1e-9), pi.itse);
+}
+
 TEST(Design, RefusesWhatDoesNotFit) {
-  Designed d = design_for("controller-paper.toml");
+  Designed& d = design_for("controller-paper.toml");
   control::DesignSettings s = d.settings;
   s.horizon[0] = control::kMaxHorizon + 1;
   control::DesignReport rep;

@@ -14,6 +14,10 @@ namespace acequia::control {
 namespace {
 std::size_t us(int i) { return static_cast<std::size_t>(i); }
 Eigen::Index ix(int i) { return static_cast<Eigen::Index>(i); }
+// Small-signal robustness demanded of the PI on the mismatched plant, with the gate motor's ramp
+// counted as Ts/2 of extra dead time (a move of a full rate step takes the whole period): poles
+// inside |z| <= 0.99. Without the motor lag the check passes PIs that limit-cycle in simulation.
+constexpr double kPiMaxRadius = 0.99;
 }  // namespace
 
 TsModel build_ts_model(const PlantModel& m, double ts_s) {
@@ -217,6 +221,51 @@ double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, 
   return J;
 }
 
+double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, double ti_s, double ts_s) {
+  // The small-signal loop (limits inactive): SISO Ts model of the pool from its gate, closed by the
+  // velocity-form PI u(k) = u(k-1) + kp (e(k) - e(k-1)) + kp Ts/Ti e(k), e = -y.
+  PlantModel siso = m;
+  for (int p = 0; p < siso.n_pools; ++p) {
+    Pool& pl = siso.pools[us(p)];
+    int k = 0;
+    for (int i = 0; i < pl.n_elements; ++i)
+      if (p == pool && pl.elements[us(i)].gate == gate) pl.elements[us(k++)] = pl.elements[us(i)];
+    pl.n_elements = k;
+  }
+  const TsModel tm = build_ts_model(siso, ts_s);
+  const auto n = tm.A.rows();
+  // Closed-loop state [z; e(k-1)]; y(k) = C z(k) (no feed-through at Ts).
+  Eigen::MatrixXd Acl = Eigen::MatrixXd::Zero(n + 1, n + 1);
+  const Eigen::RowVectorXd cy = tm.C.row(pool);
+  Eigen::RowVectorXd du = Eigen::RowVectorXd::Zero(n + 1);  // du as a function of the state
+  du.head(n) = -(kp + kp * ts_s / ti_s) * cy;
+  du(n) = -kp;  // - kp e(k-1)
+  Eigen::RowVectorXd u = du;
+  u(tm.offset[us(gate)]) += 1.0;  // u(k) = u(k-1) + du
+  Acl.topLeftCorner(n, n) = tm.A;
+  Acl.topRows(n) += tm.B.col(gate) * u;
+  // e(k) = -C z(k) becomes the next e(k-1).
+  Acl.block(n, 0, 1, n) = -cy;
+  Eigen::EigenSolver<Eigen::MatrixXd> es(Acl, false);
+  return es.eigenvalues().cwiseAbs().maxCoeff();
+}
+
+bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
+                   double sim_step_s, double nominal_itse) {
+  // Large signal: the same PI settles on the mismatched plant within the base horizon, with an
+  // ITSE of the same order as on the nominal plant (the admissible set's edge is a limit cycle of
+  // the rate-limited loop; the optimiser would otherwise sit on it).
+  bool ok = false;
+  double hz = 0.0;
+  const double Jw = pi_itse(worst, pool, gate, kp, ti_s, step_m, ts_s, sim_step_s, &hz, &ok);
+  if (!ok || hz > 4.0 * 3600.0 || Jw > 4.0 * nominal_itse) return false;
+  // Small signal, with the motor's ramp as Ts/2 of extra dead time.
+  PlantModel lag = worst;
+  for (int p = 0; p < lag.n_pools; ++p)
+    for (int i = 0; i < lag.pools[us(p)].n_elements; ++i) lag.pools[us(p)].elements[us(i)].tau_s += 0.5 * ts_s;
+  return pi_linear_radius(lag, pool, gate, kp, ti_s, ts_s) <= kPiMaxRadius;
+}
+
 PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s,
                       double sim_step_s, double robust_gain_scale, double robust_delay_scale) {
   PiResult res;
@@ -237,15 +286,7 @@ PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, do
     ++c->evals;
     const double kp = std::exp(x[0]), ti = std::exp(x[1]);
     const double J = pi_itse(*c->m, c->pool, c->gate, kp, ti, c->step, c->ts, c->h);
-    if (c->robust) {
-      // Admissible only if the same PI also settles on the mismatched plant, and well: within the
-      // base horizon and with an ITSE of the same order as on the nominal plant. (The admissible
-      // set's edge is a limit cycle of the rate-limited loop; the optimiser would sit on it.)
-      bool ok = false;
-      double hz = 0.0;
-      const double Jw = pi_itse(*c->worst, c->pool, c->gate, kp, ti, c->step, c->ts, c->h, &hz, &ok);
-      if (!ok || hz > 4.0 * 3600.0 || Jw > 4.0 * J) return 1e30;
-    }
+    if (c->robust && !pi_admissible(*c->worst, c->pool, c->gate, kp, ti, c->step, c->ts, c->h, J)) return 1e30;
     if (J < c->best_J) {  // the optimiser's own answer is not trusted: keep the best point seen
       c->best_J = J;
       c->best_x = x;

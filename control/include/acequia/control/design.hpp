@@ -73,6 +73,13 @@ struct PiResult {
 // over a horizon doubled until the integral converges (relative change < 1e-4).
 double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m,
                double ts_s, double sim_step_s, double* horizon_used_s = nullptr, bool* converged = nullptr);
+// Spectral radius of the small-signal PI loop (limits inactive) of pool p on gate g at Ts.
+double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, double ti_s, double ts_s);
+// Whether a PI qualifies under the robust ITSE tuning on the mismatched plant `worst`: it settles
+// there (large signal, with the limits) and its small-signal loop, with the gate motor's ramp as
+// Ts/2 of extra dead time, has all poles within |z| <= 0.99.
+bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
+                   double sim_step_s, double nominal_itse);
 PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s,
                       double sim_step_s, double robust_gain_scale = 1.0, double robust_delay_scale = 1.0);
 

@@ -30,16 +30,20 @@ loop::RunResult run(const char* scenario, Law law, bool paper = false, bool trac
 void print(const loop::RunResult& r) {
   for (int p = 0; p < r.n_pools; ++p) {
     const auto& m = r.metrics[static_cast<std::size_t>(p)];
-    std::printf("  %-6s %-8s pool %d: settle2 %7.1f s settle5 %7.1f s overshoot %6.2f %% max|dev| %.4f m final %.5f m\n",
-                r.scenario.c_str(), control::law_name(r.law), p + 1, m.settling_2pct_s, m.settling_5pct_s,
-                m.overshoot_pct, m.max_abs_dev_m, r.final_abs_dev_m[static_cast<std::size_t>(p)]);
+    std::printf(
+        "  %-6s %-8s pool %d: settle2 %7.1f s settle5 %7.1f s overshoot %6.2f %% max|dev| %.4f m final %.5f "
+        "m\n",
+        r.scenario.c_str(), control::law_name(r.law), p + 1, m.settling_2pct_s, m.settling_5pct_s,
+        m.overshoot_pct, m.max_abs_dev_m, r.final_abs_dev_m[static_cast<std::size_t>(p)]);
   }
 }
 // Every run: the gates never travel faster than 1.5 cm per 10 s nor beyond +-0.25 m.
 void expect_limits(const loop::RunResult& r) {
   for (int g = 0; g < r.n_gates; ++g) {
-    EXPECT_LE(r.max_gate_speed_m_s[static_cast<std::size_t>(g)], 0.0015 + 1e-12) << r.scenario << " gate " << g + 1;
-    EXPECT_LE(r.max_gate_excursion_m[static_cast<std::size_t>(g)], 0.25 + 1e-12) << r.scenario << " gate " << g + 1;
+    EXPECT_LE(r.max_gate_speed_m_s[static_cast<std::size_t>(g)], 0.0015 + 1e-12)
+        << r.scenario << " gate " << g + 1;
+    EXPECT_LE(r.max_gate_excursion_m[static_cast<std::size_t>(g)], 0.25 + 1e-12)
+        << r.scenario << " gate " << g + 1;
   }
 }
 }  // namespace
@@ -118,9 +122,11 @@ TEST(ClosedLoop, MismatchedPlantStaysStable) {
       for (int p = 0; p < r.n_pools; ++p) {
         const auto i = static_cast<std::size_t>(p);
         // Stable: back near the setpoint at the end, with bounded excursions on the way.
-        const double tol = (law == Law::kGpc && std::string(file).find("offtake") != std::string::npos) ? 0.02 : 0.005;
+        const double tol =
+            (law == Law::kGpc && std::string(file).find("offtake") != std::string::npos) ? 0.02 : 0.005;
         EXPECT_LT(r.final_abs_dev_m[i], tol) << file << " " << control::law_name(law) << " pool " << p + 1;
-        EXPECT_LT(r.metrics[i].max_abs_dev_m, 0.2) << file << " " << control::law_name(law) << " pool " << p + 1;
+        EXPECT_LT(r.metrics[i].max_abs_dev_m, 0.2)
+            << file << " " << control::law_name(law) << " pool " << p + 1;
       }
       expect_limits(r);
     }

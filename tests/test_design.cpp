@@ -32,7 +32,9 @@ Designed& design_for(const std::string& controller_file) {
   EXPECT_TRUE(d.gains) << err;
   return d;
 }
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
 }  // namespace
 
 // With limits that never bind, the runtime move equals the first move of the GPC cost minimised
@@ -196,7 +198,8 @@ TEST(Pi, RobustItseOptimumIsAConstrainedLocalMinimum) {
     const auto& pi = d.report.pi[us(p)];
     const double step = d.settings.pi_step_m[us(p)];
     EXPECT_TRUE(pi.converged) << "pool " << p + 1;
-    EXPECT_TRUE(control::pi_admissible(worst, p, p, pi.kp, pi.ti_s, step, 10.0, d.settings.pi_sim_step_s, pi.itse));
+    EXPECT_TRUE(
+        control::pi_admissible(worst, p, p, pi.kp, pi.ti_s, step, 10.0, d.settings.pi_sim_step_s, pi.itse));
     for (auto [fk, ft] : {std::pair{0.97, 1.0}, {1.03, 1.0}, {1.0, 0.97}, {1.0, 1.03}}) {
       const double kp = pi.kp * fk, ti = pi.ti_s * ft;
       const double J = control::pi_itse(d.site, p, p, kp, ti, step, 10.0, d.settings.pi_sim_step_s);

@@ -29,7 +29,9 @@ std::string write_tmp(const std::string& name, const std::string& text) {
   std::ofstream(p) << text;
   return p;
 }
-std::string slurp(const std::string& p) { return config::read_file(p); }
+std::string slurp(const std::string& p) {
+  return config::read_file(p);
+}
 std::string replace_once(std::string s, const std::string& from, const std::string& to) {
   const auto pos = s.find(from);
   EXPECT_NE(pos, std::string::npos) << "test setup: '" << from << "' not found";
@@ -91,18 +93,38 @@ TEST_P(SiteErrors, RefusedNamingTheKey) {
 }
 INSTANTIATE_TEST_SUITE_P(
     Kinds, SiteErrors,
-    ::testing::Values(
-        BadSite{"unknown_key", "max_rate_m_s = 0.0015\n", "max_rate_m_s = 0.0015\nspeed = 3\n", {"gates[0].speed", "not a known key"}},
-        BadSite{"wrong_type", "opening_op_m = 0.30", "opening_op_m = \"open\"", {"gates[0].opening_op_m", "must be a number"}},
-        BadSite{"negative_rate", "max_rate_m_s = 0.0015", "max_rate_m_s = -1", {"gates[0].max_rate_m_s", "must be > 0, got -1"}},
-        BadSite{"negative_delay", "tau_s = 45.0", "tau_s = -45.0", {"pools[1].elements[0].tau_s", "must be >= 0"}},
-        BadSite{"bad_gate_ref", "{ gate = 3, b0 = -0.4", "{ gate = 7, b0 = -0.4", {"pools[1].elements[1].gate", "1..3, got 7"}},
-        BadSite{"missing_key", "level_op_m = 0.80\n", "\n", {"pools[0].level_op_m", "is missing"}},
-        BadSite{"op_outside_range", "min_opening_m = 0.05", "min_opening_m = 0.35", {"gates[0].opening_op_m", "must lie within"}},
-        BadSite{"syntax", "[site]", "[site", {"TOML syntax error"}},
-        BadSite{"nan", "b1 = 0.0035", "b1 = nan", {"pools[0].elements[0].b1", "finite"}},
-        BadSite{"feedthrough_no_delay", "b1 = -0.0055, a = 0.0, tau_s = 4.0", "b1 = -0.0055, a = 0.0, tau_s = 0.0",
-                {"pools[0].elements[1].b0", "needs a dead time"}}),
+    ::testing::Values(BadSite{"unknown_key",
+                              "max_rate_m_s = 0.0015\n",
+                              "max_rate_m_s = 0.0015\nspeed = 3\n",
+                              {"gates[0].speed", "not a known key"}},
+                      BadSite{"wrong_type",
+                              "opening_op_m = 0.30",
+                              "opening_op_m = \"open\"",
+                              {"gates[0].opening_op_m", "must be a number"}},
+                      BadSite{"negative_rate",
+                              "max_rate_m_s = 0.0015",
+                              "max_rate_m_s = -1",
+                              {"gates[0].max_rate_m_s", "must be > 0, got -1"}},
+                      BadSite{"negative_delay",
+                              "tau_s = 45.0",
+                              "tau_s = -45.0",
+                              {"pools[1].elements[0].tau_s", "must be >= 0"}},
+                      BadSite{"bad_gate_ref",
+                              "{ gate = 3, b0 = -0.4",
+                              "{ gate = 7, b0 = -0.4",
+                              {"pools[1].elements[1].gate", "1..3, got 7"}},
+                      BadSite{
+                          "missing_key", "level_op_m = 0.80\n", "\n", {"pools[0].level_op_m", "is missing"}},
+                      BadSite{"op_outside_range",
+                              "min_opening_m = 0.05",
+                              "min_opening_m = 0.35",
+                              {"gates[0].opening_op_m", "must lie within"}},
+                      BadSite{"syntax", "[site]", "[site", {"TOML syntax error"}},
+                      BadSite{"nan", "b1 = 0.0035", "b1 = nan", {"pools[0].elements[0].b1", "finite"}},
+                      BadSite{"feedthrough_no_delay",
+                              "b1 = -0.0055, a = 0.0, tau_s = 4.0",
+                              "b1 = -0.0055, a = 0.0, tau_s = 0.0",
+                              {"pools[0].elements[1].b0", "needs a dead time"}}),
     [](const auto& i) { return std::string(i.param.what); });
 
 TEST(Controller, BadSettingsRefused) {
@@ -115,7 +137,9 @@ TEST(Controller, BadSettingsRefused) {
   };
   const std::vector<Case> cases = {
       {"horizon = [15, 15, 40]", "horizon = [15, 15]", {"gpc.horizon", "must have 3 entries"}},
-      {"lambda = [3000.0, 3000.0, 3000.0]", "lambda = [3000.0, 0.0, 3000.0]", {"gpc.lambda[1]", "must be > 0"}},
+      {"lambda = [3000.0, 3000.0, 3000.0]",
+       "lambda = [3000.0, 0.0, 3000.0]",
+       {"gpc.lambda[1]", "must be > 0"}},
       {"horizon = [15, 15, 40]", "horizon = [15, 15, 400]", {"gpc.horizon[2]", "1..64"}},
       {"sensor_period_s = 1.0", "sensor_period_s = 3.0", {"design.sensor_period_s", "divide"}},
       {"[-1.0, -1.0, -1.0]", "[-1.0, 1.0, -1.0]", {"observer.poles_rad_s[2][1]", "stable"}},
@@ -179,7 +203,8 @@ TEST_F(GainsFile, ShippedGainsLoadAndRoundTripExactly) {
 
 TEST_F(GainsFile, TruncatedRefused) {
   const std::string t = text.substr(0, text.size() / 2);
-  expect_refused([&] { config::parse_gains("trunc.toml", t, site); }, {"trunc.toml", "checksum", "truncated"});
+  expect_refused([&] { config::parse_gains("trunc.toml", t, site); },
+                 {"trunc.toml", "checksum", "truncated"});
 }
 
 TEST_F(GainsFile, WrongChecksumRefused) {
@@ -206,13 +231,15 @@ TEST_F(GainsFile, WrongDimensionsRefused) {
   two.n_pools = 2;
   expect_refused([&] { config::parse_gains("g.toml", text, two); }, {"provenance.model_hash"});
   const std::string t2 = reseal(replace_once(text, "n_pools = 3", "n_pools = 2"));
-  expect_refused([&] { config::parse_gains("g.toml", t2, site); }, {"dimensions.n_pools", "the site has 3 pools"});
+  expect_refused([&] { config::parse_gains("g.toml", t2, site); },
+                 {"dimensions.n_pools", "the site has 3 pools"});
 }
 
 TEST_F(GainsFile, WrongModelHashRefused) {
   control::PlantModel other = site;
   other.pools[1].elements[0].tau_s = 46.0;
-  expect_refused([&] { config::parse_gains("g.toml", text, other); }, {"provenance.model_hash", "another plant model"});
+  expect_refused([&] { config::parse_gains("g.toml", text, other); },
+                 {"provenance.model_hash", "another plant model"});
 }
 
 TEST_F(GainsFile, WrongTsRefused) {

@@ -41,22 +41,42 @@ void* operator new(std::size_t n) {
   if (void* p = __libc_malloc(n == 0 ? 1 : n)) return p;
   throw std::bad_alloc();
 }
-void* operator new[](std::size_t n) { return operator new(n); }
+void* operator new[](std::size_t n) {
+  return operator new(n);
+}
 void* operator new(std::size_t n, std::align_val_t a) {
   note();
   void* p = nullptr;
   if (posix_memalign(&p, static_cast<std::size_t>(a), n == 0 ? 1 : n) != 0) throw std::bad_alloc();
   return p;
 }
-void* operator new[](std::size_t n, std::align_val_t a) { return operator new(n, a); }
-void operator delete(void* p) noexcept { std::free(p); }
-void operator delete[](void* p) noexcept { std::free(p); }
-void operator delete(void* p, std::size_t) noexcept { std::free(p); }
-void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
-void operator delete(void* p, std::align_val_t) noexcept { std::free(p); }
-void operator delete[](void* p, std::align_val_t) noexcept { std::free(p); }
-void operator delete(void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
-void operator delete[](void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+void* operator new[](std::size_t n, std::align_val_t a) {
+  return operator new(n, a);
+}
+void operator delete(void* p) noexcept {
+  std::free(p);
+}
+void operator delete[](void* p) noexcept {
+  std::free(p);
+}
+void operator delete(void* p, std::size_t) noexcept {
+  std::free(p);
+}
+void operator delete[](void* p, std::size_t) noexcept {
+  std::free(p);
+}
+void operator delete(void* p, std::align_val_t) noexcept {
+  std::free(p);
+}
+void operator delete[](void* p, std::align_val_t) noexcept {
+  std::free(p);
+}
+void operator delete(void* p, std::size_t, std::align_val_t) noexcept {
+  std::free(p);
+}
+void operator delete[](void* p, std::size_t, std::align_val_t) noexcept {
+  std::free(p);
+}
 
 using namespace acequia;
 using sim_hal::EventKind;
@@ -98,10 +118,12 @@ TEST(RealTime, NoAllocationAfterInit) {
   ASSERT_TRUE(lp->start(&err)) << err;
 
   const long ticks = 100000;
-  const control::Law laws[] = {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi, control::Law::kHold};
+  const control::Law laws[] = {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi,
+                               control::Law::kHold};
   g_counting = true;
   for (long i = 0; i < ticks; ++i) {
-    if (i % 3000 == 0) lp->set_setpoint_m(static_cast<int>((i / 3000) % 3), 0.8 + 0.05 * static_cast<double>((i / 3000) % 2));
+    if (i % 3000 == 0)
+      lp->set_setpoint_m(static_cast<int>((i / 3000) % 3), 0.8 + 0.05 * static_cast<double>((i / 3000) % 2));
     if (i % 7000 == 0) lp->set_law(laws[(i / 7000) % 4]);
     lp->tick();
     for (int k = 0; k < 10; ++k) sim->advance();

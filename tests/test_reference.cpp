@@ -100,7 +100,8 @@ TEST(ZohReference, TransferFunctionCoefficients) {
   for (const auto& w : want) {
     const control::SampledTf tf = control::to_transfer_function(control::discretize(from_site(w.n), 10.0));
     ASSERT_EQ(tf.num_len, static_cast<int>(w.num.size())) << w.n.name;
-    for (std::size_t i = 0; i < w.num.size(); ++i) EXPECT_NEAR(tf.num[i], w.num[i], w.tol) << w.n.name << " num[" << i << "]";
+    for (std::size_t i = 0; i < w.num.size(); ++i)
+      EXPECT_NEAR(tf.num[i], w.num[i], w.tol) << w.n.name << " num[" << i << "]";
     EXPECT_NEAR(tf.den[1], w.den1, w.tol) << w.n.name;
   }
   // Gd2: the offtake element of pool 2, no delay.

@@ -14,7 +14,9 @@ using namespace acequia;
 using sim_hal::EventKind;
 
 namespace {
-control::PlantModel site() { return config::load_site(test::site_path()); }
+control::PlantModel site() {
+  return config::load_site(test::site_path());
+}
 void run_for(sim_hal::SimCanal& s, double seconds) {
   const long n = std::lround(seconds / s.step_s());
   for (long i = 0; i < n; ++i) s.advance();
@@ -111,7 +113,8 @@ TEST(SimCanal, StalledGateDoesNotMove) {
 TEST(Loop, BadLevelHoldsGatesAndNeverReachesThem) {
   const auto st = site();
   auto gains = config::load_gains(test::site_file("gains.toml"), st);
-  std::vector<sim_hal::PlantEvent> ev = {{100.0, EventKind::kSensorNan, 1, 0.0}, {400.0, EventKind::kSensorOk, 1, 0.0}};
+  std::vector<sim_hal::PlantEvent> ev = {{100.0, EventKind::kSensorNan, 1, 0.0},
+                                         {400.0, EventKind::kSensorOk, 1, 0.0}};
   auto s = std::make_unique<sim_hal::SimCanal>();
   std::string err;
   ASSERT_TRUE(s->configure(st, {}, ev, &err));
@@ -130,9 +133,11 @@ TEST(Loop, BadLevelHoldsGatesAndNeverReachesThem) {
     if (t > 109.5 && t < 399.0) {  // from the first control tick that sees the bad value
       EXPECT_EQ(snap.applied_law, control::Law::kHold);
       if (!captured)
-        for (int g = 0; g < 3; ++g) held[static_cast<std::size_t>(g)] = snap.gates[static_cast<std::size_t>(g)].command_m;
+        for (int g = 0; g < 3; ++g)
+          held[static_cast<std::size_t>(g)] = snap.gates[static_cast<std::size_t>(g)].command_m;
       captured = true;
-      for (int g = 0; g < 3; ++g) EXPECT_EQ(snap.gates[static_cast<std::size_t>(g)].command_m, held[static_cast<std::size_t>(g)]);
+      for (int g = 0; g < 3; ++g)
+        EXPECT_EQ(snap.gates[static_cast<std::size_t>(g)].command_m, held[static_cast<std::size_t>(g)]);
     }
     for (int k = 0; k < 10; ++k) s->advance();
   }
@@ -154,7 +159,8 @@ TEST(Loop, StartMovesNoGate) {
   ASSERT_TRUE(lp->start(&err));
   for (int i = 0; i < 300; ++i) {
     lp->tick();
-    for (int g = 0; g < 3; ++g) EXPECT_NEAR(lp->snapshot().gates[static_cast<std::size_t>(g)].command_m, 0.30, 1e-12);
+    for (int g = 0; g < 3; ++g)
+      EXPECT_NEAR(lp->snapshot().gates[static_cast<std::size_t>(g)].command_m, 0.30, 1e-12);
     for (int k = 0; k < 10; ++k) s->advance();
   }
 }

@@ -8,8 +8,12 @@
 
 namespace acequia::test {
 
-inline std::string site_path() { return std::string(ACEQUIA_SITE_DIR) + "/site.toml"; }
-inline std::string site_file(const std::string& name) { return std::string(ACEQUIA_SITE_DIR) + "/" + name; }
+inline std::string site_path() {
+  return std::string(ACEQUIA_SITE_DIR) + "/site.toml";
+}
+inline std::string site_file(const std::string& name) {
+  return std::string(ACEQUIA_SITE_DIR) + "/" + name;
+}
 
 // A CSV with a header row of names and numeric rows.
 struct Csv {

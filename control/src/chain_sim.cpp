@@ -88,9 +88,11 @@ void ChainSim::step(const double* u, const double* q) noexcept {
     auto& x = x_[static_cast<std::size_t>(e)];
     x = z.phi * x + z.gamma1 * ud1 + z.gamma2 * ud;
   }
-  for (int g = 0; g < n_gates_; ++g) hist_[static_cast<std::size_t>(g)][static_cast<std::size_t>(head_)] = u[g];
+  for (int g = 0; g < n_gates_; ++g)
+    hist_[static_cast<std::size_t>(g)][static_cast<std::size_t>(head_)] = u[g];
   for (int p = 0; p < n_pools_; ++p)
-    hist_[static_cast<std::size_t>(kMaxGates + p)][static_cast<std::size_t>(head_)] = q != nullptr ? q[p] : 0.0;
+    hist_[static_cast<std::size_t>(kMaxGates + p)][static_cast<std::size_t>(head_)] =
+        q != nullptr ? q[p] : 0.0;
   head_ = head_ + 1 == kMaxHistoryFine ? 0 : head_ + 1;
   ++k_;
 }

@@ -9,10 +9,14 @@ namespace acequia::control {
 
 const char* law_name(Law l) noexcept {
   switch (l) {
-    case Law::kGpcGpi: return "gpc-gpi";
-    case Law::kGpc: return "gpc";
-    case Law::kPi: return "pi";
-    case Law::kHold: return "hold";
+    case Law::kGpcGpi:
+      return "gpc-gpi";
+    case Law::kGpc:
+      return "gpc";
+    case Law::kPi:
+      return "pi";
+    case Law::kHold:
+      return "hold";
   }
   return "?";
 }
@@ -155,10 +159,17 @@ void Controller::on_control(const double* w, Law law, double* u) noexcept {
   }
   std::array<double, kMaxGates> du{};
   switch (law) {
-    case Law::kGpcGpi: gpc_moves(w, true, du.data()); break;
-    case Law::kGpc: gpc_moves(w, false, du.data()); break;
-    case Law::kPi: pi_moves(w, du.data()); break;
-    case Law::kHold: break;
+    case Law::kGpcGpi:
+      gpc_moves(w, true, du.data());
+      break;
+    case Law::kGpc:
+      gpc_moves(w, false, du.data());
+      break;
+    case Law::kPi:
+      pi_moves(w, du.data());
+      break;
+    case Law::kHold:
+      break;
   }
   last_law_ = law;
   for (int g = 0; g < n_gates_; ++g) {

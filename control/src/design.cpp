@@ -12,8 +12,12 @@
 
 namespace acequia::control {
 namespace {
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
-Eigen::Index ix(int i) { return static_cast<Eigen::Index>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
+Eigen::Index ix(int i) {
+  return static_cast<Eigen::Index>(i);
+}
 // Small-signal robustness demanded of the PI on the mismatched plant, with the gate motor's ramp
 // counted as Ts/2 of extra dead time (a move of a full rate step takes the whole period): poles
 // inside |z| <= 0.99. Without the motor lag the check passes PIs that limit-cycle in simulation.
@@ -158,8 +162,8 @@ GpcProblem build_gpc_problem(const TsModel& tm, const PlantModel& m, const Desig
 // ---------------------------------------------------------------------------------------------
 // PI with ITSE
 
-double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m,
-               double ts_s, double sim_step_s, double* horizon_used_s, bool* converged) {
+double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
+               double sim_step_s, double* horizon_used_s, bool* converged) {
   if (converged != nullptr) *converged = false;
   double tail_max = 0.0;  // largest |e| over the second half of the horizon
   // SISO plant: the pool's elements from its own gate only.
@@ -250,8 +254,8 @@ double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, doub
   return es.eigenvalues().cwiseAbs().maxCoeff();
 }
 
-bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
-                   double sim_step_s, double nominal_itse) {
+bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, double ti_s, double step_m,
+                   double ts_s, double sim_step_s, double nominal_itse) {
   // Large signal: the same PI settles on the mismatched plant within the base horizon, with an
   // ITSE of the same order as on the nominal plant (the admissible set's edge is a limit cycle of
   // the rate-limited loop; the optimiser would otherwise sit on it).
@@ -262,12 +266,13 @@ bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, doubl
   // Small signal, with the motor's ramp as Ts/2 of extra dead time.
   PlantModel lag = worst;
   for (int p = 0; p < lag.n_pools; ++p)
-    for (int i = 0; i < lag.pools[us(p)].n_elements; ++i) lag.pools[us(p)].elements[us(i)].tau_s += 0.5 * ts_s;
+    for (int i = 0; i < lag.pools[us(p)].n_elements; ++i)
+      lag.pools[us(p)].elements[us(i)].tau_s += 0.5 * ts_s;
   return pi_linear_radius(lag, pool, gate, kp, ti_s, ts_s) <= kPiMaxRadius;
 }
 
-PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s,
-                      double sim_step_s, double robust_gain_scale, double robust_delay_scale) {
+PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s, double sim_step_s,
+                      double robust_gain_scale, double robust_delay_scale) {
   PiResult res;
   const PlantModel worst = perturbed(m, robust_gain_scale, robust_delay_scale);
   const bool robust = robust_gain_scale != 1.0 || robust_delay_scale != 1.0;
@@ -286,7 +291,8 @@ PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, do
     ++c->evals;
     const double kp = std::exp(x[0]), ti = std::exp(x[1]);
     const double J = pi_itse(*c->m, c->pool, c->gate, kp, ti, c->step, c->ts, c->h);
-    if (c->robust && !pi_admissible(*c->worst, c->pool, c->gate, kp, ti, c->step, c->ts, c->h, J)) return 1e30;
+    if (c->robust && !pi_admissible(*c->worst, c->pool, c->gate, kp, ti, c->step, c->ts, c->h, J))
+      return 1e30;
     if (J < c->best_J) {  // the optimiser's own answer is not trusted: keep the best point seen
       c->best_J = J;
       c->best_x = x;
@@ -322,7 +328,8 @@ PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, do
   best = ctx.best_x;
   res.kp = std::exp(best[0]);
   res.ti_s = std::exp(best[1]);
-  res.itse = pi_itse(m, pool, gate, res.kp, res.ti_s, step_m, ts_s, sim_step_s, &res.horizon_s, &res.converged);
+  res.itse =
+      pi_itse(m, pool, gate, res.kp, res.ti_s, step_m, ts_s, sim_step_s, &res.horizon_s, &res.converged);
   res.evaluations = ctx.evals;
   return res;
 }
@@ -366,8 +373,8 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
   }
   const double ratio = s.ts_s / s.sensor_period_s;
   if (std::abs(ratio - std::round(ratio)) > 1e-9 || ratio < 1.0) {
-    *err = fmt::format("ts_s = {} must be a whole multiple of sensor_period_s = {}", s.ts_s,
-                       s.sensor_period_s);
+    *err =
+        fmt::format("ts_s = {} must be a whole multiple of sensor_period_s = {}", s.ts_s, s.sensor_period_s);
     return nullptr;
   }
   TsModel tm = build_ts_model(m, s.ts_s);
@@ -379,7 +386,8 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
     }
   for (int p = 0; p < m.n_pools; ++p)
     if (s.horizon[us(p)] < 1 || s.horizon[us(p)] > kMaxHorizon) {
-      *err = fmt::format("pool {}: prediction horizon {} outside 1..{}", p + 1, s.horizon[us(p)], kMaxHorizon);
+      *err =
+          fmt::format("pool {}: prediction horizon {} outside 1..{}", p + 1, s.horizon[us(p)], kMaxHorizon);
       return nullptr;
     }
   GpcProblem pr = build_gpc_problem(tm, m, s, err);
@@ -387,7 +395,8 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
   const auto rows = static_cast<int>(pr.G.rows());
   const auto n = static_cast<int>(tm.A.rows());
   if (rows > kMaxRows || n > kMaxStates) {
-    *err = fmt::format("design too large: {} rows (max {}), {} states (max {})", rows, kMaxRows, n, kMaxStates);
+    *err =
+        fmt::format("design too large: {} rows (max {}), {} states (max {})", rows, kMaxRows, n, kMaxStates);
     return nullptr;
   }
   // Unconstrained minimiser of J = |G du + f - w|^2_Q + |du|^2_R: du = (G'QG + R)^-1 G'Q (w - f).
@@ -459,11 +468,11 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
   Eigen::EigenSolver<Eigen::MatrixXd> es(Acl, false);
   rep->spectral_radius = es.eigenvalues().cwiseAbs().maxCoeff();
   if (rep->spectral_radius >= 1.0)
-    rep->warnings.push_back(fmt::format("UNSTABLE: nominal closed-loop spectral radius {:.6f} >= 1",
-                                        rep->spectral_radius));
+    rep->warnings.push_back(
+        fmt::format("UNSTABLE: nominal closed-loop spectral radius {:.6f} >= 1", rep->spectral_radius));
   else if (rep->spectral_radius > 0.995)
-    rep->warnings.push_back(fmt::format("marginal: nominal closed-loop spectral radius {:.6f} > 0.995",
-                                        rep->spectral_radius));
+    rep->warnings.push_back(
+        fmt::format("marginal: nominal closed-loop spectral radius {:.6f} > 0.995", rep->spectral_radius));
   rep->unit_step_moves = Eigen::MatrixXd::Zero(m.n_gates, m.n_pools);
   for (int p = 0; p < m.n_pools; ++p)
     for (int r = 0; r < rows; ++r)

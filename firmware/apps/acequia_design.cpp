@@ -1,7 +1,7 @@
 // acequia-design: offline design of the GPC + GPI controller and the PI baseline for a site,
 // written as a gains file the firmware loads (static matrices, full precision, provenance, checksum).
-#include <CLI/CLI.hpp>
 #include <fmt/format.h>
+#include <CLI/CLI.hpp>
 
 #include <cstdio>
 
@@ -52,12 +52,13 @@ int main(int argc, char** argv) {
     fmt::print("  GPC: {} prediction rows, {} states\n", gains->n_rows, gains->n_states);
     for (int p = 0; p < site.n_pools; ++p) {
       const auto i = static_cast<std::size_t>(p);
-      fmt::print("    pool {}: window j = {}..{}, delta = {}\n", p + 1, gains->n1[i], gains->n1[i] + gains->horizon[i] - 1,
-                 gains->delta[i]);
+      fmt::print("    pool {}: window j = {}..{}, delta = {}\n", p + 1, gains->n1[i],
+                 gains->n1[i] + gains->horizon[i] - 1, gains->delta[i]);
     }
     for (int g = 0; g < site.n_gates; ++g) {
       const auto i = static_cast<std::size_t>(g);
-      fmt::print("    gate {}: control horizon {}, lambda = {}\n", g + 1, gains->control_horizon[i], gains->lambda[i]);
+      fmt::print("    gate {}: control horizon {}, lambda = {}\n", g + 1, gains->control_horizon[i],
+                 gains->lambda[i]);
     }
     fmt::print("  nominal closed-loop spectral radius (unconstrained): {:.6f}\n", rep.spectral_radius);
     fmt::print("  first gate moves [mm] for a +1 cm setpoint step:\n        ");
@@ -65,30 +66,34 @@ int main(int argc, char** argv) {
     fmt::print("\n");
     for (int g = 0; g < site.n_gates; ++g) {
       fmt::print("    gate {}", g + 1);
-      for (int p = 0; p < site.n_pools; ++p) fmt::print(" {:8.3f}", 1000.0 * 0.01 * rep.unit_step_moves(g, p));
+      for (int p = 0; p < site.n_pools; ++p)
+        fmt::print(" {:8.3f}", 1000.0 * 0.01 * rep.unit_step_moves(g, p));
       fmt::print("\n");
     }
     fmt::print("  GPI observers (discretised at {} s):\n", s.sensor_period_s);
     for (int p = 0; p < site.n_pools; ++p) {
       const auto i = static_cast<std::size_t>(p);
       const auto& l = rep.obs_lambda[i];
-      fmt::print("    pool {}: poles {} {} {} rad/s -> lambda2 = {:.4g}, lambda1 = {:.4g}, lambda0 = {:.4g}; "
-                 "L = [{:.5g}, {:.5g}, {:.5g}]\n",
-                 p + 1, s.obs_poles[i][0], s.obs_poles[i][1], s.obs_poles[i][2], l[0], l[1], l[2],
-                 gains->obs_l[i](0), gains->obs_l[i](1), gains->obs_l[i](2));
+      fmt::print(
+          "    pool {}: poles {} {} {} rad/s -> lambda2 = {:.4g}, lambda1 = {:.4g}, lambda0 = {:.4g}; "
+          "L = [{:.5g}, {:.5g}, {:.5g}]\n",
+          p + 1, s.obs_poles[i][0], s.obs_poles[i][1], s.obs_poles[i][2], l[0], l[1], l[2],
+          gains->obs_l[i](0), gains->obs_l[i](1), gains->obs_l[i](2));
     }
     fmt::print("  PI baseline (ITSE-optimal with the gate limits, {} s simulation step):\n", s.pi_sim_step_s);
     for (int p = 0; p < site.n_pools; ++p) {
       const auto& pi = rep.pi[static_cast<std::size_t>(p)];
-      fmt::print("    pool {} on gate {}: Kp = {:.5g}, Ti = {:.5g} s, ITSE = {:.6g} m^2 s^2 "
-                 "(step {} m, horizon {:.0f} h, {} evaluations)\n",
-                 p + 1, s.pi_gate[static_cast<std::size_t>(p)] + 1, pi.kp, pi.ti_s, pi.itse,
-                 s.pi_step_m[static_cast<std::size_t>(p)], pi.horizon_s / 3600.0, pi.evaluations);
+      fmt::print(
+          "    pool {} on gate {}: Kp = {:.5g}, Ti = {:.5g} s, ITSE = {:.6g} m^2 s^2 "
+          "(step {} m, horizon {:.0f} h, {} evaluations)\n",
+          p + 1, s.pi_gate[static_cast<std::size_t>(p)] + 1, pi.kp, pi.ti_s, pi.itse,
+          s.pi_step_m[static_cast<std::size_t>(p)], pi.horizon_s / 3600.0, pi.evaluations);
     }
     for (const auto& w : rep.warnings) fmt::print("  WARNING: {}\n", w);
     const bool unstable = rep.spectral_radius >= 1.0;
     if (unstable && !force) {
-      fmt::print(stderr, "acequia-design: the design is unstable; not writing {} (use --force to write anyway)\n",
+      fmt::print(stderr,
+                 "acequia-design: the design is unstable; not writing {} (use --force to write anyway)\n",
                  out_path);
       return 1;
     }

@@ -1,7 +1,7 @@
 // acequia-sim: run a scenario against the simulated canal in virtual time through the firmware's
 // control loop; write trace.csv, metrics.csv and plot.png to an output folder.
-#include <CLI/CLI.hpp>
 #include <fmt/format.h>
+#include <CLI/CLI.hpp>
 
 #include <cmath>
 #include <cstdio>
@@ -18,7 +18,9 @@ using namespace acequia;
 namespace fs = std::filesystem;
 
 namespace {
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
 
 std::string fmt_or_empty(double v, bool show) {
   if (!show) return "";
@@ -28,15 +30,17 @@ std::string fmt_or_empty(double v, bool show) {
 
 void write_metrics(const std::string& path, const std::vector<loop::RunResult>& runs) {
   std::ofstream f(path);
-  f << "scenario,controller,pool,settling_2pct_s,settling_5pct_s,overshoot_pct,max_abs_dev_m,iae,itse,max_abs_du_m,"
+  f << "scenario,controller,pool,settling_2pct_s,settling_5pct_s,overshoot_pct,max_abs_dev_m,iae,itse,max_"
+       "abs_du_m,"
        "max_abs_u_m\n";
   for (const auto& r : runs)
     for (int p = 0; p < r.n_pools; ++p) {
       const auto& m = r.metrics[us(p)];
-      f << fmt::format("{},{},{},{},{},{},{},{:.6g},{:.6g},{:.6g},{:.6g}\n", r.scenario, control::law_name(r.law), p + 1,
-                       fmt_or_empty(m.settling_2pct_s, m.stepped), fmt_or_empty(m.settling_5pct_s, m.stepped),
-                       fmt_or_empty(m.overshoot_pct, m.stepped), fmt_or_empty(m.max_abs_dev_m, !m.stepped), m.iae,
-                       m.itse, r.max_abs_du_m[us(p)], r.max_abs_u_m[us(p)]);
+      f << fmt::format("{},{},{},{},{},{},{},{:.6g},{:.6g},{:.6g},{:.6g}\n", r.scenario,
+                       control::law_name(r.law), p + 1, fmt_or_empty(m.settling_2pct_s, m.stepped),
+                       fmt_or_empty(m.settling_5pct_s, m.stepped), fmt_or_empty(m.overshoot_pct, m.stepped),
+                       fmt_or_empty(m.max_abs_dev_m, !m.stepped), m.iae, m.itse, r.max_abs_du_m[us(p)],
+                       r.max_abs_u_m[us(p)]);
     }
 }
 
@@ -61,8 +65,8 @@ void write_trace(const std::string& path, const std::vector<loop::RunResult>& ru
 }
 
 // One panel per pool (level and setpoint) and per gate (opening), every controller on the same axes.
-bool write_plot(const fs::path& dir, const std::vector<loop::RunResult>& runs, const control::PlantModel& site,
-                const control::Gains& g, const std::string& title) {
+bool write_plot(const fs::path& dir, const std::vector<loop::RunResult>& runs,
+                const control::PlantModel& site, const control::Gains& g, const std::string& title) {
   const int np = site.n_pools;
   std::ofstream f(dir / "plot.gp");
   f << "set terminal pngcairo size 1400," << 300 * np << " font 'sans,10'\n";
@@ -76,21 +80,24 @@ bool write_plot(const fs::path& dir, const std::vector<loop::RunResult>& runs, c
     f << "plot ";
     for (std::size_t i = 0; i < runs.size(); ++i) {
       const char* law = control::law_name(runs[i].law);
-      f << fmt::format("'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines lw 1.5 lc rgb '{}' title "
-                       "'{} h{}', ",
-                       law, base, colours[i % 4], law, p + 1);
+      f << fmt::format(
+          "'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines lw 1.5 lc rgb '{}' title "
+          "'{} h{}', ",
+          law, base, colours[i % 4], law, p + 1);
     }
-    f << fmt::format("'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines dt 2 lc rgb 'black' title "
-                     "'reference'\n",
-                     control::law_name(runs[0].law), base + 1);
+    f << fmt::format(
+        "'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines dt 2 lc rgb 'black' title "
+        "'reference'\n",
+        control::law_name(runs[0].law), base + 1);
     const int gt = g.pi_gate[us(p)];
     f << fmt::format("set ylabel 'gate {} opening [m]'\n", gt + 1);
     f << "plot ";
     for (std::size_t i = 0; i < runs.size(); ++i) {
       const char* law = control::law_name(runs[i].law);
-      f << fmt::format("'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines lw 1.5 lc rgb '{}' title "
-                       "'{} u{}'{}",
-                       law, base + 3, colours[i % 4], law, gt + 1, i + 1 < runs.size() ? ", " : "\n");
+      f << fmt::format(
+          "'trace.csv' using ($2/60):(strcol(1) eq '{}' ? ${} : 1/0) with lines lw 1.5 lc rgb '{}' title "
+          "'{} u{}'{}",
+          law, base + 3, colours[i % 4], law, gt + 1, i + 1 < runs.size() ? ", " : "\n");
     }
   }
   f << "unset multiplot\n";
@@ -107,7 +114,8 @@ int main(int argc, char** argv) {
       "Writes to --out: trace.csv (every sensor tick: levels, setpoints, gate commands and positions,\n"
       "disturbance estimates, mode), metrics.csv (one row per controller and pool) and plot.png.\n\n"
       "Example:\n"
-      "  acequia-sim --scenario deploy/sites/pac-upc/scenarios/s1_pool1_step.toml --controller all --out out/s1\n\n"
+      "  acequia-sim --scenario deploy/sites/pac-upc/scenarios/s1_pool1_step.toml --controller all --out "
+      "out/s1\n\n"
       "Exit status: 0 ran, 2 bad input (the message names the file and the key)."};
   std::string scenario_path, site_path, gains_path, controller = "all", out_dir;
   bool no_plot = false;
@@ -133,14 +141,16 @@ int main(int argc, char** argv) {
     } else {
       control::Law l;
       if (!loop::parse_law(controller, &l) || l == control::Law::kHold)
-        throw config::ConfigError(fmt::format("--controller: '{}' is not one of gpc-gpi, gpc, pi, all", controller));
+        throw config::ConfigError(
+            fmt::format("--controller: '{}' is not one of gpc-gpi, gpc, pi, all", controller));
       laws = {l};
     }
     fs::create_directories(out_dir);
-    fmt::print("acequia-sim: scenario {} ({}), site '{}', gains '{}' ({})\n", sc.name, sc.description, site.site_name,
-               gains->design_name, gains_path);
+    fmt::print("acequia-sim: scenario {} ({}), site '{}', gains '{}' ({})\n", sc.name, sc.description,
+               site.site_name, gains->design_name, gains_path);
     if (sc.gain_scale != 1.0 || sc.delay_scale != 1.0)
-      fmt::print("  plant perturbed: gains x{}, delays x{} against the design model\n", sc.gain_scale, sc.delay_scale);
+      fmt::print("  plant perturbed: gains x{}, delays x{} against the design model\n", sc.gain_scale,
+                 sc.delay_scale);
     std::vector<loop::RunResult> runs;
     for (auto l : laws) {
       fmt::print("  running {} over {:.0f} s of virtual time ...\n", control::law_name(l), sc.duration_s);
@@ -148,16 +158,19 @@ int main(int argc, char** argv) {
     }
     write_trace((fs::path(out_dir) / "trace.csv").string(), runs, *gains);
     write_metrics((fs::path(out_dir) / "metrics.csv").string(), runs);
-    fmt::print("\n  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10} {:>10}\n", "ctrl", "pool", "settle2% [s]",
-               "settle5% [s]", "overshoot%", "max|dev| [m]", "max|du| m", "max|u| m");
+    fmt::print("\n  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10} {:>10} {:>14}\n", "ctrl", "pool",
+               "settle2% [s]", "settle5% [s]", "overshoot%", "max|dev| [m]", "max|du| m", "max|u| m",
+               "end|dev| [mm]");
     for (const auto& r : runs)
       for (int p = 0; p < r.n_pools; ++p) {
         const auto& m = r.metrics[us(p)];
-        fmt::print("  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10.4f} {:>10.4f}\n", control::law_name(r.law), p + 1,
-                   fmt_or_empty(m.settling_2pct_s, m.stepped), fmt_or_empty(m.settling_5pct_s, m.stepped),
-                   fmt_or_empty(m.overshoot_pct, m.stepped), fmt_or_empty(m.max_abs_dev_m, !m.stepped),
-                   r.max_abs_du_m[us(p)], r.max_abs_u_m[us(p)]);
+        fmt::print("  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10.4f} {:>10.4f} {:>14.2f}\n",
+                   control::law_name(r.law), p + 1, fmt_or_empty(m.settling_2pct_s, m.stepped),
+                   fmt_or_empty(m.settling_5pct_s, m.stepped), fmt_or_empty(m.overshoot_pct, m.stepped),
+                   fmt_or_empty(m.max_abs_dev_m, !m.stepped), r.max_abs_du_m[us(p)], r.max_abs_u_m[us(p)],
+                   1000.0 * r.final_abs_dev_m[us(p)]);
       }
+    fmt::print("  (end|dev|: mean |level - setpoint| over the last 5 min of the run)\n");
     fmt::print("\n  wrote {}/trace.csv and {}/metrics.csv\n", out_dir, out_dir);
     if (!no_plot) {
       if (write_plot(out_dir, runs, site, *gains, sc.name + ": " + sc.description))

@@ -14,10 +14,10 @@ struct KindName {
   const char* n;
 };
 constexpr KindName kKinds[] = {
-    {EventKind::kOfftake, "offtake"},           {EventKind::kSensorStuck, "sensor_stuck"},
-    {EventKind::kSensorNan, "sensor_nan"},      {EventKind::kSensorSpike, "sensor_spike"},
-    {EventKind::kSensorStale, "sensor_stale"},  {EventKind::kSensorOk, "sensor_ok"},
-    {EventKind::kGateStall, "gate_stall"},      {EventKind::kGateOk, "gate_ok"},
+    {EventKind::kOfftake, "offtake"},          {EventKind::kSensorStuck, "sensor_stuck"},
+    {EventKind::kSensorNan, "sensor_nan"},     {EventKind::kSensorSpike, "sensor_spike"},
+    {EventKind::kSensorStale, "sensor_stale"}, {EventKind::kSensorOk, "sensor_ok"},
+    {EventKind::kGateStall, "gate_stall"},     {EventKind::kGateOk, "gate_ok"},
 };
 }  // namespace
 
@@ -48,7 +48,8 @@ bool SimCanal::configure(const control::PlantModel& plant, const SimSettings& s,
     return false;
   }
   std::vector<PlantEvent> ev = events;
-  std::stable_sort(ev.begin(), ev.end(), [](const PlantEvent& a, const PlantEvent& b) { return a.t_s < b.t_s; });
+  std::stable_sort(ev.begin(), ev.end(),
+                   [](const PlantEvent& a, const PlantEvent& b) { return a.t_s < b.t_s; });
   n_events_ = static_cast<int>(ev.size());
   for (std::size_t i = 0; i < ev.size(); ++i) events_[i] = ev[i];
   next_event_ = 0;
@@ -73,26 +74,39 @@ double SimCanal::true_level_m(int p) const noexcept {
 void SimCanal::apply(const PlantEvent& e) noexcept {
   const std::size_t i = idx(e.index);
   switch (e.kind) {
-    case EventKind::kOfftake: q_[i] = e.value; break;
+    case EventKind::kOfftake:
+      q_[i] = e.value;
+      break;
     case EventKind::kSensorStuck:
       sfault_[i] = SensorFault::kStuck;
       frozen_[i] = true_level_m(e.index);
       break;
-    case EventKind::kSensorNan: sfault_[i] = SensorFault::kNan; break;
-    case EventKind::kSensorSpike: spike_[i] = e.value; break;
+    case EventKind::kSensorNan:
+      sfault_[i] = SensorFault::kNan;
+      break;
+    case EventKind::kSensorSpike:
+      spike_[i] = e.value;
+      break;
     case EventKind::kSensorStale:
       sfault_[i] = SensorFault::kStale;
       frozen_[i] = true_level_m(e.index);
       break;
-    case EventKind::kSensorOk: sfault_[i] = SensorFault::kNone; break;
-    case EventKind::kGateStall: stalled_[i] = true; break;
-    case EventKind::kGateOk: stalled_[i] = false; break;
+    case EventKind::kSensorOk:
+      sfault_[i] = SensorFault::kNone;
+      break;
+    case EventKind::kGateStall:
+      stalled_[i] = true;
+      break;
+    case EventKind::kGateOk:
+      stalled_[i] = false;
+      break;
   }
 }
 
 void SimCanal::advance() noexcept {
   const double t = time_s();
-  while (next_event_ < n_events_ && events_[idx(next_event_)].t_s <= t + 1e-9) apply(events_[idx(next_event_++)]);
+  while (next_event_ < n_events_ && events_[idx(next_event_)].t_s <= t + 1e-9)
+    apply(events_[idx(next_event_++)]);
   // Gate motors: travel towards the target at the rate limit; the plant sees the opening held
   // over the fine step (the motor's ramp sampled at h).
   std::array<double, hal::kMaxGates> u{};
@@ -120,10 +134,16 @@ hal::Status SimCanal::read_inputs(hal::InputFrame& in) noexcept {
     if (s_.noise_std_m > 0.0) v += s_.noise_std_m * noise_(rng_);
     if (s_.quantum_m > 0.0) v = s_.quantum_m * std::round(v / s_.quantum_m);
     switch (sfault_[i]) {
-      case SensorFault::kNone: break;
-      case SensorFault::kStuck: v = frozen_[i]; break;
-      case SensorFault::kNan: v = std::numeric_limits<double>::quiet_NaN(); break;
-      case SensorFault::kStale: break;
+      case SensorFault::kNone:
+        break;
+      case SensorFault::kStuck:
+        v = frozen_[i];
+        break;
+      case SensorFault::kNan:
+        v = std::numeric_limits<double>::quiet_NaN();
+        break;
+      case SensorFault::kStale:
+        break;
     }
     if (spike_[i] != 0.0) {
       v += spike_[i];

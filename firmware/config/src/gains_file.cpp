@@ -15,10 +15,14 @@
 
 namespace acequia::config {
 namespace {
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
 constexpr const char* kChecksumHeader = "\n[checksum]\n";
 
-std::string num(double v) { return fmt::format("{:.17g}", v); }
+std::string num(double v) {
+  return fmt::format("{:.17g}", v);
+}
 
 template <typename Seq>
 std::string arr(const Seq& s, int n) {
@@ -64,18 +68,20 @@ std::string gains_to_text(const control::Gains& g) {
   t += fmt::format("design = \"{}\"\n", g.design_name);
   t += fmt::format("model_hash = \"{}\"\n\n", g.model_hash);
   t += "[dimensions]\n";
-  t += fmt::format("n_pools = {}\nn_gates = {}\nn_states = {}\nn_rows = {}\n", g.n_pools, g.n_gates, g.n_states, g.n_rows);
+  t += fmt::format("n_pools = {}\nn_gates = {}\nn_states = {}\nn_rows = {}\n", g.n_pools, g.n_gates,
+                   g.n_states, g.n_rows);
   t += fmt::format("ts_s = {}\nsensor_period_s = {}\n", num(g.ts_s), num(g.sensor_period_s));
   t += fmt::format("history_len = {}\n", arr(g.history_len, g.n_gates));
   t += fmt::format("n_groups = {}\nn_elements = {}\n", g.n_groups, g.n_elements);
   t += fmt::format("element_group = {}\nelement_coef = {}\n\n", arr(g.element_group, g.n_elements),
                    arrd(g.element_coef, g.n_elements));
   t += "[gpc]\n";
-  t += fmt::format("n1 = {}\nhorizon = {}\ncontrol_horizon = {}\n", arr(g.n1, g.n_pools), arr(g.horizon, g.n_pools),
-                   arr(g.control_horizon, g.n_gates));
+  t += fmt::format("n1 = {}\nhorizon = {}\ncontrol_horizon = {}\n", arr(g.n1, g.n_pools),
+                   arr(g.horizon, g.n_pools), arr(g.control_horizon, g.n_gates));
   t += fmt::format("delta = {}\nlambda = {}\n", arrd(g.delta, g.n_pools), arrd(g.lambda, g.n_gates));
   t += fmt::format("row_pool = {}\nrow_j = {}\n", arr(g.row_pool, g.n_rows), arr(g.row_j, g.n_rows));
-  t += fmt::format("row_decay = {}\nrow_ramp = {}\n", arrd(g.row_decay, g.n_rows), arrd(g.row_ramp, g.n_rows));
+  t +=
+      fmt::format("row_decay = {}\nrow_ramp = {}\n", arrd(g.row_decay, g.n_rows), arrd(g.row_ramp, g.n_rows));
   t += fmt::format("k0 = {}\n", mat(g.k0, g.n_gates, g.n_rows));
   t += fmt::format("phi = {}\n\n", mat(g.phi, g.n_rows, g.n_states));
   t += "[observer]\n";
@@ -94,8 +100,8 @@ std::string gains_to_text(const control::Gains& g) {
   t += "]\n\n[pi]\n";
   std::array<int, control::kMaxPools> gate1{};
   for (int p = 0; p < g.n_pools; ++p) gate1[us(p)] = g.pi_gate[us(p)] + 1;
-  t += fmt::format("gate = {}\nkp = {}\nti_s = {}\nitse = {}\n", arr(gate1, g.n_pools), arrd(g.pi_kp, g.n_pools),
-                   arrd(g.pi_ti_s, g.n_pools), arrd(g.pi_itse, g.n_pools));
+  t += fmt::format("gate = {}\nkp = {}\nti_s = {}\nitse = {}\n", arr(gate1, g.n_pools),
+                   arrd(g.pi_kp, g.n_pools), arrd(g.pi_ti_s, g.n_pools), arrd(g.pi_itse, g.n_pools));
   const std::string sum = sha256_hex(t);
   t += fmt::format("{}sha256 = \"{}\"\n", kChecksumHeader + 1, sum);
   return t;
@@ -135,84 +141,110 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   r.allowed(ck, {"sha256"}, "checksum");
   const std::string want = r.string(ck, "sha256", "checksum");
   const std::string have = sha256_hex(body);
-  if (want != have) bad("checksum.sha256", fmt::format("does not match the contents (file says {}, contents hash to {})", want, have));
+  if (want != have)
+    bad("checksum.sha256",
+        fmt::format("does not match the contents (file says {}, contents hash to {})", want, have));
 
   auto g = std::make_unique<control::Gains>();
   const toml::table& pv = r.table(root, "provenance", "");
   r.allowed(pv, {"schema_version", "tool", "site", "design", "model_hash"}, "provenance");
   g->schema_version = static_cast<int>(r.integer(pv, "schema_version", "provenance"));
   if (g->schema_version != control::kGainsSchemaVersion)
-    bad("provenance.schema_version", fmt::format("is {}, this build reads {}", g->schema_version, control::kGainsSchemaVersion));
+    bad("provenance.schema_version",
+        fmt::format("is {}, this build reads {}", g->schema_version, control::kGainsSchemaVersion));
   g->tool_version = r.string(pv, "tool", "provenance");
   g->site_name = r.string(pv, "site", "provenance");
   g->design_name = r.string(pv, "design", "provenance");
   g->model_hash = r.string(pv, "model_hash", "provenance");
   const std::string mh = model_hash(site);
   if (g->model_hash != mh)
-    bad("provenance.model_hash", fmt::format("is {}, but the site '{}' hashes to {}: the gains were designed for another plant model; rerun acequia-design",
+    bad("provenance.model_hash", fmt::format("is {}, but the site '{}' hashes to {}: the gains were designed "
+                                             "for another plant model; rerun acequia-design",
                                              g->model_hash, site.site_name, mh));
 
   const toml::table& dm = r.table(root, "dimensions", "");
-  r.allowed(dm, {"n_pools", "n_gates", "n_states", "n_rows", "ts_s", "sensor_period_s", "history_len", "n_groups",
-                "n_elements", "element_group", "element_coef"},
+  r.allowed(dm,
+            {"n_pools", "n_gates", "n_states", "n_rows", "ts_s", "sensor_period_s", "history_len", "n_groups",
+             "n_elements", "element_group", "element_coef"},
             "dimensions");
   g->n_pools = static_cast<int>(r.integer(dm, "n_pools", "dimensions"));
   g->n_gates = static_cast<int>(r.integer(dm, "n_gates", "dimensions"));
-  if (g->n_pools != site.n_pools) bad("dimensions.n_pools", fmt::format("is {}, the site has {} pools", g->n_pools, site.n_pools));
-  if (g->n_gates != site.n_gates) bad("dimensions.n_gates", fmt::format("is {}, the site has {} gates", g->n_gates, site.n_gates));
+  if (g->n_pools != site.n_pools)
+    bad("dimensions.n_pools", fmt::format("is {}, the site has {} pools", g->n_pools, site.n_pools));
+  if (g->n_gates != site.n_gates)
+    bad("dimensions.n_gates", fmt::format("is {}, the site has {} gates", g->n_gates, site.n_gates));
   g->ts_s = r.number(dm, "ts_s", "dimensions");
   g->sensor_period_s = r.number(dm, "sensor_period_s", "dimensions");
   if (!(g->ts_s > 0.0)) bad("dimensions.ts_s", fmt::format("must be > 0, got {}", g->ts_s));
   if (expected_ts_s > 0.0 && std::abs(g->ts_s - expected_ts_s) > 1e-12)
-    bad("dimensions.ts_s", fmt::format("is {} s, the configuration runs the controller at {} s", g->ts_s, expected_ts_s));
+    bad("dimensions.ts_s",
+        fmt::format("is {} s, the configuration runs the controller at {} s", g->ts_s, expected_ts_s));
   const double ratio = g->ts_s / g->sensor_period_s;
   if (!(g->sensor_period_s > 0.0) || std::abs(ratio - std::round(ratio)) > 1e-9)
-    bad("dimensions.sensor_period_s", fmt::format("must divide ts_s = {} exactly, got {}", g->ts_s, g->sensor_period_s));
+    bad("dimensions.sensor_period_s",
+        fmt::format("must divide ts_s = {} exactly, got {}", g->ts_s, g->sensor_period_s));
   // The state layout follows from the site discretised at Ts: recompute and compare.
   const control::TsModel tm = control::build_ts_model(site, g->ts_s);
   const auto hist = r.integers(dm, "history_len", "dimensions");
-  if (static_cast<int>(hist.size()) != g->n_gates) bad("dimensions.history_len", fmt::format("must have {} entries, got {}", g->n_gates, hist.size()));
+  if (static_cast<int>(hist.size()) != g->n_gates)
+    bad("dimensions.history_len", fmt::format("must have {} entries, got {}", g->n_gates, hist.size()));
   for (int gi = 0; gi < g->n_gates; ++gi) {
     if (hist[us(gi)] != tm.hist_len[us(gi)])
-      bad(fmt::format("dimensions.history_len[{}]", gi), fmt::format("is {}, the site at ts_s = {} needs {}", hist[us(gi)], g->ts_s, tm.hist_len[us(gi)]));
-    if (tm.hist_len[us(gi)] > control::kMaxHistoryTs) bad(fmt::format("dimensions.history_len[{}]", gi), "exceeds this build's capacity");
+      bad(fmt::format("dimensions.history_len[{}]", gi),
+          fmt::format("is {}, the site at ts_s = {} needs {}", hist[us(gi)], g->ts_s, tm.hist_len[us(gi)]));
+    if (tm.hist_len[us(gi)] > control::kMaxHistoryTs)
+      bad(fmt::format("dimensions.history_len[{}]", gi), "exceeds this build's capacity");
     g->history_len[us(gi)] = tm.hist_len[us(gi)];
   }
   g->n_groups = static_cast<int>(r.integer(dm, "n_groups", "dimensions"));
-  if (g->n_groups != tm.n_groups) bad("dimensions.n_groups", fmt::format("is {}, the site has {} pole groups", g->n_groups, tm.n_groups));
+  if (g->n_groups != tm.n_groups)
+    bad("dimensions.n_groups", fmt::format("is {}, the site has {} pole groups", g->n_groups, tm.n_groups));
   g->n_elements = static_cast<int>(r.integer(dm, "n_elements", "dimensions"));
-  if (g->n_elements != tm.n_elements) bad("dimensions.n_elements", fmt::format("is {}, the site has {} elements", g->n_elements, tm.n_elements));
+  if (g->n_elements != tm.n_elements)
+    bad("dimensions.n_elements",
+        fmt::format("is {}, the site has {} elements", g->n_elements, tm.n_elements));
   {
     const auto eg = r.integers(dm, "element_group", "dimensions");
     const auto ec = r.numbers(dm, "element_coef", "dimensions");
     if (static_cast<int>(eg.size()) != tm.n_elements || static_cast<int>(ec.size()) != tm.n_elements)
-      bad("dimensions.element_group", fmt::format("element_group and element_coef must have {} entries", tm.n_elements));
+      bad("dimensions.element_group",
+          fmt::format("element_group and element_coef must have {} entries", tm.n_elements));
     for (int e = 0; e < tm.n_elements; ++e) {
       if (eg[us(e)] != tm.element_group[us(e)])
-        bad(fmt::format("dimensions.element_group[{}]", e), fmt::format("is {}, the site gives {}", eg[us(e)], tm.element_group[us(e)]));
+        bad(fmt::format("dimensions.element_group[{}]", e),
+            fmt::format("is {}, the site gives {}", eg[us(e)], tm.element_group[us(e)]));
       g->element_group[us(e)] = tm.element_group[us(e)];
       g->element_coef[us(e)] = ec[us(e)];
     }
   }
   const int n_states = static_cast<int>(tm.A.rows());
   g->n_states = static_cast<int>(r.integer(dm, "n_states", "dimensions"));
-  if (g->n_states != n_states) bad("dimensions.n_states", fmt::format("is {}, the site's controller state has {}", g->n_states, n_states));
+  if (g->n_states != n_states)
+    bad("dimensions.n_states",
+        fmt::format("is {}, the site's controller state has {}", g->n_states, n_states));
   g->n_rows = static_cast<int>(r.integer(dm, "n_rows", "dimensions"));
-  if (g->n_rows < 1 || g->n_rows > control::kMaxRows) bad("dimensions.n_rows", fmt::format("must be in 1..{}, got {}", control::kMaxRows, g->n_rows));
+  if (g->n_rows < 1 || g->n_rows > control::kMaxRows)
+    bad("dimensions.n_rows", fmt::format("must be in 1..{}, got {}", control::kMaxRows, g->n_rows));
 
   const toml::table& gp = r.table(root, "gpc", "");
-  r.allowed(gp, {"n1", "horizon", "control_horizon", "delta", "lambda", "row_pool", "row_j", "row_decay", "row_ramp", "k0", "phi"}, "gpc");
+  r.allowed(gp,
+            {"n1", "horizon", "control_horizon", "delta", "lambda", "row_pool", "row_j", "row_decay",
+             "row_ramp", "k0", "phi"},
+            "gpc");
   auto ints = [&](const toml::table& t, const char* key, const std::string& w, int n) {
     auto v = r.integers(t, key, w);
-    if (static_cast<int>(v.size()) != n) bad(join_key(w, key), fmt::format("must have {} entries, got {}", n, v.size()));
+    if (static_cast<int>(v.size()) != n)
+      bad(join_key(w, key), fmt::format("must have {} entries, got {}", n, v.size()));
     return v;
   };
   auto nums = [&](const toml::table& t, const char* key, const std::string& w, int n) {
     auto v = r.numbers(t, key, w);  // numbers() refuses NaN and Inf
-    if (static_cast<int>(v.size()) != n) bad(join_key(w, key), fmt::format("must have {} entries, got {}", n, v.size()));
+    if (static_cast<int>(v.size()) != n)
+      bad(join_key(w, key), fmt::format("must have {} entries, got {}", n, v.size()));
     return v;
   };
-  auto matrix = [&](const toml::table& t, const char* key, const std::string& w, int rows, int cols, auto set) {
+  auto matrix = [&](const toml::table& t, const char* key, const std::string& w, int rows, int cols,
+                    auto set) {
     const toml::array& a = r.array(t, key, w);
     const std::string k = join_key(w, key);
     if (static_cast<int>(a.size()) != rows) bad(k, fmt::format("must have {} rows, got {}", rows, a.size()));
@@ -231,14 +263,16 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   auto lambda = nums(gp, "lambda", "gpc", g->n_gates);
   int rows = 0;
   for (int p = 0; p < g->n_pools; ++p) {
-    if (hz[us(p)] < 1 || hz[us(p)] > control::kMaxHorizon) bad(fmt::format("gpc.horizon[{}]", p), fmt::format("must be in 1..{}", control::kMaxHorizon));
+    if (hz[us(p)] < 1 || hz[us(p)] > control::kMaxHorizon)
+      bad(fmt::format("gpc.horizon[{}]", p), fmt::format("must be in 1..{}", control::kMaxHorizon));
     if (n1[us(p)] < 1) bad(fmt::format("gpc.n1[{}]", p), "must be >= 1");
     g->n1[us(p)] = static_cast<int>(n1[us(p)]);
     g->horizon[us(p)] = static_cast<int>(hz[us(p)]);
     g->delta[us(p)] = delta[us(p)];
     rows += g->horizon[us(p)];
   }
-  if (rows != g->n_rows) bad("dimensions.n_rows", fmt::format("is {}, the horizons add up to {}", g->n_rows, rows));
+  if (rows != g->n_rows)
+    bad("dimensions.n_rows", fmt::format("is {}, the horizons add up to {}", g->n_rows, rows));
   for (int gi = 0; gi < g->n_gates; ++gi) {
     g->control_horizon[us(gi)] = static_cast<int>(chz[us(gi)]);
     g->lambda[us(gi)] = lambda[us(gi)];
@@ -248,7 +282,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   auto rd = nums(gp, "row_decay", "gpc", g->n_rows);
   auto rr = nums(gp, "row_ramp", "gpc", g->n_rows);
   for (int i = 0; i < g->n_rows; ++i) {
-    if (rp[us(i)] < 0 || rp[us(i)] >= g->n_pools) bad(fmt::format("gpc.row_pool[{}]", i), fmt::format("must be a pool index 0..{}", g->n_pools - 1));
+    if (rp[us(i)] < 0 || rp[us(i)] >= g->n_pools)
+      bad(fmt::format("gpc.row_pool[{}]", i), fmt::format("must be a pool index 0..{}", g->n_pools - 1));
     g->row_pool[us(i)] = static_cast<int>(rp[us(i)]);
     g->row_j[us(i)] = static_cast<int>(rj[us(i)]);
     g->row_decay[us(i)] = rd[us(i)];
@@ -261,22 +296,26 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
 
   const toml::table& ob = r.table(root, "observer", "");
   r.allowed(ob, {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "phi", "l"}, "observer");
-  matrix(ob, "poles_rad_s", "observer", g->n_pools, 3, [&](int i, int j, double v) { g->obs_poles[us(i)][us(j)] = v; });
+  matrix(ob, "poles_rad_s", "observer", g->n_pools, 3,
+         [&](int i, int j, double v) { g->obs_poles[us(i)][us(j)] = v; });
   auto rpole = nums(ob, "residual_pole_rad_s", "observer", g->n_pools);
   for (int p = 0; p < g->n_pools; ++p) g->residual_pole[us(p)] = rpole[us(p)];
   g->estimate_lpf_tau_s = r.number(ob, "estimate_lpf_tau_s", "observer");
   if (g->estimate_lpf_tau_s < 0.0) bad("observer.estimate_lpf_tau_s", "must be >= 0");
   {
     const toml::array& a = r.array(ob, "phi", "observer");
-    if (static_cast<int>(a.size()) != g->n_pools) bad("observer.phi", fmt::format("must have {} 3x3 matrices", g->n_pools));
+    if (static_cast<int>(a.size()) != g->n_pools)
+      bad("observer.phi", fmt::format("must have {} 3x3 matrices", g->n_pools));
     for (int p = 0; p < g->n_pools; ++p) {
       const toml::node* m = a.get(us(p));
       const std::string k = fmt::format("observer.phi[{}]", p);
       if (!m->is_array() || m->as_array()->size() != 3) bad(k, "must be a 3x3 matrix");
       for (int i = 0; i < 3; ++i) {
         const toml::node* row = m->as_array()->get(us(i));
-        if (!row->is_array() || row->as_array()->size() != 3) bad(fmt::format("{}[{}]", k, i), "must be a row of 3 numbers");
-        for (int j = 0; j < 3; ++j) g->obs_phi[us(p)](i, j) = r.number_at(*row->as_array(), us(j), fmt::format("{}[{}]", k, i));
+        if (!row->is_array() || row->as_array()->size() != 3)
+          bad(fmt::format("{}[{}]", k, i), "must be a row of 3 numbers");
+        for (int j = 0; j < 3; ++j)
+          g->obs_phi[us(p)](i, j) = r.number_at(*row->as_array(), us(j), fmt::format("{}[{}]", k, i));
       }
     }
   }
@@ -289,7 +328,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   auto ti = nums(pi, "ti_s", "pi", g->n_pools);
   auto itse = nums(pi, "itse", "pi", g->n_pools);
   for (int p = 0; p < g->n_pools; ++p) {
-    if (pg[us(p)] < 1 || pg[us(p)] > g->n_gates) bad(fmt::format("pi.gate[{}]", p), fmt::format("must be a gate number 1..{}", g->n_gates));
+    if (pg[us(p)] < 1 || pg[us(p)] > g->n_gates)
+      bad(fmt::format("pi.gate[{}]", p), fmt::format("must be a gate number 1..{}", g->n_gates));
     if (!(ti[us(p)] > 0.0)) bad(fmt::format("pi.ti_s[{}]", p), fmt::format("must be > 0, got {}", ti[us(p)]));
     g->pi_gate[us(p)] = static_cast<int>(pg[us(p)]) - 1;
     g->pi_kp[us(p)] = kp[us(p)];

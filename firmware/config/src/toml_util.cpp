@@ -64,7 +64,8 @@ const toml::table* TomlReader::opt_table(const toml::table& t, std::string_view 
   return n->as_table();
 }
 
-const toml::table& TomlReader::table(const toml::table& t, std::string_view key, const std::string& where) const {
+const toml::table& TomlReader::table(const toml::table& t, std::string_view key,
+                                     const std::string& where) const {
   const toml::table* r = opt_table(t, key, where);
   if (r == nullptr) fail(join_key(where, key), "is missing (a table is required)");
   return *r;
@@ -78,7 +79,8 @@ const toml::array* TomlReader::opt_array(const toml::table& t, std::string_view 
   return n->as_array();
 }
 
-const toml::array& TomlReader::array(const toml::table& t, std::string_view key, const std::string& where) const {
+const toml::array& TomlReader::array(const toml::table& t, std::string_view key,
+                                     const std::string& where) const {
   const toml::array* r = opt_array(t, key, where);
   if (r == nullptr) fail(join_key(where, key), "is missing (an array is required)");
   return *r;
@@ -177,14 +179,16 @@ long TomlReader::integer_at(const toml::array& a, std::size_t i, const std::stri
   return static_cast<long>(n->get());
 }
 
-std::vector<double> TomlReader::numbers(const toml::table& t, std::string_view key, const std::string& where) const {
+std::vector<double> TomlReader::numbers(const toml::table& t, std::string_view key,
+                                        const std::string& where) const {
   const toml::array& a = array(t, key, where);
   std::vector<double> v;
   for (std::size_t i = 0; i < a.size(); ++i) v.push_back(number_at(a, i, join_key(where, key)));
   return v;
 }
 
-std::vector<long> TomlReader::integers(const toml::table& t, std::string_view key, const std::string& where) const {
+std::vector<long> TomlReader::integers(const toml::table& t, std::string_view key,
+                                       const std::string& where) const {
   const toml::array& a = array(t, key, where);
   std::vector<long> v;
   for (std::size_t i = 0; i < a.size(); ++i) v.push_back(integer_at(a, i, join_key(where, key)));

@@ -44,7 +44,8 @@ bool ControlLoop::start(std::string* err) {
   }
   for (int p = 0; p < n_pools_; ++p) {
     if (!validate(p, in_.levels[idx(p)])) {
-      *err = fmt::format("pool {}: level sensor gives no usable value at start-up ({})", p + 1, in_.levels[idx(p)].level_m);
+      *err = fmt::format("pool {}: level sensor gives no usable value at start-up ({})", p + 1,
+                         in_.levels[idx(p)].level_m);
       return false;
     }
     y_dev_[idx(p)] = in_.levels[idx(p)].level_m - site_->pools[idx(p)].level_op_m;

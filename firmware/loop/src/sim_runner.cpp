@@ -11,8 +11,10 @@
 
 namespace acequia::loop {
 namespace {
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
 }
+}  // namespace
 
 bool parse_law(const std::string& s, control::Law* law) noexcept {
   for (auto l : {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi, control::Law::kHold})
@@ -23,8 +25,8 @@ bool parse_law(const std::string& s, control::Law* law) noexcept {
   return false;
 }
 
-RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const config::Scenario& sc,
-                       control::Law law, bool keep_trace) {
+RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains,
+                       const config::Scenario& sc, control::Law law, bool keep_trace) {
   config::check_scenario(sc, site);
   const control::PlantModel plant = control::perturbed(site, sc.gain_scale, sc.delay_scale);
   auto sim = std::make_unique<sim_hal::SimCanal>();
@@ -38,8 +40,8 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   const double ratio = gains.sensor_period_s / h;
   const long per_sensor = std::lround(ratio);
   if (per_sensor < 1 || std::abs(ratio - static_cast<double>(per_sensor)) > 1e-9)
-    throw config::ConfigError(fmt::format("{}: sensors.fine_step_s = {} must divide the sensor period {} s", sc.path, h,
-                                          gains.sensor_period_s));
+    throw config::ConfigError(fmt::format("{}: sensors.fine_step_s = {} must divide the sensor period {} s",
+                                          sc.path, h, gains.sensor_period_s));
   const long n_steps = std::lround(sc.duration_s / h);
 
   RunResult res;
@@ -87,7 +89,8 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
           const int g = gains.pi_gate[us(p)];
           const double c = s.gates[us(g)].command_m;
           res.max_abs_du_m[us(p)] = std::max(res.max_abs_du_m[us(p)], std::abs(c - prev_cmd[us(g)]));
-          res.max_abs_u_m[us(p)] = std::max(res.max_abs_u_m[us(p)], std::abs(c - site.gates[us(g)].opening_op_m));
+          res.max_abs_u_m[us(p)] =
+              std::max(res.max_abs_u_m[us(p)], std::abs(c - site.gates[us(g)].opening_op_m));
         }
       if (s.control_tick)
         for (int g = 0; g < site.n_gates; ++g) prev_cmd[us(g)] = s.gates[us(g)].command_m;
@@ -116,7 +119,8 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
     if (t >= tail_from) ++tail_n;
     for (int g = 0; g < site.n_gates; ++g) {
       const double pos = sim->gate_position_m(g);
-      res.max_gate_speed_m_s[us(g)] = std::max(res.max_gate_speed_m_s[us(g)], std::abs(pos - prev_pos[us(g)]) / h);
+      res.max_gate_speed_m_s[us(g)] =
+          std::max(res.max_gate_speed_m_s[us(g)], std::abs(pos - prev_pos[us(g)]) / h);
       res.max_gate_excursion_m[us(g)] =
           std::max(res.max_gate_excursion_m[us(g)], std::abs(pos - site.gates[us(g)].opening_op_m));
       prev_pos[us(g)] = pos;

@@ -44,7 +44,7 @@ class ChainSim {
   };
   std::array<El, kMaxElements + kMaxPools> el_{};
   std::array<double, kMaxElements + kMaxPools> x_{};
-  int n_el_ = 0;       // gate elements first (controller state order), then offtake elements
+  int n_el_ = 0;  // gate elements first (controller state order), then offtake elements
   int n_gate_el_ = 0;
   int n_pools_ = 0;
   int n_gates_ = 0;

@@ -62,7 +62,7 @@ class Controller {
   const Gains* g_ = nullptr;
   int n_pools_ = 0;
   int n_gates_ = 0;
-  int m_ = 1;  // sensor ticks per control period
+  int m_ = 1;       // sensor ticks per control period
   ChainSim model_;  // internal model at the sensor rate
   std::array<GateLimitsDev, kMaxGates> lim_{};
   std::array<double, kMaxGates> u_applied_{};
@@ -73,7 +73,7 @@ class Controller {
   std::array<Eigen::Vector3d, kMaxPools> xo_{};  // observer state per pool
   std::array<double, kMaxPools> psi_acc_{};      // sum of the rate estimate over the period
   std::array<int, kMaxPools> psi_n_{};
-  std::array<double, kMaxPools> psi_f_{};        // period-averaged, low-passed rate
+  std::array<double, kMaxPools> psi_f_{};  // period-averaged, low-passed rate
   double lpf_alpha_ = 0.0;
   std::array<double, kMaxPools> pi_e_prev_{};
   Law last_law_ = Law::kHold;

@@ -27,8 +27,8 @@ struct DesignSettings {
   std::array<std::array<double, 3>, kMaxPools> obs_poles{};  // continuous, rad/s, negative real
   std::array<double, kMaxPools> residual_pole{};
   double estimate_lpf_tau_s = 60.0;
-  std::array<int, kMaxPools> pi_gate{};          // the gate each pool's PI drives
-  std::array<double, kMaxPools> pi_step_m{};     // step used for the ITSE tuning
+  std::array<int, kMaxPools> pi_gate{};       // the gate each pool's PI drives
+  std::array<double, kMaxPools> pi_step_m{};  // step used for the ITSE tuning
   double pi_sim_step_s = 1.0;
   // Robust ITSE: only PIs that also settle on a plant with these gain and delay scales qualify
   // (1, 1: plain ITSE).
@@ -42,10 +42,10 @@ struct TsModel {
   Eigen::MatrixXd A, B, C;
   int n_elements = 0;
   int n_groups = 0;
-  std::vector<int> element_group;   // per element (ChainSim order)
-  std::vector<double> element_coef; // c_e
-  std::vector<int> hist_len;  // L_g
-  std::vector<int> offset;    // index of u_g(k-1) in z
+  std::vector<int> element_group;    // per element (ChainSim order)
+  std::vector<double> element_coef;  // c_e
+  std::vector<int> hist_len;         // L_g
+  std::vector<int> offset;           // index of u_g(k-1) in z
 };
 TsModel build_ts_model(const PlantModel& m, double ts_s);
 
@@ -54,10 +54,10 @@ std::vector<std::vector<std::vector<double>>> step_responses(const TsModel& tm, 
 
 // The stacked GPC problem (for tests and the naive online baseline): y = G du + f.
 struct GpcProblem {
-  Eigen::MatrixXd G;      // rows x moves
-  Eigen::MatrixXd Phi;    // rows x states (free response with du = 0)
-  Eigen::VectorXd q;      // row weights (delta)
-  Eigen::VectorXd r;      // move weights (lambda)
+  Eigen::MatrixXd G;    // rows x moves
+  Eigen::MatrixXd Phi;  // rows x states (free response with du = 0)
+  Eigen::VectorXd q;    // row weights (delta)
+  Eigen::VectorXd r;    // move weights (lambda)
   std::vector<int> row_pool, row_j, move_gate, move_l;
   std::vector<int> n1;
 };
@@ -71,25 +71,25 @@ struct PiResult {
 };
 // ITSE of pool p under PI on gate g for a setpoint step, with the gate's rate and travel limits,
 // over a horizon doubled until the integral converges (relative change < 1e-4).
-double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m,
-               double ts_s, double sim_step_s, double* horizon_used_s = nullptr, bool* converged = nullptr);
+double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
+               double sim_step_s, double* horizon_used_s = nullptr, bool* converged = nullptr);
 // Spectral radius of the small-signal PI loop (limits inactive) of pool p on gate g at Ts.
 double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, double ti_s, double ts_s);
 // Whether a PI qualifies under the robust ITSE tuning on the mismatched plant `worst`: it settles
 // there (large signal, with the limits) and its small-signal loop, with the gate motor's ramp as
 // Ts/2 of extra dead time, has all poles within |z| <= 0.99.
-bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
-                   double sim_step_s, double nominal_itse);
-PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s,
-                      double sim_step_s, double robust_gain_scale = 1.0, double robust_delay_scale = 1.0);
+bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, double ti_s, double step_m,
+                   double ts_s, double sim_step_s, double nominal_itse);
+PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s, double sim_step_s,
+                      double robust_gain_scale = 1.0, double robust_delay_scale = 1.0);
 
 // Observer: discrete disturbance model and current-estimator gain for poles mapped z = e^{s h}.
 void design_observer(double residual_pole, const std::array<double, 3>& poles_rad_s, double h,
                      Eigen::Matrix3d* phi, Eigen::Vector3d* l);
 
 struct DesignReport {
-  double spectral_radius = 0.0;      // nominal closed loop (unconstrained)
-  Eigen::MatrixXd unit_step_moves;   // gates x pools: first move for a unit setpoint step
+  double spectral_radius = 0.0;     // nominal closed loop (unconstrained)
+  Eigen::MatrixXd unit_step_moves;  // gates x pools: first move for a unit setpoint step
   std::array<std::array<double, 3>, kMaxPools> obs_lambda{};  // lambda2, lambda1, lambda0
   std::array<PiResult, kMaxPools> pi{};
   std::vector<std::string> warnings;

@@ -23,7 +23,7 @@ struct ZohElement {
   double gamma2 = 0.0;  // weight of u(k-d)
   double c = 0.0;
   double b0 = 0.0;
-  int d = 0;              // whole samples of dead time
+  int d = 0;                // whole samples of dead time
   bool fractional = false;  // theta > 0
   // Sample lag of the feed-through term: y(k) contains b0 u(k - ft_lag).
   [[nodiscard]] int ft_lag() const noexcept { return d + (fractional ? 1 : 0); }

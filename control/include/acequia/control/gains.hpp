@@ -30,9 +30,9 @@ struct Gains {
   int n_states = 0;  // controller state: pole-group states then per-gate input history
   int n_groups = 0;
   int n_elements = 0;
-  std::array<int, kMaxElements> element_group{};   // z[group] = sum of coef * element state
+  std::array<int, kMaxElements> element_group{};  // z[group] = sum of coef * element state
   std::array<double, kMaxElements> element_coef{};
-  int n_rows = 0;    // stacked prediction rows
+  int n_rows = 0;  // stacked prediction rows
   double ts_s = 0.0;
   double sensor_period_s = 0.0;
   std::array<int, kMaxGates> history_len{};  // Ts samples of input history per gate in the state
@@ -45,8 +45,8 @@ struct Gains {
   std::array<double, kMaxGates> lambda{};  // move weights
   std::array<int, kMaxRows> row_pool{};
   std::array<int, kMaxRows> row_j{};
-  MatMax<kMaxGates, kMaxRows> k0;     // first-move gains: du(k) = k0 (w - f - dist)
-  MatMax<kMaxRows, kMaxStates> phi;   // free response: f = phi z(k)
+  MatMax<kMaxGates, kMaxRows> k0;            // first-move gains: du(k) = k0 (w - f - dist)
+  MatMax<kMaxRows, kMaxStates> phi;          // free response: f = phi z(k)
   std::array<double, kMaxRows> row_decay{};  // residual r(k) * row_decay[row] ...
   std::array<double, kMaxRows> row_ramp{};   // ... + psi_hat * row_ramp[row]
 
@@ -55,7 +55,7 @@ struct Gains {
   std::array<double, kMaxPools> residual_pole{};             // a in dr/dt = -a r + psi
   std::array<Eigen::Matrix3d, kMaxPools> obs_phi{};          // disturbance model transition
   std::array<Eigen::Vector3d, kMaxPools> obs_l{};            // current-estimator gain
-  double estimate_lpf_tau_s = 60.0;                         // low-pass on the period-averaged rate
+  double estimate_lpf_tau_s = 60.0;                          // low-pass on the period-averaged rate
 
   // --- PI baseline (per pool, on its control gate) ---
   std::array<int, kMaxPools> pi_gate{};

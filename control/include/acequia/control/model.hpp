@@ -22,15 +22,15 @@ struct Pool {
   std::array<Element, kMaxElementsPerPool> elements{};
   int n_elements = 0;
   bool has_offtake = false;
-  Element offtake{};  // level response to the pool's offtake input (unmeasured disturbance)
-  double level_op_m = 0.0;  // operating level (absolute)
+  Element offtake{};          // level response to the pool's offtake input (unmeasured disturbance)
+  double level_op_m = 0.0;    // operating level (absolute)
   double sensor_min_m = 0.0;  // valid sensor range (absolute)
   double sensor_max_m = 0.0;
 };
 
 struct Gate {
   std::string name;
-  double opening_op_m = 0.0;  // operating opening (absolute)
+  double opening_op_m = 0.0;   // operating opening (absolute)
   double min_opening_m = 0.0;  // absolute travel limits
   double max_opening_m = 0.0;
   double max_rate_m_s = 0.0;  // motor travel rate

@@ -21,18 +21,18 @@ enum class Status : std::uint8_t { kOk = 0, kDegraded = 1, kError = 2 };
 enum class Quality : std::uint8_t { kGood = 0, kUncertain = 1, kBad = 2 };
 
 struct LevelSample {
-  double level_m = 0.0;         // absolute water level
-  std::int64_t stamp_ns = 0;    // when the device took this measurement
-  std::uint32_t counter = 0;    // increments with every new measurement (stale detection)
+  double level_m = 0.0;       // absolute water level
+  std::int64_t stamp_ns = 0;  // when the device took this measurement
+  std::uint32_t counter = 0;  // increments with every new measurement (stale detection)
   Quality quality = Quality::kBad;
 };
 
 struct GateSample {
-  double opening_m = 0.0;       // measured absolute opening
+  double opening_m = 0.0;  // measured absolute opening
   std::int64_t stamp_ns = 0;
   bool moving = false;
-  bool fault = false;           // actuator reports a fault
-  bool local = false;           // actuator in local/manual: not ours to command
+  bool fault = false;  // actuator reports a fault
+  bool local = false;  // actuator in local/manual: not ours to command
   Quality quality = Quality::kBad;
 };
 

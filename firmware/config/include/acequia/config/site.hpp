@@ -18,7 +18,7 @@ std::string model_hash(const control::PlantModel& m);
 
 struct SetpointEvent {
   double t_s = 0.0;
-  int pool = 0;       // 0-based
+  int pool = 0;         // 0-based
   double step_m = 0.0;  // relative to the operating level
 };
 
@@ -26,7 +26,7 @@ struct Scenario {
   std::string path;
   std::string name;
   std::string description;
-  std::string site_path;   // resolved; empty: the runner's --site
+  std::string site_path;  // resolved; empty: the runner's --site
   double duration_s = 0.0;
   double gain_scale = 1.0;
   double delay_scale = 1.0;

@@ -33,7 +33,8 @@ class TomlReader {
   const toml::table* opt_table(const toml::table& t, std::string_view key, const std::string& where) const;
   const toml::array& array(const toml::table& t, std::string_view key, const std::string& where) const;
   const toml::array* opt_array(const toml::table& t, std::string_view key, const std::string& where) const;
-  void allowed(const toml::table& t, std::initializer_list<std::string_view> keys, const std::string& where) const;
+  void allowed(const toml::table& t, std::initializer_list<std::string_view> keys,
+               const std::string& where) const;
 
   double number(const toml::table& t, std::string_view key, const std::string& where) const;
   double number_or(const toml::table& t, std::string_view key, const std::string& where, double def) const;

@@ -15,11 +15,11 @@
 namespace acequia::loop {
 
 struct PoolSnapshot {
-  double level_m = 0.0;     // last measured level (absolute)
-  double setpoint_m = 0.0;  // absolute
-  double residual_m = 0.0;  // measured minus internal model
+  double level_m = 0.0;               // last measured level (absolute)
+  double setpoint_m = 0.0;            // absolute
+  double residual_m = 0.0;            // measured minus internal model
   double disturbance_rate_m_s = 0.0;  // GPI estimate, averaged and low-passed
-  bool valid = false;       // the last measurement passed validation
+  bool valid = false;                 // the last measurement passed validation
 };
 
 struct GateSnapshot {
@@ -31,7 +31,7 @@ struct Snapshot {
   std::int64_t stamp_ns = 0;
   std::uint64_t tick = 0;
   bool control_tick = false;
-  control::Law law = control::Law::kHold;     // requested law
+  control::Law law = control::Law::kHold;          // requested law
   control::Law applied_law = control::Law::kHold;  // what ran at the last control tick
   std::uint64_t invalid_samples = 0;
   std::uint64_t hal_errors = 0;

@@ -26,16 +26,16 @@ struct RunResult {
   int n_pools = 0, n_gates = 0;
   std::array<control::PoolMetrics, control::kMaxPools> metrics{};
   std::array<double, control::kMaxPools> max_abs_du_m{};  // of the pool's own gate, per control move
-  std::array<double, control::kMaxPools> max_abs_u_m{};   // of the pool's own gate, from its operating opening
-  std::array<double, control::kMaxPools> final_abs_dev_m{};  // mean |level - setpoint| over the last 5 min
+  std::array<double, control::kMaxPools> max_abs_u_m{};  // of the pool's own gate, from its operating opening
+  std::array<double, control::kMaxPools> final_abs_dev_m{};     // mean |level - setpoint| over the last 5 min
   std::array<double, control::kMaxGates> max_gate_speed_m_s{};  // measured travel rate
   std::array<double, control::kMaxGates> max_gate_excursion_m{};  // measured |opening - operating|
-  std::vector<TraceRow> trace;  // at the sensor rate
+  std::vector<TraceRow> trace;                                    // at the sensor rate
 };
 
 // Throws config::ConfigError if the scenario does not fit the site.
-RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const config::Scenario& sc,
-                       control::Law law, bool keep_trace);
+RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains,
+                       const config::Scenario& sc, control::Law law, bool keep_trace);
 
 bool parse_law(const std::string& s, control::Law* law) noexcept;
 

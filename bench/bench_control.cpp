@@ -1,0 +1,142 @@
+// Benchmarks (figures, not assertions): one control tick from the static gains against a naive
+// online solve of the same GPC problem in the same process, and simulation speed as a multiple of
+// real time. Run: ./build/bench/acequia-bench
+#include <benchmark/benchmark.h>
+#include <fmt/format.h>
+
+#include <Eigen/Dense>
+#include <map>
+#include <memory>
+
+#include "acequia/config/gains_file.hpp"
+#include "acequia/config/site.hpp"
+#include "acequia/control/controller.hpp"
+#include "acequia/control/design.hpp"
+#include "acequia/loop/sim_runner.hpp"
+
+using namespace acequia;
+
+namespace {
+const std::string kSite = ACEQUIA_SITE_DIR;
+struct World {
+  control::PlantModel site = config::load_site(kSite + "/site.toml");
+  std::unique_ptr<control::Gains> gains = config::load_gains(kSite + "/gains.toml", site);
+  control::DesignSettings settings = config::load_design_settings(kSite + "/controller.toml", site);
+};
+World& world() {
+  static World w;
+  return w;
+}
+}  // namespace
+
+// The runtime step: the 10 observer updates of one control period plus the GPC move and limits.
+static void BM_ControlPeriod_StaticGains(benchmark::State& st) {
+  World& w = world();
+  auto ctl = std::make_unique<control::Controller>();
+  std::string err;
+  if (!ctl->init(w.site, *w.gains, &err)) st.SkipWithError(err.c_str());
+  std::array<double, 8> y{}, u{}, wv{0.05, 0.0, 0.0};
+  ctl->reset(y.data(), u.data());
+  const int M = ctl->sensor_ticks_per_control();
+  long k = 0;
+  for (auto _ : st) {
+    for (int i = 0; i < M; ++i) {
+      y[0] = 0.001 * static_cast<double>(k % 17);
+      ctl->on_sensor(y.data(), nullptr);
+      ++k;
+    }
+    ctl->on_control(wv.data(), control::Law::kGpcGpi, u.data());
+    benchmark::DoNotOptimize(u);
+  }
+}
+BENCHMARK(BM_ControlPeriod_StaticGains);
+
+// Only the GPC move (free response Phi z, K0 e): the part the naive solve replaces.
+static void BM_GpcMove_StaticGains(benchmark::State& st) {
+  World& w = world();
+  const control::Gains& G = *w.gains;
+  Eigen::VectorXd z = Eigen::VectorXd::Random(G.n_states);
+  Eigen::VectorXd wv = Eigen::VectorXd::Constant(G.n_rows, 0.05);
+  std::array<double, 8> du{};
+  std::array<double, control::kMaxRows> e{};
+  for (auto _ : st) {
+    for (int r = 0; r < G.n_rows; ++r) {
+      double f = 0.0;
+      for (int s = 0; s < G.n_states; ++s) f += G.phi(r, s) * z(s);
+      e[static_cast<std::size_t>(r)] = wv(r) - f;
+    }
+    for (int g = 0; g < G.n_gates; ++g) {
+      double s = 0.0;
+      for (int r = 0; r < G.n_rows; ++r) s += G.k0(g, r) * e[static_cast<std::size_t>(r)];
+      du[static_cast<std::size_t>(g)] = s;
+    }
+    benchmark::DoNotOptimize(du);
+    benchmark::ClobberMemory();
+  }
+}
+BENCHMARK(BM_GpcMove_StaticGains);
+
+// Baseline: the same unconstrained GPC problem solved online every period, as a textbook
+// implementation would: form the Hessian G'QG + R, factorise it, solve for the whole move sequence.
+static void BM_GpcMove_NaiveOnlineSolve(benchmark::State& st) {
+  World& w = world();
+  const control::TsModel tm = control::build_ts_model(w.site, w.settings.ts_s);
+  std::string err;
+  const control::GpcProblem pr = control::build_gpc_problem(tm, w.site, w.settings, &err);
+  Eigen::VectorXd z = Eigen::VectorXd::Random(tm.A.rows());
+  Eigen::VectorXd wv = Eigen::VectorXd::Constant(pr.G.rows(), 0.05);
+  for (auto _ : st) {
+    const Eigen::VectorXd f = pr.Phi * z;
+    const Eigen::MatrixXd GtQ = pr.G.transpose() * pr.q.asDiagonal();
+    Eigen::MatrixXd H = GtQ * pr.G;
+    H.diagonal() += pr.r;
+    const Eigen::VectorXd du = H.llt().solve(GtQ * (wv - f));
+    benchmark::DoNotOptimize(du.data());
+  }
+}
+BENCHMARK(BM_GpcMove_NaiveOnlineSolve);
+
+// Simulation speed: one hour of S1 (fine step 0.1 s, sensor tick 1 s, GPC every 10 s) per iteration.
+static void BM_SimulateOneHour(benchmark::State& st) {
+  World& w = world();
+  config::Scenario sc = config::load_scenario(kSite + "/scenarios/s1_pool1_step.toml");
+  sc.duration_s = 3600.0;
+  for (auto _ : st) {
+    auto r = loop::run_scenario(w.site, *w.gains, sc, control::Law::kGpcGpi, false);
+    benchmark::DoNotOptimize(r.metrics);
+  }
+  st.counters["x_real_time"] =
+      benchmark::Counter(3600.0 * static_cast<double>(st.iterations()), benchmark::Counter::kIsRate);
+}
+BENCHMARK(BM_SimulateOneHour)->Unit(benchmark::kMillisecond);
+
+// Prints the ratio against the baseline measured in this same run.
+class RatioReporter : public benchmark::ConsoleReporter {
+ public:
+  RatioReporter() : ConsoleReporter(OO_Tabular) {}
+  void ReportRuns(const std::vector<Run>& runs) override {
+    for (const auto& r : runs) times_[r.benchmark_name()] = r.GetAdjustedRealTime();
+    ConsoleReporter::ReportRuns(runs);
+  }
+  void Finalize() override {
+    ConsoleReporter::Finalize();
+    auto t = [&](const char* n) { return times_.count(n) ? times_[n] : 0.0; };
+    const double naive = t("BM_GpcMove_NaiveOnlineSolve"), fast = t("BM_GpcMove_StaticGains");
+    if (naive > 0 && fast > 0)
+      fmt::print(
+          "\nGPC move from static gains vs naive online solve (same process): {:.1f}x faster "
+          "({:.3g} ns vs {:.3g} ns)\n",
+          naive / fast, fast, naive);
+  }
+
+ private:
+  std::map<std::string, double> times_;
+};
+
+int main(int argc, char** argv) {
+  benchmark::Initialize(&argc, argv);
+  RatioReporter rep;
+  benchmark::RunSpecifiedBenchmarks(&rep);
+  benchmark::Shutdown();
+  return 0;
+}

@@ -255,3 +255,22 @@ TEST_F(GainsFile, UnknownKeyRefused) {
   const std::string t = reseal(replace_once(text, "[pi]\n", "[pi]\nkd = [1, 2, 3]\n"));
   expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"pi.kd", "not a known key"});
 }
+
+// What a controller file leaves out takes the paper's values.
+TEST(Controller, PaperValuesAreTheDefaults) {
+  const auto site = config::load_site(test::site_path());
+  const std::string p =
+      write_tmp("ctl_min.toml",
+                "[design]\nname = \"minimal\"\n[pi]\ngate = [1, 2, 3]\nitse_step_m = [0.1, 0.1, 0.05]\n");
+  const auto s = config::load_design_settings(p, site);
+  EXPECT_EQ(s.ts_s, 10.0);
+  EXPECT_EQ(s.sensor_period_s, 1.0);
+  for (int i = 0; i < 3; ++i) {
+    const auto k = static_cast<std::size_t>(i);
+    EXPECT_EQ(s.horizon[k], 15);
+    EXPECT_EQ(s.delta[k], 1111.0);
+    EXPECT_EQ(s.lambda[k], 4444.0);
+    EXPECT_EQ(s.obs_poles[k][0], -0.8);
+  }
+  EXPECT_EQ(s.estimate_lpf_tau_s, 60.0);
+}

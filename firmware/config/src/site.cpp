@@ -4,6 +4,7 @@
 #include <openssl/evp.h>
 
 #include <cmath>
+#include <limits>
 
 #include "acequia/config/toml_util.hpp"
 
@@ -139,7 +140,7 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   const toml::table& d = r.table(root, "design", "");
   r.allowed(d, {"name", "description", "ts_s", "sensor_period_s"}, "design");
   s.name = r.string(d, "name", "design");
-  s.ts_s = r.number(d, "ts_s", "design");
+  s.ts_s = r.number_or(d, "ts_s", "design", 10.0);
   s.sensor_period_s = r.number_or(d, "sensor_period_s", "design", 1.0);
   if (!(s.ts_s > 0.0)) r.fail("design.ts_s", fmt::format("must be > 0, got {}", s.ts_s));
   if (!(s.sensor_period_s > 0.0) || s.sensor_period_s > s.ts_s)
@@ -150,7 +151,12 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     r.fail("design.sensor_period_s",
            fmt::format("must divide ts_s = {} exactly, got {}", s.ts_s, s.sensor_period_s));
 
-  auto per = [&](const toml::table& t, const char* key, const std::string& w, int n, auto check) {
+  // Missing per-pool/per-gate arrays take the paper's values (def): N = 15, delta = 1111,
+  // lambda = 4444, observer poles (s+0.8)^3. The paper's complete settings (N = 15/15/40,
+  // (s+1)^3 on pool 3) are in deploy/sites/pac-upc/controller-paper.toml.
+  auto per = [&](const toml::table& t, const char* key, const std::string& w, int n, auto check,
+                 double def = std::numeric_limits<double>::quiet_NaN()) {
+    if (!t.contains(key) && !std::isnan(def)) return std::vector<double>(static_cast<std::size_t>(n), def);
     const std::vector<double> v = r.numbers(t, key, w);
     if (static_cast<int>(v.size()) != n)
       r.fail(join_key(w, key), fmt::format("must have {} entries (one per {}), got {}", n,
@@ -169,12 +175,14 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     if (v < 0.0) r.fail(k, fmt::format("must be >= 0, got {}", v));
   };
 
-  const toml::table& gpc = r.table(root, "gpc", "");
+  static const toml::table kEmpty;
+  const toml::table* gpc_p = r.opt_table(root, "gpc", "");
+  const toml::table& gpc = gpc_p != nullptr ? *gpc_p : kEmpty;
   r.allowed(gpc, {"horizon", "control_horizon", "delta", "lambda"}, "gpc");
-  auto hz = per(gpc, "horizon", "gpc", np, horizon);
-  auto chz = per(gpc, "control_horizon", "gpc", ng, horizon);
-  auto delta = per(gpc, "delta", "gpc", np, positive);
-  auto lambda = per(gpc, "lambda", "gpc", ng, positive);
+  auto hz = per(gpc, "horizon", "gpc", np, horizon, 15.0);
+  auto chz = per(gpc, "control_horizon", "gpc", ng, horizon, 15.0);
+  auto delta = per(gpc, "delta", "gpc", np, positive, 1111.0);
+  auto lambda = per(gpc, "lambda", "gpc", ng, positive, 4444.0);
   for (int p = 0; p < np; ++p) {
     s.horizon[us(p)] = static_cast<int>(hz[us(p)]);
     s.delta[us(p)] = delta[us(p)];

@@ -192,13 +192,17 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     s.lambda[us(g)] = lambda[us(g)];
   }
 
-  const toml::table& obs = r.table(root, "observer", "");
+  const toml::table* obs_p = r.opt_table(root, "observer", "");
+  const toml::table& obs = obs_p != nullptr ? *obs_p : kEmpty;
   r.allowed(obs, {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s"}, "observer");
-  const toml::array& poles = r.array(obs, "poles_rad_s", "observer");
-  if (static_cast<int>(poles.size()) != np)
+  const toml::array* poles_p = r.opt_array(obs, "poles_rad_s", "observer");
+  if (poles_p == nullptr)
+    for (int p = 0; p < np; ++p) s.obs_poles[us(p)] = {-0.8, -0.8, -0.8};
+  if (poles_p != nullptr && static_cast<int>(poles_p->size()) != np)
     r.fail("observer.poles_rad_s",
-           fmt::format("must have {} entries (three poles per pool), got {}", np, poles.size()));
-  for (int p = 0; p < np; ++p) {
+           fmt::format("must have {} entries (three poles per pool), got {}", np, poles_p->size()));
+  for (int p = 0; poles_p != nullptr && p < np; ++p) {
+    const toml::array& poles = *poles_p;
     const std::string k = fmt::format("observer.poles_rad_s[{}]", p);
     const toml::node* n = poles.get(us(p));
     if (!n->is_array() || n->as_array()->size() != 3) r.fail(k, "must be an array of three poles (rad/s)");

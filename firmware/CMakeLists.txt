@@ -3,7 +3,7 @@ target_include_directories(acequia_config PUBLIC config/include)
 target_link_libraries(acequia_config PUBLIC acequia_control acequia_design acequia_sim_hal PkgConfig::TOMLPP
   PRIVATE fmt::fmt OpenSSL::Crypto acequia_warnings)
 
-add_library(acequia_loop loop/src/control_loop.cpp loop/src/sim_runner.cpp)
+add_library(acequia_loop loop/src/control_loop.cpp loop/src/supervisor.cpp loop/src/sim_runner.cpp)
 target_include_directories(acequia_loop PUBLIC loop/include)
 target_link_libraries(acequia_loop PUBLIC acequia_control acequia_hal acequia_sim_hal acequia_config
   PRIVATE fmt::fmt acequia_warnings)

@@ -108,44 +108,6 @@ TEST(SimCanal, StalledGateDoesNotMove) {
   EXPECT_FALSE(in.gates[1].moving);
 }
 
-// A NaN from a sensor never reaches the controller or a gate: the loop holds every gate while the
-// value is bad (the full supervisor with per-pool fallback comes with the firmware runtime).
-TEST(Loop, BadLevelHoldsGatesAndNeverReachesThem) {
-  const auto st = site();
-  auto gains = config::load_gains(test::site_file("gains.toml"), st);
-  std::vector<sim_hal::PlantEvent> ev = {{100.0, EventKind::kSensorNan, 1, 0.0},
-                                         {400.0, EventKind::kSensorOk, 1, 0.0}};
-  auto s = std::make_unique<sim_hal::SimCanal>();
-  std::string err;
-  ASSERT_TRUE(s->configure(st, {}, ev, &err));
-  auto lp = std::make_unique<loop::ControlLoop>();
-  ASSERT_TRUE(lp->init(st, *gains, *s, control::Law::kGpcGpi, &err)) << err;
-  ASSERT_TRUE(lp->start(&err)) << err;
-  lp->set_setpoint_m(0, 0.85);
-  std::array<double, 3> held{};
-  bool captured = false;
-  for (int i = 0; i < 600; ++i) {
-    lp->tick();
-    const auto& snap = lp->snapshot();
-    for (int g = 0; g < 3; ++g) EXPECT_TRUE(std::isfinite(snap.gates[static_cast<std::size_t>(g)].command_m));
-    const double t = s->time_s();
-    if (t > 100.5 && t < 399.0) EXPECT_FALSE(snap.pools[1].valid);
-    if (t > 109.5 && t < 399.0) {  // from the first control tick that sees the bad value
-      EXPECT_EQ(snap.applied_law, control::Law::kHold);
-      if (!captured)
-        for (int g = 0; g < 3; ++g)
-          held[static_cast<std::size_t>(g)] = snap.gates[static_cast<std::size_t>(g)].command_m;
-      captured = true;
-      for (int g = 0; g < 3; ++g)
-        EXPECT_EQ(snap.gates[static_cast<std::size_t>(g)].command_m, held[static_cast<std::size_t>(g)]);
-    }
-    for (int k = 0; k < 10; ++k) s->advance();
-  }
-  EXPECT_TRUE(lp->snapshot().pools[1].valid);
-  EXPECT_EQ(lp->snapshot().applied_law, control::Law::kGpcGpi);
-  EXPECT_GT(lp->snapshot().invalid_samples, 250u);
-}
-
 // Start-up is bumpless: the first commands are the measured openings, and with the canal at rest
 // nothing moves.
 TEST(Loop, StartMovesNoGate) {

@@ -77,10 +77,22 @@ void Controller::reset(const double* y, const double* u_applied) noexcept {
     psi_n_[idx(p)] = 0;
     psi_f_[idx(p)] = 0.0;
     pi_e_prev_[idx(p)] = 0.0;
+    pi_active_[idx(p)] = false;
   }
-  last_law_ = Law::kHold;
   started_ = true;
   fresh_ = true;
+}
+
+void Controller::reset_pool(int p, double y) noexcept {
+  const std::size_t i = idx(p);
+  y_last_[i] = y;
+  r_[i] = y - model_.level(p);
+  xo_[i] = Eigen::Vector3d(r_[i], 0.0, 0.0);
+  psi_acc_[i] = 0.0;
+  psi_n_[i] = 0;
+  psi_f_[i] = 0.0;
+  pi_e_prev_[i] = 0.0;
+  pi_active_[i] = false;
 }
 
 void Controller::on_sensor(const double* y, const bool* valid) noexcept {
@@ -129,7 +141,7 @@ void Controller::gpc_moves(const double* w, bool use_gpi, double* du) const noex
   }
 }
 
-void Controller::pi_moves(const double* w, double* du) noexcept {
+void Controller::pi_moves(const double* w, double* du) noexcept {  // RT-safe
   const Gains& G = *g_;
   for (int g = 0; g < n_gates_; ++g) du[g] = 0.0;
   for (int p = 0; p < n_pools_; ++p) {
@@ -143,6 +155,12 @@ void Controller::pi_moves(const double* w, double* du) noexcept {
 }
 
 void Controller::on_control(const double* w, Law law, double* u) noexcept {
+  std::array<GateDirective, kMaxGates> d{};
+  for (int g = 0; g < n_gates_; ++g) d[idx(g)].law = law;
+  on_control(w, d.data(), u);
+}
+
+void Controller::on_control(const double* w, const GateDirective* dir, double* u) noexcept {
   // Close the averaging window and low-pass the observers' rate estimate.
   for (int p = 0; p < n_pools_; ++p) {
     const std::size_t i = idx(p);
@@ -153,32 +171,62 @@ void Controller::on_control(const double* w, Law law, double* u) noexcept {
     psi_acc_[i] = 0.0;
     psi_n_[i] = 0;
   }
-  if (law == Law::kPi && last_law_ != Law::kPi) {
+  bool want_gpi = false, want_gpc = false, want_pi = false;
+  for (int g = 0; g < n_gates_; ++g) {
+    const GateDirective& d = dir[g];
+    if (d.kind != GateDirective::Kind::kLaw) continue;
+    want_gpi = want_gpi || d.law == Law::kGpcGpi;
+    want_gpc = want_gpc || d.law == Law::kGpc;
+    want_pi = want_pi || d.law == Law::kPi;
+  }
+  std::array<double, kMaxGates> du_gpi{}, du_gpc{}, du_pi{};
+  if (want_gpi) gpc_moves(w, true, du_gpi.data());
+  if (want_gpc) gpc_moves(w, false, du_gpc.data());
+  if (want_pi) {
     // Bumpless entry into PI: no proportional kick from a stale previous error.
-    for (int p = 0; p < n_pools_; ++p) pi_e_prev_[idx(p)] = w[p] - y_last_[idx(p)];
+    for (int p = 0; p < n_pools_; ++p) {
+      const int g = g_->pi_gate[idx(p)];
+      const bool pi_now = dir[g].kind == GateDirective::Kind::kLaw && dir[g].law == Law::kPi;
+      if (pi_now && !pi_active_[idx(p)]) pi_e_prev_[idx(p)] = w[p] - y_last_[idx(p)];
+    }
+    pi_moves(w, du_pi.data());
   }
-  std::array<double, kMaxGates> du{};
-  switch (law) {
-    case Law::kGpcGpi:
-      gpc_moves(w, true, du.data());
-      break;
-    case Law::kGpc:
-      gpc_moves(w, false, du.data());
-      break;
-    case Law::kPi:
-      pi_moves(w, du.data());
-      break;
-    case Law::kHold:
-      break;
+  for (int p = 0; p < n_pools_; ++p) {
+    const int g = g_->pi_gate[idx(p)];
+    pi_active_[idx(p)] = dir[g].kind == GateDirective::Kind::kLaw && dir[g].law == Law::kPi;
   }
-  last_law_ = law;
   for (int g = 0; g < n_gates_; ++g) {
     const std::size_t i = idx(g);
     const GateLimitsDev& L = lim_[i];
-    double d = du[i];
-    if (!std::isfinite(d)) d = 0.0;  // cannot happen with finite gains; never move on garbage
-    d = std::clamp(d, -L.max_move_m, L.max_move_m);
-    const double target = std::clamp(u_applied_[i] + d, L.min_m, L.max_m);
+    const GateDirective& gd = dir[g];
+    double target = u_applied_[i];
+    if (gd.kind == GateDirective::Kind::kFollow) {
+      // The gate is not ours to move (stopped, local): the model takes what it measures.
+      if (std::isfinite(gd.value_m)) target = gd.value_m;
+    } else {
+      double d = 0.0;
+      if (gd.kind == GateDirective::Kind::kTowards) {
+        d = std::isfinite(gd.value_m) ? gd.value_m - u_applied_[i] : 0.0;
+      } else {
+        switch (gd.law) {
+          case Law::kGpcGpi:
+            d = du_gpi[i];
+            break;
+          case Law::kGpc:
+            d = du_gpc[i];
+            break;
+          case Law::kPi:
+            d = du_pi[i];
+            break;
+          case Law::kHold:
+            d = 0.0;
+            break;
+        }
+      }
+      if (!std::isfinite(d)) d = 0.0;  // cannot happen with finite gains; never move on garbage
+      d = std::clamp(d, -L.max_move_m, L.max_move_m);
+      target = std::clamp(u_applied_[i] + d, L.min_m, L.max_m);
+    }
     u_applied_[i] = target;
     u[g] = target;
     // Shift the Ts-rate history: [0] becomes u(k) which is u(k-1) at the next control tick.

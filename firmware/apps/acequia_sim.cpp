@@ -58,7 +58,7 @@ void write_trace(const std::string& path, const std::vector<loop::RunResult>& ru
         const int gt = g.pi_gate[us(p)];
         f << fmt::format(",{:.6f},{:.6f},{:.6f},{:.6f},{:.6g},{}", row.level_m[us(p)], row.setpoint_m[us(p)],
                          row.command_m[us(gt)], row.position_m[us(gt)], row.dist_rate_m_s[us(p)],
-                         control::law_name(row.law));
+                         row.mode[us(gt)] != nullptr ? row.mode[us(gt)] : "?");
       }
       f << "\n";
     }

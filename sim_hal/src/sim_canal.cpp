@@ -21,6 +21,11 @@ constexpr KindName kKinds[] = {
 };
 }  // namespace
 
+bool is_gate_event(EventKind k) noexcept {
+  return k == EventKind::kGateStall || k == EventKind::kGateOk || k == EventKind::kGateDrift ||
+         k == EventKind::kGateFault || k == EventKind::kGateLocal || k == EventKind::kGateRemote;
+}
+
 const char* event_kind_name(EventKind k) noexcept {
   for (const auto& e : kKinds)
     if (e.k == k) return e.n;
@@ -58,6 +63,9 @@ bool SimCanal::configure(const control::PlantModel& plant, const SimSettings& s,
     pos_[idx(g)] = target_[idx(g)] = plant.gates[idx(g)].opening_op_m;
     enabled_[idx(g)] = false;
     stalled_[idx(g)] = false;
+    afault_[idx(g)] = false;
+    local_[idx(g)] = false;
+    drift_[idx(g)] = 0.0;
   }
   q_.fill(0.0);
   sfault_.fill(SensorFault::kNone);
@@ -99,6 +107,20 @@ void SimCanal::apply(const PlantEvent& e) noexcept {
       break;
     case EventKind::kGateOk:
       stalled_[i] = false;
+      drift_[i] = 0.0;
+      afault_[i] = false;
+      break;
+    case EventKind::kGateDrift:
+      drift_[i] = e.value;
+      break;
+    case EventKind::kGateFault:
+      afault_[i] = true;
+      break;
+    case EventKind::kGateLocal:
+      local_[i] = true;
+      break;
+    case EventKind::kGateRemote:
+      local_[i] = false;
       break;
   }
 }
@@ -114,11 +136,11 @@ void SimCanal::advance() noexcept {
     const std::size_t i = idx(g);
     const control::Gate& gt = plant_.gates[i];
     u[i] = pos_[i] - gt.opening_op_m;
-    if (enabled_[i] && !stalled_[i]) {
+    if (enabled_[i] && !stalled_[i] && !afault_[i] && !local_[i]) {
       const double step = gt.max_rate_m_s * h_;
       pos_[i] += std::clamp(target_[i] - pos_[i], -step, step);
-      pos_[i] = std::clamp(pos_[i], gt.min_opening_m, gt.max_opening_m);
     }
+    pos_[i] = std::clamp(pos_[i] + drift_[i] * h_, gt.min_opening_m, gt.max_opening_m);
   }
   sim_.step(u.data(), q_.data());
   ++k_;
@@ -165,9 +187,10 @@ hal::Status SimCanal::read_inputs(hal::InputFrame& in) noexcept {
     hal::GateSample& gs = in.gates[i];
     gs.opening_m = pos_[i];
     gs.stamp_ns = now;
-    gs.moving = enabled_[i] && !stalled_[i] && std::abs(target_[i] - pos_[i]) > 1e-9;
-    gs.fault = false;
-    gs.local = false;
+    gs.moving =
+        enabled_[i] && !stalled_[i] && !afault_[i] && !local_[i] && std::abs(target_[i] - pos_[i]) > 1e-9;
+    gs.fault = afault_[i];
+    gs.local = local_[i];
     gs.quality = hal::Quality::kGood;
   }
   ++health_.reads;

@@ -326,11 +326,11 @@ Scenario load_scenario(const std::string& path) {
       if (!sim_hal::parse_event_kind(kind, &pe.kind))
         r.fail(join_key(w, "kind"),
                fmt::format("unknown event kind '{}' (setpoint_step, offtake, sensor_stuck, sensor_nan, "
-                           "sensor_spike, sensor_stale, sensor_ok, gate_stall, gate_ok)",
+                           "sensor_spike, sensor_stale, sensor_ok, gate_stall, gate_ok, gate_drift, "
+                           "gate_fault, gate_local, gate_remote)",
                            kind));
       pe.t_s = ts;
-      const bool gate_ev =
-          pe.kind == sim_hal::EventKind::kGateStall || pe.kind == sim_hal::EventKind::kGateOk;
+      const bool gate_ev = sim_hal::is_gate_event(pe.kind);
       pe.index = static_cast<int>(r.integer(t, gate_ev ? "gate" : "pool", w)) - 1;
       pe.value = r.number_or(t, "value", w, 0.0);
       s.plant_events.push_back(pe);
@@ -346,7 +346,7 @@ void check_scenario(const Scenario& s, const control::PlantModel& site) {
       bad(fmt::format("setpoint_step at t_s = {}: pool {} does not exist (site has {})", e.t_s, e.pool + 1,
                       site.n_pools));
   for (const auto& e : s.plant_events) {
-    const bool gate_ev = e.kind == sim_hal::EventKind::kGateStall || e.kind == sim_hal::EventKind::kGateOk;
+    const bool gate_ev = sim_hal::is_gate_event(e.kind);
     const int n = gate_ev ? site.n_gates : site.n_pools;
     if (e.index < 0 || e.index >= n)
       bad(fmt::format("{} at t_s = {}: {} {} does not exist (site has {})", sim_hal::event_kind_name(e.kind),

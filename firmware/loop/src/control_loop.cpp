@@ -7,8 +7,53 @@
 
 namespace acequia::loop {
 
+const char* mode_name(Mode m) noexcept {
+  switch (m) {
+    case Mode::kAuto:
+      return "auto";
+    case Mode::kPi:
+      return "pi";
+    case Mode::kManual:
+      return "manual";
+    case Mode::kHold:
+      return "hold";
+  }
+  return "?";
+}
+
+const char* command_error_name(CommandError e) noexcept {
+  switch (e) {
+    case CommandError::kOk:
+      return "ok";
+    case CommandError::kBadIndex:
+      return "no such pool or gate";
+    case CommandError::kNotFinite:
+      return "value is not a finite number";
+    case CommandError::kOutOfRange:
+      return "value outside the allowed range";
+    case CommandError::kRampTooFast:
+      return "ramp faster than the configured maximum";
+    case CommandError::kQueueFull:
+      return "command queue full";
+  }
+  return "?";
+}
+
 bool ControlLoop::init(const control::PlantModel& site, const control::Gains& gains, hal::Hal& hal,
                        control::Law law, std::string* err) {
+  LoopConfig c;
+  if (law == control::Law::kPi) {
+    c.initial_mode = Mode::kPi;
+  } else if (law == control::Law::kHold) {
+    c.initial_mode = Mode::kHold;
+  } else {
+    c.auto_law = law;
+  }
+  return init(site, gains, hal, c, err);
+}
+
+bool ControlLoop::init(const control::PlantModel& site, const control::Gains& gains, hal::Hal& hal,
+                       const LoopConfig& cfg, std::string* err) {
   if (hal.n_pools() != site.n_pools || hal.n_gates() != site.n_gates) {
     *err = fmt::format("HAL has {} level sensors / {} gates, the site {} / {}", hal.n_pools(), hal.n_gates(),
                        site.n_pools, site.n_gates);
@@ -16,39 +61,45 @@ bool ControlLoop::init(const control::PlantModel& site, const control::Gains& ga
   }
   if (!ctl_.init(site, gains, err)) return false;
   site_ = &site;
+  gains_ = &gains;
   hal_ = &hal;
+  cfg_ = cfg;
   n_pools_ = site.n_pools;
   n_gates_ = site.n_gates;
   m_ = ctl_.sensor_ticks_per_control();
+  dt_s_ = gains.sensor_period_s;
+  sup_.init(site, cfg.supervision);
   snap_ = Snapshot{};
-  snap_.law = law;
+  snap_.n_pools = n_pools_;
+  snap_.n_gates = n_gates_;
+  snap_.auto_law = cfg.auto_law;
+  snap_.box_mode = cfg.initial_mode;
   for (int p = 0; p < n_pools_; ++p) {
     w_dev_[idx(p)] = 0.0;
-    snap_.pools[idx(p)].setpoint_m = site.pools[idx(p)].level_op_m;
+    ramp_[idx(p)] = 0.0;
+    snap_.pools[idx(p)].setpoint_m = snap_.pools[idx(p)].target_m = site.pools[idx(p)].level_op_m;
   }
+  for (int g = 0; g < n_gates_; ++g) snap_.gates[idx(g)].mode = cfg.initial_mode;
   return true;
 }
 
-bool ControlLoop::validate(int p, const hal::LevelSample& s) const noexcept {
-  // Minimal guard: quality, finiteness, sensor range. (Rate, stuck and stale supervision live in
-  // the firmware's supervisor.) A value that fails never reaches the observer, the GPC or a gate.
-  const control::Pool& pl = site_->pools[idx(p)];
-  return s.quality != hal::Quality::kBad && std::isfinite(s.level_m) && s.level_m >= pl.sensor_min_m &&
-         s.level_m <= pl.sensor_max_m;
-}
-
-bool ControlLoop::start(std::string* err) {
+bool ControlLoop::start(std::int64_t now_ns, std::string* err) {
   if (hal_->read_inputs(in_) == hal::Status::kError) {
     *err = "HAL read failed at start-up";
     return false;
   }
+  now_ns_ = now_ns != 0 ? now_ns : in_.stamp_ns;
   for (int p = 0; p < n_pools_; ++p) {
-    if (!validate(p, in_.levels[idx(p)])) {
-      *err = fmt::format("pool {}: level sensor gives no usable value at start-up ({})", p + 1,
-                         in_.levels[idx(p)].level_m);
+    const hal::LevelSample& s = in_.levels[idx(p)];
+    const control::Pool& pl = site_->pools[idx(p)];
+    if (s.quality == hal::Quality::kBad || !std::isfinite(s.level_m) || s.level_m < pl.sensor_min_m ||
+        s.level_m > pl.sensor_max_m) {
+      *err = fmt::format("pool {}: level sensor gives no usable value at start-up ({})", p + 1, s.level_m);
       return false;
     }
-    y_dev_[idx(p)] = in_.levels[idx(p)].level_m - site_->pools[idx(p)].level_op_m;
+    y_dev_[idx(p)] = s.level_m - pl.level_op_m;
+    snap_.pools[idx(p)].level_m = s.level_m;
+    snap_.pools[idx(p)].valid = true;
   }
   for (int g = 0; g < n_gates_; ++g) {
     const hal::GateSample& gs = in_.gates[idx(g)];
@@ -57,54 +108,294 @@ bool ControlLoop::start(std::string* err) {
       return false;
     }
     u_dev_[idx(g)] = gs.opening_m - site_->gates[idx(g)].opening_op_m;
+    last_pos_[idx(g)] = gs.opening_m;
+    snap_.gates[idx(g)].manual_m = gs.opening_m;
+    snap_.gates[idx(g)].command_m = gs.opening_m;
+    snap_.gates[idx(g)].position_m = gs.opening_m;
   }
   ctl_.reset(y_dev_.data(), u_dev_.data());
+  sup_.start(in_, now_ns_);
   snap_.tick = 0;
+  stopped_ = false;
+  emit(EventKind::kStarted, -1, 0);
   return true;
 }
 
-void ControlLoop::set_setpoint_m(int pool, double level_m) noexcept {
-  if (pool < 0 || pool >= n_pools_ || !std::isfinite(level_m)) return;
-  const control::Pool& pl = site_->pools[idx(pool)];
-  const double v = std::clamp(level_m, pl.sensor_min_m, pl.sensor_max_m);
-  snap_.pools[idx(pool)].setpoint_m = v;
-  w_dev_[idx(pool)] = v - pl.level_op_m;
+void ControlLoop::emit(EventKind k, int index, std::uint32_t code, double a, double b) noexcept {
+  Event e;
+  e.t_ns = now_ns_;
+  e.kind = k;
+  e.index = static_cast<std::int16_t>(index);
+  e.code = code;
+  e.a = a;
+  e.b = b;
+  events_.push(e);
 }
 
-void ControlLoop::tick() noexcept {
+void ControlLoop::set_setpoint_m(int pool, double level_m, double ramp_m_s) noexcept {
+  Command c;
+  c.kind = CommandKind::kSetpoint;
+  c.index = static_cast<std::int16_t>(pool);
+  c.value = level_m;
+  c.ramp_m_s = ramp_m_s;
+  apply(c);
+}
+
+void ControlLoop::set_law(control::Law law) noexcept {
+  Command c;
+  c.kind = CommandKind::kBoxMode;
+  if (law == control::Law::kPi) {
+    c.mode = Mode::kPi;
+  } else if (law == control::Law::kHold) {
+    c.mode = Mode::kHold;
+  } else {
+    cfg_.auto_law = law;
+    snap_.auto_law = law;
+    c.mode = Mode::kAuto;
+  }
+  apply(c);
+}
+
+CommandError ControlLoop::validate(const Command& c) const noexcept {
+  switch (c.kind) {
+    case CommandKind::kSetpoint: {
+      if (c.index < 0 || c.index >= n_pools_) return CommandError::kBadIndex;
+      if (!std::isfinite(c.value) || !std::isfinite(c.ramp_m_s)) return CommandError::kNotFinite;
+      const control::Pool& pl = site_->pools[idx(c.index)];
+      if (c.value < pl.sensor_min_m || c.value > pl.sensor_max_m) return CommandError::kOutOfRange;
+      if (c.ramp_m_s < 0.0 || c.ramp_m_s > cfg_.max_ramp_m_s) return CommandError::kRampTooFast;
+      return CommandError::kOk;
+    }
+    case CommandKind::kMode:
+      if (c.index < 0 || c.index >= n_gates_) return CommandError::kBadIndex;
+      return CommandError::kOk;
+    case CommandKind::kManualOpening: {
+      if (c.index < 0 || c.index >= n_gates_) return CommandError::kBadIndex;
+      if (!std::isfinite(c.value)) return CommandError::kNotFinite;
+      const control::Gate& gt = site_->gates[idx(c.index)];
+      if (c.value < gt.min_opening_m || c.value > gt.max_opening_m) return CommandError::kOutOfRange;
+      return CommandError::kOk;
+    }
+    case CommandKind::kBoxMode:
+    case CommandKind::kAck:
+    case CommandKind::kRearm:
+      return CommandError::kOk;
+  }
+  return CommandError::kBadIndex;
+}
+
+void ControlLoop::apply(const Command& c) noexcept {
+  const CommandError e = validate(c);
+  snap_.last_command_id = c.id;
+  snap_.last_command_result = e;
+  ++snap_.commands;
+  if (e != CommandError::kOk) {
+    emit(EventKind::kCommandRefused, c.index, static_cast<std::uint32_t>(e), c.value);
+    return;
+  }
+  switch (c.kind) {
+    case CommandKind::kSetpoint: {
+      PoolSnapshot& ps = snap_.pools[idx(c.index)];
+      ps.target_m = c.value;
+      const double ramp = c.ramp_m_s > 0.0 ? c.ramp_m_s : cfg_.default_ramp_m_s;
+      ramp_[idx(c.index)] = ramp;
+      if (ramp <= 0.0) {
+        ps.setpoint_m = c.value;
+        w_dev_[idx(c.index)] = c.value - site_->pools[idx(c.index)].level_op_m;
+      }
+      emit(EventKind::kSetpointChanged, c.index, 0, c.value, ramp);
+      break;
+    }
+    case CommandKind::kMode:
+      snap_.gates[idx(c.index)].mode = c.mode;
+      if (c.mode == Mode::kManual) snap_.gates[idx(c.index)].manual_m = snap_.gates[idx(c.index)].position_m;
+      emit(EventKind::kModeChanged, c.index, static_cast<std::uint32_t>(c.mode));
+      break;
+    case CommandKind::kBoxMode:
+      snap_.box_mode = c.mode;
+      for (int g = 0; g < n_gates_; ++g) {
+        snap_.gates[idx(g)].mode = c.mode;
+        if (c.mode == Mode::kManual) snap_.gates[idx(g)].manual_m = snap_.gates[idx(g)].position_m;
+      }
+      emit(EventKind::kModeChanged, -1, static_cast<std::uint32_t>(c.mode));
+      break;
+    case CommandKind::kManualOpening:
+      snap_.gates[idx(c.index)].manual_m = c.value;
+      snap_.gates[idx(c.index)].mode = Mode::kManual;
+      emit(EventKind::kModeChanged, c.index, static_cast<std::uint32_t>(Mode::kManual), c.value);
+      break;
+    case CommandKind::kAck:
+      sup_.ack();
+      emit(EventKind::kAlarmAcked, -1, 0);
+      break;
+    case CommandKind::kRearm: {
+      const std::uint32_t cleared = sup_.rearm(in_, now_ns_);
+      for (int p = 0; p < n_pools_; ++p)
+        if (cleared & (1U << p)) {
+          // The sensor is back: restart its observer and residual from the measurement (bumpless).
+          ctl_.reset_pool(p, in_.levels[idx(p)].level_m - site_->pools[idx(p)].level_op_m);
+          emit(EventKind::kFaultCleared, p, 0);
+        }
+      for (int g = 0; g < n_gates_; ++g)
+        if (cleared & (1U << (16 + g))) emit(EventKind::kFaultCleared, 100 + g, 0);
+      if (snap_.box_faults != 0) emit(EventKind::kFaultCleared, -1, snap_.box_faults);
+      snap_.box_faults = 0;
+      snap_.timing.consecutive_overruns = 0;
+      break;
+    }
+  }
+}
+
+void ControlLoop::note_timing(double tick_s, bool overran, std::uint64_t skipped) noexcept {
+  TimingStats& t = snap_.timing;
+  t.last_tick_s = tick_s;
+  t.max_tick_s = std::max(t.max_tick_s, tick_s);
+  int b = 0;
+  for (double lim = 1e-5; b < 7 && tick_s >= lim; lim *= 10.0) ++b;
+  ++t.hist[idx(b)];
+  t.skipped_periods += skipped;
+  if (overran) {
+    ++t.overruns;
+    ++t.consecutive_overruns;
+    emit(EventKind::kOverrun, -1, t.consecutive_overruns, tick_s);
+    if (static_cast<int>(t.consecutive_overruns) >= cfg_.supervision.max_consecutive_overruns &&
+        (snap_.box_faults & kBoxOverrun) == 0) {
+      snap_.box_faults |= kBoxOverrun;
+      emit(EventKind::kBoxFault, -1, snap_.box_faults);
+    }
+  } else {
+    t.consecutive_overruns = 0;
+  }
+}
+
+void ControlLoop::safe_stop() noexcept {
+  hal_->enter_safe_state();
+  stopped_ = true;
+  for (int g = 0; g < n_gates_; ++g) {
+    snap_.gates[idx(g)].enabled = false;
+    snap_.gates[idx(g)].reason = GateReason::kStop;
+    emit(EventKind::kGateCommand, g, static_cast<std::uint32_t>(GateReason::kStop),
+         snap_.gates[idx(g)].position_m, snap_.gates[idx(g)].position_m);
+  }
+  emit(EventKind::kStopped, -1, 0);
+}
+
+void ControlLoop::tick(std::int64_t now_ns) noexcept {
+  // commands
+  Command c;
+  while (commands_.pop(&c)) apply(c);
   // read
-  if (hal_->read_inputs(in_) == hal::Status::kError) ++snap_.hal_errors;
-  // validate
-  bool all_valid = true;
+  if (hal_->read_inputs(in_) == hal::Status::kError) ++snap_.hal_errors;  // counters stall: stale later
+  now_ns_ = now_ns != 0 ? now_ns : in_.stamp_ns;
+  // validate and supervise
+  for (int g = 0; g < n_gates_; ++g) {
+    const std::size_t i = idx(g);
+    sup_.check_gate(g, in_.gates[i], out_.gates[i].target_m, out_.gates[i].enable && snap_.tick > 0, now_ns_);
+    if (std::isfinite(in_.gates[i].opening_m)) snap_.gates[i].position_m = in_.gates[i].opening_m;
+  }
   for (int p = 0; p < n_pools_; ++p) {
     const std::size_t i = idx(p);
-    valid_[i] = validate(p, in_.levels[i]);
-    if (valid_[i]) {
-      y_dev_[i] = in_.levels[i].level_m - site_->pools[i].level_op_m;
-      snap_.pools[i].level_m = in_.levels[i].level_m;
-    } else {
-      ++snap_.invalid_samples;
-      all_valid = false;
+    double travel = 0.0;
+    for (int e = 0; e < site_->pools[i].n_elements; ++e) {
+      const int g = site_->pools[i].elements[idx(e)].gate;
+      if (std::isfinite(in_.gates[idx(g)].opening_m))
+        travel += std::abs(in_.gates[idx(g)].opening_m - last_pos_[idx(g)]);
     }
-    snap_.pools[i].valid = valid_[i];
+    valid_[i] = sup_.check_level(p, in_.levels[i], now_ns_, travel);
+    const LevelState& ls = sup_.level(p);
+    if (valid_[i])
+      y_dev_[i] = ls.value_m - site_->pools[i].level_op_m;
+    else
+      ++snap_.invalid_samples;
+    PoolSnapshot& ps = snap_.pools[i];
+    ps.valid = valid_[i];
+    ps.level_m = ls.value_m;
+    ps.quality = ls.quality;
+    ps.faults = ls.latched;
+    ps.acked = ls.acked;
+    ps.age_s = ls.age_s;
+    if (const std::uint16_t nf = sup_.take_new_level_faults(p))
+      emit(EventKind::kFaultLatched, p, nf, in_.levels[i].level_m);
+    // setpoint ramp
+    if (ramp_[i] > 0.0 && ps.setpoint_m != ps.target_m) {
+      const double step = ramp_[i] * dt_s_;
+      ps.setpoint_m += std::clamp(ps.target_m - ps.setpoint_m, -step, step);
+      w_dev_[i] = ps.setpoint_m - site_->pools[i].level_op_m;
+    }
+  }
+  for (int g = 0; g < n_gates_; ++g) {
+    if (std::isfinite(in_.gates[idx(g)].opening_m)) last_pos_[idx(g)] = in_.gates[idx(g)].opening_m;
+    if (const std::uint16_t nf = sup_.take_new_gate_faults(g))
+      emit(EventKind::kFaultLatched, 100 + g, nf, in_.gates[idx(g)].opening_m);
   }
   // estimate
   ctl_.on_sensor(y_dev_.data(), valid_.data());
-  // control + limit, every Ts
-  const bool control_tick = (snap_.tick % static_cast<std::uint64_t>(m_)) == 0;
-  if (control_tick) {
-    const control::Law law = all_valid ? snap_.law : control::Law::kHold;
-    ctl_.on_control(w_dev_.data(), law, u_dev_.data());
-    snap_.applied_law = law;
-  }
-  // write: every tick, so an actuator with a loss-of-signal timer keeps seeing us
-  out_.stamp_ns = in_.stamp_ns;
+  // What drives each gate now: fault response, local, or the operator's mode.
   for (int g = 0; g < n_gates_; ++g) {
     const std::size_t i = idx(g);
-    out_.gates[i].target_m = site_->gates[i].opening_op_m + ctl_.applied(g);
-    out_.gates[i].enable = true;
-    snap_.gates[i].command_m = out_.gates[i].target_m;
-    snap_.gates[i].position_m = in_.gates[i].opening_m;
+    GateSnapshot& gsn = snap_.gates[i];
+    const GateSupervision& gc = cfg_.supervision.gates[i];
+    const control::Gate& gate = site_->gates[i];
+    bool pool_bad = false;
+    for (int p = 0; p < n_pools_; ++p)
+      pool_bad = pool_bad || (gains_->pi_gate[idx(p)] == g && sup_.pool_bad(p));
+    const double meas_dev = snap_.gates[i].position_m - gate.opening_op_m;
+    control::GateDirective& d = dir_[i];
+    gsn.local = sup_.gate(g).local;
+    gsn.faults = sup_.gate(g).latched;
+    gsn.acked = sup_.gate(g).acked;
+    if (stopped_) {
+      gsn.reason = GateReason::kStop;
+      d = {control::GateDirective::Kind::kFollow, control::Law::kHold, meas_dev};
+    } else if (sup_.gate_faulted(g) || pool_bad || snap_.box_faults != 0) {
+      if (gc.action == FaultAction::kPreset && !sup_.gate_faulted(g)) {
+        gsn.reason = GateReason::kFaultPreset;
+        d = {control::GateDirective::Kind::kTowards, control::Law::kHold,
+             gc.preset_opening_m - gate.opening_op_m};
+      } else {  // a faulted gate itself is never driven anywhere: stop it
+        gsn.reason = GateReason::kFaultHold;
+        d = {control::GateDirective::Kind::kFollow, control::Law::kHold, meas_dev};
+      }
+    } else if (gsn.local) {
+      gsn.reason = GateReason::kLocal;
+      d = {control::GateDirective::Kind::kFollow, control::Law::kHold, meas_dev};
+    } else {
+      switch (gsn.mode) {
+        case Mode::kAuto:
+          gsn.reason = GateReason::kControl;
+          d = {control::GateDirective::Kind::kLaw, cfg_.auto_law, 0.0};
+          break;
+        case Mode::kPi:
+          gsn.reason = GateReason::kControl;
+          d = {control::GateDirective::Kind::kLaw, control::Law::kPi, 0.0};
+          break;
+        case Mode::kManual:
+          gsn.reason = GateReason::kManual;
+          d = {control::GateDirective::Kind::kTowards, control::Law::kHold, gsn.manual_m - gate.opening_op_m};
+          break;
+        case Mode::kHold:
+          gsn.reason = GateReason::kHold;
+          d = {control::GateDirective::Kind::kLaw, control::Law::kHold, 0.0};
+          break;
+      }
+    }
+  }
+  // control + limit, every Ts
+  const bool control_tick = (snap_.tick % static_cast<std::uint64_t>(m_)) == 0;
+  if (control_tick) ctl_.on_control(w_dev_.data(), dir_.data(), u_dev_.data());
+  // write: every tick, so an actuator with a loss-of-signal timer keeps seeing us
+  out_.stamp_ns = now_ns_;
+  for (int g = 0; g < n_gates_; ++g) {
+    const std::size_t i = idx(g);
+    GateSnapshot& gsn = snap_.gates[i];
+    const bool stop = gsn.reason == GateReason::kFaultHold || gsn.reason == GateReason::kLocal ||
+                      gsn.reason == GateReason::kStop;
+    out_.gates[i].enable = !stop;
+    out_.gates[i].target_m = stop ? gsn.position_m : site_->gates[i].opening_op_m + ctl_.applied(g);
+    gsn.enabled = out_.gates[i].enable;
+    gsn.command_m = out_.gates[i].target_m;
+    if (control_tick)
+      emit(EventKind::kGateCommand, g, static_cast<std::uint32_t>(gsn.reason), gsn.command_m, gsn.position_m);
   }
   if (hal_->write_outputs(out_) == hal::Status::kError) ++snap_.hal_errors;
   // snapshot
@@ -112,8 +403,9 @@ void ControlLoop::tick() noexcept {
     snap_.pools[idx(p)].residual_m = ctl_.residual(p);
     snap_.pools[idx(p)].disturbance_rate_m_s = ctl_.disturbance_rate(p);
   }
-  snap_.stamp_ns = in_.stamp_ns;
+  snap_.stamp_ns = now_ns_;
   snap_.control_tick = control_tick;
+  snap_.events_dropped = events_.dropped();
   ++snap_.tick;
 }
 

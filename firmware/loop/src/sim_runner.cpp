@@ -16,6 +16,26 @@ std::size_t us(int i) {
 }
 }  // namespace
 
+const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept {
+  switch (g.reason) {
+    case GateReason::kControl:
+      return g.mode == Mode::kPi ? "pi" : control::law_name(auto_law);
+    case GateReason::kManual:
+      return "manual";
+    case GateReason::kHold:
+      return "hold";
+    case GateReason::kFaultHold:
+      return "fault-hold";
+    case GateReason::kFaultPreset:
+      return "fault-preset";
+    case GateReason::kLocal:
+      return "local";
+    case GateReason::kStop:
+      return "stopped";
+  }
+  return "?";
+}
+
 bool parse_law(const std::string& s, control::Law* law) noexcept {
   for (auto l : {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi, control::Law::kHold})
     if (s == control::law_name(l)) {
@@ -97,7 +117,6 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
       if (keep_trace) {
         TraceRow row;
         row.t_s = t;
-        row.law = s.applied_law;
         for (int p = 0; p < site.n_pools; ++p) {
           row.level_m[us(p)] = s.pools[us(p)].level_m;
           row.setpoint_m[us(p)] = s.pools[us(p)].setpoint_m;
@@ -107,6 +126,7 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
         for (int g = 0; g < site.n_gates; ++g) {
           row.command_m[us(g)] = s.gates[us(g)].command_m;
           row.position_m[us(g)] = sim->gate_position_m(g);
+          row.mode[us(g)] = gate_label(s.gates[us(g)], s.auto_law);
         }
         res.trace.push_back(row);
       }

@@ -23,6 +23,18 @@ namespace acequia::control {
 enum class Law : std::uint8_t { kGpcGpi = 0, kGpc = 1, kPi = 2, kHold = 3 };
 const char* law_name(Law l) noexcept;
 
+// What one gate does at a control tick.
+struct GateDirective {
+  enum class Kind : std::uint8_t {
+    kLaw,      // the control law `law` moves it (within the limits)
+    kTowards,  // move towards value_m at the rate limit (manual opening, fail-safe preset)
+    kFollow,   // not ours to move (stopped, in local): the internal model takes value_m as applied
+  };
+  Kind kind = Kind::kLaw;
+  Law law = Law::kGpcGpi;
+  double value_m = 0.0;  // deviation from the operating opening
+};
+
 struct GateLimitsDev {  // gate limits in deviation coordinates
   double min_m = 0.0;
   double max_m = 0.0;
@@ -38,6 +50,9 @@ class Controller {
   // is put at rest at the measured openings and the residual starts at the measured offset.
   void reset(const double* y, const double* u_applied) noexcept;
 
+  // RT-safe. Restart one pool's residual and observer from a measurement (a re-armed sensor).
+  void reset_pool(int p, double y) noexcept;
+
   // RT-safe. One sensor tick. valid[p] == false: that pool's observer holds (a bad value never
   // enters it) and the residual keeps its last good value.
   void on_sensor(const double* y, const bool* valid) noexcept;
@@ -45,6 +60,9 @@ class Controller {
   // RT-safe. One control tick (right after on_sensor at the same instant). Writes the limited
   // commands to u and returns them as the applied input of the internal model.
   void on_control(const double* w, Law law, double* u) noexcept;
+  // RT-safe. The same with one directive per gate: the laws may differ per gate, and gates held,
+  // in manual or in local feed their real opening to the internal model (every transfer bumpless).
+  void on_control(const double* w, const GateDirective* dir, double* u) noexcept;
 
   // Per-gate override of the applied opening (manual/hold modes handled by the caller).
   [[nodiscard]] double residual(int p) const noexcept { return r_[idx(p)]; }
@@ -76,7 +94,7 @@ class Controller {
   std::array<double, kMaxPools> psi_f_{};  // period-averaged, low-passed rate
   double lpf_alpha_ = 0.0;
   std::array<double, kMaxPools> pi_e_prev_{};
-  Law last_law_ = Law::kHold;
+  std::array<bool, kMaxPools> pi_active_{};
   bool started_ = false;
   bool fresh_ = false;  // no sensor tick since reset(): the model must not advance yet
 };

@@ -27,8 +27,14 @@ enum class EventKind : std::uint8_t {
   kSensorStale,  // pool: the sensor stops updating (value and counter frozen)
   kSensorOk,     // pool: sensor fault cleared
   kGateStall,    // gate: the motor stops moving
-  kGateOk,       // gate: stall cleared
+  kGateOk,       // gate: stall, drift and actuator fault cleared
+  kGateDrift,    // gate: moves by itself at value [m/s] (a slipping brake: uncommanded motion)
+  kGateFault,    // gate: the actuator reports a fault (and stops)
+  kGateLocal,    // gate: switched to local/manual at the actuator (ignores commands)
+  kGateRemote,   // gate: back to remote
 };
+// Whether an event kind addresses a gate (else a pool).
+bool is_gate_event(EventKind k) noexcept;
 const char* event_kind_name(EventKind k) noexcept;
 bool parse_event_kind(const std::string& s, EventKind* k) noexcept;
 
@@ -84,7 +90,8 @@ class SimCanal final : public hal::Hal {
   std::int64_t h_ns_ = 100'000'000;
   std::int64_t k_ = 0;
   std::array<double, hal::kMaxGates> pos_{}, target_{};
-  std::array<bool, hal::kMaxGates> enabled_{}, stalled_{};
+  std::array<bool, hal::kMaxGates> enabled_{}, stalled_{}, afault_{}, local_{};
+  std::array<double, hal::kMaxGates> drift_{};
   std::array<double, hal::kMaxPools> q_{};
   std::array<SensorFault, hal::kMaxPools> sfault_{};
   std::array<double, hal::kMaxPools> frozen_{}, spike_{};

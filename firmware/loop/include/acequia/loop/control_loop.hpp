@@ -1,8 +1,9 @@
 #pragma once
 // One control loop for every use: the firmware on the gate controller, the scenario runner in
-// virtual time, the bench at a time scale. It sees only the HAL; who owns time calls tick() once
-// per sensor period. Each tick: read -> validate -> estimate -> (every Ts) control -> limit ->
-// write -> snapshot. init() and start() may allocate and fail; tick() and the setters are RT-safe.
+// virtual time, the bench at a time scale. It sees only the HAL; whoever owns time calls tick()
+// once per sensor period. Each tick: commands -> read -> validate/supervise -> estimate ->
+// (every Ts) control -> limit -> write -> events -> snapshot.
+// init() and start() may allocate and fail; tick(), submit() and the setters are RT-safe.
 #include <array>
 #include <cstdint>
 #include <string>
@@ -11,65 +12,134 @@
 #include "acequia/control/gains.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/hal/hal.hpp"
+#include "acequia/loop/events.hpp"
+#include "acequia/loop/spsc.hpp"
+#include "acequia/loop/supervisor.hpp"
 
 namespace acequia::loop {
 
+enum class CommandError : std::uint8_t {
+  kOk = 0,
+  kBadIndex,
+  kNotFinite,
+  kOutOfRange,
+  kRampTooFast,
+  kQueueFull,
+};
+const char* command_error_name(CommandError e) noexcept;
+
+struct LoopConfig {
+  control::Law auto_law = control::Law::kGpcGpi;  // what AUTO runs
+  Mode initial_mode = Mode::kAuto;
+  double default_ramp_m_s = 0.0;  // 0: setpoint steps
+  double max_ramp_m_s = 0.01;     // operators may not ask for faster ramps
+  SupervisorConfig supervision{};
+};
+
 struct PoolSnapshot {
-  double level_m = 0.0;               // last measured level (absolute)
-  double setpoint_m = 0.0;            // absolute
-  double residual_m = 0.0;            // measured minus internal model
-  double disturbance_rate_m_s = 0.0;  // GPI estimate, averaged and low-passed
-  bool valid = false;                 // the last measurement passed validation
+  double level_m = 0.0;     // last usable level (absolute)
+  double setpoint_m = 0.0;  // effective (ramped) setpoint, absolute
+  double target_m = 0.0;    // where the ramp goes
+  double residual_m = 0.0;
+  double disturbance_rate_m_s = 0.0;
+  double age_s = 0.0;
+  hal::Quality quality = hal::Quality::kGood;
+  std::uint16_t faults = 0;  // latched
+  bool acked = false;
+  bool valid = false;  // the last sample was usable
 };
 
 struct GateSnapshot {
-  double command_m = 0.0;   // absolute target
-  double position_m = 0.0;  // measured
+  double command_m = 0.0;                    // absolute target written
+  double position_m = 0.0;                   // measured
+  double manual_m = 0.0;                     // operator opening for MANUAL
+  Mode mode = Mode::kAuto;                   // operator mode
+  GateReason reason = GateReason::kControl;  // what actually drives it
+  bool enabled = false;
+  bool local = false;
+  std::uint16_t faults = 0;
+  bool acked = false;
+};
+
+struct TimingStats {
+  std::uint64_t overruns = 0, skipped_periods = 0;
+  std::uint32_t consecutive_overruns = 0;
+  double last_tick_s = 0.0, max_tick_s = 0.0;
+  double max_phase_s[4] = {0, 0, 0, 0};  // read, estimate+supervise, control, write
+  std::array<std::uint64_t, 8> hist{};   // tick time: <10us, <100us, <1ms, <10ms, <100ms, <1s, <10s, more
 };
 
 struct Snapshot {
   std::int64_t stamp_ns = 0;
   std::uint64_t tick = 0;
   bool control_tick = false;
-  control::Law law = control::Law::kHold;          // requested law
-  control::Law applied_law = control::Law::kHold;  // what ran at the last control tick
-  std::uint64_t invalid_samples = 0;
-  std::uint64_t hal_errors = 0;
+  Mode box_mode = Mode::kAuto;
+  std::uint16_t box_faults = 0;
+  control::Law auto_law = control::Law::kGpcGpi;
+  std::uint64_t invalid_samples = 0, hal_errors = 0, events_dropped = 0, commands = 0;
+  std::uint32_t last_command_id = 0;
+  CommandError last_command_result = CommandError::kOk;
+  TimingStats timing{};
   std::array<PoolSnapshot, control::kMaxPools> pools{};
   std::array<GateSnapshot, control::kMaxGates> gates{};
+  int n_pools = 0, n_gates = 0;
 };
 
 class ControlLoop {
  public:
+  bool init(const control::PlantModel& site, const control::Gains& gains, hal::Hal& hal,
+            const LoopConfig& cfg, std::string* err);
+  // Convenience for simulations: AUTO runs `law` (kPi: every gate in PI), default supervision.
   bool init(const control::PlantModel& site, const control::Gains& gains, hal::Hal& hal, control::Law law,
             std::string* err);
   // Reads the present levels and gate openings and initialises the controller from them: nothing
   // moves at start-up (the first commands are the measured openings).
-  bool start(std::string* err);
-  // RT-safe. One sensor period.
-  void tick() noexcept;
-  // RT-safe. Absolute setpoint; clamped into the pool's sensor range.
-  void set_setpoint_m(int pool, double level_m) noexcept;
-  void set_law(control::Law law) noexcept { snap_.law = law; }
+  bool start(std::int64_t now_ns, std::string* err);
+  bool start(std::string* err) { return start(0, err); }
+  // RT-safe. One sensor period; now_ns is the monotonic time of this tick (0: use the HAL stamp).
+  void tick(std::int64_t now_ns = 0) noexcept;
+  // RT-safe, from any one producer thread: operator commands, applied at the next tick.
+  bool submit(const Command& c) noexcept { return commands_.push(c); }
+  // RT-safe shortcuts used by simulations (applied immediately).
+  void set_setpoint_m(int pool, double level_m, double ramp_m_s = 0.0) noexcept;
+  void set_law(control::Law law) noexcept;
+  // RT-safe: the scheduler reports each tick's duration and whether it overran.
+  void note_timing(double tick_s, bool overran, std::uint64_t skipped) noexcept;
+  // RT-safe: stop every motor where it stands (shutdown, fatal error).
+  void safe_stop() noexcept;
+
   [[nodiscard]] const Snapshot& snapshot() const noexcept { return snap_; }
   [[nodiscard]] const control::Controller& controller() const noexcept { return ctl_; }
   [[nodiscard]] int ticks_per_control() const noexcept { return m_; }
+  // The logger thread drains these.
+  SpscRing<Event, 1024>& events() noexcept { return events_; }
 
  private:
   static std::size_t idx(int i) noexcept { return static_cast<std::size_t>(i); }
-  bool validate(int p, const hal::LevelSample& s) const noexcept;
+  void apply(const Command& c) noexcept;
+  void emit(EventKind k, int index, std::uint32_t code, double a = 0.0, double b = 0.0) noexcept;
+  CommandError validate(const Command& c) const noexcept;
 
   const control::PlantModel* site_ = nullptr;
+  const control::Gains* gains_ = nullptr;
   hal::Hal* hal_ = nullptr;
+  LoopConfig cfg_{};
   control::Controller ctl_;
+  Supervisor sup_;
   int m_ = 1;
   int n_pools_ = 0, n_gates_ = 0;
+  double dt_s_ = 1.0;
+  std::int64_t now_ns_ = 0;
   hal::InputFrame in_{};
   hal::OutputFrame out_{};
-  std::array<double, control::kMaxPools> y_dev_{}, w_dev_{};
+  std::array<double, control::kMaxPools> y_dev_{}, w_dev_{}, ramp_{};
   std::array<bool, control::kMaxPools> valid_{};
-  std::array<double, control::kMaxGates> u_dev_{};
+  std::array<double, control::kMaxGates> u_dev_{}, last_pos_{};
+  std::array<control::GateDirective, control::kMaxGates> dir_{};
+  SpscRing<Command, 64> commands_;
+  SpscRing<Event, 1024> events_;
   Snapshot snap_{};
+  bool stopped_ = false;
 };
 
 }  // namespace acequia::loop

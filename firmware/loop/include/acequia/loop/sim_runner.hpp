@@ -10,6 +10,7 @@
 #include "acequia/control/gains.hpp"
 #include "acequia/control/metrics.hpp"
 #include "acequia/control/model.hpp"
+#include "acequia/loop/control_loop.hpp"
 
 namespace acequia::loop {
 
@@ -17,7 +18,7 @@ struct TraceRow {
   double t_s = 0.0;
   std::array<double, control::kMaxPools> level_m{}, setpoint_m{}, dist_rate_m_s{}, true_level_m{};
   std::array<double, control::kMaxGates> command_m{}, position_m{};
-  control::Law law = control::Law::kHold;
+  std::array<const char*, control::kMaxGates> mode{};  // what drives each gate (law, manual, fault-hold, ...)
 };
 
 struct RunResult {
@@ -38,5 +39,6 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
                        const config::Scenario& sc, control::Law law, bool keep_trace);
 
 bool parse_law(const std::string& s, control::Law* law) noexcept;
+const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept;
 
 }  // namespace acequia::loop

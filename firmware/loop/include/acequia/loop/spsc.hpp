@@ -1,0 +1,92 @@
+#pragma once
+// Single-producer single-consumer ring of trivially copyable items: fixed capacity, no allocation,
+// never blocks. A full ring drops the new item and counts it (the producer is the RT loop, which
+// must never wait for a logger).
+#include <array>
+#include <atomic>
+#include <cstddef>
+#include <cstdint>
+#include <type_traits>
+
+namespace acequia::loop {
+
+template <typename T, std::size_t N>
+class SpscRing {
+  static_assert(std::is_trivially_copyable_v<T>);
+  static_assert((N & (N - 1)) == 0, "capacity must be a power of two");
+
+ public:
+  // Producer side. RT-safe.
+  bool push(const T& v) noexcept {
+    const std::size_t h = head_.load(std::memory_order_relaxed);
+    const std::size_t t = tail_.load(std::memory_order_acquire);
+    if (h - t == N) {
+      dropped_.fetch_add(1, std::memory_order_relaxed);
+      return false;
+    }
+    buf_[h & (N - 1)] = v;
+    head_.store(h + 1, std::memory_order_release);
+    return true;
+  }
+  // Consumer side.
+  bool pop(T* out) noexcept {
+    const std::size_t t = tail_.load(std::memory_order_relaxed);
+    const std::size_t h = head_.load(std::memory_order_acquire);
+    if (t == h) return false;
+    *out = buf_[t & (N - 1)];
+    tail_.store(t + 1, std::memory_order_release);
+    return true;
+  }
+  [[nodiscard]] std::uint64_t dropped() const noexcept { return dropped_.load(std::memory_order_relaxed); }
+
+ private:
+  std::array<T, N> buf_{};
+  alignas(64) std::atomic<std::size_t> head_{0};
+  alignas(64) std::atomic<std::size_t> tail_{0};
+  std::atomic<std::uint64_t> dropped_{0};
+};
+
+// Seqlock snapshot: one writer (the loop) publishes, readers copy without ever blocking the writer.
+template <typename T>
+class Seqlock {
+  static_assert(std::is_trivially_copyable_v<T>);
+
+ public:
+  void publish(const T& v) noexcept {  // RT-safe
+    const std::uint64_t s = seq_.load(std::memory_order_relaxed);
+    seq_.store(s + 1, std::memory_order_relaxed);
+    std::atomic_thread_fence(std::memory_order_release);
+    copy_in(v);
+    std::atomic_thread_fence(std::memory_order_release);
+    seq_.store(s + 2, std::memory_order_relaxed);
+  }
+  // Returns false if no consistent copy could be had in a few tries (the writer kept writing).
+  bool read(T* out) const noexcept {
+    for (int attempt = 0; attempt < 64; ++attempt) {
+      const std::uint64_t s0 = seq_.load(std::memory_order_acquire);
+      if (s0 & 1U) continue;
+      copy_out(out);
+      std::atomic_thread_fence(std::memory_order_acquire);
+      if (seq_.load(std::memory_order_relaxed) == s0) return s0 != 0;
+    }
+    return false;
+  }
+
+ private:
+  // Word-wise relaxed atomic copies keep the data race defined.
+  static constexpr std::size_t kWords = (sizeof(T) + 7) / 8;
+  void copy_in(const T& v) noexcept {
+    std::array<std::uint64_t, kWords> tmp{};
+    __builtin_memcpy(tmp.data(), &v, sizeof(T));
+    for (std::size_t i = 0; i < kWords; ++i) data_[i].store(tmp[i], std::memory_order_relaxed);
+  }
+  void copy_out(T* out) const noexcept {
+    std::array<std::uint64_t, kWords> tmp{};
+    for (std::size_t i = 0; i < kWords; ++i) tmp[i] = data_[i].load(std::memory_order_relaxed);
+    __builtin_memcpy(out, tmp.data(), sizeof(T));
+  }
+  std::atomic<std::uint64_t> seq_{0};
+  std::array<std::atomic<std::uint64_t>, kWords> data_{};
+};
+
+}  // namespace acequia::loop

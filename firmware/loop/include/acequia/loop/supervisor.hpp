@@ -1,0 +1,123 @@
+#pragma once
+// Supervision of level sensors and gates (RT-safe, fixed size). Every check is per channel, so a
+// fault takes out one pool or one gate and the rest keeps running. Faults latch until an operator
+// re-arms; a value that fails a check never reaches the observer, the GPC or a gate.
+#include <array>
+#include <cstdint>
+
+#include "acequia/control/model.hpp"
+#include "acequia/hal/hal.hpp"
+
+namespace acequia::loop {
+
+// Level faults (bits).
+inline constexpr std::uint16_t kLvlNan = 1U << 0;      // not finite
+inline constexpr std::uint16_t kLvlRange = 1U << 1;    // outside the sensor range
+inline constexpr std::uint16_t kLvlRate = 1U << 2;     // faster than water can move (spike)
+inline constexpr std::uint16_t kLvlStuck = 1U << 3;    // frozen while its gates moved
+inline constexpr std::uint16_t kLvlStale = 1U << 4;    // no new measurement
+inline constexpr std::uint16_t kLvlQuality = 1U << 5;  // device reports bad
+// Gate faults (bits).
+inline constexpr std::uint16_t kGateStall = 1U << 0;        // commanded, not moving
+inline constexpr std::uint16_t kGateUncommanded = 1U << 1;  // moving away from its target
+inline constexpr std::uint16_t kGateActuator = 1U << 2;     // actuator reports a fault
+inline constexpr std::uint16_t kGateStale = 1U << 3;        // position unreadable
+inline constexpr std::uint16_t kGateOverspeed = 1U << 4;    // faster than the motor can travel
+// Box faults (bits).
+inline constexpr std::uint16_t kBoxOverrun = 1U << 0;
+inline constexpr std::uint16_t kBoxHal = 1U << 1;
+
+const char* level_fault_name(std::uint16_t bit) noexcept;
+const char* gate_fault_name(std::uint16_t bit) noexcept;
+
+enum class FaultAction : std::uint8_t { kHoldStop, kPreset };
+
+struct LevelSupervision {
+  double max_rate_m_s = 0.002;        // faster changes are rejected (plus the noise allowance)
+  double noise_m = 0.005;             // allowance for measurement noise in the rate check
+  double bad_after_s = 5.0;           // rejected this long in a row: latched fault
+  double stale_s = 5.0;               // no new measurement this long: latched fault
+  double stuck_s = 120.0;             // unchanged this long ...
+  double stuck_gate_travel_m = 0.02;  // ... while its gates travelled this far: latched fault
+};
+
+struct GateSupervision {
+  double stall_s = 20.0;  // commanded away but not moving this long: stall
+  double stall_tol_m = 0.005;
+  double uncommanded_m = 0.01;    // moved this far away from its target: uncommanded motion
+  double overspeed_factor = 1.5;  // measured speed above factor x max rate
+  FaultAction action = FaultAction::kHoldStop;
+  double preset_opening_m = 0.0;  // absolute, for kPreset
+};
+
+struct SupervisorConfig {
+  std::array<LevelSupervision, control::kMaxPools> levels{};
+  std::array<GateSupervision, control::kMaxGates> gates{};
+  int max_consecutive_overruns = 3;
+};
+
+struct LevelState {
+  hal::Quality quality = hal::Quality::kGood;
+  double value_m = 0.0;       // last usable value (absolute)
+  double age_s = 0.0;         // since the last usable value
+  std::uint16_t active = 0;   // conditions seen this tick
+  std::uint16_t latched = 0;  // latched faults
+  bool acked = false;
+};
+
+struct GateState {
+  std::uint16_t latched = 0;
+  bool local = false;
+  bool acked = false;
+};
+
+class Supervisor {
+ public:
+  void init(const control::PlantModel& site, const SupervisorConfig& cfg) noexcept;
+  // Takes the start-up frame as the reference (nothing is judged yet).
+  void start(const hal::InputFrame& in, std::int64_t now_ns) noexcept;
+
+  // RT-safe. Judge one level sample; returns true when the value may be used this tick.
+  // gate_travel_m: how far the gates acting on this pool moved since the last tick.
+  bool check_level(int p, const hal::LevelSample& s, std::int64_t now_ns, double gate_travel_m) noexcept;
+  // RT-safe. Judge one gate against what it was told (absolute target, enabled).
+  void check_gate(int g, const hal::GateSample& s, double target_m, bool enabled,
+                  std::int64_t now_ns) noexcept;
+
+  // Operator actions. RT-safe.
+  void ack() noexcept;
+  // Clears latched faults whose condition is gone; returns the pools whose fault cleared (bits).
+  std::uint32_t rearm(const hal::InputFrame& in, std::int64_t now_ns) noexcept;
+
+  [[nodiscard]] const LevelState& level(int p) const noexcept { return lv_[idx(p)]; }
+  [[nodiscard]] const GateState& gate(int g) const noexcept { return gs_[idx(g)]; }
+  [[nodiscard]] bool pool_bad(int p) const noexcept { return lv_[idx(p)].quality == hal::Quality::kBad; }
+  [[nodiscard]] bool gate_faulted(int g) const noexcept { return gs_[idx(g)].latched != 0; }
+  [[nodiscard]] const SupervisorConfig& config() const noexcept { return cfg_; }
+  // Newly latched bits since the last call (for the event log).
+  std::uint16_t take_new_level_faults(int p) noexcept;
+  std::uint16_t take_new_gate_faults(int g) noexcept;
+
+ private:
+  static std::size_t idx(int i) noexcept { return static_cast<std::size_t>(i); }
+  struct LevelTrack {
+    std::uint32_t counter = 0;
+    std::int64_t fresh_ns = 0, good_ns = 0, stuck_since_ns = 0;
+    double stuck_ref_m = 0.0, travel_m = 0.0;
+    std::uint16_t reject_bits = 0, reported = 0;
+  };
+  struct GateTrack {
+    double last_pos_m = 0.0, last_target_m = 0.0, min_err_m = 0.0, stall_ref_m = 0.0;
+    std::int64_t last_ns = 0, stall_since_ns = 0, bad_since_ns = -1;
+    bool was_enabled = false;
+    std::uint16_t reported = 0;
+  };
+  const control::PlantModel* site_ = nullptr;
+  SupervisorConfig cfg_{};
+  std::array<LevelState, control::kMaxPools> lv_{};
+  std::array<LevelTrack, control::kMaxPools> lt_{};
+  std::array<GateState, control::kMaxGates> gs_{};
+  std::array<GateTrack, control::kMaxGates> gt_{};
+};
+
+}  // namespace acequia::loop

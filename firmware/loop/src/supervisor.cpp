@@ -1,0 +1,235 @@
+#include "acequia/loop/supervisor.hpp"
+
+#include <algorithm>
+#include <cmath>
+
+namespace acequia::loop {
+
+const char* level_fault_name(std::uint16_t bit) noexcept {
+  switch (bit) {
+    case kLvlNan:
+      return "not-finite";
+    case kLvlRange:
+      return "out-of-range";
+    case kLvlRate:
+      return "rate";
+    case kLvlStuck:
+      return "stuck";
+    case kLvlStale:
+      return "stale";
+    case kLvlQuality:
+      return "device-bad";
+    default:
+      return "?";
+  }
+}
+
+const char* gate_fault_name(std::uint16_t bit) noexcept {
+  switch (bit) {
+    case kGateStall:
+      return "stall";
+    case kGateUncommanded:
+      return "uncommanded-motion";
+    case kGateActuator:
+      return "actuator-fault";
+    case kGateStale:
+      return "position-unreadable";
+    case kGateOverspeed:
+      return "overspeed";
+    default:
+      return "?";
+  }
+}
+
+namespace {
+double sec(std::int64_t ns) {
+  return static_cast<double>(ns) * 1e-9;
+}
+}  // namespace
+
+void Supervisor::init(const control::PlantModel& site, const SupervisorConfig& cfg) noexcept {
+  site_ = &site;
+  cfg_ = cfg;
+}
+
+void Supervisor::start(const hal::InputFrame& in, std::int64_t now_ns) noexcept {
+  for (int p = 0; p < site_->n_pools; ++p) {
+    LevelState& s = lv_[idx(p)];
+    LevelTrack& t = lt_[idx(p)];
+    s = LevelState{};
+    t = LevelTrack{};
+    s.value_m = in.levels[idx(p)].level_m;
+    t.counter = in.levels[idx(p)].counter;
+    t.fresh_ns = t.good_ns = t.stuck_since_ns = now_ns;
+    t.stuck_ref_m = s.value_m;
+  }
+  for (int g = 0; g < site_->n_gates; ++g) {
+    gs_[idx(g)] = GateState{};
+    GateTrack& t = gt_[idx(g)];
+    t = GateTrack{};
+    t.last_pos_m = t.last_target_m = t.stall_ref_m = in.gates[idx(g)].opening_m;
+    t.last_ns = t.stall_since_ns = now_ns;
+  }
+}
+
+bool Supervisor::check_level(int p, const hal::LevelSample& smp, std::int64_t now_ns,
+                             double gate_travel_m) noexcept {
+  LevelState& s = lv_[idx(p)];
+  LevelTrack& t = lt_[idx(p)];
+  const LevelSupervision& c = cfg_.levels[idx(p)];
+  const control::Pool& pool = site_->pools[idx(p)];
+  s.active = 0;
+  bool fresh = smp.counter != t.counter;
+  if (fresh) {
+    t.counter = smp.counter;
+    t.fresh_ns = now_ns;
+  } else if (sec(now_ns - t.fresh_ns) > c.stale_s) {
+    s.active |= kLvlStale;
+  }
+  std::uint16_t reject = 0;
+  const double v = smp.level_m;
+  if (!fresh) {
+    reject = s.active;  // nothing new to judge: not usable, but not a rejection of its own
+  } else if (smp.quality == hal::Quality::kBad) {
+    reject = kLvlQuality;
+  } else if (!std::isfinite(v)) {
+    reject = kLvlNan;
+  } else if (v < pool.sensor_min_m || v > pool.sensor_max_m) {
+    reject = kLvlRange;
+  } else if (std::abs(v - s.value_m) > c.max_rate_m_s * sec(now_ns - t.good_ns) + c.noise_m) {
+    reject = kLvlRate;
+  }
+  t.travel_m += gate_travel_m;
+  bool usable = false;
+  if (fresh && reject == 0) {
+    // Stuck: exactly the same reading for a long time while the gates that act on it travelled.
+    if (v != t.stuck_ref_m) {
+      t.stuck_ref_m = v;
+      t.stuck_since_ns = now_ns;
+      t.travel_m = 0.0;
+    } else if (sec(now_ns - t.stuck_since_ns) > c.stuck_s && t.travel_m > c.stuck_gate_travel_m) {
+      s.active |= kLvlStuck;
+    }
+    if ((s.active & kLvlStuck) == 0) {
+      s.value_m = v;
+      t.good_ns = now_ns;
+      usable = true;
+    }
+  }
+  if (reject != 0) t.reject_bits |= reject;
+  if (usable) t.reject_bits = 0;
+  s.age_s = sec(now_ns - t.good_ns);
+  // Latch: stale and stuck at once, rejected samples after bad_after_s in a row.
+  s.latched |= s.active & (kLvlStale | kLvlStuck);
+  if (!usable && s.age_s > c.bad_after_s) s.latched |= static_cast<std::uint16_t>(t.reject_bits & ~kLvlStale);
+  s.quality = s.latched != 0 ? hal::Quality::kBad : (usable ? hal::Quality::kGood : hal::Quality::kUncertain);
+  return usable && s.latched == 0;
+}
+
+void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, bool enabled,
+                            std::int64_t now_ns) noexcept {
+  GateState& s = gs_[idx(g)];
+  GateTrack& t = gt_[idx(g)];
+  const GateSupervision& c = cfg_.gates[idx(g)];
+  const control::Gate& gate = site_->gates[idx(g)];
+  s.local = smp.local;
+  if (smp.fault) s.latched |= kGateActuator;
+  if (smp.quality == hal::Quality::kBad || !std::isfinite(smp.opening_m)) {
+    if (t.bad_since_ns < 0) t.bad_since_ns = now_ns;
+    if (sec(now_ns - t.bad_since_ns) > cfg_.levels[0].bad_after_s) s.latched |= kGateStale;
+    return;  // nothing to judge the motion on
+  }
+  t.bad_since_ns = -1;
+  const double pos = smp.opening_m;
+  const double dt = sec(now_ns - t.last_ns);
+  // What the gate is supposed to do: go to the target if enabled, stand still otherwise.
+  const double goal = enabled ? target_m : (t.was_enabled ? t.last_pos_m : t.last_target_m);
+  if (!s.local) {
+    if (dt > 0.0 && std::abs(pos - t.last_pos_m) > c.overspeed_factor * gate.max_rate_m_s * dt + 1e-4)
+      s.latched |= kGateOverspeed;
+    const double err = std::abs(pos - goal);
+    if (std::abs(goal - t.last_target_m) > 1e-9 || enabled != t.was_enabled) t.min_err_m = err;
+    t.min_err_m = std::min(t.min_err_m, err);
+    if (err > t.min_err_m + c.uncommanded_m) s.latched |= kGateUncommanded;
+    // Stall: told to go somewhere, not moving.
+    if (enabled && err > c.stall_tol_m) {
+      if (std::abs(pos - t.stall_ref_m) > 1e-4) {
+        t.stall_ref_m = pos;
+        t.stall_since_ns = now_ns;
+      } else if (sec(now_ns - t.stall_since_ns) > c.stall_s) {
+        s.latched |= kGateStall;
+      }
+    } else {
+      t.stall_ref_m = pos;
+      t.stall_since_ns = now_ns;
+    }
+  } else {
+    t.min_err_m = 0.0;
+    t.stall_ref_m = pos;
+    t.stall_since_ns = now_ns;
+  }
+  t.last_pos_m = pos;
+  t.last_target_m = goal;
+  t.was_enabled = enabled;
+  t.last_ns = now_ns;
+}
+
+void Supervisor::ack() noexcept {
+  for (int p = 0; p < site_->n_pools; ++p) lv_[idx(p)].acked = lv_[idx(p)].latched != 0;
+  for (int g = 0; g < site_->n_gates; ++g) gs_[idx(g)].acked = gs_[idx(g)].latched != 0;
+}
+
+std::uint32_t Supervisor::rearm(const hal::InputFrame& in, std::int64_t now_ns) noexcept {
+  std::uint32_t cleared = 0;
+  for (int p = 0; p < site_->n_pools; ++p) {
+    LevelState& s = lv_[idx(p)];
+    LevelTrack& t = lt_[idx(p)];
+    const hal::LevelSample& smp = in.levels[idx(p)];
+    const control::Pool& pool = site_->pools[idx(p)];
+    if (s.latched == 0) continue;
+    // Only a present, plausible, fresh reading re-arms a sensor; it becomes the new reference.
+    const bool ok = smp.quality != hal::Quality::kBad && std::isfinite(smp.level_m) &&
+                    smp.level_m >= pool.sensor_min_m && smp.level_m <= pool.sensor_max_m &&
+                    (s.active & (kLvlStale | kLvlStuck)) == 0;
+    if (!ok) continue;
+    s = LevelState{};
+    s.value_m = smp.level_m;
+    t.counter = smp.counter;
+    t.fresh_ns = t.good_ns = t.stuck_since_ns = now_ns;
+    t.stuck_ref_m = smp.level_m;
+    t.travel_m = 0.0;
+    t.reject_bits = 0;
+    t.reported = 0;
+    cleared |= 1U << p;
+  }
+  for (int g = 0; g < site_->n_gates; ++g) {
+    GateState& s = gs_[idx(g)];
+    GateTrack& t = gt_[idx(g)];
+    const hal::GateSample& smp = in.gates[idx(g)];
+    if (s.latched == 0) continue;
+    if (smp.fault || smp.quality == hal::Quality::kBad || !std::isfinite(smp.opening_m)) continue;
+    s.latched = 0;
+    s.acked = false;
+    t.last_pos_m = t.last_target_m = t.stall_ref_m = smp.opening_m;
+    t.min_err_m = 0.0;
+    t.was_enabled = false;
+    t.stall_since_ns = t.last_ns = now_ns;
+    t.reported = 0;
+    cleared |= 1U << (16 + g);
+  }
+  return cleared;
+}
+
+std::uint16_t Supervisor::take_new_level_faults(int p) noexcept {
+  const std::uint16_t n = static_cast<std::uint16_t>(lv_[idx(p)].latched & ~lt_[idx(p)].reported);
+  lt_[idx(p)].reported |= n;
+  return n;
+}
+
+std::uint16_t Supervisor::take_new_gate_faults(int g) noexcept {
+  const std::uint16_t n = static_cast<std::uint16_t>(gs_[idx(g)].latched & ~gt_[idx(g)].reported);
+  gt_[idx(g)].reported |= n;
+  return n;
+}
+
+}  // namespace acequia::loop

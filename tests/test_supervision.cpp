@@ -1,0 +1,272 @@
+// Supervision and safe gate behaviour, against the simulated canal with faults injected by the
+// simulated devices themselves. Each test asserts the response documented in docs/SAFETY.md and
+// that no bad value ever reached a gate.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <functional>
+
+#include "acequia/config/gains_file.hpp"
+#include "acequia/config/site.hpp"
+#include "acequia/loop/control_loop.hpp"
+#include "acequia/sim_hal/sim_canal.hpp"
+#include "test_util.hpp"
+
+using namespace acequia;
+using loop::GateReason;
+using sim_hal::EventKind;
+
+namespace {
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
+
+struct Rig {
+  control::PlantModel site = config::load_site(test::site_path());
+  std::unique_ptr<control::Gains> gains = config::load_gains(test::site_file("gains.toml"), site);
+  std::unique_ptr<sim_hal::SimCanal> sim = std::make_unique<sim_hal::SimCanal>();
+  std::unique_ptr<loop::ControlLoop> lp = std::make_unique<loop::ControlLoop>();
+  int bad_writes = 0;
+
+  explicit Rig(const std::vector<sim_hal::PlantEvent>& ev, loop::LoopConfig cfg = {},
+               sim_hal::SimSettings st = {}) {
+    std::string err;
+    EXPECT_TRUE(sim->configure(site, st, ev, &err)) << err;
+    EXPECT_TRUE(lp->init(site, *gains, *sim, cfg, &err)) << err;
+    EXPECT_TRUE(lp->start(sim->time_ns(), &err)) << err;
+  }
+  // One tick per second of plant time until t_s; `each` sees every snapshot.
+  void run_until(double t_s, const std::function<void(const loop::Snapshot&)>& each = {}) {
+    while (sim->time_s() < t_s - 1e-9) {
+      lp->tick(sim->time_ns());
+      const loop::Snapshot& s = lp->snapshot();
+      for (int g = 0; g < 3; ++g) {
+        const double t = sim->gate_target_m(g);
+        const auto& gt = site.gates[us(g)];
+        if (!std::isfinite(t) || t < gt.min_opening_m - 1e-12 || t > gt.max_opening_m + 1e-12) ++bad_writes;
+        if (!std::isfinite(s.gates[us(g)].command_m)) ++bad_writes;
+      }
+      if (each) each(s);
+      for (int k = 0; k < 10; ++k) sim->advance();
+    }
+  }
+  const loop::Snapshot& snap() const { return lp->snapshot(); }
+  void command(loop::CommandKind k, int index = -1, double value = 0.0, loop::Mode mode = loop::Mode::kAuto,
+               double ramp = 0.0) {
+    loop::Command c;
+    c.kind = k;
+    c.index = static_cast<std::int16_t>(index);
+    c.value = value;
+    c.mode = mode;
+    c.ramp_m_s = ramp;
+    c.id = ++next_id;
+    ASSERT_TRUE(lp->submit(c));
+  }
+  std::uint32_t next_id = 0;
+};
+}  // namespace
+
+// NaN from pool 2's sensor: rejected at once (uncertain), latched bad after 5 s; gate 2, which
+// holds pool 2, stops where it is; gates 1 and 3 keep running. The fault stays latched after the
+// sensor recovers, until an operator re-arms; then gate 2 resumes without a bump.
+TEST(Supervision, SensorNanStopsItsGateOnlyAndLatches) {
+  Rig r({{100.0, EventKind::kSensorNan, 1, 0.0}, {400.0, EventKind::kSensorOk, 1, 0.0}});
+  r.lp->set_setpoint_m(0, 0.85);
+  r.run_until(100.5);
+  r.run_until(103.0,
+              [](const loop::Snapshot& s) { EXPECT_EQ(s.pools[1].quality, hal::Quality::kUncertain); });
+  double pos2 = 0.0;
+  r.run_until(120.0);
+  EXPECT_EQ(r.snap().pools[1].quality, hal::Quality::kBad);
+  EXPECT_TRUE(r.snap().pools[1].faults & loop::kLvlNan);
+  pos2 = r.sim->gate_position_m(1);
+  r.run_until(450.0, [&](const loop::Snapshot& s) {
+    EXPECT_EQ(s.gates[1].reason, GateReason::kFaultHold);
+    EXPECT_FALSE(s.gates[1].enabled);
+    EXPECT_EQ(s.gates[0].reason, GateReason::kControl);
+  });
+  EXPECT_NEAR(r.sim->gate_position_m(1), pos2, 1e-12) << "gate 2 moved while its pool was bad";
+  EXPECT_NEAR(r.sim->true_level_m(0), 0.85, 0.01) << "pool 1 kept being controlled";
+  EXPECT_EQ(r.snap().pools[1].quality, hal::Quality::kBad) << "latched until re-armed";
+  r.command(loop::CommandKind::kAck);
+  r.run_until(451.0);
+  EXPECT_TRUE(r.snap().pools[1].acked);
+  r.command(loop::CommandKind::kRearm);
+  r.run_until(452.0);
+  EXPECT_EQ(r.snap().pools[1].quality, hal::Quality::kGood);
+  EXPECT_EQ(r.snap().gates[1].reason, GateReason::kControl);
+  // Bumpless: the first commands after re-arming stay within one rate step of the opening.
+  r.run_until(480.0, [&](const loop::Snapshot& s) {
+    EXPECT_LE(std::abs(s.gates[1].command_m - s.gates[1].position_m), 0.015 + 1e-9);
+  });
+  EXPECT_EQ(r.bad_writes, 0);
+}
+
+// A stuck sensor (value frozen while the gates that act on it travel) is detected and latched.
+TEST(Supervision, StuckSensorDetected) {
+  loop::LoopConfig cfg;
+  cfg.supervision.levels[0].stuck_s = 60.0;
+  Rig r({{50.0, EventKind::kSensorStuck, 0, 0.0}}, cfg);
+  r.lp->set_setpoint_m(0, 0.90);  // the controller moves gates 1 and 2 to raise pool 1
+  r.run_until(300.0);
+  EXPECT_TRUE(r.snap().pools[0].faults & loop::kLvlStuck);
+  EXPECT_EQ(r.snap().gates[0].reason, GateReason::kFaultHold);
+  EXPECT_EQ(r.bad_writes, 0);
+}
+
+// A single spike is rejected by the rate check: the pool is uncertain for that tick, nothing
+// latches, and the gates do what they would have done without it (within 1 mm).
+TEST(Supervision, SpikeRejectedAndHarmless) {
+  std::vector<double> with, without;
+  for (int run = 0; run < 2; ++run) {
+    std::vector<sim_hal::PlantEvent> ev;
+    if (run == 0) ev.push_back({200.0, EventKind::kSensorSpike, 2, 0.30});
+    Rig r(ev);
+    r.lp->set_setpoint_m(2, 0.83);
+    bool saw_uncertain = false;
+    r.run_until(900.0, [&](const loop::Snapshot& s) {
+      saw_uncertain = saw_uncertain || s.pools[2].quality == hal::Quality::kUncertain;
+      (run == 0 ? with : without).push_back(s.gates[2].command_m);
+    });
+    EXPECT_EQ(r.snap().pools[2].faults, 0);
+    EXPECT_EQ(saw_uncertain, run == 0);
+    EXPECT_EQ(r.bad_writes, 0);
+  }
+  ASSERT_EQ(with.size(), without.size());
+  double worst = 0.0;
+  for (std::size_t i = 0; i < with.size(); ++i) worst = std::max(worst, std::abs(with[i] - without[i]));
+  EXPECT_LT(worst, 0.001);
+}
+
+// A silent sensor (no new measurement) goes stale and latches.
+TEST(Supervision, StaleSensorLatches) {
+  Rig r({{100.0, EventKind::kSensorStale, 0, 0.0}});
+  r.run_until(104.0);
+  EXPECT_EQ(r.snap().pools[0].faults & loop::kLvlStale, 0);
+  r.run_until(110.0);
+  EXPECT_TRUE(r.snap().pools[0].faults & loop::kLvlStale);
+  EXPECT_EQ(r.snap().gates[0].reason, GateReason::kFaultHold);
+  EXPECT_EQ(r.snap().gates[1].reason, GateReason::kControl);
+}
+
+// A stalled gate (commanded, not moving) is detected and stopped; the others keep running.
+TEST(Supervision, GateStallDetected) {
+  Rig r({{60.0, EventKind::kGateStall, 1, 0.0}});
+  r.lp->set_setpoint_m(1, 0.90);
+  r.run_until(200.0);
+  EXPECT_TRUE(r.snap().gates[1].faults & loop::kGateStall);
+  EXPECT_EQ(r.snap().gates[1].reason, GateReason::kFaultHold);
+  EXPECT_FALSE(r.snap().gates[1].enabled);
+  EXPECT_EQ(r.snap().gates[2].reason, GateReason::kControl);
+  EXPECT_EQ(r.bad_writes, 0);
+}
+
+// A gate that moves by itself faster than its motor can hold it (a slipping brake, a broken
+// linkage) is an uncommanded motion.
+TEST(Supervision, UncommandedMotionDetected) {
+  Rig r({{100.0, EventKind::kGateDrift, 2, 0.003}});
+  r.run_until(99.0);
+  EXPECT_EQ(r.snap().gates[2].faults, 0);
+  r.run_until(200.0);
+  EXPECT_TRUE(r.snap().gates[2].faults & loop::kGateUncommanded);
+  EXPECT_EQ(r.snap().gates[2].reason, GateReason::kFaultHold);
+}
+
+// An actuator fault bit stops the gate; a gate in local is not commanded, and control resumes
+// without a bump when it is back in remote.
+TEST(Supervision, ActuatorFaultAndLocalOverride) {
+  Rig r({{50.0, EventKind::kGateFault, 0, 0.0},
+         {60.0, EventKind::kGateLocal, 2, 0.0},
+         {300.0, EventKind::kGateRemote, 2, 0.0}});
+  r.lp->set_setpoint_m(2, 0.85);
+  r.run_until(100.0);
+  EXPECT_TRUE(r.snap().gates[0].faults & loop::kGateActuator);
+  EXPECT_EQ(r.snap().gates[2].reason, GateReason::kLocal);
+  EXPECT_FALSE(r.snap().gates[2].enabled);
+  EXPECT_EQ(r.snap().gates[2].faults, 0) << "local is an operator's choice, not a fault";
+  r.run_until(320.0);
+  EXPECT_EQ(r.snap().gates[2].reason, GateReason::kControl);
+  r.run_until(400.0, [](const loop::Snapshot& s) {
+    EXPECT_LE(std::abs(s.gates[2].command_m - s.gates[2].position_m), 0.015 + 1e-9);
+  });
+}
+
+// The per-gate fail-safe preset: the gate goes to its preset opening at the rate limit.
+TEST(Supervision, PresetFaultAction) {
+  loop::LoopConfig cfg;
+  cfg.supervision.gates[1].action = loop::FaultAction::kPreset;
+  cfg.supervision.gates[1].preset_opening_m = 0.36;
+  Rig r({{60.0, EventKind::kSensorNan, 1, 0.0}}, cfg);
+  double last = 0.30, fastest = 0.0;
+  r.run_until(200.0, [&](const loop::Snapshot& s) {
+    fastest = std::max(fastest, std::abs(s.gates[1].position_m - last));
+    last = s.gates[1].position_m;
+  });
+  EXPECT_EQ(r.snap().gates[1].reason, GateReason::kFaultPreset);
+  EXPECT_NEAR(r.sim->gate_position_m(1), 0.36, 1e-9);
+  EXPECT_LE(fastest, 0.0015 + 1e-9);  // per 1 s tick
+}
+
+// Consecutive overruns raise a box fault: every gate stops; re-arm clears it.
+TEST(Supervision, OverrunsRaiseABoxFault) {
+  Rig r({});
+  r.run_until(20.0);
+  r.lp->note_timing(2.0, true, 1);
+  r.lp->note_timing(2.0, true, 1);
+  r.run_until(21.0);
+  EXPECT_EQ(r.snap().box_faults, 0);
+  r.lp->note_timing(2.0, true, 1);
+  r.run_until(22.0);
+  EXPECT_TRUE(r.snap().box_faults & loop::kBoxOverrun);
+  for (int g = 0; g < 3; ++g) EXPECT_EQ(r.snap().gates[us(g)].reason, GateReason::kFaultHold);
+  EXPECT_EQ(r.snap().timing.overruns, 3u);
+  r.command(loop::CommandKind::kRearm);
+  r.run_until(23.0);
+  EXPECT_EQ(r.snap().box_faults, 0);
+  EXPECT_EQ(r.snap().gates[0].reason, GateReason::kControl);
+}
+
+// Modes and commands: manual opening reached at the rate limit, hold keeps the opening, PI per
+// gate, setpoint ramps; out-of-range commands refused with a reason.
+TEST(Commands, ModesRampsAndRefusals) {
+  Rig r({});
+  r.command(loop::CommandKind::kManualOpening, 0, 0.40);
+  r.run_until(30.0);
+  EXPECT_EQ(r.snap().gates[0].reason, GateReason::kManual);
+  EXPECT_NEAR(r.sim->gate_position_m(0), 0.30 + 0.0015 * 29, 0.016);
+  r.run_until(200.0);
+  EXPECT_NEAR(r.sim->gate_position_m(0), 0.40, 1e-9);
+  r.command(loop::CommandKind::kMode, 0, 0.0, loop::Mode::kHold);
+  r.run_until(300.0);
+  EXPECT_NEAR(r.sim->gate_position_m(0), 0.40, 1e-9);
+  r.command(loop::CommandKind::kMode, 1, 0.0, loop::Mode::kPi);
+  r.command(loop::CommandKind::kSetpoint, 1, 0.83, loop::Mode::kAuto, 0.001);  // 1 mm/s ramp
+  r.run_until(305.0);
+  EXPECT_NEAR(r.snap().pools[1].setpoint_m, 0.80 + 0.001 * 4, 0.0011);
+  EXPECT_NEAR(r.snap().pools[1].target_m, 0.83, 1e-12);
+  r.run_until(340.0);
+  EXPECT_NEAR(r.snap().pools[1].setpoint_m, 0.83, 1e-12);
+  r.command(loop::CommandKind::kSetpoint, 0, 5.0);
+  r.run_until(341.0);
+  EXPECT_EQ(r.snap().last_command_result, loop::CommandError::kOutOfRange);
+  EXPECT_NEAR(r.snap().pools[0].target_m, 0.80, 1e-12);
+  r.command(loop::CommandKind::kSetpoint, 0, 0.82, loop::Mode::kAuto, 1.0);
+  r.run_until(342.0);
+  EXPECT_EQ(r.snap().last_command_result, loop::CommandError::kRampTooFast);
+  r.command(loop::CommandKind::kManualOpening, 7, 0.3);
+  r.run_until(343.0);
+  EXPECT_EQ(r.snap().last_command_result, loop::CommandError::kBadIndex);
+  r.command(loop::CommandKind::kManualOpening, 0, std::nan(""));
+  r.run_until(344.0);
+  EXPECT_EQ(r.snap().last_command_result, loop::CommandError::kNotFinite);
+  EXPECT_EQ(r.bad_writes, 0);
+  // Every accepted and refused command left an event for the log.
+  int refused = 0, accepted = 0;
+  loop::Event e;
+  while (r.lp->events().pop(&e)) {
+    refused += e.kind == loop::EventKind::kCommandRefused;
+    accepted += e.kind == loop::EventKind::kSetpointChanged || e.kind == loop::EventKind::kModeChanged;
+  }
+  EXPECT_EQ(refused, 4);
+  EXPECT_GE(accepted, 4);
+}

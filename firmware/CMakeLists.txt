@@ -15,3 +15,18 @@ add_executable(acequia-sim apps/acequia_sim.cpp)
 target_link_libraries(acequia-sim PRIVATE acequia_loop acequia_config CLI11::CLI11 fmt::fmt acequia_warnings)
 
 install(TARGETS acequia-design acequia-sim RUNTIME DESTINATION bin)
+
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(SYSTEMD REQUIRED IMPORTED_TARGET libsystemd)
+find_package(Threads REQUIRED)
+add_library(acequia_runtime runtime/src/box_config.cpp runtime/src/state_file.cpp runtime/src/rt.cpp
+  runtime/src/services.cpp)
+target_include_directories(acequia_runtime PUBLIC runtime/include)
+target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_config spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
+  PRIVATE fmt::fmt acequia_warnings)
+
+add_executable(acequia apps/acequia.cpp)
+target_link_libraries(acequia PRIVATE acequia_runtime CLI11::CLI11 fmt::fmt acequia_warnings)
+add_executable(acequiactl apps/acequiactl.cpp)
+target_link_libraries(acequiactl PRIVATE CLI11::CLI11 fmt::fmt acequia_warnings)
+install(TARGETS acequia acequiactl RUNTIME DESTINATION bin)

@@ -105,6 +105,12 @@ class ControlLoop {
   void set_law(control::Law law) noexcept;
   // RT-safe: the scheduler reports each tick's duration and whether it overran.
   void note_timing(double tick_s, bool overran, std::uint64_t skipped) noexcept;
+  // Start-up: re-latch faults from a persisted state (they stay until an operator re-arms).
+  void restore_faults(const std::uint16_t* level, const std::uint16_t* gate, std::uint16_t box) noexcept {
+    for (int p = 0; p < n_pools_; ++p) sup_.restore_latched(p, -1, level[p]);
+    for (int g = 0; g < n_gates_; ++g) sup_.restore_latched(-1, g, gate[g]);
+    snap_.box_faults |= box;
+  }
   // RT-safe: stop every motor where it stands (shutdown, fatal error).
   void safe_stop() noexcept;
 

@@ -77,13 +77,13 @@ class Seqlock {
   static constexpr std::size_t kWords = (sizeof(T) + 7) / 8;
   void copy_in(const T& v) noexcept {
     std::array<std::uint64_t, kWords> tmp{};
-    __builtin_memcpy(tmp.data(), &v, sizeof(T));
+    __builtin_memcpy(tmp.data(), static_cast<const void*>(&v), sizeof(T));
     for (std::size_t i = 0; i < kWords; ++i) data_[i].store(tmp[i], std::memory_order_relaxed);
   }
   void copy_out(T* out) const noexcept {
     std::array<std::uint64_t, kWords> tmp{};
     for (std::size_t i = 0; i < kWords; ++i) tmp[i] = data_[i].load(std::memory_order_relaxed);
-    __builtin_memcpy(out, tmp.data(), sizeof(T));
+    __builtin_memcpy(static_cast<void*>(out), tmp.data(), sizeof(T));
   }
   std::atomic<std::uint64_t> seq_{0};
   std::array<std::atomic<std::uint64_t>, kWords> data_{};

@@ -94,6 +94,11 @@ class Supervisor {
   [[nodiscard]] bool pool_bad(int p) const noexcept { return lv_[idx(p)].quality == hal::Quality::kBad; }
   [[nodiscard]] bool gate_faulted(int g) const noexcept { return gs_[idx(g)].latched != 0; }
   [[nodiscard]] const SupervisorConfig& config() const noexcept { return cfg_; }
+  // Start-up: faults that were latched when the state was saved stay latched (an operator re-arms).
+  void restore_latched(int p_or_minus1, int g_or_minus1, std::uint16_t bits) noexcept {
+    if (p_or_minus1 >= 0) lv_[idx(p_or_minus1)].latched |= bits;
+    if (g_or_minus1 >= 0) gs_[idx(g_or_minus1)].latched |= bits;
+  }
   // Newly latched bits since the last call (for the event log).
   std::uint16_t take_new_level_faults(int p) noexcept;
   std::uint16_t take_new_gate_faults(int g) noexcept;

@@ -1,0 +1,231 @@
+// acequia: the gate-controller firmware. `acequia check` validates a configuration; `acequia run`
+// runs the control loop against the configured HAL, on absolute CLOCK_MONOTONIC deadlines (or in
+// virtual time against the simulated canal).
+#include <CLI/CLI.hpp>
+#include <fmt/format.h>
+#include <spdlog/sinks/stdout_sinks.h>
+#include <spdlog/spdlog.h>
+
+#include <atomic>
+#include <csignal>
+#include <cstdlib>
+#include <filesystem>
+
+#include "acequia/config/toml_util.hpp"
+#include "acequia/loop/control_loop.hpp"
+#include "acequia/runtime/box_config.hpp"
+#include "acequia/runtime/realtime_sim.hpp"
+#include "acequia/runtime/rt.hpp"
+#include "acequia/runtime/services.hpp"
+#include "acequia/runtime/state_file.hpp"
+#include "acequia/sim_hal/sim_canal.hpp"
+
+using namespace acequia;
+
+namespace {
+std::atomic<bool> g_stop{false};
+std::atomic<int> g_signal{0};
+extern "C" void on_signal(int sig) {
+  g_signal = sig;
+  g_stop = true;
+}
+std::size_t us(int i) { return static_cast<std::size_t>(i); }
+
+std::shared_ptr<spdlog::logger> make_logger(const std::string& level) {
+  auto sink = std::make_shared<spdlog::sinks::stderr_sink_mt>();
+  auto log = std::make_shared<spdlog::logger>("acequia", sink);
+  // Under systemd (journald reads stderr) the journal adds time and unit; print a syslog priority.
+  if (std::getenv("JOURNAL_STREAM") != nullptr)
+    log->set_pattern("%^<%l>%$ %v");
+  else
+    log->set_pattern("%Y-%m-%dT%H:%M:%S.%e %-5l %v");
+  log->set_level(spdlog::level::from_str(level));
+  log->flush_on(spdlog::level::info);
+  return log;
+}
+
+void print_summary(const runtime::Loaded& L) {
+  const auto& c = L.cfg;
+  fmt::print("config {}: valid\n", c.path);
+  fmt::print("  site {} ({}): {} pools, {} gates\n", L.site.site_name, c.site_path, L.site.n_pools, L.site.n_gates);
+  fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path, L.gains->design_name,
+             L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s, L.gains->n_rows);
+  fmt::print("  hal {} (time scale {}){}\n", c.hal_kind, c.time_scale,
+             c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));
+  fmt::print("  loop: AUTO runs {}, initial mode {}, {} overruns in a row raise a fault\n",
+             control::law_name(c.loop.auto_law), loop::mode_name(c.loop.initial_mode),
+             c.loop.supervision.max_consecutive_overruns);
+  for (int g = 0; g < L.site.n_gates; ++g) {
+    const auto& gs = c.loop.supervision.gates[us(g)];
+    fmt::print("  gate {} fault action: {}\n", g + 1,
+               gs.action == loop::FaultAction::kHoldStop ? std::string("hold position, stop motor")
+                                                         : fmt::format("go to {:.3f} m at the rate limit", gs.preset_opening_m));
+  }
+  fmt::print("  real time: priority {}, memory lock {}, cpu {}\n", c.rt_priority, c.lock_memory ? "on" : "off", c.cpu);
+  fmt::print("  state {}, logs {}, socket {}\n", c.state_dir, c.log_dir, c.socket_path);
+}
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{
+      "acequia: real-time controller for irrigation-canal gates (GPC + GPI observers).\n\n"
+      "  acequia check --config /etc/acequia/acequia.toml     validate everything, print a summary, run nothing\n"
+      "  acequia run   --config /etc/acequia/acequia.toml     run the control loop\n\n"
+      "Exit status: 0 stopped cleanly (SIGTERM/SIGINT or --duration), 2 invalid configuration (nothing was\n"
+      "commanded), 3 start-up failed (HAL or sensors), 1 other error."};
+  app.require_subcommand(1);
+  std::string cfg_path;
+  auto* check = app.add_subcommand("check", "validate the configuration, the site and the gains; print a summary");
+  check->add_option("--config", cfg_path, "box configuration (TOML)")->required();
+  auto* run = app.add_subcommand("run", "run the control loop");
+  run->add_option("--config", cfg_path, "box configuration (TOML)")->required();
+  bool virtual_time = false, no_rt = false;
+  double duration = 0.0, scale = 0.0;
+  run->add_flag("--virtual", virtual_time, "virtual time: run as fast as possible against the simulated canal");
+  run->add_option("--duration", duration, "stop after this many seconds of plant time (0: until SIGTERM)");
+  run->add_option("--time-scale", scale, "override hal.time_scale: k x real time (simulated canal)");
+  run->add_flag("--no-rt", no_rt, "skip mlockall and SCHED_FIFO (development)");
+  CLI11_PARSE(app, argc, argv);
+
+  runtime::Loaded L;
+  try {
+    L = runtime::load_box(cfg_path);
+  } catch (const config::ConfigError& e) {
+    fmt::print(stderr, "acequia: {}\n", e.what());
+    return 2;
+  } catch (const std::exception& e) {
+    fmt::print(stderr, "acequia: {}: {}\n", cfg_path, e.what());
+    return 2;
+  }
+  if (check->parsed()) {
+    print_summary(L);
+    return 0;
+  }
+  if (scale > 0.0) L.cfg.time_scale = scale;
+  auto log = make_logger(L.cfg.log_level);
+  std::signal(SIGTERM, on_signal);
+  std::signal(SIGINT, on_signal);
+
+  // HAL: the simulated canal (the field HAL comes with the Modbus/CAN backends).
+  auto sim = std::make_unique<sim_hal::SimCanal>();
+  std::string err;
+  {
+    control::PlantModel plant = L.site;
+    sim_hal::SimSettings ss;
+    std::vector<sim_hal::PlantEvent> ev;
+    if (L.scenario) {
+      plant = control::perturbed(L.site, L.scenario->gain_scale, L.scenario->delay_scale);
+      ss = L.scenario->sim;
+      ev = L.scenario->plant_events;
+    }
+    if (!sim->configure(plant, ss, ev, &err)) {
+      log->critical("simulated canal: {}", err);
+      return 3;
+    }
+  }
+  const std::int64_t t0 = runtime::mono_ns();
+  runtime::RealtimeSim rt_sim(*sim, L.cfg.time_scale, t0);
+  hal::Hal& hal = virtual_time ? static_cast<hal::Hal&>(*sim) : static_cast<hal::Hal&>(rt_sim);
+
+  auto lp = std::make_unique<loop::ControlLoop>();
+  if (!lp->init(L.site, *L.gains, hal, L.cfg.loop, &err)) {
+    log->critical("{}", err);
+    return 3;
+  }
+  // Nothing moves at start-up: the controller starts from the measured levels and openings.
+  // The loop's clock is plant time: monotonic time since start-up times the time scale, so every
+  // supervision time constant means plant seconds at any scale.
+  const double tscale = L.cfg.time_scale;
+  auto loop_now = [&]() -> std::int64_t {
+    return virtual_time ? sim->time_ns()
+                        : 1 + static_cast<std::int64_t>(static_cast<double>(runtime::mono_ns() - t0) * tscale);
+  };
+  if (!lp->start(loop_now(), &err)) {
+    log->critical("start-up: {}", err);
+    return 3;
+  }
+  std::filesystem::create_directories(L.cfg.state_dir);
+  // Persisted state: used only if whole, for this config and recent; measurements already won.
+  {
+    runtime::PersistedState st;
+    std::string why;
+    const std::string sp = (std::filesystem::path(L.cfg.state_dir) / "state.toml").string();
+    const auto r = runtime::read_state(sp, L.config_hash, runtime::wall_unix_s(), L.cfg.state_max_age_s, &st, &why);
+    if (r == runtime::StateLoad::kOk && st.n_pools == L.site.n_pools && st.n_gates == L.site.n_gates) {
+      log->info("state {}: restored ({}): setpoints, modes, latched faults", sp, why);
+      for (int p = 0; p < st.n_pools; ++p) {
+        loop::Command c;
+        c.kind = loop::CommandKind::kSetpoint;
+        c.index = static_cast<std::int16_t>(p);
+        c.value = st.setpoint_m[us(p)];
+        lp->submit(c);
+      }
+      for (int g = 0; g < st.n_gates; ++g) {
+        loop::Command c;
+        c.kind = st.gate_mode[us(g)] == loop::Mode::kManual ? loop::CommandKind::kManualOpening : loop::CommandKind::kMode;
+        c.index = static_cast<std::int16_t>(g);
+        c.mode = st.gate_mode[us(g)];
+        c.value = st.manual_m[us(g)];
+        lp->submit(c);
+      }
+      lp->restore_faults(st.level_faults.data(), st.gate_faults.data(), st.box_faults);
+    } else {
+      log->info("state {}: not used ({}: {}); starting from the configuration", sp, runtime::state_load_name(r), why);
+    }
+  }
+
+  runtime::SnapshotBus bus;
+  bus.publish(lp->snapshot());
+  runtime::Logger logger(L, *lp, bus, log);
+  logger.start();
+  runtime::ControlServer server(L, *lp, bus, log);
+  if (!server.start(&err)) log->warn("{}: the operator socket is off", err);
+  runtime::Notifier notifier(bus);
+
+  const double period_real_s = L.gains->sensor_period_s / L.cfg.time_scale;
+  if (!virtual_time && !no_rt) {
+    const auto rep = runtime::rt_setup(L.cfg.lock_memory, L.cfg.rt_priority, L.cfg.cpu);
+    for (const auto& w : rep.warnings) log->warn("real time: {}", w);
+    log->info("real time: memory locked {}, SCHED_FIFO {}, affinity {}", rep.memory_locked, rep.fifo, rep.affinity);
+  }
+  log->info("running: site {}, gains '{}', {} ({}x real time), period {} s", L.site.site_name, L.gains->design_name,
+            virtual_time ? "virtual time" : "real time", virtual_time ? 0.0 : L.cfg.time_scale, period_real_s);
+  notifier.ready(fmt::format("running site {}", L.site.site_name));
+  notifier.start_watchdog(period_real_s);
+
+  // ---- the loop ----
+  const auto period_ns = static_cast<std::int64_t>(std::llround(period_real_s * 1e9));
+  const long max_ticks = duration > 0.0 ? std::lround(duration / L.gains->sensor_period_s) : -1;
+  const long fine_per_tick = std::lround(L.gains->sensor_period_s / sim->step_s());
+  std::int64_t next = runtime::mono_ns();
+  for (long k = 0; !g_stop.load(std::memory_order_relaxed) && (max_ticks < 0 || k < max_ticks); ++k) {
+    if (virtual_time) {
+      lp->tick(sim->time_ns());
+      bus.publish(lp->snapshot());
+      for (long i = 0; i < fine_per_tick; ++i) sim->advance();
+      continue;
+    }
+    const std::int64_t start = runtime::mono_ns();
+    lp->tick(loop_now());
+    const std::int64_t end = runtime::mono_ns();
+    next += period_ns;
+    std::uint64_t skipped = 0;
+    const bool overran = end > next;
+    if (overran) {  // missed periods are skipped, never run back to back
+      skipped = static_cast<std::uint64_t>((end - next) / period_ns + 1);
+      next += static_cast<std::int64_t>(skipped) * period_ns;
+    }
+    lp->note_timing(static_cast<double>(end - start) * 1e-9, overran, skipped);
+    bus.publish(lp->snapshot());
+    while (!g_stop.load(std::memory_order_relaxed) && !runtime::sleep_until_ns(next)) {
+    }
+  }
+  // ---- shutdown: stop motors, persist, tell systemd ----
+  notifier.stopping();
+  lp->safe_stop();
+  bus.publish(lp->snapshot());
+  server.stop();
+  logger.stop();
+  log->info("stopped{}: motors stopped, state saved", g_signal != 0 ? fmt::format(" on signal {}", g_signal.load()) : "");
+  return 0;
+}

@@ -1,0 +1,58 @@
+#pragma once
+// The gate controller's one configuration file: which site and gains, which HAL, loop timing,
+// real-time set-up, supervision thresholds and per-gate fail-safe policy, logging, state, the
+// operator socket. Validated whole before anything runs (ConfigError names file, key, value).
+#include <memory>
+#include <string>
+
+#include "acequia/config/site.hpp"
+#include "acequia/control/gains.hpp"
+#include "acequia/control/model.hpp"
+#include "acequia/loop/control_loop.hpp"
+
+namespace acequia::runtime {
+
+struct BoxConfig {
+  std::string path;
+  std::string site_path, gains_path;
+  // hal
+  std::string hal_kind = "sim";  // sim (the field HAL comes with the Modbus/CAN backends)
+  std::string sim_scenario;      // optional: plant events, noise and perturbation for the simulated canal
+  double time_scale = 1.0;       // k x real time (sim HAL only)
+  // loop
+  double sensor_period_s = 1.0;
+  double control_period_s = 10.0;
+  loop::LoopConfig loop{};
+  // real time
+  bool lock_memory = true;
+  int rt_priority = 80;  // SCHED_FIFO priority; 0: normal scheduling
+  int cpu = -1;          // -1: no affinity
+  // logging and telemetry
+  std::string log_level = "info";
+  std::string action_log = "actions.log";    // relative to log_dir
+  std::string telemetry = "telemetry.csv";   // relative to log_dir; empty: off
+  std::string log_dir = ".";
+  long telemetry_max_bytes = 16L << 20;
+  int telemetry_files = 4;
+  // state
+  std::string state_dir = ".";
+  double state_max_age_s = 3600.0;
+  double state_save_period_s = 60.0;
+  // operator socket
+  std::string socket_path = "acequia.sock";  // relative to state_dir unless absolute
+  int socket_mode = 0660;
+};
+
+// Loaded and cross-checked: the config, the site it names, the gains (validated against the site,
+// Ts and sensor period), the scenario if any.
+struct Loaded {
+  BoxConfig cfg;
+  control::PlantModel site;
+  std::unique_ptr<control::Gains> gains;
+  std::unique_ptr<config::Scenario> scenario;
+  std::string config_hash;  // sha256 over config, site and gains texts (persisted state must match)
+};
+
+Loaded load_box(const std::string& path);  // throws config::ConfigError
+
+}  // namespace acequia::runtime

@@ -1,0 +1,79 @@
+#include "acequia/runtime/rt.hpp"
+
+#include <fmt/format.h>
+#include <pthread.h>
+#include <sched.h>
+#include <sys/mman.h>
+#include <time.h>
+
+#include <cerrno>
+#include <cstring>
+
+namespace acequia::runtime {
+
+std::int64_t mono_ns() noexcept {
+  timespec ts{};
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
+}
+
+double wall_unix_s() noexcept {
+  timespec ts{};
+  clock_gettime(CLOCK_REALTIME, &ts);
+  return static_cast<double>(ts.tv_sec) + 1e-9 * static_cast<double>(ts.tv_nsec);
+}
+
+bool sleep_until_ns(std::int64_t t_ns) noexcept {
+  timespec ts{};
+  ts.tv_sec = static_cast<time_t>(t_ns / 1'000'000'000LL);
+  ts.tv_nsec = static_cast<long>(t_ns % 1'000'000'000LL);
+  return clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, nullptr) == 0;
+}
+
+namespace {
+// Touch a stack region now so the loop never page-faults on its own stack.
+[[gnu::noinline]] void prefault_stack() {
+  volatile unsigned char buf[256 * 1024];
+  for (std::size_t i = 0; i < sizeof(buf); i += 4096) buf[i] = 0;
+}
+}  // namespace
+
+RtReport rt_setup(bool lock_memory, int priority, int cpu) {
+  RtReport r;
+  if (lock_memory) {
+    if (mlockall(MCL_CURRENT | MCL_FUTURE) == 0) {
+      r.memory_locked = true;
+    } else {
+      r.warnings.push_back(fmt::format("mlockall failed ({}): memory may be paged out; run with CAP_IPC_LOCK or "
+                                       "LimitMEMLOCK=infinity",
+                                       std::strerror(errno)));
+    }
+  }
+  prefault_stack();
+  if (priority > 0) {
+    sched_param sp{};
+    sp.sched_priority = priority;
+    const int e = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
+    if (e == 0) {
+      r.fifo = true;
+    } else {
+      r.warnings.push_back(fmt::format("SCHED_FIFO priority {} refused ({}): the loop runs with normal scheduling; "
+                                       "grant CAP_SYS_NICE or LimitRTPRIO",
+                                       priority, std::strerror(e)));
+    }
+  }
+  if (cpu >= 0) {
+    cpu_set_t set;
+    CPU_ZERO(&set);
+    CPU_SET(static_cast<std::size_t>(cpu), &set);
+    const int e = pthread_setaffinity_np(pthread_self(), sizeof(set), &set);
+    if (e == 0) {
+      r.affinity = true;
+    } else {
+      r.warnings.push_back(fmt::format("CPU affinity to CPU {} refused ({})", cpu, std::strerror(e)));
+    }
+  }
+  return r;
+}
+
+}  // namespace acequia::runtime

@@ -6,7 +6,7 @@ PKGS=(
   libeigen3-dev libspdlog-dev libfmt-dev libmodbus-dev libtomlplusplus-dev libcli11-dev
   libsystemd-dev libssl-dev libnlopt-cxx-dev libnlopt-dev
   libgtest-dev libgmock-dev libbenchmark-dev
-  gnuplot-nox clang-format
+  gnuplot-nox clang-format faketime rt-tests python3
   mbpoll python3-pymodbus can-utils
   qemu-system-x86 busybox-static
 )

@@ -56,3 +56,12 @@ set_tests_properties(cli_design_bad_site_exit PROPERTIES WILL_FAIL TRUE)
 add_test(NAME shipped_gains_up_to_date COMMAND ${CMAKE_COMMAND} -E compare_files
          ${CMAKE_CURRENT_BINARY_DIR}/gains-paper-regen.toml ${S}/gains-paper.toml)
 set_tests_properties(shipped_gains_up_to_date PROPERTIES DEPENDS cli_design_writes)
+
+# The firmware executable end to end (real time at a time scale): bad configs, SIGTERM mid-move,
+# restart with torn/stale/mismatched/valid state, sd_notify READY/WATCHDOG (and WATCHDOG stopping
+# when the loop stalls), wall-clock jump under libfaketime.
+find_package(Python3 REQUIRED COMPONENTS Interpreter)
+add_test(NAME firmware_e2e COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/firmware_test.py)
+set_tests_properties(firmware_e2e PROPERTIES
+  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
+  RUN_SERIAL TRUE TIMEOUT 300 LABELS "firmware")

@@ -1,10 +1,10 @@
 // acequia: the gate-controller firmware. `acequia check` validates a configuration; `acequia run`
 // runs the control loop against the configured HAL, on absolute CLOCK_MONOTONIC deadlines (or in
 // virtual time against the simulated canal).
-#include <CLI/CLI.hpp>
 #include <fmt/format.h>
 #include <spdlog/sinks/stdout_sinks.h>
 #include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
 
 #include <atomic>
 #include <csignal>
@@ -29,7 +29,9 @@ extern "C" void on_signal(int sig) {
   g_signal = sig;
   g_stop = true;
 }
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
 
 std::shared_ptr<spdlog::logger> make_logger(const std::string& level) {
   auto sink = std::make_shared<spdlog::sinks::stderr_sink_mt>();
@@ -47,9 +49,11 @@ std::shared_ptr<spdlog::logger> make_logger(const std::string& level) {
 void print_summary(const runtime::Loaded& L) {
   const auto& c = L.cfg;
   fmt::print("config {}: valid\n", c.path);
-  fmt::print("  site {} ({}): {} pools, {} gates\n", L.site.site_name, c.site_path, L.site.n_pools, L.site.n_gates);
-  fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path, L.gains->design_name,
-             L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s, L.gains->n_rows);
+  fmt::print("  site {} ({}): {} pools, {} gates\n", L.site.site_name, c.site_path, L.site.n_pools,
+             L.site.n_gates);
+  fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path,
+             L.gains->design_name, L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s,
+             L.gains->n_rows);
   fmt::print("  hal {} (time scale {}){}\n", c.hal_kind, c.time_scale,
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));
   fmt::print("  loop: AUTO runs {}, initial mode {}, {} overruns in a row raise a fault\n",
@@ -58,10 +62,12 @@ void print_summary(const runtime::Loaded& L) {
   for (int g = 0; g < L.site.n_gates; ++g) {
     const auto& gs = c.loop.supervision.gates[us(g)];
     fmt::print("  gate {} fault action: {}\n", g + 1,
-               gs.action == loop::FaultAction::kHoldStop ? std::string("hold position, stop motor")
-                                                         : fmt::format("go to {:.3f} m at the rate limit", gs.preset_opening_m));
+               gs.action == loop::FaultAction::kHoldStop
+                   ? std::string("hold position, stop motor")
+                   : fmt::format("go to {:.3f} m at the rate limit", gs.preset_opening_m));
   }
-  fmt::print("  real time: priority {}, memory lock {}, cpu {}\n", c.rt_priority, c.lock_memory ? "on" : "off", c.cpu);
+  fmt::print("  real time: priority {}, memory lock {}, cpu {}\n", c.rt_priority,
+             c.lock_memory ? "on" : "off", c.cpu);
   fmt::print("  state {}, logs {}, socket {}\n", c.state_dir, c.log_dir, c.socket_path);
 }
 }  // namespace
@@ -69,19 +75,22 @@ void print_summary(const runtime::Loaded& L) {
 int main(int argc, char** argv) {
   CLI::App app{
       "acequia: real-time controller for irrigation-canal gates (GPC + GPI observers).\n\n"
-      "  acequia check --config /etc/acequia/acequia.toml     validate everything, print a summary, run nothing\n"
+      "  acequia check --config /etc/acequia/acequia.toml     validate everything, print a summary, run "
+      "nothing\n"
       "  acequia run   --config /etc/acequia/acequia.toml     run the control loop\n\n"
       "Exit status: 0 stopped cleanly (SIGTERM/SIGINT or --duration), 2 invalid configuration (nothing was\n"
       "commanded), 3 start-up failed (HAL or sensors), 1 other error."};
   app.require_subcommand(1);
   std::string cfg_path;
-  auto* check = app.add_subcommand("check", "validate the configuration, the site and the gains; print a summary");
+  auto* check =
+      app.add_subcommand("check", "validate the configuration, the site and the gains; print a summary");
   check->add_option("--config", cfg_path, "box configuration (TOML)")->required();
   auto* run = app.add_subcommand("run", "run the control loop");
   run->add_option("--config", cfg_path, "box configuration (TOML)")->required();
   bool virtual_time = false, no_rt = false;
   double duration = 0.0, scale = 0.0;
-  run->add_flag("--virtual", virtual_time, "virtual time: run as fast as possible against the simulated canal");
+  run->add_flag("--virtual", virtual_time,
+                "virtual time: run as fast as possible against the simulated canal");
   run->add_option("--duration", duration, "stop after this many seconds of plant time (0: until SIGTERM)");
   run->add_option("--time-scale", scale, "override hal.time_scale: k x real time (simulated canal)");
   run->add_flag("--no-rt", no_rt, "skip mlockall and SCHED_FIFO (development)");
@@ -137,8 +146,9 @@ int main(int argc, char** argv) {
   // supervision time constant means plant seconds at any scale.
   const double tscale = L.cfg.time_scale;
   auto loop_now = [&]() -> std::int64_t {
-    return virtual_time ? sim->time_ns()
-                        : 1 + static_cast<std::int64_t>(static_cast<double>(runtime::mono_ns() - t0) * tscale);
+    return virtual_time
+               ? sim->time_ns()
+               : 1 + static_cast<std::int64_t>(static_cast<double>(runtime::mono_ns() - t0) * tscale);
   };
   if (!lp->start(loop_now(), &err)) {
     log->critical("start-up: {}", err);
@@ -150,7 +160,8 @@ int main(int argc, char** argv) {
     runtime::PersistedState st;
     std::string why;
     const std::string sp = (std::filesystem::path(L.cfg.state_dir) / "state.toml").string();
-    const auto r = runtime::read_state(sp, L.config_hash, runtime::wall_unix_s(), L.cfg.state_max_age_s, &st, &why);
+    const auto r =
+        runtime::read_state(sp, L.config_hash, runtime::wall_unix_s(), L.cfg.state_max_age_s, &st, &why);
     if (r == runtime::StateLoad::kOk && st.n_pools == L.site.n_pools && st.n_gates == L.site.n_gates) {
       log->info("state {}: restored ({}): setpoints, modes, latched faults", sp, why);
       for (int p = 0; p < st.n_pools; ++p) {
@@ -162,7 +173,8 @@ int main(int argc, char** argv) {
       }
       for (int g = 0; g < st.n_gates; ++g) {
         loop::Command c;
-        c.kind = st.gate_mode[us(g)] == loop::Mode::kManual ? loop::CommandKind::kManualOpening : loop::CommandKind::kMode;
+        c.kind = st.gate_mode[us(g)] == loop::Mode::kManual ? loop::CommandKind::kManualOpening
+                                                            : loop::CommandKind::kMode;
         c.index = static_cast<std::int16_t>(g);
         c.mode = st.gate_mode[us(g)];
         c.value = st.manual_m[us(g)];
@@ -170,7 +182,8 @@ int main(int argc, char** argv) {
       }
       lp->restore_faults(st.level_faults.data(), st.gate_faults.data(), st.box_faults);
     } else {
-      log->info("state {}: not used ({}: {}); starting from the configuration", sp, runtime::state_load_name(r), why);
+      log->info("state {}: not used ({}: {}); starting from the configuration", sp,
+                runtime::state_load_name(r), why);
     }
   }
 
@@ -186,10 +199,12 @@ int main(int argc, char** argv) {
   if (!virtual_time && !no_rt) {
     const auto rep = runtime::rt_setup(L.cfg.lock_memory, L.cfg.rt_priority, L.cfg.cpu);
     for (const auto& w : rep.warnings) log->warn("real time: {}", w);
-    log->info("real time: memory locked {}, SCHED_FIFO {}, affinity {}", rep.memory_locked, rep.fifo, rep.affinity);
+    log->info("real time: memory locked {}, SCHED_FIFO {}, affinity {}", rep.memory_locked, rep.fifo,
+              rep.affinity);
   }
-  log->info("running: site {}, gains '{}', {} ({}x real time), period {} s", L.site.site_name, L.gains->design_name,
-            virtual_time ? "virtual time" : "real time", virtual_time ? 0.0 : L.cfg.time_scale, period_real_s);
+  log->info("running: site {}, gains '{}', {} ({}x real time), period {} s", L.site.site_name,
+            L.gains->design_name, virtual_time ? "virtual time" : "real time",
+            virtual_time ? 0.0 : L.cfg.time_scale, period_real_s);
   notifier.ready(fmt::format("running site {}", L.site.site_name));
   notifier.start_watchdog(period_real_s);
 
@@ -206,16 +221,17 @@ int main(int argc, char** argv) {
       continue;
     }
     const std::int64_t start = runtime::mono_ns();
+    const double wake_latency_s = k == 0 ? 0.0 : static_cast<double>(start - next) * 1e-9;
     lp->tick(loop_now());
     const std::int64_t end = runtime::mono_ns();
-    next += period_ns;
     std::uint64_t skipped = 0;
+    next += period_ns;  // the next absolute deadline
     const bool overran = end > next;
     if (overran) {  // missed periods are skipped, never run back to back
       skipped = static_cast<std::uint64_t>((end - next) / period_ns + 1);
       next += static_cast<std::int64_t>(skipped) * period_ns;
     }
-    lp->note_timing(static_cast<double>(end - start) * 1e-9, overran, skipped);
+    lp->note_timing(static_cast<double>(end - start) * 1e-9, overran, skipped, wake_latency_s);
     bus.publish(lp->snapshot());
     while (!g_stop.load(std::memory_order_relaxed) && !runtime::sleep_until_ns(next)) {
     }
@@ -226,6 +242,22 @@ int main(int argc, char** argv) {
   bus.publish(lp->snapshot());
   server.stop();
   logger.stop();
-  log->info("stopped{}: motors stopped, state saved", g_signal != 0 ? fmt::format(" on signal {}", g_signal.load()) : "");
+  {
+    const auto& t = lp->snapshot().timing;
+    long hwm_kb = 0;
+    if (std::FILE* f = std::fopen("/proc/self/status", "r")) {
+      char line[256];
+      while (std::fgets(line, sizeof line, f) != nullptr)
+        if (std::sscanf(line, "VmHWM: %ld kB", &hwm_kb) == 1) break;
+      std::fclose(f);
+    }
+    log->info(
+        "timing: {} ticks, tick max {:.1f} us, wake-up latency max {:.1f} us, overruns {}, skipped {}; peak "
+        "RSS {} kB",
+        lp->snapshot().tick, 1e6 * t.max_tick_s, 1e6 * t.max_wake_latency_s, t.overruns, t.skipped_periods,
+        hwm_kb);
+  }
+  log->info("stopped{}: motors stopped, state saved",
+            g_signal != 0 ? fmt::format(" on signal {}", g_signal.load()) : "");
   return 0;
 }

@@ -1,9 +1,9 @@
 // acequiactl: the operator's command line for a running acequia (over its local control socket).
-#include <CLI/CLI.hpp>
 #include <fmt/format.h>
 #include <sys/socket.h>
 #include <sys/un.h>
 #include <unistd.h>
+#include <CLI/CLI.hpp>
 
 #include <cerrno>
 #include <cstring>

@@ -2,7 +2,9 @@
 
 #include <fmt/format.h>
 
+#include <time.h>
 #include <algorithm>
+
 #include <cmath>
 #include <limits>
 
@@ -18,6 +20,9 @@ constexpr KindName kKinds[] = {
     {EventKind::kSensorNan, "sensor_nan"},     {EventKind::kSensorSpike, "sensor_spike"},
     {EventKind::kSensorStale, "sensor_stale"}, {EventKind::kSensorOk, "sensor_ok"},
     {EventKind::kGateStall, "gate_stall"},     {EventKind::kGateOk, "gate_ok"},
+    {EventKind::kGateDrift, "gate_drift"},     {EventKind::kGateFault, "gate_fault"},
+    {EventKind::kGateLocal, "gate_local"},     {EventKind::kGateRemote, "gate_remote"},
+    {EventKind::kHalHang, "hal_hang"},
 };
 }  // namespace
 
@@ -122,6 +127,9 @@ void SimCanal::apply(const PlantEvent& e) noexcept {
     case EventKind::kGateRemote:
       local_[i] = false;
       break;
+    case EventKind::kHalHang:
+      hang_s_ = e.value;
+      break;
   }
 }
 
@@ -147,6 +155,11 @@ void SimCanal::advance() noexcept {
 }
 
 hal::Status SimCanal::read_inputs(hal::InputFrame& in) noexcept {
+  if (hang_s_ > 0.0) {  // injected fault: a driver that blocks (never happens in a healthy HAL)
+    timespec ts{static_cast<time_t>(hang_s_), static_cast<long>((hang_s_ - std::floor(hang_s_)) * 1e9)};
+    hang_s_ = 0.0;
+    nanosleep(&ts, nullptr);
+  }
   const std::int64_t now = time_ns();
   in.stamp_ns = now;
   for (int p = 0; p < plant_.n_pools; ++p) {

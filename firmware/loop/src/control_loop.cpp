@@ -246,8 +246,11 @@ void ControlLoop::apply(const Command& c) noexcept {
   }
 }
 
-void ControlLoop::note_timing(double tick_s, bool overran, std::uint64_t skipped) noexcept {
+void ControlLoop::note_timing(double tick_s, bool overran, std::uint64_t skipped,
+                              double wake_latency_s) noexcept {
   TimingStats& t = snap_.timing;
+  t.last_wake_latency_s = wake_latency_s;
+  t.max_wake_latency_s = std::max(t.max_wake_latency_s, wake_latency_s);
   t.last_tick_s = tick_s;
   t.max_tick_s = std::max(t.max_tick_s, tick_s);
   int b = 0;

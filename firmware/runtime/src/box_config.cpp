@@ -12,7 +12,9 @@ namespace acequia::runtime {
 namespace {
 using config::ConfigError;
 using config::TomlReader;
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
 const toml::table& opt(const TomlReader& r, const toml::table& t, const char* key) {
   static const toml::table kEmpty;
   const toml::table* p = r.opt_table(t, key, "");
@@ -23,7 +25,8 @@ const toml::table& opt(const TomlReader& r, const toml::table& t, const char* ke
 Loaded load_box(const std::string& path) {
   TomlReader r(path);
   const toml::table& root = r.root();
-  r.allowed(root, {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control"}, "");
+  r.allowed(root, {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control"},
+            "");
   Loaded L;
   BoxConfig& c = L.cfg;
   c.path = path;
@@ -45,8 +48,9 @@ Loaded load_box(const std::string& path) {
     r.fail("hal.time_scale", fmt::format("must be in [0.01, 1000], got {}", c.time_scale));
 
   const toml::table& lp = opt(r, root, "loop");
-  r.allowed(lp, {"sensor_period_s", "control_period_s", "auto_law", "initial_mode", "max_consecutive_overruns",
-                 "default_ramp_m_s", "max_ramp_m_s"},
+  r.allowed(lp,
+            {"sensor_period_s", "control_period_s", "auto_law", "initial_mode", "max_consecutive_overruns",
+             "default_ramp_m_s", "max_ramp_m_s"},
             "loop");
   c.sensor_period_s = r.number_or(lp, "sensor_period_s", "loop", 1.0);
   c.control_period_s = r.number_or(lp, "control_period_s", "loop", 10.0);
@@ -65,38 +69,42 @@ Loaded load_box(const std::string& path) {
     }
   if (!mode_ok) r.fail("loop.initial_mode", fmt::format("must be auto, pi, manual or hold, got '{}'", mode));
   const long n_over = r.integer_or(lp, "max_consecutive_overruns", "loop", 3);
-  if (n_over < 1 || n_over > 1000) r.fail("loop.max_consecutive_overruns", fmt::format("must be in 1..1000, got {}", n_over));
+  if (n_over < 1 || n_over > 1000)
+    r.fail("loop.max_consecutive_overruns", fmt::format("must be in 1..1000, got {}", n_over));
   c.loop.supervision.max_consecutive_overruns = static_cast<int>(n_over);
   c.loop.default_ramp_m_s = r.number_or(lp, "default_ramp_m_s", "loop", 0.0);
   c.loop.max_ramp_m_s = r.number_or(lp, "max_ramp_m_s", "loop", 0.01);
   if (c.loop.max_ramp_m_s <= 0.0 || c.loop.max_ramp_m_s > 1.0)
     r.fail("loop.max_ramp_m_s", fmt::format("must be in (0, 1] m/s, got {}", c.loop.max_ramp_m_s));
   if (c.loop.default_ramp_m_s < 0.0 || c.loop.default_ramp_m_s > c.loop.max_ramp_m_s)
-    r.fail("loop.default_ramp_m_s", fmt::format("must be in [0, max_ramp_m_s = {}], got {}", c.loop.max_ramp_m_s,
-                                                c.loop.default_ramp_m_s));
+    r.fail("loop.default_ramp_m_s", fmt::format("must be in [0, max_ramp_m_s = {}], got {}",
+                                                c.loop.max_ramp_m_s, c.loop.default_ramp_m_s));
 
   const toml::table& rt = opt(r, root, "realtime");
   r.allowed(rt, {"lock_memory", "priority", "cpu"}, "realtime");
   c.lock_memory = r.boolean_or(rt, "lock_memory", "realtime", true);
   c.rt_priority = static_cast<int>(r.integer_or(rt, "priority", "realtime", 80));
-  if (c.rt_priority < 0 || c.rt_priority > 99) r.fail("realtime.priority", fmt::format("must be in 0..99, got {}", c.rt_priority));
+  if (c.rt_priority < 0 || c.rt_priority > 99)
+    r.fail("realtime.priority", fmt::format("must be in 0..99, got {}", c.rt_priority));
   c.cpu = static_cast<int>(r.integer_or(rt, "cpu", "realtime", -1));
-  if (c.cpu < -1 || c.cpu > 1023) r.fail("realtime.cpu", fmt::format("must be -1 (any) or a CPU number, got {}", c.cpu));
+  if (c.cpu < -1 || c.cpu > 1023)
+    r.fail("realtime.cpu", fmt::format("must be -1 (any) or a CPU number, got {}", c.cpu));
 
   // The site and gains: parsed here so a mismatch is refused before anything runs.
   L.site = config::load_site(c.site_path);
   L.gains = config::load_gains(c.gains_path, L.site, c.control_period_s);
   if (std::abs(L.gains->sensor_period_s - c.sensor_period_s) > 1e-12)
-    r.fail("loop.sensor_period_s", fmt::format("is {} s, the gains file {} was designed for {} s", c.sensor_period_s,
-                                               c.gains_path, L.gains->sensor_period_s));
+    r.fail("loop.sensor_period_s", fmt::format("is {} s, the gains file {} was designed for {} s",
+                                               c.sensor_period_s, c.gains_path, L.gains->sensor_period_s));
   if (!c.sim_scenario.empty()) {
     L.scenario = std::make_unique<config::Scenario>(config::load_scenario(c.sim_scenario));
     config::check_scenario(*L.scenario, L.site);
   }
 
   const toml::table& sv = opt(r, root, "supervision");
-  r.allowed(sv, {"level_max_rate_m_s", "level_noise_m", "level_bad_after_s", "level_stale_s", "level_stuck_s",
-                 "stuck_gate_travel_m", "gate_stall_s", "gate_stall_tol_m", "gate_uncommanded_m"},
+  r.allowed(sv,
+            {"level_max_rate_m_s", "level_noise_m", "level_bad_after_s", "level_stale_s", "level_stuck_s",
+             "stuck_gate_travel_m", "gate_stall_s", "gate_stall_tol_m", "gate_uncommanded_m"},
             "supervision");
   auto pos = [&](const char* key, double def) {
     const double v = r.number_or(sv, key, "supervision", def);
@@ -122,7 +130,8 @@ Loaded load_box(const std::string& path) {
 
   if (const toml::array* gates = r.opt_array(root, "gates", "")) {
     if (static_cast<int>(gates->size()) != L.site.n_gates)
-      r.fail("gates", fmt::format("must have one entry per gate of the site ({}), got {}", L.site.n_gates, gates->size()));
+      r.fail("gates", fmt::format("must have one entry per gate of the site ({}), got {}", L.site.n_gates,
+                                  gates->size()));
     for (std::size_t g = 0; g < gates->size(); ++g) {
       const std::string w = fmt::format("gates[{}]", g);
       if (!gates->get(g)->is_table()) r.fail(w, "must be a table");
@@ -137,9 +146,9 @@ Loaded load_box(const std::string& path) {
         gc.preset_opening_m = r.number(t, "preset_opening_m", w);
         const auto& site_gate = L.site.gates[g];
         if (gc.preset_opening_m < site_gate.min_opening_m || gc.preset_opening_m > site_gate.max_opening_m)
-          r.fail(config::join_key(w, "preset_opening_m"), fmt::format("must lie within the gate's travel [{}, {}], got {}",
-                                                              site_gate.min_opening_m, site_gate.max_opening_m,
-                                                              gc.preset_opening_m));
+          r.fail(config::join_key(w, "preset_opening_m"),
+                 fmt::format("must lie within the gate's travel [{}, {}], got {}", site_gate.min_opening_m,
+                             site_gate.max_opening_m, gc.preset_opening_m));
       } else {
         r.fail(config::join_key(w, "fault_action"), fmt::format("must be hold or preset, got '{}'", a));
       }
@@ -147,7 +156,8 @@ Loaded load_box(const std::string& path) {
   }
 
   const toml::table& lg = opt(r, root, "logging");
-  r.allowed(lg, {"level", "directory", "action_log", "telemetry", "telemetry_max_bytes", "telemetry_files"}, "logging");
+  r.allowed(lg, {"level", "directory", "action_log", "telemetry", "telemetry_max_bytes", "telemetry_files"},
+            "logging");
   c.log_level = r.string_or(lg, "level", "logging", "info");
   if (c.log_level != "trace" && c.log_level != "debug" && c.log_level != "info" && c.log_level != "warn" &&
       c.log_level != "error")
@@ -156,7 +166,8 @@ Loaded load_box(const std::string& path) {
   c.action_log = r.string_or(lg, "action_log", "logging", "actions.log");
   c.telemetry = r.string_or(lg, "telemetry", "logging", "telemetry.csv");
   c.telemetry_max_bytes = r.integer_or(lg, "telemetry_max_bytes", "logging", 16L << 20);
-  if (c.telemetry_max_bytes < 4096) r.fail("logging.telemetry_max_bytes", fmt::format("must be >= 4096, got {}", c.telemetry_max_bytes));
+  if (c.telemetry_max_bytes < 4096)
+    r.fail("logging.telemetry_max_bytes", fmt::format("must be >= 4096, got {}", c.telemetry_max_bytes));
   c.telemetry_files = static_cast<int>(r.integer_or(lg, "telemetry_files", "logging", 4));
   if (c.telemetry_files < 1 || c.telemetry_files > 100)
     r.fail("logging.telemetry_files", fmt::format("must be in 1..100, got {}", c.telemetry_files));
@@ -166,8 +177,10 @@ Loaded load_box(const std::string& path) {
   c.state_dir = config::resolve(base, r.string_or(st, "directory", "state", "."));
   c.state_max_age_s = r.number_or(st, "max_age_s", "state", 3600.0);
   c.state_save_period_s = r.number_or(st, "save_period_s", "state", 60.0);
-  if (!(c.state_max_age_s > 0.0)) r.fail("state.max_age_s", fmt::format("must be > 0, got {}", c.state_max_age_s));
-  if (!(c.state_save_period_s >= 1.0)) r.fail("state.save_period_s", fmt::format("must be >= 1 s, got {}", c.state_save_period_s));
+  if (!(c.state_max_age_s > 0.0))
+    r.fail("state.max_age_s", fmt::format("must be > 0, got {}", c.state_max_age_s));
+  if (!(c.state_save_period_s >= 1.0))
+    r.fail("state.save_period_s", fmt::format("must be >= 1 s, got {}", c.state_save_period_s));
 
   const toml::table& ct = opt(r, root, "control");
   r.allowed(ct, {"socket", "socket_mode"}, "control");
@@ -175,10 +188,12 @@ Loaded load_box(const std::string& path) {
   c.socket_path = config::resolve(c.state_dir, sock);
   c.socket_mode = static_cast<int>(r.integer_or(ct, "socket_mode", "control", 0660));
   if (c.socket_mode < 0 || c.socket_mode > 0777 || (c.socket_mode & 0007) != 0)
-    r.fail("control.socket_mode", fmt::format("must give no access to others (e.g. 0660), got {:o}", c.socket_mode));
+    r.fail("control.socket_mode",
+           fmt::format("must give no access to others (e.g. 0660), got {:o}", c.socket_mode));
 
-  L.config_hash = config::sha256_hex(config::read_file(path) + config::read_file(c.site_path) +
-                                     config::read_file(c.gains_path));
+  // Persisted state belongs to the canal and the controller (site and gains), not to paths,
+  // log levels or time scales: only those two files enter its hash.
+  L.config_hash = config::sha256_hex(config::read_file(c.site_path) + config::read_file(c.gains_path));
   return L;
 }
 

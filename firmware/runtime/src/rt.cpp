@@ -4,7 +4,9 @@
 #include <pthread.h>
 #include <sched.h>
 #include <sys/mman.h>
+#include <sys/syscall.h>
 #include <time.h>
+#include <unistd.h>
 
 #include <cerrno>
 #include <cstring>
@@ -27,7 +29,9 @@ bool sleep_until_ns(std::int64_t t_ns) noexcept {
   timespec ts{};
   ts.tv_sec = static_cast<time_t>(t_ns / 1'000'000'000LL);
   ts.tv_nsec = static_cast<long>(t_ns % 1'000'000'000LL);
-  return clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, nullptr) == 0;
+  // The raw system call: nothing preloaded (a time-faking or profiling library) can reinterpret
+  // an absolute monotonic deadline.
+  return syscall(SYS_clock_nanosleep, CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, nullptr) == 0;
 }
 
 namespace {
@@ -44,9 +48,10 @@ RtReport rt_setup(bool lock_memory, int priority, int cpu) {
     if (mlockall(MCL_CURRENT | MCL_FUTURE) == 0) {
       r.memory_locked = true;
     } else {
-      r.warnings.push_back(fmt::format("mlockall failed ({}): memory may be paged out; run with CAP_IPC_LOCK or "
-                                       "LimitMEMLOCK=infinity",
-                                       std::strerror(errno)));
+      r.warnings.push_back(
+          fmt::format("mlockall failed ({}): memory may be paged out; run with CAP_IPC_LOCK or "
+                      "LimitMEMLOCK=infinity",
+                      std::strerror(errno)));
     }
   }
   prefault_stack();
@@ -57,9 +62,10 @@ RtReport rt_setup(bool lock_memory, int priority, int cpu) {
     if (e == 0) {
       r.fifo = true;
     } else {
-      r.warnings.push_back(fmt::format("SCHED_FIFO priority {} refused ({}): the loop runs with normal scheduling; "
-                                       "grant CAP_SYS_NICE or LimitRTPRIO",
-                                       priority, std::strerror(e)));
+      r.warnings.push_back(
+          fmt::format("SCHED_FIFO priority {} refused ({}): the loop runs with normal scheduling; "
+                      "grant CAP_SYS_NICE or LimitRTPRIO",
+                      priority, std::strerror(e)));
     }
   }
   if (cpu >= 0) {

@@ -21,12 +21,17 @@
 
 namespace acequia::runtime {
 namespace {
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
 const char* quality_name(hal::Quality q) {
   switch (q) {
-    case hal::Quality::kGood: return "good";
-    case hal::Quality::kUncertain: return "uncertain";
-    case hal::Quality::kBad: return "BAD";
+    case hal::Quality::kGood:
+      return "good";
+    case hal::Quality::kUncertain:
+      return "uncertain";
+    case hal::Quality::kBad:
+      return "BAD";
   }
   return "?";
 }
@@ -48,36 +53,44 @@ std::string format_status(const loop::Snapshot& s, const control::PlantModel& si
   std::string o = fmt::format("tick {} mode {} box-faults {} commands {} events-dropped {}\n", s.tick,
                               loop::mode_name(s.box_mode), s.box_faults == 0 ? "-" : "overrun", s.commands,
                               s.events_dropped);
-  o += fmt::format("timing: last {:.1f} us max {:.1f} us overruns {} skipped {}\n", 1e6 * s.timing.last_tick_s,
-                   1e6 * s.timing.max_tick_s, s.timing.overruns, s.timing.skipped_periods);
+  o +=
+      fmt::format("timing: last {:.1f} us max {:.1f} us overruns {} skipped {}\n", 1e6 * s.timing.last_tick_s,
+                  1e6 * s.timing.max_tick_s, s.timing.overruns, s.timing.skipped_periods);
   for (int p = 0; p < s.n_pools; ++p) {
     const auto& ps = s.pools[us(p)];
-    o += fmt::format("pool {} ({}): level {:.4f} m setpoint {:.4f} m (target {:.4f}) quality {} age {:.1f} s faults {}{}\n",
-                     p + 1, site.pools[us(p)].name, ps.level_m, ps.setpoint_m, ps.target_m, quality_name(ps.quality),
-                     ps.age_s, level_faults(ps.faults), ps.acked ? " (acknowledged)" : "");
+    o += fmt::format(
+        "pool {} ({}): level {:.4f} m setpoint {:.4f} m (target {:.4f}) quality {} age {:.1f} s faults "
+        "{}{}\n",
+        p + 1, site.pools[us(p)].name, ps.level_m, ps.setpoint_m, ps.target_m, quality_name(ps.quality),
+        ps.age_s, level_faults(ps.faults), ps.acked ? " (acknowledged)" : "");
   }
   for (int g = 0; g < s.n_gates; ++g) {
     const auto& gs = s.gates[us(g)];
-    o += fmt::format("gate {} ({}): mode {} driven-by {} command {:.4f} m position {:.4f} m {} faults {}{}\n", g + 1,
-                     site.gates[us(g)].name, loop::mode_name(gs.mode), loop::gate_label(gs, s.auto_law), gs.command_m,
-                     gs.position_m, gs.enabled ? "enabled" : "stopped", gate_faults(gs.faults),
-                     gs.acked ? " (acknowledged)" : "");
+    o +=
+        fmt::format("gate {} ({}): mode {} driven-by {} command {:.4f} m position {:.4f} m {} faults {}{}\n",
+                    g + 1, site.gates[us(g)].name, loop::mode_name(gs.mode), loop::gate_label(gs, s.auto_law),
+                    gs.command_m, gs.position_m, gs.enabled ? "enabled" : "stopped", gate_faults(gs.faults),
+                    gs.acked ? " (acknowledged)" : "");
   }
   return o;
 }
 
 // ---------------------------------------------------------------------------------------------
 
-Logger::Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus, std::shared_ptr<spdlog::logger> log)
+Logger::Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
+               std::shared_ptr<spdlog::logger> log)
     : box_(box), lp_(lp), bus_(bus), log_(std::move(log)) {}
 
-Logger::~Logger() { stop(); }
+Logger::~Logger() {
+  stop();
+}
 
 void Logger::start() {
   std::filesystem::create_directories(box_.cfg.log_dir);
   const std::string ap = (std::filesystem::path(box_.cfg.log_dir) / box_.cfg.action_log).string();
   actions_ = std::fopen(ap.c_str(), "a");
-  if (actions_ == nullptr) log_->warn("action log {}: {}; gate actions go to the main log only", ap, std::strerror(errno));
+  if (actions_ == nullptr)
+    log_->warn("action log {}: {}; gate actions go to the main log only", ap, std::strerror(errno));
   last_save_ns_ = mono_ns();
   th_ = std::thread([this] { run(); });
 }
@@ -110,8 +123,12 @@ void Logger::drain() {
   while (lp_.events().pop(&e)) {
     const double t = static_cast<double>(e.t_ns) * 1e-9;
     switch (e.kind) {
-      case loop::EventKind::kStarted: log_->info("loop started"); break;
-      case loop::EventKind::kStopped: log_->info("loop stopped, motors stopped"); break;
+      case loop::EventKind::kStarted:
+        log_->info("loop started");
+        break;
+      case loop::EventKind::kStopped:
+        log_->info("loop stopped, motors stopped");
+        break;
       case loop::EventKind::kFaultLatched:
         if (e.index >= 100)
           log_->warn("gate {}: fault latched: {} (opening {:.4f} m)", e.index - 99,
@@ -121,31 +138,43 @@ void Logger::drain() {
                      level_faults(static_cast<std::uint16_t>(e.code)), e.a);
         break;
       case loop::EventKind::kFaultCleared:
-        log_->info("{} re-armed", e.index < 0 ? std::string("box") : e.index >= 100 ? fmt::format("gate {}", e.index - 99)
-                                                                                  : fmt::format("pool {}", e.index + 1));
+        log_->info("{} re-armed", e.index < 0      ? std::string("box")
+                                  : e.index >= 100 ? fmt::format("gate {}", e.index - 99)
+                                                   : fmt::format("pool {}", e.index + 1));
         break;
-      case loop::EventKind::kAlarmAcked: log_->info("alarms acknowledged"); break;
+      case loop::EventKind::kAlarmAcked:
+        log_->info("alarms acknowledged");
+        break;
       case loop::EventKind::kModeChanged:
-        log_->info("{}: mode {}{}", e.index < 0 ? std::string("all gates") : fmt::format("gate {}", e.index + 1),
-                   loop::mode_name(static_cast<loop::Mode>(e.code)), e.a != 0.0 ? fmt::format(" opening {:.4f} m", e.a) : "");
+        log_->info("{}: mode {}{}",
+                   e.index < 0 ? std::string("all gates") : fmt::format("gate {}", e.index + 1),
+                   loop::mode_name(static_cast<loop::Mode>(e.code)),
+                   e.a != 0.0 ? fmt::format(" opening {:.4f} m", e.a) : "");
         break;
       case loop::EventKind::kSetpointChanged:
-        log_->info("pool {}: setpoint {:.4f} m{}", e.index + 1, e.a, e.b > 0 ? fmt::format(" (ramp {} m/s)", e.b) : "");
+        log_->info("pool {}: setpoint {:.4f} m{}", e.index + 1, e.a,
+                   e.b > 0 ? fmt::format(" (ramp {} m/s)", e.b) : "");
         break;
       case loop::EventKind::kGateCommand:
         if (actions_ != nullptr) {
-          static const char* kReason[] = {"control", "manual", "hold", "fault-hold", "fault-preset", "local", "stop"};
-          std::fprintf(actions_, "%.1f gate=%d target_m=%.5f measured_m=%.5f reason=%s\n", t, e.index + 1, e.a, e.b,
-                       kReason[e.code < 7 ? e.code : 0]);
+          static const char* kReason[] = {"control",      "manual", "hold", "fault-hold",
+                                          "fault-preset", "local",  "stop"};
+          std::fprintf(actions_, "%.1f gate=%d target_m=%.5f measured_m=%.5f reason=%s\n", t, e.index + 1,
+                       e.a, e.b, kReason[e.code < 7 ? e.code : 0]);
         }
         break;
-      case loop::EventKind::kOverrun: log_->warn("overrun: tick took {:.3f} s ({} in a row)", e.a, e.code); break;
-      case loop::EventKind::kCommandRefused:
-        log_->warn("command refused: {} (index {}, value {})", loop::command_error_name(static_cast<loop::CommandError>(e.code)),
-                   e.index, e.a);
+      case loop::EventKind::kOverrun:
+        log_->warn("overrun: tick took {:.3f} s ({} in a row)", e.a, e.code);
         break;
-      case loop::EventKind::kSampleRejected: break;
-      case loop::EventKind::kBoxFault: log_->error("box fault latched: consecutive overruns; every gate stopped"); break;
+      case loop::EventKind::kCommandRefused:
+        log_->warn("command refused: {} (index {}, value {})",
+                   loop::command_error_name(static_cast<loop::CommandError>(e.code)), e.index, e.a);
+        break;
+      case loop::EventKind::kSampleRejected:
+        break;
+      case loop::EventKind::kBoxFault:
+        log_->error("box fault latched: consecutive overruns; every gate stopped");
+        break;
     }
   }
   if (actions_ != nullptr) std::fflush(actions_);
@@ -179,8 +208,8 @@ void Logger::telemetry() {
       tele_bytes_ += static_cast<long>(std::fwrite(h.data(), 1, h.size(), tele_));
     }
   }
-  std::string row = fmt::format("{},{:.3f},{},{:.1f}", s.tick, static_cast<double>(s.stamp_ns) * 1e-9, s.box_faults,
-                                1e6 * s.timing.last_tick_s);
+  std::string row = fmt::format("{},{:.3f},{},{:.1f}", s.tick, static_cast<double>(s.stamp_ns) * 1e-9,
+                                s.box_faults, 1e6 * s.timing.last_tick_s);
   for (int i = 0; i < s.n_pools; ++i)
     row += fmt::format(",{:.5f},{:.5f},{},{}", s.pools[us(i)].level_m, s.pools[us(i)].setpoint_m,
                        static_cast<int>(s.pools[us(i)].quality), s.pools[us(i)].faults);
@@ -211,7 +240,9 @@ ControlServer::ControlServer(const Loaded& box, loop::ControlLoop& lp, const Sna
                              std::shared_ptr<spdlog::logger> log)
     : box_(box), lp_(lp), bus_(bus), log_(std::move(log)) {}
 
-ControlServer::~ControlServer() { stop(); }
+ControlServer::~ControlServer() {
+  stop();
+}
 
 bool ControlServer::start(std::string* err) {
   const std::string& path = box_.cfg.socket_path;

@@ -15,22 +15,30 @@
 
 namespace acequia::runtime {
 namespace {
-std::size_t us(int i) { return static_cast<std::size_t>(i); }
+std::size_t us(int i) {
+  return static_cast<std::size_t>(i);
+}
 constexpr const char* kSum = "\n[checksum]\n";
 }  // namespace
 
 const char* state_load_name(StateLoad s) noexcept {
   switch (s) {
-    case StateLoad::kOk: return "ok";
-    case StateLoad::kMissing: return "missing";
-    case StateLoad::kTorn: return "torn";
-    case StateLoad::kMismatch: return "mismatched";
-    case StateLoad::kStale: return "stale";
+    case StateLoad::kOk:
+      return "ok";
+    case StateLoad::kMissing:
+      return "missing";
+    case StateLoad::kTorn:
+      return "torn";
+    case StateLoad::kMismatch:
+      return "mismatched";
+    case StateLoad::kStale:
+      return "stale";
   }
   return "?";
 }
 
-PersistedState state_from_snapshot(const loop::Snapshot& s, const std::string& config_hash, double now_unix_s) {
+PersistedState state_from_snapshot(const loop::Snapshot& s, const std::string& config_hash,
+                                   double now_unix_s) {
   PersistedState st;
   st.config_hash = config_hash;
   st.saved_unix_s = now_unix_s;
@@ -56,22 +64,23 @@ std::string state_to_text(const PersistedState& st) {
     std::string o = "[";
     for (int i = 0; i < n; ++i) {
       if (i) o += ", ";
-      o += as_int ? fmt::format("{}", static_cast<long>(a[us(i)])) : fmt::format("{:.17g}", static_cast<double>(a[us(i)]));
+      o += as_int ? fmt::format("{}", static_cast<long>(a[us(i)]))
+                  : fmt::format("{:.17g}", static_cast<double>(a[us(i)]));
     }
     return o + "]";
   };
   std::array<int, control::kMaxGates> modes{};
   for (int g = 0; g < st.n_gates; ++g) modes[us(g)] = static_cast<int>(st.gate_mode[us(g)]);
   std::string t = "# acequia persisted state; written by the firmware, checksummed: do not edit\n";
-  t += fmt::format("version = {}\nconfig_hash = \"{}\"\nsaved_unix_s = {:.17g}\n", kStateVersion, st.config_hash,
-                   st.saved_unix_s);
+  t += fmt::format("version = {}\nconfig_hash = \"{}\"\nsaved_unix_s = {:.17g}\n", kStateVersion,
+                   st.config_hash, st.saved_unix_s);
   t += fmt::format("n_pools = {}\nn_gates = {}\nbox_mode = {}\nbox_faults = {}\n", st.n_pools, st.n_gates,
                    static_cast<int>(st.box_mode), st.box_faults);
   t += fmt::format("setpoint_m = {}\nlevel_faults = {}\n", list(st.setpoint_m, st.n_pools, false),
                    list(st.level_faults, st.n_pools, true));
-  t += fmt::format("gate_mode = {}\nmanual_m = {}\nlast_opening_m = {}\ngate_faults = {}\n", list(modes, st.n_gates, true),
-                   list(st.manual_m, st.n_gates, false), list(st.last_opening_m, st.n_gates, false),
-                   list(st.gate_faults, st.n_gates, true));
+  t += fmt::format("gate_mode = {}\nmanual_m = {}\nlast_opening_m = {}\ngate_faults = {}\n",
+                   list(modes, st.n_gates, true), list(st.manual_m, st.n_gates, false),
+                   list(st.last_opening_m, st.n_gates, false), list(st.gate_faults, st.n_gates, true));
   t += fmt::format("{}sha256 = \"{}\"\n", kSum + 1, config::sha256_hex(t));
   return t;
 }
@@ -112,8 +121,8 @@ bool write_state(const std::string& path, const PersistedState& st, std::string*
   return true;
 }
 
-StateLoad read_state(const std::string& path, const std::string& config_hash, double now_unix_s, double max_age_s,
-                     PersistedState* out, std::string* why) {
+StateLoad read_state(const std::string& path, const std::string& config_hash, double now_unix_s,
+                     double max_age_s, PersistedState* out, std::string* why) {
   std::ifstream f(path, std::ios::binary);
   if (!f) {
     *why = "no state file";
@@ -153,7 +162,8 @@ StateLoad read_state(const std::string& path, const std::string& config_hash, do
     }
     st.n_pools = static_cast<int>(r.integer(root, "n_pools", ""));
     st.n_gates = static_cast<int>(r.integer(root, "n_gates", ""));
-    if (st.n_pools < 1 || st.n_pools > control::kMaxPools || st.n_gates < 1 || st.n_gates > control::kMaxGates) {
+    if (st.n_pools < 1 || st.n_pools > control::kMaxPools || st.n_gates < 1 ||
+        st.n_gates > control::kMaxGates) {
       *why = "dimensions out of range";
       return StateLoad::kMismatch;
     }

@@ -32,6 +32,7 @@ enum class EventKind : std::uint8_t {
   kGateFault,    // gate: the actuator reports a fault (and stops)
   kGateLocal,    // gate: switched to local/manual at the actuator (ignores commands)
   kGateRemote,   // gate: back to remote
+  kHalHang,      // the next read blocks for value [s] of wall time (a hung driver; tests the watchdog)
 };
 // Whether an event kind addresses a gate (else a pool).
 bool is_gate_event(EventKind k) noexcept;
@@ -99,6 +100,7 @@ class SimCanal final : public hal::Hal {
   std::array<std::int64_t, hal::kMaxPools> stamp_{};
   std::array<PlantEvent, kMaxEvents> events_{};
   int n_events_ = 0, next_event_ = 0;
+  double hang_s_ = 0.0;
   std::mt19937_64 rng_;
   std::normal_distribution<double> noise_{0.0, 1.0};
   hal::Health health_{};

@@ -65,8 +65,9 @@ struct TimingStats {
   std::uint64_t overruns = 0, skipped_periods = 0;
   std::uint32_t consecutive_overruns = 0;
   double last_tick_s = 0.0, max_tick_s = 0.0;
-  double max_phase_s[4] = {0, 0, 0, 0};  // read, estimate+supervise, control, write
-  std::array<std::uint64_t, 8> hist{};   // tick time: <10us, <100us, <1ms, <10ms, <100ms, <1s, <10s, more
+  double last_wake_latency_s = 0.0, max_wake_latency_s = 0.0;  // wake-up after the deadline
+  double max_phase_s[4] = {0, 0, 0, 0};                        // read, estimate+supervise, control, write
+  std::array<std::uint64_t, 8> hist{};  // tick time: <10us, <100us, <1ms, <10ms, <100ms, <1s, <10s, more
 };
 
 struct Snapshot {
@@ -104,7 +105,7 @@ class ControlLoop {
   void set_setpoint_m(int pool, double level_m, double ramp_m_s = 0.0) noexcept;
   void set_law(control::Law law) noexcept;
   // RT-safe: the scheduler reports each tick's duration and whether it overran.
-  void note_timing(double tick_s, bool overran, std::uint64_t skipped) noexcept;
+  void note_timing(double tick_s, bool overran, std::uint64_t skipped, double wake_latency_s = 0.0) noexcept;
   // Start-up: re-latch faults from a persisted state (they stay until an operator re-arms).
   void restore_faults(const std::uint16_t* level, const std::uint16_t* gate, std::uint16_t box) noexcept {
     for (int p = 0; p < n_pools_; ++p) sup_.restore_latched(p, -1, level[p]);

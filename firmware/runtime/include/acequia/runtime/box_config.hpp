@@ -29,8 +29,8 @@ struct BoxConfig {
   int cpu = -1;          // -1: no affinity
   // logging and telemetry
   std::string log_level = "info";
-  std::string action_log = "actions.log";    // relative to log_dir
-  std::string telemetry = "telemetry.csv";   // relative to log_dir; empty: off
+  std::string action_log = "actions.log";   // relative to log_dir
+  std::string telemetry = "telemetry.csv";  // relative to log_dir; empty: off
   std::string log_dir = ".";
   long telemetry_max_bytes = 16L << 20;
   int telemetry_files = 4;
@@ -50,7 +50,7 @@ struct Loaded {
   control::PlantModel site;
   std::unique_ptr<control::Gains> gains;
   std::unique_ptr<config::Scenario> scenario;
-  std::string config_hash;  // sha256 over config, site and gains texts (persisted state must match)
+  std::string config_hash;  // sha256 over the site and gains texts (persisted state must match)
 };
 
 Loaded load_box(const std::string& path);  // throws config::ConfigError

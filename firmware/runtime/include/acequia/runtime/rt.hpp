@@ -8,8 +8,8 @@
 
 namespace acequia::runtime {
 
-std::int64_t mono_ns() noexcept;       // CLOCK_MONOTONIC
-double wall_unix_s() noexcept;         // CLOCK_REALTIME (for stamps in files only)
+std::int64_t mono_ns() noexcept;  // CLOCK_MONOTONIC
+double wall_unix_s() noexcept;    // CLOCK_REALTIME (for stamps in files only)
 // Sleeps until an absolute CLOCK_MONOTONIC time; returns early (false) if a signal arrived.
 bool sleep_until_ns(std::int64_t t_ns) noexcept;
 

@@ -24,7 +24,8 @@ using SnapshotBus = loop::Seqlock<loop::Snapshot>;
 
 class Logger {
  public:
-  Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus, std::shared_ptr<spdlog::logger> log);
+  Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
+         std::shared_ptr<spdlog::logger> log);
   ~Logger();
   void start();
   void stop();  // drains what is left, saves the state once more
@@ -49,7 +50,8 @@ class Logger {
 
 class ControlServer {
  public:
-  ControlServer(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus, std::shared_ptr<spdlog::logger> log);
+  ControlServer(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
+                std::shared_ptr<spdlog::logger> log);
   ~ControlServer();
   bool start(std::string* err);
   void stop();

@@ -28,14 +28,15 @@ struct PersistedState {
   std::uint16_t box_faults = 0;
 };
 
-PersistedState state_from_snapshot(const loop::Snapshot& s, const std::string& config_hash, double now_unix_s);
+PersistedState state_from_snapshot(const loop::Snapshot& s, const std::string& config_hash,
+                                   double now_unix_s);
 std::string state_to_text(const PersistedState& st);
 // Atomic write; returns false with *err on failure (the old file stays).
 bool write_state(const std::string& path, const PersistedState& st, std::string* err);
 
 enum class StateLoad { kOk, kMissing, kTorn, kMismatch, kStale };
 const char* state_load_name(StateLoad s) noexcept;
-StateLoad read_state(const std::string& path, const std::string& config_hash, double now_unix_s, double max_age_s,
-                     PersistedState* out, std::string* why);
+StateLoad read_state(const std::string& path, const std::string& config_hash, double now_unix_s,
+                     double max_age_s, PersistedState* out, std::string* why);
 
 }  // namespace acequia::runtime

@@ -1,0 +1,281 @@
+#!/usr/bin/env python3
+"""End-to-end tests of the firmware executable `acequia` and of `acequiactl`, against the simulated
+canal in real time at a time scale: bad configurations, SIGTERM mid-move, restart with torn, stale,
+mismatched and valid state files, the systemd notification protocol (READY, WATCHDOG, and WATCHDOG
+stopping when the loop stalls), and a wall-clock jump (libfaketime)."""
+import hashlib
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import unittest
+
+BIN = os.environ.get("ACEQUIA_BIN", "build/firmware")
+SRC = os.environ.get("ACEQUIA_SRC", os.getcwd())
+SITE = os.path.join(SRC, "deploy", "sites", "pac-upc")
+ACEQUIA = os.path.join(BIN, "acequia")
+CTL = os.path.join(BIN, "acequiactl")
+
+
+def base_config(d, extra="", scale=20.0, gates="", scenario=None):
+    sc = f'scenario = "{scenario}"\n' if scenario else ""
+    return f"""[site]
+file = "{SITE}/site.toml"
+gains = "{SITE}/gains.toml"
+[hal]
+kind = "sim"
+time_scale = {scale}
+{sc}[realtime]
+priority = 0
+lock_memory = false
+[logging]
+directory = "{d}/log"
+[state]
+directory = "{d}/state"
+{gates}{extra}"""
+
+
+class Box:
+    """A running acequia in a temporary folder."""
+
+    def __init__(self, d, cfg_text, env=None, prefix=None):
+        self.d = d
+        self.cfg = os.path.join(d, "acequia.toml")
+        with open(self.cfg, "w") as f:
+            f.write(cfg_text)
+        self.sock = os.path.join(d, "state", "acequia.sock")
+        self.logf = open(os.path.join(d, "run.log"), "w")
+        e = dict(os.environ)
+        e.update(env or {})
+        self.p = subprocess.Popen((prefix or []) + [ACEQUIA, "run", "--config", self.cfg], stdout=self.logf,
+                                  stderr=subprocess.STDOUT, env=e)
+        t0 = time.time()
+        while not os.path.exists(self.sock):
+            if time.time() - t0 > 10 or self.p.poll() is not None:
+                raise AssertionError("acequia did not come up:\n" + self.log())
+            time.sleep(0.05)
+
+    def ctl(self, *args):
+        r = subprocess.run([CTL, "--socket", self.sock] + list(args), capture_output=True, text=True, timeout=20)
+        return r.returncode, r.stdout + r.stderr
+
+    def status(self):
+        rc, out = self.ctl("status")
+        assert rc == 0, out
+        return out
+
+    def stop(self, timeout=5.0):
+        self.p.send_signal(signal.SIGTERM)
+        t0 = time.time()
+        rc = self.p.wait(timeout=timeout)
+        self.logf.close()
+        return rc, time.time() - t0
+
+    def log(self):
+        if not self.logf.closed:
+            self.logf.flush()
+        with open(os.path.join(self.d, "run.log")) as f:
+            return f.read()
+
+
+def reseal(text):
+    pos = text.rfind("\n[checksum]\n")
+    body = text[: pos + 1]
+    return body + "[checksum]\nsha256 = \"" + hashlib.sha256(body.encode()).hexdigest() + "\"\n"
+
+
+class Firmware(unittest.TestCase):
+    def setUp(self):
+        self.d = tempfile.mkdtemp(prefix="acequia_fw_")
+
+    def tearDown(self):
+        shutil.rmtree(self.d, ignore_errors=True)
+
+    def check(self, text):
+        p = os.path.join(self.d, "c.toml")
+        with open(p, "w") as f:
+            f.write(text)
+        r = subprocess.run([ACEQUIA, "check", "--config", p], capture_output=True, text=True, timeout=60)
+        return r.returncode, r.stdout + r.stderr, p
+
+    def test_check_prints_a_summary(self):
+        rc, out, _ = self.check(base_config(self.d))
+        self.assertEqual(rc, 0, out)
+        self.assertIn("valid", out)
+        self.assertIn("3 pools, 3 gates", out)
+        self.assertIn("fault action: hold position, stop motor", out)
+
+    def test_bad_configurations_are_refused_naming_file_and_key(self):
+        good = base_config(self.d)
+        bad_site = os.path.join(self.d, "site_other.toml")
+        with open(os.path.join(SITE, "site.toml")) as f:
+            other = f.read().replace("tau_s = 45.0", "tau_s = 46.0")
+        with open(bad_site, "w") as f:
+            f.write(other)
+        trunc = os.path.join(self.d, "gains_trunc.toml")
+        with open(os.path.join(SITE, "gains.toml")) as f:
+            g = f.read()
+        with open(trunc, "w") as f:
+            f.write(g[: len(g) // 3])
+        cases = [
+            ("unknown key", good + "[loop]\nspeed = 3\n", "loop.speed is not a known key"),
+            ("wrong type", good.replace("priority = 0", 'priority = "high"'), "realtime.priority must be an integer"),
+            ("out of range", good.replace("time_scale = 20.0", "time_scale = 0"), "hal.time_scale must be in"),
+            ("missing file", good.replace(f"{SITE}/site.toml", "/nonexistent/site.toml"), "/nonexistent/site.toml: cannot open file"),
+            ("gains for another model", good.replace(f"{SITE}/site.toml", bad_site), "provenance.model_hash"),
+            ("truncated gains", good.replace(f"{SITE}/gains.toml", trunc), "checksum"),
+            ("control period", good + "[loop]\ncontrol_period_s = 5.0\n", "dimensions.ts_s is 10 s"),
+            ("sensor period", good + "[loop]\nsensor_period_s = 2.0\n", "loop.sensor_period_s is 2 s"),
+            ("preset outside travel", good + '[[gates]]\nfault_action = "preset"\npreset_opening_m = 0.9\n'
+             '[[gates]]\n[[gates]]\n', "gates[0].preset_opening_m must lie within"),
+            ("socket open to others", good + "[control]\nsocket_mode = 0o666\n", "control.socket_mode"),
+            ("unknown HAL", good.replace('kind = "sim"', 'kind = "profibus"'), "hal.kind 'profibus' is not available"),
+        ]
+        for what, text, expect in cases:
+            with self.subTest(what):
+                rc, out, p = self.check(text)
+                self.assertEqual(rc, 2, out)
+                self.assertIn(expect, out)
+                named = [p, "/nonexistent", trunc, os.path.join(SITE, "gains.toml")]
+                self.assertTrue(any(n in out for n in named), out)
+        # run with a bad config: refused before anything exists, no gate commanded
+        p = os.path.join(self.d, "bad_run.toml")
+        with open(p, "w") as f:
+            f.write(cases[0][1])
+        r = subprocess.run([ACEQUIA, "run", "--config", p], capture_output=True, text=True, timeout=30)
+        self.assertEqual(r.returncode, 2)
+        self.assertFalse(os.path.exists(os.path.join(self.d, "state")), "a refused config must not start anything")
+
+    def test_sigterm_mid_move_stops_motors_persists_and_exits_0(self):
+        b = Box(self.d, base_config(self.d, scale=50.0))
+        rc, out = b.ctl("setpoint", "1", "0.90")
+        self.assertEqual((rc, out.strip()), (0, "ok"))
+        time.sleep(1.0)  # 50 s of plant time: the gates are on their way
+        st = b.status()
+        self.assertRegex(st, r"gate 1 .*driven-by gpc-gpi")
+        rc, took = b.stop()
+        self.assertEqual(rc, 0, b.log())
+        self.assertLess(took, 5.0)
+        self.assertIn("stopped on signal 15", b.log())
+        with open(os.path.join(self.d, "log", "actions.log")) as f:
+            last = f.read().strip().splitlines()[-3:]
+        self.assertTrue(all("reason=stop" in l for l in last), last)
+        with open(os.path.join(self.d, "state", "state.toml")) as f:
+            state = f.read()
+        self.assertIn("[checksum]", state)
+        self.assertRegex(state, r"setpoint_m = \[0\.9")
+
+    def _state_run(self, state_text):
+        os.makedirs(os.path.join(self.d, "state"), exist_ok=True)
+        if state_text is not None:
+            with open(os.path.join(self.d, "state", "state.toml"), "w") as f:
+                f.write(state_text)
+        b = Box(self.d, base_config(self.d, scale=5.0))
+        time.sleep(0.5)
+        st = b.status()
+        rc, _ = b.stop()
+        self.assertEqual(rc, 0)
+        return b.log(), st
+
+    def _saved_state(self):
+        b = Box(self.d, base_config(self.d, scale=50.0))
+        self.assertEqual(b.ctl("setpoint", "2", "0.87")[0], 0)
+        self.assertEqual(b.ctl("manual", "3", "0.33")[0], 0)
+        b.stop()
+        with open(os.path.join(self.d, "state", "state.toml")) as f:
+            return f.read()
+
+    def test_restart_with_valid_torn_stale_and_mismatched_state(self):
+        saved = self._saved_state()
+        log, st = self._state_run(saved)
+        self.assertIn("restored", log)
+        self.assertRegex(st, r"pool 2 .*target 0\.8700")
+        self.assertRegex(st, r"gate 3 .*mode manual")
+        log, st = self._state_run(saved[: len(saved) // 2])
+        self.assertIn("not used (torn", log)
+        self.assertRegex(st, r"pool 2 .*target 0\.8000")
+        stale = reseal(re.sub(r"saved_unix_s = [0-9.e+]+", "saved_unix_s = 1000.0", saved))
+        log, _ = self._state_run(stale)
+        self.assertIn("not used (stale", log)
+        other = reseal(re.sub(r'config_hash = "[0-9a-f]+"', 'config_hash = "00"', saved))
+        log, _ = self._state_run(other)
+        self.assertIn("not used (mismatched", log)
+        # Latched faults survive a restart: the gate stays stopped until an operator re-arms.
+        faulted = reseal(re.sub(r"gate_faults = \[0, 0, 0\]", "gate_faults = [1, 0, 0]", saved))
+        log, st = self._state_run(faulted)
+        self.assertRegex(st, r"gate 1 .*driven-by fault-hold .*faults stall")
+
+    def test_notify_ready_watchdog_and_watchdog_stops_when_the_loop_stalls(self):
+        ns = os.path.join(self.d, "notify.sock")
+        srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        srv.bind(ns)
+        srv.settimeout(0.1)
+        sc = os.path.join(self.d, "hang.toml")
+        with open(sc, "w") as f:
+            # At plant time 30 s (3 s of wall time at 10x) the HAL blocks for 2.5 s of wall time.
+            f.write('[scenario]\nname = "hang"\nduration_s = 600\n[[events]]\nt_s = 30.0\nkind = "hal_hang"\n'
+                    'pool = 1\nvalue = 2.5\n')
+        b = Box(self.d, base_config(self.d, scale=10.0, scenario=sc),
+                env={"NOTIFY_SOCKET": ns, "WATCHDOG_USEC": "300000"})
+        msgs = []
+        t0 = time.time()
+        while time.time() - t0 < 8.0:
+            try:
+                m = srv.recv(4096).decode()
+                msgs.append((time.time() - t0, m))
+            except socket.timeout:
+                pass
+        rc, _ = b.stop()
+        try:
+            while True:
+                msgs.append((time.time() - t0, srv.recv(4096).decode()))
+        except socket.timeout:
+            pass
+        self.assertEqual(rc, 0)
+        self.assertTrue(any("READY=1" in m for _, m in msgs), msgs[:3])
+        dogs = [t for t, m in msgs if "WATCHDOG=1" in m]
+        self.assertGreater(len(dogs), 10)
+        gaps = [b2 - a for a, b2 in zip(dogs, dogs[1:])]
+        self.assertGreater(max(gaps), 1.5, "WATCHDOG kept coming while the loop was stalled")
+        stall_end = dogs[gaps.index(max(gaps)) + 1]
+        self.assertTrue(any(t > stall_end + 0.5 for t in dogs), "WATCHDOG did not resume after the stall")
+        self.assertTrue(any("STOPPING=1" in m for _, m in msgs))
+        self.assertIn("overrun", b.log())
+
+    @unittest.skipUnless(shutil.which("faketime"), "faketime not installed")
+    def test_wall_clock_jump_changes_nothing(self):
+        tsf = os.path.join(self.d, "faketime.rc")
+        with open(tsf, "w") as f:
+            f.write("+0\n")
+        lib = subprocess.run(["sh", "-c", "ls /usr/lib/*/faketime/libfaketime.so.1 | head -1"], capture_output=True,
+                             text=True).stdout.strip()
+        env = {"LD_PRELOAD": lib, "FAKETIME_TIMESTAMP_FILE": tsf, "FAKETIME_NO_CACHE": "1", "DONT_FAKE_MONOTONIC": "1"}
+        b = Box(self.d, base_config(self.d, scale=10.0), env=env)
+
+        def tick():
+            return int(re.search(r"^tick (\d+)", b.status()).group(1))
+
+        time.sleep(1.0)
+        t1, w1 = tick(), time.monotonic()
+        with open(tsf, "w") as f:
+            f.write("+1d\n")  # the wall clock jumps a day ahead (an NTP step)
+        time.sleep(1.0)
+        with open(tsf, "w") as f:
+            f.write("-2h\n")  # and back behind where it was
+        time.sleep(1.0)
+        t2, w2 = tick(), time.monotonic()
+        st = b.status()
+        rc, _ = b.stop()
+        self.assertEqual(rc, 0)
+        rate = (t2 - t1) / (w2 - w1)
+        self.assertAlmostEqual(rate, 10.0, delta=1.5)  # 10 ticks per second at 10x, jumps or not
+        self.assertRegex(st, r"overruns 0 skipped 0")
+
+
+if __name__ == "__main__":
+    unittest.main(verbosity=2)

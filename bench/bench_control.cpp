@@ -12,7 +12,9 @@
 #include "acequia/config/site.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/control/design.hpp"
+#include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/sim_runner.hpp"
+#include "acequia/sim_hal/sim_canal.hpp"
 
 using namespace acequia;
 
@@ -110,6 +112,37 @@ static void BM_SimulateOneHour(benchmark::State& st) {
 }
 BENCHMARK(BM_SimulateOneHour)->Unit(benchmark::kMillisecond);
 
+// The firmware's full tick (commands, read, supervision, estimate, control every 10th, limits,
+// write, events) against the simulated canal, plus the canal's own 10 fine steps per tick;
+// BM_CanalOnly measures those steps alone so the difference is the tick.
+static void BM_FullTickPlusCanal(benchmark::State& st) {
+  World& w = world();
+  auto sim = std::make_unique<sim_hal::SimCanal>();
+  auto lp = std::make_unique<loop::ControlLoop>();
+  std::string err;
+  if (!sim->configure(w.site, {}, {}, &err) ||
+      !lp->init(w.site, *w.gains, *sim, control::Law::kGpcGpi, &err) || !lp->start(&err))
+    st.SkipWithError(err.c_str());
+  lp->set_setpoint_m(0, 0.85);
+  loop::Event e;
+  for (auto _ : st) {
+    lp->tick();
+    for (int k = 0; k < 10; ++k) sim->advance();
+    while (lp->events().pop(&e)) benchmark::DoNotOptimize(e);
+  }
+}
+BENCHMARK(BM_FullTickPlusCanal);
+
+static void BM_CanalOnly(benchmark::State& st) {
+  World& w = world();
+  auto sim = std::make_unique<sim_hal::SimCanal>();
+  std::string err;
+  if (!sim->configure(w.site, {}, {}, &err)) st.SkipWithError(err.c_str());
+  for (auto _ : st)
+    for (int k = 0; k < 10; ++k) sim->advance();
+}
+BENCHMARK(BM_CanalOnly);
+
 // Prints the ratio against the baseline measured in this same run.
 class RatioReporter : public benchmark::ConsoleReporter {
  public:
@@ -122,6 +155,8 @@ class RatioReporter : public benchmark::ConsoleReporter {
     ConsoleReporter::Finalize();
     auto t = [&](const char* n) { return times_.count(n) ? times_[n] : 0.0; };
     const double naive = t("BM_GpcMove_NaiveOnlineSolve"), fast = t("BM_GpcMove_StaticGains");
+    const double full = t("BM_FullTickPlusCanal"), canal = t("BM_CanalOnly");
+    if (full > 0 && canal > 0) fmt::print("\nFull firmware tick (loop only): {:.3g} ns\n", full - canal);
     if (naive > 0 && fast > 0)
       fmt::print(
           "\nGPC move from static gains vs naive online solve (same process): {:.1f}x faster "

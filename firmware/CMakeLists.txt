@@ -20,7 +20,7 @@ find_package(PkgConfig REQUIRED)
 pkg_check_modules(SYSTEMD REQUIRED IMPORTED_TARGET libsystemd)
 find_package(Threads REQUIRED)
 add_library(acequia_runtime runtime/src/box_config.cpp runtime/src/state_file.cpp runtime/src/rt.cpp
-  runtime/src/services.cpp)
+  runtime/src/services.cpp runtime/src/schedule.cpp)
 target_include_directories(acequia_runtime PUBLIC runtime/include)
 target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_config spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
   PRIVATE fmt::fmt acequia_warnings)

@@ -247,6 +247,30 @@ class Firmware(unittest.TestCase):
         self.assertTrue(any("STOPPING=1" in m for _, m in msgs))
         self.assertIn("overrun", b.log())
 
+    def test_schedule_telemetry_rotation_and_status(self):
+        sched = os.path.join(self.d, "schedule.csv")
+        with open(sched, "w") as f:
+            f.write("t_s,pool,level_m,ramp_m_s\n20,1,0.84,0.001\n40,3,0.82\n")
+        extra = f'[loop]\nschedule = "{sched}"\n'
+        text = base_config(self.d, scale=50.0).replace("[logging]\n", "[logging]\ntelemetry_max_bytes = 4096\n")
+        b = Box(self.d, text + extra)
+        time.sleep(1.5)  # 75 s of plant time
+        st = b.status()
+        rc, _ = b.stop()
+        self.assertEqual(rc, 0)
+        self.assertRegex(st, r"pool 1 .*target 0\.8400")
+        self.assertRegex(st, r"pool 3 .*target 0\.8200")
+        self.assertRegex(st, r"phases max \[us\]: read [0-9.]+ supervise")
+        self.assertIn("schedule: pool 1 setpoint 0.8400 m", b.log())
+        self.assertTrue(os.path.exists(os.path.join(self.d, "log", "telemetry.csv.1")), "telemetry was not rotated")
+        self.assertLessEqual(os.path.getsize(os.path.join(self.d, "log", "telemetry.csv")), 4096 + 512)
+        # A schedule that leaves the sensor range is refused at start-up, naming file and line.
+        with open(sched, "w") as f:
+            f.write("10,1,0.84\n20,2,7.0\n")
+        rc, out, _ = self.check(text + extra)
+        self.assertEqual(rc, 2)
+        self.assertIn(f"{sched}:2: level_m must lie in the sensor range", out)
+
     @unittest.skipUnless(shutil.which("faketime"), "faketime not installed")
     def test_wall_clock_jump_changes_nothing(self):
         tsf = os.path.join(self.d, "faketime.rc")

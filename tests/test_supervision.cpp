@@ -270,3 +270,18 @@ TEST(Commands, ModesRampsAndRefusals) {
   EXPECT_EQ(refused, 4);
   EXPECT_GE(accepted, 4);
 }
+
+// The loop never waits for its logger: with nobody draining the event ring it keeps ticking, and
+// the events it could not hand over are counted, not waited for.
+TEST(Logging, FullEventRingDropsAndCountsNeverBlocks) {
+  Rig r({});
+  r.run_until(1200.0);  // 1200 ticks, 3 gate-command events every 10 s plus more: nobody drains
+  for (int i = 0; i < 2000; ++i) r.lp->set_setpoint_m(0, 0.80 + 1e-6 * (i % 7));  // 2000 more events
+  r.run_until(1201.0);
+  EXPECT_EQ(r.snap().tick, 1201u);
+  EXPECT_GT(r.snap().events_dropped, 0u);
+  std::size_t n = 0;
+  loop::Event e;
+  while (r.lp->events().pop(&e)) ++n;
+  EXPECT_EQ(n, 1024u);  // the ring's capacity: everything beyond was dropped and counted
+}

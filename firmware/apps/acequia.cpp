@@ -16,6 +16,7 @@
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/realtime_sim.hpp"
 #include "acequia/runtime/rt.hpp"
+#include "acequia/runtime/schedule.hpp"
 #include "acequia/runtime/services.hpp"
 #include "acequia/runtime/state_file.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
@@ -181,6 +182,7 @@ int main(int argc, char** argv) {
         lp->submit(c);
       }
       lp->restore_faults(st.level_faults.data(), st.gate_faults.data(), st.box_faults);
+      lp->restore_disturbance(st.disturbance_rate_m_s.data());
     } else {
       log->info("state {}: not used ({}: {}); starting from the configuration", sp,
                 runtime::state_load_name(r), why);
@@ -194,6 +196,10 @@ int main(int argc, char** argv) {
   runtime::ControlServer server(L, *lp, bus, log);
   if (!server.start(&err)) log->warn("{}: the operator socket is off", err);
   runtime::Notifier notifier(bus);
+  runtime::ScheduleRunner schedule(
+      L.schedule, *lp, [&] { return 1e-9 * static_cast<double>(loop_now()); }, log);
+  if (!L.schedule.empty()) log->info("schedule {}: {} setpoint changes", L.cfg.schedule, L.schedule.size());
+  lp->set_phase_clock(&runtime::mono_ns);
 
   const double period_real_s = L.gains->sensor_period_s / L.cfg.time_scale;
   if (!virtual_time && !no_rt) {
@@ -207,6 +213,7 @@ int main(int argc, char** argv) {
             virtual_time ? 0.0 : L.cfg.time_scale, period_real_s);
   notifier.ready(fmt::format("running site {}", L.site.site_name));
   notifier.start_watchdog(period_real_s);
+  schedule.start();
 
   // ---- the loop ----
   const auto period_ns = static_cast<std::int64_t>(std::llround(period_real_s * 1e9));
@@ -238,6 +245,7 @@ int main(int argc, char** argv) {
   }
   // ---- shutdown: stop motors, persist, tell systemd ----
   notifier.stopping();
+  schedule.stop();
   lp->safe_stop();
   bus.publish(lp->snapshot());
   server.stop();

@@ -284,12 +284,15 @@ void ControlLoop::safe_stop() noexcept {
 }
 
 void ControlLoop::tick(std::int64_t now_ns) noexcept {
+  auto clk = [this]() noexcept -> std::int64_t { return phase_clock_ != nullptr ? phase_clock_() : 0; };
+  const std::int64_t t_start = clk();
   // commands
   Command c;
   while (commands_.pop(&c)) apply(c);
   // read
   if (hal_->read_inputs(in_) == hal::Status::kError) ++snap_.hal_errors;  // counters stall: stale later
   now_ns_ = now_ns != 0 ? now_ns : in_.stamp_ns;
+  const std::int64_t t_read = clk();
   // validate and supervise
   for (int g = 0; g < n_gates_; ++g) {
     const std::size_t i = idx(g);
@@ -383,9 +386,11 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
       }
     }
   }
+  const std::int64_t t_est = clk();
   // control + limit, every Ts
   const bool control_tick = (snap_.tick % static_cast<std::uint64_t>(m_)) == 0;
   if (control_tick) ctl_.on_control(w_dev_.data(), dir_.data(), u_dev_.data());
+  const std::int64_t t_ctl = clk();
   // write: every tick, so an actuator with a loss-of-signal timer keeps seeing us
   out_.stamp_ns = now_ns_;
   for (int g = 0; g < n_gates_; ++g) {
@@ -401,6 +406,12 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
       emit(EventKind::kGateCommand, g, static_cast<std::uint32_t>(gsn.reason), gsn.command_m, gsn.position_m);
   }
   if (hal_->write_outputs(out_) == hal::Status::kError) ++snap_.hal_errors;
+  if (phase_clock_ != nullptr) {
+    const std::int64_t t_end = clk();
+    const std::int64_t ph[4] = {t_read - t_start, t_est - t_read, t_ctl - t_est, t_end - t_ctl};
+    for (int i = 0; i < 4; ++i)
+      snap_.timing.max_phase_s[i] = std::max(snap_.timing.max_phase_s[i], static_cast<double>(ph[i]) * 1e-9);
+  }
   // snapshot
   for (int p = 0; p < n_pools_; ++p) {
     snap_.pools[idx(p)].residual_m = ctl_.residual(p);

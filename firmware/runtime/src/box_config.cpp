@@ -50,7 +50,7 @@ Loaded load_box(const std::string& path) {
   const toml::table& lp = opt(r, root, "loop");
   r.allowed(lp,
             {"sensor_period_s", "control_period_s", "auto_law", "initial_mode", "max_consecutive_overruns",
-             "default_ramp_m_s", "max_ramp_m_s"},
+             "default_ramp_m_s", "max_ramp_m_s", "schedule"},
             "loop");
   c.sensor_period_s = r.number_or(lp, "sensor_period_s", "loop", 1.0);
   c.control_period_s = r.number_or(lp, "control_period_s", "loop", 10.0);
@@ -80,6 +80,9 @@ Loaded load_box(const std::string& path) {
     r.fail("loop.default_ramp_m_s", fmt::format("must be in [0, max_ramp_m_s = {}], got {}",
                                                 c.loop.max_ramp_m_s, c.loop.default_ramp_m_s));
 
+  const std::string sched = r.string_or(lp, "schedule", "loop", "");
+  if (!sched.empty()) c.schedule = config::resolve(base, sched);
+
   const toml::table& rt = opt(r, root, "realtime");
   r.allowed(rt, {"lock_memory", "priority", "cpu"}, "realtime");
   c.lock_memory = r.boolean_or(rt, "lock_memory", "realtime", true);
@@ -96,6 +99,7 @@ Loaded load_box(const std::string& path) {
   if (std::abs(L.gains->sensor_period_s - c.sensor_period_s) > 1e-12)
     r.fail("loop.sensor_period_s", fmt::format("is {} s, the gains file {} was designed for {} s",
                                                c.sensor_period_s, c.gains_path, L.gains->sensor_period_s));
+  if (!c.schedule.empty()) L.schedule = load_schedule(c.schedule, L.site, c.loop.max_ramp_m_s);
   if (!c.sim_scenario.empty()) {
     L.scenario = std::make_unique<config::Scenario>(config::load_scenario(c.sim_scenario));
     config::check_scenario(*L.scenario, L.site);

@@ -53,9 +53,12 @@ std::string format_status(const loop::Snapshot& s, const control::PlantModel& si
   std::string o = fmt::format("tick {} mode {} box-faults {} commands {} events-dropped {}\n", s.tick,
                               loop::mode_name(s.box_mode), s.box_faults == 0 ? "-" : "overrun", s.commands,
                               s.events_dropped);
-  o +=
-      fmt::format("timing: last {:.1f} us max {:.1f} us overruns {} skipped {}\n", 1e6 * s.timing.last_tick_s,
-                  1e6 * s.timing.max_tick_s, s.timing.overruns, s.timing.skipped_periods);
+  o += fmt::format("timing: last {:.1f} us max {:.1f} us overruns {} skipped {} wake-latency max {:.1f} us\n",
+                   1e6 * s.timing.last_tick_s, 1e6 * s.timing.max_tick_s, s.timing.overruns,
+                   s.timing.skipped_periods, 1e6 * s.timing.max_wake_latency_s);
+  o += fmt::format("phases max [us]: read {:.1f} supervise+estimate {:.1f} control {:.1f} write {:.1f}\n",
+                   1e6 * s.timing.max_phase_s[0], 1e6 * s.timing.max_phase_s[1],
+                   1e6 * s.timing.max_phase_s[2], 1e6 * s.timing.max_phase_s[3]);
   for (int p = 0; p < s.n_pools; ++p) {
     const auto& ps = s.pools[us(p)];
     o += fmt::format(

@@ -49,6 +49,7 @@ PersistedState state_from_snapshot(const loop::Snapshot& s, const std::string& c
   for (int p = 0; p < s.n_pools; ++p) {
     st.setpoint_m[us(p)] = s.pools[us(p)].target_m;
     st.level_faults[us(p)] = s.pools[us(p)].faults;
+    st.disturbance_rate_m_s[us(p)] = s.pools[us(p)].disturbance_rate_m_s;
   }
   for (int g = 0; g < s.n_gates; ++g) {
     st.gate_mode[us(g)] = s.gates[us(g)].mode;
@@ -76,8 +77,9 @@ std::string state_to_text(const PersistedState& st) {
                    st.config_hash, st.saved_unix_s);
   t += fmt::format("n_pools = {}\nn_gates = {}\nbox_mode = {}\nbox_faults = {}\n", st.n_pools, st.n_gates,
                    static_cast<int>(st.box_mode), st.box_faults);
-  t += fmt::format("setpoint_m = {}\nlevel_faults = {}\n", list(st.setpoint_m, st.n_pools, false),
-                   list(st.level_faults, st.n_pools, true));
+  t += fmt::format("setpoint_m = {}\nlevel_faults = {}\ndisturbance_rate_m_s = {}\n",
+                   list(st.setpoint_m, st.n_pools, false), list(st.level_faults, st.n_pools, true),
+                   list(st.disturbance_rate_m_s, st.n_pools, false));
   t += fmt::format("gate_mode = {}\nmanual_m = {}\nlast_opening_m = {}\ngate_faults = {}\n",
                    list(modes, st.n_gates, true), list(st.manual_m, st.n_gates, false),
                    list(st.last_opening_m, st.n_gates, false), list(st.gate_faults, st.n_gates, true));
@@ -171,19 +173,22 @@ StateLoad read_state(const std::string& path, const std::string& config_hash, do
     st.box_faults = static_cast<std::uint16_t>(r.integer(root, "box_faults", ""));
     const auto sp = r.numbers(root, "setpoint_m", "");
     const auto lf = r.integers(root, "level_faults", "");
+    const auto dr = r.numbers(root, "disturbance_rate_m_s", "");
     const auto gm = r.integers(root, "gate_mode", "");
     const auto mm = r.numbers(root, "manual_m", "");
     const auto lo = r.numbers(root, "last_opening_m", "");
     const auto gf = r.integers(root, "gate_faults", "");
     if (static_cast<int>(sp.size()) != st.n_pools || static_cast<int>(lf.size()) != st.n_pools ||
-        static_cast<int>(gm.size()) != st.n_gates || static_cast<int>(mm.size()) != st.n_gates ||
-        static_cast<int>(lo.size()) != st.n_gates || static_cast<int>(gf.size()) != st.n_gates) {
+        static_cast<int>(dr.size()) != st.n_pools || static_cast<int>(gm.size()) != st.n_gates ||
+        static_cast<int>(mm.size()) != st.n_gates || static_cast<int>(lo.size()) != st.n_gates ||
+        static_cast<int>(gf.size()) != st.n_gates) {
       *why = "array sizes do not match";
       return StateLoad::kMismatch;
     }
     for (int p = 0; p < st.n_pools; ++p) {
       st.setpoint_m[us(p)] = sp[us(p)];
       st.level_faults[us(p)] = static_cast<std::uint16_t>(lf[us(p)]);
+      st.disturbance_rate_m_s[us(p)] = dr[us(p)];
     }
     for (int g = 0; g < st.n_gates; ++g) {
       st.gate_mode[us(g)] = static_cast<loop::Mode>(gm[us(g)] & 3);

@@ -10,6 +10,7 @@
 // winds anything up; the residual r = y - y_model is what the observers and the GPC's disturbance
 // prediction see.
 #include <array>
+#include <cmath>
 #include <cstdint>
 #include <string>
 
@@ -52,6 +53,11 @@ class Controller {
 
   // RT-safe. Restart one pool's residual and observer from a measurement (a re-armed sensor).
   void reset_pool(int p, double y) noexcept;
+
+  // Start-up: warm the period-averaged rate estimate of pool p (persisted state).
+  void restore_rate(int p, double rate) noexcept {
+    if (std::isfinite(rate)) psi_f_[idx(p)] = rate;
+  }
 
   // RT-safe. One sensor tick. valid[p] == false: that pool's observer holds (a bad value never
   // enters it) and the residual keeps its last good value.

@@ -6,6 +6,7 @@
 // init() and start() may allocate and fail; tick(), submit() and the setters are RT-safe.
 #include <array>
 #include <cstdint>
+#include <mutex>
 #include <string>
 
 #include "acequia/control/controller.hpp"
@@ -99,8 +100,19 @@ class ControlLoop {
   bool start(std::string* err) { return start(0, err); }
   // RT-safe. One sensor period; now_ns is the monotonic time of this tick (0: use the HAL stamp).
   void tick(std::int64_t now_ns = 0) noexcept;
-  // RT-safe, from any one producer thread: operator commands, applied at the next tick.
-  bool submit(const Command& c) noexcept { return commands_.push(c); }
+  // Operator commands from non-RT threads (socket, schedule), applied at the next tick. Producers
+  // are serialised by a mutex the loop never touches; the loop pops lock-free.
+  bool submit(const Command& c) noexcept {
+    std::lock_guard<std::mutex> g(submit_mu_);
+    return commands_.push(c);
+  }
+  // Optional monotonic clock for per-phase timing (the firmware sets it; simulations leave it off).
+  void set_phase_clock(std::int64_t (*clock)() noexcept) noexcept { phase_clock_ = clock; }
+  // Start-up: a persisted disturbance-rate estimate warms the observers (measurements still win
+  // for the levels and openings).
+  void restore_disturbance(const double* rate) noexcept {
+    for (int p = 0; p < n_pools_; ++p) ctl_.restore_rate(p, rate[p]);
+  }
   // RT-safe shortcuts used by simulations (applied immediately).
   void set_setpoint_m(int pool, double level_m, double ramp_m_s = 0.0) noexcept;
   void set_law(control::Law law) noexcept;
@@ -144,6 +156,8 @@ class ControlLoop {
   std::array<double, control::kMaxGates> u_dev_{}, last_pos_{};
   std::array<control::GateDirective, control::kMaxGates> dir_{};
   SpscRing<Command, 64> commands_;
+  std::mutex submit_mu_;
+  std::int64_t (*phase_clock_)() noexcept = nullptr;
   SpscRing<Event, 1024> events_;
   Snapshot snap_{};
   bool stopped_ = false;

@@ -4,6 +4,9 @@
 // operator socket. Validated whole before anything runs (ConfigError names file, key, value).
 #include <memory>
 #include <string>
+#include <vector>
+
+#include "acequia/runtime/schedule.hpp"
 
 #include "acequia/config/site.hpp"
 #include "acequia/control/gains.hpp"
@@ -23,6 +26,7 @@ struct BoxConfig {
   double sensor_period_s = 1.0;
   double control_period_s = 10.0;
   loop::LoopConfig loop{};
+  std::string schedule;  // optional setpoint schedule (CSV)
   // real time
   bool lock_memory = true;
   int rt_priority = 80;  // SCHED_FIFO priority; 0: normal scheduling
@@ -50,6 +54,7 @@ struct Loaded {
   control::PlantModel site;
   std::unique_ptr<control::Gains> gains;
   std::unique_ptr<config::Scenario> scenario;
+  std::vector<ScheduleEntry> schedule;
   std::string config_hash;  // sha256 over the site and gains texts (persisted state must match)
 };
 

@@ -20,7 +20,7 @@ struct PersistedState {
   double saved_unix_s = 0.0;  // CLOCK_REALTIME at save (for the age check only)
   int n_pools = 0, n_gates = 0;
   loop::Mode box_mode = loop::Mode::kAuto;
-  std::array<double, control::kMaxPools> setpoint_m{}, ramp_m_s{};
+  std::array<double, control::kMaxPools> setpoint_m{}, ramp_m_s{}, disturbance_rate_m_s{};
   std::array<std::uint16_t, control::kMaxPools> level_faults{};
   std::array<loop::Mode, control::kMaxGates> gate_mode{};
   std::array<double, control::kMaxGates> manual_m{}, last_opening_m{};

@@ -1,0 +1,49 @@
+#pragma once
+// Setpoint schedules: a CSV time series `t_s,pool,level_m[,ramp_m_s]` (plant seconds from start-up,
+// pool numbered from 1, absolute level). Validated whole at start-up; a thread hands each entry to
+// the loop as an operator command when its time comes (so the loop validates it once more).
+#include <atomic>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "acequia/control/model.hpp"
+#include "acequia/loop/control_loop.hpp"
+
+namespace spdlog {
+class logger;
+}
+
+namespace acequia::runtime {
+
+struct ScheduleEntry {
+  double t_s = 0.0;
+  int pool = 0;  // 0-based
+  double level_m = 0.0, ramp_m_s = 0.0;
+};
+
+// Throws config::ConfigError naming the file and the line.
+std::vector<ScheduleEntry> load_schedule(const std::string& path, const control::PlantModel& site,
+                                         double max_ramp_m_s);
+
+class ScheduleRunner {
+ public:
+  ScheduleRunner(std::vector<ScheduleEntry> entries, loop::ControlLoop& lp,
+                 std::function<double()> plant_time_s, std::shared_ptr<spdlog::logger> log);
+  ~ScheduleRunner();
+  void start();
+  void stop();
+
+ private:
+  std::vector<ScheduleEntry> e_;
+  loop::ControlLoop& lp_;
+  std::function<double()> now_;
+  std::shared_ptr<spdlog::logger> log_;
+  std::atomic<bool> stop_{false};
+  std::thread th_;
+};
+
+}  // namespace acequia::runtime

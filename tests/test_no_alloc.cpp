@@ -10,6 +10,7 @@
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/loop/control_loop.hpp"
+#include "acequia/loop/spsc.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 
 extern "C" void* __libc_malloc(std::size_t);
@@ -117,6 +118,8 @@ TEST(RealTime, NoAllocationAfterInit) {
   ASSERT_TRUE(lp->init(site, *gains, *sim, control::Law::kGpcGpi, &err)) << err;
   ASSERT_TRUE(lp->start(&err)) << err;
 
+  auto bus = std::make_unique<loop::Seqlock<loop::Snapshot>>();
+  loop::Event ev_out;
   const long ticks = 100000;
   const control::Law laws[] = {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi,
                                control::Law::kHold};
@@ -126,6 +129,17 @@ TEST(RealTime, NoAllocationAfterInit) {
       lp->set_setpoint_m(static_cast<int>((i / 3000) % 3), 0.8 + 0.05 * static_cast<double>((i / 3000) % 2));
     if (i % 7000 == 0) lp->set_law(laws[(i / 7000) % 4]);
     lp->tick();
+    // What the firmware's loop thread does besides the tick: timing, snapshot publication, and an
+    // operator command through the queue; the logger's side of the event ring is drained here too.
+    lp->note_timing(1e-5, i % 5000 == 4999, 0, 1e-6);
+    bus->publish(lp->snapshot());
+    if (i % 4000 == 0) {
+      loop::Command c;
+      c.kind = loop::CommandKind::kAck;
+      lp->submit(c);
+    }
+    while (lp->events().pop(&ev_out)) {
+    }
     for (int k = 0; k < 10; ++k) sim->advance();
   }
   g_counting = false;

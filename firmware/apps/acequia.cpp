@@ -212,7 +212,7 @@ int main(int argc, char** argv) {
             L.gains->design_name, virtual_time ? "virtual time" : "real time",
             virtual_time ? 0.0 : L.cfg.time_scale, period_real_s);
   notifier.ready(fmt::format("running site {}", L.site.site_name));
-  notifier.start_watchdog(period_real_s);
+  notifier.start_watchdog(period_real_s, L.cfg.loop.supervision.max_consecutive_overruns);
   schedule.start();
 
   // ---- the loop ----

@@ -56,6 +56,10 @@ std::string format_status(const loop::Snapshot& s, const control::PlantModel& si
   o += fmt::format("timing: last {:.1f} us max {:.1f} us overruns {} skipped {} wake-latency max {:.1f} us\n",
                    1e6 * s.timing.last_tick_s, 1e6 * s.timing.max_tick_s, s.timing.overruns,
                    s.timing.skipped_periods, 1e6 * s.timing.max_wake_latency_s);
+  o += fmt::format(
+      "tick-time histogram: <10us {} <100us {} <1ms {} <10ms {} <100ms {} <1s {} <10s {} more {}\n",
+      s.timing.hist[0], s.timing.hist[1], s.timing.hist[2], s.timing.hist[3], s.timing.hist[4],
+      s.timing.hist[5], s.timing.hist[6], s.timing.hist[7]);
   o += fmt::format("phases max [us]: read {:.1f} supervise+estimate {:.1f} control {:.1f} write {:.1f}\n",
                    1e6 * s.timing.max_phase_s[0], 1e6 * s.timing.max_phase_s[1],
                    1e6 * s.timing.max_phase_s[2], 1e6 * s.timing.max_phase_s[3]);
@@ -65,7 +69,9 @@ std::string format_status(const loop::Snapshot& s, const control::PlantModel& si
         "pool {} ({}): level {:.4f} m setpoint {:.4f} m (target {:.4f}) quality {} age {:.1f} s faults "
         "{}{}\n",
         p + 1, site.pools[us(p)].name, ps.level_m, ps.setpoint_m, ps.target_m, quality_name(ps.quality),
-        ps.age_s, level_faults(ps.faults), ps.acked ? " (acknowledged)" : "");
+        ps.age_s, level_faults(ps.faults),
+        ps.faults == 0 ? "" : (ps.valid ? " (cause gone: re-arm to clear)" : " (active)"),
+        ps.acked ? " (acknowledged)" : "");
   }
   for (int g = 0; g < s.n_gates; ++g) {
     const auto& gs = s.gates[us(g)];
@@ -383,23 +389,28 @@ void Notifier::ready(const std::string& status) {
   sd_notifyf(0, "READY=1\nSTATUS=%s", status.c_str());
 }
 
-void Notifier::start_watchdog(double sensor_period_real_s) {
+void Notifier::start_watchdog(double sensor_period_real_s, int max_consecutive_overruns) {
   std::uint64_t usec = 0;
   if (sd_watchdog_enabled(0, &usec) <= 0) return;
   const auto interval = std::chrono::microseconds(usec / 2);
   const double stall_s = std::max(3.0 * sensor_period_real_s, 0.2);
-  th_ = std::thread([this, interval, stall_s] {
+  th_ = std::thread([this, interval, stall_s, max_consecutive_overruns] {
     std::uint64_t last_tick = 0;
     auto last_change = std::chrono::steady_clock::now();
     while (!stop_) {
       loop::Snapshot s;
       const auto now = std::chrono::steady_clock::now();
-      if (bus_.read(&s) && s.tick != last_tick) {
-        last_tick = s.tick;
-        last_change = now;
+      bool keeping_time = true;
+      if (bus_.read(&s)) {
+        if (s.tick != last_tick) {
+          last_tick = s.tick;
+          last_change = now;
+        }
+        keeping_time = static_cast<int>(s.timing.consecutive_overruns) < max_consecutive_overruns;
       }
-      // Only a loop that is still ticking keeps the watchdog quiet.
-      if (std::chrono::duration<double>(now - last_change).count() < stall_s) sd_notify(0, "WATCHDOG=1");
+      // Only a loop that is ticking and keeping its deadlines keeps the watchdog quiet.
+      if (keeping_time && std::chrono::duration<double>(now - last_change).count() < stall_s)
+        sd_notify(0, "WATCHDOG=1");
       std::this_thread::sleep_for(interval);
     }
   });

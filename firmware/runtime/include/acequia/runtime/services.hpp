@@ -69,13 +69,14 @@ class ControlServer {
   std::thread th_;
 };
 
-// READY / WATCHDOG / STOPPING to systemd; WATCHDOG only while the loop keeps ticking.
+// READY / WATCHDOG / STOPPING to systemd; WATCHDOG only while the loop is healthy: it ticked within
+// the last three periods and is not in a run of consecutive overruns.
 class Notifier {
  public:
   explicit Notifier(const SnapshotBus& bus) : bus_(bus) {}
   ~Notifier();
   void ready(const std::string& status);
-  void start_watchdog(double sensor_period_real_s);
+  void start_watchdog(double sensor_period_real_s, int max_consecutive_overruns);
   void stopping();
 
  private:

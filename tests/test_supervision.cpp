@@ -285,3 +285,25 @@ TEST(Logging, FullEventRingDropsAndCountsNeverBlocks) {
   while (r.lp->events().pop(&e)) ++n;
   EXPECT_EQ(n, 1024u);  // the ring's capacity: everything beyond was dropped and counted
 }
+
+// Monitor-only commissioning: everything is read and judged, what would be commanded is shown,
+// and nothing is written to a gate.
+TEST(Commissioning, MonitorOnlyCommandsNothing) {
+  loop::LoopConfig cfg;
+  cfg.monitor_only = true;
+  Rig r({}, cfg);
+  r.lp->set_setpoint_m(0, 0.85);
+  double max_would = 0.0;
+  r.run_until(300.0, [&](const loop::Snapshot& s) {
+    EXPECT_TRUE(s.monitor_only);
+    max_would = std::max(max_would, std::abs(s.gates[0].would_command_m - 0.30));
+    for (int g = 0; g < 3; ++g) EXPECT_FALSE(s.gates[us(g)].enabled);
+  });
+  for (int g = 0; g < 3; ++g) {
+    EXPECT_EQ(r.sim->gate_position_m(g), 0.30) << "gate " << g + 1 << " moved";
+    EXPECT_EQ(r.sim->gate_target_m(g), 0.30);
+  }
+  EXPECT_EQ(r.sim->health().writes, 0u) << "monitor-only must never write to the HAL";
+  EXPECT_GT(max_would, 0.01) << "it should show the moves it would make";
+  EXPECT_LE(max_would, 0.015 + 1e-9) << "each shown move is one rate-limited step from the real opening";
+}

@@ -55,7 +55,7 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path,
              L.gains->design_name, L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s,
              L.gains->n_rows);
-  fmt::print("  hal {} (time scale {}){}\n", c.hal_kind, c.time_scale,
+  fmt::print("  hal {} (time scale {}){}{}\n", c.hal_kind, c.time_scale, c.loop.monitor_only ? ", MONITOR ONLY" : "",
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));
   fmt::print("  loop: AUTO runs {}, initial mode {}, {} overruns in a row raise a fault\n",
              control::law_name(c.loop.auto_law), loop::mode_name(c.loop.initial_mode),
@@ -95,6 +95,8 @@ int main(int argc, char** argv) {
   run->add_option("--duration", duration, "stop after this many seconds of plant time (0: until SIGTERM)");
   run->add_option("--time-scale", scale, "override hal.time_scale: k x real time (simulated canal)");
   run->add_flag("--no-rt", no_rt, "skip mlockall and SCHED_FIFO (development)");
+  bool monitor = false;
+  run->add_flag("--monitor-only", monitor, "read and supervise everything, command nothing, show what would be commanded");
   CLI11_PARSE(app, argc, argv);
 
   runtime::Loaded L;
@@ -112,6 +114,7 @@ int main(int argc, char** argv) {
     return 0;
   }
   if (scale > 0.0) L.cfg.time_scale = scale;
+  if (monitor) L.cfg.loop.monitor_only = true;
   auto log = make_logger(L.cfg.log_level);
   std::signal(SIGTERM, on_signal);
   std::signal(SIGINT, on_signal);

@@ -74,6 +74,7 @@ bool ControlLoop::init(const control::PlantModel& site, const control::Gains& ga
   snap_.n_gates = n_gates_;
   snap_.auto_law = cfg.auto_law;
   snap_.box_mode = cfg.initial_mode;
+  snap_.monitor_only = cfg.monitor_only;
   for (int p = 0; p < n_pools_; ++p) {
     w_dev_[idx(p)] = 0.0;
     ramp_[idx(p)] = 0.0;
@@ -272,7 +273,7 @@ void ControlLoop::note_timing(double tick_s, bool overran, std::uint64_t skipped
 }
 
 void ControlLoop::safe_stop() noexcept {
-  hal_->enter_safe_state();
+  if (!cfg_.monitor_only) hal_->enter_safe_state();
   stopped_ = true;
   for (int g = 0; g < n_gates_; ++g) {
     snap_.gates[idx(g)].enabled = false;
@@ -400,12 +401,19 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
                       gsn.reason == GateReason::kStop;
     out_.gates[i].enable = !stop;
     out_.gates[i].target_m = stop ? gsn.position_m : site_->gates[i].opening_op_m + ctl_.applied(g);
+    if (cfg_.monitor_only) {
+      // Nothing is commanded: show the command, and let the model see the opening the gate kept.
+      gsn.would_command_m = out_.gates[i].target_m;
+      if (control_tick) ctl_.override_applied(g, gsn.position_m - site_->gates[i].opening_op_m);
+      out_.gates[i].enable = false;
+      out_.gates[i].target_m = gsn.position_m;
+    }
     gsn.enabled = out_.gates[i].enable;
     gsn.command_m = out_.gates[i].target_m;
     if (control_tick)
       emit(EventKind::kGateCommand, g, static_cast<std::uint32_t>(gsn.reason), gsn.command_m, gsn.position_m);
   }
-  if (hal_->write_outputs(out_) == hal::Status::kError) ++snap_.hal_errors;
+  if (!cfg_.monitor_only && hal_->write_outputs(out_) == hal::Status::kError) ++snap_.hal_errors;
   if (phase_clock_ != nullptr) {
     const std::int64_t t_end = clk();
     const std::int64_t ph[4] = {t_read - t_start, t_est - t_read, t_ctl - t_est, t_end - t_ctl};

@@ -37,7 +37,8 @@ Loaded load_box(const std::string& path) {
   c.gains_path = config::resolve(base, r.string(site, "gains", "site"));
 
   const toml::table& hal = opt(r, root, "hal");
-  r.allowed(hal, {"kind", "scenario", "time_scale"}, "hal");
+  r.allowed(hal, {"kind", "scenario", "time_scale", "monitor_only"}, "hal");
+  c.loop.monitor_only = r.boolean_or(hal, "monitor_only", "hal", false);
   c.hal_kind = r.string_or(hal, "kind", "hal", "sim");
   if (c.hal_kind != "sim")
     r.fail("hal.kind", fmt::format("'{}' is not available in this build (known: sim)", c.hal_kind));

@@ -50,7 +50,8 @@ std::string gate_faults(std::uint16_t b) {
 }  // namespace
 
 std::string format_status(const loop::Snapshot& s, const control::PlantModel& site) {
-  std::string o = fmt::format("tick {} mode {} box-faults {} commands {} events-dropped {}\n", s.tick,
+  std::string o = s.monitor_only ? "MONITOR ONLY: reading and supervising everything, commanding nothing\n" : "";
+  o += fmt::format("tick {} mode {} box-faults {} commands {} events-dropped {}\n", s.tick,
                               loop::mode_name(s.box_mode), s.box_faults == 0 ? "-" : "overrun", s.commands,
                               s.events_dropped);
   o += fmt::format("timing: last {:.1f} us max {:.1f} us overruns {} skipped {} wake-latency max {:.1f} us\n",
@@ -80,6 +81,7 @@ std::string format_status(const loop::Snapshot& s, const control::PlantModel& si
                     g + 1, site.gates[us(g)].name, loop::mode_name(gs.mode), loop::gate_label(gs, s.auto_law),
                     gs.command_m, gs.position_m, gs.enabled ? "enabled" : "stopped", gate_faults(gs.faults),
                     gs.acked ? " (acknowledged)" : "");
+    if (s.monitor_only) o += fmt::format("  would command {:.4f} m\n", gs.would_command_m);
   }
   return o;
 }

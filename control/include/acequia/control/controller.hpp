@@ -54,6 +54,14 @@ class Controller {
   // RT-safe. Restart one pool's residual and observer from a measurement (a re-armed sensor).
   void reset_pool(int p, double y) noexcept;
 
+  // RT-safe. The gate did not take the command (monitor-only operation, a refused write): the
+  // internal model gets the opening it really has for the period just commanded.
+  void override_applied(int g, double u) noexcept {
+    if (!std::isfinite(u)) return;
+    u_applied_[idx(g)] = u;
+    u_hist_[idx(g)][0] = u;
+  }
+
   // Start-up: warm the period-averaged rate estimate of pool p (persisted state).
   void restore_rate(int p, double rate) noexcept {
     if (std::isfinite(rate)) psi_f_[idx(p)] = rate;

@@ -33,6 +33,9 @@ struct LoopConfig {
   control::Law auto_law = control::Law::kGpcGpi;  // what AUTO runs
   Mode initial_mode = Mode::kAuto;
   double default_ramp_m_s = 0.0;  // 0: setpoint steps
+  // Commissioning: read and supervise everything, compute what would be commanded, command nothing
+  // (write_outputs is never called).
+  bool monitor_only = false;
   double max_ramp_m_s = 0.01;     // operators may not ask for faster ramps
   SupervisorConfig supervision{};
 };
@@ -54,6 +57,7 @@ struct GateSnapshot {
   double command_m = 0.0;                    // absolute target written
   double position_m = 0.0;                   // measured
   double manual_m = 0.0;                     // operator opening for MANUAL
+  double would_command_m = 0.0;  // monitor-only: what would have been commanded
   Mode mode = Mode::kAuto;                   // operator mode
   GateReason reason = GateReason::kControl;  // what actually drives it
   bool enabled = false;
@@ -76,6 +80,7 @@ struct Snapshot {
   std::uint64_t tick = 0;
   bool control_tick = false;
   Mode box_mode = Mode::kAuto;
+  bool monitor_only = false;
   std::uint16_t box_faults = 0;
   control::Law auto_law = control::Law::kGpcGpi;
   std::uint64_t invalid_samples = 0, hal_errors = 0, events_dropped = 0, commands = 0;

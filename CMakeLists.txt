@@ -9,6 +9,8 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE RelWithDebInfo)
 endif()
 
+include(GNUInstallDirs)
+
 option(ACEQUIA_WERROR "Treat warnings as errors" ON)
 option(ACEQUIA_BUILD_TESTS "Build the tests" ON)
 option(ACEQUIA_BUILD_BENCH "Build the benchmarks" ON)
@@ -44,3 +46,35 @@ endif()
 if(ACEQUIA_BUILD_BENCH)
   add_subdirectory(bench)
 endif()
+
+# ---- installation and the Debian package (CPack) ----
+install(DIRECTORY deploy/sites/ DESTINATION ${CMAKE_INSTALL_DATADIR}/acequia/sites)
+install(FILES deploy/config/acequia.toml DESTINATION /etc/acequia)
+install(FILES systemd/acequia.service DESTINATION /lib/systemd/system)
+install(FILES README.md docs/ARCHITECTURE.md docs/SAFETY.md docs/RESULTS.md docs/BENCHMARKS.md docs/OPERATIONS.md
+              deploy/config/acequia-sim.toml
+        DESTINATION ${CMAKE_INSTALL_DOCDIR})
+install(FILES deploy/debian/copyright DESTINATION ${CMAKE_INSTALL_DOCDIR})
+# Debian wants a compressed changelog in the doc folder, reproducibly (gzip -n).
+add_custom_command(OUTPUT ${CMAKE_BINARY_DIR}/changelog.gz
+  COMMAND gzip -9n -c ${CMAKE_SOURCE_DIR}/deploy/debian/changelog > ${CMAKE_BINARY_DIR}/changelog.gz
+  DEPENDS ${CMAKE_SOURCE_DIR}/deploy/debian/changelog)
+add_custom_target(acequia_changelog ALL DEPENDS ${CMAKE_BINARY_DIR}/changelog.gz)
+install(FILES ${CMAKE_BINARY_DIR}/changelog.gz DESTINATION ${CMAKE_INSTALL_DOCDIR})
+
+set(CPACK_GENERATOR "DEB")
+set(CPACK_PACKAGE_NAME "acequia")
+set(CPACK_PACKAGE_VERSION "${PROJECT_VERSION}")
+set(CPACK_PACKAGE_CONTACT "acequia developers <acequia@example.org>")
+set(CPACK_PACKAGE_DESCRIPTION_SUMMARY "real-time controller for irrigation-canal gates (GPC + GPI)")
+set(CPACK_PACKAGE_DESCRIPTION "Reads the water levels of an irrigation canal and drives its gates\n with generalized predictive control and GPI disturbance observers\n designed offline into static gains, with supervision and fail-safe\n gate behaviour. Includes the offline designer and the simulator.")
+set(CPACK_DEBIAN_PACKAGE_SECTION "misc")
+set(CPACK_DEBIAN_PACKAGE_PRIORITY "optional")
+set(CPACK_DEBIAN_FILE_NAME DEB-DEFAULT)
+set(CPACK_DEBIAN_PACKAGE_SHLIBDEPS ON)
+set(CPACK_DEBIAN_PACKAGE_DEPENDS "adduser")
+set(CPACK_DEBIAN_PACKAGE_CONTROL_EXTRA "${CMAKE_SOURCE_DIR}/deploy/debian/conffiles;${CMAKE_SOURCE_DIR}/deploy/debian/postinst;${CMAKE_SOURCE_DIR}/deploy/debian/postrm")
+set(CPACK_DEBIAN_PACKAGE_CONTROL_STRICT_PERMISSION ON)
+set(CPACK_STRIP_FILES ON)
+set(CPACK_PACKAGING_INSTALL_PREFIX "/usr")
+include(CPack)

@@ -14,7 +14,7 @@ target_link_libraries(acequia-design PRIVATE acequia_design acequia_config CLI11
 add_executable(acequia-sim apps/acequia_sim.cpp)
 target_link_libraries(acequia-sim PRIVATE acequia_loop acequia_config CLI11::CLI11 fmt::fmt acequia_warnings)
 
-install(TARGETS acequia-design acequia-sim RUNTIME DESTINATION bin)
+install(TARGETS acequia-design acequia-sim RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(SYSTEMD REQUIRED IMPORTED_TARGET libsystemd)
@@ -29,4 +29,4 @@ add_executable(acequia apps/acequia.cpp)
 target_link_libraries(acequia PRIVATE acequia_runtime CLI11::CLI11 fmt::fmt acequia_warnings)
 add_executable(acequiactl apps/acequiactl.cpp)
 target_link_libraries(acequiactl PRIVATE CLI11::CLI11 fmt::fmt acequia_warnings)
-install(TARGETS acequia acequiactl RUNTIME DESTINATION bin)
+install(TARGETS acequia acequiactl RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

@@ -8,7 +8,7 @@ PKGS=(
   libgtest-dev libgmock-dev libbenchmark-dev
   gnuplot-nox clang-format faketime rt-tests python3
   mbpoll python3-pymodbus can-utils
-  qemu-system-x86 busybox-static
+  qemu-system-x86 busybox-static lintian systemd
 )
 missing=()
 for p in "${PKGS[@]}"; do

@@ -65,3 +65,9 @@ add_test(NAME firmware_e2e COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tes
 set_tests_properties(firmware_e2e PROPERTIES
   ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
   RUN_SERIAL TRUE TIMEOUT 300 LABELS "firmware")
+
+# The Debian package: contents, lintian, systemd-analyze verify/security, install into a throw-away
+# root, the installed binary's check mode and the installed unit's command line under NOTIFY_SOCKET.
+add_test(NAME package COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/package_test.py)
+set_tests_properties(package PROPERTIES ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR}" RUN_SERIAL TRUE TIMEOUT 900
+  LABELS "package")

@@ -55,7 +55,8 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path,
              L.gains->design_name, L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s,
              L.gains->n_rows);
-  fmt::print("  hal {} (time scale {}){}{}\n", c.hal_kind, c.time_scale, c.loop.monitor_only ? ", MONITOR ONLY" : "",
+  fmt::print("  hal {} (time scale {}){}{}\n", c.hal_kind, c.time_scale,
+             c.loop.monitor_only ? ", MONITOR ONLY" : "",
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));
   fmt::print("  loop: AUTO runs {}, initial mode {}, {} overruns in a row raise a fault\n",
              control::law_name(c.loop.auto_law), loop::mode_name(c.loop.initial_mode),
@@ -78,7 +79,10 @@ int main(int argc, char** argv) {
       "acequia: real-time controller for irrigation-canal gates (GPC + GPI observers).\n\n"
       "  acequia check --config /etc/acequia/acequia.toml     validate everything, print a summary, run "
       "nothing\n"
-      "  acequia run   --config /etc/acequia/acequia.toml     run the control loop\n\n"
+      "  acequia run   --config /etc/acequia/acequia.toml     run the control loop\n"
+      "  acequia run   --config ... --monitor-only             read everything, command nothing "
+      "(commissioning)\n"
+      "  acequia safe-stop --config ...                      stop the gates from outside (after a crash)\n\n"
       "Exit status: 0 stopped cleanly (SIGTERM/SIGINT or --duration), 2 invalid configuration (nothing was\n"
       "commanded), 3 start-up failed (HAL or sensors), 1 other error."};
   app.require_subcommand(1);
@@ -86,6 +90,9 @@ int main(int argc, char** argv) {
   auto* check =
       app.add_subcommand("check", "validate the configuration, the site and the gains; print a summary");
   check->add_option("--config", cfg_path, "box configuration (TOML)")->required();
+  auto* safe = app.add_subcommand(
+      "safe-stop", "command every gate to stop from outside a dead controller (systemd ExecStopPost)");
+  safe->add_option("--config", cfg_path, "box configuration (TOML)")->required();
   auto* run = app.add_subcommand("run", "run the control loop");
   run->add_option("--config", cfg_path, "box configuration (TOML)")->required();
   bool virtual_time = false, no_rt = false;
@@ -96,7 +103,8 @@ int main(int argc, char** argv) {
   run->add_option("--time-scale", scale, "override hal.time_scale: k x real time (simulated canal)");
   run->add_flag("--no-rt", no_rt, "skip mlockall and SCHED_FIFO (development)");
   bool monitor = false;
-  run->add_flag("--monitor-only", monitor, "read and supervise everything, command nothing, show what would be commanded");
+  run->add_flag("--monitor-only", monitor,
+                "read and supervise everything, command nothing, show what would be commanded");
   CLI11_PARSE(app, argc, argv);
 
   runtime::Loaded L;
@@ -111,6 +119,15 @@ int main(int argc, char** argv) {
   }
   if (check->parsed()) {
     print_summary(L);
+    return 0;
+  }
+  if (safe->parsed()) {
+    // With the simulated canal the plant lives inside the controller process: when that process is
+    // gone there is nothing outside to stop. A field HAL would open its buses here and halt every
+    // actuator (their own loss-of-signal stop covers a controller that cannot even do that).
+    fmt::print(
+        "acequia safe-stop: hal '{}' is simulated inside the controller process; nothing outside to stop\n",
+        L.cfg.hal_kind);
     return 0;
   }
   if (scale > 0.0) L.cfg.time_scale = scale;

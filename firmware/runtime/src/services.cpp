@@ -50,10 +50,11 @@ std::string gate_faults(std::uint16_t b) {
 }  // namespace
 
 std::string format_status(const loop::Snapshot& s, const control::PlantModel& site) {
-  std::string o = s.monitor_only ? "MONITOR ONLY: reading and supervising everything, commanding nothing\n" : "";
+  std::string o =
+      s.monitor_only ? "MONITOR ONLY: reading and supervising everything, commanding nothing\n" : "";
   o += fmt::format("tick {} mode {} box-faults {} commands {} events-dropped {}\n", s.tick,
-                              loop::mode_name(s.box_mode), s.box_faults == 0 ? "-" : "overrun", s.commands,
-                              s.events_dropped);
+                   loop::mode_name(s.box_mode), s.box_faults == 0 ? "-" : "overrun", s.commands,
+                   s.events_dropped);
   o += fmt::format("timing: last {:.1f} us max {:.1f} us overruns {} skipped {} wake-latency max {:.1f} us\n",
                    1e6 * s.timing.last_tick_s, 1e6 * s.timing.max_tick_s, s.timing.overruns,
                    s.timing.skipped_periods, 1e6 * s.timing.max_wake_latency_s);

@@ -36,7 +36,7 @@ struct LoopConfig {
   // Commissioning: read and supervise everything, compute what would be commanded, command nothing
   // (write_outputs is never called).
   bool monitor_only = false;
-  double max_ramp_m_s = 0.01;     // operators may not ask for faster ramps
+  double max_ramp_m_s = 0.01;  // operators may not ask for faster ramps
   SupervisorConfig supervision{};
 };
 
@@ -57,7 +57,7 @@ struct GateSnapshot {
   double command_m = 0.0;                    // absolute target written
   double position_m = 0.0;                   // measured
   double manual_m = 0.0;                     // operator opening for MANUAL
-  double would_command_m = 0.0;  // monitor-only: what would have been commanded
+  double would_command_m = 0.0;              // monitor-only: what would have been commanded
   Mode mode = Mode::kAuto;                   // operator mode
   GateReason reason = GateReason::kControl;  // what actually drives it
   bool enabled = false;

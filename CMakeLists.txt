@@ -50,6 +50,8 @@ endif()
 # ---- installation and the Debian package (CPack) ----
 install(DIRECTORY deploy/sites/ DESTINATION ${CMAKE_INSTALL_DATADIR}/acequia/sites)
 install(FILES deploy/config/acequia.toml DESTINATION /etc/acequia)
+install(FILES deploy/sites/pac-upc/gains.toml DESTINATION /etc/acequia)
+install(FILES systemd/80-acequia-can.network DESTINATION /lib/systemd/network)
 install(FILES systemd/acequia.service DESTINATION /lib/systemd/system)
 install(FILES README.md docs/ARCHITECTURE.md docs/SAFETY.md docs/RESULTS.md docs/BENCHMARKS.md docs/OPERATIONS.md
               deploy/config/acequia-sim.toml

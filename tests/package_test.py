@@ -48,7 +48,10 @@ class Package(unittest.TestCase):
                   "usr/share/doc/acequia/copyright", "usr/share/doc/acequia/changelog.gz"]:
             self.assertTrue(os.path.exists(os.path.join(self.root, f)), f)
         with open(os.path.join(self.ctl, "conffiles")) as f:
-            self.assertIn("/etc/acequia/acequia.toml", f.read())
+            conf = f.read()
+        self.assertIn("/etc/acequia/acequia.toml", conf)
+        self.assertIn("/etc/acequia/gains.toml", conf)  # the operator's gains survive upgrades
+        self.assertTrue(os.path.exists(os.path.join(self.root, "lib/systemd/network/80-acequia-can.network")))
         with open(os.path.join(self.ctl, "postinst")) as f:
             post = f.read()
         self.assertIn("adduser --system", post)
@@ -112,6 +115,32 @@ class Package(unittest.TestCase):
         r = subprocess.run([acequia, "check", "--config", bad], capture_output=True, text=True, timeout=60)
         self.assertEqual(r.returncode, 2)
         self.assertIn("hal.speed is not a known key", r.stderr)
+
+    def test_install_gains_validates_before_replacing(self):
+        acequia = os.path.join(self.root, "usr/bin/acequia")
+        cfg = self._rooted_config()
+        active = os.path.join(self.root, "etc/acequia/gains.toml")
+        with open(active) as f:
+            before = f.read()
+        bad = os.path.join(self.root, "not_gains.toml")
+        with open(bad, "w") as f:
+            f.write(before[: len(before) // 2])
+        r = subprocess.run([acequia, "install-gains", "--config", cfg, bad], capture_output=True, text=True, timeout=60)
+        self.assertEqual(r.returncode, 2)
+        self.assertIn("refused, the active gains are unchanged", r.stderr)
+        with open(active) as f:
+            self.assertEqual(f.read(), before)
+        paper = os.path.join(self.root, "usr/share/acequia/sites/pac-upc/gains-paper.toml")
+        r = subprocess.run([acequia, "install-gains", "--config", cfg, paper], capture_output=True, text=True, timeout=60)
+        self.assertEqual(r.returncode, 0, r.stderr)
+        with open(active) as f:
+            self.assertIn('design = "paper"', f.read())
+        with open(active + ".bak") as f:
+            self.assertEqual(f.read(), before)
+        # and the CAN network file is generated from the configuration
+        r = subprocess.run([acequia, "can-network", "--config", cfg], capture_output=True, text=True, timeout=60)
+        self.assertIn("Name=can0", r.stdout)
+        self.assertIn("BitRate=250000", r.stdout)
 
     def test_installed_unit_command_line_notifies_systemd(self):
         with open(os.path.join(self.root, "lib/systemd/system/acequia.service")) as f:

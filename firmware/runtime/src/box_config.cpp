@@ -25,7 +25,8 @@ const toml::table& opt(const TomlReader& r, const toml::table& t, const char* ke
 Loaded load_box(const std::string& path) {
   TomlReader r(path);
   const toml::table& root = r.root();
-  r.allowed(root, {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control"},
+  r.allowed(root,
+            {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control", "can"},
             "");
   Loaded L;
   BoxConfig& c = L.cfg;
@@ -186,6 +187,20 @@ Loaded load_box(const std::string& path) {
     r.fail("state.max_age_s", fmt::format("must be > 0, got {}", c.state_max_age_s));
   if (!(c.state_save_period_s >= 1.0))
     r.fail("state.save_period_s", fmt::format("must be >= 1 s, got {}", c.state_save_period_s));
+
+  const toml::table& can = opt(r, root, "can");
+  r.allowed(can, {"interface", "bitrate", "restart_ms"}, "can");
+  c.can_interface = r.string_or(can, "interface", "can", "can0");
+  if (c.can_interface.empty() || c.can_interface.size() > 15 ||
+      c.can_interface.find_first_not_of("abcdefghijklmnopqrstuvwxyz0123456789_-") != std::string::npos)
+    r.fail("can.interface", fmt::format("must be a Linux interface name (up to 15 of a-z 0-9 _ -), got '{}'",
+                                        c.can_interface));
+  c.can_bitrate = r.integer_or(can, "bitrate", "can", 250000);
+  if (c.can_bitrate < 10000 || c.can_bitrate > 1000000)
+    r.fail("can.bitrate", fmt::format("must be in 10000..1000000 bit/s, got {}", c.can_bitrate));
+  c.can_restart_ms = r.integer_or(can, "restart_ms", "can", 100);
+  if (c.can_restart_ms < 0 || c.can_restart_ms > 60000)
+    r.fail("can.restart_ms", fmt::format("must be in 0..60000 ms, got {}", c.can_restart_ms));
 
   const toml::table& ct = opt(r, root, "control");
   r.allowed(ct, {"socket", "socket_mode"}, "control");

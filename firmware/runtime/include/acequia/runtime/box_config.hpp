@@ -42,6 +42,10 @@ struct BoxConfig {
   std::string state_dir = ".";
   double state_max_age_s = 3600.0;
   double state_save_period_s = 60.0;
+  // CAN interface (set up by systemd-networkd from `acequia can-network`)
+  std::string can_interface = "can0";
+  long can_bitrate = 250000;
+  long can_restart_ms = 100;
   // operator socket
   std::string socket_path = "acequia.sock";  // relative to state_dir unless absolute
   int socket_mode = 0660;

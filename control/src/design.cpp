@@ -162,11 +162,8 @@ GpcProblem build_gpc_problem(const TsModel& tm, const PlantModel& m, const Desig
 // ---------------------------------------------------------------------------------------------
 // PI with ITSE
 
-double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
-               double sim_step_s, double* horizon_used_s, bool* converged) {
-  if (converged != nullptr) *converged = false;
-  double tail_max = 0.0;  // largest |e| over the second half of the horizon
-  // SISO plant: the pool's elements from its own gate only.
+// The pool's own loop: its elements from `gate` only, no offtakes (PI tuning and its checks).
+PlantModel siso_plant(const PlantModel& m, int pool, int gate) {
   PlantModel siso = m;
   for (int p = 0; p < siso.n_pools; ++p) {
     Pool& pl = siso.pools[us(p)];
@@ -176,6 +173,14 @@ double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, 
       if (p == pool && pl.elements[us(i)].gate == gate) pl.elements[us(k++)] = pl.elements[us(i)];
     pl.n_elements = k;
   }
+  return siso;
+}
+
+double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
+               double sim_step_s, double* horizon_used_s, bool* converged) {
+  if (converged != nullptr) *converged = false;
+  double tail_max = 0.0;  // largest |e| over the second half of the horizon
+  const PlantModel siso = siso_plant(m, pool, gate);
   ChainSim sim;
   std::string err;
   if (!sim.configure(siso, sim_step_s, &err)) return 1e30;
@@ -228,15 +233,7 @@ double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, 
 double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, double ti_s, double ts_s) {
   // The small-signal loop (limits inactive): SISO Ts model of the pool from its gate, closed by the
   // velocity-form PI u(k) = u(k-1) + kp (e(k) - e(k-1)) + kp Ts/Ti e(k), e = -y.
-  PlantModel siso = m;
-  for (int p = 0; p < siso.n_pools; ++p) {
-    Pool& pl = siso.pools[us(p)];
-    int k = 0;
-    for (int i = 0; i < pl.n_elements; ++i)
-      if (p == pool && pl.elements[us(i)].gate == gate) pl.elements[us(k++)] = pl.elements[us(i)];
-    pl.n_elements = k;
-  }
-  const TsModel tm = build_ts_model(siso, ts_s);
+  const TsModel tm = build_ts_model(siso_plant(m, pool, gate), ts_s);
   const auto n = tm.A.rows();
   // Closed-loop state [z; e(k-1)]; y(k) = C z(k) (no feed-through at Ts).
   Eigen::MatrixXd Acl = Eigen::MatrixXd::Zero(n + 1, n + 1);

@@ -1,3 +1,3 @@
-add_library(acequia_hal INTERFACE)
-target_include_directories(acequia_hal INTERFACE include)
-target_link_libraries(acequia_hal INTERFACE acequia_control)
+add_library(acequia_hal src/codec.cpp)
+target_include_directories(acequia_hal PUBLIC include)
+target_link_libraries(acequia_hal PUBLIC acequia_control PRIVATE acequia_warnings)

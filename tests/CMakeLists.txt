@@ -19,6 +19,7 @@ acequia_test(test_closed_loop test_closed_loop.cpp)
 acequia_test(test_sim_hal test_sim_hal.cpp)
 acequia_test(test_chain test_chain.cpp)
 acequia_test(test_supervision test_supervision.cpp)
+acequia_test(test_codec test_codec.cpp)
 
 # The allocation counter replaces operator new/malloc for its whole binary: its own executable.
 add_executable(test_no_alloc test_no_alloc.cpp)

@@ -1,3 +1,5 @@
-add_library(acequia_hal src/codec.cpp)
+pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
+find_package(Threads REQUIRED)
+add_library(acequia_hal src/codec.cpp src/modbus_levels.cpp)
 target_include_directories(acequia_hal PUBLIC include)
-target_link_libraries(acequia_hal PUBLIC acequia_control PRIVATE acequia_warnings)
+target_link_libraries(acequia_hal PUBLIC acequia_control Threads::Threads PRIVATE PkgConfig::MODBUS acequia_warnings)

@@ -72,3 +72,10 @@ set_tests_properties(firmware_e2e PROPERTIES
 add_test(NAME package COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/package_test.py)
 set_tests_properties(package PROPERTIES ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR}" RUN_SERIAL TRUE TIMEOUT 900
   LABELS "package")
+
+# The Modbus backend against sensors emulated by python3-pymodbus (Debian's /usr/bin/python3).
+add_executable(test_modbus_peer test_modbus_peer.cpp)
+target_link_libraries(test_modbus_peer PRIVATE acequia_hal GTest::gtest GTest::gtest_main)
+target_compile_definitions(test_modbus_peer PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
+add_test(NAME modbus_pymodbus_peer COMMAND test_modbus_peer)
+set_tests_properties(modbus_pymodbus_peer PROPERTIES TIMEOUT 120 LABELS "hil")

@@ -1,0 +1,86 @@
+// The Modbus level-sensor backend (libmodbus, I/O thread) reading sensors emulated by
+// python3-pymodbus, a Modbus implementation nobody here wrote; then the peer is killed and the
+// backend counts the failures and keeps the last sample (stale by its counter) without blocking.
+#include <gtest/gtest.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <thread>
+
+#include "acequia/hal/modbus_levels.hpp"
+
+extern char** environ;
+using namespace acequia;
+
+namespace {
+struct Peer {
+  pid_t pid = -1;
+  int port = 0;
+  Peer() {
+    int fds[2];
+    if (pipe(fds) != 0) return;
+    posix_spawn_file_actions_t fa;
+    posix_spawn_file_actions_init(&fa);
+    posix_spawn_file_actions_adddup2(&fa, fds[1], 1);
+    posix_spawn_file_actions_addclose(&fa, fds[0]);
+    const std::string script = std::string(ACEQUIA_SOURCE_DIR) + "/tests/pymodbus_sensors.py";
+    char* argv[] = {const_cast<char*>("/usr/bin/python3"), const_cast<char*>(script.c_str()), nullptr};
+    if (posix_spawn(&pid, "/usr/bin/python3", &fa, nullptr, argv, environ) != 0) pid = -1;
+    posix_spawn_file_actions_destroy(&fa);
+    close(fds[1]);
+    FILE* f = fdopen(fds[0], "r");
+    if (f == nullptr || std::fscanf(f, "%d", &port) != 1) port = 0;
+    if (f != nullptr) std::fclose(f);
+    std::this_thread::sleep_for(std::chrono::milliseconds(700));  // let the server bind
+  }
+  void kill_now() {
+    if (pid > 0) {
+      ::kill(pid, SIGKILL);
+      waitpid(pid, nullptr, 0);
+      pid = -1;
+    }
+  }
+  ~Peer() { kill_now(); }
+};
+}  // namespace
+
+TEST(ModbusPeer, ReadsPymodbusSensorsAndSurvivesTheirLoss) {
+  Peer peer;
+  ASSERT_GT(peer.pid, 0);
+  ASSERT_GT(peer.port, 0) << "pymodbus sensor emulator did not start";
+  hal::ModbusLevelConfig cfg;
+  cfg.port = peer.port;
+  cfg.n_sensors = 3;
+  cfg.unit_id = {11, 12, 13};
+  cfg.poll_period_s = 0.05;
+  hal::ModbusLevels ml(cfg);
+  ml.start();
+  hal::LevelSample s0;
+  for (int i = 0; i < 100 && s0.quality != hal::Quality::kGood; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    s0 = ml.latest(0);
+  }
+  ASSERT_EQ(s0.quality, hal::Quality::kGood) << "no good sample from unit 11";
+  EXPECT_NEAR(s0.level_m, 0.80, 0.0051);  // float32 high word first, as the device map says
+  EXPECT_NEAR(ml.latest(1).level_m, 0.75, 0.0051);
+  EXPECT_EQ(ml.latest(2).quality, hal::Quality::kBad) << "status bit 0 (sensor fault) must mark it bad";
+  const auto c1 = ml.latest(0).counter;
+  std::this_thread::sleep_for(std::chrono::milliseconds(400));
+  EXPECT_GT(ml.latest(0).counter, c1) << "the measurement counter advances";
+  EXPECT_GT(ml.health(0).ok, 3u);
+  peer.kill_now();
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  const auto h = ml.health(0);
+  EXPECT_GT(h.errors + h.timeouts + h.reconnects, 0u) << "the lost peer is counted";
+  const auto c2 = ml.latest(0).counter;
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  EXPECT_EQ(ml.latest(0).counter, c2) << "no new measurement: the supervisor will see it stale";
+  EXPECT_NEAR(ml.latest(0).level_m, 0.80, 0.0051)
+      << "the last sample is kept, with its old counter and stamp";
+  ml.stop();
+}

@@ -78,7 +78,7 @@ class Controller {
   // in manual or in local feed their real opening to the internal model (every transfer bumpless).
   void on_control(const double* w, const GateDirective* dir, double* u) noexcept;
 
-  // Per-gate override of the applied opening (manual/hold modes handled by the caller).
+  // Read-outs for snapshots and tests.
   [[nodiscard]] double residual(int p) const noexcept { return r_[idx(p)]; }
   [[nodiscard]] double disturbance_rate(int p) const noexcept { return psi_f_[idx(p)]; }
   [[nodiscard]] double model_level(int p) const noexcept { return model_.level(p); }

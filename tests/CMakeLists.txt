@@ -79,3 +79,16 @@ target_link_libraries(test_modbus_peer PRIVATE acequia_hal GTest::gtest GTest::g
 target_compile_definitions(test_modbus_peer PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 add_test(NAME modbus_pymodbus_peer COMMAND test_modbus_peer)
 set_tests_properties(modbus_pymodbus_peer PROPERTIES TIMEOUT 120 LABELS "hil")
+
+# SocketCAN on a real vcan interface, inside the qemu VM of ../shared/tools (this kernel has no
+# AF_CAN), and a frame check against can-utils' candump in that VM. One VM at a time.
+add_executable(test_can_vcan test_can_vcan.cpp)
+target_link_libraries(test_can_vcan PRIVATE acequia_hal GTest::gtest GTest::gtest_main)
+set(VCAN_VM "${CMAKE_SOURCE_DIR}/../shared/tools/vcan-vm")
+add_test(NAME can_vcan COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --timeout 240 --
+         $<TARGET_FILE:test_can_vcan> --gtest_filter=-Can.SendOneCommandForCandump)
+set_tests_properties(can_vcan PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "hil" PASS_REGULAR_EXPRESSION "PASSED  \\] 2 tests")
+add_test(NAME can_candump COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --timeout 240 -- sh -c
+         "candump -n1 -L vcan0 > ${CMAKE_BINARY_DIR}/candump.out & $<TARGET_FILE:test_can_vcan> --gtest_filter=Can.SendOneCommandForCandump > /dev/null; wait; cat ${CMAKE_BINARY_DIR}/candump.out")
+set_tests_properties(can_candump PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "hil"
+                     PASS_REGULAR_EXPRESSION "vcan0 202#CCA7040001000700")

@@ -1,0 +1,32 @@
+#pragma once
+// A SocketCAN CAN_RAW socket on a named interface: kernel filters for the ids in use, error frames
+// enabled, non-blocking send and receive (RT-safe after open()). Byte layouts are in codec.hpp.
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "acequia/hal/codec.hpp"
+
+namespace acequia::hal {
+
+struct CanCounters {
+  std::uint64_t rx = 0, tx = 0, tx_rejected = 0, rx_errors = 0, error_frames = 0, bus_off = 0;
+};
+
+class CanBus {
+ public:
+  ~CanBus();
+  // Start-up: opens and binds; `ids` are accepted (kernel filters), error frames always.
+  bool open(const std::string& ifname, const std::vector<std::uint32_t>& ids, std::string* err);
+  // RT-safe, non-blocking. False when the kernel queue is full (counted).
+  bool send(const codec::Frame& f) noexcept;
+  // RT-safe, non-blocking. 1: a data frame in *f; 2: an error frame (classified in *e); 0: none.
+  int receive(codec::Frame* f, codec::BusErrors* e) noexcept;
+  [[nodiscard]] const CanCounters& counters() const noexcept { return c_; }
+
+ private:
+  int fd_ = -1;
+  CanCounters c_{};
+};
+
+}  // namespace acequia::hal

@@ -92,3 +92,9 @@ add_test(NAME can_candump COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --timeo
          "candump -n1 -L vcan0 > ${CMAKE_BINARY_DIR}/candump.out & $<TARGET_FILE:test_can_vcan> --gtest_filter=Can.SendOneCommandForCandump > /dev/null; wait; cat ${CMAKE_BINARY_DIR}/candump.out")
 set_tests_properties(can_candump PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "hil"
                      PASS_REGULAR_EXPRESSION "vcan0 202#CCA7040001000700")
+
+# The field HAL's backends with fake buses (Modbus exception/timeout/link handling, CAN heartbeat,
+# echo and bus-off): byte level, no bus needed.
+acequia_test(test_field_hal test_field_hal.cpp)
+pkg_check_modules(MODBUS_T REQUIRED IMPORTED_TARGET libmodbus)
+target_link_libraries(test_field_hal PRIVATE PkgConfig::MODBUS_T)

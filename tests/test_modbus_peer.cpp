@@ -12,9 +12,16 @@
 #include <cstdio>
 #include <thread>
 
-#include "acequia/hal/modbus_levels.hpp"
+#include <time.h>
+
+#include "acequia/hal/modbus_link.hpp"
 
 extern char** environ;
+static std::int64_t now() {
+  timespec ts{};
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
+}
 using namespace acequia;
 
 namespace {
@@ -53,34 +60,37 @@ TEST(ModbusPeer, ReadsPymodbusSensorsAndSurvivesTheirLoss) {
   Peer peer;
   ASSERT_GT(peer.pid, 0);
   ASSERT_GT(peer.port, 0) << "pymodbus sensor emulator did not start";
-  hal::ModbusLevelConfig cfg;
-  cfg.port = peer.port;
+  hal::ModbusLinkConfig cfg;
+  cfg.endpoint.port = peer.port;
   cfg.n_sensors = 3;
-  cfg.unit_id = {11, 12, 13};
+  cfg.sensor_unit = {11, 12, 13};
   cfg.poll_period_s = 0.05;
-  hal::ModbusLevels ml(cfg);
+  hal::ModbusLink ml(cfg, hal::make_libmodbus_io(cfg.endpoint));
   ml.start();
   hal::LevelSample s0;
   for (int i = 0; i < 100 && s0.quality != hal::Quality::kGood; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(50));
-    s0 = ml.latest(0);
+    s0 = ml.level(0, now());
   }
   ASSERT_EQ(s0.quality, hal::Quality::kGood) << "no good sample from unit 11";
   EXPECT_NEAR(s0.level_m, 0.80, 0.0051);  // float32 high word first, as the device map says
-  EXPECT_NEAR(ml.latest(1).level_m, 0.75, 0.0051);
-  EXPECT_EQ(ml.latest(2).quality, hal::Quality::kBad) << "status bit 0 (sensor fault) must mark it bad";
-  const auto c1 = ml.latest(0).counter;
+  EXPECT_NEAR(ml.level(1, now()).level_m, 0.75, 0.0051);
+  EXPECT_EQ(ml.level(2, now()).quality, hal::Quality::kBad) << "status bit 0 (sensor fault) must mark it bad";
+  const auto c1 = ml.level(0, now()).counter;
   std::this_thread::sleep_for(std::chrono::milliseconds(400));
-  EXPECT_GT(ml.latest(0).counter, c1) << "the measurement counter advances";
-  EXPECT_GT(ml.health(0).ok, 3u);
+  EXPECT_GT(ml.level(0, now()).counter, c1) << "the measurement counter advances";
+  EXPECT_GT(ml.sensor_health(0).ok, 3u);
   peer.kill_now();
   std::this_thread::sleep_for(std::chrono::milliseconds(1500));
-  const auto h = ml.health(0);
-  EXPECT_GT(h.errors + h.timeouts + h.reconnects, 0u) << "the lost peer is counted";
-  const auto c2 = ml.latest(0).counter;
+  const auto h = ml.sensor_health(0);
+  EXPECT_GT(h.link_errors + h.timeouts + ml.reconnects(), 0u) << "the lost peer is counted";
+  EXPECT_FALSE(ml.connected());
+  std::this_thread::sleep_for(std::chrono::milliseconds(2000));
+  EXPECT_EQ(ml.level(0, now()).quality, hal::Quality::kBad) << "3 s without a good reading: bad";
+  const auto c2 = ml.level(0, now()).counter;
   std::this_thread::sleep_for(std::chrono::milliseconds(300));
-  EXPECT_EQ(ml.latest(0).counter, c2) << "no new measurement: the supervisor will see it stale";
-  EXPECT_NEAR(ml.latest(0).level_m, 0.80, 0.0051)
+  EXPECT_EQ(ml.level(0, now()).counter, c2) << "no new measurement: the supervisor will see it stale";
+  EXPECT_NEAR(ml.level(0, now()).level_m, 0.80, 0.0051)
       << "the last sample is kept, with its old counter and stamp";
   ml.stop();
 }

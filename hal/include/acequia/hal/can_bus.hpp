@@ -13,15 +13,28 @@ struct CanCounters {
   std::uint64_t rx = 0, tx = 0, tx_rejected = 0, rx_errors = 0, error_frames = 0, bus_off = 0;
 };
 
-class CanBus {
+// What the gate backend needs of a bus (CanBus on SocketCAN; fakes in the unit tests).
+class CanPort {
  public:
-  ~CanBus();
+  virtual ~CanPort() = default;
+  // RT-safe, non-blocking. False when the frame could not be queued (counted).
+  virtual bool send(const codec::Frame& f) noexcept = 0;
+  // RT-safe, non-blocking. 1: a data frame in *f; 2: an error frame (classified in *e); 0: none.
+  virtual int receive(codec::Frame* f, codec::BusErrors* e) noexcept = 0;
+  // A descriptor to poll() on for input (-1: none; the caller then polls on a timer).
+  [[nodiscard]] virtual int fd() const noexcept { return -1; }
+};
+
+class CanBus final : public CanPort {
+ public:
+  ~CanBus() override;
   // Start-up: opens and binds; `ids` are accepted (kernel filters), error frames always.
   bool open(const std::string& ifname, const std::vector<std::uint32_t>& ids, std::string* err);
   // RT-safe, non-blocking. False when the kernel queue is full (counted).
-  bool send(const codec::Frame& f) noexcept;
+  bool send(const codec::Frame& f) noexcept override;
   // RT-safe, non-blocking. 1: a data frame in *f; 2: an error frame (classified in *e); 0: none.
-  int receive(codec::Frame* f, codec::BusErrors* e) noexcept;
+  int receive(codec::Frame* f, codec::BusErrors* e) noexcept override;
+  [[nodiscard]] int fd() const noexcept override { return fd_; }
   [[nodiscard]] const CanCounters& counters() const noexcept { return c_; }
 
  private:

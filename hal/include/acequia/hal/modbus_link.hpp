@@ -1,0 +1,115 @@
+#pragma once
+// One Modbus link (a TCP connection or an RS-485 line) polled by an I/O thread of its own: level
+// sensors and/or gate actuators on it, as the configuration says. The loop never waits on the bus:
+// it reads each device's latest stamped sample from a seqlock and leaves gate commands in another;
+// the thread writes them on its next cycle. Device maps (PAC-UPC bench defaults, all configurable):
+//   level sensor (unit 10+i): IR 0-1 level [m] float32, IR 2 status (bit 0 sensor fault,
+//     bit 1 out of range), IR 3 measurement counter
+//   gate actuator (unit 20+i): HR 0-1 target [m] float32, HR 2 control word (bit 0 enable,
+//     bit 1 halt, bit 7 fault reset); IR 0-1 actual opening float32, IR 2 status word (bits as
+//     on CAN), IR 3 echo counter (+1 per accepted command write)
+// Per request: bounded retries, a flush after a timeout or a malformed reply, no retry of an
+// exception (the device has answered); a lost link is closed and reconnected with exponential
+// backoff. Quality: bad until a first good reading, with fault bits or unusable values, and once
+// the last good exchange is older than bad_after_s; uncertain past uncertain_after_s or when an
+// actuator did not acknowledge a command.
+#include <array>
+#include <atomic>
+#include <cstdint>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+
+#include "acequia/hal/codec.hpp"
+#include "acequia/hal/field.hpp"
+#include "acequia/hal/modbus_io.hpp"
+#include "acequia/hal/seqlock.hpp"
+
+namespace acequia::hal {
+
+struct ModbusLinkConfig {
+  ModbusEndpoint endpoint{};
+  int n_sensors = 0;
+  std::array<int, kMaxPools> sensor_unit{};
+  int n_gates = 0;
+  std::array<int, kMaxGates> gate_unit{};
+  std::array<double, kMaxGates> gate_min_m{}, gate_max_m{};  // plausible openings (site limits)
+  codec::WordOrder word_order = codec::WordOrder::kHighFirst;
+  double poll_period_s = 0.2;
+  int retries = 1;
+  double reconnect_max_backoff_s = 5.0;
+  double uncertain_after_s = 1.0;
+  double bad_after_s = 3.0;
+};
+
+class ModbusLink final : public LevelSource, public GateBackend {
+ public:
+  ModbusLink(const ModbusLinkConfig& cfg, std::unique_ptr<ModbusIo> io);
+  ~ModbusLink() override { stop(); }
+  ModbusLink(const ModbusLink&) = delete;
+  ModbusLink& operator=(const ModbusLink&) = delete;
+  void start();  // the I/O thread
+  void stop();
+  // One cycle of the I/O thread (tests drive it directly with a fake ModbusIo and a fake clock):
+  // connect if due, write pending gate commands, read every device.
+  void poll_once(std::int64_t now_ns);
+
+  // LevelSource / GateBackend: RT-safe.
+  [[nodiscard]] LevelSample level(int i, std::int64_t now_ns) const noexcept override;
+  [[nodiscard]] GateSample gate(int i, std::int64_t now_ns) const noexcept override;
+  bool command(int i, const GateCommand& c) noexcept override;
+  void halt_all() noexcept override;
+
+  [[nodiscard]] DeviceHealth sensor_health(int i) const noexcept { return sh_[us(i)].load(); }
+  [[nodiscard]] DeviceHealth gate_health(int i) const noexcept { return gh_[us(i)].load(); }
+  [[nodiscard]] std::uint64_t reconnects() const noexcept { return reconnects_.load(); }
+  [[nodiscard]] bool connected() const noexcept { return connected_.load(); }
+  [[nodiscard]] const ModbusLinkConfig& config() const noexcept { return cfg_; }
+  [[nodiscard]] std::string last_error() const;  // for logs (non-RT)
+
+ private:
+  static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
+  struct Cmd {
+    double target_m = 0.0;
+    std::uint16_t control = 0;
+    std::uint64_t gen = 0;  // 0: never commanded (nothing is written before the loop commands)
+  };
+  struct GateRead {
+    GateSample s{};
+    std::int64_t good_ns = 0;
+  };
+  struct LevelRead {
+    LevelSample s{};
+    std::int64_t good_ns = 0;
+  };
+  // Returns kOk or the last error after the retries; counts into h.
+  MbError request(bool write, int unit, int addr, int n, std::uint16_t* regs, AtomicHealth& h);
+  void run();
+
+  ModbusLinkConfig cfg_;
+  std::unique_ptr<ModbusIo> io_;
+  std::array<Seqlock<LevelRead>, kMaxPools> levels_{};
+  std::array<Seqlock<GateRead>, kMaxGates> gates_{};
+  std::array<Seqlock<Cmd>, kMaxGates> cmds_{};
+  std::array<Cmd, kMaxGates> last_cmd_{};  // loop side: what was last handed over
+  std::array<AtomicHealth, kMaxPools> sh_{};
+  std::array<AtomicHealth, kMaxGates> gh_{};
+  // I/O thread side
+  std::array<std::uint16_t, kMaxGates> echo_ref_{};
+  std::array<bool, kMaxGates> echo_pending_{}, echo_missed_{}, have_echo_{};
+  std::array<LevelSample, kMaxPools> level_last_{};
+  std::array<std::int64_t, kMaxPools> level_good_ns_{};
+  std::array<GateSample, kMaxGates> gate_last_{};
+  std::array<std::int64_t, kMaxGates> gate_good_ns_{};
+  std::int64_t next_connect_ns_ = 0;
+  double backoff_s_ = 0.1;
+  std::atomic<bool> connected_{false};
+  std::atomic<std::uint64_t> reconnects_{0};
+  mutable std::mutex err_mu_;  // non-RT: the I/O thread and log readers only
+  std::string err_;
+  std::atomic<bool> stop_{false};
+  std::thread th_;
+};
+
+}  // namespace acequia::hal

@@ -1,0 +1,239 @@
+#include "acequia/hal/can_gates.hpp"
+
+#include <poll.h>
+#include <time.h>
+
+#include <chrono>
+#include <cmath>
+
+namespace acequia::hal {
+namespace {
+std::int64_t mono_ns() noexcept {
+  timespec ts{};
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
+}
+std::int64_t to_ns(double s) noexcept {
+  return static_cast<std::int64_t>(std::llround(s * 1e9));
+}
+}  // namespace
+
+CanGates::CanGates(const CanGatesConfig& cfg, std::unique_ptr<CanPort> port)
+    : cfg_(cfg), port_(std::move(port)) {
+  gate_of_node_.fill(-1);
+  for (int g = 0; g < cfg_.n_gates; ++g) {
+    const int n = cfg_.node[us(g)];
+    if (n >= 1 && n <= 127) gate_of_node_[static_cast<std::size_t>(n)] = g;
+  }
+}
+
+void CanGates::start(std::int64_t now_ns, bool thread) {
+  for (int g = 0; g < cfg_.n_gates; ++g) send_nmt_start(g, now_ns);
+  if (!thread) return;
+  stop_ = false;
+  th_ = std::thread([this] { run(); });
+}
+
+void CanGates::stop() {
+  stop_ = true;
+  if (th_.joinable()) th_.join();
+}
+
+CanBusHealth CanGates::bus_health() const noexcept {
+  return CanBusHealth{bus_off_.load(), restarted_.load(), warnings_.load(),    passive_.load(),
+                      other_.load(),   unknown_.load(),   tx_rejected_.load(), up_.load()};
+}
+
+GateSample CanGates::gate(int i, std::int64_t now_ns) const noexcept {
+  Published p;
+  if (!pub_[us(i)].read(&p)) return GateSample{};
+  GateSample s = p.s;
+  const bool fresh = p.status_ns >= 0 && p.heartbeat_ns >= 0 &&
+                     now_ns - p.status_ns <= to_ns(cfg_.status_timeout_s) &&
+                     now_ns - p.heartbeat_ns <= to_ns(cfg_.heartbeat_timeout_s);
+  if (!p.bus_ok || !p.reread || !p.operational || !fresh)
+    s.quality = Quality::kBad;
+  else if (!p.echo_ok)
+    s.quality = Quality::kUncertain;
+  else
+    s.quality = Quality::kGood;
+  return s;
+}
+
+bool CanGates::command(int i, const GateCommand& c) noexcept {
+  Cmd& last = last_cmd_[us(i)];
+  const std::uint16_t ctl = c.enable ? codec::kCtlEnable : codec::kCtlHalt;
+  if (last.gen == 0 || last.target_m != c.target_m || last.control != ctl) {
+    last.target_m = c.target_m;
+    last.control = ctl;
+    ++last.gen;
+    cmds_[us(i)].publish(last);
+  }
+  return up_.load(std::memory_order_relaxed);
+}
+
+void CanGates::halt_all() noexcept {
+  for (int g = 0; g < cfg_.n_gates; ++g) {
+    Cmd& last = last_cmd_[us(g)];
+    if (last.gen == 0) {
+      Published p;
+      last.target_m = pub_[us(g)].read(&p) ? p.s.opening_m : 0.0;
+    }
+    last.control = codec::kCtlHalt;
+    ++last.gen;
+    cmds_[us(g)].publish(last);
+  }
+}
+
+void CanGates::send_nmt_start(int g, std::int64_t now_ns) noexcept {
+  if (!port_->send(codec::encode_nmt_start(cfg_.node[us(g)]))) tx_rejected_.fetch_add(1);
+  tr_[us(g)].nmt_ns = now_ns;
+}
+
+void CanGates::on_error(const codec::BusErrors& e, std::int64_t now_ns) noexcept {
+  (void)now_ns;
+  if (e.warning) warnings_.fetch_add(1);
+  if (e.passive) passive_.fetch_add(1);
+  if (e.other) other_.fetch_add(1);
+  if (e.bus_off) {
+    bus_off_.fetch_add(1);
+    bus_ = BusState::kBusOff;
+    for (int g = 0; g < cfg_.n_gates; ++g) {
+      AtomicHealth::inc(gh_[us(g)].link_errors);
+      tr_[us(g)].p.reread = false;  // what we knew of the gates is not trusted any more
+    }
+  }
+  if (e.restarted) {
+    restarted_.fetch_add(1);
+    if (bus_ == BusState::kBusOff) bus_ = BusState::kRecovering;
+  }
+}
+
+void CanGates::on_frame(const codec::Frame& f, std::int64_t now_ns) noexcept {
+  if (bus_ == BusState::kBusOff) bus_ = BusState::kRecovering;  // traffic again: the bus is back
+  const std::uint32_t id = f.id;
+  const bool is_status = id > codec::kCobStatus && id <= codec::kCobStatus + 127;
+  const bool is_hb = id > codec::kCobHeartbeat && id <= codec::kCobHeartbeat + 127;
+  const int node = static_cast<int>(is_status ? id - codec::kCobStatus : id - codec::kCobHeartbeat);
+  const int g = (is_status || is_hb) ? gate_of_node_[static_cast<std::size_t>(node)] : -1;
+  if (g < 0) {
+    unknown_.fetch_add(1);
+    return;
+  }
+  Track& t = tr_[us(g)];
+  AtomicHealth& h = gh_[us(g)];
+  if (is_status) {
+    codec::GateStatus st;
+    if (codec::decode_status(node, f, &st) != codec::DecodeError::kOk) {
+      AtomicHealth::inc(h.bad_replies);  // short or long: counted, never decoded
+      return;
+    }
+    const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
+    if (hi > lo && (st.opening_m < lo - 0.01 || st.opening_m > hi + 0.01)) {
+      AtomicHealth::inc(h.bad_values);  // an impossible position is never passed on
+      return;
+    }
+    AtomicHealth::inc(h.ok);
+    t.p.s.opening_m = st.opening_m;
+    t.p.s.stamp_ns = now_ns;
+    t.p.s.moving = (st.status & codec::kStMoving) != 0;
+    t.p.s.fault = (st.status & codec::kStFault) != 0;
+    t.p.s.local = (st.status & codec::kStLocal) != 0;
+    t.p.status_ns = now_ns;
+    t.p.reread = true;
+    if (t.sent_gen != 0) {
+      if (st.echo_seq == t.seq) {
+        t.p.echo_ok = true;
+        t.echo_counted = false;
+      } else if (now_ns - t.seq_ns > to_ns(cfg_.echo_timeout_s)) {
+        t.p.echo_ok = false;
+        if (!t.echo_counted) AtomicHealth::inc(h.echo_errors);
+        t.echo_counted = true;
+      }
+    }
+  } else {
+    std::uint8_t nmt = 0;
+    if (codec::decode_heartbeat(node, f, &nmt) != codec::DecodeError::kOk) {
+      AtomicHealth::inc(h.bad_replies);
+      return;
+    }
+    t.p.heartbeat_ns = now_ns;
+    t.p.operational = nmt == codec::kNmtOperational;
+    if (!t.p.operational && bus_ == BusState::kUp && now_ns - t.nmt_ns > to_ns(cfg_.nmt_retry_s))
+      send_nmt_start(g, now_ns);  // a node that rebooted comes back pre-operational
+  }
+}
+
+void CanGates::step(std::int64_t now_ns) noexcept {
+  codec::Frame f;
+  codec::BusErrors e;
+  for (int k = 0; k < 512; ++k) {  // bounded: a babbling bus cannot keep this thread here
+    const int r = port_->receive(&f, &e);
+    if (r == 0) break;
+    if (r == 2)
+      on_error(e, now_ns);
+    else
+      on_frame(f, now_ns);
+  }
+  if (bus_ == BusState::kRecovering) {
+    bool all = true;
+    for (int g = 0; g < cfg_.n_gates; ++g) all = all && tr_[us(g)].p.reread;
+    if (all) {
+      bus_ = BusState::kUp;
+      for (int g = 0; g < cfg_.n_gates; ++g) send_nmt_start(g, now_ns);
+    }
+  }
+  const bool up = bus_ == BusState::kUp;
+  up_.store(up, std::memory_order_relaxed);
+  if (up) {
+    if (hb_ns_ < 0 || now_ns - hb_ns_ >= to_ns(cfg_.heartbeat_period_s)) {
+      if (!port_->send(codec::encode_heartbeat(cfg_.controller_node, codec::kNmtOperational)))
+        tx_rejected_.fetch_add(1);
+      hb_ns_ = now_ns;
+    }
+    for (int g = 0; g < cfg_.n_gates; ++g) {
+      Track& t = tr_[us(g)];
+      Cmd c;
+      if (!cmds_[us(g)].read(&c) || c.gen == 0) continue;  // nothing is sent before the loop commands
+      const bool changed = c.gen != t.sent_gen;
+      if (!changed && now_ns - t.sent_ns < to_ns(cfg_.command_refresh_s)) continue;
+      if (changed) {
+        t.seq = static_cast<std::uint8_t>(t.seq + 1);
+        t.seq_ns = now_ns;
+        t.sent_gen = c.gen;
+      }
+      codec::Frame cf;
+      const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
+      if (codec::encode_command(cfg_.node[us(g)], c.target_m, c.control, t.seq, lo, hi > lo ? hi : 1e3,
+                                &cf) != codec::DecodeError::kOk) {
+        AtomicHealth::inc(gh_[us(g)].write_errors);  // never sent: the loop limits make this a bug
+        continue;
+      }
+      AtomicHealth::inc(gh_[us(g)].writes);
+      if (!port_->send(cf)) {
+        AtomicHealth::inc(gh_[us(g)].write_errors);
+        tx_rejected_.fetch_add(1);
+      }
+      t.sent_ns = now_ns;
+    }
+  }
+  for (int g = 0; g < cfg_.n_gates; ++g) {
+    tr_[us(g)].p.bus_ok = up;
+    pub_[us(g)].publish(tr_[us(g)].p);
+  }
+}
+
+void CanGates::run() {
+  while (!stop_.load(std::memory_order_relaxed)) {
+    const int fd = port_->fd();
+    if (fd >= 0) {
+      pollfd pfd{fd, POLLIN, 0};
+      (void)::poll(&pfd, 1, 10);
+    } else {
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));
+    }
+    step(mono_ns());
+  }
+}
+
+}  // namespace acequia::hal

@@ -1,0 +1,229 @@
+#include "acequia/hal/modbus_link.hpp"
+
+#include <time.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+
+namespace acequia::hal {
+namespace {
+std::int64_t mono_ns() noexcept {
+  timespec ts{};
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
+}
+std::int64_t to_ns(double s) noexcept {
+  return static_cast<std::int64_t>(std::llround(s * 1e9));
+}
+}  // namespace
+
+ModbusLink::ModbusLink(const ModbusLinkConfig& cfg, std::unique_ptr<ModbusIo> io)
+    : cfg_(cfg), io_(std::move(io)) {}
+
+void ModbusLink::start() {
+  stop_ = false;
+  th_ = std::thread([this] { run(); });
+}
+
+void ModbusLink::stop() {
+  stop_ = true;
+  if (th_.joinable()) th_.join();
+  if (io_ && connected_) io_->close();
+  connected_ = false;
+}
+
+std::string ModbusLink::last_error() const {
+  std::lock_guard<std::mutex> g(err_mu_);
+  return err_;
+}
+
+LevelSample ModbusLink::level(int i, std::int64_t now_ns) const noexcept {
+  LevelRead r;
+  if (!levels_[us(i)].read(&r)) return LevelSample{};  // never read (or a torn read): bad
+  r.s.quality = age_quality(r.s.quality, now_ns - r.good_ns, cfg_.uncertain_after_s, cfg_.bad_after_s);
+  return r.s;
+}
+
+GateSample ModbusLink::gate(int i, std::int64_t now_ns) const noexcept {
+  GateRead r;
+  if (!gates_[us(i)].read(&r)) return GateSample{};
+  r.s.quality = age_quality(r.s.quality, now_ns - r.good_ns, cfg_.uncertain_after_s, cfg_.bad_after_s);
+  return r.s;
+}
+
+bool ModbusLink::command(int i, const GateCommand& c) noexcept {
+  Cmd& last = last_cmd_[us(i)];
+  const std::uint16_t ctl = c.enable ? codec::kCtlEnable : codec::kCtlHalt;
+  if (last.gen == 0 || last.target_m != c.target_m || last.control != ctl) {
+    last.target_m = c.target_m;
+    last.control = ctl;
+    ++last.gen;
+    cmds_[us(i)].publish(last);
+  }
+  return connected_.load(std::memory_order_relaxed);
+}
+
+void ModbusLink::halt_all() noexcept {
+  for (int g = 0; g < cfg_.n_gates; ++g) {
+    Cmd& last = last_cmd_[us(g)];
+    if (last.gen == 0) {
+      GateRead r;
+      last.target_m = gates_[us(g)].read(&r) ? r.s.opening_m : 0.0;
+    }
+    last.control = codec::kCtlHalt;
+    ++last.gen;
+    cmds_[us(g)].publish(last);
+  }
+}
+
+MbError ModbusLink::request(bool write, int unit, int addr, int n, std::uint16_t* regs, AtomicHealth& h) {
+  MbError e = MbError::kOther;
+  for (int attempt = 0; attempt <= cfg_.retries; ++attempt) {
+    int exc = 0;
+    e = write ? io_->write_registers(unit, addr, n, regs, &exc)
+              : io_->read_input_registers(unit, addr, n, regs, &exc);
+    switch (e) {
+      case MbError::kOk:
+        return e;
+      case MbError::kTimeout:
+        AtomicHealth::inc(h.timeouts);
+        io_->flush();  // a late reply must not be taken for the next request's
+        break;
+      case MbError::kBadReply:
+        AtomicHealth::inc(h.bad_replies);
+        io_->flush();
+        break;
+      case MbError::kException:
+        AtomicHealth::inc(h.exceptions);
+        return e;  // the device answered: asking again gives the same answer
+      case MbError::kLinkLost:
+        AtomicHealth::inc(h.link_errors);
+        return e;
+      case MbError::kOther:
+        AtomicHealth::inc(h.link_errors);
+        break;
+    }
+  }
+  return e;
+}
+
+void ModbusLink::poll_once(std::int64_t now_ns) {
+  if (!connected_) {
+    if (now_ns < next_connect_ns_) return;
+    std::string err;
+    if (!io_->connect(&err)) {
+      {
+        std::lock_guard<std::mutex> g(err_mu_);
+        err_ = err;
+      }
+      reconnects_.fetch_add(1);
+      next_connect_ns_ = now_ns + to_ns(backoff_s_);
+      backoff_s_ = std::min(backoff_s_ * 2.0, cfg_.reconnect_max_backoff_s);
+      return;
+    }
+    backoff_s_ = 0.1;
+    connected_ = true;
+  }
+  bool lost = false;
+  auto link_lost = [&](MbError e) {
+    if (e == MbError::kLinkLost) lost = true;
+    return lost;
+  };
+  // Gates: the pending command first (then the read shows its echo), then the state.
+  for (int g = 0; g < cfg_.n_gates && !lost; ++g) {
+    AtomicHealth& h = gh_[us(g)];
+    const int unit = cfg_.gate_unit[us(g)];
+    Cmd c;
+    if (cmds_[us(g)].read(&c) && c.gen != 0) {
+      std::uint16_t regs[3] = {0, 0, c.control};
+      codec::put_f32(static_cast<float>(c.target_m), cfg_.word_order, regs);
+      AtomicHealth::inc(h.writes);
+      const MbError e = request(true, unit, 0, 3, regs, h);
+      if (e == MbError::kOk) {
+        if (have_echo_[us(g)] && !echo_pending_[us(g)]) echo_pending_[us(g)] = true;
+      } else {
+        AtomicHealth::inc(h.write_errors);
+        if (link_lost(e)) break;
+      }
+    }
+    std::uint16_t r[4] = {0, 0, 0, 0};
+    const MbError e = request(false, unit, 0, 4, r, h);
+    if (e != MbError::kOk) {
+      if (link_lost(e)) break;
+      continue;  // keep the last sample; it ages to uncertain and bad
+    }
+    AtomicHealth::inc(h.ok);
+    GateSample s;
+    s.opening_m = static_cast<double>(codec::get_f32(r, cfg_.word_order));
+    s.stamp_ns = now_ns;
+    s.moving = (r[2] & codec::kStMoving) != 0;
+    s.fault = (r[2] & codec::kStFault) != 0;
+    s.local = (r[2] & codec::kStLocal) != 0;
+    s.quality = Quality::kGood;
+    // Echo: a write the actuator took advances its counter; one that it did not is reported.
+    if (echo_pending_[us(g)]) {
+      echo_missed_[us(g)] = r[3] == echo_ref_[us(g)];
+      if (echo_missed_[us(g)]) AtomicHealth::inc(h.echo_errors);
+      echo_pending_[us(g)] = false;
+    }
+    echo_ref_[us(g)] = r[3];
+    have_echo_[us(g)] = true;
+    if (echo_missed_[us(g)]) s.quality = Quality::kUncertain;
+    const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
+    if (!std::isfinite(s.opening_m) || (hi > lo && (s.opening_m < lo - 0.01 || s.opening_m > hi + 0.01))) {
+      AtomicHealth::inc(h.bad_values);  // never passed on as a position
+      GateRead prev;
+      if (gates_[us(g)].read(&prev)) {
+        prev.s.quality = Quality::kBad;
+        gates_[us(g)].publish(prev);
+      }
+      continue;
+    }
+    gates_[us(g)].publish(GateRead{s, now_ns});
+  }
+  for (int p = 0; p < cfg_.n_sensors && !lost; ++p) {
+    AtomicHealth& h = sh_[us(p)];
+    std::uint16_t r[4] = {0, 0, 0, 0};
+    const MbError e = request(false, cfg_.sensor_unit[us(p)], 0, 4, r, h);
+    if (e != MbError::kOk) {
+      if (link_lost(e)) break;
+      continue;
+    }
+    AtomicHealth::inc(h.ok);
+    LevelSample s;
+    s.level_m = static_cast<double>(codec::get_f32(r, cfg_.word_order));
+    s.stamp_ns = now_ns;
+    s.counter = r[3];
+    s.quality = Quality::kGood;
+    if ((r[2] & 0x3U) != 0 || !std::isfinite(s.level_m)) {
+      AtomicHealth::inc(h.bad_values);
+      s.quality = Quality::kBad;  // the supervisor rejects it (and says why in its fault bits)
+    }
+    levels_[us(p)].publish(LevelRead{s, now_ns});
+  }
+  if (lost) {
+    io_->close();
+    connected_ = false;
+    next_connect_ns_ = now_ns + to_ns(backoff_s_);
+    reconnects_.fetch_add(1);
+  }
+}
+
+void ModbusLink::run() {
+  const std::int64_t period = to_ns(cfg_.poll_period_s);
+  std::int64_t next = mono_ns();
+  while (!stop_.load(std::memory_order_relaxed)) {
+    poll_once(mono_ns());
+    next += period;
+    const std::int64_t now = mono_ns();
+    if (next < now) next = now;  // a slow cycle: no catching up in a burst
+    while (!stop_.load(std::memory_order_relaxed)) {
+      const std::int64_t left = next - mono_ns();
+      if (left <= 0) break;
+      std::this_thread::sleep_for(std::chrono::nanoseconds(std::min<std::int64_t>(left, 50'000'000)));
+    }
+  }
+}
+
+}  // namespace acequia::hal

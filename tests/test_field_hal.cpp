@@ -1,0 +1,467 @@
+// The field HAL's backends at byte level, with fakes instead of buses: Modbus exception, timeout,
+// malformed-reply and link-loss handling; the device maps; quality by age; gate echo checks; the
+// CAN heartbeat consumer, echo check and bus-off recovery; malformed frames and impossible values
+// counted and never passed on.
+#include <gtest/gtest.h>
+#include <modbus/modbus.h>
+
+#include <cerrno>
+#include <cmath>
+#include <deque>
+#include <map>
+#include <vector>
+
+#include "acequia/hal/can_gates.hpp"
+#include "acequia/hal/codec.hpp"
+#include "acequia/hal/field.hpp"
+#include "acequia/hal/modbus_link.hpp"
+
+using namespace acequia;
+using hal::MbError;
+using hal::Quality;
+
+namespace {
+constexpr std::int64_t kMs = 1'000'000;
+
+// ---------------- Modbus ----------------
+struct FakeDevice {
+  std::array<std::uint16_t, 4> ir{};
+  std::array<std::uint16_t, 3> hr{};
+  std::deque<MbError> script;  // errors to return before answering normally
+  int exception = 2;           // ILLEGAL_DATA_ADDRESS
+  bool echo_on_write = true;
+  int reads = 0, writes = 0;
+};
+struct FakeIo final : hal::ModbusIo {
+  std::map<int, FakeDevice>* dev;
+  int connects = 0, flushes = 0;
+  bool refuse = false, up = false;
+  explicit FakeIo(std::map<int, FakeDevice>* d) : dev(d) {}
+  bool connect(std::string* err) override {
+    ++connects;
+    if (refuse) {
+      *err = "refused";
+      return false;
+    }
+    up = true;
+    return true;
+  }
+  void close() override { up = false; }
+  MbError next(FakeDevice& d, int* exc) {
+    if (d.script.empty()) return MbError::kOk;
+    const MbError e = d.script.front();
+    d.script.pop_front();
+    if (e == MbError::kException) *exc = d.exception;
+    return e;
+  }
+  MbError read_input_registers(int unit, int addr, int n, std::uint16_t* out, int* exc) override {
+    auto it = dev->find(unit);
+    if (it == dev->end()) return MbError::kTimeout;  // nobody answers for an unknown unit
+    ++it->second.reads;
+    const MbError e = next(it->second, exc);
+    if (e != MbError::kOk) return e;
+    for (int i = 0; i < n; ++i) out[i] = it->second.ir[static_cast<std::size_t>(addr + i)];
+    return e;
+  }
+  MbError write_registers(int unit, int addr, int n, const std::uint16_t* v, int* exc) override {
+    auto it = dev->find(unit);
+    if (it == dev->end()) return MbError::kTimeout;
+    ++it->second.writes;
+    const MbError e = next(it->second, exc);
+    if (e != MbError::kOk) return e;
+    for (int i = 0; i < n; ++i) it->second.hr[static_cast<std::size_t>(addr + i)] = v[i];
+    if (it->second.echo_on_write) ++it->second.ir[3];
+    return e;
+  }
+  void flush() override { ++flushes; }
+};
+
+void set_f32(std::array<std::uint16_t, 4>& ir, float v) {
+  hal::codec::put_f32(v, hal::codec::WordOrder::kHighFirst, ir.data());
+}
+
+struct ModbusFixture : ::testing::Test {
+  std::map<int, FakeDevice> dev;
+  FakeIo* io = nullptr;
+  std::unique_ptr<hal::ModbusLink> link;
+  void make(int n_sensors, int n_gates, int retries = 1) {
+    hal::ModbusLinkConfig c;
+    c.n_sensors = n_sensors;
+    c.n_gates = n_gates;
+    c.retries = retries;
+    for (int i = 0; i < n_sensors; ++i) {
+      c.sensor_unit[static_cast<std::size_t>(i)] = 11 + i;
+      dev[11 + i];
+    }
+    for (int i = 0; i < n_gates; ++i) {
+      c.gate_unit[static_cast<std::size_t>(i)] = 21 + i;
+      c.gate_min_m[static_cast<std::size_t>(i)] = 0.0;
+      c.gate_max_m[static_cast<std::size_t>(i)] = 0.5;
+      dev[21 + i];
+    }
+    auto f = std::make_unique<FakeIo>(&dev);
+    io = f.get();
+    link = std::make_unique<hal::ModbusLink>(c, std::move(f));
+  }
+};
+}  // namespace
+
+TEST(ModbusErrno, MapsLibmodbusErrorsToWhatThePollerDoes) {
+  EXPECT_EQ(hal::classify_modbus_errno(ETIMEDOUT), MbError::kTimeout);
+  EXPECT_EQ(hal::classify_modbus_errno(EMBXILFUN), MbError::kException);
+  EXPECT_EQ(hal::classify_modbus_errno(EMBXILADD), MbError::kException);
+  EXPECT_EQ(hal::classify_modbus_errno(EMBXGTAR), MbError::kException);
+  EXPECT_EQ(hal::classify_modbus_errno(EMBBADCRC), MbError::kBadReply);
+  EXPECT_EQ(hal::classify_modbus_errno(EMBBADSLAVE), MbError::kBadReply) << "a reply from the wrong unit id";
+  EXPECT_EQ(hal::classify_modbus_errno(EMBMDATA), MbError::kBadReply);
+  EXPECT_EQ(hal::classify_modbus_errno(EMBBADDATA), MbError::kBadReply);
+  EXPECT_EQ(hal::classify_modbus_errno(ECONNRESET), MbError::kLinkLost);
+  EXPECT_EQ(hal::classify_modbus_errno(EPIPE), MbError::kLinkLost);
+  EXPECT_EQ(hal::classify_modbus_errno(EINVAL), MbError::kOther);
+}
+
+TEST_F(ModbusFixture, GoodSensorReadFollowsTheDeviceMap) {
+  make(2, 0);
+  set_f32(dev[11].ir, 0.8125f);
+  dev[11].ir[3] = 41;
+  set_f32(dev[12].ir, 0.75f);
+  EXPECT_EQ(link->level(0, 0).quality, Quality::kBad) << "nothing read yet";
+  link->poll_once(1000 * kMs);
+  const auto s = link->level(0, 1000 * kMs);
+  EXPECT_EQ(s.quality, Quality::kGood);
+  EXPECT_DOUBLE_EQ(s.level_m, 0.8125);
+  EXPECT_EQ(s.counter, 41u);
+  EXPECT_EQ(link->level(1, 1000 * kMs).level_m, 0.75);
+  EXPECT_EQ(link->sensor_health(0).ok, 1u);
+}
+
+TEST_F(ModbusFixture, ExceptionIsCountedNotRetriedAndGivesNoSample) {
+  make(1, 0, /*retries=*/2);
+  dev[11].script = {MbError::kException};
+  link->poll_once(0);
+  EXPECT_EQ(dev[11].reads, 1) << "an exception is an answer: no retry";
+  EXPECT_EQ(link->sensor_health(0).exceptions, 1u);
+  EXPECT_EQ(link->level(0, 0).quality, Quality::kBad);
+}
+
+TEST_F(ModbusFixture, TimeoutIsFlushedRetriedAndAgesTheSample) {
+  make(1, 0, /*retries=*/2);
+  set_f32(dev[11].ir, 0.8f);
+  link->poll_once(0);
+  ASSERT_EQ(link->level(0, 0).quality, Quality::kGood);
+  dev[11].script = {MbError::kTimeout, MbError::kTimeout, MbError::kTimeout};
+  const int flushes = io->flushes;
+  link->poll_once(200 * kMs);
+  EXPECT_EQ(dev[11].reads, 4) << "1 + 2 retries";
+  EXPECT_EQ(io->flushes - flushes, 3) << "a flush after every timeout";
+  EXPECT_EQ(link->sensor_health(0).timeouts, 3u);
+  EXPECT_EQ(link->level(0, 900 * kMs).quality, Quality::kGood);
+  EXPECT_EQ(link->level(0, 1500 * kMs).quality, Quality::kUncertain) << "older than uncertain_after_s";
+  EXPECT_EQ(link->level(0, 3500 * kMs).quality, Quality::kBad) << "older than bad_after_s";
+  EXPECT_NEAR(link->level(0, 3500 * kMs).level_m, 0.8, 1e-6) << "the value is kept, its quality says how old";
+}
+
+TEST_F(ModbusFixture, MalformedReplyIsCountedFlushedAndRetried) {
+  make(1, 0, 1);
+  set_f32(dev[11].ir, 0.8f);
+  dev[11].script = {MbError::kBadReply};  // e.g. the reply came from another unit id
+  link->poll_once(0);
+  EXPECT_EQ(link->sensor_health(0).bad_replies, 1u);
+  EXPECT_GE(io->flushes, 1);
+  EXPECT_EQ(link->level(0, 0).quality, Quality::kGood) << "the retry got the answer";
+}
+
+TEST_F(ModbusFixture, NanOrFaultBitsMarkTheSampleBad) {
+  make(2, 0);
+  set_f32(dev[11].ir, std::nanf(""));
+  set_f32(dev[12].ir, 0.7f);
+  dev[12].ir[2] = 0x2;  // out of range
+  link->poll_once(0);
+  EXPECT_EQ(link->level(0, 0).quality, Quality::kBad);
+  EXPECT_EQ(link->level(1, 0).quality, Quality::kBad);
+  EXPECT_EQ(link->sensor_health(0).bad_values, 1u);
+  EXPECT_EQ(link->sensor_health(1).bad_values, 1u);
+}
+
+TEST_F(ModbusFixture, LinkLossClosesAndReconnectsWithBackoff) {
+  make(1, 0);
+  set_f32(dev[11].ir, 0.8f);
+  link->poll_once(0);
+  ASSERT_TRUE(link->connected());
+  dev[11].script = {MbError::kLinkLost};
+  link->poll_once(100 * kMs);
+  EXPECT_FALSE(link->connected());
+  io->refuse = true;
+  const int c0 = io->connects;
+  link->poll_once(150 * kMs);  // inside the backoff: no attempt
+  EXPECT_EQ(io->connects, c0);
+  link->poll_once(250 * kMs);
+  EXPECT_EQ(io->connects, c0 + 1);
+  link->poll_once(300 * kMs);  // backoff doubled
+  EXPECT_EQ(io->connects, c0 + 1);
+  io->refuse = false;
+  link->poll_once(2000 * kMs);
+  EXPECT_TRUE(link->connected());
+  EXPECT_GE(link->reconnects(), 2u);
+}
+
+TEST_F(ModbusFixture, GateCommandsAreWrittenOnlyOnceCommandedAndEchoed) {
+  make(0, 1);
+  set_f32(dev[21].ir, 0.2f);
+  link->poll_once(0);
+  EXPECT_EQ(dev[21].writes, 0) << "nothing is written before the loop commands";
+  EXPECT_EQ(link->gate(0, 0).quality, Quality::kGood);
+  EXPECT_DOUBLE_EQ(link->gate(0, 0).opening_m, static_cast<double>(0.2f));
+  link->command(0, hal::GateCommand{0.25, true});
+  link->poll_once(100 * kMs);
+  EXPECT_EQ(dev[21].writes, 1);
+  EXPECT_FLOAT_EQ(hal::codec::get_f32(dev[21].hr.data(), hal::codec::WordOrder::kHighFirst), 0.25f);
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlEnable);
+  EXPECT_EQ(link->gate(0, 100 * kMs).quality, Quality::kGood) << "echo counter advanced";
+  dev[21].echo_on_write = false;  // the actuator stops taking commands
+  link->poll_once(200 * kMs);
+  EXPECT_EQ(link->gate(0, 200 * kMs).quality, Quality::kUncertain);
+  EXPECT_EQ(link->gate_health(0).echo_errors, 1u);
+  link->halt_all();
+  dev[21].echo_on_write = true;
+  link->poll_once(300 * kMs);
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlHalt) << "safe state: halt";
+}
+
+TEST_F(ModbusFixture, ImpossibleGatePositionIsNeverPassedOn) {
+  make(0, 1);
+  set_f32(dev[21].ir, 0.2f);
+  link->poll_once(0);
+  set_f32(dev[21].ir, 7.0f);  // outside [0, 0.5] m
+  link->poll_once(100 * kMs);
+  const auto s = link->gate(0, 100 * kMs);
+  EXPECT_EQ(s.quality, Quality::kBad);
+  EXPECT_DOUBLE_EQ(s.opening_m, static_cast<double>(0.2f)) << "the last plausible position, marked bad";
+  EXPECT_EQ(link->gate_health(0).bad_values, 1u);
+}
+
+TEST_F(ModbusFixture, FieldHalComposesSensorsAndGates) {
+  make(1, 1);
+  set_f32(dev[11].ir, 0.8f);
+  set_f32(dev[21].ir, 0.2f);
+  link->poll_once(0);
+  static std::int64_t t = 0;
+  hal::FieldHal fh(
+      1, 1, *link, *link, +[]() noexcept { return t; });
+  hal::InputFrame in;
+  EXPECT_EQ(fh.read_inputs(in), hal::Status::kOk);
+  EXPECT_NEAR(in.levels[0].level_m, 0.8, 1e-6);
+  EXPECT_NEAR(in.gates[0].opening_m, 0.2, 1e-6);
+  t = 10'000 * kMs;  // everything old: bad
+  EXPECT_EQ(fh.read_inputs(in), hal::Status::kError);
+  hal::OutputFrame out;
+  out.gates[0] = {0.3, true};
+  EXPECT_EQ(fh.write_outputs(out), hal::Status::kOk);
+  link->poll_once(10'000 * kMs);
+  EXPECT_FLOAT_EQ(hal::codec::get_f32(dev[21].hr.data(), hal::codec::WordOrder::kHighFirst), 0.3f);
+  fh.enter_safe_state();
+  link->poll_once(10'100 * kMs);
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlHalt);
+}
+
+// ---------------- CAN ----------------
+namespace {
+struct FakePort final : hal::CanPort {
+  struct Rx {
+    int kind;  // 1 data, 2 error
+    hal::codec::Frame f;
+    hal::codec::BusErrors e;
+  };
+  std::deque<Rx>* rx;
+  std::vector<hal::codec::Frame>* tx;
+  FakePort(std::deque<Rx>* r, std::vector<hal::codec::Frame>* t) : rx(r), tx(t) {}
+  bool send(const hal::codec::Frame& f) noexcept override {
+    tx->push_back(f);
+    return true;
+  }
+  int receive(hal::codec::Frame* f, hal::codec::BusErrors* e) noexcept override {
+    if (rx->empty()) return 0;
+    const Rx r = rx->front();
+    rx->pop_front();
+    *f = r.f;
+    *e = r.e;
+    return r.kind;
+  }
+};
+
+struct CanFixture : ::testing::Test {
+  std::deque<FakePort::Rx> rx;
+  std::vector<hal::codec::Frame> tx;
+  std::unique_ptr<hal::CanGates> cg;
+  void SetUp() override {
+    hal::CanGatesConfig c;
+    c.n_gates = 2;
+    c.node = {1, 2};
+    c.gate_min_m = {0.0, 0.0};
+    c.gate_max_m = {0.5, 0.5};
+    cg = std::make_unique<hal::CanGates>(c, std::make_unique<FakePort>(&rx, &tx));
+  }
+  void status(int node, double m, std::uint16_t st = 0, std::uint8_t echo = 0) {
+    hal::codec::Frame f;
+    f.id = 0x180U + static_cast<std::uint32_t>(node);
+    f.dlc = 8;
+    const auto um = static_cast<std::int32_t>(std::lround(m * 1e6));
+    for (int i = 0; i < 4; ++i)
+      f.data[static_cast<std::size_t>(i)] =
+          static_cast<std::uint8_t>((static_cast<std::uint32_t>(um) >> (8 * i)) & 0xFF);
+    f.data[4] = static_cast<std::uint8_t>(st & 0xFF);
+    f.data[5] = static_cast<std::uint8_t>(st >> 8);
+    f.data[6] = echo;
+    rx.push_back({1, f, {}});
+  }
+  void heartbeat(int node, std::uint8_t st = 0x05) {
+    rx.push_back({1, hal::codec::encode_heartbeat(node, st), {}});
+  }
+  int count(std::uint32_t id) const {
+    int n = 0;
+    for (const auto& f : tx) n += f.id == id ? 1 : 0;
+    return n;
+  }
+  const hal::codec::Frame* last(std::uint32_t id) const {
+    for (auto it = tx.rbegin(); it != tx.rend(); ++it)
+      if (it->id == id) return &*it;
+    return nullptr;
+  }
+  void both_alive(double m1 = 0.2, double m2 = 0.3, std::uint8_t e1 = 0, std::uint8_t e2 = 0) {
+    status(1, m1, 0, e1);
+    status(2, m2, 0, e2);
+    heartbeat(1);
+    heartbeat(2);
+  }
+};
+}  // namespace
+
+TEST_F(CanFixture, StartsNodesSendsHeartbeatAndNothingUncommanded) {
+  cg->start(0, /*thread=*/false);  // the test drives step() itself
+  EXPECT_EQ(count(0x000), 2) << "NMT start to each node";
+  EXPECT_EQ(tx[0].data[0], 0x01);
+  cg->step(0);
+  EXPECT_EQ(count(0x764), 1) << "the controller's own heartbeat (node 100)";
+  cg->step(100 * kMs);
+  EXPECT_EQ(count(0x764), 1) << "every 200 ms";
+  cg->step(200 * kMs);
+  EXPECT_EQ(count(0x764), 2);
+  EXPECT_EQ(count(0x201) + count(0x202), 0) << "no command before the loop commands";
+  EXPECT_EQ(cg->gate(0, 200 * kMs).quality, Quality::kBad) << "no status yet";
+}
+
+TEST_F(CanFixture, HeartbeatAndStatusTimeouts) {
+  both_alive();
+  cg->step(0);
+  EXPECT_EQ(cg->gate(0, 0).quality, Quality::kGood);
+  EXPECT_NEAR(cg->gate(1, 0).opening_m, 0.3, 1e-6);
+  status(1, 0.2);
+  status(2, 0.3);
+  cg->step(400 * kMs);  // status fresh, heartbeat 400 ms old
+  EXPECT_EQ(cg->gate(0, 400 * kMs).quality, Quality::kGood);
+  status(1, 0.2);
+  cg->step(700 * kMs);
+  EXPECT_EQ(cg->gate(0, 700 * kMs).quality, Quality::kBad) << "heartbeat older than 600 ms";
+  heartbeat(1);
+  cg->step(800 * kMs);
+  EXPECT_EQ(cg->gate(0, 800 * kMs).quality, Quality::kGood);
+  EXPECT_EQ(cg->gate(1, 800 * kMs).quality, Quality::kBad) << "gate 2: status 500+ ms old";
+}
+
+TEST_F(CanFixture, PreOperationalNodeIsBadAndRestarted) {
+  both_alive();
+  cg->step(0);
+  const int nmt0 = count(0x000);
+  heartbeat(2, 0x7F);  // node 2 rebooted
+  status(2, 0.3);
+  cg->step(1500 * kMs);
+  EXPECT_EQ(cg->gate(1, 1500 * kMs).quality, Quality::kBad);
+  EXPECT_EQ(count(0x000), nmt0 + 1) << "NMT start sent again";
+  EXPECT_EQ(last(0x000)->data[1], 2);
+}
+
+TEST_F(CanFixture, CommandsCarrySequenceAndEchoIsChecked) {
+  both_alive();
+  cg->step(0);
+  cg->command(0, hal::GateCommand{0.25, true});
+  cg->step(10 * kMs);
+  ASSERT_NE(last(0x201), nullptr);
+  const auto* f = last(0x201);
+  EXPECT_EQ(f->data[4], hal::codec::kCtlEnable);
+  EXPECT_EQ(f->data[6], 1) << "sequence 1";
+  cg->step(50 * kMs);
+  EXPECT_EQ(count(0x201), 1) << "unchanged: re-sent only after the refresh period";
+  cg->step(120 * kMs);
+  EXPECT_EQ(count(0x201), 2);
+  EXPECT_EQ(last(0x201)->data[6], 1) << "a refresh keeps the sequence";
+  both_alive(0.21, 0.3, /*echo*/ 0);
+  cg->step(600 * kMs);  // 590 ms without the echo
+  EXPECT_EQ(cg->gate(0, 600 * kMs).quality, Quality::kUncertain);
+  EXPECT_EQ(cg->gate_health(0).echo_errors, 1u);
+  both_alive(0.22, 0.3, /*echo*/ 1);
+  cg->step(700 * kMs);
+  EXPECT_EQ(cg->gate(0, 700 * kMs).quality, Quality::kGood);
+  cg->halt_all();
+  cg->step(710 * kMs);
+  EXPECT_EQ(last(0x201)->data[4], hal::codec::kCtlHalt);
+  EXPECT_EQ(last(0x201)->data[6], 2);
+}
+
+TEST_F(CanFixture, BusOffStopsCommandingUntilEveryGateIsReread) {
+  both_alive();
+  cg->command(0, hal::GateCommand{0.25, true});
+  cg->step(0);
+  const std::size_t sent = tx.size();
+  hal::codec::BusErrors off;
+  off.bus_off = true;
+  rx.push_back({2, {}, off});
+  cg->step(10 * kMs);
+  EXPECT_EQ(tx.size(), sent) << "bus off: nothing sent";
+  EXPECT_EQ(cg->gate(0, 10 * kMs).quality, Quality::kBad);
+  EXPECT_FALSE(cg->command(0, hal::GateCommand{0.3, true})) << "the loop is told it cannot command";
+  cg->step(400 * kMs);
+  EXPECT_EQ(tx.size(), sent) << "still off: no heartbeat, no command";
+  hal::codec::BusErrors re;
+  re.restarted = true;
+  rx.push_back({2, {}, re});
+  both_alive(0.2, 0.3, 0, 0);
+  status(2, 0.3);
+  heartbeat(2);
+  // gate 1 has not reported yet after the restart
+  rx.erase(rx.begin() + 1);  // drop gate 1's status: only its heartbeat arrives
+  cg->step(450 * kMs);
+  EXPECT_EQ(cg->gate(0, 450 * kMs).quality, Quality::kBad) << "not re-read yet";
+  EXPECT_EQ(tx.size(), sent) << "recovering: not commanding";
+  status(1, 0.2, 0, 1);
+  cg->step(500 * kMs);
+  EXPECT_EQ(cg->gate(0, 500 * kMs).quality, Quality::kGood);
+  EXPECT_GT(count(0x201), 1) << "commands resume";
+  EXPECT_EQ(cg->bus_health().bus_off, 1u);
+  EXPECT_EQ(cg->bus_health().restarted, 1u);
+  EXPECT_TRUE(cg->bus_health().up);
+}
+
+TEST_F(CanFixture, MalformedUnknownAndImpossibleFramesAreCountedNeverUsed) {
+  both_alive(0.2, 0.3);
+  cg->step(0);
+  hal::codec::Frame shortf;
+  shortf.id = 0x181;
+  shortf.dlc = 4;
+  rx.push_back({1, shortf, {}});
+  hal::codec::Frame unknown;
+  unknown.id = 0x185;  // node 5 is not ours
+  unknown.dlc = 8;
+  rx.push_back({1, unknown, {}});
+  status(1, 3.0);  // 3 m: impossible
+  hal::codec::Frame hb;
+  hb.id = 0x701;
+  hb.dlc = 1;
+  hb.data[0] = 0x42;  // not an NMT state
+  rx.push_back({1, hb, {}});
+  cg->step(10 * kMs);
+  EXPECT_EQ(cg->gate_health(0).bad_replies, 2u);
+  EXPECT_EQ(cg->gate_health(0).bad_values, 1u);
+  EXPECT_EQ(cg->bus_health().unknown_frames, 1u);
+  EXPECT_NEAR(cg->gate(0, 10 * kMs).opening_m, 0.2, 1e-6);
+  EXPECT_EQ(cg->gate(0, 10 * kMs).quality, Quality::kGood);
+}

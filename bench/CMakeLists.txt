@@ -2,3 +2,7 @@ find_package(benchmark REQUIRED)
 add_executable(acequia-bench bench_control.cpp)
 target_link_libraries(acequia-bench PRIVATE acequia_loop acequia_design acequia_config benchmark::benchmark fmt::fmt)
 target_compile_definitions(acequia-bench PRIVATE ACEQUIA_SITE_DIR="${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc")
+
+pkg_check_modules(MODBUS_B REQUIRED IMPORTED_TARGET libmodbus)
+add_executable(acequia-bench-hal bench_hal.cpp)
+target_link_libraries(acequia-bench-hal PRIVATE acequia_hal CLI11::CLI11 fmt::fmt PkgConfig::MODBUS_B)

@@ -18,12 +18,13 @@ install(TARGETS acequia-design acequia-sim RUNTIME DESTINATION ${CMAKE_INSTALL_B
 
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(SYSTEMD REQUIRED IMPORTED_TARGET libsystemd)
+pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
 find_package(Threads REQUIRED)
 add_library(acequia_runtime runtime/src/box_config.cpp runtime/src/state_file.cpp runtime/src/rt.cpp
-  runtime/src/services.cpp runtime/src/schedule.cpp)
+  runtime/src/services.cpp runtime/src/schedule.cpp runtime/src/scada.cpp runtime/src/field_setup.cpp)
 target_include_directories(acequia_runtime PUBLIC runtime/include)
 target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_config spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
-  PRIVATE fmt::fmt acequia_warnings)
+  PRIVATE fmt::fmt PkgConfig::MODBUS acequia_warnings)
 
 add_executable(acequia apps/acequia.cpp)
 target_link_libraries(acequia PRIVATE acequia_runtime CLI11::CLI11 fmt::fmt acequia_warnings)

@@ -1,3 +1,11 @@
 add_library(acequia_sim_hal src/sim_canal.cpp)
 target_include_directories(acequia_sim_hal PUBLIC include)
 target_link_libraries(acequia_sim_hal PUBLIC acequia_hal acequia_control PRIVATE fmt::fmt acequia_warnings)
+
+# acequia-rig: the simulated bench (plant in real time, field devices on Modbus TCP/RTU and CAN).
+pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
+find_package(Threads REQUIRED)
+add_executable(acequia-rig rig/acequia_rig.cpp rig/rig_devices.cpp)
+target_link_libraries(acequia-rig PRIVATE acequia_sim_hal acequia_hal acequia_config CLI11::CLI11 fmt::fmt
+  PkgConfig::MODBUS Threads::Threads acequia_warnings)
+install(TARGETS acequia-rig RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

@@ -98,3 +98,37 @@ set_tests_properties(can_candump PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "
 acequia_test(test_field_hal test_field_hal.cpp)
 pkg_check_modules(MODBUS_T REQUIRED IMPORTED_TARGET libmodbus)
 target_link_libraries(test_field_hal PRIVATE PkgConfig::MODBUS_T)
+
+# The SCADA Modbus TCP server of the firmware against mbpoll and python3-pymodbus (Debian's
+# /usr/bin/python3 has pymodbus), on the simulated canal; ports 15020-15029.
+add_test(NAME scada COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/scada_test.py)
+set_tests_properties(scada PROPERTIES
+  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
+  LABELS "hil" TIMEOUT 180)
+
+# acequia-rig (the simulated bench) against mbpoll, python3-pymodbus (Debian's /usr/bin/python3) and a
+# socat pty pair for RTU; its CAN gates on vcan inside the VM, checked with cansend/candump. Ports
+# 15110-15119.
+add_test(NAME rig_modbus COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/rig_test.py)
+set_tests_properties(rig_modbus PROPERTIES LABELS "hil" TIMEOUT 180
+  ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
+if(NOT DEFINED VCAN_VM)
+  set(VCAN_VM "${CMAKE_SOURCE_DIR}/../shared/tools/vcan-vm")
+endif()
+add_test(NAME rig_can_vm COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --share ${CMAKE_SOURCE_DIR}
+         --add /usr/bin/socat --add $<TARGET_FILE:acequia-rig> --timeout 150 --
+         bash ${CMAKE_SOURCE_DIR}/tests/rig_can_vm.sh $<TARGET_FILE:acequia-rig>
+         ${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/site.toml)
+set_tests_properties(rig_can_vm PROPERTIES RUN_SERIAL TRUE TIMEOUT 180 LABELS "hil"
+  PASS_REGULAR_EXPRESSION "rig_can_vm: all checks passed")
+
+# The hardware-in-the-loop bench: the firmware on its field HAL and acequia-rig as two processes.
+# S1 over Modbus TCP, and with the sensors on Modbus RTU over a socat pty pair, each compared
+# with the virtual-time run (settling within 10 %, levels within 5 mm); faults over the bench
+# (a silent sensor, a stalled gate, the rig killed and restarted). Ports 15130-15139. Serial:
+# they run at 20x real time and should not share the two cores with other tests.
+foreach(variant tcp rtu faults)
+  add_test(NAME bench_${variant} COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py ${variant})
+  set_tests_properties(bench_${variant} PROPERTIES LABELS "hil" TIMEOUT 240 RUN_SERIAL TRUE
+    ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
+endforeach()

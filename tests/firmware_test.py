@@ -134,7 +134,7 @@ class Firmware(unittest.TestCase):
             ("preset outside travel", good + '[[gates]]\nfault_action = "preset"\npreset_opening_m = 0.9\n'
              '[[gates]]\n[[gates]]\n', "gates[0].preset_opening_m must lie within"),
             ("socket open to others", good + "[control]\nsocket_mode = 0o666\n", "control.socket_mode"),
-            ("unknown HAL", good.replace('kind = "sim"', 'kind = "profibus"'), "hal.kind 'profibus' is not available"),
+            ("unknown HAL", good.replace('kind = "sim"', 'kind = "profibus"'), "got 'profibus'"),
         ]
         for what, text, expect in cases:
             with self.subTest(what):

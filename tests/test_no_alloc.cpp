@@ -9,9 +9,14 @@
 
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
+#include "acequia/hal/can_gates.hpp"
+#include "acequia/hal/field.hpp"
+#include "acequia/hal/modbus_link.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/spsc.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
+
+#include <deque>
 
 extern "C" void* __libc_malloc(std::size_t);
 extern "C" void* __libc_calloc(std::size_t, std::size_t);
@@ -146,6 +151,122 @@ TEST(RealTime, NoAllocationAfterInit) {
   EXPECT_EQ(g_allocs.load(), 0) << "allocations in " << ticks << " ticks";
   EXPECT_EQ(lp->snapshot().tick, static_cast<std::uint64_t>(ticks));
   EXPECT_GT(lp->snapshot().invalid_samples, 0u);  // the faults did happen
+}
+
+// The same proof over the field HAL: the loop reads Modbus sensors and CAN gates through their
+// seqlocks and leaves commands in them. The buses are fakes here and the I/O threads' cycles run
+// between ticks, outside the count (they are not the real-time path; they own the buses).
+namespace {
+std::int64_t g_now = 0;
+std::int64_t fake_clock() noexcept {
+  return g_now;
+}
+struct LevelIo final : hal::ModbusIo {
+  float level[3] = {0.8f, 0.8f, 0.8f};
+  std::uint16_t counter = 0;
+  bool connect(std::string*) override { return true; }
+  void close() override {}
+  hal::MbError read_input_registers(int unit, int, int n, std::uint16_t* out, int*) override {
+    hal::codec::put_f32(level[(unit - 11) % 3], hal::codec::WordOrder::kHighFirst, out);
+    out[2] = 0;
+    out[3] = counter;
+    (void)n;
+    return hal::MbError::kOk;
+  }
+  hal::MbError write_registers(int, int, int, const std::uint16_t*, int*) override {
+    return hal::MbError::kOk;
+  }
+  void flush() override {}
+};
+struct EchoPort final : hal::CanPort {
+  std::deque<hal::codec::Frame> rx;
+  double pos[3] = {0.1, 0.1, 0.1};
+  bool send(const hal::codec::Frame& f) noexcept override {
+    if (f.id > 0x200 && f.id <= 0x203) {  // an actuator answers its command with its status
+      const int n = static_cast<int>(f.id - 0x200);
+      hal::codec::Frame st;
+      st.id = 0x180U + static_cast<std::uint32_t>(n);
+      st.dlc = 8;
+      std::copy(f.data.begin(), f.data.begin() + 4, st.data.begin());
+      st.data[6] = f.data[6];
+      rx.push_back(st);
+      rx.push_back(hal::codec::encode_heartbeat(n, 0x05));
+    }
+    return true;
+  }
+  int receive(hal::codec::Frame* f, hal::codec::BusErrors*) noexcept override {
+    if (rx.empty()) return 0;
+    *f = rx.front();
+    rx.pop_front();
+    return 1;
+  }
+};
+}  // namespace
+
+TEST(NoAlloc, FieldHalLoopAllocatesNothing) {
+  const std::string dir = ACEQUIA_SITE_DIR;
+  const control::PlantModel site = config::load_site(dir + "/site.toml");
+  const auto gains = config::load_gains(dir + "/gains.toml", site, 10.0);
+  hal::ModbusLinkConfig mc;
+  mc.n_sensors = 3;
+  mc.sensor_unit = {11, 12, 13};
+  auto io = std::make_unique<LevelIo>();
+  LevelIo* lio = io.get();
+  for (int p = 0; p < 3; ++p)
+    lio->level[p] = static_cast<float>(site.pools[static_cast<std::size_t>(p)].level_op_m);
+  hal::ModbusLink link(mc, std::move(io));
+  hal::CanGatesConfig cc;
+  cc.n_gates = 3;
+  cc.node = {1, 2, 3};
+  for (int g = 0; g < 3; ++g) {
+    cc.gate_min_m[static_cast<std::size_t>(g)] = site.gates[static_cast<std::size_t>(g)].min_opening_m;
+    cc.gate_max_m[static_cast<std::size_t>(g)] = site.gates[static_cast<std::size_t>(g)].max_opening_m;
+  }
+  auto port = std::make_unique<EchoPort>();
+  EchoPort* ep = port.get();
+  for (int g = 0; g < 3; ++g) {
+    ep->pos[g] = site.gates[static_cast<std::size_t>(g)].opening_op_m;
+    hal::codec::Frame cmd;  // seed each actuator's first status
+    ASSERT_EQ(hal::codec::encode_command(g + 1, ep->pos[g], 0, 0, 0.0, 1.0, &cmd),
+              hal::codec::DecodeError::kOk);
+    ep->send(cmd);
+  }
+  hal::CanGates can(cc, std::move(port));
+  can.start(0, /*thread=*/false);
+  link.poll_once(0);
+  can.step(0);
+  hal::FieldHal fh(3, 3, link, can, &fake_clock);
+  auto lp = std::make_unique<loop::ControlLoop>();
+  std::string err;
+  ASSERT_TRUE(lp->init(site, *gains, fh, control::Law::kGpcGpi, &err)) << err;
+  ASSERT_TRUE(lp->start(1, &err)) << err;
+  auto bus = std::make_unique<loop::Seqlock<loop::Snapshot>>();
+  loop::Event ev_out;
+  const long ticks = 20000;
+  long counted = 0;
+  for (long i = 0; i < ticks; ++i) {
+    g_now += 50'000'000;  // 50 ms wall per tick (a bench at 20x)
+    lio->counter = static_cast<std::uint16_t>(i + 1);
+    if (i % 2000 == 0)
+      lio->level[0] =
+          static_cast<float>(site.pools[0].level_op_m + 0.01 * static_cast<double>((i / 2000) % 2));
+    link.poll_once(g_now);
+    can.step(g_now);
+    g_allocs = 0;
+    g_counting = true;
+    if (i % 3000 == 0)
+      lp->set_setpoint_m(1, site.pools[1].level_op_m + 0.02 * static_cast<double>((i / 3000) % 2));
+    lp->tick(1 + g_now * 20);
+    bus->publish(lp->snapshot());
+    while (lp->events().pop(&ev_out)) {
+    }
+    g_counting = false;
+    counted += g_allocs.load();
+  }
+  EXPECT_EQ(counted, 0) << "allocations in " << ticks << " ticks over the field HAL";
+  EXPECT_EQ(lp->snapshot().tick, static_cast<std::uint64_t>(ticks));
+  EXPECT_EQ(lp->snapshot().pools[0].quality, hal::Quality::kGood);
+  EXPECT_GT(can.gate_health(0).writes, 100u) << "the loop did command the gates";
 }
 
 int main(int argc, char** argv) {

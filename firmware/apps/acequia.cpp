@@ -8,11 +8,13 @@
 
 #include <unistd.h>
 #include <atomic>
+#include <chrono>
 #include <cmath>
 #include <csignal>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
+#include <thread>
 
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/toml_util.hpp"
@@ -20,6 +22,7 @@
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/realtime_sim.hpp"
 #include "acequia/runtime/rt.hpp"
+#include "acequia/runtime/scada.hpp"
 #include "acequia/runtime/schedule.hpp"
 #include "acequia/runtime/services.hpp"
 #include "acequia/runtime/state_file.hpp"
@@ -62,6 +65,7 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  hal {} (time scale {}){}{}\n", c.hal_kind, c.time_scale,
              c.loop.monitor_only ? ", MONITOR ONLY" : "",
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));
+  if (c.hal_kind == "field") fmt::print("  field: {}\n", runtime::describe_field(c.field));
   fmt::print("  loop: AUTO runs {}, initial mode {}, {} overruns in a row raise a fault\n",
              control::law_name(c.loop.auto_law), loop::mode_name(c.loop.initial_mode),
              c.loop.supervision.max_consecutive_overruns);
@@ -75,6 +79,17 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  real time: priority {}, memory lock {}, cpu {}\n", c.rt_priority,
              c.lock_memory ? "on" : "off", c.cpu);
   fmt::print("  state {}, logs {}, socket {}\n", c.state_dir, c.log_dir, c.socket_path);
+  const auto& sc = c.scada;
+  std::string allow;
+  for (const auto& a : sc.allowlist) allow += (allow.empty() ? "" : ", ") + a;
+  if (!sc.enabled)
+    fmt::print("  scada: off\n");
+  else
+    fmt::print("  scada: Modbus TCP on {}:{}{} unit {}, up to {} clients, writes {}\n", sc.bind, sc.port,
+               sc.bind == "0.0.0.0" ? " (EVERY interface)" : "", sc.unit_id, sc.max_clients,
+               !sc.writes_enabled ? std::string("refused (writes_enabled = false)")
+               : allow.empty()    ? std::string("refused (empty allowlist)")
+                                  : "allowed to " + allow);
 }
 }  // namespace
 
@@ -171,13 +186,39 @@ int main(int argc, char** argv) {
     }
   }
   if (safe->parsed()) {
-    // With the simulated canal the plant lives inside the controller process: when that process is
-    // gone there is nothing outside to stop. A field HAL would open its buses here and halt every
-    // actuator (their own loss-of-signal stop covers a controller that cannot even do that).
-    fmt::print(
-        "acequia safe-stop: hal '{}' is simulated inside the controller process; nothing outside to stop\n",
-        L.cfg.hal_kind);
+    if (L.cfg.hal_kind != "field") {
+      // With the simulated canal the plant lives inside the controller process: when that process
+      // is gone there is nothing outside to stop.
+      fmt::print(
+          "acequia safe-stop: hal '{}' is simulated inside the controller process; nothing outside to stop\n",
+          L.cfg.hal_kind);
+      return 0;
+    }
+    // Open the buses and command every actuator to halt where it stands; whatever happens, the
+    // actuators' own loss-of-signal stop follows once this controller's heartbeat is gone.
+    runtime::FieldRuntime fr;
+    std::string err;
+    if (!fr.start(L.cfg.field, L.site, &err)) {
+      fmt::print(stderr, "acequia safe-stop: {}; the actuators stop on loss of signal\n", err);
+      return 3;
+    }
+    std::string missing;
+    const bool all = fr.wait_ready(2.0, &missing);
+    fr.hal().enter_safe_state();
+    std::this_thread::sleep_for(std::chrono::milliseconds(500));  // the I/O threads send the halt
+    fr.stop();
+    if (!all) {
+      fmt::print(stderr, "acequia safe-stop: halt sent; no answer from {} (they stop on loss of signal)\n",
+                 missing);
+      return 3;
+    }
+    fmt::print("acequia safe-stop: every gate commanded to halt\n");
     return 0;
+  }
+  if (virtual_time && L.cfg.hal_kind == "field") {
+    fmt::print(stderr,
+               "acequia: --virtual runs the simulated canal; this configuration has hal.kind = field\n");
+    return 2;
   }
   if (scale > 0.0) L.cfg.time_scale = scale;
   if (monitor) L.cfg.loop.monitor_only = true;
@@ -185,10 +226,32 @@ int main(int argc, char** argv) {
   std::signal(SIGTERM, on_signal);
   std::signal(SIGINT, on_signal);
 
-  // HAL: the simulated canal (the field HAL comes with the Modbus/CAN backends).
-  auto sim = std::make_unique<sim_hal::SimCanal>();
+  // HAL: the simulated canal, or field devices on Modbus/CAN. The loop cannot tell them apart.
+  std::unique_ptr<sim_hal::SimCanal> sim;
+  std::unique_ptr<runtime::RealtimeSim> rt_sim;
+  runtime::FieldRuntime field;
+  hal::Hal* hal_ptr = nullptr;
   std::string err;
-  {
+  const std::int64_t t0 = runtime::mono_ns();
+  if (L.cfg.hal_kind == "field") {
+    if (!field.start(L.cfg.field, L.site, &err)) {
+      log->critical("field HAL: {}; nothing was commanded", err);
+      return 3;
+    }
+    field.set_time_base(t0, L.cfg.time_scale);
+    log->info("field HAL: {}", runtime::describe_field(L.cfg.field));
+    if (L.cfg.time_scale != 1.0)
+      log->warn("time scale {} with field devices: only a simulated rig runs at that speed",
+                L.cfg.time_scale);
+    std::string missing;
+    if (!field.wait_ready(10.0, &missing)) {
+      log->critical("start-up: no good reading within 10 s from {}; nothing was commanded", missing);
+      for (const auto& l : field.health_lines()) log->info("  {}", l);
+      return 3;
+    }
+    hal_ptr = &field.hal();
+  } else {
+    sim = std::make_unique<sim_hal::SimCanal>();
     control::PlantModel plant = L.site;
     sim_hal::SimSettings ss;
     std::vector<sim_hal::PlantEvent> ev;
@@ -201,10 +264,10 @@ int main(int argc, char** argv) {
       log->critical("simulated canal: {}", err);
       return 3;
     }
+    rt_sim = std::make_unique<runtime::RealtimeSim>(*sim, L.cfg.time_scale, t0);
+    hal_ptr = virtual_time ? static_cast<hal::Hal*>(sim.get()) : static_cast<hal::Hal*>(rt_sim.get());
   }
-  const std::int64_t t0 = runtime::mono_ns();
-  runtime::RealtimeSim rt_sim(*sim, L.cfg.time_scale, t0);
-  hal::Hal& hal = virtual_time ? static_cast<hal::Hal&>(*sim) : static_cast<hal::Hal&>(rt_sim);
+  hal::Hal& hal = *hal_ptr;
 
   auto lp = std::make_unique<loop::ControlLoop>();
   if (!lp->init(L.site, *L.gains, hal, L.cfg.loop, &err)) {
@@ -260,9 +323,20 @@ int main(int argc, char** argv) {
 
   runtime::SnapshotBus bus;
   bus.publish(lp->snapshot());
+  // SCADA (Modbus TCP), only when configured; the operator asked for it, so no bind: no run (exit 3,
+  // before the loop or the logger ran: nothing commanded, the persisted state untouched).
+  std::unique_ptr<runtime::ScadaServer> scada;
+  if (L.cfg.scada.enabled) {
+    scada = std::make_unique<runtime::ScadaServer>(L, *lp, bus, log);
+    if (!scada->start(&err)) {
+      log->critical("scada: {}", err);
+      return 3;
+    }
+  }
   runtime::Logger logger(L, *lp, bus, log);
   logger.start();
   runtime::ControlServer server(L, *lp, bus, log);
+  if (L.cfg.hal_kind == "field") server.set_status_extra([&field] { return field.health_lines(); });
   if (!server.start(&err)) log->warn("{}: the operator socket is off", err);
   runtime::Notifier notifier(bus);
   runtime::ScheduleRunner schedule(
@@ -287,7 +361,7 @@ int main(int argc, char** argv) {
   // ---- the loop ----
   const auto period_ns = static_cast<std::int64_t>(std::llround(period_real_s * 1e9));
   const long max_ticks = duration > 0.0 ? std::lround(duration / L.gains->sensor_period_s) : -1;
-  const long fine_per_tick = std::lround(L.gains->sensor_period_s / sim->step_s());
+  const long fine_per_tick = sim ? std::lround(L.gains->sensor_period_s / sim->step_s()) : 0;
   std::int64_t next = runtime::mono_ns();
   for (long k = 0; !g_stop.load(std::memory_order_relaxed) && (max_ticks < 0 || k < max_ticks); ++k) {
     if (virtual_time) {
@@ -317,7 +391,13 @@ int main(int argc, char** argv) {
   schedule.stop();
   lp->safe_stop();
   bus.publish(lp->snapshot());
+  if (L.cfg.hal_kind == "field") {
+    std::this_thread::sleep_for(std::chrono::milliseconds(300));  // the I/O threads send the halt
+    field.stop();
+    for (const auto& l : field.health_lines()) log->info("field: {}", l);
+  }
   server.stop();
+  if (scada) scada->stop();
   logger.stop();
   {
     const auto& t = lp->snapshot().timing;

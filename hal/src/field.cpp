@@ -4,14 +4,17 @@ namespace acequia::hal {
 
 Status FieldHal::read_inputs(InputFrame& in) noexcept {
   const std::int64_t now = clock_();
-  in.stamp_ns = now;
+  in.stamp_ns = to_loop(now);
   int bad = 0;
   for (int p = 0; p < n_pools_; ++p) {
     in.levels[static_cast<std::size_t>(p)] = levels_.level(p, now);
+    in.levels[static_cast<std::size_t>(p)].stamp_ns =
+        to_loop(in.levels[static_cast<std::size_t>(p)].stamp_ns);
     if (in.levels[static_cast<std::size_t>(p)].quality == Quality::kBad) ++bad;
   }
   for (int g = 0; g < n_gates_; ++g) {
     in.gates[static_cast<std::size_t>(g)] = gates_.gate(g, now);
+    in.gates[static_cast<std::size_t>(g)].stamp_ns = to_loop(in.gates[static_cast<std::size_t>(g)].stamp_ns);
     if (in.gates[static_cast<std::size_t>(g)].quality == Quality::kBad) ++bad;
   }
   ++health_.reads;

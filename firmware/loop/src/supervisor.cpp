@@ -141,11 +141,16 @@ void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, 
   }
   t.bad_since_ns = -1;
   const double pos = smp.opening_m;
-  const double dt = sec(now_ns - t.last_ns);
+  // Motion is judged over the time between the two measurements when the device stamps them (a
+  // field bus delivers samples with jitter against the loop's ticks), else between the ticks.
+  const bool stamped = smp.stamp_ns > 0 && t.last_stamp_ns > 0;
+  const double dt = stamped ? sec(smp.stamp_ns - t.last_stamp_ns) : sec(now_ns - t.last_ns);
+  const bool new_sample = !stamped || smp.stamp_ns != t.last_stamp_ns;
   // What the gate is supposed to do: go to the target if enabled, stand still otherwise.
   const double goal = enabled ? target_m : (t.was_enabled ? t.last_pos_m : t.last_target_m);
   if (!s.local) {
-    if (dt > 0.0 && std::abs(pos - t.last_pos_m) > c.overspeed_factor * gate.max_rate_m_s * dt + 1e-4)
+    if (new_sample && dt > 0.0 &&
+        std::abs(pos - t.last_pos_m) > c.overspeed_factor * gate.max_rate_m_s * dt + 1e-4)
       s.latched |= kGateOverspeed;
     const double err = std::abs(pos - goal);
     if (std::abs(goal - t.last_target_m) > 1e-9 || enabled != t.was_enabled) t.min_err_m = err;
@@ -172,6 +177,7 @@ void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, 
   t.last_target_m = goal;
   t.was_enabled = enabled;
   t.last_ns = now_ns;
+  t.last_stamp_ns = smp.stamp_ns;
 }
 
 void Supervisor::ack() noexcept {

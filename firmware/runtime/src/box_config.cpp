@@ -1,5 +1,6 @@
 #include "acequia/runtime/box_config.hpp"
 
+#include <arpa/inet.h>
 #include <fmt/format.h>
 
 #include <cmath>
@@ -20,13 +21,50 @@ const toml::table& opt(const TomlReader& r, const toml::table& t, const char* ke
   const toml::table* p = r.opt_table(t, key, "");
   return p != nullptr ? *p : kEmpty;
 }
+// [scada]: the Modbus TCP server for SCADA (docs/SCADA.md).
+void load_scada(const TomlReader& r, const toml::table& t, const control::PlantModel& site, ScadaConfig* s) {
+  r.allowed(
+      t,
+      {"enabled", "bind", "port", "unit_id", "writes_enabled", "allowlist", "max_clients", "idle_timeout_s"},
+      "scada");
+  s->enabled = r.boolean_or(t, "enabled", "scada", false);
+  s->bind = r.string_or(t, "bind", "scada", "127.0.0.1");
+  in_addr a{};
+  if (::inet_pton(AF_INET, s->bind.c_str(), &a) != 1)
+    r.fail("scada.bind", fmt::format("must be an IPv4 address literal (e.g. 127.0.0.1), got '{}'", s->bind));
+  const long port = r.integer_or(t, "port", "scada", 502);
+  if (port < 1 || port > 65535) r.fail("scada.port", fmt::format("must be in 1..65535, got {}", port));
+  s->port = static_cast<int>(port);
+  const long unit = r.integer_or(t, "unit_id", "scada", 1);
+  if (unit < 1 || unit > 247) r.fail("scada.unit_id", fmt::format("must be in 1..247, got {}", unit));
+  s->unit_id = static_cast<int>(unit);
+  s->writes_enabled = r.boolean_or(t, "writes_enabled", "scada", false);
+  if (const toml::array* al = r.opt_array(t, "allowlist", "scada")) {
+    for (std::size_t i = 0; i < al->size(); ++i) {
+      const std::string w = fmt::format("scada.allowlist[{}]", i);
+      const auto* v = al->get(i)->as_string();
+      if (v == nullptr) r.fail(w, "must be a string");
+      ScadaItem item;
+      std::string why;
+      if (!parse_scada_item(v->get(), site.n_pools, site.n_gates, &item, &why)) r.fail(w, why);
+      s->allowlist.push_back(v->get());
+    }
+  }
+  const long mc = r.integer_or(t, "max_clients", "scada", 4);
+  if (mc < 1 || mc > 32) r.fail("scada.max_clients", fmt::format("must be in 1..32, got {}", mc));
+  s->max_clients = static_cast<int>(mc);
+  s->idle_timeout_s = r.number_or(t, "idle_timeout_s", "scada", 60.0);
+  if (!(s->idle_timeout_s >= 1.0 && s->idle_timeout_s <= 86400.0))
+    r.fail("scada.idle_timeout_s", fmt::format("must be in [1, 86400] s, got {}", s->idle_timeout_s));
+}
 }  // namespace
 
 Loaded load_box(const std::string& path) {
   TomlReader r(path);
   const toml::table& root = r.root();
   r.allowed(root,
-            {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control", "can"},
+            {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control", "can",
+             "scada"},
             "");
   Loaded L;
   BoxConfig& c = L.cfg;
@@ -38,11 +76,15 @@ Loaded load_box(const std::string& path) {
   c.gains_path = config::resolve(base, r.string(site, "gains", "site"));
 
   const toml::table& hal = opt(r, root, "hal");
-  r.allowed(hal, {"kind", "scenario", "time_scale", "monitor_only"}, "hal");
+  r.allowed(hal, {"kind", "scenario", "time_scale", "monitor_only", "sensors", "gates"}, "hal");
   c.loop.monitor_only = r.boolean_or(hal, "monitor_only", "hal", false);
   c.hal_kind = r.string_or(hal, "kind", "hal", "sim");
-  if (c.hal_kind != "sim")
-    r.fail("hal.kind", fmt::format("'{}' is not available in this build (known: sim)", c.hal_kind));
+  if (c.hal_kind != "sim" && c.hal_kind != "field")
+    r.fail(
+        "hal.kind",
+        fmt::format("must be sim (the simulated canal) or field (Modbus/CAN devices), got '{}'", c.hal_kind));
+  if (c.hal_kind == "sim" && (hal.contains("sensors") || hal.contains("gates")))
+    r.fail("hal.sensors", "belongs to kind = \"field\" (this configuration runs the simulated canal)");
   const std::string sc = r.string_or(hal, "scenario", "hal", "");
   if (!sc.empty()) c.sim_scenario = config::resolve(base, sc);
   c.time_scale = r.number_or(hal, "time_scale", "hal", 1.0);
@@ -201,6 +243,12 @@ Loaded load_box(const std::string& path) {
   c.can_restart_ms = r.integer_or(can, "restart_ms", "can", 100);
   if (c.can_restart_ms < 0 || c.can_restart_ms > 60000)
     r.fail("can.restart_ms", fmt::format("must be in 0..60000 ms, got {}", c.can_restart_ms));
+  // The field HAL (after [can]: CAN gates use its interface).
+  if (c.hal_kind == "field") {
+    if (!c.sim_scenario.empty()) r.fail("hal.scenario", "is for the simulated canal (kind = \"sim\")");
+    c.field = parse_field(r, hal, c.can_interface);
+    check_field(r, c.field, L.site);
+  }
 
   const toml::table& ct = opt(r, root, "control");
   r.allowed(ct, {"socket", "socket_mode"}, "control");
@@ -210,6 +258,8 @@ Loaded load_box(const std::string& path) {
   if (c.socket_mode < 0 || c.socket_mode > 0777 || (c.socket_mode & 0007) != 0)
     r.fail("control.socket_mode",
            fmt::format("must give no access to others (e.g. 0660), got {:o}", c.socket_mode));
+
+  load_scada(r, opt(r, root, "scada"), L.site, &c.scada);
 
   // Persisted state belongs to the canal and the controller (site and gains), not to paths,
   // log levels or time scales: only those two files enter its hash.

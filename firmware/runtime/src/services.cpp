@@ -38,13 +38,19 @@ const char* quality_name(hal::Quality q) {
 std::string level_faults(std::uint16_t b) {
   std::string s;
   for (std::uint16_t bit = 1; bit != 0 && bit <= 0x20; bit = static_cast<std::uint16_t>(bit << 1))
-    if (b & bit) s += (s.empty() ? "" : ",") + std::string(loop::level_fault_name(bit));
+    if (b & bit) {
+      if (!s.empty()) s += ',';  // (appending in place: GCC 12 misreads the operator+ form, -Wrestrict)
+      s += loop::level_fault_name(bit);
+    }
   return s.empty() ? "-" : s;
 }
 std::string gate_faults(std::uint16_t b) {
   std::string s;
   for (std::uint16_t bit = 1; bit != 0 && bit <= 0x10; bit = static_cast<std::uint16_t>(bit << 1))
-    if (b & bit) s += (s.empty() ? "" : ",") + std::string(loop::gate_fault_name(bit));
+    if (b & bit) {
+      if (!s.empty()) s += ',';  // (appending in place: GCC 12 misreads the operator+ form, -Wrestrict)
+      s += loop::gate_fault_name(bit);
+    }
   return s.empty() ? "-" : s;
 }
 }  // namespace
@@ -85,6 +91,45 @@ std::string format_status(const loop::Snapshot& s, const control::PlantModel& si
     if (s.monitor_only) o += fmt::format("  would command {:.4f} m\n", gs.would_command_m);
   }
   return o;
+}
+
+loop::CommandError check_command(const loop::Command& c, const control::PlantModel& site,
+                                 const loop::LoopConfig& cfg) noexcept {
+  using loop::CommandError;
+  switch (c.kind) {
+    case loop::CommandKind::kSetpoint: {
+      if (c.index < 0 || c.index >= site.n_pools) return CommandError::kBadIndex;
+      if (!std::isfinite(c.value) || !std::isfinite(c.ramp_m_s)) return CommandError::kNotFinite;
+      const control::Pool& pl = site.pools[us(c.index)];
+      if (c.value < pl.sensor_min_m || c.value > pl.sensor_max_m) return CommandError::kOutOfRange;
+      if (c.ramp_m_s < 0.0 || c.ramp_m_s > cfg.max_ramp_m_s) return CommandError::kRampTooFast;
+      return CommandError::kOk;
+    }
+    case loop::CommandKind::kMode:
+      if (c.index < 0 || c.index >= site.n_gates) return CommandError::kBadIndex;
+      return CommandError::kOk;
+    case loop::CommandKind::kManualOpening: {
+      if (c.index < 0 || c.index >= site.n_gates) return CommandError::kBadIndex;
+      if (!std::isfinite(c.value)) return CommandError::kNotFinite;
+      const control::Gate& gt = site.gates[us(c.index)];
+      if (c.value < gt.min_opening_m || c.value > gt.max_opening_m) return CommandError::kOutOfRange;
+      return CommandError::kOk;
+    }
+    case loop::CommandKind::kBoxMode:
+    case loop::CommandKind::kAck:
+    case loop::CommandKind::kRearm:
+      return CommandError::kOk;
+  }
+  return CommandError::kBadIndex;
+}
+
+bool parse_mode(const std::string& name, loop::Mode* out) noexcept {
+  for (auto m : {loop::Mode::kAuto, loop::Mode::kPi, loop::Mode::kManual, loop::Mode::kHold})
+    if (name == loop::mode_name(m)) {
+      *out = m;
+      return true;
+    }
+  return false;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -316,7 +361,10 @@ std::string ControlServer::handle(const std::string& line) {
   loop::Snapshot s;
   if (verb == "status") {
     if (!bus_.read(&s)) return "error: no snapshot yet";
-    return format_status(s, box_.site);
+    std::string o = format_status(s, box_.site);
+    if (extra_)
+      for (const auto& l : extra_()) o += "field: " + l + "\n";
+    return o;
   }
   loop::Command c;
   auto number = [&](double* v) { return static_cast<bool>(in >> *v); };
@@ -332,13 +380,8 @@ std::string ControlServer::handle(const std::string& line) {
   } else if (verb == "mode") {
     std::string which, mode;
     if (!(in >> which >> mode)) return "refused: usage: mode GATE|all auto|pi|manual|hold";
-    bool ok = false;
-    for (auto m : {loop::Mode::kAuto, loop::Mode::kPi, loop::Mode::kManual, loop::Mode::kHold})
-      if (mode == loop::mode_name(m)) {
-        c.mode = m;
-        ok = true;
-      }
-    if (!ok) return fmt::format("refused: unknown mode '{}' (auto, pi, manual, hold)", mode);
+    if (!parse_mode(mode, &c.mode))
+      return fmt::format("refused: unknown mode '{}' (auto, pi, manual, hold)", mode);
     if (which == "all") {
       c.kind = loop::CommandKind::kBoxMode;
     } else {
@@ -362,6 +405,10 @@ std::string ControlServer::handle(const std::string& line) {
     c.kind = loop::CommandKind::kRearm;
   } else {
     return fmt::format("refused: unknown command '{}' (status, setpoint, mode, manual, ack, rearm)", verb);
+  }
+  if (const auto e = check_command(c, box_.site, box_.cfg.loop); e != loop::CommandError::kOk) {
+    log_->warn("operator command refused: {}: {}", line, loop::command_error_name(e));
+    return fmt::format("refused: {}", loop::command_error_name(e));
   }
   c.id = next_id_++;
   if (!lp_.submit(c)) return "refused: command queue full";

@@ -74,8 +74,21 @@ class FieldHal final : public Hal {
   [[nodiscard]] Status write_outputs(const OutputFrame& out) noexcept override;
   void enter_safe_state() noexcept override { gates_.halt_all(); }
   [[nodiscard]] Health health() const noexcept override { return health_; }
+  // The loop's clock is plant time: 1 + (monotonic - t0) x scale (a bench rig runs at k x real
+  // time). Sample stamps are handed over on that clock so that motion and age are judged in plant
+  // seconds; the backends' own timeouts stay in wall time.
+  void set_time_base(std::int64_t t0_ns, double scale) noexcept {
+    t0_ns_ = t0_ns;
+    scale_ = scale;
+  }
 
  private:
+  [[nodiscard]] std::int64_t to_loop(std::int64_t stamp) const noexcept {
+    if (stamp <= 0) return 0;
+    return 1 + static_cast<std::int64_t>(static_cast<double>(stamp - t0_ns_) * scale_);
+  }
+  std::int64_t t0_ns_ = 0;
+  double scale_ = 1.0;
   int n_pools_, n_gates_;
   LevelSource& levels_;
   GateBackend& gates_;

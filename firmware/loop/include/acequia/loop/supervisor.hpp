@@ -114,6 +114,7 @@ class Supervisor {
   struct GateTrack {
     double last_pos_m = 0.0, last_target_m = 0.0, min_err_m = 0.0, stall_ref_m = 0.0;
     std::int64_t last_ns = 0, stall_since_ns = 0, bad_since_ns = -1;
+    std::int64_t last_stamp_ns = 0;  // the device's stamp of the last judged sample
     bool was_enabled = false;
     std::uint16_t reported = 0;
   };

@@ -6,6 +6,8 @@
 #include <string>
 #include <vector>
 
+#include "acequia/runtime/field_setup.hpp"
+#include "acequia/runtime/scada.hpp"
 #include "acequia/runtime/schedule.hpp"
 
 #include "acequia/config/site.hpp"
@@ -19,9 +21,10 @@ struct BoxConfig {
   std::string path;
   std::string site_path, gains_path;
   // hal
-  std::string hal_kind = "sim";  // sim (the field HAL comes with the Modbus/CAN backends)
+  std::string hal_kind = "sim";  // sim: the simulated canal; field: Modbus/CAN devices ([hal.sensors], [hal.gates])
+  FieldConfig field{};
   std::string sim_scenario;      // optional: plant events, noise and perturbation for the simulated canal
-  double time_scale = 1.0;       // k x real time (sim HAL only)
+  double time_scale = 1.0;       // k x real time (the simulated canal; with field devices: a bench rig only)
   // loop
   double sensor_period_s = 1.0;
   double control_period_s = 10.0;
@@ -49,6 +52,8 @@ struct BoxConfig {
   // operator socket
   std::string socket_path = "acequia.sock";  // relative to state_dir unless absolute
   int socket_mode = 0660;
+  // SCADA Modbus TCP server ([scada], off by default; docs/SCADA.md)
+  ScadaConfig scada{};
 };
 
 // Loaded and cross-checked: the config, the site it names, the gains (validated against the site,

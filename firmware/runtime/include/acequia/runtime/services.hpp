@@ -6,9 +6,11 @@
 #include <atomic>
 #include <cstdint>
 #include <cstdio>
+#include <functional>
 #include <memory>
 #include <string>
 #include <thread>
+#include <vector>
 
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/spsc.hpp"
@@ -55,8 +57,11 @@ class ControlServer {
   ~ControlServer();
   bool start(std::string* err);
   void stop();
+  // Extra lines for `status` (the field HAL's per-device health); called on the server's thread.
+  void set_status_extra(std::function<std::vector<std::string>()> f) { extra_ = std::move(f); }
 
  private:
+  std::function<std::vector<std::string>()> extra_;
   void run();
   std::string handle(const std::string& line);
   const Loaded& box_;
@@ -86,5 +91,12 @@ class Notifier {
 };
 
 std::string format_status(const loop::Snapshot& s, const control::PlantModel& site);
+
+// Operator commands from every front end (the operator socket, SCADA) pass these before they are
+// submitted: the loop's own acceptance rules (it checks again when it applies them), so a refusal is
+// answered at once and a group of commands can be refused whole.
+loop::CommandError check_command(const loop::Command& c, const control::PlantModel& site,
+                                 const loop::LoopConfig& cfg) noexcept;
+bool parse_mode(const std::string& name, loop::Mode* out) noexcept;  // auto, pi, manual, hold
 
 }  // namespace acequia::runtime

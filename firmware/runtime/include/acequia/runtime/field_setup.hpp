@@ -1,0 +1,68 @@
+#pragma once
+// The field HAL as the box configuration describes it: level sensors on a Modbus link (TCP or
+// RTU), gate actuators on CAN or on Modbus; links to the same endpoint are shared (one RS-485
+// line, one TCP connection). Parsing happens with the rest of the configuration (start-up,
+// throws ConfigError); FieldRuntime opens the buses and starts their I/O threads.
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "acequia/config/toml_util.hpp"
+#include "acequia/control/model.hpp"
+#include "acequia/hal/can_gates.hpp"
+#include "acequia/hal/field.hpp"
+#include "acequia/hal/modbus_link.hpp"
+
+namespace acequia::runtime {
+
+struct ModbusSide {
+  hal::ModbusEndpoint endpoint{};
+  std::vector<int> unit_ids;
+  hal::codec::WordOrder word_order = hal::codec::WordOrder::kHighFirst;
+  double poll_period_s = 0.2;
+  int retries = 1;
+  double reconnect_max_backoff_s = 5.0;
+  double uncertain_after_s = 1.0, bad_after_s = 3.0;
+};
+
+struct FieldConfig {
+  ModbusSide sensors{};
+  std::string gate_bus = "can";  // can | modbus
+  ModbusSide gates_modbus{};
+  hal::CanGatesConfig gates_can{};  // interface from [can]
+  std::vector<int> node_ids;
+};
+
+// [hal.sensors] and [hal.gates] of the box configuration.
+FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
+                        const std::string& can_interface);
+// After the site is known: one device per pool and per gate.
+void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site);
+std::string describe_field(const FieldConfig& f);
+
+class FieldRuntime {
+ public:
+  ~FieldRuntime() { stop(); }
+  // Opens the CAN socket (if any) and starts every I/O thread. False with *err on failure.
+  bool start(const FieldConfig& f, const control::PlantModel& site, std::string* err);
+  void stop();
+  hal::Hal& hal() { return *hal_; }
+  // Sample stamps on the loop's clock (plant time = (monotonic - t0) x scale).
+  void set_time_base(std::int64_t t0_ns, double scale) { hal_->set_time_base(t0_ns, scale); }
+  // Waits (non-RT, start-up only) until every device has given a good sample or `timeout_s`
+  // passes; on timeout *missing names the silent devices.
+  bool wait_ready(double timeout_s, std::string* missing);
+  // One line per device: counters and quality (logs, acequiactl).
+  std::vector<std::string> health_lines() const;
+
+ private:
+  FieldConfig cfg_{};
+  int n_pools_ = 0, n_gates_ = 0;
+  std::vector<std::unique_ptr<hal::ModbusLink>> links_;
+  hal::ModbusLink* sensor_link_ = nullptr;
+  hal::ModbusLink* gate_link_ = nullptr;
+  std::unique_ptr<hal::CanGates> can_;
+  std::unique_ptr<hal::FieldHal> hal_;
+};
+
+}  // namespace acequia::runtime

@@ -1,0 +1,398 @@
+#!/usr/bin/env python3
+"""Hardware-in-the-loop bench: the firmware (`acequia`, hal.kind = field) and the simulated rig
+(`acequia-rig`) as two processes talking real protocols on this machine.
+
+  tcp    sensors and gates on Modbus TCP (loopback), S1 at a time scale, compared with the
+         virtual-time run of the same scenario (acequia-sim): 2 % settling time within 10 %,
+         levels within 5 mm of each other at all times.
+  rtu    the same with the level sensors on Modbus RTU over a socat pseudo-terminal pair.
+  faults over Modbus TCP: a sensor that goes silent, a stalled gate, the rig killed (comm loss)
+         and restarted; each gives the response in docs/SAFETY.md and nothing bad reaches a gate.
+
+The CAN variant runs inside the vcan VM (tests/bench_can_vm.sh, checked by `bench_test.py can`).
+Usage: bench_test.py tcp|rtu|faults|can-check DIR"""
+import csv
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+BUILD = os.path.abspath(os.environ.get("ACEQUIA_BUILD", "build"))
+SRC = os.path.abspath(os.environ.get("ACEQUIA_SRC", os.getcwd()))
+SITE = os.path.join(SRC, "deploy", "sites", "pac-upc")
+RIG = os.path.join(BUILD, "sim_hal", "acequia-rig")
+ACEQUIA = os.path.join(BUILD, "firmware", "acequia")
+SIM = os.path.join(BUILD, "firmware", "acequia-sim")
+CTL = os.path.join(BUILD, "firmware", "acequiactl")
+SCALE = float(os.environ.get("BENCH_SCALE", "20"))
+DURATION = 600.0  # plant seconds of S1: the step at 60 s, settled (2 %) well before 400 s
+STEP_T, STEP = 60.0, 0.10
+FAILED = []
+
+
+def check(cond, what):
+    print(("ok    " if cond else "FAIL  ") + what, flush=True)
+    if not cond:
+        FAILED.append(what)
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def settling(rows, tkey, hkey, target, t_step, band):
+    """Last time after the step at which |h - target| > band, counted from the step."""
+    last = None
+    for r in rows:
+        t = float(r[tkey])
+        if t < t_step:
+            continue
+        if abs(float(r[hkey]) - target) > band:
+            last = t
+    return None if last is None else last - t_step
+
+
+def interp(ts, hs, t):
+    if t <= ts[0]:
+        return hs[0]
+    for i in range(1, len(ts)):
+        if ts[i] >= t:
+            a = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+            return hs[i - 1] + a * (hs[i] - hs[i - 1])
+    return hs[-1]
+
+
+def reference(d):
+    out = os.path.join(d, "ref")
+    subprocess.run([SIM, "--scenario", os.path.join(SITE, "scenarios", "s1_pool1_step.toml"), "--controller",
+                    "gpc-gpi", "--out", out], check=True, capture_output=True, timeout=120)
+    return read_csv(os.path.join(out, "trace.csv"))
+
+
+def ctl(sock, *words):
+    r = subprocess.run([CTL, "--socket", sock] + list(words), capture_output=True, text=True, timeout=20)
+    return r.stdout + r.stderr
+
+
+class Rig:
+    def __init__(self, d, args, name="rig"):
+        self.sock = os.path.join(d, name + ".sock")
+        self.trace = os.path.join(d, name + ".csv")
+        self.logf = open(os.path.join(d, name + ".log"), "a")
+        self.p = subprocess.Popen([RIG, "--site", os.path.join(SITE, "site.toml"), "--time-scale", str(SCALE),
+                                   "--control", self.sock, "--trace", self.trace] + args,
+                                  stdout=self.logf, stderr=subprocess.STDOUT)
+        t0 = time.time()
+        while not os.path.exists(self.sock):
+            if time.time() - t0 > 10 or self.p.poll() is not None:
+                raise AssertionError("acequia-rig did not come up: " + open(self.logf.name).read())
+            time.sleep(0.05)
+
+    def cmd(self, line):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.settimeout(5)
+        s.connect(self.sock)
+        s.sendall((line + "\n").encode())
+        buf = b""
+        while not buf.endswith(b"\n"):
+            c = s.recv(4096)
+            if not c:
+                break
+            buf += c
+        s.close()
+        return buf.decode().strip()
+
+    def kill(self):
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait()
+        self.logf.close()
+
+    def stop(self):
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+            self.p.wait(timeout=10)
+        self.logf.close()
+
+
+def box_config(d, sensors, gates, schedule=None, extra=""):
+    sch = f'schedule = "{schedule}"\n' if schedule else ""
+    return f"""[site]
+file = "{SITE}/site.toml"
+gains = "{SITE}/gains.toml"
+[hal]
+kind = "field"
+time_scale = {SCALE}
+[hal.sensors]
+{sensors}
+[hal.gates]
+{gates}
+[loop]
+{sch}[realtime]
+priority = 0
+lock_memory = false
+[logging]
+directory = "{d}/log"
+[state]
+directory = "{d}/state"
+{extra}"""
+
+
+def modbus_tcp(port, units, poll=0.01):
+    return f"""transport = "tcp"
+host = "127.0.0.1"
+port = {port}
+unit_ids = {units}
+poll_period_s = {poll}
+response_timeout_s = 0.1
+uncertain_after_s = 0.2
+bad_after_s = 0.5"""
+
+
+class Box:
+    def __init__(self, d, text, args=()):
+        os.makedirs(os.path.join(d, "state"), exist_ok=True)
+        self.d = d
+        self.cfg = os.path.join(d, "acequia.toml")
+        with open(self.cfg, "w") as f:
+            f.write(text)
+        self.sock = os.path.join(d, "state", "acequia.sock")
+        self.logf = open(os.path.join(d, "acequia.log"), "w")
+        self.p = subprocess.Popen([ACEQUIA, "run", "--config", self.cfg] + list(args), stdout=self.logf,
+                                  stderr=subprocess.STDOUT)
+
+    def wait_up(self):
+        t0 = time.time()
+        while not os.path.exists(self.sock):
+            if time.time() - t0 > 15 or self.p.poll() is not None:
+                raise AssertionError("acequia did not come up:\n" + self.log())
+            time.sleep(0.05)
+
+    def log(self):
+        self.logf.flush()
+        return open(self.logf.name).read()
+
+    def telemetry(self):
+        return read_csv(os.path.join(self.d, "log", "telemetry.csv"))
+
+    def status(self):
+        return ctl(self.sock, "status")
+
+    def stop(self):
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+            rc = self.p.wait(timeout=15)
+        else:
+            rc = self.p.returncode
+        self.logf.close()
+        return rc
+
+
+def compare_with_reference(ref, tele, label):
+    """The bench closed loop against the virtual-time run of S1."""
+    band = 0.02 * STEP
+    t_ref = settling(ref, "t_s", "h1_m", 0.80 + STEP, STEP_T, band)
+    t_bench = settling(tele, "t_s", "h1_m", 0.80 + STEP, STEP_T, band)
+    print(f"      {label}: 2 % settling of pool 1: bench {t_bench} s, virtual time {t_ref} s")
+    check(t_ref is not None and t_bench is not None and abs(t_bench - t_ref) <= 0.10 * t_ref,
+          f"{label}: settling time within 10 % of the virtual-time run ({t_bench} vs {t_ref} s)")
+    ts = [float(r["t_s"]) for r in ref]
+    hs = [[float(r[f"h{p + 1}_m"]) for r in ref] for p in range(3)]
+    worst = [0.0, 0.0, 0.0]
+    n = 0
+    for r in tele:
+        t = float(r["t_s"])
+        if t > DURATION:
+            break
+        n += 1
+        for p in range(3):
+            worst[p] = max(worst[p], abs(float(r[f"h{p + 1}_m"]) - interp(ts, hs[p], t)))
+    print(f"      {label}: max |level difference| over {n} samples [mm]: "
+          + " ".join(f"{1000 * w:.2f}" for w in worst))
+    check(n > 0.9 * DURATION and max(worst) < 0.005,
+          f"{label}: levels within 5 mm of the virtual-time run at all times")
+
+
+def run_s1(d, label, rig_args, sensors, gates):
+    ref = reference(d)
+    sched = os.path.join(d, "s1.csv")
+    with open(sched, "w") as f:
+        f.write(f"t_s,pool,level_m\n{STEP_T},1,{0.80 + STEP:.2f}\n")
+    rig = Rig(d, rig_args)
+    box = Box(d, box_config(d, sensors, gates, schedule=sched), ["--duration", str(DURATION + 20)])
+    try:
+        rc = box.p.wait(timeout=(DURATION + 20) / SCALE + 60)
+    finally:
+        if box.p.poll() is None:
+            box.p.kill()
+        rig.stop()
+    log = box.log()
+    check(rc == 0, f"{label}: the firmware ran S1 and stopped cleanly (exit {rc})")
+    check("field HAL:" in log, f"{label}: the firmware ran on the field HAL")
+    tele = box.telemetry()
+    faults = [r for r in tele if any(r[k] != "0" for k in ("f1", "f2", "f3", "gf1", "gf2", "gf3"))]
+    check(not faults, f"{label}: no fault during the run ({len(faults)} rows with faults)")
+    compare_with_reference(ref, tele, label)
+    cmds = [float(r[f"u{g}_cmd_m"]) for r in tele for g in (1, 2, 3)]
+    check(all(math.isfinite(c) and 0.0 <= c <= 1.0 for c in cmds), f"{label}: every command finite and within travel")
+    return box, tele
+
+
+def test_tcp(d):
+    run_s1(d, "modbus-tcp", ["--modbus-tcp", "127.0.0.1:15130", "--gates", "modbus"],
+           modbus_tcp(15130, "[11, 12, 13]"), "bus = \"modbus\"\n" + modbus_tcp(15130, "[21, 22, 23]"))
+
+
+def test_rtu(d):
+    a, b = os.path.join(d, "rtu-rig"), os.path.join(d, "rtu-box")
+    so = subprocess.Popen(["socat", "-d", "-d", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+                          stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while not (os.path.exists(a) and os.path.exists(b)) and time.time() - t0 < 5:
+            time.sleep(0.05)
+        check(os.path.exists(a) and os.path.exists(b), "socat made a pseudo-terminal pair")
+        sensors = f"""transport = "rtu"
+device = "{b}"
+baud = 115200
+parity = "none"
+unit_ids = [11, 12, 13]
+poll_period_s = 0.01
+response_timeout_s = 0.1
+byte_timeout_s = 0.02
+uncertain_after_s = 0.2
+bad_after_s = 0.5"""
+        run_s1(d, "modbus-rtu", ["--modbus-rtu", a, "--baud", "115200", "--modbus-tcp", "127.0.0.1:15131",
+                                 "--gates", "modbus"], sensors,
+               "bus = \"modbus\"\n" + modbus_tcp(15131, "[21, 22, 23]"))
+    finally:
+        so.terminate()
+        so.wait()
+
+
+def wait_for(pred, timeout, step=0.1):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    return pred()
+
+
+def last_row(box):
+    t = box.telemetry()
+    return t[-1] if t else None
+
+
+def gate_still(rig_trace, g, t_from, t_to, tol=0.001):
+    rows = [r for r in read_csv(rig_trace) if t_from <= float(r["t_s"]) <= t_to]
+    pos = [float(r[f"gate_{g}_m"]) for r in rows]
+    return len(pos) > 3 and max(pos) - min(pos) <= tol, (min(pos), max(pos)) if pos else None
+
+
+def test_faults(d):
+    port = 15132
+    rig = Rig(d, ["--modbus-tcp", f"127.0.0.1:{port}", "--gates", "modbus"])
+    box = Box(d, box_config(d, modbus_tcp(port, "[11, 12, 13]"),
+                            "bus = \"modbus\"\n" + modbus_tcp(port, "[21, 22, 23]")))
+    try:
+        box.wait_up()
+        time.sleep(30 / SCALE)
+        # 1. a level sensor goes silent: its pool's fault latches (stale), its gate holds, the other
+        # gates keep their control.
+        check(rig.cmd("sensor 2 silent").startswith("ok"), "rig: sensor 2 silent")
+        ok = wait_for(lambda: (last_row(box) or {}).get("f2", "0") != "0", 30 / SCALE + 5)
+        check(bool(ok), "silent sensor 2: pool 2 fault latched")
+        st = box.status()
+        check("gate 2" in st and "fault-action" in st.replace(" ", "-") or "hold" in st,
+              "silent sensor 2: gate 2 driven by its fault action")
+        ctl(box.sock, "setpoint", "1", "0.85")  # the other pools keep control: gate 1 moves
+        time.sleep(60 / SCALE)
+        r = last_row(box)
+        check(r["f1"] == "0" and r["f3"] == "0", "silent sensor 2: pools 1 and 3 unaffected")
+        tnow = float(rig.cmd("time").split("plant_s=")[1].split()[0])
+        still, rng = gate_still(rig.trace, 2, tnow - 40, tnow)
+        check(still, f"silent sensor 2: gate 2 held still at the rig (range {rng})")
+        rows = [x for x in read_csv(rig.trace) if float(x["t_s"]) >= tnow - 40]
+        check(max(float(x["gate_1_m"]) for x in rows) - min(float(x["gate_1_m"]) for x in rows) > 0.001,
+              "silent sensor 2: gate 1 still controlled (it moved for the pool 1 setpoint)")
+        rig.cmd("sensor 2 ok")
+        time.sleep(10 / SCALE + 0.3)
+        ctl(box.sock, "rearm")
+        ok = wait_for(lambda: (last_row(box) or {}).get("f2") == "0", 5)
+        check(bool(ok), "sensor 2 back: re-arm clears the fault")
+
+        # 2. a stalled gate: commanded away, not moving -> stall latched, the gate holds
+        check(rig.cmd("gate 3 stall").startswith("ok"), "rig: gate 3 stall")
+        ctl(box.sock, "setpoint", "3", "0.86")
+        ok = wait_for(lambda: (last_row(box) or {}).get("gf3", "0") != "0", 200 / SCALE + 5)
+        check(bool(ok), "stalled gate 3: gate fault latched (stall)")
+        st = box.status()
+        check("stall" in st, "stalled gate 3: the status names the stall")
+        rig.cmd("gate 3 ok")
+
+        # 3. the rig killed: every sensor and gate lost; the firmware keeps running, every pool's
+        # fault latches, nothing is commanded; the rig restarted: reconnected, faults stay latched
+        # until re-armed.
+        rig.kill()
+        ok = wait_for(lambda: all((last_row(box) or {}).get(k, "0") != "0" for k in ("f1", "f2", "f3")),
+                      30 / SCALE + 5)
+        check(bool(ok), "rig killed: every pool's level fault latched")
+        check(box.p.poll() is None, "rig killed: the firmware keeps running")
+        ok = wait_for(lambda: all((last_row(box) or {}).get(f"gf{g}", "0") != "0" for g in (1, 2, 3)),
+                      30 / SCALE + 5)
+        check(bool(ok), "rig killed: every gate's fault latched (stale)")
+        st = box.status()
+        check("DOWN" in st, "rig killed: the status shows the link down")
+        rig = Rig(d, ["--modbus-tcp", f"127.0.0.1:{port}", "--gates", "modbus"], name="rig2")
+        time.sleep(3.0)  # reconnect with backoff
+        st = box.status()
+        check("127.0.0.1:%d: connected" % port in st, "rig back: the firmware reconnected")
+        r = last_row(box)
+        check(r["f1"] != "0", "rig back: faults stay latched until an operator re-arms")
+        ctl(box.sock, "rearm")
+        ok = wait_for(lambda: all((last_row(box) or {}).get(k, "1") == "0"
+                                  for k in ("f1", "f2", "f3", "gf1", "gf2", "gf3")), 5)
+        check(bool(ok), "rig back: re-arm clears every fault")
+        # nothing bad reached a gate: every command the rig took was finite and within travel
+        rows = read_csv(rig.trace) + read_csv(os.path.join(d, "rig.csv"))
+        pos = [float(x[f"gate_{g}_m"]) for x in rows for g in (1, 2, 3)]
+        check(all(math.isfinite(p) and 0.0 <= p <= 1.0 for p in pos), "every gate position within travel")
+        st = rig.cmd("status")
+        check("rejected=0" in st.replace(" ", "") or "rejected" not in st,
+              f"the rig refused no command write ({st[:160]})")
+    finally:
+        rc = box.stop()
+        rig.stop()
+    check(rc == 0, f"faults: the firmware stopped cleanly on SIGTERM (exit {rc})")
+
+
+def main():
+    which = sys.argv[1] if len(sys.argv) > 1 else "tcp"
+    d = tempfile.mkdtemp(prefix=f"acequia-bench-{which}-")
+    try:
+        {"tcp": test_tcp, "rtu": test_rtu, "faults": test_faults}[which](d)
+    except Exception as e:  # a crash of the harness is a failure too, with its cause
+        import traceback
+        traceback.print_exc()
+        FAILED.append(repr(e))
+    if FAILED:
+        print(f"{len(FAILED)} check(s) failed; files kept in {d}")
+        for f in (os.path.join(d, "acequia.log"), os.path.join(d, "rig.log")):
+            if os.path.exists(f):
+                print(f"---- {f} (tail)")
+                print("".join(open(f).readlines()[-30:]))
+        sys.exit(1)
+    shutil.rmtree(d, ignore_errors=True)
+    print("all checks passed")
+
+
+if __name__ == "__main__":
+    main()

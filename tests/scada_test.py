@@ -1,0 +1,351 @@
+#!/usr/bin/env python3
+"""The SCADA Modbus TCP server of the firmware (docs/SCADA.md), against peers nobody here wrote:
+mbpoll (libmodbus-based command-line master) and python3-pymodbus (Debian's /usr/bin/python3), with
+`acequia run` on the simulated canal at a time scale. Reads match the operator socket, allowlisted
+writes reach the loop, everything else is refused with the documented exception and changes nothing,
+wrong unit ids get exception 0x0B, the [scada] section is validated by `acequia check`, and the
+server binds only to the configured address. Ports 15020-15029 only."""
+import os
+import re
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import tempfile
+import time
+import unittest
+
+from pymodbus.client import ModbusTcpClient
+
+BIN = os.environ.get("ACEQUIA_BIN", "build/firmware")
+SRC = os.environ.get("ACEQUIA_SRC", os.getcwd())
+SITE = os.path.join(SRC, "deploy", "sites", "pac-upc")
+ACEQUIA = os.path.join(BIN, "acequia")
+CTL = os.path.join(BIN, "acequiactl")
+MBPOLL = shutil.which("mbpoll")
+
+PORT_RW, PORT_RO, PORT_BUSY, PORT_CHECK = 15020, 15021, 15022, 15023
+# The map (docs/SCADA.md): PDU addresses; mbpoll's -r is address + 1.
+IR_POOL, IR_GATE, STRIDE = 100, 300, 20
+HR_ACK, HR_SETPOINT = 1, 100
+ILLEGAL_FUNCTION, ILLEGAL_DATA_ADDRESS, ILLEGAL_DATA_VALUE, GATEWAY_TARGET = 1, 2, 3, 11
+
+
+def base_config(d, scada, scale=20.0):
+    return f"""[site]
+file = "{SITE}/site.toml"
+gains = "{SITE}/gains.toml"
+[hal]
+kind = "sim"
+time_scale = {scale}
+[realtime]
+priority = 0
+lock_memory = false
+[logging]
+directory = "{d}/log"
+[state]
+directory = "{d}/state"
+{scada}"""
+
+
+def scada_section(port, writes=True, allow='["setpoint.1", "ack"]', extra=""):
+    return (f'[scada]\nenabled = true\nbind = "127.0.0.1"\nport = {port}\nunit_id = 1\n'
+            f'writes_enabled = {"true" if writes else "false"}\nallowlist = {allow}\n{extra}')
+
+
+class Box:
+    """A running acequia in a temporary folder."""
+
+    def __init__(self, d, cfg_text):
+        self.d = d
+        self.cfg = os.path.join(d, "acequia.toml")
+        with open(self.cfg, "w") as f:
+            f.write(cfg_text)
+        self.sock = os.path.join(d, "state", "acequia.sock")
+        self.logf = open(os.path.join(d, "run.log"), "w")
+        self.p = subprocess.Popen([ACEQUIA, "run", "--config", self.cfg, "--no-rt"], stdout=self.logf,
+                                  stderr=subprocess.STDOUT)
+        t0 = time.time()
+        while not os.path.exists(self.sock):
+            if time.time() - t0 > 10 or self.p.poll() is not None:
+                raise AssertionError("acequia did not come up:\n" + self.log())
+            time.sleep(0.05)
+        time.sleep(0.3)  # a few ticks
+
+    def ctl(self, *args):
+        r = subprocess.run([CTL, "--socket", self.sock] + list(args), capture_output=True, text=True, timeout=20)
+        return r.returncode, r.stdout + r.stderr
+
+    def status(self):
+        rc, out = self.ctl("status")
+        assert rc == 0, out
+        return out
+
+    def pool(self, p):
+        m = re.search(rf"^pool {p} .*level ([0-9.]+) m setpoint ([0-9.]+) m \(target ([0-9.]+)\)", self.status(),
+                      re.M)
+        assert m, self.status()
+        return tuple(float(x) for x in m.groups())
+
+    def stop(self):
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+            self.p.wait(timeout=10)
+        self.logf.close()
+        return self.p.returncode
+
+    def log(self):
+        if not self.logf.closed:
+            self.logf.flush()
+        with open(os.path.join(self.d, "run.log")) as f:
+            return f.read()
+
+
+def mbpoll(port, *args, write=(), unit=1):
+    """One mbpoll run (-1: poll once; `write`: values to write); returns (rc, {reference: value}, output)."""
+    r = subprocess.run([MBPOLL, "-m", "tcp", "-p", str(port), "-a", str(unit), "-1", "-o", "1"] + list(args) +
+                       ["127.0.0.1"] + list(write),
+                       capture_output=True, text=True, timeout=20)
+    out = r.stdout + r.stderr
+    vals = {int(m.group(1)): m.group(2) for m in re.finditer(r"^\[(\d+)\]:\s+(\S+)", out, re.M)}
+    return r.returncode, vals, out
+
+
+def f32_regs(v):
+    hi, lo = struct.unpack(">HH", struct.pack(">f", v))  # high word first (docs/SCADA.md)
+    return [hi, lo]
+
+
+def regs_f32(r):
+    return struct.unpack(">f", struct.pack(">HH", r[0], r[1]))[0]
+
+
+def exception_code(resp):
+    return getattr(resp, "exception_code", None) if resp.isError() else None
+
+
+@unittest.skipUnless(MBPOLL, "mbpoll not installed")
+class ScadaReadWrite(unittest.TestCase):
+    """One controller with SCADA on 127.0.0.1:15020, unit 1, writes enabled for setpoint.1 and ack."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.d = tempfile.mkdtemp(prefix="acequia_scada_")
+        cls.box = Box(cls.d, base_config(cls.d, scada_section(PORT_RW)))
+        cls.mb = ModbusTcpClient("127.0.0.1", port=PORT_RW, timeout=2)
+        assert cls.mb.connect()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.mb.close()
+        rc = cls.box.stop()
+        log = cls.box.log()
+        shutil.rmtree(cls.d, ignore_errors=True)
+        assert rc == 0, log
+
+    def write_sp(self, pool, value, unit=1):
+        return self.mb.write_registers(HR_SETPOINT + 2 * (pool - 1), f32_regs(value), slave=unit)
+
+    def test_1_mbpoll_reads_level_matching_the_operator_socket(self):
+        rc, v, out = mbpoll(PORT_RW, "-t", "3:float", "-B", "-r", str(IR_POOL + 1), "-c", "3")
+        self.assertEqual(rc, 0, out)
+        level, setpoint, target = (float(v[IR_POOL + 1 + k]) for k in (0, 2, 4))
+        lv, sp, tg = self.box.pool(1)
+        self.assertAlmostEqual(level, lv, delta=0.01)
+        self.assertAlmostEqual(setpoint, sp, delta=1e-4)
+        self.assertAlmostEqual(target, tg, delta=1e-4)
+        # 16-bit box block: map version 1, 3 pools, 3 gates, loop alive (status bit 0), ticking.
+        rc, v, out = mbpoll(PORT_RW, "-t", "3", "-r", "1", "-c", "8")
+        self.assertEqual(rc, 0, out)
+        self.assertEqual([int(v[k]) for k in (1, 2, 3)], [1, 3, 3], out)
+        self.assertEqual(int(v[6]) & 1, 1, "loop-alive bit: " + out)
+        hb1 = int(v[8])
+        time.sleep(0.3)
+        _, v, _ = mbpoll(PORT_RW, "-t", "3", "-r", "8")
+        self.assertNotEqual(int(v[8]), hb1, "heartbeat did not move")
+        # The same through pymodbus; gate 1 position vs the operator socket.
+        r = self.mb.read_input_registers(IR_GATE, 2, slave=1)
+        self.assertFalse(r.isError(), r)
+        pos = float(re.search(r"^gate 1 .*position ([0-9.]+) m", self.box.status(), re.M).group(1))
+        self.assertAlmostEqual(regs_f32(r.registers), pos, delta=0.01)
+
+    def test_2_setpoint_write_reaches_the_loop(self):
+        rc, _, out = mbpoll(PORT_RW, "-t", "4:float", "-B", "-r", str(HR_SETPOINT + 1), write=["0.85"])
+        self.assertEqual(rc, 0, out)
+        self.assertIn("Written 1 references", out)
+        t0 = time.time()
+        while self.box.pool(1)[2] != 0.85 and time.time() - t0 < 5:
+            time.sleep(0.05)
+        self.assertEqual(self.box.pool(1)[2], 0.85)
+        _, v, _ = mbpoll(PORT_RW, "-t", "4:float", "-B", "-r", str(HR_SETPOINT + 1))
+        self.assertAlmostEqual(float(v[HR_SETPOINT + 1]), 0.85, places=5)
+        self.assertRegex(self.box.log(), r"operator command accepted \(scada from 127\.0\.0\.1:\d+\): setpoint 1 0\.8500")
+        # While the level moves towards the new setpoint, SCADA, the operator socket and the telemetry agree.
+        time.sleep(1.0)  # 20 s of plant time
+        _, v, _ = mbpoll(PORT_RW, "-t", "3:float", "-B", "-r", str(IR_POOL + 1))
+        self.assertAlmostEqual(float(v[IR_POOL + 1]), self.box.pool(1)[0], delta=0.01)
+        with open(os.path.join(self.d, "log", "telemetry.csv")) as f:
+            rows = f.read().strip().splitlines()
+        h1 = float(rows[-1].split(",")[rows[0].split(",").index("h1_m")])
+        self.assertAlmostEqual(float(v[IR_POOL + 1]), h1, delta=0.01)
+        # ack (allowlisted, write 1)
+        r = self.mb.write_register(HR_ACK, 1, slave=1)
+        self.assertFalse(r.isError(), r)
+
+    def test_3_non_allowlisted_write_is_refused_and_changes_nothing(self):
+        before2, before1 = self.box.pool(2)[2], self.box.pool(1)[2]
+        rc, _, out = mbpoll(PORT_RW, "-t", "4:float", "-B", "-r", str(HR_SETPOINT + 3), write=["0.87"])
+        self.assertNotEqual(rc, 0, out)
+        self.assertIn("Illegal data address", out)
+        self.assertEqual(exception_code(self.write_sp(2, 0.87)), ILLEGAL_DATA_ADDRESS)
+        # A write of pools 1 and 2 together: refused whole, pool 1 (allowlisted) untouched too.
+        r = self.mb.write_registers(HR_SETPOINT, f32_regs(0.83) + f32_regs(0.87), slave=1)
+        self.assertEqual(exception_code(r), ILLEGAL_DATA_ADDRESS)
+        # Half of a float, a reserved register, a register beyond the map, a coil write.
+        self.assertEqual(exception_code(self.mb.write_register(HR_SETPOINT, 16000, slave=1)), ILLEGAL_DATA_ADDRESS)
+        self.assertEqual(exception_code(self.mb.write_register(50, 1, slave=1)), ILLEGAL_DATA_ADDRESS)
+        self.assertEqual(exception_code(self.mb.write_register(9000, 1, slave=1)), ILLEGAL_DATA_ADDRESS)
+        self.assertEqual(exception_code(self.mb.write_coil(0, True, slave=1)), ILLEGAL_FUNCTION)
+        time.sleep(0.3)  # several ticks
+        self.assertEqual(self.box.pool(2)[2], before2)
+        self.assertEqual(self.box.pool(1)[2], before1)
+        self.assertIn("setpoint.2 is not in scada.allowlist", self.box.log())
+
+    def test_4_wrong_unit_gets_gateway_target_exception(self):
+        r = self.mb.read_input_registers(IR_POOL, 2, slave=2)
+        self.assertEqual(exception_code(r), GATEWAY_TARGET)
+        before = self.box.pool(1)[2]
+        self.assertEqual(exception_code(self.write_sp(1, 0.82, unit=7)), GATEWAY_TARGET)
+        self.assertEqual(exception_code(self.mb.read_input_registers(IR_POOL, 2, slave=0)), GATEWAY_TARGET)
+        rc, _, out = mbpoll(PORT_RW, "-t", "3", "-r", "1", unit=2)
+        self.assertNotEqual(rc, 0, out)
+        time.sleep(0.2)
+        self.assertEqual(self.box.pool(1)[2], before)
+        self.assertFalse(self.mb.read_input_registers(IR_POOL, 2, slave=1).isError())  # still served
+
+    def test_5_invalid_values_are_refused_with_illegal_data_value(self):
+        before = self.box.pool(1)[2]
+        for v in (float("nan"), float("inf"), 9.0, -1.0):
+            with self.subTest(v):
+                self.assertEqual(exception_code(self.write_sp(1, v)), ILLEGAL_DATA_VALUE)
+        rc, _, out = mbpoll(PORT_RW, "-t", "4:float", "-B", "-r", str(HR_SETPOINT + 1), write=["9.5"])
+        self.assertNotEqual(rc, 0, out)
+        self.assertIn("Illegal data value", out)
+        self.assertEqual(exception_code(self.mb.write_register(HR_ACK, 2, slave=1)), ILLEGAL_DATA_VALUE)
+        time.sleep(0.2)
+        self.assertEqual(self.box.pool(1)[2], before)
+        self.assertIn("value outside the allowed range", self.box.log())
+
+    def test_7_connections_beyond_max_clients_are_closed(self):
+        extra = [socket.create_connection(("127.0.0.1", PORT_RW), timeout=2) for _ in range(3)]  # + self.mb = 4
+        try:
+            time.sleep(0.3)
+            fifth = socket.create_connection(("127.0.0.1", PORT_RW), timeout=2)
+            fifth.settimeout(2)
+            self.assertEqual(fifth.recv(16), b"", "a fifth client was served (max_clients = 4)")
+            fifth.close()
+            self.assertFalse(self.mb.read_input_registers(IR_POOL, 2, slave=1).isError())
+        finally:
+            for s in extra:
+                s.close()
+            time.sleep(0.3)  # the server notices the closes
+
+    def test_8_binds_only_to_the_configured_address(self):
+        s = socket.create_connection(("127.0.0.1", PORT_RW), timeout=2)
+        s.close()
+        others = ["127.0.0.2"]  # the whole of 127/8 is local on Linux
+        ip = shutil.which("ip")
+        if ip:
+            out = subprocess.run([ip, "-4", "-o", "addr", "show"], capture_output=True, text=True).stdout
+            others += [a for a in re.findall(r"inet (\d+\.\d+\.\d+\.\d+)/", out) if not a.startswith("127.")]
+        for a in others:
+            with self.subTest(a):
+                with self.assertRaises(OSError):
+                    socket.create_connection((a, PORT_RW), timeout=2).close()
+        if len(others) == 1:
+            self.skipTest("no non-loopback IPv4 address on this box; checked 127.0.0.2 only")
+
+
+@unittest.skipUnless(MBPOLL, "mbpoll not installed")
+class ScadaConfigAndStartup(unittest.TestCase):
+    def setUp(self):
+        self.d = tempfile.mkdtemp(prefix="acequia_scada_")
+
+    def tearDown(self):
+        shutil.rmtree(self.d, ignore_errors=True)
+
+    def check(self, text):
+        p = os.path.join(self.d, "c.toml")
+        with open(p, "w") as f:
+            f.write(text)
+        r = subprocess.run([ACEQUIA, "check", "--config", p], capture_output=True, text=True, timeout=60)
+        return r.returncode, r.stdout + r.stderr, p
+
+    def test_6_writes_disabled_refuses_every_write(self):
+        box = Box(self.d, base_config(self.d, scada_section(PORT_RO, writes=False)))
+        try:
+            before = box.pool(1)[2]
+            mb = ModbusTcpClient("127.0.0.1", port=PORT_RO, timeout=2)
+            self.assertTrue(mb.connect())
+            self.assertEqual(exception_code(mb.write_registers(HR_SETPOINT, f32_regs(0.86), slave=1)), ILLEGAL_FUNCTION)
+            self.assertEqual(exception_code(mb.write_register(HR_ACK, 1, slave=1)), ILLEGAL_FUNCTION)
+            self.assertEqual(exception_code(mb.write_register(0, 3, slave=1)), ILLEGAL_FUNCTION)
+            self.assertFalse(mb.read_input_registers(IR_POOL, 2, slave=1).isError())  # reads still work
+            mb.close()
+            rc, _, out = mbpoll(PORT_RO, "-t", "4:float", "-B", "-r", str(HR_SETPOINT + 1), write=["0.86"])
+            self.assertNotEqual(rc, 0, out)
+            self.assertIn("Illegal function", out)
+            time.sleep(0.2)
+            self.assertEqual(box.pool(1)[2], before)
+            self.assertIn("writes are disabled", box.log())
+        finally:
+            self.assertEqual(box.stop(), 0)
+
+    def test_7_check_validates_the_scada_section(self):
+        rc, out, _ = self.check(base_config(self.d, ""))
+        self.assertEqual(rc, 0, out)
+        self.assertIn("scada: off", out)
+        rc, out, _ = self.check(base_config(self.d, scada_section(PORT_CHECK)))
+        self.assertEqual(rc, 0, out)
+        self.assertIn(f"scada: Modbus TCP on 127.0.0.1:{PORT_CHECK} unit 1", out)
+        self.assertIn("writes allowed to setpoint.1, ack", out)
+        cases = [
+            ("unknown key", scada_section(PORT_CHECK, extra="prot = 502\n"), "scada.prot is not a known key"),
+            ("port range", scada_section(70000), "scada.port must be in 1..65535, got 70000"),
+            ("port zero", scada_section(0), "scada.port must be in 1..65535"),
+            ("bind name", scada_section(PORT_CHECK).replace('"127.0.0.1"', '"localhost"'),
+             "scada.bind must be an IPv4 address literal"),
+            ("unit id", scada_section(PORT_CHECK).replace("unit_id = 1", "unit_id = 0"), "scada.unit_id must be in 1..247"),
+            ("unknown item", scada_section(PORT_CHECK, allow='["setpoint.1", "flow.2"]'), "scada.allowlist[1]"),
+            ("no such pool", scada_section(PORT_CHECK, allow='["setpoint.4"]'), "'setpoint.4' is not a writable"),
+            ("wrong type", scada_section(PORT_CHECK).replace("enabled = true", 'enabled = "yes"', 1), "scada.enabled"),
+        ]
+        for what, sc, expect in cases:
+            with self.subTest(what):
+                rc, out, p = self.check(base_config(self.d, sc))
+                self.assertEqual(rc, 2, out)
+                self.assertIn(expect, out)
+                self.assertIn(p, out)
+
+    def test_9_address_in_use_is_a_startup_failure_before_the_loop(self):
+        blocker = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        blocker.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        blocker.bind(("127.0.0.1", PORT_BUSY))
+        blocker.listen(1)
+        try:
+            cfg = os.path.join(self.d, "acequia.toml")
+            with open(cfg, "w") as f:
+                f.write(base_config(self.d, scada_section(PORT_BUSY)))
+            r = subprocess.run([ACEQUIA, "run", "--config", cfg, "--no-rt"], capture_output=True, text=True,
+                               timeout=30)
+            self.assertEqual(r.returncode, 3, r.stdout + r.stderr)
+            self.assertIn(f"cannot listen on 127.0.0.1:{PORT_BUSY}", r.stderr)
+            self.assertNotIn("running:", r.stderr)  # the loop never ran
+            self.assertFalse(os.path.exists(os.path.join(self.d, "state", "state.toml")), "state was written")
+        finally:
+            blocker.close()
+
+
+if __name__ == "__main__":
+    unittest.main(verbosity=2)

@@ -7,7 +7,7 @@ PKGS=(
   libsystemd-dev libssl-dev libnlopt-cxx-dev libnlopt-dev
   libgtest-dev libgmock-dev libbenchmark-dev
   gnuplot-nox clang-format faketime rt-tests python3
-  mbpoll python3-pymodbus python3-serial python3-serial-asyncio can-utils
+  mbpoll python3-pymodbus python3-serial python3-serial-asyncio can-utils socat
   qemu-system-x86 busybox-static lintian systemd
 )
 missing=()

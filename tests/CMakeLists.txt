@@ -132,3 +132,8 @@ foreach(variant tcp rtu faults)
   set_tests_properties(bench_${variant} PROPERTIES LABELS "hil" TIMEOUT 240 RUN_SERIAL TRUE
     ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 endforeach()
+# The same bench with the gates on CAN (the real SocketCAN backend on vcan0), inside the VM: S1
+# against the virtual-time run, then a gate's heartbeat lost and a bus-off with recovery.
+add_test(NAME bench_can COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py can)
+set_tests_properties(bench_can PROPERTIES LABELS "hil" TIMEOUT 420 RUN_SERIAL TRUE
+  ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")

@@ -30,8 +30,16 @@ ACEQUIA = os.path.join(BUILD, "firmware", "acequia")
 SIM = os.path.join(BUILD, "firmware", "acequia-sim")
 CTL = os.path.join(BUILD, "firmware", "acequiactl")
 SCALE = float(os.environ.get("BENCH_SCALE", "20"))
+# Inside the VM (qemu without KVM emulates every instruction) the bench runs at half that speed.
+CAN_SCALE = float(os.environ.get("BENCH_CAN_SCALE", "10"))
 DURATION = 600.0  # plant seconds of S1: the step at 60 s, settled (2 %) well before 400 s
 STEP_T, STEP = 60.0, 0.10
+# The firmware applies a schedule entry at the first tick after its time and the controller acts
+# on it at the next control period (Ts = 10 s); the virtual-time run steps exactly at the control
+# tick of t = 60 s. Scheduling the step at 55 s puts it on that same control tick whatever the
+# thread timing (at 60 s it lands on tick 60 or 61 depending on which thread runs first, i.e. on
+# the control tick of 60 s or of 70 s).
+SCHED_T = 55.0
 FAILED = []
 
 
@@ -121,14 +129,14 @@ class Rig:
         self.logf.close()
 
 
-def box_config(d, sensors, gates, schedule=None, extra=""):
+def box_config(d, sensors, gates, schedule=None, extra="", state=None, scale=None):
     sch = f'schedule = "{schedule}"\n' if schedule else ""
     return f"""[site]
 file = "{SITE}/site.toml"
 gains = "{SITE}/gains.toml"
 [hal]
 kind = "field"
-time_scale = {SCALE}
+time_scale = {scale or SCALE}
 [hal.sensors]
 {sensors}
 [hal.gates]
@@ -140,7 +148,7 @@ lock_memory = false
 [logging]
 directory = "{d}/log"
 [state]
-directory = "{d}/state"
+directory = "{state or d + '/state'}"
 {extra}"""
 
 
@@ -223,7 +231,7 @@ def run_s1(d, label, rig_args, sensors, gates):
     ref = reference(d)
     sched = os.path.join(d, "s1.csv")
     with open(sched, "w") as f:
-        f.write(f"t_s,pool,level_m\n{STEP_T},1,{0.80 + STEP:.2f}\n")
+        f.write(f"t_s,pool,level_m\n{SCHED_T},1,{0.80 + STEP:.2f}\n")
     rig = Rig(d, rig_args)
     box = Box(d, box_config(d, sensors, gates, schedule=sched), ["--duration", str(DURATION + 20)])
     try:
@@ -374,11 +382,75 @@ def test_faults(d):
     check(rc == 0, f"faults: the firmware stopped cleanly on SIGTERM (exit {rc})")
 
 
+def can_gates():
+    return """bus = "can"
+node_ids = [1, 2, 3]
+controller_node = 100"""
+
+
+def test_can(d):
+    """Gates on CAN inside the vcan VM; sensors on Modbus TCP (the VM's loopback)."""
+    d = tempfile.mkdtemp(prefix="bench-can-", dir=BUILD)  # shared with the VM
+    vm = os.path.join(SRC, "..", "shared", "tools", "vcan-vm")
+    sched = os.path.join(d, "s1.csv")
+    with open(sched, "w") as f:
+        f.write(f"t_s,pool,level_m\n{SCHED_T},1,{0.80 + STEP:.2f}\n")
+    can = "[can]\ninterface = \"vcan0\"\n"
+    with open(os.path.join(d, "s1.toml"), "w") as f:
+        f.write(box_config(d + "/s1", modbus_tcp(15140, "[11, 12, 13]"), can_gates(), schedule=sched, extra=can,
+                           state="/tmp/bench-vm/s1", scale=CAN_SCALE))  # Unix sockets cannot live on the 9p share
+    with open(os.path.join(d, "faults.toml"), "w") as f:
+        f.write(box_config(d, modbus_tcp(15140, "[11, 12, 13]"), can_gates(), extra=can, state="/tmp/bench-vm/state",
+                           scale=CAN_SCALE))
+    ref = reference(d)
+    cmd = [vm, "--share", BUILD, "--share", SRC, "--timeout", "300", "--add", "/usr/bin/socat", "--add", ACEQUIA, "--add", CTL, "--add", RIG,
+           "--", "bash", os.path.join(SRC, "tests", "bench_can_vm.sh"), ACEQUIA, CTL, RIG,
+           os.path.join(SITE, "site.toml"), d, str(CAN_SCALE), str(DURATION + 20)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    print(r.stdout[-2000:])
+    check(r.returncode == 0 and "bench_can_vm: done" in r.stdout, f"the VM ran the CAN bench (exit {r.returncode})")
+    if r.returncode != 0:
+        print(r.stderr[-3000:])
+    rd = lambda n: open(os.path.join(d, n)).read() if os.path.exists(os.path.join(d, n)) else ""
+    check("s1 exit 0" in rd("s1.rc"), "can: the firmware ran S1 on CAN gates and stopped cleanly")
+    check("gates CAN vcan0" in rd("s1.log"), "can: the firmware ran on the SocketCAN gate backend")
+    tele = read_csv(os.path.join(d, "s1", "log", "telemetry.csv"))
+    faults = [x for x in tele if any(x[k] != "0" for k in ("f1", "f2", "f3", "gf1", "gf2", "gf3"))]
+    check(not faults, f"can: no fault during S1 ({len(faults)} rows with faults)")
+    compare_with_reference(ref, tele, "can")
+    st = {n: rd(n + ".status") for n in ("0-steady", "1-heartbeat-lost", "2-heartbeat-back-rearmed", "3-bus-off",
+                                          "4-bus-back", "5-bus-back-rearmed")}
+    gate_line = lambda s, g: next((l for l in s.splitlines() if l.startswith(f"gate {g} ")), "")
+    check(all("faults -" in gate_line(st["0-steady"], g) for g in (1, 2, 3)),
+          "can faults: steady state without gate faults")
+    g2 = gate_line(st["1-heartbeat-lost"], 2)
+    check("unreadable" in g2, f"heartbeat of gate 2 lost: its fault latched ({g2.strip()})")
+    check("unreadable" not in gate_line(st["1-heartbeat-lost"], 1) and "unreadable" not in gate_line(st["1-heartbeat-lost"], 3),
+          "heartbeat of gate 2 lost: gates 1 and 3 unaffected")
+    check("unreadable" not in gate_line(st["2-heartbeat-back-rearmed"], 2), "heartbeat back: re-arm clears gate 2")
+    s3 = st["3-bus-off"]
+    check("DOWN" in s3 and "bus-off 1" in s3, "bus-off: the CAN bus is reported down, bus-off counted")
+    check(all("unreadable" in gate_line(s3, g) for g in (1, 2, 3)), "bus-off: every gate's fault latched")
+    s4 = st["4-bus-back"]
+    check("vcan0: up" in s4 and "restarted 1" in s4, "bus back: restarted, up again after the gates were re-read")
+    check(all("unreadable" in gate_line(s4, g) for g in (1, 2, 3)), "bus back: faults stay latched until re-armed")
+    check(all("unreadable" not in gate_line(st["5-bus-back-rearmed"], g) for g in (1, 2, 3)), "bus back: re-arm clears them")
+    check("faults exit 0" in rd("faults.rc"), "can faults: the firmware stopped cleanly")
+    rows = read_csv(os.path.join(d, "rig-faults.csv"))
+    pos = [float(x[f"gate_{g}_m"]) for x in rows for g in (1, 2, 3)]
+    check(all(math.isfinite(p) and 0.0 <= p <= 1.0 for p in pos), "can faults: every gate position within travel")
+    if not FAILED:
+        shutil.rmtree(d, ignore_errors=True)
+    else:
+        for n in ("s1.log", "faults.log", "rig.log", "rig-faults.log") + tuple(k + ".status" for k in st):
+            print(f"---- {n}\n" + rd(n)[-2500:])
+
+
 def main():
     which = sys.argv[1] if len(sys.argv) > 1 else "tcp"
     d = tempfile.mkdtemp(prefix=f"acequia-bench-{which}-")
     try:
-        {"tcp": test_tcp, "rtu": test_rtu, "faults": test_faults}[which](d)
+        {"tcp": test_tcp, "rtu": test_rtu, "faults": test_faults, "can": test_can}[which](d)
     except Exception as e:  # a crash of the harness is a failure too, with its cause
         import traceback
         traceback.print_exc()

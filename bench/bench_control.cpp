@@ -12,6 +12,9 @@
 #include "acequia/config/site.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/control/design.hpp"
+#include "acequia/hal/can_gates.hpp"
+#include "acequia/hal/field.hpp"
+#include "acequia/hal/modbus_link.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/sim_runner.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
@@ -142,6 +145,100 @@ static void BM_CanalOnly(benchmark::State& st) {
     for (int k = 0; k < 10; ++k) sim->advance();
 }
 BENCHMARK(BM_CanalOnly);
+
+// The same tick over the field HAL: the loop reads Modbus sensors and CAN gates from the I/O
+// threads' seqlocks and leaves its commands in them. Fake buses; one I/O cycle of each backend
+// per tick is included (Modbus: 3 sensor reads from the fake; CAN: drain, heartbeat, commands,
+// the fake actuators' echoes), so the figure is an upper bound of the loop's side. Skipped with an
+// error if any fault latched (the figure must be the healthy path).
+namespace {
+struct ConstIo final : hal::ModbusIo {
+  std::uint16_t counter = 0;
+  bool connect(std::string*) override { return true; }
+  void close() override {}
+  hal::MbError read_input_registers(int, int, int, std::uint16_t* out, int*) override {
+    ++counter;  // a new measurement every read, with 0.1 mm of "noise" (a constant reading is stuck)
+    hal::codec::put_f32(0.8f + 1e-4f * static_cast<float>(counter % 5), hal::codec::WordOrder::kHighFirst,
+                        out);
+    out[2] = 0;
+    out[3] = counter;
+    return hal::MbError::kOk;
+  }
+  hal::MbError write_registers(int, int, int, const std::uint16_t*, int*) override {
+    return hal::MbError::kOk;
+  }
+  void flush() override {}
+};
+// Each actuator answers its command with a status at the target, echoing the sequence.
+struct EchoPort final : hal::CanPort {
+  std::array<hal::codec::Frame, 64> ring{};
+  std::size_t head = 0, tail = 0;
+  void push(const hal::codec::Frame& f) noexcept {
+    if (head - tail < ring.size()) ring[head++ % ring.size()] = f;
+  }
+  bool send(const hal::codec::Frame& f) noexcept override {
+    if (f.id > 0x200 && f.id <= 0x203) {
+      hal::codec::Frame st = f;
+      st.id = f.id - 0x200 + 0x180;
+      st.data[4] = st.data[5] = st.data[7] = 0;
+      push(st);
+      push(hal::codec::encode_heartbeat(static_cast<int>(f.id - 0x200), hal::codec::kNmtOperational));
+    }
+    return true;
+  }
+  int receive(hal::codec::Frame* f, hal::codec::BusErrors*) noexcept override {
+    if (tail == head) return 0;
+    *f = ring[tail++ % ring.size()];
+    return 1;
+  }
+};
+std::int64_t bench_clock() noexcept {
+  return 1'000'000'000;
+}
+}  // namespace
+
+static void BM_FullTick_FieldHal(benchmark::State& st) {
+  World& w = world();
+  hal::ModbusLinkConfig mc;
+  mc.n_sensors = 3;
+  mc.sensor_unit = {11, 12, 13};
+  hal::ModbusLink link(mc, std::make_unique<ConstIo>());
+  link.poll_once(bench_clock());
+  hal::CanGatesConfig cc;
+  cc.n_gates = 3;
+  cc.node = {1, 2, 3};
+  auto port = std::make_unique<EchoPort>();
+  for (int n = 1; n <= 3; ++n) {  // each actuator's first status: at its operating opening
+    hal::codec::Frame f;
+    hal::codec::encode_command(n, w.site.gates[static_cast<std::size_t>(n - 1)].opening_op_m, 0, 0, 0.0, 1.0,
+                               &f);
+    port->send(f);
+  }
+  hal::CanGates can(cc, std::move(port));
+  can.step(bench_clock());
+  hal::FieldHal fh(3, 3, link, can, &bench_clock);
+  auto lp = std::make_unique<loop::ControlLoop>();
+  std::string err;
+  if (!lp->init(w.site, *w.gains, fh, control::Law::kGpcGpi, &err) || !lp->start(1, &err))
+    st.SkipWithError(err.c_str());
+  loop::Event e;
+  std::int64_t t = 1;
+  for (auto _ : st) {
+    link.poll_once(bench_clock());
+    can.step(bench_clock());
+    lp->tick(t += 1'000'000'000);
+    while (lp->events().pop(&e)) benchmark::DoNotOptimize(e);
+  }
+  const auto& sn = lp->snapshot();
+  for (int i = 0; i < 3; ++i)
+    if (sn.pools[static_cast<std::size_t>(i)].faults != 0 ||
+        sn.gates[static_cast<std::size_t>(i)].faults != 0)
+      st.SkipWithError(fmt::format("a fault latched (pool {} {:#x}, gate {:#x}): not the healthy path", i + 1,
+                                   sn.pools[static_cast<std::size_t>(i)].faults,
+                                   sn.gates[static_cast<std::size_t>(i)].faults)
+                           .c_str());
+}
+BENCHMARK(BM_FullTick_FieldHal);
 
 // Prints the ratio against the baseline measured in this same run.
 class RatioReporter : public benchmark::ConsoleReporter {

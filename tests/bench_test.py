@@ -376,10 +376,22 @@ def test_faults(d):
         st = rig.cmd("status")
         check("rejected=0" in st.replace(" ", "") or "rejected" not in st,
               f"the rig refused no command write ({st[:160]})")
+        # 4. the controller crashes (SIGKILL): the gates keep their last command until their own
+        # loss-of-signal stop; `acequia safe-stop` (the unit's ExecStopPost) halts them at once.
+        ctl(box.sock, "setpoint", "1", "0.82")
+        time.sleep(20 / SCALE)
+        check("enabled=1,1,1" in rig.cmd("status").replace(" ", ""), "before the crash: every gate enabled")
+        box.p.kill()
+        box.p.wait()
+        r = subprocess.run([ACEQUIA, "safe-stop", "--config", box.cfg], capture_output=True, text=True, timeout=30)
+        check(r.returncode == 0 and "halt" in r.stdout, f"safe-stop after a crash: exit {r.returncode}: "
+              + (r.stdout + r.stderr).strip()[-200:])
+        st = rig.cmd("status")
+        check("enabled=0,0,0" in st.replace(" ", ""), f"safe-stop: every gate halted at the rig ({st[:120]})")
     finally:
         rc = box.stop()
         rig.stop()
-    check(rc == 0, f"faults: the firmware stopped cleanly on SIGTERM (exit {rc})")
+    check(rc in (0, -9), f"faults: the firmware stopped cleanly on SIGTERM or was the one killed (exit {rc})")
 
 
 def can_gates():

@@ -137,3 +137,6 @@ endforeach()
 add_test(NAME bench_can COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py can)
 set_tests_properties(bench_can PROPERTIES LABELS "hil" TIMEOUT 420 RUN_SERIAL TRUE
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
+# The shipped bench configuration (field HAL against acequia-rig) is valid.
+add_test(NAME cli_check_bench_config COMMAND acequia check --config ${CMAKE_SOURCE_DIR}/deploy/config/acequia-bench.toml)
+set_tests_properties(cli_check_bench_config PROPERTIES PASS_REGULAR_EXPRESSION "field: sensors Modbus tcp:127.0.0.1:1502")

@@ -140,3 +140,8 @@ set_tests_properties(bench_can PROPERTIES LABELS "hil" TIMEOUT 420 RUN_SERIAL TR
 # The shipped bench configuration (field HAL against acequia-rig) is valid.
 add_test(NAME cli_check_bench_config COMMAND acequia check --config ${CMAKE_SOURCE_DIR}/deploy/config/acequia-bench.toml)
 set_tests_properties(cli_check_bench_config PROPERTIES PASS_REGULAR_EXPRESSION "field: sensors Modbus tcp:127.0.0.1:1502")
+# The field HAL's configuration: bad [hal.sensors]/[hal.gates] refused naming the key; devices not
+# answering at start-up refuse the start (exit 3, nothing commanded). Port 15190.
+add_test(NAME field_config COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/field_config_test.py)
+set_tests_properties(field_config PROPERTIES LABELS "firmware" TIMEOUT 120
+  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")

@@ -127,7 +127,8 @@ int main(int argc, char** argv) {
   run->add_flag("--virtual", virtual_time,
                 "virtual time: run as fast as possible against the simulated canal");
   run->add_option("--duration", duration, "stop after this many seconds of plant time (0: until SIGTERM)");
-  run->add_option("--time-scale", scale, "override hal.time_scale: k x real time (simulated canal)");
+  run->add_option("--time-scale", scale,
+                  "override hal.time_scale: k x real time (the simulated canal, or a simulated rig)");
   run->add_flag("--no-rt", no_rt, "skip mlockall and SCHED_FIFO (development)");
   bool monitor = false;
   run->add_flag("--monitor-only", monitor,
@@ -196,6 +197,10 @@ int main(int argc, char** argv) {
     }
     // Open the buses and command every actuator to halt where it stands; whatever happens, the
     // actuators' own loss-of-signal stop follows once this controller's heartbeat is gone.
+    if (L.cfg.loop.monitor_only) {
+      fmt::print("acequia safe-stop: monitor-only configuration: this controller commands nothing\n");
+      return 0;
+    }
     runtime::FieldRuntime fr;
     std::string err;
     if (!fr.start(L.cfg.field, L.site, &err)) {
@@ -203,13 +208,16 @@ int main(int argc, char** argv) {
       return 3;
     }
     std::string missing;
-    const bool all = fr.wait_ready(2.0, &missing);
+    const bool all = fr.wait_ready(2.0, &missing, /*gates_only=*/true);
     fr.hal().enter_safe_state();
     std::this_thread::sleep_for(std::chrono::milliseconds(500));  // the I/O threads send the halt
     fr.stop();
     if (!all) {
-      fmt::print(stderr, "acequia safe-stop: halt sent; no answer from {} (they stop on loss of signal)\n",
-                 missing);
+      fmt::print(
+          stderr,
+          "acequia safe-stop: halt commanded; no answer from {}: it may not have arrived (the actuators "
+          "stop on loss of signal)\n",
+          missing);
       return 3;
     }
     fmt::print("acequia safe-stop: every gate commanded to halt\n");
@@ -345,6 +353,10 @@ int main(int argc, char** argv) {
   lp->set_phase_clock(&runtime::mono_ns);
 
   const double period_real_s = L.gains->sensor_period_s / L.cfg.time_scale;
+  // Every helper thread exists before the real-time set-up: threads inherit their creator's
+  // scheduling policy and CPU affinity, and only the loop (this thread) is to run SCHED_FIFO.
+  notifier.start_watchdog(period_real_s, L.cfg.loop.supervision.max_consecutive_overruns);
+  schedule.start();
   if (!virtual_time && !no_rt) {
     const auto rep = runtime::rt_setup(L.cfg.lock_memory, L.cfg.rt_priority, L.cfg.cpu);
     for (const auto& w : rep.warnings) log->warn("real time: {}", w);
@@ -355,8 +367,6 @@ int main(int argc, char** argv) {
             L.gains->design_name, virtual_time ? "virtual time" : "real time",
             virtual_time ? 0.0 : L.cfg.time_scale, period_real_s);
   notifier.ready(fmt::format("running site {}", L.site.site_name));
-  notifier.start_watchdog(period_real_s, L.cfg.loop.supervision.max_consecutive_overruns);
-  schedule.start();
 
   // ---- the loop ----
   const auto period_ns = static_cast<std::int64_t>(std::llround(period_real_s * 1e9));
@@ -393,8 +403,8 @@ int main(int argc, char** argv) {
   bus.publish(lp->snapshot());
   if (L.cfg.hal_kind == "field") {
     std::this_thread::sleep_for(std::chrono::milliseconds(300));  // the I/O threads send the halt
-    field.stop();
     for (const auto& l : field.health_lines()) log->info("field: {}", l);
+    field.stop();
   }
   server.stop();
   if (scada) scada->stop();

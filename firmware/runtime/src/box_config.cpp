@@ -247,7 +247,7 @@ Loaded load_box(const std::string& path) {
   if (c.hal_kind == "field") {
     if (!c.sim_scenario.empty()) r.fail("hal.scenario", "is for the simulated canal (kind = \"sim\")");
     c.field = parse_field(r, hal, c.can_interface);
-    check_field(r, c.field, L.site);
+    check_field(r, c.field, L.site, c.sensor_period_s, c.time_scale);
   }
 
   const toml::table& ct = opt(r, root, "control");

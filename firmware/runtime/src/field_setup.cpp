@@ -49,6 +49,13 @@ ModbusSide parse_modbus(const config::TomlReader& r, const toml::table& t, const
   ModbusSide m;
   auto& ep = m.endpoint;
   const std::string tr = r.string_or(t, "transport", where, "tcp");
+  // Keys of the other transport are refused, not silently ignored.
+  static const std::vector<std::string> kTcpOnly = {"host", "port"};
+  static const std::vector<std::string> kRtuOnly = {"device",    "baud",      "parity",
+                                                    "data_bits", "stop_bits", "rs485"};
+  for (const auto& k : tr == "rtu" ? kTcpOnly : kRtuOnly)
+    if (t.contains(k))
+      r.fail(config::join_key(where, k), fmt::format("does not apply to transport = \"{}\"", tr));
   if (tr == "tcp") {
     ep.transport = hal::Transport::kTcp;
     ep.host = r.string_or(t, "host", where, "127.0.0.1");
@@ -180,7 +187,39 @@ FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
   return f;
 }
 
-void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site) {
+void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
+                 double sensor_period_s, double time_scale) {
+  // Every sensor period must find a new sample: poll at least once per period (of wall time).
+  const double period_wall = sensor_period_s / time_scale;
+  auto poll_ok = [&](const ModbusSide& m, const char* key) {
+    if (m.poll_period_s > period_wall + 1e-12)
+      r.fail(key,
+             fmt::format("{} s is longer than the loop's sensor period ({} s at time scale {}): the loop "
+                         "would see the same sample twice and call the sensor stale",
+                         m.poll_period_s, period_wall, time_scale));
+  };
+  poll_ok(f.sensors, "hal.sensors.poll_period_s");
+  if (f.gate_bus == "modbus") {
+    poll_ok(f.gates_modbus, "hal.gates.poll_period_s");
+    if (f.gates_modbus.endpoint.key() == f.sensors.endpoint.key()) {
+      // One link, one poller: its settings are the sensors'; the gates' must say the same.
+      const auto& a = f.sensors;
+      const auto& b = f.gates_modbus;
+      const bool same =
+          a.endpoint.baud == b.endpoint.baud && a.endpoint.parity == b.endpoint.parity &&
+          a.endpoint.data_bits == b.endpoint.data_bits && a.endpoint.stop_bits == b.endpoint.stop_bits &&
+          a.endpoint.rs485 == b.endpoint.rs485 &&
+          a.endpoint.response_timeout_s == b.endpoint.response_timeout_s &&
+          a.endpoint.byte_timeout_s == b.endpoint.byte_timeout_s && a.poll_period_s == b.poll_period_s &&
+          a.retries == b.retries && a.word_order == b.word_order &&
+          a.reconnect_max_backoff_s == b.reconnect_max_backoff_s &&
+          a.uncertain_after_s == b.uncertain_after_s && a.bad_after_s == b.bad_after_s;
+      if (!same)
+        r.fail("hal.gates", fmt::format("shares the link {} with hal.sensors (one poller), so its link and "
+                                        "timing settings must be the same as hal.sensors'",
+                                        a.endpoint.key()));
+    }
+  }
   if (static_cast<int>(f.sensors.unit_ids.size()) != site.n_pools)
     r.fail("hal.sensors.unit_ids", fmt::format("must name one sensor per pool of the site ({}), got {}",
                                                site.n_pools, f.sensors.unit_ids.size()));
@@ -275,13 +314,13 @@ void FieldRuntime::stop() {
   for (auto& l : links_) l->stop();
 }
 
-bool FieldRuntime::wait_ready(double timeout_s, std::string* missing) {
+bool FieldRuntime::wait_ready(double timeout_s, std::string* missing, bool gates_only) {
   const std::int64_t end = mono() + static_cast<std::int64_t>(timeout_s * 1e9);
   hal::InputFrame in;
   for (;;) {
     (void)hal_->read_inputs(in);
     std::string m;
-    for (int p = 0; p < n_pools_; ++p)
+    for (int p = 0; p < (gates_only ? 0 : n_pools_); ++p)
       if (in.levels[us(p)].quality != hal::Quality::kGood)
         m += fmt::format("{}level sensor {} (unit {})", m.empty() ? "" : ", ", p + 1,
                          cfg_.sensors.unit_ids[us(p)]);
@@ -321,7 +360,7 @@ std::vector<std::string> FieldRuntime::health_lines() const {
           line(fmt::format("gate {} (node {})", g + 1, cfg_.node_ids[us(g)]), can_->gate_health(g)));
   }
   for (const auto& l : links_)
-    out.push_back(fmt::format("link {}: {}, reconnects {}{}", l->config().endpoint.key(),
+    out.push_back(fmt::format("link {}: {}, connection failures {}{}", l->config().endpoint.key(),
                               l->connected() ? "connected" : "DOWN", l->reconnects(),
                               l->connected() ? "" : " (" + l->last_error() + ")"));
   if (can_) {

@@ -2,7 +2,8 @@
 // One Modbus link (a TCP connection or an RS-485 line) polled by an I/O thread of its own: level
 // sensors and/or gate actuators on it, as the configuration says. The loop never waits on the bus:
 // it reads each device's latest stamped sample from a seqlock and leaves gate commands in another;
-// the thread writes them on its next cycle. Device maps (PAC-UPC bench defaults, all configurable):
+// the thread writes them on its next cycle. Device maps (fixed register layout; the unit ids are
+// configuration, 10+i and 20+i on the PAC-UPC bench):
 //   level sensor (unit 10+i): IR 0-1 level [m] float32, IR 2 status (bit 0 sensor fault,
 //     bit 1 out of range), IR 3 measurement counter
 //   gate actuator (unit 20+i): HR 0-1 target [m] float32, HR 2 control word (bit 0 enable,
@@ -63,6 +64,7 @@ class ModbusLink final : public LevelSource, public GateBackend {
 
   [[nodiscard]] DeviceHealth sensor_health(int i) const noexcept { return sh_[us(i)].load(); }
   [[nodiscard]] DeviceHealth gate_health(int i) const noexcept { return gh_[us(i)].load(); }
+  // Failed connection attempts plus links lost.
   [[nodiscard]] std::uint64_t reconnects() const noexcept { return reconnects_.load(); }
   [[nodiscard]] bool connected() const noexcept { return connected_.load(); }
   [[nodiscard]] const ModbusLinkConfig& config() const noexcept { return cfg_; }

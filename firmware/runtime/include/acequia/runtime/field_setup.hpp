@@ -37,7 +37,9 @@ struct FieldConfig {
 FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
                         const std::string& can_interface);
 // After the site is known: one device per pool and per gate.
-void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site);
+// and the poll periods fit the loop's sensor period at the time scale.
+void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
+                 double sensor_period_s, double time_scale);
 std::string describe_field(const FieldConfig& f);
 
 class FieldRuntime {
@@ -51,7 +53,7 @@ class FieldRuntime {
   void set_time_base(std::int64_t t0_ns, double scale) { hal_->set_time_base(t0_ns, scale); }
   // Waits (non-RT, start-up only) until every device has given a good sample or `timeout_s`
   // passes; on timeout *missing names the silent devices.
-  bool wait_ready(double timeout_s, std::string* missing);
+  bool wait_ready(double timeout_s, std::string* missing, bool gates_only = false);
   // One line per device: counters and quality (logs, acequiactl).
   std::vector<std::string> health_lines() const;
 

@@ -87,6 +87,10 @@ unit_ids = [11, 12, 13]"""
         ("shared link with other settings",
          config(d, gates='bus = "modbus"\n' + SENSORS.replace("[11, 12, 13]", "[21, 22, 23]").replace("0.05", "0.02")),
          "shares the link tcp:127.0.0.1:15190 with hal.sensors"),
+        ("sensor unit twice", config(d, SENSORS.replace("[11, 12, 13]", "[11, 12, 12]")), "unit 12 is listed twice"),
+        ("gate node twice", config(d, gates=CAN.replace("[1, 2, 3]", "[1, 1, 2]")), "node 1 is listed twice"),
+        ("quality would flap", config(d, SENSORS + "\nuncertain_after_s = 0.01"),
+         "hal.sensors.uncertain_after_s 0.01 s is shorter than poll_period_s"),
         ("sensors without kind = field", config(d).replace('kind = "field"', 'kind = "sim"'), "hal.sensors"),
         ("no [hal.gates]", config(d).replace("[hal.gates]\n" + CAN, ""), "hal.gates"),
     ]

@@ -251,6 +251,34 @@ class ScadaReadWrite(unittest.TestCase):
                 s.close()
             time.sleep(0.3)  # the server notices the closes
 
+    def test_7b_a_client_that_never_reads_its_replies_is_dropped(self):
+        """Found in review: a client flooding requests without reading the replies filled the
+        send buffer and blocked the server thread (and the firmware's shutdown) for good."""
+        s = socket.create_connection(("127.0.0.1", PORT_RW), timeout=2)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        pdu = bytes([4]) + struct.pack(">HH", 0, 100)
+        adu = struct.pack(">HHHB", 1, 0, len(pdu) + 1, 1) + pdu
+        s.setblocking(False)
+        t0 = time.time()
+        dropped = False
+        while time.time() - t0 < 8 and not dropped:
+            try:
+                s.send(adu * 50)
+            except BlockingIOError:
+                time.sleep(0.01)
+            except (BrokenPipeError, ConnectionResetError):
+                dropped = True
+        try:
+            self.assertTrue(dropped or "not reading its replies" in self.box.log(),
+                            "the flooding client was not dropped")
+            t1 = time.time()
+            self.assertFalse(self.mb.read_input_registers(IR_POOL, 2, slave=1).isError(),
+                             "the server still serves the other client")
+            self.assertLess(time.time() - t1, 2.0)
+        finally:
+            s.close()
+            time.sleep(0.3)
+
     def test_8_binds_only_to_the_configured_address(self):
         s = socket.create_connection(("127.0.0.1", PORT_RW), timeout=2)
         s.close()

@@ -6,9 +6,11 @@
 #include <modbus/modbus.h>
 
 #include <cerrno>
+#include <chrono>
 #include <cmath>
 #include <deque>
 #include <map>
+#include <thread>
 #include <vector>
 
 #include "acequia/hal/can_gates.hpp"
@@ -464,4 +466,157 @@ TEST_F(CanFixture, MalformedUnknownAndImpossibleFramesAreCountedNeverUsed) {
   EXPECT_EQ(cg->bus_health().unknown_frames, 1u);
   EXPECT_NEAR(cg->gate(0, 10 * kMs).opening_m, 0.2, 1e-6);
   EXPECT_EQ(cg->gate(0, 10 * kMs).quality, Quality::kGood);
+}
+
+// ---------------- found in review: defence in depth, shutdown, liveness ----------------
+TEST_F(ModbusFixture, BadTargetsAreNeverWrittenTheGateIsHaltedInstead) {
+  make(0, 1);
+  set_f32(dev[21].ir, 0.2f);
+  link->poll_once(0);
+  link->command(0, hal::GateCommand{std::nan(""), true});
+  link->poll_once(100 * kMs);
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlHalt) << "NaN target: halted, not enabled";
+  EXPECT_TRUE(std::isfinite(hal::codec::get_f32(dev[21].hr.data(), hal::codec::WordOrder::kHighFirst)));
+  link->command(0, hal::GateCommand{7.0, true});
+  link->poll_once(200 * kMs);
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlHalt) << "outside the travel: halted";
+  EXPECT_LE(hal::codec::get_f32(dev[21].hr.data(), hal::codec::WordOrder::kHighFirst), 0.5f);
+  EXPECT_EQ(link->gate_health(0).write_errors, 2u);
+}
+
+TEST_F(ModbusFixture, AHaltHandedOverIsWrittenBeforeStopReturns) {
+  make(0, 1);
+  set_f32(dev[21].ir, 0.2f);
+  link->poll_once(0);
+  link->command(0, hal::GateCommand{0.25, true});
+  link->poll_once(100 * kMs);
+  EXPECT_TRUE(link->wait_written(0.1));
+  link->halt_all();  // shutdown: no I/O cycle runs any more before stop()
+  EXPECT_FALSE(link->wait_written(0.01));
+  link->stop();
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlHalt) << "stop() wrote the pending halt";
+}
+
+TEST_F(ModbusFixture, AHungLoopIsNotKeptAliveByTheIoThread) {
+  hal::ModbusLinkConfig c;
+  c.n_gates = 1;
+  c.gate_unit[0] = 21;
+  c.gate_max_m[0] = 0.5;
+  c.loop_timeout_s = 0.02;
+  dev[21];
+  set_f32(dev[21].ir, 0.2f);
+  link = std::make_unique<hal::ModbusLink>(c, std::make_unique<FakeIo>(&dev));
+  link->poll_once(0);
+  link->command(0, hal::GateCommand{0.25, true});
+  link->poll_once(10 * kMs);
+  link->poll_once(20 * kMs);
+  const int w = dev[21].writes;
+  EXPECT_GE(w, 1);
+  std::this_thread::sleep_for(std::chrono::milliseconds(60));  // the loop stops calling command()
+  link->poll_once(100 * kMs);
+  link->poll_once(110 * kMs);
+  EXPECT_EQ(dev[21].writes, w)
+      << "no rewrite of a dead loop's command: the actuator's loss-of-signal stop acts";
+}
+
+TEST_F(ModbusFixture, ATcpLinkThatOnlyTimesOutIsReconnected) {
+  make(1, 0, /*retries=*/0);
+  set_f32(dev[11].ir, 0.8f);
+  link->poll_once(0);
+  const int c0 = io->connects;
+  dev[11].script = {MbError::kTimeout, MbError::kTimeout, MbError::kTimeout};
+  for (int k = 1; k <= 3; ++k) link->poll_once(k * 100 * kMs);
+  EXPECT_FALSE(link->connected()) << "three dead cycles: the connection is dropped";
+  link->poll_once(1000 * kMs);
+  EXPECT_EQ(io->connects, c0 + 1);
+  EXPECT_TRUE(link->connected());
+}
+
+TEST_F(CanFixture, AHaltIsSentEvenWhenThePositionReadsJustOutsideTheTravel) {
+  status(1, 0.505);  // 5 mm past the 0.5 m limit: accepted as a reading
+  status(2, 0.3);
+  heartbeat(1);
+  heartbeat(2);
+  cg->step(0);
+  cg->command(0, hal::GateCommand{0.505, false});  // the loop's stop: "stay where you are"
+  cg->step(10 * kMs);
+  ASSERT_NE(last(0x201), nullptr) << "the halt must go out";
+  EXPECT_EQ(last(0x201)->data[4], hal::codec::kCtlHalt);
+  cg->command(0, hal::GateCommand{std::nan(""), true});
+  cg->step(20 * kMs);
+  EXPECT_EQ(last(0x201)->data[4], hal::codec::kCtlHalt) << "a NaN target halts the gate";
+}
+
+TEST_F(CanFixture, EchoIsCheckedWhileTheTargetKeepsChanging) {
+  both_alive();
+  cg->step(0);
+  for (int k = 1; k <= 20; ++k) {  // a new target every 100 ms, never echoed
+    cg->command(0, hal::GateCommand{0.2 + 0.001 * k, true});
+    both_alive(0.2, 0.3, /*echo*/ 0, 0);
+    cg->step(k * 100 * kMs);
+  }
+  EXPECT_EQ(cg->gate(0, 2000 * kMs).quality, Quality::kUncertain);
+  EXPECT_GE(cg->gate_health(0).echo_errors, 1u);
+}
+
+TEST_F(CanFixture, OneDeadNodeDoesNotKeepTheBusDownAfterABusOff) {
+  both_alive();
+  cg->command(0, hal::GateCommand{0.25, true});
+  cg->command(1, hal::GateCommand{0.3, true});
+  cg->step(0);
+  hal::codec::BusErrors off, re;
+  off.bus_off = true;
+  re.restarted = true;
+  rx.push_back({2, {}, off});
+  cg->step(10 * kMs);
+  rx.push_back({2, {}, re});
+  status(1, 0.2);
+  heartbeat(1);  // node 2 never reports again
+  cg->step(100 * kMs);
+  EXPECT_FALSE(cg->bus_health().up) << "recovering: waiting for every gate";
+  status(1, 0.2, 0, /*echo*/ 1);
+  heartbeat(1);
+  cg->step(2200 * kMs);
+  EXPECT_TRUE(cg->bus_health().up) << "recovery timeout: the bus is up again";
+  EXPECT_EQ(cg->gate(0, 2200 * kMs).quality, Quality::kGood);
+  EXPECT_EQ(cg->gate(1, 2200 * kMs).quality, Quality::kBad) << "the dead node stays bad";
+}
+
+TEST(CanListenOnly, CommissioningSendsNothingAndStillReads) {
+  std::deque<FakePort::Rx> rx;
+  std::vector<hal::codec::Frame> tx;
+  hal::CanGatesConfig c;
+  c.n_gates = 1;
+  c.node = {1};
+  c.gate_max_m = {0.5};
+  c.listen_only = true;
+  hal::CanGates cg(c, std::make_unique<FakePort>(&rx, &tx));
+  cg.start(0, false);
+  rx.push_back({1, hal::codec::encode_heartbeat(1, 0x7F), {}});  // pre-operational, never started
+  hal::codec::Frame st;
+  st.id = 0x181;
+  st.dlc = 8;
+  rx.push_back({1, st, {}});
+  cg.command(0, hal::GateCommand{0.1, true});
+  cg.step(0);
+  cg.step(500 * kMs);
+  EXPECT_TRUE(tx.empty()) << "no NMT start, no heartbeat, no command";
+  EXPECT_EQ(cg.gate(0, 0).quality, Quality::kGood) << "read without being operational";
+}
+
+TEST_F(CanFixture, AHungLoopStopsTheControllerHeartbeat) {
+  hal::CanGatesConfig c;
+  c.n_gates = 1;
+  c.node = {1};
+  c.gate_max_m = {0.5};
+  c.loop_timeout_s = 0.02;
+  cg = std::make_unique<hal::CanGates>(c, std::make_unique<FakePort>(&rx, &tx));
+  cg->command(0, hal::GateCommand{0.2, true});
+  cg->step(0);
+  EXPECT_EQ(count(0x764), 1);
+  std::this_thread::sleep_for(std::chrono::milliseconds(60));  // the loop stops calling command()
+  cg->step(400 * kMs);
+  cg->step(800 * kMs);
+  EXPECT_EQ(count(0x764), 1) << "no heartbeat for a dead loop: the actuators stop on loss of signal";
+  EXPECT_EQ(count(0x201), 1) << "and no command refresh";
 }

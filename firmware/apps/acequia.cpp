@@ -7,6 +7,7 @@
 #include <CLI/CLI.hpp>
 
 #include <unistd.h>
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -210,9 +211,9 @@ int main(int argc, char** argv) {
     std::string missing;
     const bool all = fr.wait_ready(2.0, &missing, /*gates_only=*/true);
     fr.hal().enter_safe_state();
-    std::this_thread::sleep_for(std::chrono::milliseconds(500));  // the I/O threads send the halt
+    const bool sent = fr.flush_commands(3.0);
     fr.stop();
-    if (!all) {
+    if (!all || !sent) {
       fmt::print(
           stderr,
           "acequia safe-stop: halt commanded; no answer from {}: it may not have arrived (the actuators "
@@ -240,13 +241,15 @@ int main(int argc, char** argv) {
   runtime::FieldRuntime field;
   hal::Hal* hal_ptr = nullptr;
   std::string err;
-  const std::int64_t t0 = runtime::mono_ns();
+  std::int64_t t0 = runtime::mono_ns();  // plant time 0 (for field devices: when the loop starts)
   if (L.cfg.hal_kind == "field") {
-    if (!field.start(L.cfg.field, L.site, &err)) {
+    // The I/O threads stop refreshing commands (and the CAN heartbeat) when the loop has not
+    // commanded for 5 periods: a hung loop leaves the actuators to their loss-of-signal stop.
+    const double loop_timeout_s = std::max(0.5, 5.0 * L.gains->sensor_period_s / L.cfg.time_scale);
+    if (!field.start(L.cfg.field, L.site, &err, loop_timeout_s, L.cfg.loop.monitor_only)) {
       log->critical("field HAL: {}; nothing was commanded", err);
       return 3;
     }
-    field.set_time_base(t0, L.cfg.time_scale);
     log->info("field HAL: {}", runtime::describe_field(L.cfg.field));
     if (L.cfg.time_scale != 1.0)
       log->warn("time scale {} with field devices: only a simulated rig runs at that speed",
@@ -257,6 +260,10 @@ int main(int argc, char** argv) {
       for (const auto& l : field.health_lines()) log->info("  {}", l);
       return 3;
     }
+    // Plant time starts with the loop, not with the buses: tick k is at k sensor periods, so the
+    // control periods (and schedule times) fall where they would in a virtual-time run.
+    t0 = runtime::mono_ns();
+    field.set_time_base(t0, L.cfg.time_scale);
     hal_ptr = &field.hal();
   } else {
     sim = std::make_unique<sim_hal::SimCanal>();
@@ -402,7 +409,10 @@ int main(int argc, char** argv) {
   lp->safe_stop();
   bus.publish(lp->snapshot());
   if (L.cfg.hal_kind == "field") {
-    std::this_thread::sleep_for(std::chrono::milliseconds(300));  // the I/O threads send the halt
+    if (!L.cfg.loop.monitor_only && !field.flush_commands(2.0))
+      log->warn(
+          "field: the halt may not have reached every gate (link down?); the actuators stop on loss of "
+          "signal");
     for (const auto& l : field.health_lines()) log->info("field: {}", l);
     field.stop();
   }

@@ -3,6 +3,7 @@
 #include <poll.h>
 #include <time.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 
@@ -28,7 +29,8 @@ CanGates::CanGates(const CanGatesConfig& cfg, std::unique_ptr<CanPort> port)
 }
 
 void CanGates::start(std::int64_t now_ns, bool thread) {
-  for (int g = 0; g < cfg_.n_gates; ++g) send_nmt_start(g, now_ns);
+  if (!cfg_.listen_only)
+    for (int g = 0; g < cfg_.n_gates; ++g) send_nmt_start(g, now_ns);
   if (!thread) return;
   stop_ = false;
   th_ = std::thread([this] { run(); });
@@ -46,12 +48,17 @@ CanBusHealth CanGates::bus_health() const noexcept {
 
 GateSample CanGates::gate(int i, std::int64_t now_ns) const noexcept {
   Published p;
-  if (!pub_[us(i)].read(&p)) return GateSample{};
+  if (!pub_[us(i)].read(&p)) {
+    GateSample none;
+    none.opening_m = std::nan("");  // no number to mistake for a position
+    return none;
+  }
   GateSample s = p.s;
+  if (p.status_ns < 0) s.opening_m = std::nan("");
   const bool fresh = p.status_ns >= 0 && p.heartbeat_ns >= 0 &&
                      now_ns - p.status_ns <= to_ns(cfg_.status_timeout_s) &&
                      now_ns - p.heartbeat_ns <= to_ns(cfg_.heartbeat_timeout_s);
-  if (!p.bus_ok || !p.reread || !p.operational || !fresh)
+  if (!p.bus_ok || !p.reread || (!p.operational && !cfg_.listen_only) || !fresh)
     s.quality = Quality::kBad;
   else if (!p.echo_ok)
     s.quality = Quality::kUncertain;
@@ -62,14 +69,38 @@ GateSample CanGates::gate(int i, std::int64_t now_ns) const noexcept {
 
 bool CanGates::command(int i, const GateCommand& c) noexcept {
   Cmd& last = last_cmd_[us(i)];
-  const std::uint16_t ctl = c.enable ? codec::kCtlEnable : codec::kCtlHalt;
-  if (last.gen == 0 || last.target_m != c.target_m || last.control != ctl) {
-    last.target_m = c.target_m;
+  // As in ModbusLink: a bad enabled target halts the gate instead; a halt's target is clamped
+  // into the travel (the frame encoder refuses anything outside it, so an unclamped halt at a
+  // position read just outside the travel would never be sent).
+  const double lo = cfg_.gate_min_m[us(i)], hi = cfg_.gate_max_m[us(i)];
+  const bool limits = hi > lo;
+  const bool bad = !std::isfinite(c.target_m) || (limits && (c.target_m < lo || c.target_m > hi));
+  const bool enable = c.enable && !bad;
+  double target = std::isfinite(c.target_m) ? c.target_m : last.target_m;
+  if (limits) target = std::clamp(target, lo, hi);
+  if (bad) AtomicHealth::inc(gh_[us(i)].write_errors);
+  const std::uint16_t ctl = enable ? codec::kCtlEnable : codec::kCtlHalt;
+  if (last.gen == 0 || last.target_m != target || last.control != ctl) {
+    last.target_m = target;
     last.control = ctl;
     ++last.gen;
     cmds_[us(i)].publish(last);
+    handed_gen_[us(i)].store(last.gen, std::memory_order_release);
   }
+  loop_seen_ns_.store(mono_ns(), std::memory_order_relaxed);
   return up_.load(std::memory_order_relaxed);
+}
+
+bool CanGates::wait_sent(double timeout_s) const {
+  const std::int64_t end = mono_ns() + to_ns(timeout_s);
+  for (;;) {
+    bool all = true;
+    for (int g = 0; g < cfg_.n_gates; ++g)
+      all = all && sent_gen_[us(g)].load(std::memory_order_acquire) >= handed_gen_[us(g)].load();
+    if (all) return true;
+    if (cfg_.listen_only || !up_ || mono_ns() > end) return false;
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  }
 }
 
 void CanGates::halt_all() noexcept {
@@ -77,11 +108,15 @@ void CanGates::halt_all() noexcept {
     Cmd& last = last_cmd_[us(g)];
     if (last.gen == 0) {
       Published p;
-      last.target_m = pub_[us(g)].read(&p) ? p.s.opening_m : 0.0;
+      last.target_m = pub_[us(g)].read(&p) ? p.s.opening_m : cfg_.gate_min_m[us(g)];
     }
+    const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
+    if (!std::isfinite(last.target_m)) last.target_m = lo;
+    if (hi > lo) last.target_m = std::clamp(last.target_m, lo, hi);
     last.control = codec::kCtlHalt;
     ++last.gen;
     cmds_[us(g)].publish(last);
+    handed_gen_[us(g)].store(last.gen, std::memory_order_release);
   }
 }
 
@@ -91,7 +126,6 @@ void CanGates::send_nmt_start(int g, std::int64_t now_ns) noexcept {
 }
 
 void CanGates::on_error(const codec::BusErrors& e, std::int64_t now_ns) noexcept {
-  (void)now_ns;
   if (e.warning) warnings_.fetch_add(1);
   if (e.passive) passive_.fetch_add(1);
   if (e.other) other_.fetch_add(1);
@@ -105,12 +139,18 @@ void CanGates::on_error(const codec::BusErrors& e, std::int64_t now_ns) noexcept
   }
   if (e.restarted) {
     restarted_.fetch_add(1);
-    if (bus_ == BusState::kBusOff) bus_ = BusState::kRecovering;
+    if (bus_ == BusState::kBusOff) {
+      bus_ = BusState::kRecovering;
+      recover_ns_ = now_ns;
+    }
   }
 }
 
 void CanGates::on_frame(const codec::Frame& f, std::int64_t now_ns) noexcept {
-  if (bus_ == BusState::kBusOff) bus_ = BusState::kRecovering;  // traffic again: the bus is back
+  if (bus_ == BusState::kBusOff) {  // traffic again: the bus is back
+    bus_ = BusState::kRecovering;
+    recover_ns_ = now_ns;
+  }
   const std::uint32_t id = f.id;
   const bool is_status = id > codec::kCobStatus && id <= codec::kCobStatus + 127;
   const bool is_hb = id > codec::kCobHeartbeat && id <= codec::kCobHeartbeat + 127;
@@ -145,7 +185,8 @@ void CanGates::on_frame(const codec::Frame& f, std::int64_t now_ns) noexcept {
       if (st.echo_seq == t.seq) {
         t.p.echo_ok = true;
         t.echo_counted = false;
-      } else if (now_ns - t.seq_ns > to_ns(cfg_.echo_timeout_s)) {
+        t.seq_ns = -1;  // nothing outstanding
+      } else if (t.seq_ns >= 0 && now_ns - t.seq_ns > to_ns(cfg_.echo_timeout_s)) {
         t.p.echo_ok = false;
         if (!t.echo_counted) AtomicHealth::inc(h.echo_errors);
         t.echo_counted = true;
@@ -159,7 +200,8 @@ void CanGates::on_frame(const codec::Frame& f, std::int64_t now_ns) noexcept {
     }
     t.p.heartbeat_ns = now_ns;
     t.p.operational = nmt == codec::kNmtOperational;
-    if (!t.p.operational && bus_ == BusState::kUp && now_ns - t.nmt_ns > to_ns(cfg_.nmt_retry_s))
+    if (!t.p.operational && !cfg_.listen_only && bus_ == BusState::kUp &&
+        now_ns - t.nmt_ns > to_ns(cfg_.nmt_retry_s))
       send_nmt_start(g, now_ns);  // a node that rebooted comes back pre-operational
   }
 }
@@ -178,15 +220,21 @@ void CanGates::step(std::int64_t now_ns) noexcept {
   if (bus_ == BusState::kRecovering) {
     bool all = true;
     for (int g = 0; g < cfg_.n_gates; ++g) all = all && tr_[us(g)].p.reread;
-    if (all) {
+    // One dead node must not keep the others stopped: after the recovery timeout the bus is up
+    // and the gates that have not reported stay bad (their faults latch).
+    if (all || (recover_ns_ >= 0 && now_ns - recover_ns_ > to_ns(cfg_.recovery_timeout_s))) {
       bus_ = BusState::kUp;
-      for (int g = 0; g < cfg_.n_gates; ++g) send_nmt_start(g, now_ns);
+      if (!cfg_.listen_only)
+        for (int g = 0; g < cfg_.n_gates; ++g) send_nmt_start(g, now_ns);
     }
   }
   const bool up = bus_ == BusState::kUp;
   up_.store(up, std::memory_order_relaxed);
-  if (up) {
-    if (hb_ns_ < 0 || now_ns - hb_ns_ >= to_ns(cfg_.heartbeat_period_s)) {
+  const std::int64_t seen = loop_seen_ns_.load(std::memory_order_relaxed);
+  const bool loop_alive =
+      cfg_.loop_timeout_s <= 0.0 || seen == 0 || mono_ns() - seen <= to_ns(cfg_.loop_timeout_s);
+  if (up && !cfg_.listen_only) {
+    if (loop_alive && (hb_ns_ < 0 || now_ns - hb_ns_ >= to_ns(cfg_.heartbeat_period_s))) {
       if (!port_->send(codec::encode_heartbeat(cfg_.controller_node, codec::kNmtOperational)))
         tx_rejected_.fetch_add(1);
       hb_ns_ = now_ns;
@@ -196,10 +244,10 @@ void CanGates::step(std::int64_t now_ns) noexcept {
       Cmd c;
       if (!cmds_[us(g)].read(&c) || c.gen == 0) continue;  // nothing is sent before the loop commands
       const bool changed = c.gen != t.sent_gen;
-      if (!changed && now_ns - t.sent_ns < to_ns(cfg_.command_refresh_s)) continue;
+      if (!changed && (!loop_alive || now_ns - t.sent_ns < to_ns(cfg_.command_refresh_s))) continue;
       if (changed) {
         t.seq = static_cast<std::uint8_t>(t.seq + 1);
-        t.seq_ns = now_ns;
+        if (t.seq_ns < 0) t.seq_ns = now_ns;  // the oldest sequence not echoed yet
         t.sent_gen = c.gen;
       }
       codec::Frame cf;
@@ -210,11 +258,14 @@ void CanGates::step(std::int64_t now_ns) noexcept {
         continue;
       }
       AtomicHealth::inc(gh_[us(g)].writes);
+      t.sent_ns = now_ns;
       if (!port_->send(cf)) {
         AtomicHealth::inc(gh_[us(g)].write_errors);
         tx_rejected_.fetch_add(1);
+        t.sent_gen = 0;  // not sent: try again next cycle
+        continue;
       }
-      t.sent_ns = now_ns;
+      sent_gen_[us(g)].store(c.gen, std::memory_order_release);
     }
   }
   for (int g = 0; g < cfg_.n_gates; ++g) {

@@ -29,6 +29,17 @@ void ModbusLink::start() {
 void ModbusLink::stop() {
   stop_ = true;
   if (th_.joinable()) th_.join();
+  // A command handed over but not yet written (a halt at shutdown) is written now, once.
+  if (io_ && connected_) {
+    for (int g = 0; g < cfg_.n_gates; ++g) {
+      Cmd c;
+      if (!cmds_[us(g)].read(&c) || c.gen == 0 || c.gen <= written_gen_[us(g)].load()) continue;
+      std::uint16_t regs[3] = {0, 0, c.control};
+      codec::put_f32(static_cast<float>(c.target_m), cfg_.word_order, regs);
+      if (request(true, cfg_.gate_unit[us(g)], 0, 3, regs, gh_[us(g)]) == MbError::kOk)
+        written_gen_[us(g)].store(c.gen);
+    }
+  }
   if (io_ && connected_) io_->close();
   connected_ = false;
 }
@@ -40,28 +51,60 @@ std::string ModbusLink::last_error() const {
 
 LevelSample ModbusLink::level(int i, std::int64_t now_ns) const noexcept {
   LevelRead r;
-  if (!levels_[us(i)].read(&r)) return LevelSample{};  // never read (or a torn read): bad
+  if (!levels_[us(i)].read(&r)) {  // never read (or a torn read): bad, and no number to mistake
+    LevelSample none;
+    none.level_m = std::nan("");
+    return none;
+  }
   r.s.quality = age_quality(r.s.quality, now_ns - r.good_ns, cfg_.uncertain_after_s, cfg_.bad_after_s);
   return r.s;
 }
 
 GateSample ModbusLink::gate(int i, std::int64_t now_ns) const noexcept {
   GateRead r;
-  if (!gates_[us(i)].read(&r)) return GateSample{};
+  if (!gates_[us(i)].read(&r)) {
+    GateSample none;
+    none.opening_m = std::nan("");
+    return none;
+  }
   r.s.quality = age_quality(r.s.quality, now_ns - r.good_ns, cfg_.uncertain_after_s, cfg_.bad_after_s);
   return r.s;
 }
 
 bool ModbusLink::command(int i, const GateCommand& c) noexcept {
   Cmd& last = last_cmd_[us(i)];
-  const std::uint16_t ctl = c.enable ? codec::kCtlEnable : codec::kCtlHalt;
-  if (last.gen == 0 || last.target_m != c.target_m || last.control != ctl) {
-    last.target_m = c.target_m;
+  // Defence in depth (the loop's limiter already guarantees it): an enabled target that is not
+  // finite or outside the travel is never written; the gate is halted instead. A halt's target is
+  // clamped into the travel, so a position read just outside it cannot block the halt.
+  const double lo = cfg_.gate_min_m[us(i)], hi = cfg_.gate_max_m[us(i)];
+  const bool limits = hi > lo;
+  const bool bad = !std::isfinite(c.target_m) || (limits && (c.target_m < lo || c.target_m > hi));
+  const bool enable = c.enable && !bad;
+  double target = std::isfinite(c.target_m) ? c.target_m : last.target_m;
+  if (limits) target = std::clamp(target, lo, hi);
+  if (bad) AtomicHealth::inc(gh_[us(i)].write_errors);
+  const std::uint16_t ctl = enable ? codec::kCtlEnable : codec::kCtlHalt;
+  if (last.gen == 0 || last.target_m != target || last.control != ctl) {
+    last.target_m = target;
     last.control = ctl;
     ++last.gen;
     cmds_[us(i)].publish(last);
+    handed_gen_[us(i)].store(last.gen, std::memory_order_release);
   }
+  loop_seen_ns_.store(mono_ns(), std::memory_order_relaxed);
   return connected_.load(std::memory_order_relaxed);
+}
+
+bool ModbusLink::wait_written(double timeout_s) const {
+  const std::int64_t end = mono_ns() + to_ns(timeout_s);
+  for (;;) {
+    bool all = true;
+    for (int g = 0; g < cfg_.n_gates; ++g)
+      all = all && written_gen_[us(g)].load(std::memory_order_acquire) >= handed_gen_[us(g)].load();
+    if (all) return true;
+    if (!connected_ || mono_ns() > end) return false;
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  }
 }
 
 void ModbusLink::halt_all() noexcept {
@@ -69,11 +112,15 @@ void ModbusLink::halt_all() noexcept {
     Cmd& last = last_cmd_[us(g)];
     if (last.gen == 0) {
       GateRead r;
-      last.target_m = gates_[us(g)].read(&r) ? r.s.opening_m : 0.0;
+      last.target_m = gates_[us(g)].read(&r) ? r.s.opening_m : cfg_.gate_min_m[us(g)];
     }
+    const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
+    if (!std::isfinite(last.target_m)) last.target_m = lo;
+    if (hi > lo) last.target_m = std::clamp(last.target_m, lo, hi);
     last.control = codec::kCtlHalt;
     ++last.gen;
     cmds_[us(g)].publish(last);
+    handed_gen_[us(g)].store(last.gen, std::memory_order_release);
   }
 }
 
@@ -126,6 +173,15 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
     connected_ = true;
   }
   bool lost = false;
+  int answered = 0, asked = 0;
+  // Each sample is stamped when its reply arrived (a slow device earlier in the cycle must not
+  // make later samples look older or younger than they are); `now_ns` is the cycle's start.
+  const std::int64_t cycle_mono = mono_ns();
+  auto stamp = [&]() noexcept { return now_ns + (mono_ns() - cycle_mono); };
+  // A hung loop: stop rewriting its last commands, the actuators' loss-of-signal stop follows.
+  const std::int64_t seen = loop_seen_ns_.load(std::memory_order_relaxed);
+  const bool loop_alive =
+      cfg_.loop_timeout_s <= 0.0 || seen == 0 || mono_ns() - seen <= to_ns(cfg_.loop_timeout_s);
   auto link_lost = [&](MbError e) {
     if (e == MbError::kLinkLost) lost = true;
     return lost;
@@ -135,12 +191,15 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
     AtomicHealth& h = gh_[us(g)];
     const int unit = cfg_.gate_unit[us(g)];
     Cmd c;
-    if (cmds_[us(g)].read(&c) && c.gen != 0) {
+    if (cmds_[us(g)].read(&c) && c.gen != 0 && (loop_alive || c.gen > written_gen_[us(g)].load())) {
       std::uint16_t regs[3] = {0, 0, c.control};
       codec::put_f32(static_cast<float>(c.target_m), cfg_.word_order, regs);
       AtomicHealth::inc(h.writes);
+      ++asked;
       const MbError e = request(true, unit, 0, 3, regs, h);
       if (e == MbError::kOk) {
+        ++answered;
+        written_gen_[us(g)].store(c.gen, std::memory_order_release);
         if (have_echo_[us(g)] && !echo_pending_[us(g)]) echo_pending_[us(g)] = true;
       } else {
         AtomicHealth::inc(h.write_errors);
@@ -148,15 +207,18 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
       }
     }
     std::uint16_t r[4] = {0, 0, 0, 0};
+    ++asked;
     const MbError e = request(false, unit, 0, 4, r, h);
     if (e != MbError::kOk) {
       if (link_lost(e)) break;
       continue;  // keep the last sample; it ages to uncertain and bad
     }
+    ++answered;
     AtomicHealth::inc(h.ok);
     GateSample s;
+    const std::int64_t t_read = stamp();
     s.opening_m = static_cast<double>(codec::get_f32(r, cfg_.word_order));
-    s.stamp_ns = now_ns;
+    s.stamp_ns = t_read;
     s.moving = (r[2] & codec::kStMoving) != 0;
     s.fault = (r[2] & codec::kStFault) != 0;
     s.local = (r[2] & codec::kStLocal) != 0;
@@ -180,27 +242,38 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
       }
       continue;
     }
-    gates_[us(g)].publish(GateRead{s, now_ns});
+    gates_[us(g)].publish(GateRead{s, t_read});
   }
   for (int p = 0; p < cfg_.n_sensors && !lost; ++p) {
     AtomicHealth& h = sh_[us(p)];
     std::uint16_t r[4] = {0, 0, 0, 0};
+    ++asked;
     const MbError e = request(false, cfg_.sensor_unit[us(p)], 0, 4, r, h);
     if (e != MbError::kOk) {
       if (link_lost(e)) break;
       continue;
     }
+    ++answered;
     AtomicHealth::inc(h.ok);
     LevelSample s;
+    const std::int64_t t_read = stamp();
     s.level_m = static_cast<double>(codec::get_f32(r, cfg_.word_order));
-    s.stamp_ns = now_ns;
+    s.stamp_ns = t_read;
     s.counter = r[3];
     s.quality = Quality::kGood;
     if ((r[2] & 0x3U) != 0 || !std::isfinite(s.level_m)) {
       AtomicHealth::inc(h.bad_values);
       s.quality = Quality::kBad;  // the supervisor rejects it (and says why in its fault bits)
     }
-    levels_[us(p)].publish(LevelRead{s, now_ns});
+    levels_[us(p)].publish(LevelRead{s, t_read});
+  }
+  // Nobody answered anything, cycle after cycle: on TCP the connection may be dead without
+  // having been reset (a gateway or firewall dropped it); start a new one.
+  dead_cycles_ = (asked > 0 && answered == 0) ? dead_cycles_ + 1 : 0;
+  if (!lost && cfg_.endpoint.transport == Transport::kTcp && cfg_.dead_cycles_reconnect > 0 &&
+      dead_cycles_ >= cfg_.dead_cycles_reconnect) {
+    lost = true;
+    dead_cycles_ = 0;
   }
   if (lost) {
     io_->close();

@@ -100,6 +100,8 @@ ModbusSide parse_modbus(const config::TomlReader& r, const toml::table& t, const
   for (long u : r.integers(t, "unit_ids", where)) {
     if (u < 1 || u > 247)
       r.fail(config::join_key(where, "unit_ids"), fmt::format("unit ids are 1..247, got {}", u));
+    for (int o : m.unit_ids)
+      if (o == u) r.fail(config::join_key(where, "unit_ids"), fmt::format("unit {} is listed twice", u));
     m.unit_ids.push_back(static_cast<int>(u));
   }
   const std::string wo = r.string_or(t, "word_order", where, "high-first");
@@ -126,6 +128,10 @@ ModbusSide parse_modbus(const config::TomlReader& r, const toml::table& t, const
   m.reconnect_max_backoff_s = num("reconnect_max_backoff_s", 5.0, 0.1, 300.0);
   m.uncertain_after_s = num("uncertain_after_s", 1.0, 0.01, 60.0);
   m.bad_after_s = num("bad_after_s", 3.0, 0.01, 600.0);
+  if (m.uncertain_after_s < m.poll_period_s)
+    r.fail(config::join_key(where, "uncertain_after_s"),
+           fmt::format("{} s is shorter than poll_period_s ({} s): every sample would look old between polls",
+                       m.uncertain_after_s, m.poll_period_s));
   if (m.bad_after_s < m.uncertain_after_s)
     r.fail(config::join_key(where, "bad_after_s"), "must not be shorter than uncertain_after_s");
   return m;
@@ -163,6 +169,8 @@ FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
     for (long n : r.integers(g, "node_ids", "hal.gates")) {
       if (n < 1 || n > 127)
         r.fail("hal.gates.node_ids", fmt::format("CANopen node ids are 1..127, got {}", n));
+      for (int o : f.node_ids)
+        if (o == n) r.fail("hal.gates.node_ids", fmt::format("node {} is listed twice", n));
       f.node_ids.push_back(static_cast<int>(n));
     }
     const long cn = r.integer_or(g, "controller_node", "hal.gates", 100);
@@ -254,11 +262,13 @@ std::string describe_field(const FieldConfig& f) {
   return out;
 }
 
-bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, std::string* err) {
+bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, std::string* err,
+                         double loop_timeout_s, bool listen_only) {
   cfg_ = f;
   n_pools_ = site.n_pools;
   n_gates_ = site.n_gates;
   hal::ModbusLinkConfig sc = link_config(f.sensors);
+  sc.loop_timeout_s = loop_timeout_s;
   sc.n_sensors = n_pools_;
   for (int p = 0; p < n_pools_; ++p) sc.sensor_unit[us(p)] = f.sensors.unit_ids[us(p)];
   const bool shared = f.gate_bus == "modbus" && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
@@ -279,6 +289,7 @@ bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, 
       gate_link_ = sensor_link_;
     } else {
       hal::ModbusLinkConfig gc = link_config(f.gates_modbus);
+      gc.loop_timeout_s = loop_timeout_s;
       fill_gates(gc);
       links_.push_back(std::make_unique<hal::ModbusLink>(gc, hal::make_libmodbus_io(gc.endpoint)));
       gate_link_ = links_.back().get();
@@ -287,6 +298,8 @@ bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, 
   } else {
     hal::CanGatesConfig cc = f.gates_can;
     cc.n_gates = n_gates_;
+    cc.loop_timeout_s = loop_timeout_s;
+    cc.listen_only = listen_only;
     std::vector<std::uint32_t> ids;
     for (int g = 0; g < n_gates_; ++g) {
       cc.node[us(g)] = f.node_ids[us(g)];
@@ -307,6 +320,11 @@ bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, 
   for (auto& l : links_) l->start();
   hal_ = std::make_unique<hal::FieldHal>(n_pools_, n_gates_, *sensor_link_, *gates, &mono);
   return true;
+}
+
+bool FieldRuntime::flush_commands(double timeout_s) {
+  if (can_) return can_->wait_sent(timeout_s);
+  return gate_link_ != nullptr && gate_link_->wait_written(timeout_s);
 }
 
 void FieldRuntime::stop() {

@@ -492,7 +492,14 @@ void ScadaServer::run() {
           continue;
         }
         c.last_ns = now;
+        errno = 0;
         handle(c, len);
+        if (errno == EAGAIN || errno == EWOULDBLOCK || errno == EPIPE || errno == ECONNRESET) {
+          // The client does not read its replies (send timed out) or is gone: drop it, so it can
+          // neither stall this thread nor hold a client slot.
+          log_->warn("scada: {} not reading its replies, disconnected", c.peer);
+          gone.push_back(k);
+        }
       } else if (static_cast<double>(now - c.last_ns) * 1e-9 > I.cfg.idle_timeout_s) {
         log_->info("scada: {} idle for {} s, disconnected", c.peer, I.cfg.idle_timeout_s);
         gone.push_back(k);
@@ -519,6 +526,10 @@ void ScadaServer::run() {
           }
           ::close(fd);
         } else {
+          // A reply that cannot be sent within 0.5 s (the client stopped reading) fails instead of
+          // blocking this thread; the client is then dropped.
+          const timeval tv{0, 500000};
+          ::setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof tv);
           log_->info("scada: client {} connected", peer);
           I.clients.push_back(Client{fd, peer, now});
         }

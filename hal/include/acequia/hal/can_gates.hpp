@@ -37,6 +37,15 @@ struct CanGatesConfig {
   double command_refresh_s = 0.1;  // a command is re-sent at least this often
   double echo_timeout_s = 0.5;
   double nmt_retry_s = 1.0;  // NMT start again to a node that is not operational
+  // After a bus-off, commanding resumes when every gate has been re-read, or after this long
+  // with the gates that have not reported still bad (one dead node must not hold the bus).
+  double recovery_timeout_s = 2.0;
+  // As in ModbusLink: once the loop has commanded, no heartbeat and no command refresh when the
+  // loop has not called command() for this long (the actuators' loss-of-signal stop). 0: off.
+  double loop_timeout_s = 0.0;
+  // Commissioning: listen only. No NMT start, no heartbeat, no command ever; a node's quality
+  // does not require it to be operational.
+  bool listen_only = false;
   std::array<double, kMaxGates> gate_min_m{}, gate_max_m{};
 };
 
@@ -62,6 +71,8 @@ class CanGates final : public GateBackend {
   [[nodiscard]] GateSample gate(int i, std::int64_t now_ns) const noexcept override;
   bool command(int i, const GateCommand& c) noexcept override;
   void halt_all() noexcept override;
+  // Non-RT (shutdown, safe-stop): waits until every command handed over has been sent.
+  bool wait_sent(double timeout_s) const;
 
   [[nodiscard]] DeviceHealth gate_health(int i) const noexcept { return gh_[us(i)].load(); }
   [[nodiscard]] CanBusHealth bus_health() const noexcept;
@@ -83,7 +94,7 @@ class CanGates final : public GateBackend {
     Published p{};
     std::uint8_t seq = 0;
     std::uint64_t sent_gen = 0;
-    std::int64_t sent_ns = -1, seq_ns = -1, nmt_ns = -1;
+    std::int64_t sent_ns = -1, seq_ns = -1, nmt_ns = -1;  // seq_ns: the oldest un-echoed sequence
     bool echo_counted = false;
   };
   void on_frame(const codec::Frame& f, std::int64_t now_ns) noexcept;
@@ -97,7 +108,10 @@ class CanGates final : public GateBackend {
   std::array<Seqlock<Published>, kMaxGates> pub_{};
   std::array<Seqlock<Cmd>, kMaxGates> cmds_{};
   std::array<Cmd, kMaxGates> last_cmd_{};  // loop side
-  std::array<Track, kMaxGates> tr_{};      // I/O thread side
+  std::array<std::atomic<std::uint64_t>, kMaxGates> handed_gen_{}, sent_gen_{};
+  std::atomic<std::int64_t> loop_seen_ns_{0};
+  std::int64_t recover_ns_ = -1;
+  std::array<Track, kMaxGates> tr_{};  // I/O thread side
   std::array<AtomicHealth, kMaxGates> gh_{};
   BusState bus_ = BusState::kUp;
   std::int64_t hb_ns_ = -1;

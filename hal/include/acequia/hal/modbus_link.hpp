@@ -42,6 +42,13 @@ struct ModbusLinkConfig {
   double reconnect_max_backoff_s = 5.0;
   double uncertain_after_s = 1.0;
   double bad_after_s = 3.0;
+  // A TCP link whose every request timed out for this many cycles in a row is reconnected (a
+  // gateway or firewall that silently dropped the connection never resets it).
+  int dead_cycles_reconnect = 3;
+  // The loop's own liveness: once the loop has commanded, the I/O thread stops rewriting the
+  // gates' commands when the loop has not called command() for this long, so the actuators'
+  // loss-of-signal stop acts on a hung loop too. 0: off.
+  double loop_timeout_s = 0.0;
 };
 
 class ModbusLink final : public LevelSource, public GateBackend {
@@ -61,6 +68,9 @@ class ModbusLink final : public LevelSource, public GateBackend {
   [[nodiscard]] GateSample gate(int i, std::int64_t now_ns) const noexcept override;
   bool command(int i, const GateCommand& c) noexcept override;
   void halt_all() noexcept override;
+  // Non-RT (shutdown, safe-stop): waits until every command handed over has been written (or the
+  // link is down, or the timeout passes). True if all were written.
+  bool wait_written(double timeout_s) const;
 
   [[nodiscard]] DeviceHealth sensor_health(int i) const noexcept { return sh_[us(i)].load(); }
   [[nodiscard]] DeviceHealth gate_health(int i) const noexcept { return gh_[us(i)].load(); }
@@ -95,6 +105,9 @@ class ModbusLink final : public LevelSource, public GateBackend {
   std::array<Seqlock<GateRead>, kMaxGates> gates_{};
   std::array<Seqlock<Cmd>, kMaxGates> cmds_{};
   std::array<Cmd, kMaxGates> last_cmd_{};  // loop side: what was last handed over
+  std::array<std::atomic<std::uint64_t>, kMaxGates> handed_gen_{}, written_gen_{};
+  std::atomic<std::int64_t> loop_seen_ns_{0};  // monotonic time of the loop's last command()
+  int dead_cycles_ = 0;
   std::array<AtomicHealth, kMaxPools> sh_{};
   std::array<AtomicHealth, kMaxGates> gh_{};
   // I/O thread side

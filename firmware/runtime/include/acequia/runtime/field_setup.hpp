@@ -46,7 +46,13 @@ class FieldRuntime {
  public:
   ~FieldRuntime() { stop(); }
   // Opens the CAN socket (if any) and starts every I/O thread. False with *err on failure.
-  bool start(const FieldConfig& f, const control::PlantModel& site, std::string* err);
+  // `loop_timeout_s`: the I/O threads stop refreshing commands (and the CAN heartbeat) when the
+  // loop has not commanded for this long; `listen_only`: commissioning, never command (CAN: no
+  // NMT start, no heartbeat either).
+  bool start(const FieldConfig& f, const control::PlantModel& site, std::string* err,
+             double loop_timeout_s = 0.0, bool listen_only = false);
+  // Non-RT: waits until the commands handed to the backends have gone out (shutdown, safe-stop).
+  bool flush_commands(double timeout_s);
   void stop();
   hal::Hal& hal() { return *hal_; }
   // Sample stamps on the loop's clock (plant time = (monotonic - t0) x scale).

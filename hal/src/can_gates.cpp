@@ -8,19 +8,10 @@
 #include <cmath>
 
 namespace acequia::hal {
-namespace {
-std::int64_t mono_ns() noexcept {
-  timespec ts{};
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
-}
-std::int64_t to_ns(double s) noexcept {
-  return static_cast<std::int64_t>(std::llround(s * 1e9));
-}
-}  // namespace
 
 CanGates::CanGates(const CanGatesConfig& cfg, std::unique_ptr<CanPort> port)
     : cfg_(cfg), port_(std::move(port)) {
+  cmds_.set_travel(cfg_.n_gates, cfg_.gate_min_m, cfg_.gate_max_m);
   gate_of_node_.fill(-1);
   for (int g = 0; g < cfg_.n_gates; ++g) {
     const int n = cfg_.node[us(g)];
@@ -68,55 +59,18 @@ GateSample CanGates::gate(int i, std::int64_t now_ns) const noexcept {
 }
 
 bool CanGates::command(int i, const GateCommand& c) noexcept {
-  Cmd& last = last_cmd_[us(i)];
-  // As in ModbusLink: a bad enabled target halts the gate instead; a halt's target is clamped
-  // into the travel (the frame encoder refuses anything outside it, so an unclamped halt at a
-  // position read just outside the travel would never be sent).
-  const double lo = cfg_.gate_min_m[us(i)], hi = cfg_.gate_max_m[us(i)];
-  const bool limits = hi > lo;
-  const bool bad = !std::isfinite(c.target_m) || (limits && (c.target_m < lo || c.target_m > hi));
-  const bool enable = c.enable && !bad;
-  double target = std::isfinite(c.target_m) ? c.target_m : last.target_m;
-  if (limits) target = std::clamp(target, lo, hi);
-  if (bad) AtomicHealth::inc(gh_[us(i)].write_errors);
-  const std::uint16_t ctl = enable ? codec::kCtlEnable : codec::kCtlHalt;
-  if (last.gen == 0 || last.target_m != target || last.control != ctl) {
-    last.target_m = target;
-    last.control = ctl;
-    ++last.gen;
-    cmds_[us(i)].publish(last);
-    handed_gen_[us(i)].store(last.gen, std::memory_order_release);
-  }
-  loop_seen_ns_.store(mono_ns(), std::memory_order_relaxed);
+  if (!cmds_.put(i, c)) AtomicHealth::inc(gh_[us(i)].write_errors);  // refused: halted instead
   return up_.load(std::memory_order_relaxed);
 }
 
 bool CanGates::wait_sent(double timeout_s) const {
-  const std::int64_t end = mono_ns() + to_ns(timeout_s);
-  for (;;) {
-    bool all = true;
-    for (int g = 0; g < cfg_.n_gates; ++g)
-      all = all && sent_gen_[us(g)].load(std::memory_order_acquire) >= handed_gen_[us(g)].load();
-    if (all) return true;
-    if (cfg_.listen_only || !up_ || mono_ns() > end) return false;
-    std::this_thread::sleep_for(std::chrono::milliseconds(5));
-  }
+  return cmds_.wait_done(timeout_s, [this] { return cfg_.listen_only || !up_.load(); });
 }
 
 void CanGates::halt_all() noexcept {
   for (int g = 0; g < cfg_.n_gates; ++g) {
-    Cmd& last = last_cmd_[us(g)];
-    if (last.gen == 0) {
-      Published p;
-      last.target_m = pub_[us(g)].read(&p) ? p.s.opening_m : cfg_.gate_min_m[us(g)];
-    }
-    const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
-    if (!std::isfinite(last.target_m)) last.target_m = lo;
-    if (hi > lo) last.target_m = std::clamp(last.target_m, lo, hi);
-    last.control = codec::kCtlHalt;
-    ++last.gen;
-    cmds_[us(g)].publish(last);
-    handed_gen_[us(g)].store(last.gen, std::memory_order_release);
+    Published p;
+    cmds_.halt(g, pub_[us(g)].read(&p) ? p.s.opening_m : cfg_.gate_min_m[us(g)]);
   }
 }
 
@@ -230,9 +184,7 @@ void CanGates::step(std::int64_t now_ns) noexcept {
   }
   const bool up = bus_ == BusState::kUp;
   up_.store(up, std::memory_order_relaxed);
-  const std::int64_t seen = loop_seen_ns_.load(std::memory_order_relaxed);
-  const bool loop_alive =
-      cfg_.loop_timeout_s <= 0.0 || seen == 0 || mono_ns() - seen <= to_ns(cfg_.loop_timeout_s);
+  const bool loop_alive = cmds_.loop_alive(cfg_.loop_timeout_s);
   if (up && !cfg_.listen_only) {
     if (loop_alive && (hb_ns_ < 0 || now_ns - hb_ns_ >= to_ns(cfg_.heartbeat_period_s))) {
       if (!port_->send(codec::encode_heartbeat(cfg_.controller_node, codec::kNmtOperational)))
@@ -241,8 +193,8 @@ void CanGates::step(std::int64_t now_ns) noexcept {
     }
     for (int g = 0; g < cfg_.n_gates; ++g) {
       Track& t = tr_[us(g)];
-      Cmd c;
-      if (!cmds_[us(g)].read(&c) || c.gen == 0) continue;  // nothing is sent before the loop commands
+      BusCommand c;
+      if (!cmds_.take(g, &c)) continue;  // nothing is sent before the loop commands
       const bool changed = c.gen != t.sent_gen;
       if (!changed && (!loop_alive || now_ns - t.sent_ns < to_ns(cfg_.command_refresh_s))) continue;
       if (changed) {
@@ -265,7 +217,7 @@ void CanGates::step(std::int64_t now_ns) noexcept {
         t.sent_gen = 0;  // not sent: try again next cycle
         continue;
       }
-      sent_gen_[us(g)].store(c.gen, std::memory_order_release);
+      cmds_.done(g, c.gen);
     }
   }
   for (int g = 0; g < cfg_.n_gates; ++g) {

@@ -7,19 +7,11 @@
 #include <cmath>
 
 namespace acequia::hal {
-namespace {
-std::int64_t mono_ns() noexcept {
-  timespec ts{};
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
-}
-std::int64_t to_ns(double s) noexcept {
-  return static_cast<std::int64_t>(std::llround(s * 1e9));
-}
-}  // namespace
 
 ModbusLink::ModbusLink(const ModbusLinkConfig& cfg, std::unique_ptr<ModbusIo> io)
-    : cfg_(cfg), io_(std::move(io)) {}
+    : cfg_(cfg), io_(std::move(io)) {
+  cmds_.set_travel(cfg_.n_gates, cfg_.gate_min_m, cfg_.gate_max_m);
+}
 
 void ModbusLink::start() {
   stop_ = false;
@@ -32,12 +24,11 @@ void ModbusLink::stop() {
   // A command handed over but not yet written (a halt at shutdown) is written now, once.
   if (io_ && connected_) {
     for (int g = 0; g < cfg_.n_gates; ++g) {
-      Cmd c;
-      if (!cmds_[us(g)].read(&c) || c.gen == 0 || c.gen <= written_gen_[us(g)].load()) continue;
+      BusCommand c;
+      if (!cmds_.take(g, &c) || c.gen <= cmds_.done_gen(g)) continue;
       std::uint16_t regs[3] = {0, 0, c.control};
       codec::put_f32(static_cast<float>(c.target_m), cfg_.word_order, regs);
-      if (request(true, cfg_.gate_unit[us(g)], 0, 3, regs, gh_[us(g)]) == MbError::kOk)
-        written_gen_[us(g)].store(c.gen);
+      if (request(true, cfg_.gate_unit[us(g)], 0, 3, regs, gh_[us(g)]) == MbError::kOk) cmds_.done(g, c.gen);
     }
   }
   if (io_ && connected_) io_->close();
@@ -72,55 +63,18 @@ GateSample ModbusLink::gate(int i, std::int64_t now_ns) const noexcept {
 }
 
 bool ModbusLink::command(int i, const GateCommand& c) noexcept {
-  Cmd& last = last_cmd_[us(i)];
-  // Defence in depth (the loop's limiter already guarantees it): an enabled target that is not
-  // finite or outside the travel is never written; the gate is halted instead. A halt's target is
-  // clamped into the travel, so a position read just outside it cannot block the halt.
-  const double lo = cfg_.gate_min_m[us(i)], hi = cfg_.gate_max_m[us(i)];
-  const bool limits = hi > lo;
-  const bool bad = !std::isfinite(c.target_m) || (limits && (c.target_m < lo || c.target_m > hi));
-  const bool enable = c.enable && !bad;
-  double target = std::isfinite(c.target_m) ? c.target_m : last.target_m;
-  if (limits) target = std::clamp(target, lo, hi);
-  if (bad) AtomicHealth::inc(gh_[us(i)].write_errors);
-  const std::uint16_t ctl = enable ? codec::kCtlEnable : codec::kCtlHalt;
-  if (last.gen == 0 || last.target_m != target || last.control != ctl) {
-    last.target_m = target;
-    last.control = ctl;
-    ++last.gen;
-    cmds_[us(i)].publish(last);
-    handed_gen_[us(i)].store(last.gen, std::memory_order_release);
-  }
-  loop_seen_ns_.store(mono_ns(), std::memory_order_relaxed);
+  if (!cmds_.put(i, c)) AtomicHealth::inc(gh_[us(i)].write_errors);  // refused: halted instead
   return connected_.load(std::memory_order_relaxed);
 }
 
 bool ModbusLink::wait_written(double timeout_s) const {
-  const std::int64_t end = mono_ns() + to_ns(timeout_s);
-  for (;;) {
-    bool all = true;
-    for (int g = 0; g < cfg_.n_gates; ++g)
-      all = all && written_gen_[us(g)].load(std::memory_order_acquire) >= handed_gen_[us(g)].load();
-    if (all) return true;
-    if (!connected_ || mono_ns() > end) return false;
-    std::this_thread::sleep_for(std::chrono::milliseconds(5));
-  }
+  return cmds_.wait_done(timeout_s, [this] { return !connected_.load(); });
 }
 
 void ModbusLink::halt_all() noexcept {
   for (int g = 0; g < cfg_.n_gates; ++g) {
-    Cmd& last = last_cmd_[us(g)];
-    if (last.gen == 0) {
-      GateRead r;
-      last.target_m = gates_[us(g)].read(&r) ? r.s.opening_m : cfg_.gate_min_m[us(g)];
-    }
-    const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
-    if (!std::isfinite(last.target_m)) last.target_m = lo;
-    if (hi > lo) last.target_m = std::clamp(last.target_m, lo, hi);
-    last.control = codec::kCtlHalt;
-    ++last.gen;
-    cmds_[us(g)].publish(last);
-    handed_gen_[us(g)].store(last.gen, std::memory_order_release);
+    GateRead r;
+    cmds_.halt(g, gates_[us(g)].read(&r) ? r.s.opening_m : cfg_.gate_min_m[us(g)]);
   }
 }
 
@@ -179,9 +133,7 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
   const std::int64_t cycle_mono = mono_ns();
   auto stamp = [&]() noexcept { return now_ns + (mono_ns() - cycle_mono); };
   // A hung loop: stop rewriting its last commands, the actuators' loss-of-signal stop follows.
-  const std::int64_t seen = loop_seen_ns_.load(std::memory_order_relaxed);
-  const bool loop_alive =
-      cfg_.loop_timeout_s <= 0.0 || seen == 0 || mono_ns() - seen <= to_ns(cfg_.loop_timeout_s);
+  const bool loop_alive = cmds_.loop_alive(cfg_.loop_timeout_s);
   auto link_lost = [&](MbError e) {
     if (e == MbError::kLinkLost) lost = true;
     return lost;
@@ -190,8 +142,8 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
   for (int g = 0; g < cfg_.n_gates && !lost; ++g) {
     AtomicHealth& h = gh_[us(g)];
     const int unit = cfg_.gate_unit[us(g)];
-    Cmd c;
-    if (cmds_[us(g)].read(&c) && c.gen != 0 && (loop_alive || c.gen > written_gen_[us(g)].load())) {
+    BusCommand c;
+    if (cmds_.take(g, &c) && (loop_alive || c.gen > cmds_.done_gen(g))) {
       std::uint16_t regs[3] = {0, 0, c.control};
       codec::put_f32(static_cast<float>(c.target_m), cfg_.word_order, regs);
       AtomicHealth::inc(h.writes);
@@ -199,7 +151,7 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
       const MbError e = request(true, unit, 0, 3, regs, h);
       if (e == MbError::kOk) {
         ++answered;
-        written_gen_[us(g)].store(c.gen, std::memory_order_release);
+        cmds_.done(g, c.gen);
         if (have_echo_[us(g)] && !echo_pending_[us(g)]) echo_pending_[us(g)] = true;
       } else {
         AtomicHealth::inc(h.write_errors);

@@ -10,11 +10,6 @@
 
 namespace acequia::runtime {
 namespace {
-std::int64_t mono() noexcept {
-  timespec ts{};
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
-}
 std::size_t us(int i) {
   return static_cast<std::size_t>(i);
 }
@@ -314,11 +309,11 @@ bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, 
       return false;
     }
     can_ = std::make_unique<hal::CanGates>(cc, std::move(bus));
-    can_->start(mono());
+    can_->start(hal::mono_ns());
     gates = can_.get();
   }
   for (auto& l : links_) l->start();
-  hal_ = std::make_unique<hal::FieldHal>(n_pools_, n_gates_, *sensor_link_, *gates, &mono);
+  hal_ = std::make_unique<hal::FieldHal>(n_pools_, n_gates_, *sensor_link_, *gates, &hal::mono_ns);
   return true;
 }
 
@@ -333,7 +328,7 @@ void FieldRuntime::stop() {
 }
 
 bool FieldRuntime::wait_ready(double timeout_s, std::string* missing, bool gates_only) {
-  const std::int64_t end = mono() + static_cast<std::int64_t>(timeout_s * 1e9);
+  const std::int64_t end = hal::mono_ns() + static_cast<std::int64_t>(timeout_s * 1e9);
   hal::InputFrame in;
   for (;;) {
     (void)hal_->read_inputs(in);
@@ -348,7 +343,7 @@ bool FieldRuntime::wait_ready(double timeout_s, std::string* missing, bool gates
                          cfg_.gate_bus == "can" ? "node" : "unit",
                          cfg_.gate_bus == "can" ? cfg_.node_ids[us(g)] : cfg_.gates_modbus.unit_ids[us(g)]);
     if (m.empty()) return true;
-    if (mono() > end) {
+    if (hal::mono_ns() > end) {
       *missing = m;
       return false;
     }

@@ -21,6 +21,7 @@
 
 #include "acequia/hal/can_bus.hpp"
 #include "acequia/hal/codec.hpp"
+#include "acequia/hal/command_box.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/seqlock.hpp"
 
@@ -80,11 +81,6 @@ class CanGates final : public GateBackend {
  private:
   static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
   enum class BusState : std::uint8_t { kUp, kBusOff, kRecovering };
-  struct Cmd {
-    double target_m = 0.0;
-    std::uint16_t control = 0;
-    std::uint64_t gen = 0;
-  };
   struct Published {
     GateSample s{};
     std::int64_t status_ns = -1, heartbeat_ns = -1;
@@ -106,10 +102,7 @@ class CanGates final : public GateBackend {
   std::unique_ptr<CanPort> port_;
   std::array<int, 128> gate_of_node_{};
   std::array<Seqlock<Published>, kMaxGates> pub_{};
-  std::array<Seqlock<Cmd>, kMaxGates> cmds_{};
-  std::array<Cmd, kMaxGates> last_cmd_{};  // loop side
-  std::array<std::atomic<std::uint64_t>, kMaxGates> handed_gen_{}, sent_gen_{};
-  std::atomic<std::int64_t> loop_seen_ns_{0};
+  CommandBox cmds_;
   std::int64_t recover_ns_ = -1;
   std::array<Track, kMaxGates> tr_{};  // I/O thread side
   std::array<AtomicHealth, kMaxGates> gh_{};

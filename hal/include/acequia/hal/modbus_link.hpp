@@ -23,6 +23,7 @@
 #include <thread>
 
 #include "acequia/hal/codec.hpp"
+#include "acequia/hal/command_box.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_io.hpp"
 #include "acequia/hal/seqlock.hpp"
@@ -82,11 +83,6 @@ class ModbusLink final : public LevelSource, public GateBackend {
 
  private:
   static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
-  struct Cmd {
-    double target_m = 0.0;
-    std::uint16_t control = 0;
-    std::uint64_t gen = 0;  // 0: never commanded (nothing is written before the loop commands)
-  };
   struct GateRead {
     GateSample s{};
     std::int64_t good_ns = 0;
@@ -103,10 +99,7 @@ class ModbusLink final : public LevelSource, public GateBackend {
   std::unique_ptr<ModbusIo> io_;
   std::array<Seqlock<LevelRead>, kMaxPools> levels_{};
   std::array<Seqlock<GateRead>, kMaxGates> gates_{};
-  std::array<Seqlock<Cmd>, kMaxGates> cmds_{};
-  std::array<Cmd, kMaxGates> last_cmd_{};  // loop side: what was last handed over
-  std::array<std::atomic<std::uint64_t>, kMaxGates> handed_gen_{}, written_gen_{};
-  std::atomic<std::int64_t> loop_seen_ns_{0};  // monotonic time of the loop's last command()
+  CommandBox cmds_;
   int dead_cycles_ = 0;
   std::array<AtomicHealth, kMaxPools> sh_{};
   std::array<AtomicHealth, kMaxGates> gh_{};

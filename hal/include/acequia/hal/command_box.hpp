@@ -1,0 +1,113 @@
+#pragma once
+// The hand-over of gate commands from the loop to a bus I/O thread, shared by the Modbus and CAN
+// backends. The loop (the one writer) puts commands; each is checked once more (defence in depth:
+// the loop's limiter already guarantees it), generation-counted so the I/O thread knows what is
+// new and the shutdown path knows what has gone out, and the time of the loop's last command is
+// kept so an I/O thread does not keep a hung loop's last command alive.
+#include <time.h>
+
+#include <algorithm>
+#include <array>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <thread>
+
+#include "acequia/hal/codec.hpp"
+#include "acequia/hal/hal.hpp"
+#include "acequia/hal/seqlock.hpp"
+
+namespace acequia::hal {
+
+inline std::int64_t mono_ns() noexcept {
+  timespec ts{};
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
+}
+inline std::int64_t to_ns(double s) noexcept {
+  return static_cast<std::int64_t>(std::llround(s * 1e9));
+}
+
+struct BusCommand {
+  double target_m = 0.0;
+  std::uint16_t control = 0;  // codec::kCtlEnable or codec::kCtlHalt
+  std::uint64_t gen = 0;      // 0: never commanded (nothing is sent before the loop commands)
+};
+
+class CommandBox {
+ public:
+  void set_travel(int n, const std::array<double, kMaxGates>& lo, const std::array<double, kMaxGates>& hi) {
+    n_ = n;
+    lo_ = lo;
+    hi_ = hi;
+  }
+  // Loop side, RT-safe. An enabled target that is not finite or outside the travel is never
+  // handed on: the gate is halted instead (returns false). A halt's target is clamped into the
+  // travel, so a position read just outside it cannot keep the halt from being encoded.
+  bool put(int i, const GateCommand& c) noexcept {
+    BusCommand& last = last_[us(i)];
+    const double lo = lo_[us(i)], hi = hi_[us(i)];
+    const bool limits = hi > lo;
+    const bool bad = !std::isfinite(c.target_m) || (limits && (c.target_m < lo || c.target_m > hi));
+    double target = std::isfinite(c.target_m) ? c.target_m : (last.gen != 0 ? last.target_m : lo);
+    if (limits) target = std::clamp(target, lo, hi);
+    hand_over(i, target, (c.enable && !bad) ? codec::kCtlEnable : codec::kCtlHalt);
+    loop_seen_ns_.store(mono_ns(), std::memory_order_relaxed);
+    return !bad;
+  }
+  // Loop or shutdown side, RT-safe: halt where it stands (`position_m` if never commanded).
+  void halt(int i, double position_m) noexcept {
+    const BusCommand& last = last_[us(i)];
+    double target = last.gen != 0 ? last.target_m : position_m;
+    if (!std::isfinite(target)) target = lo_[us(i)];
+    if (hi_[us(i)] > lo_[us(i)]) target = std::clamp(target, lo_[us(i)], hi_[us(i)]);
+    hand_over(i, target, codec::kCtlHalt);
+  }
+  // I/O side: the latest command of gate i (false, or gen 0: none yet).
+  bool take(int i, BusCommand* c) const noexcept { return box_[us(i)].read(c) && c->gen != 0; }
+  // I/O side: command `gen` of gate i has been written / sent.
+  void done(int i, std::uint64_t gen) noexcept { done_[us(i)].store(gen, std::memory_order_release); }
+  [[nodiscard]] std::uint64_t done_gen(int i) const noexcept {
+    return done_[us(i)].load(std::memory_order_acquire);
+  }
+  // I/O side: has the loop commanded within `timeout_s` (always true before its first command
+  // and with timeout 0)?
+  [[nodiscard]] bool loop_alive(double timeout_s) const noexcept {
+    const std::int64_t seen = loop_seen_ns_.load(std::memory_order_relaxed);
+    return timeout_s <= 0.0 || seen == 0 || mono_ns() - seen <= to_ns(timeout_s);
+  }
+  // Non-RT (shutdown, safe-stop): waits until every command handed over is done; stops early
+  // when `give_up()` says the bus cannot carry it. True if all are done.
+  template <typename GiveUp>
+  bool wait_done(double timeout_s, GiveUp give_up) const {
+    const std::int64_t end = mono_ns() + to_ns(timeout_s);
+    for (;;) {
+      bool all = true;
+      for (int g = 0; g < n_; ++g) all = all && done_gen(g) >= handed_[us(g)].load(std::memory_order_acquire);
+      if (all) return true;
+      if (give_up() || mono_ns() > end) return false;
+      std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    }
+  }
+
+ private:
+  static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
+  void hand_over(int i, double target, std::uint16_t ctl) noexcept {
+    BusCommand& last = last_[us(i)];
+    if (last.gen != 0 && last.target_m == target && last.control == ctl) return;  // nothing new
+    last.target_m = target;
+    last.control = ctl;
+    ++last.gen;
+    box_[us(i)].publish(last);
+    handed_[us(i)].store(last.gen, std::memory_order_release);
+  }
+  int n_ = 0;
+  std::array<double, kMaxGates> lo_{}, hi_{};
+  std::array<BusCommand, kMaxGates> last_{};  // loop side
+  std::array<Seqlock<BusCommand>, kMaxGates> box_{};
+  std::array<std::atomic<std::uint64_t>, kMaxGates> handed_{}, done_{};
+  std::atomic<std::int64_t> loop_seen_ns_{0};
+};
+
+}  // namespace acequia::hal

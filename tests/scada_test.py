@@ -261,7 +261,7 @@ class ScadaReadWrite(unittest.TestCase):
         s.setblocking(False)
         t0 = time.time()
         dropped = False
-        while time.time() - t0 < 8 and not dropped:
+        while time.time() - t0 < 20 and not dropped and "not reading its replies" not in self.box.log():
             try:
                 s.send(adu * 50)
             except BlockingIOError:

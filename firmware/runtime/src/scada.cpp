@@ -528,8 +528,12 @@ void ScadaServer::run() {
         } else {
           // A reply that cannot be sent within 0.5 s (the client stopped reading) fails instead of
           // blocking this thread; the client is then dropped.
+          // The send buffer is kept small (replies are at most 260 bytes; a client more than
+          // ~60 replies behind is not reading), so such a client is found quickly.
           const timeval tv{0, 500000};
           ::setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof tv);
+          const int sndbuf = 16384;
+          ::setsockopt(fd, SOL_SOCKET, SO_SNDBUF, &sndbuf, sizeof sndbuf);
           log_->info("scada: client {} connected", peer);
           I.clients.push_back(Client{fd, peer, now});
         }

@@ -620,3 +620,30 @@ TEST_F(CanFixture, AHungLoopStopsTheControllerHeartbeat) {
   EXPECT_EQ(count(0x764), 1) << "no heartbeat for a dead loop: the actuators stop on loss of signal";
   EXPECT_EQ(count(0x201), 1) << "and no command refresh";
 }
+
+TEST_F(ModbusFixture, AGateInLocalGetsNeitherEnableNorHalt) {
+  make(0, 1);
+  set_f32(dev[21].ir, 0.2f);
+  dev[21].ir[2] = hal::codec::kStLocal;
+  link->poll_once(0);
+  link->command(0, hal::GateCommand{0.2, false});  // the loop leaves a local gate alone
+  link->poll_once(100 * kMs);
+  link->poll_once(200 * kMs);
+  EXPECT_EQ(dev[21].hr[2], 0) << "control word 0: the local operator is in charge";
+  dev[21].ir[2] = 0;  // back to remote
+  link->poll_once(300 * kMs);
+  link->poll_once(400 * kMs);
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlHalt);
+}
+
+TEST_F(CanFixture, AGateInLocalGetsNeitherEnableNorHalt) {
+  status(1, 0.2, hal::codec::kStLocal);
+  status(2, 0.3);
+  heartbeat(1);
+  heartbeat(2);
+  cg->step(0);
+  cg->command(0, hal::GateCommand{0.2, false});
+  cg->step(10 * kMs);
+  ASSERT_NE(last(0x201), nullptr);
+  EXPECT_EQ(last(0x201)->data[4], 0) << "control word 0 for a gate in local";
+}

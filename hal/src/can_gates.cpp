@@ -204,8 +204,10 @@ void CanGates::step(std::int64_t now_ns) noexcept {
       }
       codec::Frame cf;
       const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
-      if (codec::encode_command(cfg_.node[us(g)], c.target_m, c.control, t.seq, lo, hi > lo ? hi : 1e3,
-                                &cf) != codec::DecodeError::kOk) {
+      // As on Modbus: a gate in local gets neither enable nor halt (control word 0).
+      const std::uint16_t ctl = t.p.s.local && c.control == codec::kCtlHalt ? std::uint16_t{0} : c.control;
+      if (codec::encode_command(cfg_.node[us(g)], c.target_m, ctl, t.seq, lo, hi > lo ? hi : 1e3, &cf) !=
+          codec::DecodeError::kOk) {
         AtomicHealth::inc(gh_[us(g)].write_errors);  // never sent: the loop limits make this a bug
         continue;
       }

@@ -144,7 +144,11 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
     const int unit = cfg_.gate_unit[us(g)];
     BusCommand c;
     if (cmds_.take(g, &c) && (loop_alive || c.gen > cmds_.done_gen(g))) {
-      std::uint16_t regs[3] = {0, 0, c.control};
+      // A gate in local/manual at the actuator belongs to the operator there: it gets neither
+      // enable nor halt from us (control word 0), so a remote halt cannot fight the local controls.
+      GateRead last;
+      const bool local = gates_[us(g)].read(&last) && last.s.local;
+      std::uint16_t regs[3] = {0, 0, local && c.control == codec::kCtlHalt ? std::uint16_t{0} : c.control};
       codec::put_f32(static_cast<float>(c.target_m), cfg_.word_order, regs);
       AtomicHealth::inc(h.writes);
       ++asked;

@@ -307,3 +307,27 @@ TEST(Commissioning, MonitorOnlyCommandsNothing) {
   EXPECT_GT(max_would, 0.01) << "it should show the moves it would make";
   EXPECT_LE(max_would, 0.015 + 1e-9) << "each shown move is one rate-limited step from the real opening";
 }
+
+// A SCADA write naming several items is applied whole or not at all, even with the command queue
+// nearly full (the queue holds 64).
+TEST(Commands, SubmitAllIsAllOrNothing) {
+  Rig r({});
+  loop::Command c;
+  c.kind = loop::CommandKind::kSetpoint;
+  c.index = 0;
+  c.value = 0.81;
+  for (int k = 0; k < 63; ++k) ASSERT_TRUE(r.lp->submit(c));
+  loop::Command two[2] = {c, c};
+  two[0].index = 1;
+  two[0].value = 0.84;
+  two[1].index = 2;
+  two[1].value = 0.84;
+  EXPECT_FALSE(r.lp->submit_all(two, 2)) << "one slot free: refused whole";
+  r.run_until(2.0);
+  EXPECT_NEAR(r.snap().pools[1].target_m, 0.80, 1e-12) << "nothing of the refused write was applied";
+  EXPECT_NEAR(r.snap().pools[2].target_m, 0.80, 1e-12);
+  EXPECT_TRUE(r.lp->submit_all(two, 2));
+  r.run_until(3.0);
+  EXPECT_NEAR(r.snap().pools[1].target_m, 0.84, 1e-12);
+  EXPECT_NEAR(r.snap().pools[2].target_m, 0.84, 1e-12);
+}

@@ -423,12 +423,14 @@ void ScadaServer::run() {
     for (std::size_t k = 0; k < nc; ++k) {
       cmds[k].id = I.next_id++;
       if (I.next_id == 0) I.next_id = kIdBase;
-      if (!lp_.submit(cmds[k])) {
-        ++I.refused;
-        log_->warn("scada: write from {}: command queue full; {} of {} commands queued", c.peer, k, nc);
-        modbus_reply_exception(I.ctx, req, MODBUS_EXCEPTION_SLAVE_OR_SERVER_BUSY);
-        return;
-      }
+    }
+    if (!lp_.submit_all(cmds.data(), nc)) {  // all of the write or none of it
+      ++I.refused;
+      log_->warn("scada: write from {}: command queue full; nothing applied", c.peer);
+      modbus_reply_exception(I.ctx, req, MODBUS_EXCEPTION_SLAVE_OR_SERVER_BUSY);
+      return;
+    }
+    for (std::size_t k = 0; k < nc; ++k) {
       ++I.accepted;
       log_->info("operator command accepted (scada from {}): {}", c.peer, describe(cmds[k]));
     }

@@ -111,6 +111,13 @@ class ControlLoop {
     std::lock_guard<std::mutex> g(submit_mu_);
     return commands_.push(c);
   }
+  // All of them or none (one SCADA write that names several items).
+  bool submit_all(const Command* c, std::size_t n) noexcept {
+    std::lock_guard<std::mutex> g(submit_mu_);
+    if (commands_.free_slots() < n) return false;
+    for (std::size_t k = 0; k < n; ++k) commands_.push(c[k]);
+    return true;
+  }
   // Optional monotonic clock for per-phase timing (the firmware sets it; simulations leave it off).
   void set_phase_clock(std::int64_t (*clock)() noexcept) noexcept { phase_clock_ = clock; }
   // Start-up: a persisted disturbance-rate estimate warms the observers (measurements still win

@@ -40,6 +40,10 @@ class SpscRing {
     return true;
   }
   [[nodiscard]] std::uint64_t dropped() const noexcept { return dropped_.load(std::memory_order_relaxed); }
+  // Producer side: slots certainly free now (the consumer can only free more).
+  [[nodiscard]] std::size_t free_slots() const noexcept {
+    return N - (head_.load(std::memory_order_relaxed) - tail_.load(std::memory_order_acquire));
+  }
 
  private:
   std::array<T, N> buf_{};

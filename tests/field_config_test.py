@@ -55,8 +55,14 @@ def main():
         return r.returncode, r.stdout + r.stderr
 
     rc, out = check(config(d))
-    ok = rc == 0 and "gates CAN can0 nodes [1,2,3]" in out
+    ok = rc == 0 and "gates CAN can0 nodes [1,2,3]" in out and "WARNING" not in out
     print(("ok    " if ok else "FAIL  ") + "good field config passes and is summarised")
+    if not ok:
+        failed.append(out)
+    # valid but unwise: a slow worst-case cycle is a warning, not a refusal
+    rc, out = check(config(d, SENSORS + "\nresponse_timeout_s = 1.0\nretries = 2"))
+    ok = rc == 0 and "WARNING: sensor link tcp:127.0.0.1:15190" in out and "healthy ones on the link go bad" in out
+    print(("ok    " if ok else "FAIL  ") + "a worst-case cycle longer than bad_after_s is warned about (not refused)")
     if not ok:
         failed.append(out)
     rtu = """transport = "rtu"

@@ -257,6 +257,23 @@ std::string describe_field(const FieldConfig& f) {
   return out;
 }
 
+std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site) {
+  std::vector<std::string> out;
+  const bool shared = f.gate_bus == "modbus" && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
+  auto check = [&](const ModbusSide& m, int devices, const char* what) {
+    const double worst = devices * (m.retries + 1) * m.endpoint.response_timeout_s;
+    if (worst > m.bad_after_s + 1e-9)
+      out.push_back(
+          fmt::format("{} link {}: with every one of its {} devices timing out, a cycle takes {:.2f} s "
+                      "(devices x (retries+1) x response_timeout_s), longer than bad_after_s ({} s): one "
+                      "dead device makes the healthy ones on the link go bad",
+                      what, m.endpoint.key(), devices, worst, m.bad_after_s));
+  };
+  check(f.sensors, site.n_pools + (shared ? site.n_gates : 0), "sensor");
+  if (f.gate_bus == "modbus" && !shared) check(f.gates_modbus, site.n_gates, "gate");
+  return out;
+}
+
 bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, std::string* err,
                          double loop_timeout_s, bool listen_only) {
   cfg_ = f;

@@ -335,10 +335,29 @@ void ScadaServer::run() {
     hr[m::kHrBoxMode] = static_cast<std::uint16_t>(s.box_mode);
   };
 
+  // Refused writes are logged at most 5 a second (a misconfigured or hostile client must not flood
+  // the log the logger thread shares); the rest are counted and the count is logged with the next.
+  std::int64_t refuse_window_ns = 0;
+  int refuse_logged = 0;
+  std::uint64_t refuse_suppressed = 0;
   auto refuse = [&](const Client& c, const std::uint8_t* req, unsigned code, const std::string& why) {
     ++I.refused;
-    log_->warn("scada: write from {} refused ({}): {}", c.peer,
-               modbus_strerror(static_cast<int>(MODBUS_ENOBASE + code)), why);
+    const std::int64_t t = mono_ns();
+    if (t - refuse_window_ns > 1'000'000'000LL) {
+      refuse_window_ns = t;
+      refuse_logged = 0;
+    }
+    if (refuse_logged < 5) {
+      ++refuse_logged;
+      log_->warn("scada: write from {} refused ({}): {}{}", c.peer,
+                 modbus_strerror(static_cast<int>(MODBUS_ENOBASE + code)), why,
+                 refuse_suppressed > 0
+                     ? fmt::format(" ({} more refused writes not logged)", refuse_suppressed)
+                     : "");
+      refuse_suppressed = 0;
+    } else {
+      ++refuse_suppressed;
+    }
     modbus_reply_exception(I.ctx, req, code);
   };
 

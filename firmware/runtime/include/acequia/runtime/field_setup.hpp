@@ -41,6 +41,10 @@ FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
 void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
                  double sensor_period_s, double time_scale);
 std::string describe_field(const FieldConfig& f);
+// What is valid but unwise (printed by `acequia check`, logged at start-up): a link whose
+// worst-case cycle (every device timing out with its retries) exceeds the age at which its
+// samples turn bad, so one dead device makes the healthy ones on the link go bad too.
+std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site);
 
 class FieldRuntime {
  public:

@@ -508,6 +508,7 @@ TEST_F(ModbusFixture, AHungLoopIsNotKeptAliveByTheIoThread) {
   link = std::make_unique<hal::ModbusLink>(c, std::make_unique<FakeIo>(&dev));
   link->poll_once(0);
   link->command(0, hal::GateCommand{0.25, true});
+  link->loop_alive(hal::mono_ns());  // what FieldHal::write_outputs does every tick
   link->poll_once(10 * kMs);
   link->poll_once(20 * kMs);
   const int w = dev[21].writes;
@@ -612,6 +613,7 @@ TEST_F(CanFixture, AHungLoopStopsTheControllerHeartbeat) {
   c.loop_timeout_s = 0.02;
   cg = std::make_unique<hal::CanGates>(c, std::make_unique<FakePort>(&rx, &tx));
   cg->command(0, hal::GateCommand{0.2, true});
+  cg->loop_alive(hal::mono_ns());  // what FieldHal::write_outputs does every tick
   cg->step(0);
   EXPECT_EQ(count(0x764), 1);
   std::this_thread::sleep_for(std::chrono::milliseconds(60));  // the loop stops calling command()

@@ -27,6 +27,7 @@ Status FieldHal::read_inputs(InputFrame& in) noexcept {
 
 Status FieldHal::write_outputs(const OutputFrame& out) noexcept {
   bool ok = true;
+  gates_.loop_alive(clock_());
   for (int g = 0; g < n_gates_; ++g) ok = gates_.command(g, out.gates[static_cast<std::size_t>(g)]) && ok;
   ++health_.writes;
   if (!ok) ++health_.write_errors;

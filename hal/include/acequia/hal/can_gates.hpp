@@ -72,6 +72,7 @@ class CanGates final : public GateBackend {
   [[nodiscard]] GateSample gate(int i, std::int64_t now_ns) const noexcept override;
   bool command(int i, const GateCommand& c) noexcept override;
   void halt_all() noexcept override;
+  void loop_alive(std::int64_t now_ns) noexcept override { cmds_.seen(now_ns); }
   // Non-RT (shutdown, safe-stop): waits until every command handed over has been sent.
   bool wait_sent(double timeout_s) const;
 

@@ -53,9 +53,10 @@ class CommandBox {
     double target = std::isfinite(c.target_m) ? c.target_m : (last.gen != 0 ? last.target_m : lo);
     if (limits) target = std::clamp(target, lo, hi);
     hand_over(i, target, (c.enable && !bad) ? codec::kCtlEnable : codec::kCtlHalt);
-    loop_seen_ns_.store(mono_ns(), std::memory_order_relaxed);
     return !bad;
   }
+  // Loop side, RT-safe: the loop is alive at `now_ns` (monotonic).
+  void seen(std::int64_t now_ns) noexcept { loop_seen_ns_.store(now_ns, std::memory_order_relaxed); }
   // Loop or shutdown side, RT-safe: halt where it stands (`position_m` if never commanded).
   void halt(int i, double position_m) noexcept {
     const BusCommand& last = last_[us(i)];

@@ -61,6 +61,9 @@ class GateBackend {
   virtual bool command(int i, const GateCommand& c) noexcept = 0;
   // RT-safe: every actuator halts where it stands.
   virtual void halt_all() noexcept = 0;
+  // RT-safe: the loop is alive at `now_ns` (monotonic); called once per write. Backends stop
+  // keeping a hung loop's commands alive when this stops coming.
+  virtual void loop_alive(std::int64_t now_ns) noexcept { (void)now_ns; }
 };
 
 class FieldHal final : public Hal {

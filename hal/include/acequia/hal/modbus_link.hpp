@@ -69,6 +69,7 @@ class ModbusLink final : public LevelSource, public GateBackend {
   [[nodiscard]] GateSample gate(int i, std::int64_t now_ns) const noexcept override;
   bool command(int i, const GateCommand& c) noexcept override;
   void halt_all() noexcept override;
+  void loop_alive(std::int64_t now_ns) noexcept override { cmds_.seen(now_ns); }
   // Non-RT (shutdown, safe-stop): waits until every command handed over has been written (or the
   // link is down, or the timeout passes). True if all were written.
   bool wait_written(double timeout_s) const;

@@ -53,6 +53,16 @@ status 4-bus-back
 timeout 10 "$CTL" --socket "$S/state/acequia.sock" rearm >> "$D/rig-commands.log" 2>&1
 psleep 20
 status 5-bus-back-rearmed
+# the interface itself goes down and comes back (an adapter unplugged: the socket is reopened)
+ip link set vcan0 down
+psleep 20
+status 6-if-down
+ip link set vcan0 up
+psleep 40
+status 7-if-up
+timeout 10 "$CTL" --socket "$S/state/acequia.sock" rearm >> "$D/rig-commands.log" 2>&1
+psleep 20
+status 8-if-up-rearmed
 kill -TERM $FWPID; wait $FWPID; echo "faults exit $?" > "$D/faults.rc"
 kill -TERM $RIGPID; wait $RIGPID
 echo "bench_can_vm: done"

@@ -431,7 +431,8 @@ def test_can(d):
     check(not faults, f"can: no fault during S1 ({len(faults)} rows with faults)")
     compare_with_reference(ref, tele, "can")
     st = {n: rd(n + ".status") for n in ("0-steady", "1-heartbeat-lost", "2-heartbeat-back-rearmed", "3-bus-off",
-                                          "4-bus-back", "5-bus-back-rearmed")}
+                                          "4-bus-back", "5-bus-back-rearmed", "6-if-down", "7-if-up",
+                                          "8-if-up-rearmed")}
     gate_line = lambda s, g: next((l for l in s.splitlines() if l.startswith(f"gate {g} ")), "")
     check(all("faults -" in gate_line(st["0-steady"], g) for g in (1, 2, 3)),
           "can faults: steady state without gate faults")
@@ -447,6 +448,12 @@ def test_can(d):
     check("vcan0: up" in s4 and "restarted 1" in s4, "bus back: restarted, up again after the gates were re-read")
     check(all("unreadable" in gate_line(s4, g) for g in (1, 2, 3)), "bus back: faults stay latched until re-armed")
     check(all("unreadable" not in gate_line(st["5-bus-back-rearmed"], g) for g in (1, 2, 3)), "bus back: re-arm clears them")
+    s6, s7, s8 = rd("6-if-down.status"), rd("7-if-up.status"), rd("8-if-up-rearmed.status")
+    check("vcan0: DOWN" in s6 and "interface lost 0" not in s6 and
+          all("unreadable" in gate_line(s6, g) for g in (1, 2, 3)),
+          "interface down: the bus is reported down, every gate's fault latched")
+    check("vcan0: up" in s7, "interface up again: the socket works again, the bus is up")
+    check(all("unreadable" not in gate_line(s8, g) for g in (1, 2, 3)), "interface back: re-arm clears the gates")
     check("faults exit 0" in rd("faults.rc"), "can faults: the firmware stopped cleanly")
     rows = read_csv(os.path.join(d, "rig-faults.csv"))
     pos = [float(x[f"gate_{g}_m"]) for x in rows for g in (1, 2, 3)]

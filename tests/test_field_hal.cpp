@@ -649,3 +649,65 @@ TEST_F(CanFixture, AGateInLocalGetsNeitherEnableNorHalt) {
   ASSERT_NE(last(0x201), nullptr);
   EXPECT_EQ(last(0x201)->data[4], 0) << "control word 0 for a gate in local";
 }
+
+// The CAN interface itself goes away (a USB adapter unplugged: ENODEV) and comes back.
+namespace {
+struct FlakyPort final : hal::CanPort {
+  std::deque<FakePort::Rx>* rx;
+  std::vector<hal::codec::Frame>* tx;
+  bool ok = true;
+  int reopens = 0;
+  bool reopen_works = false;
+  FlakyPort(std::deque<FakePort::Rx>* r, std::vector<hal::codec::Frame>* t) : rx(r), tx(t) {}
+  bool send(const hal::codec::Frame& f) noexcept override {
+    if (!ok) return false;
+    tx->push_back(f);
+    return true;
+  }
+  int receive(hal::codec::Frame* f, hal::codec::BusErrors* e) noexcept override {
+    if (!ok || rx->empty()) return 0;
+    const auto r = rx->front();
+    rx->pop_front();
+    *f = r.f;
+    *e = r.e;
+    return r.kind;
+  }
+  bool link_ok() const noexcept override { return ok; }
+  bool reopen(std::string*) override {
+    ++reopens;
+    if (reopen_works) ok = true;
+    return reopen_works;
+  }
+};
+}  // namespace
+
+TEST_F(CanFixture, AVanishedInterfaceIsReopenedAndTheGatesRereadBeforeCommanding) {
+  hal::CanGatesConfig c;
+  c.n_gates = 2;
+  c.node = {1, 2};
+  c.gate_max_m = {0.5, 0.5};
+  auto p = std::make_unique<FlakyPort>(&rx, &tx);
+  FlakyPort* fp = p.get();
+  cg = std::make_unique<hal::CanGates>(c, std::move(p));
+  both_alive();
+  cg->command(0, hal::GateCommand{0.25, true});
+  cg->step(0);
+  ASSERT_EQ(cg->gate(0, 0).quality, Quality::kGood);
+  fp->ok = false;  // unplugged
+  cg->step(10 * kMs);
+  EXPECT_EQ(cg->gate(0, 10 * kMs).quality, Quality::kBad);
+  EXPECT_FALSE(cg->bus_health().up);
+  EXPECT_EQ(cg->bus_health().link_down, 1u);
+  EXPECT_EQ(fp->reopens, 1);
+  cg->step(500 * kMs);
+  EXPECT_EQ(fp->reopens, 1) << "at most one reopen a second";
+  fp->reopen_works = true;  // plugged in again
+  const std::size_t sent = tx.size();
+  cg->step(1100 * kMs);
+  EXPECT_EQ(fp->reopens, 2);
+  EXPECT_EQ(tx.size(), sent) << "reopened, but no command before the gates are re-read";
+  both_alive(0.2, 0.3, 1, 0);
+  cg->step(1200 * kMs);
+  EXPECT_TRUE(cg->bus_health().up);
+  EXPECT_EQ(cg->gate(0, 1200 * kMs).quality, Quality::kGood);
+}

@@ -18,7 +18,22 @@ CanBus::~CanBus() {
   if (fd_ >= 0) ::close(fd_);
 }
 
+void CanBus::note_errno(int e) noexcept {
+  if (e == ENODEV || e == ENXIO || e == ENETDOWN || e == EBADF) link_ok_ = false;
+}
+
+bool CanBus::reopen(std::string* err) {
+  if (fd_ >= 0) ::close(fd_);
+  fd_ = -1;
+  const std::vector<std::uint32_t> ids = ids_;
+  if (!open(ifname_, ids, err)) return false;
+  link_ok_ = true;
+  return true;
+}
+
 bool CanBus::open(const std::string& ifname, const std::vector<std::uint32_t>& ids, std::string* err) {
+  ifname_ = ifname;
+  ids_ = ids;
   fd_ = ::socket(PF_CAN, SOCK_RAW | SOCK_NONBLOCK | SOCK_CLOEXEC, CAN_RAW);
   if (fd_ < 0) {
     *err = std::string("socket(PF_CAN): ") + std::strerror(errno);
@@ -64,9 +79,11 @@ bool CanBus::send(const codec::Frame& f) noexcept {
   std::memcpy(cf.data, f.data.data(), 8);
   const ssize_t n = ::write(fd_, &cf, sizeof cf);
   if (n != static_cast<ssize_t>(sizeof cf)) {
+    if (n < 0) note_errno(errno);
     ++c_.tx_rejected;
     return false;
   }
+  link_ok_ = true;
   ++c_.tx;
   return true;
 }
@@ -74,7 +91,11 @@ bool CanBus::send(const codec::Frame& f) noexcept {
 int CanBus::receive(codec::Frame* f, codec::BusErrors* e) noexcept {
   can_frame cf{};
   const ssize_t n = ::read(fd_, &cf, sizeof cf);
-  if (n < 0) return 0;  // EAGAIN: nothing waiting (or an error, counted by the next check)
+  if (n < 0) {  // EAGAIN: nothing waiting; the interface gone or down is noted
+    if (errno != EAGAIN && errno != EWOULDBLOCK) note_errno(errno);
+    return 0;
+  }
+  link_ok_ = true;
   if (n != static_cast<ssize_t>(sizeof cf) || cf.len > 8) {
     ++c_.rx_errors;  // short or malformed frame: counted, never decoded
     return 0;

@@ -33,8 +33,11 @@ void CanGates::stop() {
 }
 
 CanBusHealth CanGates::bus_health() const noexcept {
-  return CanBusHealth{bus_off_.load(), restarted_.load(), warnings_.load(),    passive_.load(),
-                      other_.load(),   unknown_.load(),   tx_rejected_.load(), up_.load()};
+  CanBusHealth h{bus_off_.load(), restarted_.load(), warnings_.load(),    passive_.load(),
+                 other_.load(),   unknown_.load(),   tx_rejected_.load(), 0,
+                 up_.load()};
+  h.link_down = link_down_.load();
+  return h;
 }
 
 GateSample CanGates::gate(int i, std::int64_t now_ns) const noexcept {
@@ -170,6 +173,29 @@ void CanGates::step(std::int64_t now_ns) noexcept {
       on_error(e, now_ns);
     else
       on_frame(f, now_ns);
+  }
+  // The interface itself gone (adapter unplugged) or down: as a bus-off, and the socket is opened
+  // again once a second until it works.
+  if (!port_->link_ok()) {
+    if (bus_ != BusState::kBusOff) {
+      link_down_.fetch_add(1);
+      bus_ = BusState::kBusOff;
+      for (int g = 0; g < cfg_.n_gates; ++g) {
+        AtomicHealth::inc(gh_[us(g)].link_errors);
+        tr_[us(g)].p.reread = false;
+      }
+    }
+    if (reopen_ns_ < 0 || now_ns - reopen_ns_ > 1'000'000'000LL) {
+      reopen_ns_ = now_ns;
+      try {
+        std::string err;
+        if (port_->reopen(&err)) {
+          bus_ = BusState::kRecovering;
+          recover_ns_ = now_ns;
+        }
+      } catch (...) {  // out of memory while reopening: try again in a second
+      }
+    }
   }
   if (bus_ == BusState::kRecovering) {
     bool all = true;

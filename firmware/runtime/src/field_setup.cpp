@@ -397,9 +397,9 @@ std::vector<std::string> FieldRuntime::health_lines() const {
     const auto b = can_->bus_health();
     out.push_back(fmt::format(
         "CAN {}: {} bus-off {} restarted {} warnings {} passive {} other errors {} unknown frames {} "
-        "tx rejected {}",
+        "tx rejected {} interface lost {}",
         cfg_.gates_can.interface, b.up ? "up" : "DOWN", b.bus_off, b.restarted, b.warnings, b.passive,
-        b.other_errors, b.unknown_frames, b.tx_rejected));
+        b.other_errors, b.unknown_frames, b.tx_rejected, b.link_down));
   }
   return out;
 }

@@ -335,7 +335,7 @@ void ScadaServer::run() {
     hr[m::kHrBoxMode] = static_cast<std::uint16_t>(s.box_mode);
   };
 
-  // Refused writes are logged at most 5 a second (a misconfigured or hostile client must not flood
+  // Refused writes are logged at most 20 a second (a misconfigured or hostile client must not flood
   // the log the logger thread shares); the rest are counted and the count is logged with the next.
   std::int64_t refuse_window_ns = 0;
   int refuse_logged = 0;
@@ -347,7 +347,7 @@ void ScadaServer::run() {
       refuse_window_ns = t;
       refuse_logged = 0;
     }
-    if (refuse_logged < 5) {
+    if (refuse_logged < 20) {
       ++refuse_logged;
       log_->warn("scada: write from {} refused ({}): {}{}", c.peer,
                  modbus_strerror(static_cast<int>(MODBUS_ENOBASE + code)), why,

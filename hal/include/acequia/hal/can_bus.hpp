@@ -23,6 +23,14 @@ class CanPort {
   virtual int receive(codec::Frame* f, codec::BusErrors* e) noexcept = 0;
   // A descriptor to poll() on for input (-1: none; the caller then polls on a timer).
   [[nodiscard]] virtual int fd() const noexcept { return -1; }
+  // False once the interface has gone (unplugged adapter: ENODEV) or is down (ENETDOWN); true again
+  // after a successful send or receive.
+  [[nodiscard]] virtual bool link_ok() const noexcept { return true; }
+  // Non-RT (the I/O thread, at most once a second): close and open the socket again.
+  virtual bool reopen(std::string* err) {
+    (void)err;
+    return false;
+  }
 };
 
 class CanBus final : public CanPort {
@@ -35,10 +43,16 @@ class CanBus final : public CanPort {
   // RT-safe, non-blocking. 1: a data frame in *f; 2: an error frame (classified in *e); 0: none.
   int receive(codec::Frame* f, codec::BusErrors* e) noexcept override;
   [[nodiscard]] int fd() const noexcept override { return fd_; }
+  [[nodiscard]] bool link_ok() const noexcept override { return link_ok_; }
+  bool reopen(std::string* err) override;
   [[nodiscard]] const CanCounters& counters() const noexcept { return c_; }
 
  private:
+  void note_errno(int e) noexcept;
   int fd_ = -1;
+  bool link_ok_ = true;
+  std::string ifname_;
+  std::vector<std::uint32_t> ids_;
   CanCounters c_{};
 };
 

@@ -53,6 +53,7 @@ struct CanGatesConfig {
 struct CanBusHealth {
   std::uint64_t bus_off = 0, restarted = 0, warnings = 0, passive = 0, other_errors = 0;
   std::uint64_t unknown_frames = 0, tx_rejected = 0;
+  std::uint64_t link_down = 0;  // the interface gone or down (socket reopened)
   bool up = false;
 };
 
@@ -104,7 +105,8 @@ class CanGates final : public GateBackend {
   std::array<int, 128> gate_of_node_{};
   std::array<Seqlock<Published>, kMaxGates> pub_{};
   CommandBox cmds_;
-  std::int64_t recover_ns_ = -1;
+  std::int64_t recover_ns_ = -1, reopen_ns_ = -1;
+  std::atomic<std::uint64_t> link_down_{0};
   std::array<Track, kMaxGates> tr_{};  // I/O thread side
   std::array<AtomicHealth, kMaxGates> gh_{};
   BusState bus_ = BusState::kUp;

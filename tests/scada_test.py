@@ -279,6 +279,91 @@ class ScadaReadWrite(unittest.TestCase):
             s.close()
             time.sleep(0.3)
 
+    def test_7c_a_client_that_trickles_a_request_holds_only_its_own_connection(self):
+        """A request sent a byte every 0.3 s used to hold the server thread inside libmodbus (its byte
+        timeout, 0.5 s, restarts on every byte) for the whole 3.6 s: other clients timed out. The
+        server frames requests itself from non-blocking reads and drops a client whose request is
+        not whole within 0.5 s of its first byte; the others are served throughout."""
+        import threading
+        pdu = bytes([4]) + struct.pack(">HH", IR_POOL, 2)
+        adu = struct.pack(">HHHB", 7, 0, len(pdu) + 1, 1) + pdu
+        s = socket.create_connection(("127.0.0.1", PORT_RW), timeout=2)
+        result = {"sent": 0, "closed": False}
+
+        def trickle():
+            for b in adu:
+                try:
+                    s.send(bytes([b]))
+                except OSError:  # reset by the server
+                    result["closed"] = True
+                    return
+                result["sent"] += 1
+                time.sleep(0.3)
+            s.settimeout(1.0)
+            try:
+                result["closed"] = s.recv(64) == b""  # answered (not dropped) if it gets a reply
+            except OSError:
+                result["closed"] = True
+
+        other = ModbusTcpClient("127.0.0.1", port=PORT_RW, timeout=1.0, retries=0)
+        self.assertTrue(other.connect())
+        th = threading.Thread(target=trickle)
+        try:
+            th.start()
+            t0 = time.time()
+            reads = 0
+            while th.is_alive() and time.time() - t0 < 10:
+                r = other.read_input_registers(IR_POOL, 2, slave=1)
+                self.assertFalse(r.isError(), f"the other client was not served while {result['sent']} "
+                                              f"bytes of the slow request were in: {r}")
+                reads += 1
+                time.sleep(0.1)
+            th.join(timeout=5)
+            self.assertGreaterEqual(reads, 5)
+            self.assertTrue(result["closed"], "the trickling client was served, not dropped")
+            self.assertIn("and not the rest within 0.5 s", self.box.log())
+        finally:
+            th.join(timeout=5)
+            s.close()
+            other.close()
+            time.sleep(0.3)
+
+    def test_7d_requests_are_framed_by_their_header(self):
+        """Two requests in one segment get two replies; a read request with trailing bytes gets
+        ILLEGAL_DATA_VALUE; a header whose protocol id is not 0 closes the connection."""
+        pdu = bytes([4]) + struct.pack(">HH", 0, 3)
+        two = struct.pack(">HHHB", 21, 0, len(pdu) + 1, 1) + pdu + struct.pack(">HHHB", 22, 0, len(pdu) + 1, 1) + pdu
+        s = socket.create_connection(("127.0.0.1", PORT_RW), timeout=2)
+        try:
+            s.sendall(two)
+            want = 2 * (7 + 2 + 6)  # MBAP + fc + byte count + 3 registers, twice
+            got = b""
+            while len(got) < want:
+                chunk = s.recv(want - len(got))
+                self.assertTrue(chunk, f"connection closed after {len(got)} bytes")
+                got += chunk
+            self.assertEqual(struct.unpack(">H", got[0:2])[0], 21)
+            self.assertEqual(struct.unpack(">H", got[15:17])[0], 22)
+            self.assertEqual(got[7], 4)
+            self.assertEqual(got[15 + 7], 4)
+            self.assertEqual(struct.unpack(">H", got[9:11])[0], 1)  # map version (docs/SCADA.md IR 0)
+            long_pdu = pdu + b"\x00\x00"
+            s.sendall(struct.pack(">HHHB", 23, 0, len(long_pdu) + 1, 1) + long_pdu)
+            r = s.recv(64)
+            self.assertEqual(len(r), 9, r)
+            self.assertEqual(r[7], 0x84)
+            self.assertEqual(r[8], ILLEGAL_DATA_VALUE)
+            s.sendall(struct.pack(">HHHB", 24, 1, len(pdu) + 1, 1) + pdu)
+            try:
+                r = s.recv(64)
+            except ConnectionResetError:
+                r = b""
+            self.assertEqual(r, b"", "a frame with protocol id 1 was answered")
+            self.assertIn("malformed Modbus TCP header (protocol id 1", self.box.log())
+        finally:
+            s.close()
+            time.sleep(0.3)
+
     def test_8_binds_only_to_the_configured_address(self):
         s = socket.create_connection(("127.0.0.1", PORT_RW), timeout=2)
         s.close()

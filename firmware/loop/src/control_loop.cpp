@@ -157,23 +157,24 @@ void ControlLoop::set_law(control::Law law) noexcept {
   apply(c);
 }
 
-CommandError ControlLoop::validate(const Command& c) const noexcept {
+CommandError validate_command(const Command& c, const control::PlantModel& site,
+                              const LoopConfig& cfg) noexcept {
   switch (c.kind) {
     case CommandKind::kSetpoint: {
-      if (c.index < 0 || c.index >= n_pools_) return CommandError::kBadIndex;
+      if (c.index < 0 || c.index >= site.n_pools) return CommandError::kBadIndex;
       if (!std::isfinite(c.value) || !std::isfinite(c.ramp_m_s)) return CommandError::kNotFinite;
-      const control::Pool& pl = site_->pools[idx(c.index)];
+      const control::Pool& pl = site.pools[static_cast<std::size_t>(c.index)];
       if (c.value < pl.sensor_min_m || c.value > pl.sensor_max_m) return CommandError::kOutOfRange;
-      if (c.ramp_m_s < 0.0 || c.ramp_m_s > cfg_.max_ramp_m_s) return CommandError::kRampTooFast;
+      if (c.ramp_m_s < 0.0 || c.ramp_m_s > cfg.max_ramp_m_s) return CommandError::kRampTooFast;
       return CommandError::kOk;
     }
     case CommandKind::kMode:
-      if (c.index < 0 || c.index >= n_gates_) return CommandError::kBadIndex;
+      if (c.index < 0 || c.index >= site.n_gates) return CommandError::kBadIndex;
       return CommandError::kOk;
     case CommandKind::kManualOpening: {
-      if (c.index < 0 || c.index >= n_gates_) return CommandError::kBadIndex;
+      if (c.index < 0 || c.index >= site.n_gates) return CommandError::kBadIndex;
       if (!std::isfinite(c.value)) return CommandError::kNotFinite;
-      const control::Gate& gt = site_->gates[idx(c.index)];
+      const control::Gate& gt = site.gates[static_cast<std::size_t>(c.index)];
       if (c.value < gt.min_opening_m || c.value > gt.max_opening_m) return CommandError::kOutOfRange;
       return CommandError::kOk;
     }
@@ -183,6 +184,10 @@ CommandError ControlLoop::validate(const Command& c) const noexcept {
       return CommandError::kOk;
   }
   return CommandError::kBadIndex;
+}
+
+CommandError ControlLoop::validate(const Command& c) const noexcept {
+  return validate_command(c, *site_, cfg_);
 }
 
 void ControlLoop::apply(const Command& c) noexcept {

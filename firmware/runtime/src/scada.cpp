@@ -26,6 +26,9 @@ using hal::codec::WordOrder;
 namespace m = scada_map;
 constexpr WordOrder kOrder = WordOrder::kHighFirst;
 constexpr std::uint32_t kIdBase = 0x80000000U;  // SCADA command ids (the operator socket counts from 1)
+constexpr std::size_t kMbapBytes = 7;                 // transaction, protocol, length, unit id
+constexpr std::int64_t kRequestTimeoutNs = 500'000'000;  // a request must arrive whole within 0.5 s
+constexpr int kRequestsPerWake = 16;                   // a client sending many requests cannot starve the others
 
 std::size_t us(int i) {
   return static_cast<std::size_t>(i);
@@ -121,6 +124,13 @@ struct ScadaServer::Client {
   int fd = -1;
   std::string peer;  // address:port, for the log
   std::int64_t last_ns = 0;
+  // The request being received: this thread frames requests itself (MBAP length) from non-blocking
+  // reads, so a client that sends a request slowly holds only its own connection, never the thread.
+  std::array<std::uint8_t, MODBUS_TCP_MAX_ADU_LENGTH> buf{};
+  std::size_t have = 0;
+  std::int64_t first_byte_ns = 0;  // when the first byte of the partial request arrived
+  // The whole request, from the MBAP length field (valid once the 7-byte header is in).
+  std::size_t frame_bytes() const { return 6U + ((static_cast<std::size_t>(buf[4]) << 8) | buf[5]); }
 };
 
 struct ScadaServer::Impl {
@@ -197,8 +207,6 @@ bool ScadaServer::start(std::string* err) {
         fmt::format("cannot set up Modbus TCP on {}:{}: {}", I.cfg.bind, I.cfg.port, modbus_strerror(errno));
     return false;
   }
-  modbus_set_byte_timeout(I.ctx, 0, 500000);   // a frame must arrive whole within 0.5 s
-  modbus_set_indication_timeout(I.ctx, 1, 0);  // never wait long for a request
   I.listen_fd = modbus_tcp_listen(I.ctx, I.cfg.max_clients);
   if (I.listen_fd < 0) {
     const int e = errno;
@@ -432,7 +440,7 @@ void ScadaServer::run() {
       if (!value_ok)
         return refuse(c, req, MODBUS_EXCEPTION_ILLEGAL_DATA_VALUE,
                       fmt::format("{}: {} = {} is not a valid value", what, item_name(r.item), raw));
-      if (const auto e = check_command(cmd, box_.site, box_.cfg.loop); e != loop::CommandError::kOk)
+      if (const auto e = loop::validate_command(cmd, box_.site, box_.cfg.loop); e != loop::CommandError::kOk)
         return refuse(
             c, req, MODBUS_EXCEPTION_ILLEGAL_DATA_VALUE,
             fmt::format("{}: {} = {}: {}", what, item_name(r.item), cmd.value, loop::command_error_name(e)));
@@ -468,6 +476,10 @@ void ScadaServer::run() {
     switch (fc) {
       case MODBUS_FC_READ_HOLDING_REGISTERS:
       case MODBUS_FC_READ_INPUT_REGISTERS:
+        if (len != off + 5) {  // function, address, quantity: nothing more, nothing less
+          modbus_reply_exception(I.ctx, q.data(), MODBUS_EXCEPTION_ILLEGAL_DATA_VALUE);
+          return;
+        }
         refresh();
         if (!I.have_snap) {
           modbus_reply_exception(I.ctx, q.data(), MODBUS_EXCEPTION_SLAVE_OR_SERVER_FAILURE);
@@ -484,6 +496,57 @@ void ScadaServer::run() {
         modbus_reply_exception(I.ctx, q.data(), MODBUS_EXCEPTION_ILLEGAL_FUNCTION);
         return;
     }
+  };
+
+  // A request begun and not finished in time: the client is dropped (it cannot hold the thread, only
+  // its own connection, and only for this long).
+  auto stalled = [&](const Client& c, std::int64_t now) {
+    if (c.have == 0 || now - c.first_byte_ns <= kRequestTimeoutNs) return false;
+      log_->warn("scada: {} sent {} bytes of a request and not the rest within {} s, disconnected", c.peer,
+                 c.have, 1e-9 * static_cast<double>(kRequestTimeoutNs));
+    return true;
+  };
+
+  // Reads what the client has sent (never waiting), frames requests by their MBAP header and serves
+  // each complete one. False: drop the client (closed, malformed header, request not completed in
+  // time, or its replies are not being read).
+  auto receive = [&](Client& c, std::int64_t now) {
+    for (int served = 0; served < kRequestsPerWake; ++served) {
+      const std::size_t want = c.have < kMbapBytes ? kMbapBytes - c.have : c.frame_bytes() - c.have;
+      const ssize_t r = ::recv(c.fd, c.buf.data() + c.have, want, MSG_DONTWAIT);
+      if (r == 0) return false;  // closed by the client
+      if (r < 0) {
+        if (errno == EINTR) continue;
+        if (errno != EAGAIN && errno != EWOULDBLOCK) return false;
+        break;  // nothing more for now
+      }
+      if (c.have == 0) c.first_byte_ns = now;
+      c.have += static_cast<std::size_t>(r);
+      c.last_ns = now;
+      if (c.have == kMbapBytes) {
+        const unsigned proto = (c.buf[2] << 8) | c.buf[3], length = (c.buf[4] << 8) | c.buf[5];
+        if (proto != 0 || length < 2 || length + 6 > c.buf.size()) {
+          log_->warn("scada: {} sent a malformed Modbus TCP header (protocol id {}, length {}), disconnected",
+                     c.peer, proto, length);
+          return false;
+        }
+      }
+      if (c.have < kMbapBytes || c.have < c.frame_bytes()) continue;
+      const int len = static_cast<int>(c.have);
+      std::copy_n(c.buf.begin(), c.have, q.begin());
+      std::fill(q.begin() + len, q.end(), std::uint8_t{0});
+      c.have = 0;
+      modbus_set_socket(I.ctx, c.fd);
+      errno = 0;
+      handle(c, len);
+      if (errno == EAGAIN || errno == EWOULDBLOCK || errno == EPIPE || errno == ECONNRESET) {
+        // The client does not read its replies (send timed out) or is gone: drop it, so it can
+        // neither stall this thread nor hold a client slot.
+        log_->warn("scada: {} not reading its replies, disconnected", c.peer);
+        return false;
+      }
+    }
+    return !stalled(c, now);
   };
 
   std::vector<pollfd> pfd;
@@ -506,21 +569,9 @@ void ScadaServer::run() {
       Client& c = I.clients[k];
       const short ev = pfd[k + 1].revents;
       if ((ev & (POLLIN | POLLHUP | POLLERR)) != 0) {
-        modbus_set_socket(I.ctx, c.fd);
-        const int len = modbus_receive(I.ctx, q.data());
-        if (len < 0) {
-          gone.push_back(k);
-          continue;
-        }
-        c.last_ns = now;
-        errno = 0;
-        handle(c, len);
-        if (errno == EAGAIN || errno == EWOULDBLOCK || errno == EPIPE || errno == ECONNRESET) {
-          // The client does not read its replies (send timed out) or is gone: drop it, so it can
-          // neither stall this thread nor hold a client slot.
-          log_->warn("scada: {} not reading its replies, disconnected", c.peer);
-          gone.push_back(k);
-        }
+        if (!receive(c, now)) gone.push_back(k);
+      } else if (stalled(c, now)) {
+        gone.push_back(k);
       } else if (static_cast<double>(now - c.last_ns) * 1e-9 > I.cfg.idle_timeout_s) {
         log_->info("scada: {} idle for {} s, disconnected", c.peer, I.cfg.idle_timeout_s);
         gone.push_back(k);

@@ -93,36 +93,6 @@ std::string format_status(const loop::Snapshot& s, const control::PlantModel& si
   return o;
 }
 
-loop::CommandError check_command(const loop::Command& c, const control::PlantModel& site,
-                                 const loop::LoopConfig& cfg) noexcept {
-  using loop::CommandError;
-  switch (c.kind) {
-    case loop::CommandKind::kSetpoint: {
-      if (c.index < 0 || c.index >= site.n_pools) return CommandError::kBadIndex;
-      if (!std::isfinite(c.value) || !std::isfinite(c.ramp_m_s)) return CommandError::kNotFinite;
-      const control::Pool& pl = site.pools[us(c.index)];
-      if (c.value < pl.sensor_min_m || c.value > pl.sensor_max_m) return CommandError::kOutOfRange;
-      if (c.ramp_m_s < 0.0 || c.ramp_m_s > cfg.max_ramp_m_s) return CommandError::kRampTooFast;
-      return CommandError::kOk;
-    }
-    case loop::CommandKind::kMode:
-      if (c.index < 0 || c.index >= site.n_gates) return CommandError::kBadIndex;
-      return CommandError::kOk;
-    case loop::CommandKind::kManualOpening: {
-      if (c.index < 0 || c.index >= site.n_gates) return CommandError::kBadIndex;
-      if (!std::isfinite(c.value)) return CommandError::kNotFinite;
-      const control::Gate& gt = site.gates[us(c.index)];
-      if (c.value < gt.min_opening_m || c.value > gt.max_opening_m) return CommandError::kOutOfRange;
-      return CommandError::kOk;
-    }
-    case loop::CommandKind::kBoxMode:
-    case loop::CommandKind::kAck:
-    case loop::CommandKind::kRearm:
-      return CommandError::kOk;
-  }
-  return CommandError::kBadIndex;
-}
-
 bool parse_mode(const std::string& name, loop::Mode* out) noexcept {
   for (auto m : {loop::Mode::kAuto, loop::Mode::kPi, loop::Mode::kManual, loop::Mode::kHold})
     if (name == loop::mode_name(m)) {
@@ -406,7 +376,7 @@ std::string ControlServer::handle(const std::string& line) {
   } else {
     return fmt::format("refused: unknown command '{}' (status, setpoint, mode, manual, ack, rearm)", verb);
   }
-  if (const auto e = check_command(c, box_.site, box_.cfg.loop); e != loop::CommandError::kOk) {
+  if (const auto e = loop::validate_command(c, box_.site, box_.cfg.loop); e != loop::CommandError::kOk) {
     log_->warn("operator command refused: {}: {}", line, loop::command_error_name(e));
     return fmt::format("refused: {}", loop::command_error_name(e));
   }

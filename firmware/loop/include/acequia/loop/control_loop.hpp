@@ -40,6 +40,12 @@ struct LoopConfig {
   SupervisorConfig supervision{};
 };
 
+// The acceptance rules for an operator command on this site: the loop applies a command only if
+// these pass, and every front end (operator socket, SCADA) checks them before submitting, so a
+// refusal is answered at once and a group of commands can be refused whole. One definition.
+CommandError validate_command(const Command& c, const control::PlantModel& site,
+                              const LoopConfig& cfg) noexcept;
+
 struct PoolSnapshot {
   double level_m = 0.0;     // last usable level (absolute)
   double setpoint_m = 0.0;  // effective (ramped) setpoint, absolute

@@ -92,11 +92,6 @@ class Notifier {
 
 std::string format_status(const loop::Snapshot& s, const control::PlantModel& site);
 
-// Operator commands from every front end (the operator socket, SCADA) pass these before they are
-// submitted: the loop's own acceptance rules (it checks again when it applies them), so a refusal is
-// answered at once and a group of commands can be refused whole.
-loop::CommandError check_command(const loop::Command& c, const control::PlantModel& site,
-                                 const loop::LoopConfig& cfg) noexcept;
 bool parse_mode(const std::string& name, loop::Mode* out) noexcept;  // auto, pi, manual, hold
 
 }  // namespace acequia::runtime

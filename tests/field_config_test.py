@@ -65,6 +65,11 @@ def main():
     print(("ok    " if ok else "FAIL  ") + "a worst-case cycle longer than bad_after_s is warned about (not refused)")
     if not ok:
         failed.append(out)
+    rc, out = check(config(d) + "[can]\nrestart_ms = 0\n")
+    ok = rc == 0 and "WARNING: can.restart_ms = 0: after a bus-off" in out
+    print(("ok    " if ok else "FAIL  ") + "CAN gates with can.restart_ms = 0 are warned about (not refused)")
+    if not ok:
+        failed.append(out)
     rtu = """transport = "rtu"
 device = "/dev/ttyUSB0"
 baud = 19200

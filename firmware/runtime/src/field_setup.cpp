@@ -257,7 +257,8 @@ std::string describe_field(const FieldConfig& f) {
   return out;
 }
 
-std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site) {
+std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site,
+                                        long can_restart_ms) {
   std::vector<std::string> out;
   const bool shared = f.gate_bus == "modbus" && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
   auto check = [&](const ModbusSide& m, int devices, const char* what) {
@@ -271,6 +272,12 @@ std::vector<std::string> field_warnings(const FieldConfig& f, const control::Pla
   };
   check(f.sensors, site.n_pools + (shared ? site.n_gates : 0), "sensor");
   if (f.gate_bus == "modbus" && !shared) check(f.gates_modbus, site.n_gates, "gate");
+  if (f.gate_bus == "can" && can_restart_ms == 0)
+    out.push_back(fmt::format(
+        "can.restart_ms = 0: after a bus-off the kernel does not restart {}, so the gates stay uncommanded "
+        "(and stop on loss of the controller's heartbeat) until someone runs `ip link set {} type can "
+        "restart`; 100 ms is the usual setting",
+        f.gates_can.interface, f.gates_can.interface));
   return out;
 }
 

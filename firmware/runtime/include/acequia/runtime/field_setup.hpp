@@ -43,8 +43,10 @@ void check_field(const config::TomlReader& r, const FieldConfig& f, const contro
 std::string describe_field(const FieldConfig& f);
 // What is valid but unwise (printed by `acequia check`, logged at start-up): a link whose
 // worst-case cycle (every device timing out with its retries) exceeds the age at which its
-// samples turn bad, so one dead device makes the healthy ones on the link go bad too.
-std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site);
+// samples turn bad, so one dead device makes the healthy ones on the link go bad too; CAN gates
+// with can.restart_ms = 0 (the kernel never restarts the controller after a bus-off).
+std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site,
+                                        long can_restart_ms);
 
 class FieldRuntime {
  public:

@@ -68,7 +68,8 @@ void print_summary(const runtime::Loaded& L) {
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));
   if (c.hal_kind == "field") {
     fmt::print("  field: {}\n", runtime::describe_field(c.field));
-    for (const auto& w : runtime::field_warnings(c.field, L.site, c.can_restart_ms)) fmt::print("  WARNING: {}\n", w);
+    for (const auto& w : runtime::field_warnings(c.field, L.site, c.can_restart_ms))
+      fmt::print("  WARNING: {}\n", w);
   }
   fmt::print("  loop: AUTO runs {}, initial mode {}, {} overruns in a row raise a fault\n",
              control::law_name(c.loop.auto_law), loop::mode_name(c.loop.initial_mode),
@@ -254,7 +255,8 @@ int main(int argc, char** argv) {
       return 3;
     }
     log->info("field HAL: {}", runtime::describe_field(L.cfg.field));
-    for (const auto& w : runtime::field_warnings(L.cfg.field, L.site, L.cfg.can_restart_ms)) log->warn("field HAL: {}", w);
+    for (const auto& w : runtime::field_warnings(L.cfg.field, L.site, L.cfg.can_restart_ms))
+      log->warn("field HAL: {}", w);
     if (L.cfg.time_scale != 1.0)
       log->warn("time scale {} with field devices: only a simulated rig runs at that speed",
                 L.cfg.time_scale);

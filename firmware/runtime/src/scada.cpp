@@ -26,9 +26,9 @@ using hal::codec::WordOrder;
 namespace m = scada_map;
 constexpr WordOrder kOrder = WordOrder::kHighFirst;
 constexpr std::uint32_t kIdBase = 0x80000000U;  // SCADA command ids (the operator socket counts from 1)
-constexpr std::size_t kMbapBytes = 7;                 // transaction, protocol, length, unit id
+constexpr std::size_t kMbapBytes = 7;           // transaction, protocol, length, unit id
 constexpr std::int64_t kRequestTimeoutNs = 500'000'000;  // a request must arrive whole within 0.5 s
-constexpr int kRequestsPerWake = 16;                   // a client sending many requests cannot starve the others
+constexpr int kRequestsPerWake = 16;  // a client sending many requests cannot starve the others
 
 std::size_t us(int i) {
   return static_cast<std::size_t>(i);
@@ -502,8 +502,8 @@ void ScadaServer::run() {
   // its own connection, and only for this long).
   auto stalled = [&](const Client& c, std::int64_t now) {
     if (c.have == 0 || now - c.first_byte_ns <= kRequestTimeoutNs) return false;
-      log_->warn("scada: {} sent {} bytes of a request and not the rest within {} s, disconnected", c.peer,
-                 c.have, 1e-9 * static_cast<double>(kRequestTimeoutNs));
+    log_->warn("scada: {} sent {} bytes of a request and not the rest within {} s, disconnected", c.peer,
+               c.have, 1e-9 * static_cast<double>(kRequestTimeoutNs));
     return true;
   };
 

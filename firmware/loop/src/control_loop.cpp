@@ -186,12 +186,8 @@ CommandError validate_command(const Command& c, const control::PlantModel& site,
   return CommandError::kBadIndex;
 }
 
-CommandError ControlLoop::validate(const Command& c) const noexcept {
-  return validate_command(c, *site_, cfg_);
-}
-
 void ControlLoop::apply(const Command& c) noexcept {
-  const CommandError e = validate(c);
+  const CommandError e = validate_command(c, *site_, cfg_);
   snap_.last_command_id = c.id;
   snap_.last_command_result = e;
   ++snap_.commands;

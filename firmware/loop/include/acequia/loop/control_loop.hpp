@@ -155,7 +155,6 @@ class ControlLoop {
   static std::size_t idx(int i) noexcept { return static_cast<std::size_t>(i); }
   void apply(const Command& c) noexcept;
   void emit(EventKind k, int index, std::uint32_t code, double a = 0.0, double b = 0.0) noexcept;
-  CommandError validate(const Command& c) const noexcept;
 
   const control::PlantModel* site_ = nullptr;
   const control::Gains* gains_ = nullptr;

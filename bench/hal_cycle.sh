@@ -21,5 +21,5 @@ echo
 echo "== CAN on vcan0 inside the VM (qemu TCG: every instruction emulated, so slower than hardware) =="
 "$SRC/../shared/tools/vcan-vm" --share "$B" --share "$SRC" --add "$B/sim_hal/acequia-rig" \
   --add "$B/bench/acequia-bench-hal" --timeout 200 -- sh -c \
-  "$B/sim_hal/acequia-rig --site $SITE --gates can --can-if vcan0 > /tmp/rig.log 2>&1 & RP=$!; sleep 1; \
-   $B/bench/acequia-bench-hal can --if vcan0 --node 1 --count 500; kill $RP"
+  "$B/sim_hal/acequia-rig --site $SITE --gates can --can-if vcan0 > /tmp/rig.log 2>&1 & RP=\$!; sleep 1; \
+   $B/bench/acequia-bench-hal can --if vcan0 --node 1 --count 500; kill \$RP"

@@ -145,3 +145,12 @@ set_tests_properties(cli_check_bench_config PROPERTIES PASS_REGULAR_EXPRESSION "
 add_test(NAME field_config COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/field_config_test.py)
 set_tests_properties(field_config PROPERTIES LABELS "firmware" TIMEOUT 120
   ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
+
+# The field-bus benchmark script itself (docs/BENCHMARKS.md) runs end to end: both parts complete
+# with no bus errors (its figures are printed, never asserted). Found broken once (a shell variable
+# of the VM's command expanded on the host).
+if(ACEQUIA_BUILD_BENCH)
+  add_test(NAME bench_hal_cycle_runs COMMAND bash ${CMAKE_SOURCE_DIR}/bench/hal_cycle.sh ${CMAKE_BINARY_DIR} 50)
+  set_tests_properties(bench_hal_cycle_runs PROPERTIES LABELS "hil" TIMEOUT 300 RUN_SERIAL TRUE
+                       PASS_REGULAR_EXPRESSION "50 cycles, 0 errors.*500 round trips, 0 without echo")
+endif()

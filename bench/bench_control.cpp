@@ -192,8 +192,9 @@ struct EchoPort final : hal::CanPort {
     return 1;
   }
 };
+std::int64_t g_bench_now = 1'000'000'000;  // the backends' clock: 1 s per tick, like the loop's
 std::int64_t bench_clock() noexcept {
-  return 1'000'000'000;
+  return g_bench_now;
 }
 }  // namespace
 
@@ -219,14 +220,14 @@ static void BM_FullTick_FieldHal(benchmark::State& st) {
   hal::FieldHal fh(3, 3, link, can, &bench_clock);
   auto lp = std::make_unique<loop::ControlLoop>();
   std::string err;
-  if (!lp->init(w.site, *w.gains, fh, control::Law::kGpcGpi, &err) || !lp->start(1, &err))
+  if (!lp->init(w.site, *w.gains, fh, control::Law::kGpcGpi, &err) || !lp->start(1 + g_bench_now, &err))
     st.SkipWithError(err.c_str());
   loop::Event e;
-  std::int64_t t = 1;
   for (auto _ : st) {
+    g_bench_now += 1'000'000'000;
     link.poll_once(bench_clock());
     can.step(bench_clock());
-    lp->tick(t += 1'000'000'000);
+    lp->tick(1 + g_bench_now);  // FieldHal's time base: loop time = 1 + backend clock
     while (lp->events().pop(&e)) benchmark::DoNotOptimize(e);
   }
   const auto& sn = lp->snapshot();

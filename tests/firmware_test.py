@@ -135,6 +135,10 @@ class Firmware(unittest.TestCase):
              '[[gates]]\n[[gates]]\n', "gates[0].preset_opening_m must lie within"),
             ("socket open to others", good + "[control]\nsocket_mode = 0o666\n", "control.socket_mode"),
             ("unknown HAL", good.replace('kind = "sim"', 'kind = "profibus"'), "got 'profibus'"),
+            ("overspeed factor", good + "[supervision]\ngate_overspeed_factor = 1.0\n",
+             "supervision.gate_overspeed_factor must be > 1"),
+            ("overspeed window", good + "[supervision]\ngate_overspeed_window_s = 0\n",
+             "supervision.gate_overspeed_window_s must be > 0"),
         ]
         for what, text, expect in cases:
             with self.subTest(what):

@@ -3,7 +3,9 @@
 // sensor and gate faults, an offtake, setpoint changes and law switches on the way. Expected: 0.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <atomic>
+#include <cmath>
 #include <cstdlib>
 #include <new>
 
@@ -178,18 +180,47 @@ struct LevelIo final : hal::ModbusIo {
   }
   void flush() override {}
 };
+// CAN actuators on the simulated canal: a command sets the gate's target, the canal's motors travel
+// at their rated speed, and each actuator answers every command with its status (position and the
+// command's sequence) and a heartbeat.
 struct EchoPort final : hal::CanPort {
   std::deque<hal::codec::Frame> rx;
-  double pos[3] = {0.1, 0.1, 0.1};
+  sim_hal::SimCanal* canal = nullptr;
+  double pos[3] = {0.1, 0.1, 0.1}, target[3] = {0.1, 0.1, 0.1};
+  std::uint8_t seq[3] = {0, 0, 0};
+  void status(int n) {
+    hal::codec::Frame st;
+    st.id = 0x180U + static_cast<std::uint32_t>(n);
+    st.dlc = 8;
+    const auto um = static_cast<std::int32_t>(std::lround(pos[n - 1] * 1e6));
+    for (int b = 0; b < 4; ++b)
+      st.data[static_cast<std::size_t>(b)] =
+          static_cast<std::uint8_t>(static_cast<std::uint32_t>(um) >> (8 * b));
+    st.data[6] = seq[n - 1];
+    rx.push_back(st);
+  }
+  // The canal runs for 1 s of plant time; each actuator sends its status (as it does on change and
+  // at least every 100 ms).
+  void advance() {
+    hal::OutputFrame out;
+    for (int g = 0; g < 3; ++g) out.gates[static_cast<std::size_t>(g)] = {target[g], true};
+    (void)canal->write_outputs(out);
+    for (int k = 0; k < 10; ++k) canal->advance();
+    for (int g = 0; g < 3; ++g) {
+      pos[g] = canal->gate_position_m(g);
+      status(g + 1);
+    }
+  }
   bool send(const hal::codec::Frame& f) noexcept override {
-    if (f.id > 0x200 && f.id <= 0x203) {  // an actuator answers its command with its status
+    if (f.id > 0x200 && f.id <= 0x203) {
       const int n = static_cast<int>(f.id - 0x200);
-      hal::codec::Frame st;
-      st.id = 0x180U + static_cast<std::uint32_t>(n);
-      st.dlc = 8;
-      std::copy(f.data.begin(), f.data.begin() + 4, st.data.begin());
-      st.data[6] = f.data[6];
-      rx.push_back(st);
+      std::uint32_t um = 0;
+      for (int b = 0; b < 4; ++b)
+        um |= static_cast<std::uint32_t>(f.data[static_cast<std::size_t>(b)]) << (8 * b);
+      const auto ctl = static_cast<std::uint16_t>(f.data[4] | (f.data[5] << 8));
+      if ((ctl & hal::codec::kCtlEnable) != 0) target[n - 1] = static_cast<std::int32_t>(um) * 1e-6;
+      seq[n - 1] = f.data[6];
+      status(n);
       rx.push_back(hal::codec::encode_heartbeat(n, 0x05));
     }
     return true;
@@ -224,8 +255,12 @@ TEST(NoAlloc, FieldHalLoopAllocatesNothing) {
   }
   auto port = std::make_unique<EchoPort>();
   EchoPort* ep = port.get();
+  sim_hal::SimCanal canal;
+  std::string cerr;
+  ASSERT_TRUE(canal.configure(site, {}, {}, &cerr)) << cerr;
+  ep->canal = &canal;
   for (int g = 0; g < 3; ++g) {
-    ep->pos[g] = site.gates[static_cast<std::size_t>(g)].opening_op_m;
+    ep->pos[g] = ep->target[g] = site.gates[static_cast<std::size_t>(g)].opening_op_m;
     hal::codec::Frame cmd;  // seed each actuator's first status
     ASSERT_EQ(hal::codec::encode_command(g + 1, ep->pos[g], 0, 0, 0.0, 1.0, &cmd),
               hal::codec::DecodeError::kOk);
@@ -236,6 +271,7 @@ TEST(NoAlloc, FieldHalLoopAllocatesNothing) {
   link.poll_once(0);
   can.step(0);
   hal::FieldHal fh(3, 3, link, can, &fake_clock);
+  fh.set_time_base(0, 20.0);  // the loop runs on plant time, 20 x the backends' clock
   auto lp = std::make_unique<loop::ControlLoop>();
   std::string err;
   ASSERT_TRUE(lp->init(site, *gains, fh, control::Law::kGpcGpi, &err)) << err;
@@ -247,10 +283,12 @@ TEST(NoAlloc, FieldHalLoopAllocatesNothing) {
   for (long i = 0; i < ticks; ++i) {
     g_now += 50'000'000;  // 50 ms wall per tick (a bench at 20x)
     lio->counter = static_cast<std::uint16_t>(i + 1);
-    if (i % 2000 == 0)
-      lio->level[0] =
-          static_cast<float>(site.pools[0].level_op_m + 0.01 * static_cast<double>((i / 2000) % 2));
+    // The sensors read the canal, with a 0.5 mm ripple (a live sensor is never frozen).
+    for (int p = 0; p < 3; ++p)
+      lio->level[p] =
+          static_cast<float>(canal.true_level_m(p) + 0.0005 * std::sin(0.05 * static_cast<double>(i) + p));
     link.poll_once(g_now);
+    ep->advance();  // 50 ms wall = 1 s of plant time
     can.step(g_now);
     g_allocs = 0;
     g_counting = true;
@@ -266,6 +304,11 @@ TEST(NoAlloc, FieldHalLoopAllocatesNothing) {
   EXPECT_EQ(counted, 0) << "allocations in " << ticks << " ticks over the field HAL";
   EXPECT_EQ(lp->snapshot().tick, static_cast<std::uint64_t>(ticks));
   EXPECT_EQ(lp->snapshot().pools[0].quality, hal::Quality::kGood);
+  for (int g = 0; g < 3; ++g) {  // the run went through the control path, not a fault hold
+    EXPECT_EQ(lp->snapshot().gates[static_cast<std::size_t>(g)].faults, 0) << "gate " << g + 1;
+    EXPECT_EQ(lp->snapshot().gates[static_cast<std::size_t>(g)].reason, loop::GateReason::kControl)
+        << "gate " << g + 1;
+  }
   EXPECT_GT(can.gate_health(0).writes, 100u) << "the loop did command the gates";
 }
 

@@ -9,6 +9,7 @@
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/loop/control_loop.hpp"
+#include "acequia/loop/supervisor.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 #include "test_util.hpp"
 
@@ -189,6 +190,62 @@ TEST(Supervision, ActuatorFaultAndLocalOverride) {
   r.run_until(400.0, [](const loop::Snapshot& s) {
     EXPECT_LE(std::abs(s.gates[2].command_m - s.gates[2].position_m), 0.015 + 1e-9);
   });
+}
+
+// Overspeed is judged on the device's stamps over a window. A healthy gate travelling at its rated
+// speed, whose reported position lags its stamp by a varying amount (a field device's own update
+// period, a bus, a simulated rig that runs in bursts), must not trip; between two close samples it
+// can look several times faster than its motor. A gate that really runs too fast trips within the
+// window, and a jump trips on the sample that shows it.
+TEST(Supervision, OverspeedJudgedOverAWindow) {
+  const control::PlantModel site = config::load_site(test::site_path());
+  const double rate = site.gates[0].max_rate_m_s;
+  loop::SupervisorConfig cfg;  // defaults: factor 1.5, window 4 s
+  ASSERT_DOUBLE_EQ(cfg.gates[0].overspeed_factor, 1.5);
+  ASSERT_DOUBLE_EQ(cfg.gates[0].overspeed_window_s, 4.0);
+  const auto ns = [](double t) { return static_cast<std::int64_t>(std::llround(t * 1e9)); };
+  // The gate's position at plant time t for a run at `speed` from 0.10 m starting at t = 1 s.
+  const auto at = [](double speed, double t) { return 0.10 + speed * std::max(0.0, t - 1.0); };
+  // Samples every 0.2 s; each reports the position of up to `max_lag_s` before its stamp, the lag
+  // following a fixed pseudo-random sequence. Returns the time of the first overspeed (or -1).
+  const auto run = [&](double speed, double max_lag_s, double jump_at_s, double until_s) {
+    loop::Supervisor sv;
+    sv.init(site, cfg);
+    hal::InputFrame in;
+    for (int g = 0; g < site.n_gates; ++g) {
+      in.gates[us(g)].opening_m = 0.10;
+      in.gates[us(g)].quality = hal::Quality::kGood;
+      in.gates[us(g)].stamp_ns = ns(0.0) + 1;
+    }
+    sv.start(in, ns(0.0) + 1);
+    std::uint32_t lcg = 12345;
+    for (double t = 0.2; t <= until_s + 1e-9; t += 0.2) {
+      lcg = lcg * 1103515245U + 12345U;
+      const double lag = max_lag_s * static_cast<double>((lcg >> 16) & 0x7FFF) / 32767.0;
+      hal::GateSample smp;
+      smp.quality = hal::Quality::kGood;
+      smp.stamp_ns = ns(t);
+      smp.opening_m = at(speed, t - lag) + (jump_at_s >= 0.0 && t >= jump_at_s ? 0.03 : 0.0);
+      sv.check_gate(0, smp, 0.50, speed > 0.0, ns(t) + ns(0.05));  // the loop ticks a little later
+      if (sv.gate(0).latched & loop::kGateOverspeed) return t;
+      EXPECT_EQ(sv.gate(0).latched, 0) << "t = " << t << ", window " << cfg.gates[0].overspeed_window_s;
+    }
+    return -1.0;
+  };
+  // At its rated speed with positions up to 1.5 s behind their stamps: never trips. (Judged between
+  // consecutive samples, as before, it would: a 0.2 s interval can show 1.7 s of travel.)
+  EXPECT_LT(run(rate, 1.5, -1.0, 120.0), 0.0);
+  // Same lag, 2.5 x the rated speed: trips, within the window plus one sample after it starts.
+  const double t_fast = run(2.5 * rate, 1.5, -1.0, 120.0);
+  EXPECT_GT(t_fast, 0.0);
+  EXPECT_LE(t_fast, 1.0 + 4.0 + 1.5 + 4.0 + 0.2 + 1e-9);
+  // A 3 cm jump (more than 1.5 x rate x 4 s = 9 mm) at t = 30.1 s trips on that very sample.
+  EXPECT_NEAR(run(rate, 0.0, 30.1, 120.0), 30.2, 1e-9);
+  // A gate standing still never trips, however its samples are timed.
+  EXPECT_LT(run(0.0, 1.5, -1.0, 60.0), 0.0);
+  // Window 0 is the judgement between consecutive samples: the healthy gate above trips.
+  cfg.gates[0].overspeed_window_s = 0.0;
+  EXPECT_GT(run(rate, 1.5, -1.0, 120.0), 0.0);
 }
 
 // The per-gate fail-safe preset: the gate goes to its preset opening at the rate limit.

@@ -67,8 +67,9 @@ void Supervisor::start(const hal::InputFrame& in, std::int64_t now_ns) noexcept 
     gs_[idx(g)] = GateState{};
     GateTrack& t = gt_[idx(g)];
     t = GateTrack{};
-    t.last_pos_m = t.last_target_m = t.stall_ref_m = in.gates[idx(g)].opening_m;
+    t.last_pos_m = t.last_target_m = t.stall_ref_m = t.speed_ref_m = in.gates[idx(g)].opening_m;
     t.last_ns = t.stall_since_ns = now_ns;
+    t.speed_ref_ns = in.gates[idx(g)].stamp_ns > 0 ? in.gates[idx(g)].stamp_ns : now_ns;
   }
 }
 
@@ -141,17 +142,27 @@ void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, 
   }
   t.bad_since_ns = -1;
   const double pos = smp.opening_m;
-  // Motion is judged over the time between the two measurements when the device stamps them (a
-  // field bus delivers samples with jitter against the loop's ticks), else between the ticks.
-  const bool stamped = smp.stamp_ns > 0 && t.last_stamp_ns > 0;
-  const double dt = stamped ? sec(smp.stamp_ns - t.last_stamp_ns) : sec(now_ns - t.last_ns);
-  const bool new_sample = !stamped || smp.stamp_ns != t.last_stamp_ns;
+  // Speed is judged on the device's stamps when it gives them, else on the loop's ticks, and over a
+  // window rather than between two samples: a field device's position lags its stamp by a varying
+  // amount (its own update period, the bus), so two close samples can show a normal gate moving at
+  // several times its rate. Over the window a timing error of up to (factor - 1) x window is
+  // tolerated; a jump larger than factor x rate x window is caught on the sample that shows it.
+  const std::int64_t at_ns = smp.stamp_ns > 0 ? smp.stamp_ns : now_ns;
   // What the gate is supposed to do: go to the target if enabled, stand still otherwise.
   const double goal = enabled ? target_m : (t.was_enabled ? t.last_pos_m : t.last_target_m);
   if (!s.local) {
-    if (new_sample && dt > 0.0 &&
-        std::abs(pos - t.last_pos_m) > c.overspeed_factor * gate.max_rate_m_s * dt + 1e-4)
-      s.latched |= kGateOverspeed;
+    const double elapsed = sec(at_ns - t.speed_ref_ns);
+    if (elapsed >= 0.0) {
+      const double limit = c.overspeed_factor * gate.max_rate_m_s * std::max(elapsed, c.overspeed_window_s);
+      if (std::abs(pos - t.speed_ref_m) > limit + 1e-4) s.latched |= kGateOverspeed;
+      if (elapsed >= c.overspeed_window_s) {
+        t.speed_ref_m = pos;
+        t.speed_ref_ns = at_ns;
+      }
+    } else {
+      t.speed_ref_m = pos;  // the stamps went backwards (a device restarted): start a new window
+      t.speed_ref_ns = at_ns;
+    }
     const double err = std::abs(pos - goal);
     if (std::abs(goal - t.last_target_m) > 1e-9 || enabled != t.was_enabled) t.min_err_m = err;
     t.min_err_m = std::min(t.min_err_m, err);
@@ -172,12 +183,13 @@ void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, 
     t.min_err_m = 0.0;
     t.stall_ref_m = pos;
     t.stall_since_ns = now_ns;
+    t.speed_ref_m = pos;  // moved by hand: judged again from where it is when it comes back
+    t.speed_ref_ns = at_ns;
   }
   t.last_pos_m = pos;
   t.last_target_m = goal;
   t.was_enabled = enabled;
   t.last_ns = now_ns;
-  t.last_stamp_ns = smp.stamp_ns;
 }
 
 void Supervisor::ack() noexcept {
@@ -216,10 +228,11 @@ std::uint32_t Supervisor::rearm(const hal::InputFrame& in, std::int64_t now_ns) 
     if (smp.fault || smp.quality == hal::Quality::kBad || !std::isfinite(smp.opening_m)) continue;
     s.latched = 0;
     s.acked = false;
-    t.last_pos_m = t.last_target_m = t.stall_ref_m = smp.opening_m;
+    t.last_pos_m = t.last_target_m = t.stall_ref_m = t.speed_ref_m = smp.opening_m;
     t.min_err_m = 0.0;
     t.was_enabled = false;
     t.stall_since_ns = t.last_ns = now_ns;
+    t.speed_ref_ns = smp.stamp_ns > 0 ? smp.stamp_ns : now_ns;
     t.reported = 0;
     cleared |= 1U << (16 + g);
   }

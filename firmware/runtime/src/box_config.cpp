@@ -152,7 +152,8 @@ Loaded load_box(const std::string& path) {
   const toml::table& sv = opt(r, root, "supervision");
   r.allowed(sv,
             {"level_max_rate_m_s", "level_noise_m", "level_bad_after_s", "level_stale_s", "level_stuck_s",
-             "stuck_gate_travel_m", "gate_stall_s", "gate_stall_tol_m", "gate_uncommanded_m"},
+             "stuck_gate_travel_m", "gate_stall_s", "gate_stall_tol_m", "gate_uncommanded_m",
+             "gate_overspeed_factor", "gate_overspeed_window_s"},
             "supervision");
   auto pos = [&](const char* key, double def) {
     const double v = r.number_or(sv, key, "supervision", def);
@@ -173,6 +174,11 @@ Loaded load_box(const std::string& path) {
   gs.stall_s = pos("gate_stall_s", gs.stall_s);
   gs.stall_tol_m = pos("gate_stall_tol_m", gs.stall_tol_m);
   gs.uncommanded_m = pos("gate_uncommanded_m", gs.uncommanded_m);
+  gs.overspeed_factor = pos("gate_overspeed_factor", gs.overspeed_factor);
+  if (gs.overspeed_factor <= 1.0)
+    r.fail("supervision.gate_overspeed_factor",
+           fmt::format("must be > 1 (a gate at its rated speed would trip), got {}", gs.overspeed_factor));
+  gs.overspeed_window_s = pos("gate_overspeed_window_s", gs.overspeed_window_s);
   for (int p = 0; p < control::kMaxPools; ++p) c.loop.supervision.levels[us(p)] = ls;
   for (int g = 0; g < control::kMaxGates; ++g) c.loop.supervision.gates[us(g)] = gs;
 

@@ -44,8 +44,9 @@ struct LevelSupervision {
 struct GateSupervision {
   double stall_s = 20.0;  // commanded away but not moving this long: stall
   double stall_tol_m = 0.005;
-  double uncommanded_m = 0.01;    // moved this far away from its target: uncommanded motion
-  double overspeed_factor = 1.5;  // measured speed above factor x max rate
+  double uncommanded_m = 0.01;      // moved this far away from its target: uncommanded motion
+  double overspeed_factor = 1.5;    // measured speed above factor x max rate ...
+  double overspeed_window_s = 4.0;  // ... over at least this long (tolerates stamp jitter)
   FaultAction action = FaultAction::kHoldStop;
   double preset_opening_m = 0.0;  // absolute, for kPreset
 };
@@ -114,7 +115,8 @@ class Supervisor {
   struct GateTrack {
     double last_pos_m = 0.0, last_target_m = 0.0, min_err_m = 0.0, stall_ref_m = 0.0;
     std::int64_t last_ns = 0, stall_since_ns = 0, bad_since_ns = -1;
-    std::int64_t last_stamp_ns = 0;  // the device's stamp of the last judged sample
+    double speed_ref_m = 0.0;       // where the current speed window started ...
+    std::int64_t speed_ref_ns = 0;  // ... and when (device stamp, else loop time)
     bool was_enabled = false;
     std::uint16_t reported = 0;
   };

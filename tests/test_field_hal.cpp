@@ -33,7 +33,14 @@ struct FakeDevice {
   int exception = 2;           // ILLEGAL_DATA_ADDRESS
   bool echo_on_write = true;
   int reads = 0, writes = 0;
+  int reply_ms = 0;  // each read's reply comes this much later (a slow device, a busy machine)
+  std::vector<std::int64_t> asked_ns;  // CLOCK_MONOTONIC when each read request reached the device
 };
+std::int64_t steady_ns() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(
+             std::chrono::steady_clock::now().time_since_epoch())
+      .count();
+}
 struct FakeIo final : hal::ModbusIo {
   std::map<int, FakeDevice>* dev;
   int connects = 0, flushes = 0;
@@ -60,6 +67,8 @@ struct FakeIo final : hal::ModbusIo {
     auto it = dev->find(unit);
     if (it == dev->end()) return MbError::kTimeout;  // nobody answers for an unknown unit
     ++it->second.reads;
+    it->second.asked_ns.push_back(steady_ns());
+    if (it->second.reply_ms > 0) std::this_thread::sleep_for(std::chrono::milliseconds(it->second.reply_ms));
     const MbError e = next(it->second, exc);
     if (e != MbError::kOk) return e;
     for (int i = 0; i < n; ++i) out[i] = it->second.ir[static_cast<std::size_t>(addr + i)];
@@ -161,6 +170,37 @@ TEST_F(ModbusFixture, TimeoutIsFlushedRetriedAndAgesTheSample) {
   EXPECT_EQ(link->level(0, 1500 * kMs).quality, Quality::kUncertain) << "older than uncertain_after_s";
   EXPECT_EQ(link->level(0, 3500 * kMs).quality, Quality::kBad) << "older than bad_after_s";
   EXPECT_NEAR(link->level(0, 3500 * kMs).level_m, 0.8, 1e-6) << "the value is kept, its quality says how old";
+}
+
+// A sample is stamped when the request it answers went out, not when the reply was taken in: a
+// reply that waited (a slow device, or this thread kept off the CPU) must not make the value look
+// newer than it is. With retries, it is the attempt that was answered.
+TEST_F(ModbusFixture, SamplesAreStampedWhenTheirRequestWentOut) {
+  make(2, 1, /*retries=*/1);
+  dev[11].reply_ms = 40;
+  set_f32(dev[21].ir, 0.3f);
+  dev[21].script = {MbError::kTimeout};  // the gate answers the second attempt
+  dev[21].reply_ms = 30;
+  const std::int64_t t0 = 1000 * kMs;
+  link->poll_once(t0);
+  // The cycle reads the gate first (a timeout after 30 ms, then answered after another 30 ms), then
+  // sensor 11 (answered after 40 ms), then sensor 12 (at once). The samples' stamps are as far
+  // apart as the requests that they answer (the replies are 30 and 40 ms later than those).
+  ASSERT_EQ(dev[21].asked_ns.size(), 2u);
+  ASSERT_EQ(dev[11].asked_ns.size(), 1u);
+  ASSERT_EQ(dev[12].asked_ns.size(), 1u);
+  const std::int64_t g = link->gate(0, t0).stamp_ns;
+  const std::int64_t s1 = link->level(0, t0).stamp_ns;
+  const std::int64_t s2 = link->level(1, t0).stamp_ns;
+  const std::int64_t tol = 5 * kMs;  // two clock reads a few statements apart
+  EXPECT_NEAR(static_cast<double>(s1 - g), static_cast<double>(dev[11].asked_ns[0] - dev[21].asked_ns[1]),
+              static_cast<double>(tol))
+      << "the gate's sample is stamped at its answered (second) request";
+  EXPECT_NEAR(static_cast<double>(s2 - s1), static_cast<double>(dev[12].asked_ns[0] - dev[11].asked_ns[0]),
+              static_cast<double>(tol))
+      << "sensor 11's sample is stamped at its request, not 40 ms later at its reply";
+  EXPECT_GE(s2 - s1, 40 * kMs);
+  EXPECT_GE(g - t0, 30 * kMs - tol) << "not at the first attempt, which timed out";
 }
 
 TEST_F(ModbusFixture, MalformedReplyIsCountedFlushedAndRetried) {

@@ -78,10 +78,12 @@ void ModbusLink::halt_all() noexcept {
   }
 }
 
-MbError ModbusLink::request(bool write, int unit, int addr, int n, std::uint16_t* regs, AtomicHealth& h) {
+MbError ModbusLink::request(bool write, int unit, int addr, int n, std::uint16_t* regs, AtomicHealth& h,
+                            std::int64_t* sent_mono) {
   MbError e = MbError::kOther;
   for (int attempt = 0; attempt <= cfg_.retries; ++attempt) {
     int exc = 0;
+    if (sent_mono != nullptr) *sent_mono = mono_ns();
     e = write ? io_->write_registers(unit, addr, n, regs, &exc)
               : io_->read_input_registers(unit, addr, n, regs, &exc);
     switch (e) {
@@ -128,10 +130,13 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
   }
   bool lost = false;
   int answered = 0, asked = 0;
-  // Each sample is stamped when its reply arrived (a slow device earlier in the cycle must not
-  // make later samples look older or younger than they are); `now_ns` is the cycle's start.
+  // Each sample is stamped when the request that it answered went out: the device's value is no
+  // older than its last measurement before that and, for a gate, was read between the request and
+  // the reply. Stamping on arrival would add the time the reply waited for this thread to run (a
+  // busy machine), which shows a gate moving faster than it does. Per request, so a slow device
+  // earlier in the cycle does not shift later samples; `now_ns` is the cycle's start.
   const std::int64_t cycle_mono = mono_ns();
-  auto stamp = [&]() noexcept { return now_ns + (mono_ns() - cycle_mono); };
+  auto stamp = [&](std::int64_t sent) noexcept { return now_ns + (sent - cycle_mono); };
   // A hung loop: stop rewriting its last commands, the actuators' loss-of-signal stop follows.
   const bool loop_alive = cmds_.loop_alive(cfg_.loop_timeout_s);
   auto link_lost = [&](MbError e) {
@@ -164,7 +169,8 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
     }
     std::uint16_t r[4] = {0, 0, 0, 0};
     ++asked;
-    const MbError e = request(false, unit, 0, 4, r, h);
+    std::int64_t sent = 0;
+    const MbError e = request(false, unit, 0, 4, r, h, &sent);
     if (e != MbError::kOk) {
       if (link_lost(e)) break;
       continue;  // keep the last sample; it ages to uncertain and bad
@@ -172,7 +178,7 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
     ++answered;
     AtomicHealth::inc(h.ok);
     GateSample s;
-    const std::int64_t t_read = stamp();
+    const std::int64_t t_read = stamp(sent);
     s.opening_m = static_cast<double>(codec::get_f32(r, cfg_.word_order));
     s.stamp_ns = t_read;
     s.moving = (r[2] & codec::kStMoving) != 0;
@@ -204,7 +210,8 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
     AtomicHealth& h = sh_[us(p)];
     std::uint16_t r[4] = {0, 0, 0, 0};
     ++asked;
-    const MbError e = request(false, cfg_.sensor_unit[us(p)], 0, 4, r, h);
+    std::int64_t sent = 0;
+    const MbError e = request(false, cfg_.sensor_unit[us(p)], 0, 4, r, h, &sent);
     if (e != MbError::kOk) {
       if (link_lost(e)) break;
       continue;
@@ -212,7 +219,7 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
     ++answered;
     AtomicHealth::inc(h.ok);
     LevelSample s;
-    const std::int64_t t_read = stamp();
+    const std::int64_t t_read = stamp(sent);
     s.level_m = static_cast<double>(codec::get_f32(r, cfg_.word_order));
     s.stamp_ns = t_read;
     s.counter = r[3];

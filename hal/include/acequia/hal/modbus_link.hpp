@@ -93,7 +93,9 @@ class ModbusLink final : public LevelSource, public GateBackend {
     std::int64_t good_ns = 0;
   };
   // Returns kOk or the last error after the retries; counts into h.
-  MbError request(bool write, int unit, int addr, int n, std::uint16_t* regs, AtomicHealth& h);
+  // `sent_mono`: when the attempt that was answered went out (the device measured no earlier).
+  MbError request(bool write, int unit, int addr, int n, std::uint16_t* regs, AtomicHealth& h,
+                  std::int64_t* sent_mono = nullptr);
   void run();
 
   ModbusLinkConfig cfg_;

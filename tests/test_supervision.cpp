@@ -248,6 +248,62 @@ TEST(Supervision, OverspeedJudgedOverAWindow) {
   EXPECT_GT(run(rate, 1.5, -1.0, 120.0), 0.0);
 }
 
+// A loop that was itself held up (a stalled machine: 8 s without a tick, the missed ticks skipped)
+// finds its sensors' last samples old and marked bad by age on its first tick back, although no
+// device failed. That tick's sample is not used, but nothing latches; the next fresh sample is
+// used again. A sensor that really stays silent still latches after level_bad_after_s / stale_s.
+TEST(Supervision, AStalledLoopDoesNotLatchItsSensorsOnItsFirstTickBack) {
+  const control::PlantModel site = config::load_site(test::site_path());
+  const auto ns = [](double t) { return static_cast<std::int64_t>(std::llround(t * 1e9)) + 1; };
+  // new_counter: the I/O thread took a measurement just before the machine stalled (the sample is
+  // new to the loop but old by the time it is read: bad by age), or it had not (nothing new).
+  const auto run = [&](int min_ticks, bool new_counter) {
+    loop::SupervisorConfig cfg;
+    cfg.min_ticks_to_latch = min_ticks;
+    loop::Supervisor sv;
+    sv.init(site, cfg);
+    hal::InputFrame in;
+    in.levels[0] = {0.80, ns(0), 1, hal::Quality::kGood};
+    sv.start(in, ns(0));
+    hal::LevelSample smp = in.levels[0];
+    double t = 0.0;
+    for (int k = 1; k <= 10; ++k) {  // ten good ticks
+      t += 1.0;
+      smp = {0.80 + 1e-4 * k, ns(t), smp.counter + 1, hal::Quality::kGood};
+      EXPECT_TRUE(sv.check_level(0, smp, ns(t), 0.0));
+    }
+    t += 8.0;  // held up: more than level_bad_after_s and level_stale_s (5 s) without a tick
+    smp.quality = hal::Quality::kBad;  // the backend's quality by age
+    if (new_counter) ++smp.counter;
+    EXPECT_FALSE(sv.check_level(0, smp, ns(t), 0.0)) << "an old sample is not used";
+    const std::uint16_t after_stall = sv.level(0).latched;
+    t += 1.0;  // the I/O thread has read the sensor again
+    smp = {0.801, ns(t), smp.counter + 1, hal::Quality::kGood};
+    const bool used = sv.check_level(0, smp, ns(t), 0.0);
+    EXPECT_EQ(used, after_stall == 0);
+    // Then the sensor really goes silent: latched after 5 s, not before.
+    double latched_at = -1.0;
+    const double silent_from = t;
+    for (int k = 0; k < 10 && latched_at < 0.0; ++k) {
+      t += 1.0;
+      smp.quality = hal::Quality::kBad;
+      (void)sv.check_level(0, smp, ns(t), 0.0);
+      if (sv.level(0).latched != 0) latched_at = t - silent_from;
+    }
+    return std::make_pair(after_stall, latched_at);
+  };
+  for (const bool new_counter : {true, false}) {
+    const auto [stall_bits, latched_after] = run(3, new_counter);
+    EXPECT_EQ(stall_bits, 0) << "nothing latched on the first tick back; new counter " << new_counter;
+    EXPECT_GE(latched_after, 5.0);
+    EXPECT_LE(latched_after, 6.0 + 1e-9);
+  }
+  // One tick enough to latch (the judgement on elapsed time alone): the stall latches the sensor
+  // as device-bad or stale, and it stays out until an operator re-arms it.
+  EXPECT_EQ(run(1, true).first, loop::kLvlQuality);
+  EXPECT_EQ(run(1, false).first, loop::kLvlStale);
+}
+
 // The per-gate fail-safe preset: the gate goes to its preset opening at the rate limit.
 TEST(Supervision, PresetFaultAction) {
   loop::LoopConfig cfg;

@@ -80,11 +80,16 @@ bool Supervisor::check_level(int p, const hal::LevelSample& smp, std::int64_t no
   const LevelSupervision& c = cfg_.levels[idx(p)];
   const control::Pool& pool = site_->pools[idx(p)];
   s.active = 0;
+  // Time-based faults latch only once they have also been seen on min_ticks_to_latch ticks in a
+  // row: a loop that was itself held up (a stalled machine; its missed ticks are skipped) finds
+  // every sample old on its first tick back, although no device failed.
+  const int min_ticks = cfg_.min_ticks_to_latch;
   bool fresh = smp.counter != t.counter;
   if (fresh) {
     t.counter = smp.counter;
     t.fresh_ns = now_ns;
-  } else if (sec(now_ns - t.fresh_ns) > c.stale_s) {
+    t.stale_ticks = 0;
+  } else if (++t.stale_ticks >= min_ticks && sec(now_ns - t.fresh_ns) > c.stale_s) {
     s.active |= kLvlStale;
   }
   std::uint16_t reject = 0;
@@ -118,11 +123,13 @@ bool Supervisor::check_level(int p, const hal::LevelSample& smp, std::int64_t no
     }
   }
   if (reject != 0) t.reject_bits |= reject;
+  t.bad_ticks = usable ? 0 : t.bad_ticks + 1;
   if (usable) t.reject_bits = 0;
   s.age_s = sec(now_ns - t.good_ns);
-  // Latch: stale and stuck at once, rejected samples after bad_after_s in a row.
+  // Latch: stale and stuck at once, rejected samples after bad_after_s (and min_ticks) in a row.
   s.latched |= s.active & (kLvlStale | kLvlStuck);
-  if (!usable && s.age_s > c.bad_after_s) s.latched |= static_cast<std::uint16_t>(t.reject_bits & ~kLvlStale);
+  if (!usable && s.age_s > c.bad_after_s && t.bad_ticks >= min_ticks)
+    s.latched |= static_cast<std::uint16_t>(t.reject_bits & ~kLvlStale);
   s.quality = s.latched != 0 ? hal::Quality::kBad : (usable ? hal::Quality::kGood : hal::Quality::kUncertain);
   return usable && s.latched == 0;
 }
@@ -136,7 +143,7 @@ void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, 
   s.local = smp.local;
   if (smp.fault) s.latched |= kGateActuator;
   if (smp.quality == hal::Quality::kBad || !std::isfinite(smp.opening_m)) {
-    if (t.bad_since_ns < 0) t.bad_since_ns = now_ns;
+    if (t.bad_since_ns < 0) t.bad_since_ns = now_ns;  // counted from the first tick that saw it
     if (sec(now_ns - t.bad_since_ns) > cfg_.levels[0].bad_after_s) s.latched |= kGateStale;
     return;  // nothing to judge the motion on
   }
@@ -217,6 +224,7 @@ std::uint32_t Supervisor::rearm(const hal::InputFrame& in, std::int64_t now_ns) 
     t.stuck_ref_m = smp.level_m;
     t.travel_m = 0.0;
     t.reject_bits = 0;
+    t.stale_ticks = t.bad_ticks = 0;
     t.reported = 0;
     cleared |= 1U << p;
   }

@@ -55,6 +55,10 @@ struct SupervisorConfig {
   std::array<LevelSupervision, control::kMaxPools> levels{};
   std::array<GateSupervision, control::kMaxGates> gates{};
   int max_consecutive_overruns = 3;
+  // A level fault judged on time since the last good tick (stale, rejected for bad_after_s)
+  // latches only when it has also been seen on this many ticks in a row, so that a loop held up
+  // for longer than those times does not latch every sensor on its first tick back.
+  int min_ticks_to_latch = 3;
 };
 
 struct LevelState {
@@ -111,6 +115,7 @@ class Supervisor {
     std::int64_t fresh_ns = 0, good_ns = 0, stuck_since_ns = 0;
     double stuck_ref_m = 0.0, travel_m = 0.0;
     std::uint16_t reject_bits = 0, reported = 0;
+    int stale_ticks = 0, bad_ticks = 0;  // ticks in a row without a new / a usable sample
   };
   struct GateTrack {
     double last_pos_m = 0.0, last_target_m = 0.0, min_err_m = 0.0, stall_ref_m = 0.0;

@@ -45,6 +45,10 @@ namespace {
 double sec(std::int64_t ns) {
   return static_cast<double>(ns) * 1e-9;
 }
+// When a gate sample was measured: the device's stamp when it gives one, else the loop's tick.
+std::int64_t measured_at(const hal::GateSample& s, std::int64_t now_ns) {
+  return s.stamp_ns > 0 ? s.stamp_ns : now_ns;
+}
 }  // namespace
 
 void Supervisor::init(const control::PlantModel& site, const SupervisorConfig& cfg) noexcept {
@@ -67,9 +71,9 @@ void Supervisor::start(const hal::InputFrame& in, std::int64_t now_ns) noexcept 
     gs_[idx(g)] = GateState{};
     GateTrack& t = gt_[idx(g)];
     t = GateTrack{};
-    t.last_pos_m = t.last_target_m = t.stall_ref_m = t.speed_ref_m = in.gates[idx(g)].opening_m;
+    t.last_pos_m = t.last_target_m = t.stall_ref_m = in.gates[idx(g)].opening_m;
     t.last_ns = t.stall_since_ns = now_ns;
-    t.speed_ref_ns = in.gates[idx(g)].stamp_ns > 0 ? in.gates[idx(g)].stamp_ns : now_ns;
+    t.restart_speed_window(in.gates[idx(g)].opening_m, measured_at(in.gates[idx(g)], now_ns));
   }
 }
 
@@ -154,7 +158,7 @@ void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, 
   // amount (its own update period, the bus), so two close samples can show a normal gate moving at
   // several times its rate. Over the window a timing error of up to (factor - 1) x window is
   // tolerated; a jump larger than factor x rate x window is caught on the sample that shows it.
-  const std::int64_t at_ns = smp.stamp_ns > 0 ? smp.stamp_ns : now_ns;
+  const std::int64_t at_ns = measured_at(smp, now_ns);
   // What the gate is supposed to do: go to the target if enabled, stand still otherwise.
   const double goal = enabled ? target_m : (t.was_enabled ? t.last_pos_m : t.last_target_m);
   if (!s.local) {
@@ -162,13 +166,9 @@ void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, 
     if (elapsed >= 0.0) {
       const double limit = c.overspeed_factor * gate.max_rate_m_s * std::max(elapsed, c.overspeed_window_s);
       if (std::abs(pos - t.speed_ref_m) > limit + 1e-4) s.latched |= kGateOverspeed;
-      if (elapsed >= c.overspeed_window_s) {
-        t.speed_ref_m = pos;
-        t.speed_ref_ns = at_ns;
-      }
+      if (elapsed >= c.overspeed_window_s) t.restart_speed_window(pos, at_ns);
     } else {
-      t.speed_ref_m = pos;  // the stamps went backwards (a device restarted): start a new window
-      t.speed_ref_ns = at_ns;
+      t.restart_speed_window(pos, at_ns);  // the stamps went backwards (a device restarted)
     }
     const double err = std::abs(pos - goal);
     if (std::abs(goal - t.last_target_m) > 1e-9 || enabled != t.was_enabled) t.min_err_m = err;
@@ -190,8 +190,7 @@ void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, 
     t.min_err_m = 0.0;
     t.stall_ref_m = pos;
     t.stall_since_ns = now_ns;
-    t.speed_ref_m = pos;  // moved by hand: judged again from where it is when it comes back
-    t.speed_ref_ns = at_ns;
+    t.restart_speed_window(pos, at_ns);  // moved by hand: judged from where it is when back
   }
   t.last_pos_m = pos;
   t.last_target_m = goal;
@@ -236,11 +235,11 @@ std::uint32_t Supervisor::rearm(const hal::InputFrame& in, std::int64_t now_ns) 
     if (smp.fault || smp.quality == hal::Quality::kBad || !std::isfinite(smp.opening_m)) continue;
     s.latched = 0;
     s.acked = false;
-    t.last_pos_m = t.last_target_m = t.stall_ref_m = t.speed_ref_m = smp.opening_m;
+    t.last_pos_m = t.last_target_m = t.stall_ref_m = smp.opening_m;
     t.min_err_m = 0.0;
     t.was_enabled = false;
     t.stall_since_ns = t.last_ns = now_ns;
-    t.speed_ref_ns = smp.stamp_ns > 0 ? smp.stamp_ns : now_ns;
+    t.restart_speed_window(smp.opening_m, measured_at(smp, now_ns));
     t.reported = 0;
     cleared |= 1U << (16 + g);
   }

@@ -122,6 +122,10 @@ class Supervisor {
     std::int64_t last_ns = 0, stall_since_ns = 0, bad_since_ns = -1;
     double speed_ref_m = 0.0;       // where the current speed window started ...
     std::int64_t speed_ref_ns = 0;  // ... and when (device stamp, else loop time)
+    void restart_speed_window(double pos_m, std::int64_t at_ns) noexcept {
+      speed_ref_m = pos_m;
+      speed_ref_ns = at_ns;
+    }
     bool was_enabled = false;
     std::uint16_t reported = 0;
   };

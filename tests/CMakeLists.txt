@@ -1,7 +1,8 @@
 find_package(GTest REQUIRED)
 include(GoogleTest)
 
-set(ACEQUIA_REFERENCE_DIR "${CMAKE_SOURCE_DIR}/../shared/reference" CACHE PATH "independent reference data")
+# Independent reference data, kept in the repository (tests/data/README.md says where it came from).
+set(ACEQUIA_REFERENCE_DIR "${CMAKE_SOURCE_DIR}/tests/data")
 set(ACEQUIA_SITE_DIR "${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc")
 
 function(acequia_test name)

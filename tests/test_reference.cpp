@@ -1,4 +1,4 @@
-// The plant model and its discretisation against independent reference data (../shared/reference):
+// The plant model and its discretisation against independent reference data (tests/data, see its README):
 // open-loop unit steps on a 1 s grid, the sampled response to a test sequence at Ts = 10 s, and the
 // exact sampled transfer functions. Tolerance 1e-9, as the reference asks.
 #include <gtest/gtest.h>

@@ -29,7 +29,6 @@ find_package(fmt REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(TOMLPP REQUIRED IMPORTED_TARGET tomlplusplus)
 find_package(CLI11 CONFIG REQUIRED)
-find_package(OpenSSL REQUIRED)
 find_package(NLopt REQUIRED)
 
 add_compile_definitions(ACEQUIA_VERSION_STRING="${PROJECT_VERSION}")

@@ -8,6 +8,7 @@
 #include <map>
 #include <memory>
 
+#include "acequia/config/design_file.hpp"
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/control/controller.hpp"
@@ -16,7 +17,7 @@
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_link.hpp"
 #include "acequia/loop/control_loop.hpp"
-#include "acequia/loop/sim_runner.hpp"
+#include "acequia/sim/runner.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 
 using namespace acequia;
@@ -104,10 +105,10 @@ BENCHMARK(BM_GpcMove_NaiveOnlineSolve);
 // Simulation speed: one hour of S1 (fine step 0.1 s, sensor tick 1 s, GPC every 10 s) per iteration.
 static void BM_SimulateOneHour(benchmark::State& st) {
   World& w = world();
-  config::Scenario sc = config::load_scenario(kSite + "/scenarios/s1_pool1_step.toml");
+  sim::Scenario sc = sim::load_scenario(kSite + "/scenarios/s1_pool1_step.toml");
   sc.duration_s = 3600.0;
   for (auto _ : st) {
-    auto r = loop::run_scenario(w.site, *w.gains, sc, control::Law::kGpcGpi, false);
+    auto r = sim::run_scenario(w.site, *w.gains, sc, control::Law::kGpcGpi, false);
     benchmark::DoNotOptimize(r.metrics);
   }
   st.counters["x_real_time"] =

@@ -1,6 +1,8 @@
+# Runtime maths (what the loop executes from the gains, and the layout the gains loader checks).
 add_library(acequia_control
   src/discretize.cpp
   src/chain_sim.cpp
+  src/state_layout.cpp
   src/controller.cpp
   src/metrics.cpp)
 target_include_directories(acequia_control PUBLIC include)
@@ -9,7 +11,8 @@ target_link_libraries(acequia_control PUBLIC Eigen3::Eigen fmt::fmt PRIVATE aceq
 # never stack variables, so Eigen's guard against big stack objects is raised accordingly.
 target_compile_definitions(acequia_control PUBLIC EIGEN_STACK_ALLOCATION_LIMIT=2097152)
 
-# Offline design: allocates, uses dynamic Eigen and NLopt; never linked into the loop's code path.
+# Offline design: allocates, uses dynamic Eigen and NLopt. Never linked into the deployed firmware
+# (tests/link_boundary.py checks the acequia binary for it).
 add_library(acequia_design src/design.cpp)
 target_include_directories(acequia_design PUBLIC include)
 target_link_libraries(acequia_design PUBLIC acequia_control Eigen3::Eigen PRIVATE NLopt::nlopt acequia_warnings)

@@ -1,18 +1,37 @@
-add_library(acequia_config config/src/toml_util.cpp config/src/site.cpp config/src/gains_file.cpp)
-target_include_directories(acequia_config PUBLIC config/include)
-target_link_libraries(acequia_config PUBLIC acequia_control acequia_design acequia_sim_hal PkgConfig::TOMLPP
-  PRIVATE fmt::fmt OpenSSL::Crypto acequia_warnings)
+pkg_check_modules(LIBMD REQUIRED IMPORTED_TARGET libmd)
 
-add_library(acequia_loop loop/src/control_loop.cpp loop/src/supervisor.cpp loop/src/sim_runner.cpp)
+# Link boundaries (docs/ARCHITECTURE.md, "Parts and dependencies"):
+#  acequia_site          site and gains files, strict TOML, sha256 -- everyone
+#  acequia_design_files  the controller-design settings file -- offline (with acequia_design)
+#  acequia_loop          the control loop and supervisor -- runtime (no files, no simulator)
+#  acequia_scenario      scenario files -- the simulated canal's side (simulator, firmware's sim HAL, rig)
+#  acequia_simrun        the virtual-time scenario runner -- acequia-sim, tests, benchmarks
+# The deployed firmware links runtime control + HAL + loop + runtime (+ the selectable sim HAL and
+# its scenario files), never the designer, the identifier or NLopt.
+add_library(acequia_site config/src/toml_util.cpp config/src/site.cpp config/src/gains_file.cpp)
+target_include_directories(acequia_site PUBLIC config/include)
+target_link_libraries(acequia_site PUBLIC acequia_control PkgConfig::TOMLPP
+  PRIVATE fmt::fmt PkgConfig::LIBMD acequia_warnings)
+
+add_library(acequia_design_files config/src/design_file.cpp)
+target_link_libraries(acequia_design_files PUBLIC acequia_site acequia_design PRIVATE fmt::fmt acequia_warnings)
+
+add_library(acequia_loop loop/src/control_loop.cpp loop/src/supervisor.cpp)
 target_include_directories(acequia_loop PUBLIC loop/include)
-target_link_libraries(acequia_loop PUBLIC acequia_control acequia_hal acequia_sim_hal acequia_config
-  PRIVATE fmt::fmt acequia_warnings)
+target_link_libraries(acequia_loop PUBLIC acequia_control acequia_hal PRIVATE fmt::fmt acequia_warnings)
+
+add_library(acequia_scenario sim/src/scenario.cpp)
+target_include_directories(acequia_scenario PUBLIC sim/include)
+target_link_libraries(acequia_scenario PUBLIC acequia_site acequia_sim_hal PRIVATE fmt::fmt acequia_warnings)
+
+add_library(acequia_simrun sim/src/runner.cpp)
+target_link_libraries(acequia_simrun PUBLIC acequia_scenario acequia_loop PRIVATE fmt::fmt acequia_warnings)
 
 add_executable(acequia-design apps/acequia_design.cpp)
-target_link_libraries(acequia-design PRIVATE acequia_design acequia_config CLI11::CLI11 fmt::fmt acequia_warnings)
+target_link_libraries(acequia-design PRIVATE acequia_design_files CLI11::CLI11 fmt::fmt acequia_warnings)
 
 add_executable(acequia-sim apps/acequia_sim.cpp)
-target_link_libraries(acequia-sim PRIVATE acequia_loop acequia_config CLI11::CLI11 fmt::fmt acequia_warnings)
+target_link_libraries(acequia-sim PRIVATE acequia_simrun CLI11::CLI11 fmt::fmt acequia_warnings)
 
 install(TARGETS acequia-design acequia-sim RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 
@@ -23,7 +42,7 @@ find_package(Threads REQUIRED)
 add_library(acequia_runtime runtime/src/box_config.cpp runtime/src/state_file.cpp runtime/src/rt.cpp
   runtime/src/services.cpp runtime/src/schedule.cpp runtime/src/scada.cpp runtime/src/field_setup.cpp)
 target_include_directories(acequia_runtime PUBLIC runtime/include)
-target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_config spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
+target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_site acequia_scenario spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
   PRIVATE fmt::fmt PkgConfig::MODBUS acequia_warnings)
 
 add_executable(acequia apps/acequia.cpp)

@@ -4,7 +4,7 @@ set -euo pipefail
 PKGS=(
   build-essential cmake ninja-build pkg-config git
   libeigen3-dev libspdlog-dev libfmt-dev libmodbus-dev libtomlplusplus-dev libcli11-dev
-  libsystemd-dev libssl-dev libnlopt-cxx-dev libnlopt-dev
+  libsystemd-dev libmd-dev libnlopt-cxx-dev libnlopt-dev
   libgtest-dev libgmock-dev libbenchmark-dev
   gnuplot-nox clang-format faketime rt-tests python3
   mbpoll python3-pymodbus python3-serial python3-serial-asyncio can-utils socat

@@ -6,6 +6,6 @@ target_link_libraries(acequia_sim_hal PUBLIC acequia_hal acequia_control PRIVATE
 pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
 find_package(Threads REQUIRED)
 add_executable(acequia-rig rig/acequia_rig.cpp rig/rig_devices.cpp)
-target_link_libraries(acequia-rig PRIVATE acequia_sim_hal acequia_hal acequia_config CLI11::CLI11 fmt::fmt
+target_link_libraries(acequia-rig PRIVATE acequia_sim_hal acequia_hal acequia_scenario CLI11::CLI11 fmt::fmt
   PkgConfig::MODBUS Threads::Threads acequia_warnings)
 install(TARGETS acequia-rig RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

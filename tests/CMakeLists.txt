@@ -7,7 +7,7 @@ set(ACEQUIA_SITE_DIR "${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc")
 
 function(acequia_test name)
   add_executable(${name} ${ARGN})
-  target_link_libraries(${name} PRIVATE acequia_loop acequia_design acequia_config GTest::gtest GTest::gtest_main fmt::fmt)
+  target_link_libraries(${name} PRIVATE acequia_simrun acequia_design_files GTest::gtest GTest::gtest_main fmt::fmt)
   target_compile_definitions(${name} PRIVATE ACEQUIA_REFERENCE_DIR="${ACEQUIA_REFERENCE_DIR}"
                                              ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60)
@@ -24,7 +24,7 @@ acequia_test(test_codec test_codec.cpp)
 
 # The allocation counter replaces operator new/malloc for its whole binary: its own executable.
 add_executable(test_no_alloc test_no_alloc.cpp)
-target_link_libraries(test_no_alloc PRIVATE acequia_loop acequia_config GTest::gtest fmt::fmt)
+target_link_libraries(test_no_alloc PRIVATE acequia_simrun GTest::gtest fmt::fmt)
 target_compile_definitions(test_no_alloc PRIVATE ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
 add_test(NAME no_alloc_after_init COMMAND test_no_alloc)
 
@@ -155,3 +155,9 @@ if(ACEQUIA_BUILD_BENCH)
   set_tests_properties(bench_hal_cycle_runs PROPERTIES LABELS "hil" TIMEOUT 300 RUN_SERIAL TRUE
                        PASS_REGULAR_EXPRESSION "50 cycles, 0 errors.*500 round trips, 0 without echo")
 endif()
+
+# The deployed firmware links only what it runs (no designer, NLopt, identifier, scenario runner or
+# libcrypto); package_test.py runs the same check on the installed, stripped binary.
+add_test(NAME link_boundary COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/link_boundary.py
+         $<TARGET_FILE:acequia>)
+set_tests_properties(link_boundary PROPERTIES PASS_REGULAR_EXPRESSION "libraries, symbols, strings clean")

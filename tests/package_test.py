@@ -5,6 +5,7 @@ installed binary: `check` against the installed default config (and an invalid o
 installed unit's command line under a fake NOTIFY_SOCKET with WATCHDOG_USEC."""
 import glob
 import os
+import sys
 import re
 import shutil
 import signal
@@ -102,6 +103,12 @@ class Package(unittest.TestCase):
         with open(p, "w") as f:
             f.write(text + extra)
         return p
+
+    def test_installed_firmware_links_only_what_it_runs(self):
+        acequia = os.path.join(self.root, "usr/bin/acequia")
+        r = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "link_boundary.py"), acequia],
+                           capture_output=True, text=True, timeout=60)
+        self.assertEqual(r.returncode, 0, r.stdout + r.stderr)
 
     def test_installed_binary_checks_the_installed_config(self):
         acequia = os.path.join(self.root, "usr/bin/acequia")

@@ -6,11 +6,12 @@
 #include <filesystem>
 #include <fstream>
 
+#include "acequia/config/design_file.hpp"
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
 #include "acequia/control/design.hpp"
-#include "acequia/loop/sim_runner.hpp"
+#include "acequia/sim/runner.hpp"
 
 using namespace acequia;
 namespace fs = std::filesystem;
@@ -79,9 +80,9 @@ TEST(Chain, FivePoolsFromTomlOnly) {
   config::write_gains(dir() + "/gains.toml", *gains);
   const auto loaded = config::load_gains(dir() + "/gains.toml", site);
   EXPECT_EQ(loaded->n_rows, 5 * 20);
-  const auto sc = config::load_scenario(dir() + "/step.toml");
+  const auto sc = sim::load_scenario(dir() + "/step.toml");
   for (auto law : {control::Law::kGpcGpi, control::Law::kPi}) {
-    const auto r = loop::run_scenario(site, *loaded, sc, law, false);
+    const auto r = sim::run_scenario(site, *loaded, sc, law, false);
     EXPECT_LT(r.metrics[2].settling_2pct_s, 1800.0) << control::law_name(law);
     for (int p = 0; p < n; ++p)
       EXPECT_LT(r.final_abs_dev_m[static_cast<std::size_t>(p)], 0.001) << "pool " << p + 1;

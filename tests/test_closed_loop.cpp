@@ -7,7 +7,7 @@
 
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
-#include "acequia/loop/sim_runner.hpp"
+#include "acequia/sim/runner.hpp"
 #include "test_util.hpp"
 
 using namespace acequia;
@@ -23,11 +23,11 @@ Fixture& fx() {
   static Fixture f;
   return f;
 }
-loop::RunResult run(const char* scenario, Law law, bool paper = false, bool trace = false) {
-  const auto sc = config::load_scenario(test::site_file(std::string("scenarios/") + scenario));
-  return loop::run_scenario(fx().site, paper ? *fx().paper : *fx().tuned, sc, law, trace);
+sim::RunResult run(const char* scenario, Law law, bool paper = false, bool trace = false) {
+  const auto sc = sim::load_scenario(test::site_file(std::string("scenarios/") + scenario));
+  return sim::run_scenario(fx().site, paper ? *fx().paper : *fx().tuned, sc, law, trace);
 }
-void print(const loop::RunResult& r) {
+void print(const sim::RunResult& r) {
   for (int p = 0; p < r.n_pools; ++p) {
     const auto& m = r.metrics[static_cast<std::size_t>(p)];
     std::printf(
@@ -38,7 +38,7 @@ void print(const loop::RunResult& r) {
   }
 }
 // Every run: the gates never travel faster than 1.5 cm per 10 s nor beyond +-0.25 m.
-void expect_limits(const loop::RunResult& r) {
+void expect_limits(const sim::RunResult& r) {
   for (int g = 0; g < r.n_gates; ++g) {
     EXPECT_LE(r.max_gate_speed_m_s[static_cast<std::size_t>(g)], 0.0015 + 1e-12)
         << r.scenario << " gate " << g + 1;

@@ -5,6 +5,7 @@
 #include <map>
 #include <memory>
 
+#include "acequia/config/design_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/control/chain_sim.hpp"
 #include "acequia/control/controller.hpp"

@@ -7,9 +7,11 @@
 #include <fstream>
 #include <regex>
 
+#include "acequia/config/design_file.hpp"
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
+#include "acequia/sim/scenario.hpp"
 #include "test_util.hpp"
 
 using namespace acequia;
@@ -157,8 +159,8 @@ TEST(Scenario, ShippedScenariosLoadAndFitTheSite) {
   const auto site = config::load_site(test::site_path());
   int n = 0;
   for (const auto& e : fs::directory_iterator(test::site_file("scenarios"))) {
-    const auto sc = config::load_scenario(e.path().string());
-    EXPECT_NO_THROW(config::check_scenario(sc, site)) << e.path();
+    const auto sc = sim::load_scenario(e.path().string());
+    EXPECT_NO_THROW(sim::check_scenario(sc, site)) << e.path();
     EXPECT_FALSE(sc.site_path.empty());
     ++n;
   }
@@ -169,14 +171,14 @@ TEST(Scenario, BadScenariosRefused) {
   const auto site = config::load_site(test::site_path());
   const std::string base = slurp(test::site_file("scenarios/s1_pool1_step.toml"));
   const std::string p1 = write_tmp("sc_kind.toml", replace_once(base, "setpoint_step", "flood"));
-  expect_refused([&] { config::load_scenario(p1); }, {"events[0].kind", "unknown event kind 'flood'"});
+  expect_refused([&] { sim::load_scenario(p1); }, {"events[0].kind", "unknown event kind 'flood'"});
   const std::string p2 = write_tmp("sc_time.toml", replace_once(base, "t_s = 60.0", "t_s = 99999.0"));
-  expect_refused([&] { config::load_scenario(p2); }, {"events[0].t_s", "must be within"});
+  expect_refused([&] { sim::load_scenario(p2); }, {"events[0].t_s", "must be within"});
   const std::string p3 = write_tmp("sc_pool.toml", replace_once(base, "pool = 1", "pool = 9"));
-  const auto sc = config::load_scenario(p3);
-  expect_refused([&] { config::check_scenario(sc, site); }, {"pool 9 does not exist"});
+  const auto sc = sim::load_scenario(p3);
+  expect_refused([&] { sim::check_scenario(sc, site); }, {"pool 9 does not exist"});
   const std::string p4 = write_tmp("sc_dur.toml", replace_once(base, "duration_s = 1800", "duration_s = -5"));
-  expect_refused([&] { config::load_scenario(p4); }, {"scenario.duration_s"});
+  expect_refused([&] { sim::load_scenario(p4); }, {"scenario.duration_s"});
 }
 
 // ---- gains file ----

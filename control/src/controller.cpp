@@ -236,4 +236,13 @@ void Controller::on_control(const double* w, const GateDirective* dir, double* u
   }
 }
 
+bool parse_law(const std::string& s, Law* law) noexcept {
+  for (auto l : {Law::kGpcGpi, Law::kGpc, Law::kPi, Law::kHold})
+    if (s == law_name(l)) {
+      *law = l;
+      return true;
+    }
+  return false;
+}
+
 }  // namespace acequia::control

@@ -9,6 +9,7 @@
 
 #include "acequia/control/chain_sim.hpp"
 #include "acequia/control/discretize.hpp"
+#include "acequia/control/state_layout.hpp"
 
 namespace acequia::control {
 namespace {
@@ -26,58 +27,38 @@ constexpr double kPiMaxRadius = 0.99;
 
 TsModel build_ts_model(const PlantModel& m, double ts_s) {
   TsModel tm;
-  struct E {
-    ZohElement z;
-    int pool, gate, group;
-    double a;
-  };
-  std::vector<E> els;
-  // Elements of one pool that share a pole share one state (x = sum of c_e x_e): two integrators
-  // feeding one level are one integrator as far as the level is concerned, and merging them keeps
-  // the realisation minimal (no unobservable modes at 1 in the closed loop).
-  std::vector<std::pair<int, double>> groups;  // (pool, a)
-  for (int p = 0; p < m.n_pools; ++p) {
-    const Pool& pool = m.pools[us(p)];
-    for (int i = 0; i < pool.n_elements; ++i) {
-      const Element& e = pool.elements[us(i)];
-      int gi = -1;
-      for (std::size_t k = 0; k < groups.size(); ++k)
-        if (groups[k].first == p && groups[k].second == e.a) gi = static_cast<int>(k);
-      if (gi < 0) {
-        gi = static_cast<int>(groups.size());
-        groups.emplace_back(p, e.a);
-      }
-      els.push_back(E{discretize(e, ts_s), p, e.gate, gi, e.a});
-      tm.element_group.push_back(gi);
-      tm.element_coef.push_back(els.back().z.c);
-    }
+  StateLayout L;
+  std::string over;
+  (void)state_layout(m, ts_s, &L, &over);  // capacity is the caller's concern (design() checks it)
+  tm.n_elements = L.n_elements;
+  tm.n_groups = L.n_groups;
+  for (int e = 0; e < L.n_elements; ++e) {
+    tm.element_group.push_back(L.element_group[us(e)]);
+    tm.element_coef.push_back(L.element_coef[us(e)]);
   }
-  tm.n_elements = static_cast<int>(els.size());
-  tm.n_groups = static_cast<int>(groups.size());
-  tm.hist_len.assign(us(m.n_gates), 1);
-  for (const E& e : els) tm.hist_len[us(e.gate)] = std::max(tm.hist_len[us(e.gate)], e.z.max_lag());
-  int n = tm.n_groups;
-  tm.offset.resize(us(m.n_gates));
   for (int g = 0; g < m.n_gates; ++g) {
-    tm.offset[us(g)] = n;
-    n += tm.hist_len[us(g)];
+    tm.hist_len.push_back(L.hist_len[us(g)]);
+    tm.offset.push_back(L.offset[us(g)]);
   }
+  const int n = L.n_states;
   tm.A = Eigen::MatrixXd::Zero(n, n);
   tm.B = Eigen::MatrixXd::Zero(n, m.n_gates);
   tm.C = Eigen::MatrixXd::Zero(m.n_pools, n);
   auto hist = [&](int g, int lag) { return ix(tm.offset[us(g)] + lag - 1); };  // u_g(k - lag)
   for (int k = 0; k < tm.n_groups; ++k) {
-    tm.A(k, k) = std::exp(-groups[us(k)].second * ts_s);
-    tm.C(groups[us(k)].first, k) = 1.0;
+    tm.A(k, k) = std::exp(-L.group_pole[us(k)] * ts_s);
+    tm.C(L.group_pool[us(k)], k) = 1.0;
   }
-  for (const E& e : els) {
-    const Eigen::Index s = e.group;
-    tm.A(s, hist(e.gate, e.z.d + 1)) += e.z.c * e.z.gamma1;
-    if (e.z.d == 0)
-      tm.B(s, e.gate) += e.z.c * e.z.gamma2;
+  for (int k = 0; k < L.n_elements; ++k) {
+    const ZohElement& z = L.zoh[us(k)];
+    const int gate = L.element_gate[us(k)];
+    const Eigen::Index s = L.element_group[us(k)];
+    tm.A(s, hist(gate, z.d + 1)) += z.c * z.gamma1;
+    if (z.d == 0)
+      tm.B(s, gate) += z.c * z.gamma2;
     else
-      tm.A(s, hist(e.gate, e.z.d)) += e.z.c * e.z.gamma2;
-    if (e.z.b0 != 0.0) tm.C(e.pool, hist(e.gate, e.z.ft_lag())) += e.z.b0;
+      tm.A(s, hist(gate, z.d)) += z.c * z.gamma2;
+    if (z.b0 != 0.0) tm.C(L.element_pool[us(k)], hist(gate, z.ft_lag())) += z.b0;
   }
   for (int g = 0; g < m.n_gates; ++g) {
     tm.B(hist(g, 1), g) = 1.0;

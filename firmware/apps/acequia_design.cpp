@@ -5,6 +5,7 @@
 
 #include <cstdio>
 
+#include "acequia/config/design_file.hpp"
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"

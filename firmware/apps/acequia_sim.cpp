@@ -12,7 +12,7 @@
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
-#include "acequia/loop/sim_runner.hpp"
+#include "acequia/sim/runner.hpp"
 
 using namespace acequia;
 namespace fs = std::filesystem;
@@ -28,7 +28,7 @@ std::string fmt_or_empty(double v, bool show) {
   return fmt::format("{:.6g}", v);
 }
 
-void write_metrics(const std::string& path, const std::vector<loop::RunResult>& runs) {
+void write_metrics(const std::string& path, const std::vector<sim::RunResult>& runs) {
   std::ofstream f(path);
   f << "scenario,controller,pool,settling_2pct_s,settling_5pct_s,overshoot_pct,max_abs_dev_m,iae,itse,max_"
        "abs_du_m,"
@@ -44,7 +44,7 @@ void write_metrics(const std::string& path, const std::vector<loop::RunResult>& 
     }
 }
 
-void write_trace(const std::string& path, const std::vector<loop::RunResult>& runs, const control::Gains& g) {
+void write_trace(const std::string& path, const std::vector<sim::RunResult>& runs, const control::Gains& g) {
   std::ofstream f(path);
   f << "controller,t_s";
   const int np = runs.front().n_pools;
@@ -65,8 +65,8 @@ void write_trace(const std::string& path, const std::vector<loop::RunResult>& ru
 }
 
 // One panel per pool (level and setpoint) and per gate (opening), every controller on the same axes.
-bool write_plot(const fs::path& dir, const std::vector<loop::RunResult>& runs,
-                const control::PlantModel& site, const control::Gains& g, const std::string& title) {
+bool write_plot(const fs::path& dir, const std::vector<sim::RunResult>& runs, const control::PlantModel& site,
+                const control::Gains& g, const std::string& title) {
   const int np = site.n_pools;
   std::ofstream f(dir / "plot.gp");
   f << "set terminal pngcairo size 1400," << 300 * np << " font 'sans,10'\n";
@@ -128,7 +128,7 @@ int main(int argc, char** argv) {
   CLI11_PARSE(app, argc, argv);
 
   try {
-    const config::Scenario sc = config::load_scenario(scenario_path);
+    const sim::Scenario sc = sim::load_scenario(scenario_path);
     if (site_path.empty()) site_path = sc.site_path;
     if (site_path.empty())
       throw config::ConfigError(scenario_path + ": scenario.site is not set; pass --site");
@@ -140,7 +140,7 @@ int main(int argc, char** argv) {
       laws = {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi};
     } else {
       control::Law l;
-      if (!loop::parse_law(controller, &l) || l == control::Law::kHold)
+      if (!control::parse_law(controller, &l) || l == control::Law::kHold)
         throw config::ConfigError(
             fmt::format("--controller: '{}' is not one of gpc-gpi, gpc, pi, all", controller));
       laws = {l};
@@ -151,10 +151,10 @@ int main(int argc, char** argv) {
     if (sc.gain_scale != 1.0 || sc.delay_scale != 1.0)
       fmt::print("  plant perturbed: gains x{}, delays x{} against the design model\n", sc.gain_scale,
                  sc.delay_scale);
-    std::vector<loop::RunResult> runs;
+    std::vector<sim::RunResult> runs;
     for (auto l : laws) {
       fmt::print("  running {} over {:.0f} s of virtual time ...\n", control::law_name(l), sc.duration_s);
-      runs.push_back(loop::run_scenario(site, *gains, sc, l, true));
+      runs.push_back(sim::run_scenario(site, *gains, sc, l, true));
     }
     write_trace((fs::path(out_dir) / "trace.csv").string(), runs, *gains);
     write_metrics((fs::path(out_dir) / "metrics.csv").string(), runs);

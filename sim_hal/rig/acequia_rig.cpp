@@ -49,6 +49,7 @@
 #include "acequia/config/toml_util.hpp"
 #include "acequia/hal/can_bus.hpp"
 #include "acequia/hal/codec.hpp"
+#include "acequia/sim/scenario.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 #include "rig_devices.hpp"
 
@@ -1102,15 +1103,15 @@ int main(int argc, char** argv) {
   sim_hal::SimSettings ss;
   control::PlantModel plant;
   try {
-    std::optional<config::Scenario> sc;
-    if (!o.scenario_path.empty()) sc = config::load_scenario(o.scenario_path);
+    std::optional<sim::Scenario> sc;
+    if (!o.scenario_path.empty()) sc = sim::load_scenario(o.scenario_path);
     std::string site_path = o.site_path;
     if (site_path.empty() && sc) site_path = sc->site_path;
     if (site_path.empty()) return bad("--site is required (or a scenario that names its site)");
     rig.site = config::load_site(site_path);
     plant = rig.site;
     if (sc) {
-      config::check_scenario(*sc, rig.site);
+      sim::check_scenario(*sc, rig.site);
       plant = control::perturbed(rig.site, sc->gain_scale, sc->delay_scale);
       ss = sc->sim;
       events = sc->plant_events;

@@ -1,7 +1,7 @@
 #include "acequia/config/gains_file.hpp"
 
 #include <fmt/format.h>
-#include <openssl/evp.h>
+#include <sha2.h>
 
 #include <cmath>
 #include <cstdio>
@@ -10,8 +10,8 @@
 
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
-#include "acequia/control/design.hpp"
 #include "acequia/control/discretize.hpp"
+#include "acequia/control/state_layout.hpp"
 
 namespace acequia::config {
 namespace {
@@ -49,11 +49,9 @@ std::string mat(const M& m, int rows, int cols) {
 }  // namespace
 
 std::string sha256_hex(const std::string& data) {
-  unsigned char md[EVP_MAX_MD_SIZE];
-  unsigned int len = 0;
-  EVP_Digest(data.data(), data.size(), md, &len, EVP_sha256(), nullptr);
-  std::string hex;
-  for (unsigned int i = 0; i < len; ++i) hex += fmt::format("{:02x}", md[i]);
+  // libmd (47 kB) rather than libcrypto (4.6 MB, locked whole into memory by mlockall) for one hash.
+  char hex[SHA256_DIGEST_STRING_LENGTH];
+  SHA256Data(reinterpret_cast<const std::uint8_t*>(data.data()), data.size(), hex);
   return hex;
 }
 
@@ -184,7 +182,9 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
     bad("dimensions.sensor_period_s",
         fmt::format("must divide ts_s = {} exactly, got {}", g->ts_s, g->sensor_period_s));
   // The state layout follows from the site discretised at Ts: recompute and compare.
-  const control::TsModel tm = control::build_ts_model(site, g->ts_s);
+  control::StateLayout tm;
+  std::string over;
+  const bool fits = control::state_layout(site, g->ts_s, &tm, &over);
   const auto hist = r.integers(dm, "history_len", "dimensions");
   if (static_cast<int>(hist.size()) != g->n_gates)
     bad("dimensions.history_len", fmt::format("must have {} entries, got {}", g->n_gates, hist.size()));
@@ -193,7 +193,7 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
       bad(fmt::format("dimensions.history_len[{}]", gi),
           fmt::format("is {}, the site at ts_s = {} needs {}", hist[us(gi)], g->ts_s, tm.hist_len[us(gi)]));
     if (tm.hist_len[us(gi)] > control::kMaxHistoryTs)
-      bad(fmt::format("dimensions.history_len[{}]", gi), "exceeds this build's capacity");
+      bad(fmt::format("dimensions.history_len[{}]", gi), "exceeds this build's capacity: " + over);
     g->history_len[us(gi)] = tm.hist_len[us(gi)];
   }
   g->n_groups = static_cast<int>(r.integer(dm, "n_groups", "dimensions"));
@@ -217,7 +217,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
       g->element_coef[us(e)] = ec[us(e)];
     }
   }
-  const int n_states = static_cast<int>(tm.A.rows());
+  if (!fits) bad("dimensions.n_states", "the site does not fit this build: " + over);
+  const int n_states = tm.n_states;
   g->n_states = static_cast<int>(r.integer(dm, "n_states", "dimensions"));
   if (g->n_states != n_states)
     bad("dimensions.n_states",

@@ -2,10 +2,16 @@
 
 #include <fmt/format.h>
 
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <filesystem>
-#include <fstream>
-#include <sstream>
 
 namespace acequia::config {
 
@@ -14,12 +20,45 @@ std::string join_key(const std::string& where, std::string_view key) {
   return where + "." + std::string(key);
 }
 
-std::string read_file(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) throw ConfigError(fmt::format("{}: cannot open file", path));
-  std::ostringstream ss;
-  ss << f.rdbuf();
-  return ss.str();
+std::string read_file(const std::string& path, std::size_t max_bytes) {
+  // O_NONBLOCK: opening a FIFO nobody writes to must not hang the tools; only regular files are
+  // read at all (a FIFO, /dev/zero or a directory is refused), and only up to max_bytes.
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NOCTTY | O_NONBLOCK);
+  if (fd < 0) throw ConfigError(fmt::format("{}: cannot open file ({})", path, std::strerror(errno)));
+  struct stat st {};
+  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+    ::close(fd);
+    throw ConfigError(
+        fmt::format("{}: not a regular file (acequia reads its inputs only from regular files, "
+                    "not from FIFOs, devices or directories)",
+                    path));
+  }
+  if (static_cast<std::uint64_t>(st.st_size) > max_bytes) {
+    ::close(fd);
+    throw ConfigError(fmt::format("{}: {} bytes, more than the {} bytes an input file may have", path,
+                                  st.st_size, max_bytes));
+  }
+  std::string out;
+  out.resize(static_cast<std::size_t>(st.st_size));
+  std::size_t have = 0;
+  while (true) {
+    if (have == out.size()) {
+      if (out.size() >= max_bytes) break;  // the file grew while being read: stop at the limit
+      out.resize(std::min(max_bytes, out.size() + 4096));
+    }
+    const ssize_t n = ::read(fd, out.data() + have, out.size() - have);
+    if (n < 0 && errno == EINTR) continue;
+    if (n < 0) {
+      const int e = errno;
+      ::close(fd);
+      throw ConfigError(fmt::format("{}: read error ({})", path, std::strerror(e)));
+    }
+    if (n == 0) break;
+    have += static_cast<std::size_t>(n);
+  }
+  ::close(fd);
+  out.resize(have);
+  return out;
 }
 
 std::string dir_of(const std::string& path) {

@@ -432,4 +432,24 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
   ++snap_.tick;
 }
 
+const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept {
+  switch (g.reason) {
+    case GateReason::kControl:
+      return g.mode == Mode::kPi ? "pi" : control::law_name(auto_law);
+    case GateReason::kManual:
+      return "manual";
+    case GateReason::kHold:
+      return "hold";
+    case GateReason::kFaultHold:
+      return "fault-hold";
+    case GateReason::kFaultPreset:
+      return "fault-preset";
+    case GateReason::kLocal:
+      return "local";
+    case GateReason::kStop:
+      return "stopped";
+  }
+  return "?";
+}
+
 }  // namespace acequia::loop

@@ -7,7 +7,6 @@
 
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/toml_util.hpp"
-#include "acequia/loop/sim_runner.hpp"
 
 namespace acequia::runtime {
 namespace {
@@ -101,7 +100,7 @@ Loaded load_box(const std::string& path) {
   if (!(c.sensor_period_s >= 0.01 && c.sensor_period_s <= 60.0))
     r.fail("loop.sensor_period_s", fmt::format("must be in [0.01, 60] s, got {}", c.sensor_period_s));
   const std::string law = r.string_or(lp, "auto_law", "loop", "gpc-gpi");
-  if (!loop::parse_law(law, &c.loop.auto_law) || c.loop.auto_law == control::Law::kPi ||
+  if (!control::parse_law(law, &c.loop.auto_law) || c.loop.auto_law == control::Law::kPi ||
       c.loop.auto_law == control::Law::kHold)
     r.fail("loop.auto_law", fmt::format("must be gpc-gpi or gpc, got '{}'", law));
   const std::string mode = r.string_or(lp, "initial_mode", "loop", "auto");
@@ -145,8 +144,8 @@ Loaded load_box(const std::string& path) {
                                                c.sensor_period_s, c.gains_path, L.gains->sensor_period_s));
   if (!c.schedule.empty()) L.schedule = load_schedule(c.schedule, L.site, c.loop.max_ramp_m_s);
   if (!c.sim_scenario.empty()) {
-    L.scenario = std::make_unique<config::Scenario>(config::load_scenario(c.sim_scenario));
-    config::check_scenario(*L.scenario, L.site);
+    L.scenario = std::make_unique<sim::Scenario>(sim::load_scenario(c.sim_scenario));
+    sim::check_scenario(*L.scenario, L.site);
   }
 
   const toml::table& sv = opt(r, root, "supervision");

@@ -15,7 +15,6 @@
 #include <filesystem>
 #include <sstream>
 
-#include "acequia/loop/sim_runner.hpp"
 #include "acequia/runtime/rt.hpp"
 #include "acequia/runtime/state_file.hpp"
 

@@ -23,6 +23,7 @@ namespace acequia::control {
 
 enum class Law : std::uint8_t { kGpcGpi = 0, kGpc = 1, kPi = 2, kHold = 3 };
 const char* law_name(Law l) noexcept;
+bool parse_law(const std::string& s, Law* law) noexcept;  // "gpc-gpi", "gpc", "pi", "hold"
 
 // What one gate does at a control tick.
 struct GateDirective {

@@ -1,6 +1,7 @@
 #pragma once
 // Strict TOML reading for start-up: every key typed and range-checked, unknown keys refused, and
 // every message names the file and the key ("site.toml: pools[2].tau_s must be >= 0, got -1").
+#include <cstddef>
 #include <functional>
 #include <initializer_list>
 #include <stdexcept>
@@ -57,7 +58,10 @@ class TomlReader {
 };
 
 std::string join_key(const std::string& where, std::string_view key);
-std::string read_file(const std::string& path);  // throws ConfigError
+// Every input file (configuration, site, gains, scenario, schedule, state) is at most this large.
+inline constexpr std::size_t kMaxInputFileBytes = 16U << 20;
+// A regular file's whole content; throws ConfigError (cannot open, not a regular file, too large).
+std::string read_file(const std::string& path, std::size_t max_bytes = kMaxInputFileBytes);
 std::string dir_of(const std::string& path);
 std::string resolve(const std::string& base_dir, const std::string& p);  // relative to base_dir
 

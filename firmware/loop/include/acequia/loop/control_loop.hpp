@@ -180,4 +180,7 @@ class ControlLoop {
   bool stopped_ = false;
 };
 
+// What drives a gate, for logs, telemetry and traces ("gpc-gpi", "manual", "fault-hold", ...).
+const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept;
+
 }  // namespace acequia::loop

@@ -14,6 +14,7 @@
 #include "acequia/control/gains.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/loop/control_loop.hpp"
+#include "acequia/sim/scenario.hpp"
 
 namespace acequia::runtime {
 
@@ -21,10 +22,11 @@ struct BoxConfig {
   std::string path;
   std::string site_path, gains_path;
   // hal
-  std::string hal_kind = "sim";  // sim: the simulated canal; field: Modbus/CAN devices ([hal.sensors], [hal.gates])
+  std::string hal_kind =
+      "sim";  // sim: the simulated canal; field: Modbus/CAN devices ([hal.sensors], [hal.gates])
   FieldConfig field{};
-  std::string sim_scenario;      // optional: plant events, noise and perturbation for the simulated canal
-  double time_scale = 1.0;       // k x real time (the simulated canal; with field devices: a bench rig only)
+  std::string sim_scenario;  // optional: plant events, noise and perturbation for the simulated canal
+  double time_scale = 1.0;   // k x real time (the simulated canal; with field devices: a bench rig only)
   // loop
   double sensor_period_s = 1.0;
   double control_period_s = 10.0;
@@ -62,7 +64,7 @@ struct Loaded {
   BoxConfig cfg;
   control::PlantModel site;
   std::unique_ptr<control::Gains> gains;
-  std::unique_ptr<config::Scenario> scenario;
+  std::unique_ptr<sim::Scenario> scenario;
   std::vector<ScheduleEntry> schedule;
   std::string config_hash;  // sha256 over the site and gains texts (persisted state must match)
 };

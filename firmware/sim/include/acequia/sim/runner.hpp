@@ -5,14 +5,14 @@
 #include <string>
 #include <vector>
 
-#include "acequia/config/site.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/control/gains.hpp"
 #include "acequia/control/metrics.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/loop/control_loop.hpp"
+#include "acequia/sim/scenario.hpp"
 
-namespace acequia::loop {
+namespace acequia::sim {
 
 struct TraceRow {
   double t_s = 0.0;
@@ -35,10 +35,7 @@ struct RunResult {
 };
 
 // Throws config::ConfigError if the scenario does not fit the site.
-RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains,
-                       const config::Scenario& sc, control::Law law, bool keep_trace);
+RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const Scenario& sc,
+                       control::Law law, bool keep_trace);
 
-bool parse_law(const std::string& s, control::Law* law) noexcept;
-const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept;
-
-}  // namespace acequia::loop
+}  // namespace acequia::sim

@@ -1,4 +1,4 @@
-#include "acequia/loop/sim_runner.hpp"
+#include "acequia/sim/runner.hpp"
 
 #include <fmt/format.h>
 
@@ -9,45 +9,18 @@
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 
-namespace acequia::loop {
+namespace acequia::sim {
+using loop::ControlLoop;
+using loop::Snapshot;
 namespace {
 std::size_t us(int i) {
   return static_cast<std::size_t>(i);
 }
 }  // namespace
 
-const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept {
-  switch (g.reason) {
-    case GateReason::kControl:
-      return g.mode == Mode::kPi ? "pi" : control::law_name(auto_law);
-    case GateReason::kManual:
-      return "manual";
-    case GateReason::kHold:
-      return "hold";
-    case GateReason::kFaultHold:
-      return "fault-hold";
-    case GateReason::kFaultPreset:
-      return "fault-preset";
-    case GateReason::kLocal:
-      return "local";
-    case GateReason::kStop:
-      return "stopped";
-  }
-  return "?";
-}
-
-bool parse_law(const std::string& s, control::Law* law) noexcept {
-  for (auto l : {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi, control::Law::kHold})
-    if (s == control::law_name(l)) {
-      *law = l;
-      return true;
-    }
-  return false;
-}
-
-RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains,
-                       const config::Scenario& sc, control::Law law, bool keep_trace) {
-  config::check_scenario(sc, site);
+RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const Scenario& sc,
+                       control::Law law, bool keep_trace) {
+  check_scenario(sc, site);
   const control::PlantModel plant = control::perturbed(site, sc.gain_scale, sc.delay_scale);
   auto sim = std::make_unique<sim_hal::SimCanal>();
   std::string err;
@@ -69,7 +42,7 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   res.law = law;
   res.n_pools = site.n_pools;
   res.n_gates = site.n_gates;
-  std::vector<config::SetpointEvent> sp = sc.setpoints;
+  std::vector<sim::SetpointEvent> sp = sc.setpoints;
   std::stable_sort(sp.begin(), sp.end(), [](const auto& a, const auto& b) { return a.t_s < b.t_s; });
   double t0 = sc.duration_s;
   for (const auto& e : sp) t0 = std::min(t0, e.t_s);
@@ -126,7 +99,7 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
         for (int g = 0; g < site.n_gates; ++g) {
           row.command_m[us(g)] = s.gates[us(g)].command_m;
           row.position_m[us(g)] = sim->gate_position_m(g);
-          row.mode[us(g)] = gate_label(s.gates[us(g)], s.auto_law);
+          row.mode[us(g)] = loop::gate_label(s.gates[us(g)], s.auto_law);
         }
         res.trace.push_back(row);
       }
@@ -154,4 +127,4 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   return res;
 }
 
-}  // namespace acequia::loop
+}  // namespace acequia::sim

@@ -1,0 +1,107 @@
+#include "acequia/sim/scenario.hpp"
+
+#include <fmt/format.h>
+
+#include <cmath>
+
+#include "acequia/config/toml_util.hpp"
+
+namespace acequia::sim {
+namespace {
+using config::ConfigError;
+using config::dir_of;
+using config::join_key;
+using config::resolve;
+using config::TomlReader;
+std::size_t us(long i) {
+  return static_cast<std::size_t>(i);
+}
+}  // namespace
+
+Scenario load_scenario(const std::string& path) {
+  TomlReader r(path);
+  const toml::table& root = r.root();
+  r.allowed(root, {"scenario", "plant", "sensors", "events"}, "");
+  Scenario s;
+  s.path = path;
+  const toml::table& sc = r.table(root, "scenario", "");
+  r.allowed(sc, {"name", "description", "duration_s", "site"}, "scenario");
+  s.name = r.string(sc, "name", "scenario");
+  s.description = r.string_or(sc, "description", "scenario", "");
+  s.duration_s = r.number(sc, "duration_s", "scenario");
+  if (!(s.duration_s > 0.0) || s.duration_s > 7 * 86400.0)
+    r.fail("scenario.duration_s", fmt::format("must be in (0, 604800] s, got {}", s.duration_s));
+  const std::string site = r.string_or(sc, "site", "scenario", "");
+  if (!site.empty()) s.site_path = resolve(dir_of(path), site);
+  if (const toml::table* pl = r.opt_table(root, "plant", "")) {
+    r.allowed(*pl, {"gain_scale", "delay_scale"}, "plant");
+    s.gain_scale = r.number_or(*pl, "gain_scale", "plant", 1.0);
+    s.delay_scale = r.number_or(*pl, "delay_scale", "plant", 1.0);
+    if (!(s.gain_scale > 0.0)) r.fail("plant.gain_scale", fmt::format("must be > 0, got {}", s.gain_scale));
+    if (!(s.delay_scale > 0.0))
+      r.fail("plant.delay_scale", fmt::format("must be > 0, got {}", s.delay_scale));
+  }
+  if (const toml::table* se = r.opt_table(root, "sensors", "")) {
+    r.allowed(*se, {"noise_std_m", "quantum_m", "seed", "fine_step_s"}, "sensors");
+    s.sim.noise_std_m = r.number_or(*se, "noise_std_m", "sensors", 0.0);
+    s.sim.quantum_m = r.number_or(*se, "quantum_m", "sensors", 0.0);
+    s.sim.seed = static_cast<std::uint64_t>(r.integer_or(*se, "seed", "sensors", 1));
+    s.sim.fine_step_s = r.number_or(*se, "fine_step_s", "sensors", 0.1);
+    if (s.sim.noise_std_m < 0.0)
+      r.fail("sensors.noise_std_m", fmt::format("must be >= 0, got {}", s.sim.noise_std_m));
+    if (s.sim.quantum_m < 0.0)
+      r.fail("sensors.quantum_m", fmt::format("must be >= 0, got {}", s.sim.quantum_m));
+    if (!(s.sim.fine_step_s > 0.0) || s.sim.fine_step_s > 1.0)
+      r.fail("sensors.fine_step_s", fmt::format("must be in (0, 1] s, got {}", s.sim.fine_step_s));
+  }
+  if (const toml::array* ev = r.opt_array(root, "events", "")) {
+    for (std::size_t i = 0; i < ev->size(); ++i) {
+      const std::string w = fmt::format("events[{}]", i);
+      if (!ev->get(i)->is_table()) r.fail(w, "must be a table");
+      const toml::table& t = *ev->get(i)->as_table();
+      r.allowed(t, {"t_s", "kind", "pool", "gate", "value"}, w);
+      const double ts = r.number(t, "t_s", w);
+      if (ts < 0.0 || ts > s.duration_s)
+        r.fail(join_key(w, "t_s"),
+               fmt::format("must be within [0, duration_s = {}], got {}", s.duration_s, ts));
+      const std::string kind = r.string(t, "kind", w);
+      if (kind == "setpoint_step") {
+        s.setpoints.push_back(
+            SetpointEvent{ts, static_cast<int>(r.integer(t, "pool", w)) - 1, r.number(t, "value", w)});
+        continue;
+      }
+      sim_hal::PlantEvent pe;
+      if (!sim_hal::parse_event_kind(kind, &pe.kind))
+        r.fail(join_key(w, "kind"),
+               fmt::format("unknown event kind '{}' (setpoint_step, offtake, sensor_stuck, sensor_nan, "
+                           "sensor_spike, sensor_stale, sensor_ok, gate_stall, gate_ok, gate_drift, "
+                           "gate_fault, gate_local, gate_remote)",
+                           kind));
+      pe.t_s = ts;
+      const bool gate_ev = sim_hal::is_gate_event(pe.kind);
+      pe.index = static_cast<int>(r.integer(t, gate_ev ? "gate" : "pool", w)) - 1;
+      pe.value = r.number_or(t, "value", w, 0.0);
+      s.plant_events.push_back(pe);
+    }
+  }
+  return s;
+}
+
+void check_scenario(const Scenario& s, const control::PlantModel& site) {
+  auto bad = [&](const std::string& what) { throw ConfigError(fmt::format("{}: {}", s.path, what)); };
+  for (const auto& e : s.setpoints)
+    if (e.pool < 0 || e.pool >= site.n_pools)
+      bad(fmt::format("setpoint_step at t_s = {}: pool {} does not exist (site has {})", e.t_s, e.pool + 1,
+                      site.n_pools));
+  for (const auto& e : s.plant_events) {
+    const bool gate_ev = sim_hal::is_gate_event(e.kind);
+    const int n = gate_ev ? site.n_gates : site.n_pools;
+    if (e.index < 0 || e.index >= n)
+      bad(fmt::format("{} at t_s = {}: {} {} does not exist (site has {})", sim_hal::event_kind_name(e.kind),
+                      e.t_s, gate_ev ? "gate" : "pool", e.index + 1, n));
+    if (e.kind == sim_hal::EventKind::kOfftake && !site.pools[us(e.index)].has_offtake)
+      bad(fmt::format("offtake at t_s = {}: pool {} has no offtake in the site model", e.t_s, e.index + 1));
+  }
+}
+
+}  // namespace acequia::sim

@@ -52,7 +52,7 @@ install(FILES deploy/config/acequia.toml DESTINATION /etc/acequia)
 install(FILES deploy/sites/pac-upc/gains.toml DESTINATION /etc/acequia)
 install(FILES systemd/80-acequia-can.network DESTINATION /lib/systemd/network)
 install(FILES systemd/acequia.service DESTINATION /lib/systemd/system)
-install(FILES README.md docs/ARCHITECTURE.md docs/SAFETY.md docs/RESULTS.md docs/BENCHMARKS.md docs/OPERATIONS.md docs/RIG.md docs/SCADA.md
+install(FILES README.md docs/ARCHITECTURE.md docs/SAFETY.md docs/RESULTS.md docs/BENCHMARKS.md docs/OPERATIONS.md docs/RIG.md docs/SCADA.md docs/CONFIG.md
               deploy/config/acequia-sim.toml
         DESTINATION ${CMAKE_INSTALL_DOCDIR})
 install(FILES deploy/debian/copyright DESTINATION ${CMAKE_INSTALL_DOCDIR})

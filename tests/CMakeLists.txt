@@ -161,3 +161,10 @@ endif()
 add_test(NAME link_boundary COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/link_boundary.py
          $<TARGET_FILE:acequia>)
 set_tests_properties(link_boundary PROPERTIES PASS_REGULAR_EXPRESSION "libraries, symbols, strings clean")
+
+# docs/CONFIG.md is generated from the parser's own descriptor tables; it must not go stale.
+add_test(NAME config_reference_generate COMMAND ${CMAKE_COMMAND} -E env sh -c
+         "$<TARGET_FILE:acequia> config-reference > ${CMAKE_CURRENT_BINARY_DIR}/CONFIG.md")
+add_test(NAME config_reference_up_to_date COMMAND ${CMAKE_COMMAND} -E compare_files
+         ${CMAKE_CURRENT_BINARY_DIR}/CONFIG.md ${CMAKE_SOURCE_DIR}/docs/CONFIG.md)
+set_tests_properties(config_reference_up_to_date PROPERTIES DEPENDS config_reference_generate)

@@ -89,7 +89,7 @@ unit_ids = [11, 12, 13]"""
         ("poll slower than the loop", config(d, SENSORS.replace("0.05", "0.5"), scale=10.0),
          "hal.sensors.poll_period_s 0.5 s is longer than the loop's sensor period"),
         ("unknown gate bus", config(d, gates='bus = "profinet"\nnode_ids = [1, 2, 3]'), "hal.gates.bus must be can or modbus"),
-        ("node id out of range", config(d, gates=CAN.replace("[1, 2, 3]", "[1, 2, 200]")), "CANopen node ids are 1..127"),
+        ("node id out of range", config(d, gates=CAN.replace("[1, 2, 3]", "[1, 2, 200]")), "hal.gates.node_ids[2] must be in 1..127, got 200"),
         ("controller node is a gate", config(d, gates=CAN + "\ncontroller_node = 2"), "hal.gates.controller_node"),
         ("one gate missing", config(d, gates=CAN.replace("[1, 2, 3]", "[1, 2]")), "one actuator per gate"),
         ("heartbeat timeout absurd", config(d, gates=CAN + "\nheartbeat_timeout_s = 0"), "hal.gates.heartbeat_timeout_s"),

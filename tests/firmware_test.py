@@ -122,11 +122,22 @@ class Firmware(unittest.TestCase):
             g = f.read()
         with open(trunc, "w") as f:
             f.write(g[: len(g) // 3])
+        fifo = os.path.join(self.d, "site.fifo")
+        os.mkfifo(fifo)
         cases = [
             ("unknown key", good + "[loop]\nspeed = 3\n", "loop.speed is not a known key"),
             ("wrong type", good.replace("priority = 0", 'priority = "high"'), "realtime.priority must be an integer"),
             ("out of range", good.replace("time_scale = 20.0", "time_scale = 0"), "hal.time_scale must be in"),
-            ("missing file", good.replace(f"{SITE}/site.toml", "/nonexistent/site.toml"), "/nonexistent/site.toml: cannot open file"),
+            ("missing file", good.replace(f"{SITE}/site.toml", "/nonexistent/site.toml"),
+             "site.file names /nonexistent/site.toml: cannot open file"),
+            ("site is a FIFO", good.replace(f"{SITE}/site.toml", fifo), "site.file names " + fifo + ": not a regular file"),
+            ("site is /dev/zero", good.replace(f"{SITE}/site.toml", "/dev/zero"), "/dev/zero: not a regular file"),
+            ("control period zero", good + "[loop]\ncontrol_period_s = 0\n", "loop.control_period_s must be in (0, 3600]"),
+            ("control period nan", good + "[loop]\ncontrol_period_s = nan\n", "loop.control_period_s must be finite"),
+            ("control period not a multiple", good + "[loop]\ncontrol_period_s = 2.5\n",
+             "loop.control_period_s must be a whole multiple of loop.sensor_period_s"),
+            ("socket path too long", good + f"[control]\nsocket = \"/tmp/{'x' * 120}.sock\"\n",
+             "control.socket resolves to"),
             ("gains for another model", good.replace(f"{SITE}/site.toml", bad_site), "provenance.model_hash"),
             ("truncated gains", good.replace(f"{SITE}/gains.toml", trunc), "checksum"),
             ("control period", good + "[loop]\ncontrol_period_s = 5.0\n", "dimensions.ts_s is 10 s"),
@@ -145,7 +156,7 @@ class Firmware(unittest.TestCase):
                 rc, out, p = self.check(text)
                 self.assertEqual(rc, 2, out)
                 self.assertIn(expect, out)
-                named = [p, "/nonexistent", trunc, os.path.join(SITE, "gains.toml")]
+                named = [p, "/nonexistent", trunc, os.path.join(SITE, "gains.toml"), "/dev/zero"]
                 self.assertTrue(any(n in out for n in named), out)
         # run with a bad config: refused before anything exists, no gate commanded
         p = os.path.join(self.d, "bad_run.toml")

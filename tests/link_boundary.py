@@ -25,7 +25,7 @@ FORBIDDEN_SYMBOLS = [
 # Text only the offline code contains; survives stripping.
 FORBIDDEN_STRINGS = [
     b"GPC Hessian is not positive definite",
-    b"must divide the sensor period",
+    b"design too large: {} rows",
     b"does not respond to any gate within",
 ]
 

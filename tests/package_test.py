@@ -98,7 +98,9 @@ class Package(unittest.TestCase):
             text = f.read()
         for d in ("/var/log/acequia", "/var/lib/acequia", "/run/acequia"):
             text = text.replace(d, self.root + d)
-        text = text.replace("priority = 80", "priority = 0")
+        # The shipped config keeps the real-time defaults (SCHED_FIFO 80, mlockall); not in a test.
+        if "[realtime]" not in text:
+            text += "\n[realtime]\npriority = 0\nlock_memory = false\n"
         p = os.path.join(self.root, "etc/acequia/acequia.toml")
         with open(p, "w") as f:
             f.write(text + extra)

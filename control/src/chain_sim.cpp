@@ -5,10 +5,7 @@
 namespace acequia::control {
 
 bool ChainSim::configure(const PlantModel& m, double step_s, std::string* err) {
-  if (!(step_s > 0.0)) {
-    *err = fmt::format("simulation step must be > 0 s, got {}", step_s);
-    return false;
-  }
+  if (!check_period(m, step_s, kMaxHistoryFine, "the simulation step", err)) return false;
   h_ = step_s;
   n_pools_ = m.n_pools;
   n_gates_ = m.n_gates;

@@ -1,9 +1,35 @@
 #include "acequia/control/discretize.hpp"
 
+#include <fmt/format.h>
+
 #include <algorithm>
 #include <cmath>
 
 namespace acequia::control {
+
+bool check_period(const PlantModel& m, double period_s, int capacity_samples, const char* what,
+                  std::string* why) {
+  if (!std::isfinite(period_s) || !(period_s > 0.0) || period_s > 3600.0) {
+    *why = fmt::format("{} must be in (0, 3600] s, got {}", what, period_s);
+    return false;
+  }
+  auto fits = [&](const Element& e, int p, const char* el) {
+    const double samples = e.tau_s / period_s + 1.0;  // max_lag() = d + 1
+    if (samples < static_cast<double>(capacity_samples)) return true;
+    *why = fmt::format(
+        "{} = {} s is too short for pool {} {}: its dead time of {} s would span {:.0f} samples, this build "
+        "keeps {}",
+        what, period_s, p + 1, el, e.tau_s, samples, capacity_samples - 1);
+    return false;
+  };
+  for (int p = 0; p < m.n_pools; ++p) {
+    const Pool& pool = m.pools[static_cast<std::size_t>(p)];
+    for (int i = 0; i < pool.n_elements; ++i)
+      if (!fits(pool.elements[static_cast<std::size_t>(i)], p, "element")) return false;
+    if (pool.has_offtake && !fits(pool.offtake, p, "offtake")) return false;
+  }
+  return true;
+}
 
 ZohElement discretize(const Element& e, double period_s) noexcept {
   ZohElement z;
@@ -12,7 +38,9 @@ ZohElement discretize(const Element& e, double period_s) noexcept {
   double d = std::floor(q + kDelayGridTol);
   double theta = e.tau_s - d * T;
   if (theta < kDelayGridTol * T) theta = 0.0;
-  z.d = static_cast<int>(d);
+  // Saturate instead of overflowing (undefined) when a caller skipped check_period: the capacity
+  // checks downstream then refuse the element.
+  z.d = d < 1e9 ? static_cast<int>(d) : 1'000'000'000;
   z.fractional = theta > 0.0;
   z.c = e.b1 - e.a * e.b0;
   z.b0 = e.b0;

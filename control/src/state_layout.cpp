@@ -13,6 +13,10 @@ std::size_t us(int i) {
 
 bool state_layout(const PlantModel& m, double ts_s, StateLayout* out, std::string* err) {
   StateLayout L;
+  if (!check_period(m, ts_s, kMaxHistoryTs, "Ts", err)) {
+    *out = L;
+    return false;
+  }
   for (int p = 0; p < m.n_pools; ++p) {
     const Pool& pool = m.pools[us(p)];
     for (int i = 0; i < pool.n_elements; ++i) {

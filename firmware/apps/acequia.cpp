@@ -63,10 +63,10 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path,
              L.gains->design_name, L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s,
              L.gains->n_rows);
-  fmt::print("  hal {} (time scale {}){}{}\n", c.hal_kind, c.time_scale,
+  fmt::print("  hal {} (time scale {}){}{}\n", runtime::hal_kind_name(c.hal_kind), c.time_scale,
              c.loop.monitor_only ? ", MONITOR ONLY" : "",
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));
-  if (c.hal_kind == "field") {
+  if (c.hal_kind == runtime::HalKind::kField) {
     fmt::print("  field: {}\n", runtime::describe_field(c.field));
     for (const auto& w : runtime::field_warnings(c.field, L.site, c.can_restart_ms))
       fmt::print("  WARNING: {}\n", w);
@@ -138,7 +138,15 @@ int main(int argc, char** argv) {
   bool monitor = false;
   run->add_flag("--monitor-only", monitor,
                 "read and supervise everything, command nothing, show what would be commanded");
+  auto* ref =
+      app.add_subcommand("config-reference",
+                         "print the configuration reference (every key, type, default, range, unit) as "
+                         "Markdown: docs/CONFIG.md");
   CLI11_PARSE(app, argc, argv);
+  if (ref->parsed()) {
+    fmt::print("{}", runtime::config_reference_markdown());
+    return 0;
+  }
 
   runtime::Loaded L;
   try {
@@ -192,12 +200,12 @@ int main(int argc, char** argv) {
     }
   }
   if (safe->parsed()) {
-    if (L.cfg.hal_kind != "field") {
+    if (L.cfg.hal_kind != runtime::HalKind::kField) {
       // With the simulated canal the plant lives inside the controller process: when that process
       // is gone there is nothing outside to stop.
       fmt::print(
           "acequia safe-stop: hal '{}' is simulated inside the controller process; nothing outside to stop\n",
-          L.cfg.hal_kind);
+          runtime::hal_kind_name(L.cfg.hal_kind));
       return 0;
     }
     // Open the buses and command every actuator to halt where it stands; whatever happens, the
@@ -228,7 +236,7 @@ int main(int argc, char** argv) {
     fmt::print("acequia safe-stop: every gate commanded to halt\n");
     return 0;
   }
-  if (virtual_time && L.cfg.hal_kind == "field") {
+  if (virtual_time && L.cfg.hal_kind == runtime::HalKind::kField) {
     fmt::print(stderr,
                "acequia: --virtual runs the simulated canal; this configuration has hal.kind = field\n");
     return 2;
@@ -246,7 +254,7 @@ int main(int argc, char** argv) {
   hal::Hal* hal_ptr = nullptr;
   std::string err;
   std::int64_t t0 = runtime::mono_ns();  // plant time 0 (for field devices: when the loop starts)
-  if (L.cfg.hal_kind == "field") {
+  if (L.cfg.hal_kind == runtime::HalKind::kField) {
     // The I/O threads stop refreshing commands (and the CAN heartbeat) when the loop has not
     // commanded for 5 periods: a hung loop leaves the actuators to their loss-of-signal stop.
     const double loop_timeout_s = std::max(0.5, 5.0 * L.gains->sensor_period_s / L.cfg.time_scale);
@@ -357,7 +365,8 @@ int main(int argc, char** argv) {
   runtime::Logger logger(L, *lp, bus, log);
   logger.start();
   runtime::ControlServer server(L, *lp, bus, log);
-  if (L.cfg.hal_kind == "field") server.set_status_extra([&field] { return field.health_lines(); });
+  if (L.cfg.hal_kind == runtime::HalKind::kField)
+    server.set_status_extra([&field] { return field.health_lines(); });
   if (!server.start(&err)) log->warn("{}: the operator socket is off", err);
   runtime::Notifier notifier(bus);
   runtime::ScheduleRunner schedule(
@@ -414,7 +423,7 @@ int main(int argc, char** argv) {
   schedule.stop();
   lp->safe_stop();
   bus.publish(lp->snapshot());
-  if (L.cfg.hal_kind == "field") {
+  if (L.cfg.hal_kind == runtime::HalKind::kField) {
     if (!L.cfg.loop.monitor_only && !field.flush_commands(2.0))
       log->warn(
           "field: the halt may not have reached every gate (link down?); the actuators stop on loss of "

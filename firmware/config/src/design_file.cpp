@@ -6,6 +6,7 @@
 #include <limits>
 
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/discretize.hpp"
 
 namespace acequia::config {
 namespace {
@@ -127,6 +128,14 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     r.fail("pi.robust_delay_scale", fmt::format("must be in [1, 3], got {}", s.pi_robust_delay_scale));
   if (!(s.pi_sim_step_s > 0.0) || s.pi_sim_step_s > s.ts_s)
     r.fail("pi.sim_step_s", fmt::format("must be in (0, ts_s], got {}", s.pi_sim_step_s));
+  // The same period checks the runtime makes, before the designer discretises anything.
+  std::string why;
+  const control::PlantModel worst = control::perturbed(site, 1.0, s.pi_robust_delay_scale);
+  if (!control::check_period(site, s.ts_s, control::kMaxHistoryTs, "ts_s", &why)) r.fail("design.ts_s", why);
+  if (!control::check_period(site, s.sensor_period_s, control::kMaxHistoryFine, "sensor_period_s", &why))
+    r.fail("design.sensor_period_s", why);
+  if (!control::check_period(worst, s.pi_sim_step_s, control::kMaxHistoryFine, "sim_step_s", &why))
+    r.fail("pi.sim_step_s", why);
   return s;
 }
 

@@ -177,10 +177,17 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   if (expected_ts_s > 0.0 && std::abs(g->ts_s - expected_ts_s) > 1e-12)
     bad("dimensions.ts_s",
         fmt::format("is {} s, the configuration runs the controller at {} s", g->ts_s, expected_ts_s));
+  {
+    std::string why;
+    if (!control::check_period(site, g->ts_s, control::kMaxHistoryTs, "ts_s", &why))
+      bad("dimensions.ts_s", why);
+    if (!control::check_period(site, g->sensor_period_s, control::kMaxHistoryFine, "sensor_period_s", &why))
+      bad("dimensions.sensor_period_s", why);
+  }
   const double ratio = g->ts_s / g->sensor_period_s;
-  if (!(g->sensor_period_s > 0.0) || std::abs(ratio - std::round(ratio)) > 1e-9)
-    bad("dimensions.sensor_period_s",
-        fmt::format("must divide ts_s = {} exactly, got {}", g->ts_s, g->sensor_period_s));
+  if (ratio < 1.0 - 1e-9 || std::abs(ratio - std::round(ratio)) > 1e-9)
+    bad("dimensions.sensor_period_s", fmt::format("must divide ts_s = {} exactly (and not exceed it), got {}",
+                                                  g->ts_s, g->sensor_period_s));
   // The state layout follows from the site discretised at Ts: recompute and compare.
   control::StateLayout tm;
   std::string over;

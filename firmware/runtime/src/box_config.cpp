@@ -2,61 +2,394 @@
 
 #include <arpa/inet.h>
 #include <fmt/format.h>
+#include <sys/un.h>
 
+#include <array>
 #include <cmath>
 
 #include "acequia/config/gains_file.hpp"
+#include "acequia/config/params.hpp"
 #include "acequia/config/toml_util.hpp"
 
 namespace acequia::runtime {
 namespace {
 using config::ConfigError;
+using config::kNoLimit;
+using config::Param;
+using config::ParamType;
 using config::TomlReader;
+using C = BoxConfig;
+using P = Param<C>;
 std::size_t us(int i) {
   return static_cast<std::size_t>(i);
 }
-const toml::table& opt(const TomlReader& r, const toml::table& t, const char* key) {
-  static const toml::table kEmpty;
-  const toml::table* p = r.opt_table(t, key, "");
-  return p != nullptr ? *p : kEmpty;
+
+constexpr std::array<std::string_view, 5> kLogLevels = {"trace", "debug", "info", "warn", "error"};
+
+// ---- the descriptor tables: one per section (docs/CONFIG.md is generated from them) ----
+
+const P kSite[] = {
+    {.key = "file",
+     .type = ParamType::kPath,
+     .doc = "the site file (pools, gates, dynamics, limits)",
+     .string = [](C& c) -> std::string& { return c.site_path; },
+     .required = true},
+    {.key = "gains",
+     .type = ParamType::kPath,
+     .doc = "the gains file written by acequia-design for this site",
+     .string = [](C& c) -> std::string& { return c.gains_path; },
+     .required = true},
+};
+
+const P kHal[] = {
+    {.key = "kind",
+     .type = ParamType::kChoice,
+     .doc =
+         "sim: the simulated canal inside this process; field: the Modbus/CAN devices of [hal.sensors] and "
+         "[hal.gates]",
+     .choices = "sim|field",
+     .get_choice = [](const C& c) { return static_cast<int>(c.hal_kind); },
+     .set_choice = [](C& c, int i) { c.hal_kind = static_cast<HalKind>(i); }},
+    {.key = "scenario",
+     .type = ParamType::kPath,
+     .doc = "sim only: a scenario file (plant perturbation, sensor noise, offtakes, device faults)",
+     .string = [](C& c) -> std::string& { return c.sim_scenario; }},
+    {.key = "time_scale",
+     .type = ParamType::kReal,
+     .min = 0.01,
+     .max = 1000.0,
+     .doc = "k x real time: the simulated canal, or a simulated bench rig (field devices run at 1)",
+     .real = [](C& c) -> double& { return c.time_scale; }},
+    {.key = "monitor_only",
+     .type = ParamType::kBool,
+     .doc = "commissioning: read and supervise everything, command nothing (CAN: listen only)",
+     .boolean = [](C& c) -> bool& { return c.loop.monitor_only; }},
+};
+
+const P kLoop[] = {
+    {.key = "sensor_period_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.01,
+     .max = 60.0,
+     .doc = "the loop's tick: levels read, supervised and observed this often (must equal the gains')",
+     .real = [](C& c) -> double& { return c.sensor_period_s; }},
+    {.key = "control_period_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .max = 3600.0,
+     .min_open = true,
+     .doc = "Ts: gates moved this often; a whole number of sensor periods (must equal the gains')",
+     .real = [](C& c) -> double& { return c.control_period_s; }},
+    {.key = "auto_law",
+     .type = ParamType::kChoice,
+     .doc = "what AUTO runs",
+     .choices = "gpc-gpi|gpc",
+     .get_choice = [](const C& c) { return static_cast<int>(c.loop.auto_law); },
+     .set_choice = [](C& c, int i) { c.loop.auto_law = static_cast<control::Law>(i); }},
+    {.key = "initial_mode",
+     .type = ParamType::kChoice,
+     .doc = "every gate's mode at start-up",
+     .choices = "auto|pi|manual|hold",
+     .get_choice = [](const C& c) { return static_cast<int>(c.loop.initial_mode); },
+     .set_choice = [](C& c, int i) { c.loop.initial_mode = static_cast<loop::Mode>(i); }},
+    {.key = "max_consecutive_overruns",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 1000,
+     .doc = "this many overruns in a row latch a box fault and stop every gate",
+     .int32 = [](C& c) -> int& { return c.loop.supervision.max_consecutive_overruns; }},
+    {.key = "default_ramp_m_s",
+     .type = ParamType::kReal,
+     .unit = "m/s",
+     .min = 0.0,
+     .max = 1.0,
+     .doc = "setpoint changes without a ramp of their own ramp at this rate (0: steps)",
+     .real = [](C& c) -> double& { return c.loop.default_ramp_m_s; }},
+    {.key = "max_ramp_m_s",
+     .type = ParamType::kReal,
+     .unit = "m/s",
+     .min = 0.0,
+     .max = 1.0,
+     .min_open = true,
+     .doc = "operators may not ask for faster setpoint ramps",
+     .real = [](C& c) -> double& { return c.loop.max_ramp_m_s; }},
+    {.key = "schedule",
+     .type = ParamType::kPath,
+     .doc = "a setpoint schedule (CSV t_s,pool,level_m[,ramp_m_s])",
+     .string = [](C& c) -> std::string& { return c.schedule; }},
+};
+
+const P kRealtime[] = {
+    {.key = "lock_memory",
+     .type = ParamType::kBool,
+     .doc = "mlockall: the loop never waits for a page",
+     .boolean = [](C& c) -> bool& { return c.lock_memory; }},
+    {.key = "priority",
+     .type = ParamType::kInt,
+     .min = 0,
+     .max = 99,
+     .doc = "SCHED_FIFO priority of the loop thread (0: normal scheduling)",
+     .int32 = [](C& c) -> int& { return c.rt_priority; }},
+    {.key = "cpu",
+     .type = ParamType::kInt,
+     .min = -1,
+     .max = 1023,
+     .doc = "pin the loop to this CPU (-1: any)",
+     .int32 = [](C& c) -> int& { return c.cpu; }},
+};
+
+// Supervision thresholds, the same for every pool and gate (the tables read pool 0 / gate 0, then
+// copy). All must be > 0.
+#define ACQ_LEVEL(k, field, unit_, doc_)                                                          \
+  P {                                                                                             \
+    .key = k, .type = ParamType::kReal, .unit = unit_, .min = 0.0, .min_open = true, .doc = doc_, \
+    .real = [](C& c) -> double& { return c.loop.supervision.levels[0].field; }                    \
+  }
+#define ACQ_GATE(k, field, unit_, doc_)                                                           \
+  P {                                                                                             \
+    .key = k, .type = ParamType::kReal, .unit = unit_, .min = 0.0, .min_open = true, .doc = doc_, \
+    .real = [](C& c) -> double& { return c.loop.supervision.gates[0].field; }                     \
+  }
+const P kSupervision[] = {
+    ACQ_LEVEL("level_max_rate_m_s", max_rate_m_s, "m/s",
+              "a level changing faster than this (plus the noise "
+              "allowance) is rejected as a spike"),
+    ACQ_LEVEL("level_noise_m", noise_m, "m", "allowance for measurement noise in the rate check"),
+    ACQ_LEVEL("level_bad_after_s", bad_after_s, "s", "rejected this long in a row: a latched level fault"),
+    ACQ_LEVEL("level_stale_s", stale_s, "s", "no new measurement this long: a latched stale fault"),
+    ACQ_LEVEL("level_stuck_s", stuck_s, "s", "a level unchanged this long ..."),
+    ACQ_LEVEL("stuck_gate_travel_m", stuck_gate_travel_m, "m",
+              "... while its gates travelled this far: a latched stuck-sensor fault"),
+    ACQ_GATE("gate_stall_s", stall_s, "s", "a gate commanded away but not moving this long: stall"),
+    ACQ_GATE("gate_stall_tol_m", stall_tol_m, "m", "travel below this counts as not moving"),
+    ACQ_GATE("gate_uncommanded_m", uncommanded_m, "m",
+             "a gate this far from its target and moving away: uncommanded motion"),
+    ACQ_GATE("gate_overspeed_factor", overspeed_factor, "",
+             "measured speed above this times the rated speed ..."),
+    ACQ_GATE("gate_overspeed_window_s", overspeed_window_s, "s",
+             "... judged over at least this long (tolerates stamp jitter): overspeed"),
+};
+#undef ACQ_LEVEL
+#undef ACQ_GATE
+
+using G = loop::GateSupervision;
+const Param<G> kGateEntry[] = {
+    {.key = "fault_action",
+     .type = ParamType::kChoice,
+     .doc = "on a fault of this gate or its pool: hold (stop where it stands) or preset (go to "
+            "preset_opening_m)",
+     .choices = "hold|preset",
+     .get_choice = [](const G& g) { return static_cast<int>(g.action); },
+     .set_choice = [](G& g, int i) { g.action = static_cast<loop::FaultAction>(i); }},
+    {.key = "preset_opening_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .doc = "preset only: the opening to go to at the rate limit (within the gate's travel)",
+     .real = [](G& g) -> double& { return g.preset_opening_m; }},
+};
+
+const P kLogging[] = {
+    {.key = "level",
+     .type = ParamType::kChoice,
+     .doc = "least severe message logged",
+     .choices = "trace|debug|info|warn|error",
+     .get_choice =
+         [](const C& c) {
+           for (std::size_t i = 0; i < kLogLevels.size(); ++i)
+             if (kLogLevels[i] == c.log_level) return static_cast<int>(i);
+           return -1;
+         },
+     .set_choice = [](C& c, int i) { c.log_level = std::string(kLogLevels[us(i)]); }},
+    {.key = "directory",
+     .type = ParamType::kPath,
+     .doc = "where the action log and the telemetry go",
+     .string = [](C& c) -> std::string& { return c.log_dir; }},
+    {.key = "action_log",
+     .type = ParamType::kString,
+     .doc = "every gate command with its reason (relative to directory)",
+     .string = [](C& c) -> std::string& { return c.action_log; }},
+    {.key = "action_log_max_bytes",
+     .type = ParamType::kInt,
+     .unit = "bytes",
+     .min = 4096,
+     .max = 1e12,
+     .doc = "the action log is rotated (actions.log.1, .2, ...) at this size",
+     .int64 = [](C& c) -> long& { return c.action_log_max_bytes; }},
+    {.key = "action_log_files",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 100,
+     .doc = "rotated action logs kept (the oldest is dropped)",
+     .int32 = [](C& c) -> int& { return c.action_log_files; }},
+    {.key = "telemetry",
+     .type = ParamType::kString,
+     .doc = "telemetry CSV, one row per tick (relative to directory; empty: off)",
+     .string = [](C& c) -> std::string& { return c.telemetry; }},
+    {.key = "telemetry_max_bytes",
+     .type = ParamType::kInt,
+     .unit = "bytes",
+     .min = 4096,
+     .max = 1e12,
+     .doc = "the telemetry file is rotated at this size",
+     .int64 = [](C& c) -> long& { return c.telemetry_max_bytes; }},
+    {.key = "telemetry_files",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 100,
+     .doc = "rotated telemetry files kept",
+     .int32 = [](C& c) -> int& { return c.telemetry_files; }},
+};
+
+const P kState[] = {
+    {.key = "directory",
+     .type = ParamType::kPath,
+     .doc = "persisted state and the instance lock (one controller per state directory)",
+     .string = [](C& c) -> std::string& { return c.state_dir; }},
+    {.key = "max_age_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .min_open = true,
+     .doc = "an older persisted state is not used at start-up",
+     .real = [](C& c) -> double& { return c.state_max_age_s; }},
+    {.key = "save_period_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 1.0,
+     .doc = "state saved this often",
+     .real = [](C& c) -> double& { return c.state_save_period_s; }},
+};
+
+const P kControl[] = {
+    {.key = "socket",
+     .type = ParamType::kString,
+     .doc = "the operator socket (acequiactl); relative to the state directory unless absolute",
+     .string = [](C& c) -> std::string& { return c.socket_path; }},
+    {.key = "socket_mode",
+     .type = ParamType::kInt,
+     .min = 0,
+     .max = 0777,
+     .doc = "its permissions; no access for others (e.g. 0o660)",
+     .int32 = [](C& c) -> int& { return c.socket_mode; }},
+    {.key = "max_clients",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 64,
+     .doc = "operator clients served at once; the longest-idle one is dropped for a new one",
+     .int32 = [](C& c) -> int& { return c.control_max_clients; }},
+    {.key = "client_timeout_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.1,
+     .max = 600.0,
+     .doc = "a client must send its whole command line within this long",
+     .real = [](C& c) -> double& { return c.control_client_timeout_s; }},
+};
+
+const P kCan[] = {
+    {.key = "interface",
+     .type = ParamType::kString,
+     .doc = "the CAN interface of the gate actuators",
+     .string = [](C& c) -> std::string& { return c.can_interface; }},
+    {.key = "bitrate",
+     .type = ParamType::kInt,
+     .unit = "bit/s",
+     .min = 10000,
+     .max = 1000000,
+     .doc = "for `acequia can-network` (systemd-networkd sets the bus up)",
+     .int64 = [](C& c) -> long& { return c.can_bitrate; }},
+    {.key = "restart_ms",
+     .type = ParamType::kInt,
+     .unit = "ms",
+     .min = 0,
+     .max = 60000,
+     .doc = "automatic restart after a bus-off (0: never, the bus stays off)",
+     .int64 = [](C& c) -> long& { return c.can_restart_ms; }},
+};
+
+using S = ScadaConfig;
+const Param<S> kScada[] = {
+    {.key = "enabled",
+     .type = ParamType::kBool,
+     .doc = "serve SCADA over Modbus TCP (docs/SCADA.md)",
+     .boolean = [](S& s) -> bool& { return s.enabled; }},
+    {.key = "bind",
+     .type = ParamType::kString,
+     .doc = "IPv4 address to listen on (0.0.0.0: every interface)",
+     .string = [](S& s) -> std::string& { return s.bind; }},
+    {.key = "port",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 65535,
+     .doc = "TCP port (below 1024 needs CAP_NET_BIND_SERVICE)",
+     .int32 = [](S& s) -> int& { return s.port; }},
+    {.key = "unit_id",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 247,
+     .doc = "this server's unit id; other units get exception 0x0B",
+     .int32 = [](S& s) -> int& { return s.unit_id; }},
+    {.key = "writes_enabled",
+     .type = ParamType::kBool,
+     .doc = "accept writes at all (then only allowlisted items)",
+     .boolean = [](S& s) -> bool& { return s.writes_enabled; }},
+    {.key = "allowlist",
+     .type = ParamType::kStringList,
+     .doc = "writable items: setpoint.N, mode.N, manual.N, mode.box, ack, rearm",
+     .strings = [](S& s) -> std::vector<std::string>& { return s.allowlist; }},
+    {.key = "max_clients",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 32,
+     .doc = "connections served at once; at the limit the longest-idle client is dropped for a new one",
+     .int32 = [](S& s) -> int& { return s.max_clients; }},
+    {.key = "max_clients_per_peer",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 32,
+     .doc = "connections one IP address may hold",
+     .int32 = [](S& s) -> int& { return s.max_clients_per_peer; }},
+    {.key = "idle_timeout_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 1.0,
+     .max = 86400.0,
+     .doc = "a client silent this long is disconnected",
+     .real = [](S& s) -> double& { return s.idle_timeout_s; }},
+};
+
+const toml::table* opt(const TomlReader& r, const toml::table& t, const char* key) {
+  return r.opt_table(t, key, "");
 }
-// [scada]: the Modbus TCP server for SCADA (docs/SCADA.md).
-void load_scada(const TomlReader& r, const toml::table& t, const control::PlantModel& site, ScadaConfig* s) {
-  r.allowed(
-      t,
-      {"enabled", "bind", "port", "unit_id", "writes_enabled", "allowlist", "max_clients", "idle_timeout_s"},
-      "scada");
-  s->enabled = r.boolean_or(t, "enabled", "scada", false);
-  s->bind = r.string_or(t, "bind", "scada", "127.0.0.1");
+
+template <class T, std::size_t N>
+std::span<const Param<T>> span_of(const Param<T> (&a)[N]) {
+  return std::span<const Param<T>>(a, N);
+}
+
+void load_scada(const TomlReader& r, const toml::table* t, const control::PlantModel& site, ScadaConfig* s) {
+  config::read_params(r, t, "scada", span_of(kScada), s);
   in_addr a{};
   if (::inet_pton(AF_INET, s->bind.c_str(), &a) != 1)
     r.fail("scada.bind", fmt::format("must be an IPv4 address literal (e.g. 127.0.0.1), got '{}'", s->bind));
-  const long port = r.integer_or(t, "port", "scada", 502);
-  if (port < 1 || port > 65535) r.fail("scada.port", fmt::format("must be in 1..65535, got {}", port));
-  s->port = static_cast<int>(port);
-  const long unit = r.integer_or(t, "unit_id", "scada", 1);
-  if (unit < 1 || unit > 247) r.fail("scada.unit_id", fmt::format("must be in 1..247, got {}", unit));
-  s->unit_id = static_cast<int>(unit);
-  s->writes_enabled = r.boolean_or(t, "writes_enabled", "scada", false);
-  if (const toml::array* al = r.opt_array(t, "allowlist", "scada")) {
-    for (std::size_t i = 0; i < al->size(); ++i) {
-      const std::string w = fmt::format("scada.allowlist[{}]", i);
-      const auto* v = al->get(i)->as_string();
-      if (v == nullptr) r.fail(w, "must be a string");
-      ScadaItem item;
-      std::string why;
-      if (!parse_scada_item(v->get(), site.n_pools, site.n_gates, &item, &why)) r.fail(w, why);
-      s->allowlist.push_back(v->get());
-    }
+  for (std::size_t i = 0; i < s->allowlist.size(); ++i) {
+    ScadaItem item;
+    std::string why;
+    if (!parse_scada_item(s->allowlist[i], site.n_pools, site.n_gates, &item, &why))
+      r.fail(fmt::format("scada.allowlist[{}]", i), why);
   }
-  const long mc = r.integer_or(t, "max_clients", "scada", 4);
-  if (mc < 1 || mc > 32) r.fail("scada.max_clients", fmt::format("must be in 1..32, got {}", mc));
-  s->max_clients = static_cast<int>(mc);
-  s->idle_timeout_s = r.number_or(t, "idle_timeout_s", "scada", 60.0);
-  if (!(s->idle_timeout_s >= 1.0 && s->idle_timeout_s <= 86400.0))
-    r.fail("scada.idle_timeout_s", fmt::format("must be in [1, 86400] s, got {}", s->idle_timeout_s));
+  if (s->max_clients_per_peer > s->max_clients)
+    r.fail("scada.max_clients_per_peer",
+           fmt::format("must not exceed max_clients = {}, got {}", s->max_clients, s->max_clients_per_peer));
 }
 }  // namespace
+
+const char* hal_kind_name(HalKind k) noexcept {
+  return k == HalKind::kField ? "field" : "sim";
+}
 
 Loaded load_box(const std::string& path) {
   TomlReader r(path);
@@ -69,117 +402,79 @@ Loaded load_box(const std::string& path) {
   BoxConfig& c = L.cfg;
   c.path = path;
   const std::string base = config::dir_of(path);
-  const toml::table& site = r.table(root, "site", "");
-  r.allowed(site, {"file", "gains"}, "site");
-  c.site_path = config::resolve(base, r.string(site, "file", "site"));
-  c.gains_path = config::resolve(base, r.string(site, "gains", "site"));
+  config::read_params(r, &r.table(root, "site", ""), "site", span_of(kSite), &c, base);
 
-  const toml::table& hal = opt(r, root, "hal");
-  r.allowed(hal, {"kind", "scenario", "time_scale", "monitor_only", "sensors", "gates"}, "hal");
-  c.loop.monitor_only = r.boolean_or(hal, "monitor_only", "hal", false);
-  c.hal_kind = r.string_or(hal, "kind", "hal", "sim");
-  if (c.hal_kind != "sim" && c.hal_kind != "field")
-    r.fail(
-        "hal.kind",
-        fmt::format("must be sim (the simulated canal) or field (Modbus/CAN devices), got '{}'", c.hal_kind));
-  if (c.hal_kind == "sim" && (hal.contains("sensors") || hal.contains("gates")))
-    r.fail("hal.sensors", "belongs to kind = \"field\" (this configuration runs the simulated canal)");
-  const std::string sc = r.string_or(hal, "scenario", "hal", "");
-  if (!sc.empty()) c.sim_scenario = config::resolve(base, sc);
-  c.time_scale = r.number_or(hal, "time_scale", "hal", 1.0);
-  if (!(c.time_scale >= 0.01 && c.time_scale <= 1000.0))
-    r.fail("hal.time_scale", fmt::format("must be in [0.01, 1000], got {}", c.time_scale));
+  const toml::table* hal = opt(r, root, "hal");
+  {
+    // [hal] holds the field tables too; they are read below, with their own descriptors.
+    toml::table own = hal != nullptr ? *hal : toml::table{};
+    own.erase("sensors");
+    own.erase("gates");
+    config::read_params(r, hal != nullptr ? &own : nullptr, "hal", span_of(kHal), &c, base);
+  }
+  if (c.hal_kind == HalKind::kSim && hal != nullptr && (hal->contains("sensors") || hal->contains("gates")))
+    r.fail(hal->contains("sensors") ? "hal.sensors" : "hal.gates",
+           "belongs to kind = \"field\" (this configuration runs the simulated canal)");
+  if (c.hal_kind == HalKind::kField && !c.sim_scenario.empty())
+    r.fail("hal.scenario", "is for the simulated canal (kind = \"sim\")");
 
-  const toml::table& lp = opt(r, root, "loop");
-  r.allowed(lp,
-            {"sensor_period_s", "control_period_s", "auto_law", "initial_mode", "max_consecutive_overruns",
-             "default_ramp_m_s", "max_ramp_m_s", "schedule"},
-            "loop");
-  c.sensor_period_s = r.number_or(lp, "sensor_period_s", "loop", 1.0);
-  c.control_period_s = r.number_or(lp, "control_period_s", "loop", 10.0);
-  if (!(c.sensor_period_s >= 0.01 && c.sensor_period_s <= 60.0))
-    r.fail("loop.sensor_period_s", fmt::format("must be in [0.01, 60] s, got {}", c.sensor_period_s));
-  const std::string law = r.string_or(lp, "auto_law", "loop", "gpc-gpi");
-  if (!control::parse_law(law, &c.loop.auto_law) || c.loop.auto_law == control::Law::kPi ||
-      c.loop.auto_law == control::Law::kHold)
-    r.fail("loop.auto_law", fmt::format("must be gpc-gpi or gpc, got '{}'", law));
-  const std::string mode = r.string_or(lp, "initial_mode", "loop", "auto");
-  bool mode_ok = false;
-  for (auto m : {loop::Mode::kAuto, loop::Mode::kPi, loop::Mode::kManual, loop::Mode::kHold})
-    if (mode == loop::mode_name(m)) {
-      c.loop.initial_mode = m;
-      mode_ok = true;
-    }
-  if (!mode_ok) r.fail("loop.initial_mode", fmt::format("must be auto, pi, manual or hold, got '{}'", mode));
-  const long n_over = r.integer_or(lp, "max_consecutive_overruns", "loop", 3);
-  if (n_over < 1 || n_over > 1000)
-    r.fail("loop.max_consecutive_overruns", fmt::format("must be in 1..1000, got {}", n_over));
-  c.loop.supervision.max_consecutive_overruns = static_cast<int>(n_over);
-  c.loop.default_ramp_m_s = r.number_or(lp, "default_ramp_m_s", "loop", 0.0);
-  c.loop.max_ramp_m_s = r.number_or(lp, "max_ramp_m_s", "loop", 0.01);
-  if (c.loop.max_ramp_m_s <= 0.0 || c.loop.max_ramp_m_s > 1.0)
-    r.fail("loop.max_ramp_m_s", fmt::format("must be in (0, 1] m/s, got {}", c.loop.max_ramp_m_s));
-  if (c.loop.default_ramp_m_s < 0.0 || c.loop.default_ramp_m_s > c.loop.max_ramp_m_s)
+  config::read_params(r, opt(r, root, "loop"), "loop", span_of(kLoop), &c, base);
+  {
+    const double ratio = c.control_period_s / c.sensor_period_s;
+    if (std::abs(ratio - std::round(ratio)) > 1e-9 || ratio < 1.0)
+      r.fail("loop.control_period_s",
+             fmt::format("must be a whole multiple of loop.sensor_period_s = {} s, got {}", c.sensor_period_s,
+                         c.control_period_s));
+  }
+  if (c.loop.default_ramp_m_s > c.loop.max_ramp_m_s)
     r.fail("loop.default_ramp_m_s", fmt::format("must be in [0, max_ramp_m_s = {}], got {}",
                                                 c.loop.max_ramp_m_s, c.loop.default_ramp_m_s));
+  config::read_params(r, opt(r, root, "realtime"), "realtime", span_of(kRealtime), &c, base);
 
-  const std::string sched = r.string_or(lp, "schedule", "loop", "");
-  if (!sched.empty()) c.schedule = config::resolve(base, sched);
-
-  const toml::table& rt = opt(r, root, "realtime");
-  r.allowed(rt, {"lock_memory", "priority", "cpu"}, "realtime");
-  c.lock_memory = r.boolean_or(rt, "lock_memory", "realtime", true);
-  c.rt_priority = static_cast<int>(r.integer_or(rt, "priority", "realtime", 80));
-  if (c.rt_priority < 0 || c.rt_priority > 99)
-    r.fail("realtime.priority", fmt::format("must be in 0..99, got {}", c.rt_priority));
-  c.cpu = static_cast<int>(r.integer_or(rt, "cpu", "realtime", -1));
-  if (c.cpu < -1 || c.cpu > 1023)
-    r.fail("realtime.cpu", fmt::format("must be -1 (any) or a CPU number, got {}", c.cpu));
-
-  // The site and gains: parsed here so a mismatch is refused before anything runs.
-  L.site = config::load_site(c.site_path);
-  L.gains = config::load_gains(c.gains_path, L.site, c.control_period_s);
+  // The site and gains: parsed here so a mismatch is refused before anything runs. A file that
+  // cannot be read is reported with the key that named it.
+  auto named = [&](const char* key, const std::string& file, auto&& load) {
+    try {
+      return load();
+    } catch (const ConfigError& e) {
+      const std::string what = e.what();
+      if (what.rfind(file + ":", 0) == 0 && (what.find("cannot open") != std::string::npos ||
+                                             what.find("not a regular file") != std::string::npos))
+        throw ConfigError(fmt::format("{}: {} names {}", path, key, what));
+      throw;
+    }
+  };
+  L.site = named("site.file", c.site_path, [&] { return config::load_site(c.site_path); });
+  L.gains = named("site.gains", c.gains_path,
+                  [&] { return config::load_gains(c.gains_path, L.site, c.control_period_s); });
   if (std::abs(L.gains->sensor_period_s - c.sensor_period_s) > 1e-12)
     r.fail("loop.sensor_period_s", fmt::format("is {} s, the gains file {} was designed for {} s",
                                                c.sensor_period_s, c.gains_path, L.gains->sensor_period_s));
-  if (!c.schedule.empty()) L.schedule = load_schedule(c.schedule, L.site, c.loop.max_ramp_m_s);
+  if (!c.schedule.empty())
+    L.schedule = named("loop.schedule", c.schedule,
+                       [&] { return load_schedule(c.schedule, L.site, c.loop.max_ramp_m_s); });
   if (!c.sim_scenario.empty()) {
-    L.scenario = std::make_unique<sim::Scenario>(sim::load_scenario(c.sim_scenario));
+    L.scenario = named("hal.scenario", c.sim_scenario,
+                       [&] { return std::make_unique<sim::Scenario>(sim::load_scenario(c.sim_scenario)); });
     sim::check_scenario(*L.scenario, L.site);
+    if (const std::string why = sim::check_scenario_timing(*L.scenario, L.site, c.sensor_period_s);
+        !why.empty())
+      throw ConfigError(fmt::format("{}: {}", c.sim_scenario, why));
   }
 
-  const toml::table& sv = opt(r, root, "supervision");
-  r.allowed(sv,
-            {"level_max_rate_m_s", "level_noise_m", "level_bad_after_s", "level_stale_s", "level_stuck_s",
-             "stuck_gate_travel_m", "gate_stall_s", "gate_stall_tol_m", "gate_uncommanded_m",
-             "gate_overspeed_factor", "gate_overspeed_window_s"},
-            "supervision");
-  auto pos = [&](const char* key, double def) {
-    const double v = r.number_or(sv, key, "supervision", def);
-    if (!(v > 0.0)) r.fail(std::string("supervision.") + key, fmt::format("must be > 0, got {}", v));
-    return v;
-  };
-  loop::LevelSupervision ls;
-  ls.max_rate_m_s = pos("level_max_rate_m_s", ls.max_rate_m_s);
-  ls.noise_m = pos("level_noise_m", ls.noise_m);
-  ls.bad_after_s = pos("level_bad_after_s", ls.bad_after_s);
-  ls.stale_s = pos("level_stale_s", ls.stale_s);
-  ls.stuck_s = pos("level_stuck_s", ls.stuck_s);
-  ls.stuck_gate_travel_m = pos("stuck_gate_travel_m", ls.stuck_gate_travel_m);
-  if (ls.stale_s < 2.0 * c.sensor_period_s)
-    r.fail("supervision.level_stale_s", fmt::format("must be at least two sensor periods ({} s), got {}",
-                                                    2.0 * c.sensor_period_s, ls.stale_s));
-  loop::GateSupervision gs;
-  gs.stall_s = pos("gate_stall_s", gs.stall_s);
-  gs.stall_tol_m = pos("gate_stall_tol_m", gs.stall_tol_m);
-  gs.uncommanded_m = pos("gate_uncommanded_m", gs.uncommanded_m);
-  gs.overspeed_factor = pos("gate_overspeed_factor", gs.overspeed_factor);
-  if (gs.overspeed_factor <= 1.0)
-    r.fail("supervision.gate_overspeed_factor",
-           fmt::format("must be > 1 (a gate at its rated speed would trip), got {}", gs.overspeed_factor));
-  gs.overspeed_window_s = pos("gate_overspeed_window_s", gs.overspeed_window_s);
-  for (int p = 0; p < control::kMaxPools; ++p) c.loop.supervision.levels[us(p)] = ls;
-  for (int g = 0; g < control::kMaxGates; ++g) c.loop.supervision.gates[us(g)] = gs;
+  config::read_params(r, opt(r, root, "supervision"), "supervision", span_of(kSupervision), &c, base);
+  {
+    const loop::LevelSupervision& ls = c.loop.supervision.levels[0];
+    const loop::GateSupervision& gs = c.loop.supervision.gates[0];
+    if (ls.stale_s < 2.0 * c.sensor_period_s)
+      r.fail("supervision.level_stale_s", fmt::format("must be at least two sensor periods ({} s), got {}",
+                                                      2.0 * c.sensor_period_s, ls.stale_s));
+    if (gs.overspeed_factor <= 1.0)
+      r.fail("supervision.gate_overspeed_factor",
+             fmt::format("must be > 1 (a gate at its rated speed would trip), got {}", gs.overspeed_factor));
+    for (int p = 1; p < control::kMaxPools; ++p) c.loop.supervision.levels[us(p)] = ls;
+    for (int g = 1; g < control::kMaxGates; ++g) c.loop.supervision.gates[us(g)] = gs;
+  }
 
   if (const toml::array* gates = r.opt_array(root, "gates", "")) {
     if (static_cast<int>(gates->size()) != L.site.n_gates)
@@ -189,80 +484,45 @@ Loaded load_box(const std::string& path) {
       const std::string w = fmt::format("gates[{}]", g);
       if (!gates->get(g)->is_table()) r.fail(w, "must be a table");
       const toml::table& t = *gates->get(g)->as_table();
-      r.allowed(t, {"fault_action", "preset_opening_m"}, w);
       auto& gc = c.loop.supervision.gates[g];
-      const std::string a = r.string_or(t, "fault_action", w, "hold");
-      if (a == "hold") {
-        gc.action = loop::FaultAction::kHoldStop;
-      } else if (a == "preset") {
-        gc.action = loop::FaultAction::kPreset;
-        gc.preset_opening_m = r.number(t, "preset_opening_m", w);
+      config::read_params(r, &t, w, span_of(kGateEntry), &gc, base);
+      if (gc.action == loop::FaultAction::kPreset) {
+        if (!t.contains("preset_opening_m"))
+          r.fail(config::join_key(w, "preset_opening_m"), "is missing (fault_action = \"preset\")");
         const auto& site_gate = L.site.gates[g];
         if (gc.preset_opening_m < site_gate.min_opening_m || gc.preset_opening_m > site_gate.max_opening_m)
           r.fail(config::join_key(w, "preset_opening_m"),
                  fmt::format("must lie within the gate's travel [{}, {}], got {}", site_gate.min_opening_m,
                              site_gate.max_opening_m, gc.preset_opening_m));
-      } else {
-        r.fail(config::join_key(w, "fault_action"), fmt::format("must be hold or preset, got '{}'", a));
+      } else if (t.contains("preset_opening_m")) {
+        r.fail(config::join_key(w, "preset_opening_m"), "applies to fault_action = \"preset\" only");
       }
     }
   }
 
-  const toml::table& lg = opt(r, root, "logging");
-  r.allowed(lg, {"level", "directory", "action_log", "telemetry", "telemetry_max_bytes", "telemetry_files"},
-            "logging");
-  c.log_level = r.string_or(lg, "level", "logging", "info");
-  if (c.log_level != "trace" && c.log_level != "debug" && c.log_level != "info" && c.log_level != "warn" &&
-      c.log_level != "error")
-    r.fail("logging.level", fmt::format("must be trace, debug, info, warn or error, got '{}'", c.log_level));
-  c.log_dir = config::resolve(base, r.string_or(lg, "directory", "logging", "."));
-  c.action_log = r.string_or(lg, "action_log", "logging", "actions.log");
-  c.telemetry = r.string_or(lg, "telemetry", "logging", "telemetry.csv");
-  c.telemetry_max_bytes = r.integer_or(lg, "telemetry_max_bytes", "logging", 16L << 20);
-  if (c.telemetry_max_bytes < 4096)
-    r.fail("logging.telemetry_max_bytes", fmt::format("must be >= 4096, got {}", c.telemetry_max_bytes));
-  c.telemetry_files = static_cast<int>(r.integer_or(lg, "telemetry_files", "logging", 4));
-  if (c.telemetry_files < 1 || c.telemetry_files > 100)
-    r.fail("logging.telemetry_files", fmt::format("must be in 1..100, got {}", c.telemetry_files));
+  config::read_params(r, opt(r, root, "logging"), "logging", span_of(kLogging), &c, base);
+  config::read_params(r, opt(r, root, "state"), "state", span_of(kState), &c, base);
 
-  const toml::table& st = opt(r, root, "state");
-  r.allowed(st, {"directory", "max_age_s", "save_period_s"}, "state");
-  c.state_dir = config::resolve(base, r.string_or(st, "directory", "state", "."));
-  c.state_max_age_s = r.number_or(st, "max_age_s", "state", 3600.0);
-  c.state_save_period_s = r.number_or(st, "save_period_s", "state", 60.0);
-  if (!(c.state_max_age_s > 0.0))
-    r.fail("state.max_age_s", fmt::format("must be > 0, got {}", c.state_max_age_s));
-  if (!(c.state_save_period_s >= 1.0))
-    r.fail("state.save_period_s", fmt::format("must be >= 1 s, got {}", c.state_save_period_s));
-
-  const toml::table& can = opt(r, root, "can");
-  r.allowed(can, {"interface", "bitrate", "restart_ms"}, "can");
-  c.can_interface = r.string_or(can, "interface", "can", "can0");
+  config::read_params(r, opt(r, root, "can"), "can", span_of(kCan), &c, base);
   if (c.can_interface.empty() || c.can_interface.size() > 15 ||
       c.can_interface.find_first_not_of("abcdefghijklmnopqrstuvwxyz0123456789_-") != std::string::npos)
     r.fail("can.interface", fmt::format("must be a Linux interface name (up to 15 of a-z 0-9 _ -), got '{}'",
                                         c.can_interface));
-  c.can_bitrate = r.integer_or(can, "bitrate", "can", 250000);
-  if (c.can_bitrate < 10000 || c.can_bitrate > 1000000)
-    r.fail("can.bitrate", fmt::format("must be in 10000..1000000 bit/s, got {}", c.can_bitrate));
-  c.can_restart_ms = r.integer_or(can, "restart_ms", "can", 100);
-  if (c.can_restart_ms < 0 || c.can_restart_ms > 60000)
-    r.fail("can.restart_ms", fmt::format("must be in 0..60000 ms, got {}", c.can_restart_ms));
   // The field HAL (after [can]: CAN gates use its interface).
-  if (c.hal_kind == "field") {
-    if (!c.sim_scenario.empty()) r.fail("hal.scenario", "is for the simulated canal (kind = \"sim\")");
-    c.field = parse_field(r, hal, c.can_interface);
+  if (c.hal_kind == HalKind::kField) {
+    c.field = parse_field(r, hal != nullptr ? *hal : toml::table{}, c.can_interface);
     check_field(r, c.field, L.site, c.sensor_period_s, c.time_scale);
   }
 
-  const toml::table& ct = opt(r, root, "control");
-  r.allowed(ct, {"socket", "socket_mode"}, "control");
-  const std::string sock = r.string_or(ct, "socket", "control", "acequia.sock");
-  c.socket_path = config::resolve(c.state_dir, sock);
-  c.socket_mode = static_cast<int>(r.integer_or(ct, "socket_mode", "control", 0660));
-  if (c.socket_mode < 0 || c.socket_mode > 0777 || (c.socket_mode & 0007) != 0)
+  config::read_params(r, opt(r, root, "control"), "control", span_of(kControl), &c, base);
+  c.socket_path = config::resolve(c.state_dir, c.socket_path);
+  if ((c.socket_mode & 0007) != 0)
     r.fail("control.socket_mode",
            fmt::format("must give no access to others (e.g. 0660), got {:o}", c.socket_mode));
+  if (c.socket_path.size() >= sizeof(sockaddr_un::sun_path))
+    r.fail("control.socket",
+           fmt::format("resolves to {} ({} characters); a Unix socket path has at most {}", c.socket_path,
+                       c.socket_path.size(), sizeof(sockaddr_un::sun_path) - 1));
 
   load_scada(r, opt(r, root, "scada"), L.site, &c.scada);
 
@@ -270,6 +530,44 @@ Loaded load_box(const std::string& path) {
   // log levels or time scales: only those two files enter its hash.
   L.config_hash = config::sha256_hex(config::read_file(c.site_path) + config::read_file(c.gains_path));
   return L;
+}
+
+std::string config_reference_markdown() {
+  using config::describe_params;
+  std::vector<config::SectionDoc> s;
+  s.push_back(describe_params<C>("site",
+                                 "The canal and the controller's gains. Paths are relative to the "
+                                 "configuration file.",
+                                 span_of(kSite)));
+  s.push_back(describe_params<C>(
+      "hal",
+      "Which hardware abstraction layer the loop runs on. The field devices are in [hal.sensors] and "
+      "[hal.gates].",
+      span_of(kHal)));
+  for (auto& f : field_reference_sections()) s.push_back(std::move(f));
+  s.push_back(describe_params<C>("loop", "The control loop's timing and modes.", span_of(kLoop)));
+  s.push_back(describe_params<C>("realtime", "Real-time set-up of the loop thread.", span_of(kRealtime)));
+  s.push_back(describe_params<C>(
+      "supervision", "Fault detection thresholds, the same for every pool and gate (docs/SAFETY.md).",
+      span_of(kSupervision)));
+  s.push_back(describe_params<G>(
+      "[gates]", "Optional, one entry per gate of the site, in gate order: what the gate does on a fault.",
+      span_of(kGateEntry)));
+  s.push_back(describe_params<C>("logging", "Logs and telemetry.", span_of(kLogging)));
+  s.push_back(
+      describe_params<C>("state", "Persisted state (setpoints, modes, latched faults).", span_of(kState)));
+  s.push_back(describe_params<C>("control", "The local operator socket (acequiactl).", span_of(kControl)));
+  s.push_back(describe_params<C>("can", "The CAN interface of the gate actuators.", span_of(kCan)));
+  s.push_back(describe_params<S>("scada", "The SCADA Modbus TCP server (docs/SCADA.md). Off by default.",
+                                 span_of(kScada)));
+  return config::params_markdown(
+      "Configuration reference",
+      "Generated by `acequia config-reference` from the descriptor tables the parser itself uses "
+      "(`firmware/runtime/src/box_config.cpp`, `firmware/runtime/src/field_setup.cpp`); a test fails when "
+      "this "
+      "page is stale. Every key is optional unless marked required; unknown keys are refused. Check a "
+      "configuration with `acequia check --config FILE`.",
+      s);
 }
 
 }  // namespace acequia::runtime

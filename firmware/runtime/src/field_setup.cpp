@@ -6,7 +6,10 @@
 #include <arpa/inet.h>
 
 #include <chrono>
+#include <span>
+
 #include <thread>
+#include "acequia/config/params.hpp"
 
 namespace acequia::runtime {
 namespace {
@@ -14,122 +17,238 @@ std::size_t us(int i) {
   return static_cast<std::size_t>(i);
 }
 
-ModbusSide parse_modbus(const config::TomlReader& r, const toml::table& t, const std::string& where,
-                        std::initializer_list<std::string_view> extra) {
-  std::vector<std::string_view> keys = {"transport",
-                                        "host",
-                                        "port",
-                                        "device",
-                                        "baud",
-                                        "parity",
-                                        "data_bits",
-                                        "stop_bits",
-                                        "rs485",
-                                        "unit_ids",
-                                        "word_order",
-                                        "poll_period_s",
-                                        "response_timeout_s",
-                                        "byte_timeout_s",
-                                        "retries",
-                                        "reconnect_max_backoff_s",
-                                        "uncertain_after_s",
-                                        "bad_after_s"};
-  keys.insert(keys.end(), extra.begin(), extra.end());
-  for (const auto& [k, v] : t) {
-    (void)v;
-    bool ok = false;
-    for (auto a : keys) ok = ok || k.str() == a;
-    if (!ok) r.fail(config::join_key(where, k.str()), "is not a known key");
-  }
-  ModbusSide m;
-  auto& ep = m.endpoint;
-  const std::string tr = r.string_or(t, "transport", where, "tcp");
+using config::Param;
+using config::ParamType;
+using F = FieldConfig;
+
+// The Modbus settings of one side (sensors, or gates on Modbus): one descriptor table, instantiated
+// for each side of FieldConfig.
+template <ModbusSide FieldConfig::*Side>
+std::vector<Param<F>> modbus_params() {
+  using P = Param<F>;
+  return {
+      P{.key = "transport",
+        .type = ParamType::kChoice,
+        .doc = "Modbus TCP or RTU (RS-485/RS-232)",
+        .choices = "tcp|rtu",
+        .get_choice = [](const F& f) { return static_cast<int>((f.*Side).endpoint.transport); },
+        .set_choice = [](F& f, int i) { (f.*Side).endpoint.transport = static_cast<hal::Transport>(i); }},
+      P{.key = "host",
+        .type = ParamType::kString,
+        .doc = "tcp: the devices' IPv4 address",
+        .string = [](F& f) -> std::string& { return (f.*Side).endpoint.host; }},
+      P{.key = "port",
+        .type = ParamType::kInt,
+        .min = 1,
+        .max = 65535,
+        .doc = "tcp: TCP port",
+        .int32 = [](F& f) -> int& { return (f.*Side).endpoint.port; }},
+      P{.key = "device",
+        .type = ParamType::kString,
+        .doc = "rtu: the serial device (/dev/ttyUSB0, ...)",
+        .string = [](F& f) -> std::string& { return (f.*Side).endpoint.device; }},
+      P{.key = "baud",
+        .type = ParamType::kInt,
+        .unit = "bit/s",
+        .min = 1200,
+        .max = 115200,
+        .doc = "rtu: a standard rate (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200)",
+        .int32 = [](F& f) -> int& { return (f.*Side).endpoint.baud; }},
+      P{.key = "parity",
+        .type = ParamType::kChoice,
+        .doc = "rtu: parity",
+        .choices = "none|even|odd",
+        .get_choice =
+            [](const F& f) {
+              const char c = (f.*Side).endpoint.parity;
+              return c == 'E' ? 1 : c == 'O' ? 2 : 0;
+            },
+        .set_choice = [](F& f, int i) { (f.*Side).endpoint.parity = i == 1   ? 'E'
+                                                                    : i == 2 ? 'O'
+                                                                             : 'N'; }},
+      P{.key = "data_bits",
+        .type = ParamType::kInt,
+        .min = 7,
+        .max = 8,
+        .doc = "rtu: data bits",
+        .int32 = [](F& f) -> int& { return (f.*Side).endpoint.data_bits; }},
+      P{.key = "stop_bits",
+        .type = ParamType::kInt,
+        .min = 1,
+        .max = 2,
+        .doc = "rtu: stop bits",
+        .int32 = [](F& f) -> int& { return (f.*Side).endpoint.stop_bits; }},
+      P{.key = "rs485",
+        .type = ParamType::kBool,
+        .doc = "rtu: put the port in RS-485 mode (TIOCSRS485)",
+        .boolean = [](F& f) -> bool& { return (f.*Side).endpoint.rs485; }},
+      P{.key = "unit_ids",
+        .type = ParamType::kIntList,
+        .min = 1,
+        .max = 247,
+        .doc = "the Modbus unit of each device, in pool (sensors) or gate (gates) order",
+        .ints = [](F& f) -> std::vector<int>& { return (f.*Side).unit_ids; },
+        .required = true},
+      P{.key = "word_order",
+        .type = ParamType::kChoice,
+        .doc = "32-bit values: which register holds the high word",
+        .choices = "high-first|low-first",
+        .get_choice = [](const F& f) { return static_cast<int>((f.*Side).word_order); },
+        .set_choice = [](F& f, int i) { (f.*Side).word_order = static_cast<hal::codec::WordOrder>(i); }},
+      P{.key = "poll_period_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.005,
+        .max = 10.0,
+        .doc = "every device is read (and every gate written) this often",
+        .real = [](F& f) -> double& { return (f.*Side).poll_period_s; }},
+      P{.key = "response_timeout_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.005,
+        .max = 10.0,
+        .doc = "a request not answered within this long has timed out",
+        .real = [](F& f) -> double& { return (f.*Side).endpoint.response_timeout_s; }},
+      P{.key = "byte_timeout_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.001,
+        .max = 5.0,
+        .doc = "longest gap between the bytes of one reply",
+        .real = [](F& f) -> double& { return (f.*Side).endpoint.byte_timeout_s; }},
+      P{.key = "retries",
+        .type = ParamType::kInt,
+        .min = 0,
+        .max = 5,
+        .doc = "retries of a timed-out request",
+        .int32 = [](F& f) -> int& { return (f.*Side).retries; }},
+      P{.key = "reconnect_max_backoff_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.1,
+        .max = 300.0,
+        .doc = "a lost link is reconnected with exponential backoff up to this",
+        .real = [](F& f) -> double& { return (f.*Side).reconnect_max_backoff_s; }},
+      P{.key = "uncertain_after_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.01,
+        .max = 60.0,
+        .doc = "a device's last good reply older than this: quality uncertain",
+        .real = [](F& f) -> double& { return (f.*Side).uncertain_after_s; }},
+      P{.key = "bad_after_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.01,
+        .max = 600.0,
+        .doc = "... older than this: quality bad",
+        .real = [](F& f) -> double& { return (f.*Side).bad_after_s; }},
+  };
+}
+
+const Param<F> kGateBus = {.key = "bus",
+                           .type = ParamType::kChoice,
+                           .doc = "the gate actuators' bus",
+                           .choices = "can|modbus",
+                           .get_choice = [](const F& f) { return static_cast<int>(f.gate_bus); },
+                           .set_choice = [](F& f, int i) { f.gate_bus = static_cast<GateBus>(i); }};
+
+std::vector<Param<F>> can_gate_params() {
+  using P = Param<F>;
+  return {
+      kGateBus,
+      P{.key = "node_ids",
+        .type = ParamType::kIntList,
+        .min = 1,
+        .max = 127,
+        .doc = "the CANopen node id of each gate's actuator, in gate order",
+        .ints = [](F& f) -> std::vector<int>& { return f.node_ids; },
+        .required = true},
+      P{.key = "controller_node",
+        .type = ParamType::kInt,
+        .min = 1,
+        .max = 127,
+        .doc = "this controller's node id: its heartbeat is 0x700 + controller_node",
+        .int32 = [](F& f) -> int& { return f.gates_can.controller_node; }},
+      P{.key = "heartbeat_period_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.01,
+        .max = 60.0,
+        .doc = "this controller's heartbeat period",
+        .real = [](F& f) -> double& { return f.gates_can.heartbeat_period_s; }},
+      P{.key = "heartbeat_timeout_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.01,
+        .max = 60.0,
+        .doc = "an actuator whose heartbeat is older than this is bad",
+        .real = [](F& f) -> double& { return f.gates_can.heartbeat_timeout_s; }},
+      P{.key = "status_timeout_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.01,
+        .max = 60.0,
+        .doc = "an actuator whose status is older than this is bad",
+        .real = [](F& f) -> double& { return f.gates_can.status_timeout_s; }},
+      P{.key = "echo_timeout_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.01,
+        .max = 60.0,
+        .doc = "a command not echoed in the status within this long is an echo error",
+        .real = [](F& f) -> double& { return f.gates_can.echo_timeout_s; }},
+      P{.key = "command_refresh_s",
+        .type = ParamType::kReal,
+        .unit = "s",
+        .min = 0.01,
+        .max = 60.0,
+        .doc = "a command is re-sent at least this often",
+        .real = [](F& f) -> double& { return f.gates_can.command_refresh_s; }},
+  };
+}
+
+std::vector<Param<F>> modbus_gate_params() {
+  auto v = modbus_params<&FieldConfig::gates_modbus>();
+  v.insert(v.begin(), kGateBus);
+  return v;
+}
+
+void check_modbus(const config::TomlReader& r, const toml::table& t, const std::string& where,
+                  const ModbusSide& m) {
   // Keys of the other transport are refused, not silently ignored.
+  const bool rtu = m.endpoint.transport == hal::Transport::kRtu;
   static const std::vector<std::string> kTcpOnly = {"host", "port"};
   static const std::vector<std::string> kRtuOnly = {"device",    "baud",      "parity",
                                                     "data_bits", "stop_bits", "rs485"};
-  for (const auto& k : tr == "rtu" ? kTcpOnly : kRtuOnly)
+  for (const auto& k : rtu ? kTcpOnly : kRtuOnly)
     if (t.contains(k))
-      r.fail(config::join_key(where, k), fmt::format("does not apply to transport = \"{}\"", tr));
-  if (tr == "tcp") {
-    ep.transport = hal::Transport::kTcp;
-    ep.host = r.string_or(t, "host", where, "127.0.0.1");
+      r.fail(config::join_key(where, k),
+             fmt::format("does not apply to transport = \"{}\"", rtu ? "rtu" : "tcp"));
+  if (!rtu) {
     in_addr a{};
-    if (inet_pton(AF_INET, ep.host.c_str(), &a) != 1)
-      r.fail(config::join_key(where, "host"), fmt::format("must be an IPv4 address, got '{}'", ep.host));
-    const long port = r.integer_or(t, "port", where, 502);
-    if (port < 1 || port > 65535)
-      r.fail(config::join_key(where, "port"), fmt::format("must be in 1..65535, got {}", port));
-    ep.port = static_cast<int>(port);
-  } else if (tr == "rtu") {
-    ep.transport = hal::Transport::kRtu;
-    ep.device = r.string(t, "device", where);
-    const long baud = r.integer_or(t, "baud", where, 19200);
+    if (inet_pton(AF_INET, m.endpoint.host.c_str(), &a) != 1)
+      r.fail(config::join_key(where, "host"),
+             fmt::format("must be an IPv4 address, got '{}'", m.endpoint.host));
+  } else {
+    if (!t.contains("device")) r.fail(config::join_key(where, "device"), "is missing (transport = \"rtu\")");
     bool std_baud = false;
-    for (long b : {1200L, 2400L, 4800L, 9600L, 19200L, 38400L, 57600L, 115200L})
-      std_baud = std_baud || b == baud;
+    for (int b : {1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200})
+      std_baud = std_baud || b == m.endpoint.baud;
     if (!std_baud)
       r.fail(config::join_key(where, "baud"),
-             fmt::format("must be a standard rate (1200..115200), got {}", baud));
-    ep.baud = static_cast<int>(baud);
-    const std::string par = r.string_or(t, "parity", where, "none");
-    if (par == "none")
-      ep.parity = 'N';
-    else if (par == "even")
-      ep.parity = 'E';
-    else if (par == "odd")
-      ep.parity = 'O';
-    else
-      r.fail(config::join_key(where, "parity"), fmt::format("must be none, even or odd, got '{}'", par));
-    const long db = r.integer_or(t, "data_bits", where, 8), sb = r.integer_or(t, "stop_bits", where, 1);
-    if (db < 7 || db > 8)
-      r.fail(config::join_key(where, "data_bits"), fmt::format("must be 7 or 8, got {}", db));
-    if (sb < 1 || sb > 2)
-      r.fail(config::join_key(where, "stop_bits"), fmt::format("must be 1 or 2, got {}", sb));
-    ep.data_bits = static_cast<int>(db);
-    ep.stop_bits = static_cast<int>(sb);
-    ep.rs485 = r.boolean_or(t, "rs485", where, false);
-  } else {
-    r.fail(config::join_key(where, "transport"), fmt::format("must be tcp or rtu, got '{}'", tr));
+             fmt::format("must be a standard rate (1200..115200), got {}", m.endpoint.baud));
   }
-  for (long u : r.integers(t, "unit_ids", where)) {
-    if (u < 1 || u > 247)
-      r.fail(config::join_key(where, "unit_ids"), fmt::format("unit ids are 1..247, got {}", u));
-    for (int o : m.unit_ids)
-      if (o == u) r.fail(config::join_key(where, "unit_ids"), fmt::format("unit {} is listed twice", u));
-    m.unit_ids.push_back(static_cast<int>(u));
-  }
-  const std::string wo = r.string_or(t, "word_order", where, "high-first");
-  if (wo == "high-first")
-    m.word_order = hal::codec::WordOrder::kHighFirst;
-  else if (wo == "low-first")
-    m.word_order = hal::codec::WordOrder::kLowFirst;
-  else
-    r.fail(config::join_key(where, "word_order"),
-           fmt::format("must be high-first or low-first, got '{}'", wo));
-  auto num = [&](const char* k, double def, double lo, double hi) {
-    const double v = r.number_or(t, k, where, def);
-    if (!(v >= lo && v <= hi))
-      r.fail(config::join_key(where, k), fmt::format("must be in [{}, {}], got {}", lo, hi, v));
-    return v;
-  };
-  m.poll_period_s = num("poll_period_s", 0.2, 0.005, 10.0);
-  ep.response_timeout_s = num("response_timeout_s", 0.2, 0.005, 10.0);
-  ep.byte_timeout_s = num("byte_timeout_s", 0.05, 0.001, 5.0);
-  const long retries = r.integer_or(t, "retries", where, 1);
-  if (retries < 0 || retries > 5)
-    r.fail(config::join_key(where, "retries"), fmt::format("must be in 0..5, got {}", retries));
-  m.retries = static_cast<int>(retries);
-  m.reconnect_max_backoff_s = num("reconnect_max_backoff_s", 5.0, 0.1, 300.0);
-  m.uncertain_after_s = num("uncertain_after_s", 1.0, 0.01, 60.0);
-  m.bad_after_s = num("bad_after_s", 3.0, 0.01, 600.0);
+  for (std::size_t i = 0; i < m.unit_ids.size(); ++i)
+    for (std::size_t j = 0; j < i; ++j)
+      if (m.unit_ids[i] == m.unit_ids[j])
+        r.fail(config::join_key(where, "unit_ids"), fmt::format("unit {} is listed twice", m.unit_ids[i]));
   if (m.uncertain_after_s < m.poll_period_s)
     r.fail(config::join_key(where, "uncertain_after_s"),
            fmt::format("{} s is shorter than poll_period_s ({} s): every sample would look old between polls",
                        m.uncertain_after_s, m.poll_period_s));
   if (m.bad_after_s < m.uncertain_after_s)
     r.fail(config::join_key(where, "bad_after_s"), "must not be shorter than uncertain_after_s");
-  return m;
 }
 
 hal::ModbusLinkConfig link_config(const ModbusSide& m) {
@@ -145,49 +264,61 @@ hal::ModbusLinkConfig link_config(const ModbusSide& m) {
 }
 }  // namespace
 
+const char* gate_bus_name(GateBus b) noexcept {
+  return b == GateBus::kModbus ? "modbus" : "can";
+}
+
 FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
                         const std::string& can_interface) {
   FieldConfig f;
   const toml::table& s = r.table(hal, "sensors", "hal");
-  f.sensors = parse_modbus(r, s, "hal.sensors", {});
+  const auto sp = modbus_params<&FieldConfig::sensors>();
+  config::read_params(r, &s, "hal.sensors", std::span<const Param<F>>(sp), &f);
+  check_modbus(r, s, "hal.sensors", f.sensors);
   const toml::table& g = r.table(hal, "gates", "hal");
-  f.gate_bus = r.string_or(g, "bus", "hal.gates", "can");
-  if (f.gate_bus == "modbus") {
-    f.gates_modbus = parse_modbus(r, g, "hal.gates", {"bus"});
-  } else if (f.gate_bus == "can") {
-    r.allowed(g,
-              {"bus", "node_ids", "controller_node", "heartbeat_period_s", "heartbeat_timeout_s",
-               "status_timeout_s", "echo_timeout_s", "command_refresh_s"},
-              "hal.gates");
-    auto& c = f.gates_can;
-    c.interface = can_interface;
-    for (long n : r.integers(g, "node_ids", "hal.gates")) {
-      if (n < 1 || n > 127)
-        r.fail("hal.gates.node_ids", fmt::format("CANopen node ids are 1..127, got {}", n));
-      for (int o : f.node_ids)
-        if (o == n) r.fail("hal.gates.node_ids", fmt::format("node {} is listed twice", n));
-      f.node_ids.push_back(static_cast<int>(n));
-    }
-    const long cn = r.integer_or(g, "controller_node", "hal.gates", 100);
-    if (cn < 1 || cn > 127) r.fail("hal.gates.controller_node", fmt::format("must be in 1..127, got {}", cn));
-    for (int n : f.node_ids)
-      if (n == cn) r.fail("hal.gates.controller_node", fmt::format("{} is also a gate's node id", cn));
-    c.controller_node = static_cast<int>(cn);
-    auto num = [&](const char* k, double def) {
-      const double v = r.number_or(g, k, "hal.gates", def);
-      if (!(v >= 0.01 && v <= 60.0))
-        r.fail(std::string("hal.gates.") + k, fmt::format("must be in [0.01, 60] s, got {}", v));
-      return v;
-    };
-    c.heartbeat_period_s = num("heartbeat_period_s", 0.2);
-    c.heartbeat_timeout_s = num("heartbeat_timeout_s", 0.6);
-    c.status_timeout_s = num("status_timeout_s", 0.5);
-    c.echo_timeout_s = num("echo_timeout_s", 0.5);
-    c.command_refresh_s = num("command_refresh_s", 0.1);
+  // The bus says which table describes the rest (each table reads and checks `bus` itself).
+  if (r.string_or(g, "bus", "hal.gates", "can") == "modbus") {
+    const auto gp = modbus_gate_params();
+    config::read_params(r, &g, "hal.gates", std::span<const Param<F>>(gp), &f);
+    check_modbus(r, g, "hal.gates", f.gates_modbus);
   } else {
-    r.fail("hal.gates.bus", fmt::format("must be can or modbus, got '{}'", f.gate_bus));
+    const auto gp = can_gate_params();
+    config::read_params(r, &g, "hal.gates", std::span<const Param<F>>(gp), &f);
+    f.gates_can.interface = can_interface;
+    for (std::size_t i = 0; i < f.node_ids.size(); ++i)
+      for (std::size_t j = 0; j < i; ++j)
+        if (f.node_ids[i] == f.node_ids[j])
+          r.fail("hal.gates.node_ids", fmt::format("node {} is listed twice", f.node_ids[i]));
+    for (int n : f.node_ids)
+      if (n == f.gates_can.controller_node)
+        r.fail("hal.gates.controller_node", fmt::format("{} is also a gate's node id", n));
   }
   return f;
+}
+
+std::vector<config::SectionDoc> field_reference_sections() {
+  std::vector<config::SectionDoc> out;
+  const auto sp = modbus_params<&FieldConfig::sensors>();
+  out.push_back(config::describe_params<F>(
+      "hal.sensors",
+      "kind = \"field\": the level sensors, one per pool, on one Modbus link (keys of the other "
+      "transport are refused).",
+      std::span<const Param<F>>(sp)));
+  const auto cp = can_gate_params();
+  out.push_back(config::describe_params<F>(
+      "hal.gates",
+      "kind = \"field\", bus = \"can\" (the default): the gate actuators, CANopen-style, on the "
+      "[can] interface.",
+      std::span<const Param<F>>(cp)));
+  const auto mp = modbus_gate_params();
+  F modbus_default;
+  modbus_default.gate_bus = GateBus::kModbus;
+  out.push_back(config::describe_params<F>(
+      "hal.gates",
+      "kind = \"field\", bus = \"modbus\": the gate actuators on Modbus (on the sensors' link "
+      "when the endpoint is the same: then every link setting must match hal.sensors').",
+      std::span<const Param<F>>(mp), modbus_default));
+  return out;
 }
 
 void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
@@ -202,7 +333,7 @@ void check_field(const config::TomlReader& r, const FieldConfig& f, const contro
                          m.poll_period_s, period_wall, time_scale));
   };
   poll_ok(f.sensors, "hal.sensors.poll_period_s");
-  if (f.gate_bus == "modbus") {
+  if (f.gate_bus == GateBus::kModbus) {
     poll_ok(f.gates_modbus, "hal.gates.poll_period_s");
     if (f.gates_modbus.endpoint.key() == f.sensors.endpoint.key()) {
       // One link, one poller: its settings are the sensors'; the gates' must say the same.
@@ -226,11 +357,11 @@ void check_field(const config::TomlReader& r, const FieldConfig& f, const contro
   if (static_cast<int>(f.sensors.unit_ids.size()) != site.n_pools)
     r.fail("hal.sensors.unit_ids", fmt::format("must name one sensor per pool of the site ({}), got {}",
                                                site.n_pools, f.sensors.unit_ids.size()));
-  const std::size_t ng = f.gate_bus == "can" ? f.node_ids.size() : f.gates_modbus.unit_ids.size();
+  const std::size_t ng = f.gate_bus == GateBus::kCan ? f.node_ids.size() : f.gates_modbus.unit_ids.size();
   if (static_cast<int>(ng) != site.n_gates)
-    r.fail(f.gate_bus == "can" ? "hal.gates.node_ids" : "hal.gates.unit_ids",
+    r.fail(f.gate_bus == GateBus::kCan ? "hal.gates.node_ids" : "hal.gates.unit_ids",
            fmt::format("must name one actuator per gate of the site ({}), got {}", site.n_gates, ng));
-  if (f.gate_bus == "modbus" && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key())
+  if (f.gate_bus == GateBus::kModbus && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key())
     for (int a : f.gates_modbus.unit_ids)
       for (int b : f.sensors.unit_ids)
         if (a == b)
@@ -248,7 +379,7 @@ std::string describe_field(const FieldConfig& f) {
   };
   std::string out = fmt::format("sensors Modbus {} units [{}], poll {} s", f.sensors.endpoint.key(),
                                 ids(f.sensors.unit_ids), f.sensors.poll_period_s);
-  if (f.gate_bus == "can")
+  if (f.gate_bus == GateBus::kCan)
     out += fmt::format("; gates CAN {} nodes [{}], heartbeat timeout {} s", f.gates_can.interface,
                        ids(f.node_ids), f.gates_can.heartbeat_timeout_s);
   else
@@ -260,7 +391,8 @@ std::string describe_field(const FieldConfig& f) {
 std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site,
                                         long can_restart_ms) {
   std::vector<std::string> out;
-  const bool shared = f.gate_bus == "modbus" && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
+  const bool shared =
+      f.gate_bus == GateBus::kModbus && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
   auto check = [&](const ModbusSide& m, int devices, const char* what) {
     const double worst = devices * (m.retries + 1) * m.endpoint.response_timeout_s;
     if (worst > m.bad_after_s + 1e-9)
@@ -271,8 +403,8 @@ std::vector<std::string> field_warnings(const FieldConfig& f, const control::Pla
                       what, m.endpoint.key(), devices, worst, m.bad_after_s));
   };
   check(f.sensors, site.n_pools + (shared ? site.n_gates : 0), "sensor");
-  if (f.gate_bus == "modbus" && !shared) check(f.gates_modbus, site.n_gates, "gate");
-  if (f.gate_bus == "can" && can_restart_ms == 0)
+  if (f.gate_bus == GateBus::kModbus && !shared) check(f.gates_modbus, site.n_gates, "gate");
+  if (f.gate_bus == GateBus::kCan && can_restart_ms == 0)
     out.push_back(fmt::format(
         "can.restart_ms = 0: after a bus-off the kernel does not restart {}, so the gates stay uncommanded "
         "(and stop on loss of the controller's heartbeat) until someone runs `ip link set {} type can "
@@ -290,7 +422,8 @@ bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, 
   sc.loop_timeout_s = loop_timeout_s;
   sc.n_sensors = n_pools_;
   for (int p = 0; p < n_pools_; ++p) sc.sensor_unit[us(p)] = f.sensors.unit_ids[us(p)];
-  const bool shared = f.gate_bus == "modbus" && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
+  const bool shared =
+      f.gate_bus == GateBus::kModbus && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
   auto fill_gates = [&](hal::ModbusLinkConfig& c) {
     c.n_gates = n_gates_;
     for (int g = 0; g < n_gates_; ++g) {
@@ -303,7 +436,7 @@ bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, 
   links_.push_back(std::make_unique<hal::ModbusLink>(sc, hal::make_libmodbus_io(sc.endpoint)));
   sensor_link_ = links_.back().get();
   hal::GateBackend* gates = nullptr;
-  if (f.gate_bus == "modbus") {
+  if (f.gate_bus == GateBus::kModbus) {
     if (shared) {
       gate_link_ = sensor_link_;
     } else {
@@ -363,9 +496,10 @@ bool FieldRuntime::wait_ready(double timeout_s, std::string* missing, bool gates
                          cfg_.sensors.unit_ids[us(p)]);
     for (int g = 0; g < n_gates_; ++g)
       if (in.gates[us(g)].quality != hal::Quality::kGood)
-        m += fmt::format("{}gate {} ({} {})", m.empty() ? "" : ", ", g + 1,
-                         cfg_.gate_bus == "can" ? "node" : "unit",
-                         cfg_.gate_bus == "can" ? cfg_.node_ids[us(g)] : cfg_.gates_modbus.unit_ids[us(g)]);
+        m += fmt::format(
+            "{}gate {} ({} {})", m.empty() ? "" : ", ", g + 1,
+            cfg_.gate_bus == GateBus::kCan ? "node" : "unit",
+            cfg_.gate_bus == GateBus::kCan ? cfg_.node_ids[us(g)] : cfg_.gates_modbus.unit_ids[us(g)]);
     if (m.empty()) return true;
     if (hal::mono_ns() > end) {
       *missing = m;

@@ -21,6 +21,8 @@ std::size_t us(int i) {
 RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const Scenario& sc,
                        control::Law law, bool keep_trace) {
   check_scenario(sc, site);
+  if (const std::string why = check_scenario_timing(sc, site, gains.sensor_period_s); !why.empty())
+    throw config::ConfigError(sc.path + ": " + why);
   const control::PlantModel plant = control::perturbed(site, sc.gain_scale, sc.delay_scale);
   auto sim = std::make_unique<sim_hal::SimCanal>();
   std::string err;

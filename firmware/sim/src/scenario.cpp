@@ -5,6 +5,7 @@
 #include <cmath>
 
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/discretize.hpp"
 
 namespace acequia::sim {
 namespace {
@@ -102,6 +103,19 @@ void check_scenario(const Scenario& s, const control::PlantModel& site) {
     if (e.kind == sim_hal::EventKind::kOfftake && !site.pools[us(e.index)].has_offtake)
       bad(fmt::format("offtake at t_s = {}: pool {} has no offtake in the site model", e.t_s, e.index + 1));
   }
+}
+
+std::string check_scenario_timing(const Scenario& s, const control::PlantModel& site,
+                                  double sensor_period_s) {
+  const double h = s.sim.fine_step_s;
+  std::string why;
+  const control::PlantModel plant = control::perturbed(site, s.gain_scale, s.delay_scale);
+  if (!control::check_period(plant, h, control::kMaxHistoryFine, "sensors.fine_step_s", &why)) return why;
+  const double ratio = sensor_period_s / h;
+  const long per_sensor = std::lround(ratio);
+  if (per_sensor < 1 || std::abs(ratio - static_cast<double>(per_sensor)) > 1e-9)
+    return fmt::format("sensors.fine_step_s = {} must divide the sensor period {} s", h, sensor_period_s);
+  return {};
 }
 
 }  // namespace acequia::sim

@@ -12,6 +12,7 @@
 // of v is u(k-d-1) if theta > 0 and u(k-d) if theta == 0, so
 //   y(k) = c x(k) + b0 u(k - d - [theta > 0]).
 #include <array>
+#include <string>
 
 #include "acequia/control/model.hpp"
 
@@ -34,7 +35,16 @@ struct ZohElement {
 // Tolerance on tau/T being a whole number of samples (relative to T).
 inline constexpr double kDelayGridTol = 1e-9;
 
+// Requires check_period(e's model, period_s, ...) to have passed: a period that is not finite and
+// positive, or so short that a dead time spans more samples than an int holds, is refused there.
 ZohElement discretize(const Element& e, double period_s) noexcept;
+
+// The one check of a discretisation period, made before anything is discretised at it (the
+// simulator's fine step, the observers' sensor period, the controller's Ts, the PI tuning step):
+// finite, > 0, at most 3600 s, and every dead time of the model (gate elements and offtakes) spans
+// fewer than `capacity_samples` samples of it. False with *why naming the element and the numbers.
+bool check_period(const PlantModel& m, double period_s, int capacity_samples, const char* what,
+                  std::string* why);
 
 // The sampled transfer function num(z^-1)/den(z^-1) (den = 1 - phi z^-1), for reports and tests.
 struct SampledTf {

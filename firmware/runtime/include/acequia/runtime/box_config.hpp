@@ -2,6 +2,7 @@
 // The gate controller's one configuration file: which site and gains, which HAL, loop timing,
 // real-time set-up, supervision thresholds and per-gate fail-safe policy, logging, state, the
 // operator socket. Validated whole before anything runs (ConfigError names file, key, value).
+#include <cstdint>
 #include <memory>
 #include <string>
 #include <vector>
@@ -18,12 +19,18 @@
 
 namespace acequia::runtime {
 
+// Which HAL the firmware runs on (chosen once, by the HAL factory).
+enum class HalKind : std::uint8_t { kSim = 0, kField = 1 };
+const char* hal_kind_name(HalKind k) noexcept;
+
+// Every default below is the documented default (docs/CONFIG.md is generated from the descriptor
+// tables in box_config.cpp and field_setup.cpp, which read these values off a default BoxConfig).
 struct BoxConfig {
   std::string path;
   std::string site_path, gains_path;
   // hal
-  std::string hal_kind =
-      "sim";  // sim: the simulated canal; field: Modbus/CAN devices ([hal.sensors], [hal.gates])
+  HalKind hal_kind =
+      HalKind::kSim;  // sim: the simulated canal; field: Modbus/CAN ([hal.sensors], [hal.gates])
   FieldConfig field{};
   std::string sim_scenario;  // optional: plant events, noise and perturbation for the simulated canal
   double time_scale = 1.0;   // k x real time (the simulated canal; with field devices: a bench rig only)
@@ -39,6 +46,8 @@ struct BoxConfig {
   // logging and telemetry
   std::string log_level = "info";
   std::string action_log = "actions.log";   // relative to log_dir
+  long action_log_max_bytes = 4L << 20;     // rotated at this size ...
+  int action_log_files = 4;                 // ... keeping this many
   std::string telemetry = "telemetry.csv";  // relative to log_dir; empty: off
   std::string log_dir = ".";
   long telemetry_max_bytes = 16L << 20;
@@ -54,6 +63,8 @@ struct BoxConfig {
   // operator socket
   std::string socket_path = "acequia.sock";  // relative to state_dir unless absolute
   int socket_mode = 0660;
+  int control_max_clients = 8;
+  double control_client_timeout_s = 5.0;
   // SCADA Modbus TCP server ([scada], off by default; docs/SCADA.md)
   ScadaConfig scada{};
 };
@@ -70,5 +81,8 @@ struct Loaded {
 };
 
 Loaded load_box(const std::string& path);  // throws config::ConfigError
+
+// The configuration reference (docs/CONFIG.md), generated from the same descriptors the parser uses.
+std::string config_reference_markdown();
 
 }  // namespace acequia::runtime

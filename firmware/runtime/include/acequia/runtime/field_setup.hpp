@@ -3,10 +3,12 @@
 // RTU), gate actuators on CAN or on Modbus; links to the same endpoint are shared (one RS-485
 // line, one TCP connection). Parsing happens with the rest of the configuration (start-up,
 // throws ConfigError); FieldRuntime opens the buses and starts their I/O threads.
+#include <cstdint>
 #include <memory>
 #include <string>
 #include <vector>
 
+#include "acequia/config/params.hpp"
 #include "acequia/config/toml_util.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/hal/can_gates.hpp"
@@ -25,9 +27,13 @@ struct ModbusSide {
   double uncertain_after_s = 1.0, bad_after_s = 3.0;
 };
 
+// The bus the gate actuators are on.
+enum class GateBus : std::uint8_t { kCan = 0, kModbus = 1 };
+const char* gate_bus_name(GateBus b) noexcept;
+
 struct FieldConfig {
   ModbusSide sensors{};
-  std::string gate_bus = "can";  // can | modbus
+  GateBus gate_bus = GateBus::kCan;
   ModbusSide gates_modbus{};
   hal::CanGatesConfig gates_can{};  // interface from [can]
   std::vector<int> node_ids;
@@ -41,6 +47,8 @@ FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
 void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
                  double sensor_period_s, double time_scale);
 std::string describe_field(const FieldConfig& f);
+// The [hal.sensors] and [hal.gates] tables of the configuration reference (docs/CONFIG.md).
+std::vector<config::SectionDoc> field_reference_sections();
 // What is valid but unwise (printed by `acequia check`, logged at start-up): a link whose
 // worst-case cycle (every device timing out with its retries) exceeds the age at which its
 // samples turn bad, so one dead device makes the healthy ones on the link go bad too; CAN gates

@@ -33,5 +33,8 @@ struct Scenario {
 Scenario load_scenario(const std::string& path);
 // Checks the scenario's pool/gate indices against a site; throws config::ConfigError.
 void check_scenario(const Scenario& s, const control::PlantModel& site);
+// Its fine step against the loop's sensor period and the (perturbed) plant's dead times: empty if
+// fine, else why not (the one check every user of a scenario makes before simulating).
+std::string check_scenario_timing(const Scenario& s, const control::PlantModel& site, double sensor_period_s);
 
 }  // namespace acequia::sim

@@ -168,3 +168,9 @@ add_test(NAME config_reference_generate COMMAND ${CMAKE_COMMAND} -E env sh -c
 add_test(NAME config_reference_up_to_date COMMAND ${CMAKE_COMMAND} -E compare_files
          ${CMAKE_CURRENT_BINARY_DIR}/CONFIG.md ${CMAKE_SOURCE_DIR}/docs/CONFIG.md)
 set_tests_properties(config_reference_up_to_date PROPERTIES DEPENDS config_reference_generate)
+
+# Bad input never crashes or hangs the tools: FIFOs, /dev/zero and directories as paths, tiny steps.
+add_test(NAME input_hardening COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/input_hardening_test.py)
+set_tests_properties(input_hardening PROPERTIES TIMEOUT 300 LABELS "firmware"
+  ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
+  PASS_REGULAR_EXPRESSION "all cases refused cleanly")

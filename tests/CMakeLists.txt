@@ -21,6 +21,14 @@ acequia_test(test_chain test_chain.cpp)
 acequia_test(test_supervision test_supervision.cpp)
 acequia_test(test_codec test_codec.cpp)
 
+# The Saint-Venant plant: solver verification and the PAC-UPC calibration (own operator new to
+# count allocations in step(); only the plant's libraries, not the loop).
+add_executable(test_saint_venant test_saint_venant.cpp)
+target_link_libraries(test_saint_venant PRIVATE acequia_hydraulics_file GTest::gtest GTest::gtest_main fmt::fmt
+  acequia_warnings)
+target_compile_definitions(test_saint_venant PRIVATE ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
+gtest_discover_tests(test_saint_venant DISCOVERY_TIMEOUT 60)
+
 # The allocation counter replaces operator new/malloc for its whole binary: its own executable.
 add_executable(test_no_alloc test_no_alloc.cpp)
 target_link_libraries(test_no_alloc PRIVATE acequia_loop acequia_config GTest::gtest fmt::fmt)

@@ -28,7 +28,8 @@ struct Checked {
     if (v > hi) r.fail(join_key(w, key), fmt::format("must be <= {}, got {}", hi, v));
     return v;
   }
-  double pos_or(const toml::table& t, std::string_view key, const std::string& w, double hi, double def) const {
+  double pos_or(const toml::table& t, std::string_view key, const std::string& w, double hi,
+                double def) const {
     return t.contains(key) ? pos(t, key, w, hi) : def;
   }
   void check_in(const std::string& key, double v, double lo, double hi) const {
@@ -80,8 +81,8 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
   if (np < 1 || np > static_cast<std::size_t>(SaintVenant::kMaxChainPools))
     r.fail("pools", fmt::format("must list 1..{} pools, got {}", SaintVenant::kMaxChainPools, np));
   if (gates.size() != np)
-    r.fail("gates", fmt::format("must list one gate per pool (gate k feeds pool k): {} pools, got {} gates", np,
-                                gates.size()));
+    r.fail("gates", fmt::format("must list one gate per pool (gate k feeds pool k): {} pools, got {} gates",
+                                np, gates.size()));
 
   const toml::table* sv = r.opt_table(root, "solver", "");
   if (sv != nullptr) {
@@ -97,7 +98,8 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
     s.newton_tol_m = c.pos_or(*sv, "newton_tol_m", w, 1e-3, s.newton_tol_m);
     s.newton_tol_m3_s = c.pos_or(*sv, "newton_tol_m3_s", w, 1e-3, s.newton_tol_m3_s);
     const long it = r.integer_or(*sv, "max_iterations", w, s.max_iterations);
-    if (it < 1 || it > 1000) r.fail(join_key(w, "max_iterations"), fmt::format("must be in [1, 1000], got {}", it));
+    if (it < 1 || it > 1000)
+      r.fail(join_key(w, "max_iterations"), fmt::format("must be in [1, 1000], got {}", it));
     s.max_iterations = static_cast<int>(it);
     s.min_depth_m = c.pos_or(*sv, "min_depth_m", w, 1.0, s.min_depth_m);
     s.max_froude = c.pos_or(*sv, "max_froude", w, 0.99, s.max_froude);
@@ -109,8 +111,8 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
     if (!pools.get(p)->is_table()) r.fail(w, "must be a table");
     const toml::table& t = *pools.get(p)->as_table();
     r.allowed(t,
-              {"name", "length_m", "bottom_width_m", "side_slope", "manning_n", "bed_elevation_m", "bed_slope",
-               "offtake"},
+              {"name", "length_m", "bottom_width_m", "side_slope", "manning_n", "bed_elevation_m",
+               "bed_slope", "offtake"},
               w);
     PoolSpec ps;
     ps.name = r.string_or(t, "name", w, fmt::format("pool-{}", p + 1));
@@ -124,7 +126,8 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
     ps.manning_n = c.pos(t, "manning_n", w, 0.2);
     ps.bed_elevation_m = c.in(t, "bed_elevation_m", w, -1e4, 1e4);
     ps.bed_slope = c.in_or(t, "bed_slope", w, -0.1, 0.1, 0.0);
-    if (const toml::table* o = r.opt_table(t, "offtake", w)) ps.offtake = read_offtake(r, c, *o, join_key(w, "offtake"));
+    if (const toml::table* o = r.opt_table(t, "offtake", w))
+      ps.offtake = read_offtake(r, c, *o, join_key(w, "offtake"));
     h.pools.push_back(ps);
   }
   for (std::size_t g = 0; g < np; ++g) {
@@ -159,15 +162,17 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
     const auto& ts = h.reservoir.schedule_t_s;
     if (ts.empty()) r.fail("reservoir.schedule_t_s", "must not be empty");
     if (h.reservoir.schedule_level_m.size() != ts.size())
-      r.fail("reservoir.schedule_level_m", fmt::format("must have as many entries as schedule_t_s ({}), got {}",
-                                                       ts.size(), h.reservoir.schedule_level_m.size()));
+      r.fail("reservoir.schedule_level_m",
+             fmt::format("must have as many entries as schedule_t_s ({}), got {}", ts.size(),
+                         h.reservoir.schedule_level_m.size()));
     if (ts[0] < 0.0) r.fail("reservoir.schedule_t_s[0]", fmt::format("must be >= 0, got {}", ts[0]));
     for (std::size_t i = 1; i < ts.size(); ++i)
       if (!(ts[i] > ts[i - 1]))
         r.fail(fmt::format("reservoir.schedule_t_s[{}]", i),
                fmt::format("must be greater than the previous time {}, got {}", ts[i - 1], ts[i]));
     for (std::size_t i = 0; i < ts.size(); ++i)
-      c.check_in(fmt::format("reservoir.schedule_level_m[{}]", i), h.reservoir.schedule_level_m[i], -1e4, 1e4);
+      c.check_in(fmt::format("reservoir.schedule_level_m[{}]", i), h.reservoir.schedule_level_m[i], -1e4,
+                 1e4);
   }
 
   if (const toml::table* op = r.opt_table(root, "operating_point", "")) {
@@ -176,11 +181,11 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
     h.operating.gate_opening_m = r.numbers(*op, "gate_opening_m", w);
     h.operating.level_m = r.numbers(*op, "level_m", w);
     if (h.operating.gate_opening_m.size() != np)
-      r.fail(join_key(w, "gate_opening_m"),
-             fmt::format("must list one opening per gate ({}), got {}", np, h.operating.gate_opening_m.size()));
+      r.fail(join_key(w, "gate_opening_m"), fmt::format("must list one opening per gate ({}), got {}", np,
+                                                        h.operating.gate_opening_m.size()));
     if (h.operating.level_m.size() != np)
-      r.fail(join_key(w, "level_m"), fmt::format("must list one level per pool ({}), got {}", np,
-                                                 h.operating.level_m.size()));
+      r.fail(join_key(w, "level_m"),
+             fmt::format("must list one level per pool ({}), got {}", np, h.operating.level_m.size()));
     for (std::size_t i = 0; i < np; ++i) {
       const double a = h.operating.gate_opening_m[i], l = h.operating.level_m[i];
       if (!(a > 0.0) || a > 10.0)

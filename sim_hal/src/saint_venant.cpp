@@ -43,8 +43,11 @@
 // columns r-2 .. r+4 (7 doubles), no dense matrix. This is the double sweep of Preissmann made
 // robust to the zero pivots that closed gates and zero flows produce. Each Newton iteration solves
 // J dx = -R; an update that would more than halve a depth is scaled back (the depth stays positive,
-// and a pool that is really running dry is reported as such). Convergence: every |dZ| and |dQ|
-// below their tolerances. Continuity rows are scaled by dx (m^2/s), momentum rows by dx/g.
+// and a pool that is really running dry is reported as such), then halved while it does not reduce
+// the squared residual (backtracking: a gate head passing through zero otherwise makes Newton
+// cycle between the zero-flow and the flowing branch). Converged when the full Newton step has
+// every |dZ| and |dQ| below their tolerances. Continuity rows are scaled by dx and momentum rows by
+// dx/g, so that both are volumes or flows of comparable size.
 #include "acequia/sim_hal/saint_venant.hpp"
 
 #include <fmt/format.h>
@@ -152,16 +155,21 @@ bool SaintVenant::configure(const Hydraulics& h, std::string* err) {
     return false;
   };
   const int np = static_cast<int>(h.pools.size());
-  if (np < 1 || np > kMaxChainPools) return bad(fmt::format("hydraulics: 1..{} pools, got {}", kMaxChainPools, np));
+  if (np < 1 || np > kMaxChainPools)
+    return bad(fmt::format("hydraulics: 1..{} pools, got {}", kMaxChainPools, np));
   if (h.gates.size() != h.pools.size())
     return bad(fmt::format("hydraulics: {} gates for {} pools (gate k feeds pool k)", h.gates.size(), np));
   const SolverSpec& s = h.solver;
-  if (!(s.theta >= 0.5 && s.theta <= 1.0)) return bad(fmt::format("solver.theta must be in [0.5, 1], got {}", s.theta));
+  if (!(s.theta >= 0.5 && s.theta <= 1.0))
+    return bad(fmt::format("solver.theta must be in [0.5, 1], got {}", s.theta));
   if (!(s.dx_m > 0.0)) return bad(fmt::format("solver.dx_m must be > 0, got {}", s.dx_m));
   if (!(s.dt_s > 0.0)) return bad(fmt::format("solver.dt_s must be > 0, got {}", s.dt_s));
-  if (!(s.newton_tol_m > 0.0) || !(s.newton_tol_m3_s > 0.0)) return bad("solver: Newton tolerances must be > 0");
-  if (s.max_iterations < 1) return bad(fmt::format("solver.max_iterations must be >= 1, got {}", s.max_iterations));
-  if (!(s.min_depth_m > 0.0)) return bad(fmt::format("solver.min_depth_m must be > 0, got {}", s.min_depth_m));
+  if (!(s.newton_tol_m > 0.0) || !(s.newton_tol_m3_s > 0.0))
+    return bad("solver: Newton tolerances must be > 0");
+  if (s.max_iterations < 1)
+    return bad(fmt::format("solver.max_iterations must be >= 1, got {}", s.max_iterations));
+  if (!(s.min_depth_m > 0.0))
+    return bad(fmt::format("solver.min_depth_m must be > 0, got {}", s.min_depth_m));
   if (!(s.max_froude > 0.0 && s.max_froude < 1.0))
     return bad(fmt::format("solver.max_froude must be in (0, 1), got {}", s.max_froude));
   if (!(s.smooth_head_m >= 0.0)) return bad("solver.smooth_head_m must be >= 0");
@@ -224,6 +232,9 @@ bool SaintVenant::configure(const Hydraulics& h, std::string* err) {
   aold_.assign(un, 0.0);
   band_.assign(2 * un * kBandWidth, 0.0);
   rhs_.assign(2 * un, 0.0);
+  dlt_.assign(2 * un, 0.0);
+  zs_.assign(un, 0.0);
+  qs_.assign(un, 0.0);
   failed_ = false;
   msg_[0] = '\0';
   notice_[0] = '\0';
@@ -351,7 +362,9 @@ bool SaintVenant::fail_at(int node, const char* what, double t) noexcept {
 bool SaintVenant::solve_band(int n) noexcept {
   double* a = band_.data();
   double* b = rhs_.data();
-  const auto at = [a](int r, int c) -> double& { return a[static_cast<std::size_t>(r * kBandWidth + c - r + 2)]; };
+  const auto at = [a](int r, int c) -> double& {
+    return a[static_cast<std::size_t>(r * kBandWidth + c - r + 2)];
+  };
   for (int r = 0; r < n; ++r) {
     const int rmax = std::min(r + 2, n - 1);
     const int cmax = std::min(r + 4, n - 1);
@@ -385,6 +398,67 @@ bool SaintVenant::solve_band(int n) noexcept {
   return true;
 }
 
+// Residuals R (stored as -R in rhs_) and the Jacobian (band_) of the step's equations at the
+// iterate (zn_, qn_); returns the sum of the squared residuals.
+double SaintVenant::assemble(double dt, const double* open, const double* off, double zres) noexcept {
+  const int nu = 2 * n_nodes_;
+  const double rt = 0.5 / dt;
+  const auto J = [this](int r, int c) -> double& {
+    return band_[static_cast<std::size_t>(r * kBandWidth + c - r + 2)];
+  };
+  std::fill(band_.begin(), band_.end(), 0.0);
+  {  // upstream: gate 1 from the reservoir
+    const StructureFlow f = gate_law(h_.gates[0], open[0], zres, zn_[0], sill(0), g_, eps_);
+    rhs_[0] = -(qn_[0] - f.q_m3_s);
+    J(0, 0) = -f.dq_dzd;
+    J(0, 1) = 1.0;
+  }
+  for (int i = 0; i + 1 < n_nodes_; ++i) {
+    const std::size_t ui = us(i);
+    const int r1 = 2 * i + 1, r2 = 2 * i + 2, cz1 = 2 * i, cq1 = 2 * i + 1, cz2 = 2 * i + 2, cq2 = 2 * i + 3;
+    const int g = link_gate_[ui];
+    if (g >= 0) {
+      rhs_[us(r1)] = -(qn_[ui] - qn_[ui + 1]);
+      J(r1, cq1) = 1.0;
+      J(r1, cq2) = -1.0;
+      const StructureFlow f = gate_law(h_.gates[us(g)], open[g], zn_[ui], zn_[ui + 1], sill(g), g_, eps_);
+      rhs_[us(r2)] = -(qn_[ui] - f.q_m3_s);
+      J(r2, cz1) = -f.dq_dzu;
+      J(r2, cq1) = 1.0;
+      J(r2, cz2) = -f.dq_dzd;
+      continue;
+    }
+    const int p = pool_of(i);
+    const double dx = dx_[us(p)];
+    double ql = 0.0, dql = 0.0;
+    if (i + 1 == last_[us(p)]) ql = lateral(p, zn_[ui + 1], off, &dql);
+    const LinkEval e = reach(i, zn_[ui], qn_[ui], zn_[ui + 1], qn_[ui + 1], ql, dql);
+    rhs_[us(r1)] =
+        -dx * ((e.a1 - aold_[ui] + e.a2 - aold_[ui + 1]) * rt + theta_ * e.c + (1.0 - theta_) * sc_old_[ui]);
+    J(r1, cz1) = dx * (e.b1 * rt + theta_ * e.dc[0]);
+    J(r1, cq1) = dx * theta_ * e.dc[1];
+    J(r1, cz2) = dx * (e.b2 * rt + theta_ * e.dc[2]);
+    J(r1, cq2) = dx * theta_ * e.dc[3];
+    const double sm = dx / g_;
+    rhs_[us(r2)] = -sm * ((qn_[ui] - q_[ui] + qn_[ui + 1] - q_[ui + 1]) * rt + theta_ * e.m +
+                          (1.0 - theta_) * sm_old_[ui]);
+    J(r2, cz1) = sm * theta_ * e.dm[0];
+    J(r2, cq1) = sm * (rt + theta_ * e.dm[1]);
+    J(r2, cz2) = sm * theta_ * e.dm[2];
+    J(r2, cq2) = sm * (rt + theta_ * e.dm[3]);
+  }
+  {  // downstream: the spillway
+    const int i = n_nodes_ - 1;
+    const StructureFlow f = weir_law(h_.spillway, zn_[us(i)], crest_elev(), g_);
+    rhs_[us(nu - 1)] = -(qn_[us(i)] - f.q_m3_s);
+    J(nu - 1, nu - 2) = -f.dq_dzu;
+    J(nu - 1, nu - 1) = 1.0;
+  }
+  double ss = 0.0;
+  for (int r = 0; r < nu; ++r) ss += rhs_[us(r)] * rhs_[us(r)];
+  return ss;
+}
+
 bool SaintVenant::step(const double* gate_opening_m, const double* offtake_input) noexcept {
   return step(dt_default_s_, gate_opening_m, offtake_input);
 }
@@ -413,15 +487,12 @@ bool SaintVenant::step(double dt, const double* open, const double* off) noexcep
         std::snprintf(what, sizeof what, "offtake input is not finite");
         return fail_at(last_[us(p)], what, t1);
       }
-  const int nu = 2 * n_nodes_;
   const double zres = reservoir_level_m(t1);
-  const double rt = 0.5 / dt;
   const SolverSpec& s = h_.solver;
+  const int n = n_nodes_;
   std::copy(z_.begin(), z_.end(), zn_.begin());
   std::copy(q_.begin(), q_.end(), qn_.begin());
-  const auto J = [this](int r, int c) -> double& {
-    return band_[static_cast<std::size_t>(r * kBandWidth + c - r + 2)];
-  };
+  double norm = assemble(dt, open, off, zres);
   bool converged = false;
   int it = 0;
   double worst_target_h = 1e300;
@@ -429,97 +500,64 @@ bool SaintVenant::step(double dt, const double* open, const double* off) noexcep
   double last_dz = 0.0, last_dq = 0.0;
   int last_node = 0;
   for (it = 1; it <= s.max_iterations; ++it) {
-    std::fill(band_.begin(), band_.end(), 0.0);
-    {  // upstream: gate 1 from the reservoir
-      const StructureFlow f = gate_law(h_.gates[0], open[0], zres, zn_[0], sill(0), g_, eps_);
-      rhs_[0] = -(qn_[0] - f.q_m3_s);
-      J(0, 0) = -f.dq_dzd;
-      J(0, 1) = 1.0;
+    if (!finite(norm)) {
+      std::snprintf(what, sizeof what, "non-finite residual in Newton iteration %d", it);
+      return fail_at(0, what, t1);
     }
-    for (int i = 0; i + 1 < n_nodes_; ++i) {
-      const std::size_t ui = us(i);
-      const int r1 = 2 * i + 1, r2 = 2 * i + 2, cz1 = 2 * i, cq1 = 2 * i + 1, cz2 = 2 * i + 2, cq2 = 2 * i + 3;
-      const int g = link_gate_[ui];
-      if (g >= 0) {
-        rhs_[us(r1)] = -(qn_[ui] - qn_[ui + 1]);
-        J(r1, cq1) = 1.0;
-        J(r1, cq2) = -1.0;
-        const StructureFlow f = gate_law(h_.gates[us(g)], open[g], zn_[ui], zn_[ui + 1], sill(g), g_, eps_);
-        rhs_[us(r2)] = -(qn_[ui] - f.q_m3_s);
-        J(r2, cz1) = -f.dq_dzu;
-        J(r2, cq1) = 1.0;
-        J(r2, cz2) = -f.dq_dzd;
-        continue;
-      }
-      const int p = pool_of(i);
-      const double dx = dx_[us(p)];
-      double ql = 0.0, dql = 0.0;
-      if (i + 1 == last_[us(p)]) ql = lateral(p, zn_[ui + 1], off, &dql);
-      const LinkEval e = reach(i, zn_[ui], qn_[ui], zn_[ui + 1], qn_[ui + 1], ql, dql);
-      rhs_[us(r1)] = -dx * ((e.a1 - aold_[ui] + e.a2 - aold_[ui + 1]) * rt + theta_ * e.c +
-                            (1.0 - theta_) * sc_old_[ui]);
-      J(r1, cz1) = dx * (e.b1 * rt + theta_ * e.dc[0]);
-      J(r1, cq1) = dx * theta_ * e.dc[1];
-      J(r1, cz2) = dx * (e.b2 * rt + theta_ * e.dc[2]);
-      J(r1, cq2) = dx * theta_ * e.dc[3];
-      const double sm = dx / g_;
-      rhs_[us(r2)] = -sm * ((qn_[ui] - q_[ui] + qn_[ui + 1] - q_[ui + 1]) * rt + theta_ * e.m +
-                            (1.0 - theta_) * sm_old_[ui]);
-      J(r2, cz1) = sm * theta_ * e.dm[0];
-      J(r2, cq1) = sm * (rt + theta_ * e.dm[1]);
-      J(r2, cz2) = sm * theta_ * e.dm[2];
-      J(r2, cq2) = sm * (rt + theta_ * e.dm[3]);
-    }
-    {  // downstream: the spillway
-      const int i = n_nodes_ - 1;
-      const StructureFlow f = weir_law(h_.spillway, zn_[us(i)], crest_elev(), g_);
-      rhs_[us(nu - 1)] = -(qn_[us(i)] - f.q_m3_s);
-      J(nu - 1, nu - 2) = -f.dq_dzu;
-      J(nu - 1, nu - 1) = 1.0;
-    }
-    for (int r = 0; r < nu; ++r)
-      if (!finite(rhs_[us(r)])) {
-        std::snprintf(what, sizeof what, "non-finite residual in Newton iteration %d", it);
-        return fail_at(r / 2, what, t1);
-      }
-    if (!solve_band(nu)) {
+    if (!solve_band(2 * n)) {
       std::snprintf(what, sizeof what, "singular Newton matrix in iteration %d", it);
       return fail_at(0, what, t1);
     }
-    // Scale the update back so that no depth more than halves in one iteration.
-    double alpha = 1.0;
-    for (int i = 0; i < n_nodes_; ++i) {
+    std::copy(rhs_.begin(), rhs_.end(), dlt_.begin());
+    // The full Newton step: its size says how far the iterate still is from the solution.
+    double maxdz = 0.0, maxdq = 0.0, alpha = 1.0;
+    int node_dz = 0;
+    for (int i = 0; i < n; ++i) {
+      const double dz = dlt_[us(2 * i)], dq = dlt_[us(2 * i + 1)];
+      if (std::fabs(dz) > maxdz) {
+        maxdz = std::fabs(dz);
+        node_dz = i;
+      }
+      maxdq = std::max(maxdq, std::fabs(dq));
+      // Scale back so that no depth more than halves in one iteration.
       const double hcur = zn_[us(i)] - zb_[us(i)];
-      const double dz = rhs_[us(2 * i)];
       if (hcur + dz < worst_target_h) {
         worst_target_h = hcur + dz;
         worst_node = i;
       }
       if (dz < -0.5 * hcur) alpha = std::min(alpha, 0.5 * hcur / -dz);
     }
-    double maxdz = 0.0, maxdq = 0.0;
-    int node_dz = 0;
-    for (int i = 0; i < n_nodes_; ++i) {
-      const double dz = alpha * rhs_[us(2 * i)], dq = alpha * rhs_[us(2 * i + 1)];
-      zn_[us(i)] += dz;
-      qn_[us(i)] += dq;
+    last_dz = maxdz;
+    last_dq = maxdq;
+    last_node = node_dz;
+    std::copy(zn_.begin(), zn_.end(), zs_.begin());
+    std::copy(qn_.begin(), qn_.end(), qs_.begin());
+    if (alpha == 1.0 && maxdz <= s.newton_tol_m && maxdq <= s.newton_tol_m3_s) {
+      for (int i = 0; i < n; ++i) {
+        zn_[us(i)] += dlt_[us(2 * i)];
+        qn_[us(i)] += dlt_[us(2 * i + 1)];
+      }
+      converged = true;
+      break;
+    }
+    // Backtracking on the squared residual: where a structure law switches branch (a gate whose
+    // head passes through zero, free to submerged) the full step can overshoot into a 2-cycle.
+    double trial = 0.0;
+    for (int ls = 0;; ++ls) {
+      for (int i = 0; i < n; ++i) {
+        zn_[us(i)] = zs_[us(i)] + alpha * dlt_[us(2 * i)];
+        qn_[us(i)] = qs_[us(i)] + alpha * dlt_[us(2 * i + 1)];
+      }
+      trial = assemble(dt, open, off, zres);
+      if ((finite(trial) && trial <= (1.0 - 1e-4 * alpha) * norm) || ls == 10) break;
+      alpha *= 0.5;
+    }
+    norm = trial;
+    for (int i = 0; i < n; ++i)
       if (!finite(zn_[us(i)]) || !finite(qn_[us(i)])) {
         std::snprintf(what, sizeof what, "non-finite level or flow in Newton iteration %d", it);
         return fail_at(i, what, t1);
       }
-      if (std::fabs(dz) > maxdz) {
-        maxdz = std::fabs(dz);
-        node_dz = i;
-      }
-      if (std::fabs(dq) > maxdq) maxdq = std::fabs(dq);
-    }
-    last_dz = maxdz;
-    last_dq = maxdq;
-    last_node = node_dz;
-    if (alpha == 1.0 && maxdz <= s.newton_tol_m && maxdq <= s.newton_tol_m3_s) {
-      converged = true;
-      break;
-    }
   }
   if (!converged) {
     const int nodeh = worst_node;
@@ -546,8 +584,9 @@ bool SaintVenant::step(double dt, const double* open, const double* off) noexcep
     const Sect sc = section(pool_of(i), hd);
     const double fr = std::fabs(qn_[us(i)]) / sc.a / std::sqrt(g_ * sc.a / sc.b);
     if (!(fr <= s.max_froude)) {
-      std::snprintf(what, sizeof what, "Froude number %.3f above max_froude = %g (the scheme is for subcritical flow)",
-                    fr, s.max_froude);
+      std::snprintf(what, sizeof what,
+                    "Froude number %.3f above max_froude = %g (the scheme is for subcritical flow)", fr,
+                    s.max_froude);
       return fail_at(i, what, t1);
     }
   }
@@ -573,7 +612,8 @@ bool SaintVenant::step(double dt, const double* open, const double* off) noexcep
     if (r == GateRegime::kReversed && regime_[us(g)] != GateRegime::kReversed) {
       ++reversed_events_[us(g)];
       ++notices_;
-      std::snprintf(notice_.data(), notice_.size(), "t=%.1f s gate %d: heads reversed, flow held at 0", t_s_, g + 1);
+      std::snprintf(notice_.data(), notice_.size(), "t=%.1f s gate %d: heads reversed, flow held at 0", t_s_,
+                    g + 1);
     }
     regime_[us(g)] = r;
   }
@@ -617,7 +657,8 @@ double rtsafe(F f, double lo, double hi, double tol) {
 // Fills zn_, qn_ upstream from the spillway with `head_m` over its crest. Returns kMarchOk with the
 // reservoir level gate 1 needs, kMarchChoked when the flow cannot pass subcritically (too much
 // head), kMarchDry when a pool upstream has no water (too little: only with no flow at a bed drop).
-int SaintVenant::march_up(double head_m, const double* open, const double* off, double* z_res_needed) noexcept {
+int SaintVenant::march_up(double head_m, const double* open, const double* off,
+                          double* z_res_needed) noexcept {
   const SolverSpec& s = h_.solver;
   const int last = n_nodes_ - 1;
   zn_[us(last)] = crest_elev() + head_m;
@@ -702,9 +743,10 @@ bool SaintVenant::init_steady(const double* open, const double* off, std::string
   }
   for (int g = 0; g < n_pools_; ++g)
     if (!(open[g] > 0.0) || !finite(open[g])) {
-      *err = fmt::format("init_steady: gate {} opening {} m: every gate must be open (with a closed gate the "
-                         "steady level is not unique; use init_still)",
-                         g + 1, open[g]);
+      *err = fmt::format(
+          "init_steady: gate {} opening {} m: every gate must be open (with a closed gate the "
+          "steady level is not unique; use init_still)",
+          g + 1, open[g]);
       return false;
     }
   const double zres = reservoir_level_m(0.0);
@@ -716,8 +758,8 @@ bool SaintVenant::init_steady(const double* open, const double* off, std::string
     return r == kMarchDry || (r == kMarchOk && zr < zres);
   };
   if (!too_little(0.0)) {
-    *err = fmt::format("init_steady: reservoir level {} m is not above what the chain needs with no spill ({} m)",
-                       zres, zr);
+    *err = fmt::format(
+        "init_steady: reservoir level {} m is not above what the chain needs with no spill ({} m)", zres, zr);
     return false;
   }
   double lo = 0.0, hi = 0.05;
@@ -733,7 +775,8 @@ bool SaintVenant::init_steady(const double* open, const double* off, std::string
       hi = mid;
   }
   if (march_up(lo, open, off, &zr) != kMarchOk || std::fabs(zr - zres) > 1e-6) {
-    *err = fmt::format("init_steady: no subcritical steady flow for reservoir level {} m (closest {} m)", zres, zr);
+    *err = fmt::format("init_steady: no subcritical steady flow for reservoir level {} m (closest {} m)",
+                       zres, zr);
     return false;
   }
   for (int i = 0; i < n_nodes_; ++i) {
@@ -777,8 +820,8 @@ bool SaintVenant::init_still(const double* depth_m, std::string* err) {
     const double zs = zb_[us(last_[us(p)])] + depth_m[p];
     for (int i = first_[us(p)]; i <= last_[us(p)]; ++i) {
       if (!(zs - zb_[us(i)] >= h_.solver.min_depth_m)) {
-        *err = fmt::format("init_still: pool {} node {}: depth {} m below min_depth_m", p + 1, i - first_[us(p)],
-                           zs - zb_[us(i)]);
+        *err = fmt::format("init_still: pool {} node {}: depth {} m below min_depth_m", p + 1,
+                           i - first_[us(p)], zs - zb_[us(i)]);
         return false;
       }
       z_[us(i)] = zs;

@@ -63,7 +63,7 @@ struct PoolSpec {
 struct GateSpec {
   std::string name;
   double width_m = 0.0;
-  double cd = 0.6;  // discharge coefficient of the orifice law, free and submerged
+  double cd = 0.6;   // discharge coefficient of the orifice law, free and submerged
   double cc = 0.61;  // jet contraction: free flow while the tailwater is below cc * opening
 };
 
@@ -82,14 +82,14 @@ struct ReservoirSpec {
 };
 
 struct SolverSpec {
-  double theta = 0.6;  // Preissmann time weight, 0.5..1 (0.5: second order, no damping)
-  double dx_m = 2.0;   // target node spacing; each pool gets round(L / dx) reaches (>= 2)
-  double dt_s = 1.0;   // time step of step() without an explicit dt
+  double theta = 0.6;             // Preissmann time weight, 0.5..1 (0.5: second order, no damping)
+  double dx_m = 2.0;              // target node spacing; each pool gets round(L / dx) reaches (>= 2)
+  double dt_s = 1.0;              // time step of step() without an explicit dt
   double newton_tol_m = 1e-9;     // converged when every level update is below this...
   double newton_tol_m3_s = 1e-9;  // ...and every flow update below this
   int max_iterations = 20;
-  double min_depth_m = 0.01;   // a depth below this stops the run
-  double max_froude = 0.9;     // a Froude number above this stops the run (subcritical scheme)
+  double min_depth_m = 0.01;    // a depth below this stops the run
+  double max_froude = 0.9;      // a Froude number above this stops the run (subcritical scheme)
   double smooth_head_m = 1e-3;  // below this head the square root of the gate law is smoothed
 };
 
@@ -210,7 +210,7 @@ class SaintVenant {
  private:
   static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
 
-  struct Sect {  // section properties at depth h
+  struct Sect {          // section properties at depth h
     double a, b, p, dp;  // area, top width, wetted perimeter, dP/dh
   };
   struct LinkEval {  // reach residuals and their partials w.r.t. (Z_i, Q_i, Z_i+1, Q_i+1)
@@ -220,7 +220,8 @@ class SaintVenant {
   };
   Sect section(int pool, double h) const noexcept;
   double lateral(int pool, double z_end, const double* off_in, double* dql_dz) const noexcept;
-  LinkEval reach(int link, double z1, double q1, double z2, double q2, double ql, double dql_dz2) const noexcept;
+  LinkEval reach(int link, double z1, double q1, double z2, double q2, double ql,
+                 double dql_dz2) const noexcept;
   double sill(int gate) const noexcept;
   double crest_elev() const noexcept;
   void refresh_old_terms() noexcept;
@@ -228,6 +229,7 @@ class SaintVenant {
   static constexpr int kMarchOk = 0, kMarchChoked = 1, kMarchDry = 2;
   int march_up(double head_m, const double* open, const double* off, double* z_res_needed) noexcept;
   bool solve_band(int n) noexcept;
+  double assemble(double dt, const double* open, const double* off, double zres) noexcept;
   int pool_of(int node) const noexcept { return pool_[us(node)]; }
 
   // Configuration.
@@ -236,22 +238,23 @@ class SaintVenant {
   double g_ = kGravity_m_s2, theta_ = 0.6, dt_default_s_ = 1.0, eps_ = 1e-3;
   std::array<int, kMaxChainPools> first_{}, last_{};  // node range of each pool
   std::array<double, kMaxChainPools> dx_{};           // reach length of each pool
-  std::vector<int> pool_;        // pool of each node
-  std::vector<double> zb_, x_;   // bed elevation, position in its pool
-  std::vector<int> link_gate_;   // for link i (nodes i, i+1): gate index, or -1 for a reach
+  std::vector<int> pool_;                             // pool of each node
+  std::vector<double> zb_, x_;                        // bed elevation, position in its pool
+  std::vector<int> link_gate_;  // for link i (nodes i, i+1): gate index, or -1 for a reach
 
   // State at time n (accepted) and the Newton iterate for n+1.
   double t_s_ = 0.0;
   std::vector<double> z_, q_, zn_, qn_;
   std::vector<double> sc_old_, sm_old_;  // reach spatial residuals at time n (the 1 - theta part)
-  std::vector<double> aold_;            // nodal areas at time n
+  std::vector<double> aold_;             // nodal areas at time n
   std::array<double, kMaxChainPools> open_old_{}, off_old_{}, qoff_n_{};
   std::array<GateRegime, kMaxChainPools> regime_{};
   std::array<long, kMaxChainPools> reversed_events_{};
   VolumeBalance bal_{};
 
   // Newton workspace: band matrix rows (window of columns r-2 .. r+4) and right-hand side.
-  std::vector<double> band_, rhs_;
+  std::vector<double> band_, rhs_, dlt_;
+  std::vector<double> zs_, qs_;  // the iterate a line search starts from
 
   bool ready_ = false, failed_ = false;
   int last_iter_ = 0;

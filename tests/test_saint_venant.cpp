@@ -500,6 +500,7 @@ void expect_converges_to_gvf(const Hydraulics& h, const double* open, const doub
     }
     // And the depth really varies along the pool (the comparison is not trivial).
     EXPECT_GT(std::fabs(ref.front() - ref.back()), 0.01);
+    std::printf("pool %d: Q %.4f m3/s, depth %.4f -> %.4f m\n", p + 1, q, ref.front(), ref.back());
   }
   // The direct steady solver finds the same state.
   SaintVenant direct = make(h);
@@ -517,13 +518,14 @@ TEST(Steady, ZeroSlopePacUpcConvergesToGvfProfile) {
 }
 
 TEST(Steady, SlopedTrapezoidalPoolConvergesToGvfProfile) {
-  // 600 m, 1 m bottom, 1.5:1 banks, S0 = 5e-4, n = 0.02: normal depth ~0.5 m at 0.4 m3/s, an M1
-  // backwater curve behind a 0.9 m weir.
-  Hydraulics h = one_pool(600.0, 1.0, 1.5, 5e-4, 0.02, 0.9, 1.9);
+  // 800 m, 1 m bottom, 1.5:1 banks, S0 = 5e-4, n = 0.02: normal depth ~0.5 m at ~0.45 m3/s, and an
+  // M1 curve from ~0.69 m at a 0.3 m weir back towards it: a profile set by friction and slope
+  // together (a deep backwater would be nearly level and hide a wrong friction law).
+  Hydraulics h = one_pool(800.0, 1.0, 1.5, 5e-4, 0.02, 0.3, 1.65);
   h.solver.dt_s = 2.0;
   h.solver.dx_m = 5.0;
   const double open[1] = {0.20};
-  const double depth0[1] = {1.2};
+  const double depth0[1] = {0.75};
   expect_converges_to_gvf(h, open, depth0, 4.0 * 3600.0);
 }
 
@@ -765,15 +767,15 @@ TEST(Calibration, PacUpcAgainstEq10) {
   struct El {
     const char* name;
     int pool, gate;
-    double b0, tau_s;  // Eq. 10
+    double b0, b1, tau_s;  // Eq. 10
   };
-  const El els[] = {{"G11", 0, 0, 0.5, 24},
-                    {"G12", 0, 1, -0.5, 4},
-                    {"G22", 1, 1, 0.6, 45},
-                    {"G23", 1, 2, -0.4, 4},
-                    {"G33", 2, 2, 0.0, 25}};
+  const El els[] = {{"G11", 0, 0, 0.5, 0.0035, 24},
+                    {"G12", 0, 1, -0.5, -0.0055, 4},
+                    {"G22", 1, 1, 0.6, 0.012, 45},
+                    {"G23", 1, 2, -0.4, -0.0016, 4},
+                    {"G33", 2, 2, 0.0, 0.0012, 25}};
   const int n = 1500;
-  // resp[sign][gate][pool]
+  // resp[sign][gate][pool]: level change per unit of opening change, sampled every second.
   std::vector<double> resp[2][3][3];
   for (int si = 0; si < 2; ++si)
     for (int g = 0; g < 3; ++g) {
@@ -791,24 +793,29 @@ TEST(Calibration, PacUpcAgainstEq10) {
       }
     }
   std::printf(
-      "element  b0 Eq10  b0 plant(+1cm/-1cm)  ratio  tau Eq10  tau plant  diff   gain@300s  gain@1500s  "
-      "T63\n");
+      "element | b0 Eq.10 | jump +1cm / -1cm | ratio | tau Eq.10 | delay | diff | gain 300 s | gain 1500 s"
+      " | T63 after front | slope after front (Eq.10 b1)\n");
   for (const El& e : els) {
     const ReadOff up = read_off(resp[0][e.gate][e.pool], 1.0, 150.0);
     const ReadOff dn = read_off(resp[1][e.gate][e.pool], 1.0, 150.0);
     const auto& v = resp[0][e.gate][e.pool];
-    // Time for the change after the front to reach 63 % of its final value.
+    const std::size_t kf = static_cast<std::size_t>(up.front_end);
+    // Time from the end of the front for the rest of the change to reach 63 % of its final value.
     const double fin = v.back();
     double t63 = 0.0;
-    for (std::size_t k = static_cast<std::size_t>(up.front_end); k < v.size(); ++k)
+    for (std::size_t k = kf; k < v.size(); ++k)
       if (std::fabs(v[k] - up.jump) >= 0.63 * std::fabs(fin - up.jump)) {
-        t63 = static_cast<double>(k) + 1.0 - up.delay_s;
+        t63 = static_cast<double>(k - kf);
         break;
       }
+    // Slope over the 15 s after the front (before reflections return): the plant's counterpart of
+    // the integrator gain b1 of Eq. 10.
+    const double slope = (v[kf + 15] - v[kf]) / 15.0;
     std::printf(
-        "%-7s  %6.2f  %6.3f / %6.3f       %5.2f  %6.0f    %6.1f    %+4.0f%%  %7.3f    %7.3f     %4.0f s\n",
+        "%s | %+.2f | %+.3f / %+.3f | %.2f | %.0f s | %.1f s | %+.0f %% | %+.3f | %+.3f | %.0f s | %+.4f "
+        "(%+.4f)\n",
         e.name, e.b0, up.jump, dn.jump, e.b0 != 0.0 ? up.jump / e.b0 : 0.0, e.tau_s, up.delay_s,
-        100.0 * (up.delay_s / e.tau_s - 1.0), v[299], fin, t63);
+        100.0 * (up.delay_s / e.tau_s - 1.0), v[299], fin, t63, slope, e.b1);
     // +1 cm and -1 cm agree: the plant is close to linear at this amplitude.
     EXPECT_NEAR(up.jump, dn.jump, 0.05 * std::fabs(up.jump)) << e.name;
     if (e.gate == e.pool) {  // the delays of the travelling elements within 30 %

@@ -393,6 +393,8 @@ TEST(StillWater, ClosedGatesStayStillForADay) {
   const double closed[3] = {0.0, 0.0, 0.0};
   const double v0 = sv.volume_m3();
   for (int k = 0; k < 86400; ++k) ASSERT_TRUE(sv.step(closed, nullptr)) << sv.error();
+  std::printf("after a day: level changes %.1e %.1e %.1e m\n", sv.level_m(0) - depth[0],
+              sv.level_m(1) - depth[1], sv.level_m(2) - depth[2]);
   for (int p = 0; p < 3; ++p) {
     EXPECT_NEAR(sv.level_m(p), depth[p], 1e-9);
     for (int j = 0; j < sv.n_nodes(p); ++j) EXPECT_EQ(sv.node_flow_m3_s(p, j), 0.0);
@@ -431,8 +433,13 @@ TEST(StillWater, OpenGatesAtEqualLevelsOnASlopedTrapezoidalBedStayStill) {
   ASSERT_TRUE(sv.init_still(depth, &err)) << err;
   const double open[3] = {0.3, 0.3, 0.3};
   for (int k = 0; k < 86400; ++k) ASSERT_TRUE(sv.step(open, nullptr)) << sv.error();
+  double worst = 0.0;
   for (int p = 0; p < 3; ++p)
-    for (int j = 0; j < sv.n_nodes(p); ++j) EXPECT_NEAR(sv.node_surface_m(p, j), 1.0, 1e-9);
+    for (int j = 0; j < sv.n_nodes(p); ++j) {
+      EXPECT_NEAR(sv.node_surface_m(p, j), 1.0, 1e-9);
+      worst = std::max(worst, std::fabs(sv.node_surface_m(p, j) - 1.0));
+    }
+  std::printf("after a day: worst surface change %.1e m\n", worst);
 }
 
 // ---------------------------------------------------------------------------------------------

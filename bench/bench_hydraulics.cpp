@@ -122,7 +122,8 @@ static void BM_ChainSim_Eq10_Step(benchmark::State& st) {
 BENCHMARK(BM_ChainSim_Eq10_Step);
 
 namespace {
-// Keeps each run's time per iteration so main() can print the ratios.
+// Keeps each run's CPU time per iteration (the counters' basis too: on a shared machine wall time
+// also counts other processes) so main() can print the ratios.
 class RatioReporter : public benchmark::ConsoleReporter {
  public:
   std::map<std::string, double> ns_per_iter;
@@ -130,7 +131,7 @@ class RatioReporter : public benchmark::ConsoleReporter {
     for (const Run& r : runs)
       if (r.iterations > 0)
         ns_per_iter[r.benchmark_name()] =
-            r.GetAdjustedRealTime() * 1e9 / benchmark::GetTimeUnitMultiplier(r.time_unit);
+            r.GetAdjustedCPUTime() * 1e9 / benchmark::GetTimeUnitMultiplier(r.time_unit);
     ConsoleReporter::ReportRuns(runs);
   }
 };
@@ -149,8 +150,9 @@ int main(int argc, char** argv) {
                lin = get("BM_ChainSim_Eq10_Step");
   const double dt = world().hyd.solver.dt_s;
   if (sv > 0.0 && lin > 0.0) {
-    fmt::print("\nSaint-Venant step (moving gates): {:.1f} us per {} s step = {:.0f}x real time\n", sv / 1e3,
-               dt, dt * 1e9 / sv);
+    fmt::print(
+        "\n(CPU time)\nSaint-Venant step (moving gates): {:.1f} us per {} s step = {:.0f}x real time\n",
+        sv / 1e3, dt, dt * 1e9 / sv);
     if (sv_steady > 0.0)
       fmt::print("Saint-Venant step (steady):       {:.1f} us = {:.0f}x real time\n", sv_steady / 1e3,
                  dt * 1e9 / sv_steady);

@@ -10,6 +10,6 @@ target_link_libraries(acequia-bench-hal PRIVATE acequia_hal CLI11::CLI11 fmt::fm
 # The Saint-Venant plant's speed (multiple of real time, cost per node per step) beside the linear
 # Eq. 10 plant; figures in docs/HYDRAULICS.md.
 add_executable(acequia-bench-hydraulics bench_hydraulics.cpp)
-target_link_libraries(acequia-bench-hydraulics PRIVATE acequia_hydraulics_file acequia_config benchmark::benchmark
+target_link_libraries(acequia-bench-hydraulics PRIVATE acequia_hydraulics_file benchmark::benchmark
   fmt::fmt acequia_warnings)
 target_compile_definitions(acequia-bench-hydraulics PRIVATE ACEQUIA_SITE_DIR="${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc")

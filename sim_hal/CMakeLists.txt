@@ -3,10 +3,10 @@ target_include_directories(acequia_sim_hal PUBLIC include)
 target_link_libraries(acequia_sim_hal PUBLIC acequia_hal acequia_control PRIVATE fmt::fmt acequia_warnings)
 
 # The hydraulics file (deploy/sites/*/hydraulics.toml) for the Saint-Venant plant: a library of its
-# own because the strict TOML reader (acequia_config) itself links acequia_sim_hal.
+# own so the plain simulated HAL does not need the TOML reader.
 add_library(acequia_hydraulics_file src/hydraulics_file.cpp)
 target_include_directories(acequia_hydraulics_file PUBLIC include)
-target_link_libraries(acequia_hydraulics_file PUBLIC acequia_sim_hal acequia_config PRIVATE fmt::fmt acequia_warnings)
+target_link_libraries(acequia_hydraulics_file PUBLIC acequia_sim_hal acequia_site PRIVATE fmt::fmt acequia_warnings)
 
 # acequia-rig: the simulated bench (plant in real time, field devices on Modbus TCP/RTU and CAN).
 pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)

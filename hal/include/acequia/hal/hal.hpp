@@ -1,12 +1,19 @@
 #pragma once
 // The hardware abstraction layer: what the loop sees of sensors and gates, whatever is underneath
 // (the simulated canal, Modbus/CAN field devices). Shaped like ArduPilot's AP_HAL and
-// ros2_control's hardware_interface: init() may allocate, log and fail; read_inputs(),
-// write_outputs() and enter_safe_state() are RT-safe (noexcept, bounded, no allocation) and
-// return a status the loop checks every tick.
+// ros2_control's hardware_interface:
+//  - a lifecycle, non-RT (may allocate, block and fail), named as in ros2_control:
+//    on_configure() opens buses and starts the I/O threads, reading only; on_activate() waits until
+//    every device has given a good sample, then commands may flow; on_deactivate() halts every gate
+//    and waits until the halts have gone out; on_shutdown() stops the threads and closes the buses;
+//  - read_inputs(), write_outputs(), enter_safe_state() and fatal_error() are RT-safe (noexcept,
+//    bounded, no allocation) and return a status the loop checks every tick;
+//  - diagnostics(): one line per device for logs and the operator (non-RT).
+// Which implementation runs is chosen once, by the firmware's HAL factory; nothing else asks.
 #include <array>
 #include <cstdint>
 #include <string>
+#include <vector>
 
 #include "acequia/control/capacity.hpp"
 
@@ -56,9 +63,57 @@ struct Health {
   std::uint64_t reads = 0, read_errors = 0, writes = 0, write_errors = 0;
 };
 
+// One device as the operator sees it: "level sensor 1 (unit 11)", its quality, its counters.
+struct DeviceDiagnostic {
+  std::string device;
+  Quality quality = Quality::kBad;
+  std::string detail;  // counters and state, one line
+};
+
+// The loop's clock as a function of monotonic time, so that a HAL can hand over device stamps on
+// it. The firmware owns it (at a bench rig it runs k x real time); a HAL only converts with it.
+class LoopClock {
+ public:
+  virtual ~LoopClock() = default;
+  // RT-safe. Loop time of a monotonic instant (both in ns).
+  [[nodiscard]] virtual std::int64_t to_loop_ns(std::int64_t mono_ns) const noexcept = 0;
+};
+
 class Hal {
  public:
   virtual ~Hal() = default;
+  // ---- lifecycle (non-RT) ----
+  // Opens buses and starts I/O, reading only. False with *err naming what failed.
+  virtual bool on_configure(std::string* err) {
+    (void)err;
+    return true;
+  }
+  // Waits up to timeout_s until every device has given a good sample; false with *err naming the
+  // silent devices (nothing has been commanded).
+  virtual bool on_activate(double timeout_s, std::string* err) {
+    (void)timeout_s;
+    (void)err;
+    return true;
+  }
+  // Halts every gate and waits up to timeout_s until the halts have gone out; false (and *err) if
+  // that could not be confirmed (the actuators' loss-of-signal stop then acts).
+  virtual bool on_deactivate(double timeout_s, std::string* err) {
+    (void)timeout_s;
+    (void)err;
+    enter_safe_state();
+    return true;
+  }
+  // Stops the I/O threads and closes the buses; idempotent.
+  virtual void on_shutdown() noexcept {}
+  // Per-device diagnostics (non-RT).
+  [[nodiscard]] virtual std::vector<DeviceDiagnostic> diagnostics() const { return {}; }
+  // Stamps are handed over on this clock from now on (call before on_activate()).
+  virtual void set_clock(const LoopClock* clock) noexcept { (void)clock; }
+
+  // ---- the loop's side (RT-safe) ----
+  // A fault the HAL cannot recover from (a simulated plant that refused to go on): the run must
+  // stop with this message. nullptr while all is well.
+  [[nodiscard]] virtual const char* fatal_error() const noexcept { return nullptr; }
   [[nodiscard]] virtual int n_pools() const noexcept = 0;
   [[nodiscard]] virtual int n_gates() const noexcept = 0;
   // RT-safe.

@@ -13,3 +13,9 @@ target_compile_definitions(acequia_control PUBLIC EIGEN_STACK_ALLOCATION_LIMIT=2
 add_library(acequia_design src/design.cpp)
 target_include_directories(acequia_design PUBLIC include)
 target_link_libraries(acequia_design PUBLIC acequia_control Eigen3::Eigen PRIVATE NLopt::nlopt acequia_warnings)
+
+# Offline identification from step tests (acequia-identify): allocates, dynamic Eigen, its own small
+# searches (no NLopt); never linked into the firmware.
+add_library(acequia_identify src/identify.cpp)
+target_include_directories(acequia_identify PUBLIC include)
+target_link_libraries(acequia_identify PUBLIC acequia_control Eigen3::Eigen PRIVATE fmt::fmt acequia_warnings)

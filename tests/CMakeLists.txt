@@ -20,6 +20,8 @@ acequia_test(test_sim_hal test_sim_hal.cpp)
 acequia_test(test_chain test_chain.cpp)
 acequia_test(test_supervision test_supervision.cpp)
 acequia_test(test_codec test_codec.cpp)
+acequia_test(test_identify test_identify.cpp)
+target_link_libraries(test_identify PRIVATE acequia_identify)
 
 # The allocation counter replaces operator new/malloc for its whole binary: its own executable.
 add_executable(test_no_alloc test_no_alloc.cpp)

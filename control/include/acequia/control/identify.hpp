@@ -1,0 +1,145 @@
+#pragma once
+// Offline model identification from step tests (acequia-identify; never linked into the loop, allocates
+// freely). For every pool p and every gate g acting on it, fits an element of the site schema
+//   G_pg(s) = (b0 s + b1) / (s + a) e^{-tau s}
+// (a = 0: integrator-delay-zero; a > 0: self-regulating first order with a zero) to a record of the
+// pool's level and the gate openings, by least squares on the exact ZOH simulation of discretize.hpp at
+// the record's sample period (the same simulation ChainSim and the controller's model run):
+//   y_p(k) = sum_e [b0_e phi0_e(k) + b1_e phi1_e(k)] + c_p + noise,
+// phi0 = response of s/(s+a) e^{-tau s}, phi1 = response of 1/(s+a) e^{-tau s} to the recorded opening
+// deviations. For fixed (a, tau) of every element the fit is linear in (b0, b1, c) and solved exactly
+// (variable projection); the delays and poles are searched (grids, then golden sections per coordinate,
+// then a Levenberg-Marquardt polish of all parameters, whose Jacobian gives the standard errors).
+#include <iosfwd>
+#include <limits>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "acequia/control/discretize.hpp"
+#include "acequia/control/model.hpp"
+
+namespace acequia::control {
+
+// The record cannot be identified from (not excited, too short, NaN, bad time axis, ...).
+class IdentifyError : public std::runtime_error {
+ public:
+  using std::runtime_error::runtime_error;
+};
+// The trace file cannot be read or does not match the site (columns, controller name, format).
+class TraceError : public std::runtime_error {
+ public:
+  using std::runtime_error::runtime_error;
+};
+
+// A step-test record: levels and gate openings, absolute values, one row per sensor sample.
+struct StepRecord {
+  std::string source;      // file name, for messages and provenance
+  std::string controller;  // the trace's controller column for these rows
+  std::vector<double> t_s;
+  std::vector<std::vector<double>> level_m;    // [pool][k]
+  std::vector<std::vector<double>> opening_m;  // [gate][k]
+  std::vector<std::string> level_names;        // column names, for messages ("h2_m")
+  std::vector<std::string> opening_names;      // ("u3_pos_m")
+  std::vector<long> line;                      // file line of sample k (header = line 1); empty: k + 2
+};
+
+// acequia-sim's trace format: header "controller,t_s," then per pool p = 1..n
+// "h{p}_m,w{p}_m,u{p}_cmd_m,u{p}_pos_m,d{p}_est_m_s,mode{p}". h{p}_m is pool p's measured level and
+// u{g}_pos_m gate g's measured opening. Only those columns (and t_s) are read; every pool and gate of the
+// site must have its column and no column may name a pool or gate the site lacks. `controller` selects the
+// rows (empty: the first row's controller). Throws TraceError.
+StepRecord read_trace_csv(const std::string& path, const PlantModel& site, const std::string& controller);
+StepRecord parse_trace_csv(std::istream& in, const std::string& source, const PlantModel& site,
+                           const std::string& controller);
+
+enum class StructureChoice { kAuto, kIntegrator, kFirstOrder };
+
+// What the ZOH simulation holds over the period [t_k, t_k+1) of the recorded openings. A gate moves
+// continuously (a motor ramps between samples), so the held value that matches its opening over the
+// period is the mean, (u_k + u_k+1)/2 for a ramp: holding the sample u_k instead lags every move by half a
+// period, which the fit turns into a delay half a sample short and a front whose whole-sample position
+// is then a coin toss between neighbouring cells. kSample is for gates that jump at sample instants.
+enum class InputHold { kIntervalMean, kSample };
+
+struct IdentifyOptions {
+  // Window in the record's time [s]; the system must be at rest at its start (deviations are taken
+  // from the window's first sample).
+  double window_t0_s = -std::numeric_limits<double>::infinity();
+  double window_t1_s = std::numeric_limits<double>::infinity();
+  // 0-based gates acting on each pool; empty: the site's elements' gates.
+  std::vector<std::vector<int>> pool_gates;
+  StructureChoice structure = StructureChoice::kAuto;
+  InputHold input_hold = InputHold::kIntervalMean;
+  double max_delay_s = 300.0;            // delay search range (0, max]
+  double min_record_s = 600.0;           // shortest window accepted
+  int min_samples = 100;                 // and fewest samples
+  double min_gate_move_m = 0.002;        // a gate must move at least this much in the window
+  double gate_noise_ratio = 10.0;        // ... and this many times its own sample noise
+  double settle_time_constants = 3.0;    // after its gate first moves, the window must cover
+                                         // tau + this many time constants of each element
+  double min_response_snr = 5.0;         // an element's peak response / residual RMS
+  double min_rms_gain = 0.01;            // first order must lower the pool's residual RMS by 1 % ...
+  double min_bic_gain = 10.0;            // ... and its BIC by 10 (strong evidence) to replace an integrator
+  bool prune_b0 = true;                  // drop b0 when the fit's BIC does not get worse without it
+  // With a feed-through (b0 != 0) the ZOH samples fix only the whole-sample part d of a delay (a
+  // fraction of a sample trades exactly against b0); such delays are reported as (d + this) periods.
+  // 0.5: the middle of the cell, which is also where a gate ramping between samples puts it (the held
+  // samples lag the ramp by half a period).
+  double feedthrough_delay_fraction = 0.5;
+};
+
+struct ElementFit {
+  Element element;  // identified; gate 0-based
+  bool has_b0 = true;
+  // Standard errors (0: fixed; se_tau_s NaN: a feed-through element's delay, known to its cell).
+  double se_b0 = 0.0, se_b1 = 0.0, se_a = 0.0, se_tau_s = 0.0;
+  double gate_move_m = 0.0;         // largest |opening deviation| of its gate in the window
+  double gate_first_move_s = 0.0;   // when its gate first moved
+  double response_peak_m = 0.0;     // largest |contribution| to the level
+  // Residual RMS of the pool with this element as integrator and as first order (NaN: not fitted).
+  double rms_integrator_m = std::numeric_limits<double>::quiet_NaN();
+  double rms_first_order_m = std::numeric_limits<double>::quiet_NaN();
+  std::string structure;  // "integrator-delay-zero", "integrator-delay", "first order with zero", ...
+  std::string reason;     // why this structure
+};
+
+struct PoolFit {
+  int pool = 0;  // 0-based
+  std::vector<ElementFit> elements;
+  double offset_m = 0.0, se_offset_m = 0.0;  // level at rest minus the window's first sample
+  double rms_m = 0.0;
+  double r2 = 0.0;
+  long evaluations = 0;  // least-squares solves spent
+};
+
+struct Identification {
+  std::string source, controller;
+  double period_s = 0.0;
+  double t0_s = 0.0, t1_s = 0.0;  // window used
+  long n_samples = 0;
+  std::vector<PoolFit> pools;
+  PlantModel model;  // the site with the identified elements (gates, levels, offtakes as the site's)
+  IdentifyOptions options;
+  double seconds = 0.0;  // wall time of the fit
+};
+
+// Throws IdentifyError naming what is wrong.
+Identification identify(const PlantModel& site, const StepRecord& rec, const IdentifyOptions& opt);
+
+// The ZOH simulation of discretize.hpp over a sampled input u(0..n-1), at rest before u(0) (u = 0 there):
+// y(k) as ChainSim::level() reports it after k steps.
+std::vector<double> simulate_element(const ZohElement& z, const std::vector<double>& u);
+
+// "0.5 (s + 0.007)/s e^-24s" (integrator) or "0.45 (2.5 s + 1)/(375 s + 1) e^-25s" (first order).
+std::string transfer_function_text(const Element& e);
+// The report: window, criterion, per pool the fit quality and per element parameters +- standard errors,
+// structure and reason, transfer function.
+std::string format_report(const Identification& id, const PlantModel& site);
+// A complete site file (the schema of deploy/sites/*/site.toml) for the identified model; `header` is
+// written as comment lines at the top.
+std::string site_toml(const PlantModel& m, const std::string& description, const std::string& header);
+// Writes `text` to a temporary file next to `path` and renames it over `path`; throws std::runtime_error.
+void write_file_atomic(const std::string& path, const std::string& text);
+
+}  // namespace acequia::control

@@ -141,6 +141,8 @@ class PoolFitter {
     X_.col(2 * m_ + 1) = y;
     in_x_.assign(us(m_), Spec{});
     valid_.assign(us(m_), false);
+    G_.setZero(2 * m_ + 2, 2 * m_ + 2);
+    dirty_.assign(us(2 * m_ + 2), true);
   }
 
   long evaluations() const { return evals_; }
@@ -154,15 +156,20 @@ class PoolFitter {
       if (s[us(e)].has_b0) idx.push_back(1 + 2 * e);
       idx.push_back(2 + 2 * e);
     }
+    // Inner products are cached: only those of columns rewritten since the last solve are recomputed.
+    const Eigen::Index nc = 2 * m_ + 2, yc = nc - 1;
+    for (Eigen::Index i = 0; i < nc; ++i)
+      for (Eigen::Index j = 0; j <= i; ++j)
+        if (dirty_[us(i)] || dirty_[us(j)]) G_(i, j) = G_(j, i) = X_.col(i).dot(X_.col(j));
+    std::fill(dirty_.begin(), dirty_.end(), false);
     const auto k = static_cast<Eigen::Index>(idx.size());
-    const Eigen::Index yc = 2 * m_ + 1;
     Mat A(k, k);
     Vec b(k);
     for (Eigen::Index i = 0; i < k; ++i) {
-      b(i) = X_.col(idx[us(i)]).dot(X_.col(yc));
-      for (Eigen::Index j = 0; j <= i; ++j) A(i, j) = A(j, i) = X_.col(idx[us(i)]).dot(X_.col(idx[us(j)]));
+      b(i) = G_(idx[us(i)], yc);
+      for (Eigen::Index j = 0; j <= i; ++j) A(i, j) = A(j, i) = G_(idx[us(i)], idx[us(j)]);
     }
-    const double yy = X_.col(yc).squaredNorm();
+    const double yy = G_(yc, yc);
     // Column scaling keeps the ramp-like integrator regressors and the offset comparable.
     Vec dsc(k);
     for (Eigen::Index i = 0; i < k; ++i) {
@@ -192,22 +199,43 @@ class PoolFitter {
     for (int e = 0; e < m_; ++e) search_tau(s, e, s[us(e)].tau_s - 3 * T_, s[us(e)].tau_s + 3 * T_, 0.5 * T_);
   }
 
-  // Joint grid over log-spaced poles and delays (every other sample) for element e.
+  // Joint grid over log-spaced poles (a factor 2 apart) and delays (every other sample) for element e,
+  // then local descents from the best few grid points in distinct delay basins: a coarse pole can make
+  // a wrong delay look best on the grid (a zero with b0 < 0 imitating the dead time).
   void grid_pole_delay(std::vector<Spec>& s, int e) {
     Spec& sp = s[us(e)];
     const int na = 16;
-    double best = kInf;
-    Spec keep = sp;
+    struct Pt {
+      double rss, a, tau;
+    };
+    std::vector<Pt> pts;
     for (int i = 0; i < na; ++i) {
       const double a = a_lo_ * std::pow(a_hi_ / a_lo_, static_cast<double>(i) / (na - 1));
       for (double tau = frac_ * T_; tau <= tau_hi_[us(e)]; tau += 2.0 * T_) {
         sp.a = a;
         sp.tau_s = tau;
-        const double r = rss(s);
-        if (r < best) best = r, keep = sp;
+        pts.push_back(Pt{rss(s), a, tau});
       }
     }
-    sp = keep;
+    std::sort(pts.begin(), pts.end(), [](const Pt& x, const Pt& y) { return x.rss < y.rss; });
+    std::vector<Pt> starts;
+    for (const Pt& p : pts) {
+      bool distinct = true;
+      for (const Pt& q : starts) distinct = distinct && std::abs(p.tau - q.tau) > 5.0 * T_;
+      if (distinct) starts.push_back(p);
+      if (starts.size() == 3) break;
+    }
+    std::vector<Spec> best_s = s;
+    double best = kInf;
+    for (const Pt& p : starts) {
+      std::vector<Spec> t = s;
+      t[us(e)].a = p.a;
+      t[us(e)].tau_s = p.tau;
+      coordinate_descent(t, e);
+      const double r = rss(t);
+      if (r < best) best = r, best_s = t;
+    }
+    s = best_s;
   }
 
   // Delay of element e over [lo, hi]. With a feed-through (b0 != 0) only the whole-sample part d of
@@ -274,11 +302,13 @@ class PoolFitter {
     sp.a = std::exp(best_la);
   }
 
-  void coordinate_descent(std::vector<Spec>& s) {
+  // Pole and delay searches element by element until the cost settles (only >= 0: that element alone).
+  void coordinate_descent(std::vector<Spec>& s, int only = -1) {
     double cur = rss(s);
     for (int sweep = 0; sweep < 12; ++sweep) {
       const double prev = cur;
       for (int e = 0; e < m_; ++e) {
+        if (only >= 0 && e != only) continue;
         if (s[us(e)].first_order) search_a(s, e);
         search_tau(s, e, s[us(e)].tau_s - 3 * T_, s[us(e)].tau_s + 3 * T_, 0.5 * T_);
       }
@@ -314,6 +344,7 @@ class PoolFitter {
     const double a = sp.first_order ? sp.a : 0.0;
     if (valid_[us(e)] && cur.tau_s == sp.tau_s && (cur.first_order ? cur.a : 0.0) == a) return;
     element_columns(du_[us(e)], a, sp.tau_s, T_, X_.col(1 + 2 * e).data(), X_.col(2 + 2 * e).data());
+    dirty_[us(1 + 2 * e)] = dirty_[us(2 + 2 * e)] = true;
     cur = sp;
     valid_[us(e)] = true;
   }
@@ -468,7 +499,12 @@ class PoolFitter {
     for (int e = 0; e < m_; ++e) {
       f.b0.push_back(s[us(e)].has_b0 ? beta(1 + 2 * e) : 0.0);
       f.b1.push_back(beta(2 + 2 * e));
-      f.se_b0.push_back(se(L.b0[us(e)]));
+      // With a feed-through the delay's fraction theta is a convention and b0 carries its ambiguity:
+      // b0 + c gamma2(theta) is what the samples fix, gamma2 ~ T - theta, so b0 is known to within
+      // |c| T over the cell; its spread (uniform over the cell, |c| T / sqrt(12)) is added.
+      const double c = beta(2 + 2 * e) - (s[us(e)].first_order ? s[us(e)].a : 0.0) * f.b0.back();
+      const double cell_sd = s[us(e)].has_b0 ? std::abs(c) * T_ / std::sqrt(12.0) : 0.0;
+      f.se_b0.push_back(std::hypot(se(L.b0[us(e)]), cell_sd));
       f.se_b1.push_back(se(L.b1[us(e)]));
       f.se_a.push_back(se(L.a[us(e)]));
       f.se_tau.push_back(L.tau[us(e)] >= 0 ? se(L.tau[us(e)]) : kNaN);
@@ -487,6 +523,8 @@ class PoolFitter {
   double a_lo_, a_hi_, tau_lo_;
   std::vector<double> tau_hi_;
   Mat X_;  // offset, then per element phi0, phi1; the level deviation last
+  Mat G_;  // X_' X_
+  std::vector<bool> dirty_;
   std::vector<Spec> in_x_;
   std::vector<bool> valid_;
   long evals_ = 0;

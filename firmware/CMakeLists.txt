@@ -14,7 +14,12 @@ target_link_libraries(acequia-design PRIVATE acequia_design acequia_config CLI11
 add_executable(acequia-sim apps/acequia_sim.cpp)
 target_link_libraries(acequia-sim PRIVATE acequia_loop acequia_config CLI11::CLI11 fmt::fmt acequia_warnings)
 
-install(TARGETS acequia-design acequia-sim RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+# Offline identification from step tests (not part of the firmware; links no loop code).
+add_executable(acequia-identify apps/acequia_identify.cpp)
+target_link_libraries(acequia-identify PRIVATE acequia_identify acequia_config CLI11::CLI11 fmt::fmt OpenSSL::Crypto
+  acequia_warnings)
+
+install(TARGETS acequia-design acequia-sim acequia-identify RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(SYSTEMD REQUIRED IMPORTED_TARGET libsystemd)

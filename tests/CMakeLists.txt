@@ -55,6 +55,35 @@ set_tests_properties(cli_design_bad_site PROPERTIES PASS_REGULAR_EXPRESSION "con
 add_test(NAME cli_design_bad_site_exit COMMAND acequia-design --site ${S}/controller.toml --controller ${S}/controller.toml
          --out ${CMAKE_CURRENT_BINARY_DIR}/x.toml)
 set_tests_properties(cli_design_bad_site_exit PROPERTIES WILL_FAIL TRUE)
+# acequia-identify end to end: a step-test trace of the linear plant (two controllers in it), the model
+# identified from it, and the designer taking that model as it is; help, version, refusals and their exit
+# codes (1 refused, 2 bad input).
+add_executable(identify_trace_gen identify_trace_gen.cpp)
+target_link_libraries(identify_trace_gen PRIVATE acequia_identify acequia_config fmt::fmt)
+set(ID_DIR ${CMAKE_CURRENT_BINARY_DIR})
+add_test(NAME cli_identify_trace COMMAND identify_trace_gen ${S}/site.toml ${ID_DIR}/id_trace.csv)
+set_tests_properties(cli_identify_trace PROPERTIES FIXTURES_SETUP id_trace)
+add_test(NAME cli_identify_writes COMMAND acequia-identify --site ${S}/site.toml --trace ${ID_DIR}/id_trace.csv
+         --controller open-loop --out ${ID_DIR}/id_model.toml --report ${ID_DIR}/id_report.txt)
+set_tests_properties(cli_identify_writes PROPERTIES FIXTURES_REQUIRED id_trace FIXTURES_SETUP id_model
+  PASS_REGULAR_EXPRESSION "G33 = 0\\.4[0-9]*/\\(3[0-9][0-9][.0-9]* s \\+ 1\\).*wrote [^\n]*id_model.toml")
+add_test(NAME cli_identify_design COMMAND acequia-design --site ${ID_DIR}/id_model.toml
+         --controller ${S}/controller.toml --out ${ID_DIR}/id_gains.toml)
+set_tests_properties(cli_identify_design PROPERTIES FIXTURES_REQUIRED id_model
+  PASS_REGULAR_EXPRESSION "spectral radius[^\n]*0\\.9.*wrote")
+add_test(NAME cli_identify_help COMMAND acequia-identify --help)
+set_tests_properties(cli_identify_help PROPERTIES PASS_REGULAR_EXPRESSION "h\\{p\\}_m.*Exit status: 0 model written")
+add_test(NAME cli_identify_version COMMAND acequia-identify --version)
+set_tests_properties(cli_identify_version PROPERTIES PASS_REGULAR_EXPRESSION "^acequia-identify ${PROJECT_VERSION}")
+add_test(NAME cli_identify_short COMMAND sh -c "$<TARGET_FILE:acequia-identify> --site ${S}/site.toml --trace \
+  ${ID_DIR}/id_trace.csv --controller open-loop --window 0:300 --out ${ID_DIR}/id_short.toml; echo exit=$?")
+set_tests_properties(cli_identify_short PROPERTIES FIXTURES_REQUIRED id_trace
+  PASS_REGULAR_EXPRESSION "the record is too short: the window 0 .. 300 s.*exit=1")
+add_test(NAME cli_identify_bad_controller COMMAND sh -c "$<TARGET_FILE:acequia-identify> --site ${S}/site.toml \
+  --trace ${ID_DIR}/id_trace.csv --controller pi --out ${ID_DIR}/id_bad.toml; echo exit=$?")
+set_tests_properties(cli_identify_bad_controller PROPERTIES FIXTURES_REQUIRED id_trace
+  PASS_REGULAR_EXPRESSION "no rows for controller 'pi' \\(the trace has: gpc\\+gpi, open-loop\\).*exit=2")
+
 # The shipped gains files are what the shipped settings produce today (designer deterministic).
 add_test(NAME shipped_gains_up_to_date COMMAND ${CMAKE_COMMAND} -E compare_files
          ${CMAKE_CURRENT_BINARY_DIR}/gains-paper-regen.toml ${S}/gains-paper.toml)

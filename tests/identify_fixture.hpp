@@ -26,7 +26,8 @@ struct GateStep {
 };
 
 // Each gate in turn: +step at t0 + i (hold + rest), held `hold_s`, then back and `rest_s` of rest.
-inline std::vector<GateStep> steps_in_turn(int n_gates, double t0_s, double hold_s, double rest_s, double step_m) {
+inline std::vector<GateStep> steps_in_turn(int n_gates, double t0_s, double hold_s, double rest_s,
+                                           double step_m) {
   std::vector<GateStep> v;
   for (int g = 0; g < n_gates; ++g) {
     const double on = t0_s + g * (hold_s + rest_s);
@@ -35,9 +36,10 @@ inline std::vector<GateStep> steps_in_turn(int n_gates, double t0_s, double hold
   return v;
 }
 
-inline control::StepRecord generate_step_test(const control::PlantModel& plant, const std::vector<GateStep>& plan,
-                                              double duration_s, double noise_m, std::uint64_t seed,
-                                              double fine_s = 0.1, double period_s = 1.0) {
+inline control::StepRecord generate_step_test(const control::PlantModel& plant,
+                                              const std::vector<GateStep>& plan, double duration_s,
+                                              double noise_m, std::uint64_t seed, double fine_s = 0.1,
+                                              double period_s = 1.0) {
   control::ChainSim sim;
   std::string err;
   if (!sim.configure(plant, fine_s, &err)) throw std::runtime_error(err);
@@ -54,7 +56,8 @@ inline control::StepRecord generate_step_test(const control::PlantModel& plant, 
   for (int p = 0; p < np; ++p) r.level_names.push_back(fmt::format("h{}_m", p + 1));
   for (int g = 0; g < ng; ++g) r.opening_names.push_back(fmt::format("u{}_pos_m", g + 1));
   std::vector<double> pos(static_cast<std::size_t>(ng)), u(static_cast<std::size_t>(ng));
-  for (int g = 0; g < ng; ++g) pos[static_cast<std::size_t>(g)] = plant.gates[static_cast<std::size_t>(g)].opening_op_m;
+  for (int g = 0; g < ng; ++g)
+    pos[static_cast<std::size_t>(g)] = plant.gates[static_cast<std::size_t>(g)].opening_op_m;
   for (long k = 0; k <= steps; ++k) {
     const double t = static_cast<double>(k) * fine_s;
     if (k % per == 0) {
@@ -62,7 +65,8 @@ inline control::StepRecord generate_step_test(const control::PlantModel& plant, 
       for (int p = 0; p < np; ++p)
         r.level_m[static_cast<std::size_t>(p)].push_back(plant.pools[static_cast<std::size_t>(p)].level_op_m +
                                                          sim.level(p) + noise_m * noise(rng));
-      for (int g = 0; g < ng; ++g) r.opening_m[static_cast<std::size_t>(g)].push_back(pos[static_cast<std::size_t>(g)]);
+      for (int g = 0; g < ng; ++g)
+        r.opening_m[static_cast<std::size_t>(g)].push_back(pos[static_cast<std::size_t>(g)]);
     }
     for (int g = 0; g < ng; ++g) {
       const auto i = static_cast<std::size_t>(g);
@@ -82,7 +86,8 @@ inline control::StepRecord generate_step_test(const control::PlantModel& plant, 
 // acequia-sim's trace layout (per pool p: h, w, u_cmd, u_pos, d_est, mode), one block per record.
 inline std::string trace_csv(const std::vector<control::StepRecord>& recs, int n_pools) {
   std::string s = "controller,t_s";
-  for (int p = 1; p <= n_pools; ++p) s += fmt::format(",h{0}_m,w{0}_m,u{0}_cmd_m,u{0}_pos_m,d{0}_est_m_s,mode{0}", p);
+  for (int p = 1; p <= n_pools; ++p)
+    s += fmt::format(",h{0}_m,w{0}_m,u{0}_cmd_m,u{0}_pos_m,d{0}_est_m_s,mode{0}", p);
   s += "\n";
   for (const auto& r : recs)
     for (std::size_t k = 0; k < r.t_s.size(); ++k) {

@@ -69,7 +69,8 @@ const Timed& pac_upc_fit() {
   return t;
 }
 
-std::string refusal(const control::PlantModel& m, const control::StepRecord& r, const control::IdentifyOptions& o = {}) {
+std::string refusal(const control::PlantModel& m, const control::StepRecord& r,
+                    const control::IdentifyOptions& o = {}) {
   try {
     control::identify(m, r, o);
   } catch (const IdentifyError& e) {
@@ -92,10 +93,12 @@ TEST(Identify, ZohSimulationIsChainSim) {
   std::mt19937_64 rng(7);
   std::uniform_real_distribution<double> ud(-0.02, 0.02);
   std::vector<double> u(500);
-  for (std::size_t k = 0; k < u.size(); ++k) u[k] = k < 20 ? 0.0 : (k % 37 == 0 ? ud(rng) : (k ? u[k - 1] : 0.0));
-  for (const control::Element& e : {control::Element{0, 0.5, 0.0035, 0.0, 24.0}, control::Element{0, -0.4, -0.0016, 0.0, 3.3},
-                                    control::Element{0, 0.0, 0.0012, 1.0 / 375.0, 25.7},
-                                    control::Element{0, 0.6, 0.012, 1.0 / 60.0, 0.4}}) {
+  for (std::size_t k = 0; k < u.size(); ++k)
+    u[k] = k < 20 ? 0.0 : (k % 37 == 0 ? ud(rng) : (k ? u[k - 1] : 0.0));
+  for (const control::Element& e :
+       {control::Element{0, 0.5, 0.0035, 0.0, 24.0}, control::Element{0, -0.4, -0.0016, 0.0, 3.3},
+        control::Element{0, 0.0, 0.0012, 1.0 / 375.0, 25.7},
+        control::Element{0, 0.6, 0.012, 1.0 / 60.0, 0.4}}) {
     control::ChainSim sim;
     std::string err;
     ASSERT_TRUE(sim.configure(test::single(e), 1.0, &err)) << err;
@@ -115,8 +118,8 @@ TEST(Identify, RecoversEq10FromNoisyStepTest) {
   const auto& id = t.id;
   std::printf("%s", control::format_report(id, site()).c_str());
   std::printf("identification of 3 pools / %ld samples took %.2f s\n", id.n_samples, t.seconds);
-  std::printf("%-5s %9s %11s %7s | %10s %11s %10s %8s | %7s %7s %7s %6s\n", "elem", "b0", "b1", "tau", "b0 id", "b1 id",
-              "a id", "tau id", "db0 %", "db1 %", "da %", "dtau");
+  std::printf("%-5s %9s %11s %7s | %10s %11s %10s %8s | %7s %7s %7s %6s\n", "elem", "b0", "b1", "tau",
+              "b0 id", "b1 id", "a id", "tau id", "db0 %", "db1 %", "da %", "dtau");
   ASSERT_EQ(id.pools.size(), 3u);
   for (int p = 0; p < 3; ++p) {
     const control::Pool& truth = site().pools[us(p)];
@@ -129,9 +132,9 @@ TEST(Identify, RecoversEq10FromNoisyStepTest) {
       ASSERT_EQ(g.gate, w.gate);
       const double scale = w.a > 0.0 ? std::abs(w.b1 / w.a) : std::abs(w.b0);
       auto rel = [](double a, double b) { return b != 0.0 ? 100.0 * (a - b) / std::abs(b) : 0.0; };
-      std::printf("G%d%d   %9.4g %11.5g %7.1f | %10.5g %11.6g %10.5g %8.3f | %7.2f %7.2f %7.2f %+6.2f\n", p + 1,
-                  w.gate + 1, w.b0, w.b1, w.tau_s, g.b0, g.b1, g.a, g.tau_s, rel(g.b0, w.b0), rel(g.b1, w.b1),
-                  rel(g.a, w.a), g.tau_s - w.tau_s);
+      std::printf("G%d%d   %9.4g %11.5g %7.1f | %10.5g %11.6g %10.5g %8.3f | %7.2f %7.2f %7.2f %+6.2f\n",
+                  p + 1, w.gate + 1, w.b0, w.b1, w.tau_s, g.b0, g.b1, g.a, g.tau_s, rel(g.b0, w.b0),
+                  rel(g.b1, w.b1), rel(g.a, w.a), g.tau_s - w.tau_s);
       expect_close("b0", g.b0, w.b0, scale);
       expect_close("b1", g.b1, w.b1, scale);
       expect_close("a", g.a, w.a, 0.0);
@@ -146,7 +149,8 @@ TEST(Identify, RecoversEq10FromNoisyStepTest) {
         // reported standard error.
         EXPECT_GT(ef.se_tau_s, 0.3);
         EXPECT_LT(ef.se_tau_s, 3.0);
-        EXPECT_NEAR(g.tau_s, w.tau_s, std::max(1.0, 3.0 * ef.se_tau_s)) << "delay of G" << p + 1 << w.gate + 1;
+        EXPECT_NEAR(g.tau_s, w.tau_s, std::max(1.0, 3.0 * ef.se_tau_s))
+            << "delay of G" << p + 1 << w.gate + 1;
       }
     }
   }
@@ -234,7 +238,8 @@ TEST(Identify, RefusesATooShortRecord) {
   control::IdentifyOptions o;
   o.window_t1_s = 400.0;
   const std::string msg = refusal(site(), pac_upc_record(), o);
-  EXPECT_NE(msg.find("the record is too short: the window 0 .. 400 s is 400 s (401 samples)"), std::string::npos)
+  EXPECT_NE(msg.find("the record is too short: the window 0 .. 400 s is 400 s (401 samples)"),
+            std::string::npos)
       << msg;
 }
 
@@ -267,7 +272,9 @@ TEST(Identify, RefusesTimeThatDoesNotIncrease) {
   auto rec = pac_upc_record();
   rec.t_s[500] = rec.t_s[499];
   const std::string msg = refusal(site(), rec);
-  EXPECT_NE(msg.find("time does not increase at line 502: t_s = 499 after 499 on line 501"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("time does not increase at line 502: t_s = 499 after 499 on line 501"),
+            std::string::npos)
+      << msg;
 }
 
 TEST(Identify, RefusesNonUniformTime) {
@@ -277,7 +284,8 @@ TEST(Identify, RefusesNonUniformTime) {
   for (auto& v : rec.level_m) drop(v);
   for (auto& v : rec.opening_m) drop(v);
   const std::string msg = refusal(site(), rec);
-  EXPECT_NE(msg.find("non-uniform time at line 502: step 2 s from t_s = 499 to 501"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("non-uniform time at line 502: step 2 s from t_s = 499 to 501"), std::string::npos)
+      << msg;
 }
 
 TEST(Identify, RefusesATraceThatDoesNotMatchTheSite) {
@@ -301,7 +309,8 @@ TEST(Identify, RefusesATraceThatDoesNotMatchTheSite) {
   control::PlantModel two = site();
   two.n_pools = 2;
   msg = parse_error(text, two);
-  EXPECT_NE(msg.find("column h3_m is the level of pool 3, but the site 'pac-upc' has 2 pools"), std::string::npos)
+  EXPECT_NE(msg.find("column h3_m is the level of pool 3, but the site 'pac-upc' has 2 pools"),
+            std::string::npos)
       << msg;
   // Not acequia-sim's format at all.
   msg = parse_error("time,level\n0,1\n", site());
@@ -397,7 +406,8 @@ TEST(Identify, DISABLED_Seeds) {
   for (int seed = 1; seed <= seeds; ++seed) {
     auto plan = pac_upc_plan();
     plan[2].step_m = g3;
-    const auto rec = test::generate_step_test(site(), plan, kDuration, noise, static_cast<std::uint64_t>(seed));
+    const auto rec =
+        test::generate_step_test(site(), plan, kDuration, noise, static_cast<std::uint64_t>(seed));
     const auto id = control::identify(site(), rec, {});
     bool ok = true;
     std::printf("seed %d (%.2f s):", seed, id.seconds);
@@ -413,13 +423,14 @@ TEST(Identify, DISABLED_Seeds) {
         const double ea = w.a != 0.0 ? (g.a - w.a) / w.a : g.a;
         const double et = g.tau_s - w.tau_s;
         const double ttol = std::isnan(ef.se_tau_s) ? 1.0 : std::max(1.0, 3.0 * ef.se_tau_s);
-        ok = ok && std::abs(e0) <= 0.02 && std::abs(e1) <= 0.02 && std::abs(ea) <= 0.02 && std::abs(et) <= ttol;
+        ok = ok && std::abs(e0) <= 0.02 && std::abs(e1) <= 0.02 && std::abs(ea) <= 0.02 &&
+             std::abs(et) <= ttol;
         for (int q = 0; q < 4; ++q) {
           const double v = std::abs(q == 0 ? e0 : q == 1 ? e1 : q == 2 ? ea : et);
           worst[us(j + q)] = std::max(worst[us(j + q)], v);
         }
-        std::printf(" G%d%d %+.2f%% %+.2f%% %+.2f%% %+.2fs(%.2g)", p + 1, w.gate + 1, 100 * e0, 100 * e1, 100 * ea, et,
-                    ef.se_tau_s);
+        std::printf(" G%d%d %+.2f%% %+.2f%% %+.2f%% %+.2fs(%.2g)", p + 1, w.gate + 1, 100 * e0, 100 * e1,
+                    100 * ea, et, ef.se_tau_s);
       }
     fails += ok ? 0 : 1;
     std::printf("%s\n", ok ? "" : "  FAIL");
@@ -430,4 +441,3 @@ TEST(Identify, DISABLED_Seeds) {
                 100 * worst[us(4 * e + 2)], worst[us(4 * e + 3)]);
   std::printf("%d of %d seeds fail the checks\n", fails, seeds);
 }
-

@@ -32,7 +32,8 @@ Eigen::Index ix(long i) {
 
 // "G12": the paper's name of gate g's element on pool p (1-based).
 std::string element_name(int pool, int gate) {
-  return pool < 9 && gate < 9 ? fmt::format("G{}{}", pool + 1, gate + 1) : fmt::format("G{},{}", pool + 1, gate + 1);
+  return pool < 9 && gate < 9 ? fmt::format("G{}{}", pool + 1, gate + 1)
+                              : fmt::format("G{},{}", pool + 1, gate + 1);
 }
 
 // ---- the ZOH simulation (ChainSim::step / level at one element, input zero before the record) ----
@@ -125,8 +126,8 @@ std::pair<double, double> golden(F&& f, double lo, double hi, double tol) {
 
 class PoolFitter {
  public:
-  PoolFitter(Vec y, std::vector<Vec> du, double period_s, double a_lo, double a_hi, std::vector<double> tau_hi,
-             double frac)
+  PoolFitter(Vec y, std::vector<Vec> du, double period_s, double a_lo, double a_hi,
+             std::vector<double> tau_hi, double frac)
       : n_(static_cast<long>(y.size())),
         T_(period_s),
         frac_(frac),
@@ -408,8 +409,8 @@ class PoolFitter {
     Vec r = X_.col(2 * m_ + 1) - Vec::Constant(ix(n_), th(L.offset));
     for (int e = 0; e < m_; ++e) {
       const Spec& sp = s[us(e)];
-      r -= response(e, sp.has_b0 ? th(L.b0[us(e)]) : 0.0, th(L.b1[us(e)]), sp.first_order ? th(L.a[us(e)]) : 0.0,
-                    L.tau[us(e)] >= 0 ? th(L.tau[us(e)]) : sp.tau_s);
+      r -= response(e, sp.has_b0 ? th(L.b0[us(e)]) : 0.0, th(L.b1[us(e)]),
+                    sp.first_order ? th(L.a[us(e)]) : 0.0, L.tau[us(e)] >= 0 ? th(L.tau[us(e)]) : sp.tau_s);
     }
     return r.squaredNorm();
   }
@@ -576,7 +577,8 @@ std::string element_toml(const Element& e, bool with_gate) {
   std::string s = "{ ";
   if (with_gate) s += fmt::format("gate = {}, ", e.gate + 1);
   if (e.b0 != 0.0 || with_gate) s += fmt::format("b0 = {}, ", toml_double(e.b0));
-  s += fmt::format("b1 = {}, a = {}, tau_s = {} }}", toml_double(e.b1), toml_double(e.a), toml_double(e.tau_s));
+  s += fmt::format("b1 = {}, a = {}, tau_s = {} }}", toml_double(e.b1), toml_double(e.a),
+                   toml_double(e.tau_s));
   return s;
 }
 
@@ -613,9 +615,9 @@ StepRecord parse_trace_csv(std::istream& in, const std::string& source, const Pl
   strip_cr(line);
   const std::vector<std::string> head = split(line);
   if (head.size() < 2 || head[0] != "controller" || head[1] != "t_s")
-    throw TraceError(fmt::format(
-        "{}: the header must start with 'controller,t_s' (acequia-sim's trace format), got '{}'", source,
-        line.substr(0, 80)));
+    throw TraceError(
+        fmt::format("{}: the header must start with 'controller,t_s' (acequia-sim's trace format), got '{}'",
+                    source, line.substr(0, 80)));
   // Column numbers of "h{p}_m" and "u{g}_pos_m"; a number beyond the site is a mismatch.
   auto numbered = [](const std::string& s, const std::string& pre, const std::string& post) -> long {
     if (s.size() <= pre.size() + post.size() || s.compare(0, pre.size(), pre) != 0 ||
@@ -646,15 +648,15 @@ StepRecord parse_trace_csv(std::istream& in, const std::string& source, const Pl
   }
   for (int p = 0; p < np; ++p)
     if (hcol[us(p)] < 0)
-      problems.push_back(fmt::format("no column h{}_m (the level of pool {} '{}')", p + 1, p + 1,
-                                     site.pools[us(p)].name));
+      problems.push_back(
+          fmt::format("no column h{}_m (the level of pool {} '{}')", p + 1, p + 1, site.pools[us(p)].name));
   for (int g = 0; g < ng; ++g)
     if (ucol[us(g)] < 0)
       problems.push_back(fmt::format("no column u{}_pos_m (the opening of gate {} '{}')", g + 1, g + 1,
                                      site.gates[us(g)].name));
   if (!problems.empty())
-    throw TraceError(
-        fmt::format("{}: the trace does not match the site '{}':\n  - {}", source, site.site_name, join(problems, "\n  - ")));
+    throw TraceError(fmt::format("{}: the trace does not match the site '{}':\n  - {}", source,
+                                 site.site_name, join(problems, "\n  - ")));
 
   StepRecord r;
   r.source = source;
@@ -685,7 +687,8 @@ StepRecord parse_trace_csv(std::istream& in, const std::string& source, const Pl
     if (r.controller.empty()) r.controller = cells[0];
     if (cells[0] != r.controller) continue;
     r.t_s.push_back(number(cells[1], "t_s"));
-    for (int p = 0; p < np; ++p) r.level_m[us(p)].push_back(number(cells[us(hcol[us(p)])], head[us(hcol[us(p)])]));
+    for (int p = 0; p < np; ++p)
+      r.level_m[us(p)].push_back(number(cells[us(hcol[us(p)])], head[us(hcol[us(p)])]));
     for (int g = 0; g < ng; ++g)
       r.opening_m[us(g)].push_back(number(cells[us(ucol[us(g)])], head[us(ucol[us(g)])]));
     r.line.push_back(lineno);
@@ -710,23 +713,28 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
   const int np = site.n_pools, ng = site.n_gates;
   const std::string& src = rec.source.empty() ? std::string("record") : rec.source;
   if (static_cast<int>(rec.level_m.size()) != np || static_cast<int>(rec.opening_m.size()) != ng)
-    throw IdentifyError(fmt::format("{}: the record has {} level and {} opening series, the site '{}' has {} "
-                                    "pools and {} gates",
-                                    src, rec.level_m.size(), rec.opening_m.size(), site.site_name, np, ng));
+    throw IdentifyError(
+        fmt::format("{}: the record has {} level and {} opening series, the site '{}' has {} "
+                    "pools and {} gates",
+                    src, rec.level_m.size(), rec.opening_m.size(), site.site_name, np, ng));
   const long n_all = static_cast<long>(rec.t_s.size());
   for (const auto& v : rec.level_m)
     if (static_cast<long>(v.size()) != n_all) throw IdentifyError(src + ": series of unequal length");
   for (const auto& v : rec.opening_m)
     if (static_cast<long>(v.size()) != n_all) throw IdentifyError(src + ": series of unequal length");
   auto line = [&](long k) { return rec.line.empty() ? k + 2 : rec.line[us(k)]; };
-  auto lname = [&](int p) { return p < static_cast<int>(rec.level_names.size()) ? rec.level_names[us(p)] : fmt::format("h{}_m", p + 1); };
+  auto lname = [&](int p) {
+    return p < static_cast<int>(rec.level_names.size()) ? rec.level_names[us(p)]
+                                                        : fmt::format("h{}_m", p + 1);
+  };
   auto uname = [&](int g) {
-    return g < static_cast<int>(rec.opening_names.size()) ? rec.opening_names[us(g)] : fmt::format("u{}_pos_m", g + 1);
+    return g < static_cast<int>(rec.opening_names.size()) ? rec.opening_names[us(g)]
+                                                          : fmt::format("u{}_pos_m", g + 1);
   };
   if (n_all < 3) refuse(src, {fmt::format("only {} samples", n_all)});
   if (!(opt.feedthrough_delay_fraction > 0.0 && opt.feedthrough_delay_fraction <= 1.0))
-    throw IdentifyError(fmt::format("feed-through delay fraction must be in (0, 1], got {}",
-                                    opt.feedthrough_delay_fraction));
+    throw IdentifyError(
+        fmt::format("feed-through delay fraction must be in (0, 1], got {}", opt.feedthrough_delay_fraction));
 
   // Time axis: finite, strictly increasing, uniform (within the 0.1 s of acequia-sim's printed times).
   for (long k = 0; k < n_all; ++k)
@@ -744,22 +752,24 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
   const double tol = std::min(0.3 * T0, std::max(1e-3 * T0, 0.051));
   for (long k = 1; k < n_all; ++k)
     if (std::abs(dts[us(k - 1)] - T0) > tol)
-      refuse(src, {fmt::format("non-uniform time at line {}: step {} s from t_s = {} to {}, the record's period "
-                               "is {} s (a missing, repeated or late sample?)",
-                               line(k), dts[us(k - 1)], rec.t_s[us(k - 1)], rec.t_s[us(k)], T0)});
+      refuse(src,
+             {fmt::format("non-uniform time at line {}: step {} s from t_s = {} to {}, the record's period "
+                          "is {} s (a missing, repeated or late sample?)",
+                          line(k), dts[us(k - 1)], rec.t_s[us(k - 1)], rec.t_s[us(k)], T0)});
   const double T = (rec.t_s.back() - rec.t_s.front()) / static_cast<double>(n_all - 1);
   for (long k = 0; k < n_all; ++k)
     if (std::abs(rec.t_s[us(k)] - rec.t_s.front() - static_cast<double>(k) * T) > tol)
-      refuse(src, {fmt::format("non-uniform time at line {}: t_s = {} is off the record's {} s grid by {} s", line(k),
-                               rec.t_s[us(k)], T, rec.t_s[us(k)] - rec.t_s.front() - static_cast<double>(k) * T)});
+      refuse(src, {fmt::format("non-uniform time at line {}: t_s = {} is off the record's {} s grid by {} s",
+                               line(k), rec.t_s[us(k)], T,
+                               rec.t_s[us(k)] - rec.t_s.front() - static_cast<double>(k) * T)});
 
   // Window.
   long k0 = 0, k1 = n_all - 1;
   while (k0 < n_all && rec.t_s[us(k0)] < opt.window_t0_s - 1e-9) ++k0;
   while (k1 >= 0 && rec.t_s[us(k1)] > opt.window_t1_s + 1e-9) --k1;
   if (k1 - k0 + 1 < 2)
-    refuse(src, {fmt::format("the window {}:{} s holds no samples of the record (t_s = {} .. {} s)", opt.window_t0_s,
-                             opt.window_t1_s, rec.t_s.front(), rec.t_s.back())});
+    refuse(src, {fmt::format("the window {}:{} s holds no samples of the record (t_s = {} .. {} s)",
+                             opt.window_t0_s, opt.window_t1_s, rec.t_s.front(), rec.t_s.back())});
   const long n = k1 - k0 + 1;
   const double t0 = rec.t_s[us(k0)], t1 = rec.t_s[us(k1)];
 
@@ -768,7 +778,8 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
   if (pg.empty()) {
     pg.assign(us(np), {});
     for (int p = 0; p < np; ++p)
-      for (int i = 0; i < site.pools[us(p)].n_elements; ++i) pg[us(p)].push_back(site.pools[us(p)].elements[us(i)].gate);
+      for (int i = 0; i < site.pools[us(p)].n_elements; ++i)
+        pg[us(p)].push_back(site.pools[us(p)].elements[us(i)].gate);
   }
   {
     std::vector<std::string> bad;
@@ -777,8 +788,8 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
     std::vector<bool> used(us(ng), false);
     for (std::size_t p = 0; p < pg.size() && static_cast<int>(p) < np; ++p) {
       if (pg[p].empty() || static_cast<int>(pg[p].size()) > kMaxElementsPerPool)
-        bad.push_back(fmt::format("pool {}: needs 1..{} gates acting on it, got {}", p + 1, kMaxElementsPerPool,
-                                  pg[p].size()));
+        bad.push_back(fmt::format("pool {}: needs 1..{} gates acting on it, got {}", p + 1,
+                                  kMaxElementsPerPool, pg[p].size()));
       for (std::size_t i = 0; i < pg[p].size(); ++i) {
         const int g = pg[p][i];
         if (g < 0 || g >= ng) {
@@ -792,7 +803,8 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
       }
     }
     for (int g = 0; g < ng && bad.empty(); ++g)
-      if (!used[us(g)]) bad.push_back(fmt::format("gate {} acts on no pool (the site file would be refused)", g + 1));
+      if (!used[us(g)])
+        bad.push_back(fmt::format("gate {} acts on no pool (the site file would be refused)", g + 1));
     if (!bad.empty()) refuse(src, bad);
   }
 
@@ -817,9 +829,10 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
   }
   const double dur = t1 - t0;
   if (dur < opt.min_record_s || n < opt.min_samples)
-    refuse(src, {fmt::format("the record is too short: the window {} .. {} s is {} s ({} samples), identification "
-                             "needs at least {} s and {} samples",
-                             t0, t1, dur, n, opt.min_record_s, opt.min_samples)});
+    refuse(src,
+           {fmt::format("the record is too short: the window {} .. {} s is {} s ({} samples), identification "
+                        "needs at least {} s and {} samples",
+                        t0, t1, dur, n, opt.min_record_s, opt.min_samples)});
 
   std::vector<Vec> du(us(ng));
   std::vector<double> move(us(ng)), first_move(us(ng), kNaN), noise(us(ng));
@@ -849,11 +862,12 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
       for (int p = 0; p < np; ++p)
         for (int gg : pg[us(p)])
           if (gg == g) els.push_back(element_name(p, g));
-      problems.push_back(fmt::format(
-          "gate {} ('{}', column {}) moves at most {:.4g} m in the window {} .. {} s (needs >= {:.4g} m: {} m and "
-          "{}x its sample noise {:.2g} m): the step test does not excite {}",
-          g + 1, site.gates[us(g)].name, uname(g), move[us(g)], t0, t1, need, opt.min_gate_move_m, opt.gate_noise_ratio,
-          noise[us(g)], join(els, ", ")));
+      problems.push_back(
+          fmt::format("gate {} ('{}', column {}) moves at most {:.4g} m in the window {} .. {} s (needs >= "
+                      "{:.4g} m: {} m and "
+                      "{}x its sample noise {:.2g} m): the step test does not excite {}",
+                      g + 1, site.gates[us(g)].name, uname(g), move[us(g)], t0, t1, need, opt.min_gate_move_m,
+                      opt.gate_noise_ratio, noise[us(g)], join(els, ", ")));
     }
   }
   if (!problems.empty()) refuse(src, problems);
@@ -897,10 +911,10 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
     for (int e = 0; e < m; ++e) {
       if (opt.structure == StructureChoice::kIntegrator) {
         rms_int[us(e)] = cur.rms();
-        why[us(e)] = "integrator: forced (structure = integrator)";
+        why[us(e)] = "forced (structure = integrator)";
       } else if (opt.structure == StructureChoice::kFirstOrder) {
         rms_fo[us(e)] = cur.rms();
-        why[us(e)] = "first order: forced (structure = first-order)";
+        why[us(e)] = "forced (structure = first-order)";
       }
     }
     // Greedy forward selection: each round tries every remaining integrator as first order and keeps
@@ -925,22 +939,25 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
         const double dbic = best.bic() - cur.bic();
         const bool take = gain >= opt.min_rms_gain && dbic <= -opt.min_bic_gain;
         const std::string stats = fmt::format(
-            "residual RMS {:.4g} mm as integrator, {:.4g} mm as first order ({:+.2f} %, needs <= {:+.2f} %), BIC "
+            "residual RMS {:.4g} mm as integrator, {:.4g} mm as first order ({:+.2f} %, needs <= {:+.2f} %), "
+            "BIC "
             "{:+.1f} (needs <= {:+.1f})",
-            1e3 * cur.rms(), 1e3 * best.rms(), -100.0 * gain, -100.0 * opt.min_rms_gain, dbic, -opt.min_bic_gain);
+            1e3 * cur.rms(), 1e3 * best.rms(), -100.0 * gain, -100.0 * opt.min_rms_gain, dbic,
+            -opt.min_bic_gain);
         if (!take) {
           // No remaining element is clearly better as first order.
           for (int e = 0; e < m; ++e)
             if (!cur.specs[us(e)].first_order && !decided[us(e)]) {
               const double ge = 1.0 - rms_fo[us(e)] / rms_int[us(e)];
-              why[us(e)] = e == best_e ? "integrator: first order is not clearly better: " + stats
-                                       : fmt::format("integrator: first order is not clearly better: residual RMS "
-                                                     "{:.4g} -> {:.4g} mm ({:+.2f} %)",
-                                                     1e3 * rms_int[us(e)], 1e3 * rms_fo[us(e)], -100.0 * ge);
+              why[us(e)] = e == best_e ? "first order is not clearly better: " + stats
+                                       : fmt::format(
+                                             "first order is not clearly better: residual RMS "
+                                             "{:.4g} -> {:.4g} mm ({:+.2f} %)",
+                                             1e3 * rms_int[us(e)], 1e3 * rms_fo[us(e)], -100.0 * ge);
             }
           break;
         }
-        why[us(best_e)] = "first order: clearly better: " + stats;
+        why[us(best_e)] = "first order is clearly better: " + stats;
         decided[us(best_e)] = true;
         cur = std::move(best);
       }
@@ -962,8 +979,10 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
         if (best_e < 0) break;
         const double dbic = best.bic() - cur.bic();
         if (!(dbic < 0.0)) break;
-        why[us(best_e)] += fmt::format("; b0 dropped: {:.3g} +- {:.2g} is not significant (BIC {:+.1f} without it)",
-                                       cur.b0[us(best_e)], cur.se_b0[us(best_e)], dbic);
+        why[us(best_e)] += fmt::format(
+            "; b0 dropped: the fit is as good without it (BIC {:+.1f} with one parameter "
+            "fewer; b0 was {:.3g})",
+            dbic, cur.b0[us(best_e)]);
         cur = std::move(best);
       }
     }
@@ -1005,22 +1024,25 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
   for (const auto& pf : id.pools)
     for (const auto& ef : pf.elements) {
       const Element& e = ef.element;
-      const std::string nm = fmt::format("{} (gate {} on pool {})", element_name(pf.pool, e.gate), e.gate + 1, pf.pool + 1);
+      const std::string nm =
+          fmt::format("{} (gate {} on pool {})", element_name(pf.pool, e.gate), e.gate + 1, pf.pool + 1);
       if (ef.response_peak_m < opt.min_response_snr * pf.rms_m)
-        problems.push_back(fmt::format("{}: its response peaks at {:.3g} mm, under {}x the residual RMS {:.3g} mm: "
-                                       "the step test does not excite it enough to identify it",
-                                       nm, 1e3 * ef.response_peak_m, opt.min_response_snr, 1e3 * pf.rms_m));
+        problems.push_back(
+            fmt::format("{}: its response peaks at {:.3g} mm, under {}x the residual RMS {:.3g} mm: "
+                        "the step test does not excite it enough to identify it",
+                        nm, 1e3 * ef.response_peak_m, opt.min_response_snr, 1e3 * pf.rms_m));
       // Time constant: the pole's, or for an integrator with a zero the time its ramp needs to match
       // the immediate step (|b0/b1|).
       const double tc = e.a > 0.0 ? 1.0 / e.a : (e.b1 != 0.0 ? std::abs(e.b0 / e.b1) : 0.0);
       const double need = e.tau_s + opt.settle_time_constants * tc;
       const double have = t1 - ef.gate_first_move_s;
       if (have < need)
-        problems.push_back(fmt::format(
-            "the record is too short for {}: it needs tau + {} time constants = {:.0f} + {} x {:.0f} = {:.0f} s after "
-            "gate {} first moves (t = {} s), the window ends {:.0f} s later",
-            nm, opt.settle_time_constants, e.tau_s, opt.settle_time_constants, tc, need, e.gate + 1,
-            ef.gate_first_move_s, have));
+        problems.push_back(
+            fmt::format("the record is too short for {}: it needs tau + {} time constants = {:.0f} + {} x "
+                        "{:.0f} = {:.0f} s after "
+                        "gate {} first moves (t = {} s), the window ends {:.0f} s later",
+                        nm, opt.settle_time_constants, e.tau_s, opt.settle_time_constants, tc, need,
+                        e.gate + 1, ef.gate_first_move_s, have));
     }
   if (!problems.empty()) refuse(src, problems);
   id.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - clock0).count();
@@ -1039,23 +1061,34 @@ std::string transfer_function_text(const Element& e) {
   const double k = e.b1 / e.a, tp = 1.0 / e.a;
   if (e.b0 == 0.0) return fmt::format("{:.4g}/({:.4g} s + 1){}", k, tp, delay());
   if (e.b1 == 0.0) return fmt::format("{:.4g} s/(s + {:.4g}){}", e.b0, e.a, delay());
-  return fmt::format("{:.4g} ({:.4g} s + 1)/({:.4g} s + 1){}  [= {:.4g} (s {})/(s + {:.4g})]", k, e.b0 / e.b1, tp,
-                     delay(), e.b0, plus(e.b1 / e.b0), e.a);
+  return fmt::format("{:.4g} ({:.4g} s + 1)/({:.4g} s + 1){}  [= {:.4g} (s {})/(s + {:.4g})]", k, e.b0 / e.b1,
+                     tp, delay(), e.b0, plus(e.b1 / e.b0), e.a);
 }
 
 std::string format_report(const Identification& id, const PlantModel& site) {
   const IdentifyOptions& o = id.options;
   std::string s;
-  s += fmt::format("Identification of site '{}' from {} (controller '{}')\n", site.site_name, id.source, id.controller);
-  s += fmt::format("  window {} .. {} s: {} samples at {} s; deviations from the window's first sample\n", id.t0_s,
-                   id.t1_s, id.n_samples, id.period_s);
-  s += "  model per pool: y = sum_e (b0 s + b1)/(s + a) e^(-tau s) u_e + offset, least squares on the exact ZOH\n"
-       "  simulation at the record's period; delays searched on a grid (half samples) then refined in each\n"
-       "  delay cell; standard errors from the Jacobian at the optimum (sigma^2 (J'J)^-1)\n";
+  s += fmt::format("Identification of site '{}' from {} (controller '{}')\n", site.site_name, id.source,
+                   id.controller);
+  s += fmt::format("  window {} .. {} s: {} samples at {} s; deviations from the window's first sample\n",
+                   id.t0_s, id.t1_s, id.n_samples, id.period_s);
+  s += fmt::format(
+      "  model per pool: y = sum_e (b0 s + b1)/(s + a) e^(-tau s) u_e + offset, least squares on the exact "
+      "ZOH\n"
+      "  simulation at the record's period, openings held at {}; standard errors from the\n"
+      "  Jacobian at the optimum (sigma^2 (J'J)^-1)\n"
+      "  delays: without b0 searched on a half-sample grid and refined continuously; with b0 only the whole\n"
+      "  samples are identifiable (a fraction theta of a sample trades exactly against b0: the samples fix\n"
+      "  b0 + c gamma2(theta), c = b1 - a b0), so they are searched by whole samples and reported at {} of\n"
+      "  their cell ('cell'), and b0's standard error includes |c| T / sqrt(12) for it\n",
+      o.input_hold == InputHold::kIntervalMean ? "their mean over the period ((u_k + u_k+1)/2)"
+                                               : "the sample u_k",
+      o.feedthrough_delay_fraction);
   switch (o.structure) {
     case StructureChoice::kAuto:
       s += fmt::format(
-          "  structure: integrator unless first order (a > 0) lowers the pool's residual RMS by >= {} % and its BIC "
+          "  structure: integrator unless first order (a > 0) lowers the pool's residual RMS by >= {} % and "
+          "its BIC "
           "by >= {} (n ln(RSS/n) + p ln n); {}\n",
           100.0 * o.min_rms_gain, o.min_bic_gain,
           o.prune_b0 ? "b0 dropped where BIC does not get worse without it" : "b0 always kept");
@@ -1070,9 +1103,9 @@ std::string format_report(const Identification& id, const PlantModel& site) {
   s += fmt::format("  fit time {:.2f} s\n", id.seconds);
   for (const auto& pf : id.pools) {
     const Pool& pl = site.pools[us(pf.pool)];
-    s += fmt::format("\npool {} '{}': residual RMS {:.4g} mm, R^2 = {:.6f}, offset {:.4g} +- {:.2g} mm, {} LS solves\n",
-                     pf.pool + 1, pl.name, 1e3 * pf.rms_m, pf.r2, 1e3 * pf.offset_m, 1e3 * pf.se_offset_m,
-                     pf.evaluations);
+    s += fmt::format(
+        "\npool {} '{}': residual RMS {:.4g} mm, R^2 = {:.6f}, offset {:.4g} +- {:.2g} mm, {} LS solves\n",
+        pf.pool + 1, pl.name, 1e3 * pf.rms_m, pf.r2, 1e3 * pf.offset_m, 1e3 * pf.se_offset_m, pf.evaluations);
     s += fmt::format("  {:<6} {:>4}  {:>24}  {:>24}  {:>24}  {:>18}\n", "elem", "gate", "b0 [m/m]",
                      "b1 [m/(m s)]", "a [1/s]", "tau [s]");
     for (const auto& ef : pf.elements) {
@@ -1080,8 +1113,9 @@ std::string format_report(const Identification& id, const PlantModel& site) {
       auto pm = [](double v, double se, bool fixed) {
         return fixed ? fmt::format("{:.6g} (fixed)", v) : fmt::format("{:.6g} +- {:.2g}", v, se);
       };
-      s += fmt::format("  {:<6} {:>4}  {:>24}  {:>24}  {:>24}  {:>18}\n", element_name(pf.pool, e.gate), e.gate + 1,
-                       pm(e.b0, ef.se_b0, !ef.has_b0), pm(e.b1, ef.se_b1, false), pm(e.a, ef.se_a, e.a == 0.0),
+      s += fmt::format("  {:<6} {:>4}  {:>24}  {:>24}  {:>24}  {:>18}\n", element_name(pf.pool, e.gate),
+                       e.gate + 1, pm(e.b0, ef.se_b0, !ef.has_b0), pm(e.b1, ef.se_b1, false),
+                       pm(e.a, ef.se_a, e.a == 0.0),
                        std::isnan(ef.se_tau_s) ? fmt::format("{:.4g} (cell)", e.tau_s)
                                                : fmt::format("{:.4f} +- {:.2g}", e.tau_s, ef.se_tau_s));
     }
@@ -1089,8 +1123,8 @@ std::string format_report(const Identification& id, const PlantModel& site) {
       const Element& e = ef.element;
       s += fmt::format("  {} = {}\n", element_name(pf.pool, e.gate), transfer_function_text(e));
       s += fmt::format("      {}: {}\n", ef.structure, ef.reason);
-      s += fmt::format("      gate {} moved {:.4g} m from t = {} s; response peak {:.4g} mm\n", e.gate + 1, ef.gate_move_m,
-                       ef.gate_first_move_s, 1e3 * ef.response_peak_m);
+      s += fmt::format("      gate {} moved {:.4g} m from t = {} s; response peak {:.4g} mm\n", e.gate + 1,
+                       ef.gate_move_m, ef.gate_first_move_s, 1e3 * ef.response_peak_m);
     }
   }
   return s;
@@ -1100,22 +1134,26 @@ std::string site_toml(const PlantModel& m, const std::string& description, const
   std::string s;
   std::stringstream hs(header);
   for (std::string l; std::getline(hs, l);) s += l.empty() ? "#\n" : "# " + l + "\n";
-  s += fmt::format("\n[site]\nname = {}\ndescription = {}\n", toml_string(m.site_name), toml_string(description));
+  s += fmt::format("\n[site]\nname = {}\ndescription = {}\n", toml_string(m.site_name),
+                   toml_string(description));
   for (int g = 0; g < m.n_gates; ++g) {
     const Gate& gt = m.gates[us(g)];
     s += fmt::format(
-        "\n[[gates]]\nname = {}\nopening_op_m = {}\nmin_opening_m = {}\nmax_opening_m = {}\nmax_rate_m_s = {}\n",
-        toml_string(gt.name), toml_double(gt.opening_op_m), toml_double(gt.min_opening_m), toml_double(gt.max_opening_m),
-        toml_double(gt.max_rate_m_s));
+        "\n[[gates]]\nname = {}\nopening_op_m = {}\nmin_opening_m = {}\nmax_opening_m = {}\nmax_rate_m_s = "
+        "{}\n",
+        toml_string(gt.name), toml_double(gt.opening_op_m), toml_double(gt.min_opening_m),
+        toml_double(gt.max_opening_m), toml_double(gt.max_rate_m_s));
   }
   for (int p = 0; p < m.n_pools; ++p) {
     const Pool& pl = m.pools[us(p)];
-    s += fmt::format("\n[[pools]]\nname = {}\nlevel_op_m = {}\nsensor_min_m = {}\nsensor_max_m = {}\nelements = [\n",
-                     toml_string(pl.name), toml_double(pl.level_op_m), toml_double(pl.sensor_min_m),
-                     toml_double(pl.sensor_max_m));
+    s += fmt::format(
+        "\n[[pools]]\nname = {}\nlevel_op_m = {}\nsensor_min_m = {}\nsensor_max_m = {}\nelements = [\n",
+        toml_string(pl.name), toml_double(pl.level_op_m), toml_double(pl.sensor_min_m),
+        toml_double(pl.sensor_max_m));
     for (int i = 0; i < pl.n_elements; ++i) {
       const Element& e = pl.elements[us(i)];
-      s += fmt::format("  {},  # {} = {}\n", element_toml(e, true), element_name(p, e.gate), transfer_function_text(e));
+      s += fmt::format("  {},  # {} = {}\n", element_toml(e, true), element_name(p, e.gate),
+                       transfer_function_text(e));
     }
     s += "]\n";
     if (pl.has_offtake) s += fmt::format("offtake = {}\n", element_toml(pl.offtake, false));
@@ -1126,7 +1164,8 @@ std::string site_toml(const PlantModel& m, const std::string& description, const
 void write_file_atomic(const std::string& path, const std::string& text) {
   namespace fs = std::filesystem;
   const fs::path target(path);
-  const fs::path tmp = target.parent_path() / fmt::format(".{}.tmp.{}", target.filename().string(), ::getpid());
+  const fs::path tmp =
+      target.parent_path() / fmt::format(".{}.tmp.{}", target.filename().string(), ::getpid());
   std::FILE* f = std::fopen(tmp.c_str(), "wb");
   if (f == nullptr) throw std::runtime_error(fmt::format("{}: cannot create {}", path, tmp.string()));
   const bool ok = std::fwrite(text.data(), 1, text.size(), f) == text.size() && std::fflush(f) == 0 &&
@@ -1139,7 +1178,8 @@ void write_file_atomic(const std::string& path, const std::string& text) {
   fs::rename(tmp, target, ec);
   if (ec) {
     fs::remove(tmp);
-    throw std::runtime_error(fmt::format("{}: cannot rename {} into place: {}", path, tmp.string(), ec.message()));
+    throw std::runtime_error(
+        fmt::format("{}: cannot rename {} into place: {}", path, tmp.string(), ec.message()));
   }
 }
 

@@ -71,17 +71,17 @@ struct IdentifyOptions {
   std::vector<std::vector<int>> pool_gates;
   StructureChoice structure = StructureChoice::kAuto;
   InputHold input_hold = InputHold::kIntervalMean;
-  double max_delay_s = 300.0;            // delay search range (0, max]
-  double min_record_s = 600.0;           // shortest window accepted
-  int min_samples = 100;                 // and fewest samples
-  double min_gate_move_m = 0.002;        // a gate must move at least this much in the window
-  double gate_noise_ratio = 10.0;        // ... and this many times its own sample noise
-  double settle_time_constants = 3.0;    // after its gate first moves, the window must cover
-                                         // tau + this many time constants of each element
-  double min_response_snr = 5.0;         // an element's peak response / residual RMS
-  double min_rms_gain = 0.01;            // first order must lower the pool's residual RMS by 1 % ...
-  double min_bic_gain = 10.0;            // ... and its BIC by 10 (strong evidence) to replace an integrator
-  bool prune_b0 = true;                  // drop b0 when the fit's BIC does not get worse without it
+  double max_delay_s = 300.0;          // delay search range (0, max]
+  double min_record_s = 600.0;         // shortest window accepted
+  int min_samples = 100;               // and fewest samples
+  double min_gate_move_m = 0.002;      // a gate must move at least this much in the window
+  double gate_noise_ratio = 10.0;      // ... and this many times its own sample noise
+  double settle_time_constants = 3.0;  // after its gate first moves, the window must cover
+                                       // tau + this many time constants of each element
+  double min_response_snr = 5.0;       // an element's peak response / residual RMS
+  double min_rms_gain = 0.01;          // first order must lower the pool's residual RMS by 1 % ...
+  double min_bic_gain = 10.0;          // ... and its BIC by 10 (strong evidence) to replace an integrator
+  bool prune_b0 = true;                // drop b0 when the fit's BIC does not get worse without it
   // With a feed-through (b0 != 0) the ZOH samples fix only the whole-sample part d of a delay (a
   // fraction of a sample trades exactly against b0); such delays are reported as (d + this) periods.
   // 0.5: the middle of the cell, which is also where a gate ramping between samples puts it (the held
@@ -94,9 +94,9 @@ struct ElementFit {
   bool has_b0 = true;
   // Standard errors (0: fixed; se_tau_s NaN: a feed-through element's delay, known to its cell).
   double se_b0 = 0.0, se_b1 = 0.0, se_a = 0.0, se_tau_s = 0.0;
-  double gate_move_m = 0.0;         // largest |opening deviation| of its gate in the window
-  double gate_first_move_s = 0.0;   // when its gate first moved
-  double response_peak_m = 0.0;     // largest |contribution| to the level
+  double gate_move_m = 0.0;        // largest |opening deviation| of its gate in the window
+  double gate_first_move_s = 0.0;  // when its gate first moved
+  double response_peak_m = 0.0;    // largest |contribution| to the level
   // Residual RMS of the pool with this element as integrator and as first order (NaN: not fitted).
   double rms_integrator_m = std::numeric_limits<double>::quiet_NaN();
   double rms_first_order_m = std::numeric_limits<double>::quiet_NaN();

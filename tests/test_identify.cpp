@@ -260,7 +260,7 @@ TEST(Identify, RefusesNaNRowsNamingLineAndColumn) {
   std::istringstream csv(test::trace_csv({rec}, 3));
   const auto parsed = control::parse_trace_csv(csv, "trace.csv", site(), "");
   const std::string msg = refusal(site(), parsed);
-  EXPECT_NE(msg.find("trace.csv: cannot identify"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("trace.csv (controller 'hold'): cannot identify"), std::string::npos) << msg;
   EXPECT_NE(msg.find("line 1002 (t_s = 1000): h2_m is NaN or missing"), std::string::npos) << msg;
   // Outside the window it does not matter.
   control::IdentifyOptions o;

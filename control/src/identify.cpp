@@ -711,7 +711,8 @@ StepRecord read_trace_csv(const std::string& path, const PlantModel& site, const
 Identification identify(const PlantModel& site, const StepRecord& rec, const IdentifyOptions& opt) {
   const auto clock0 = std::chrono::steady_clock::now();
   const int np = site.n_pools, ng = site.n_gates;
-  const std::string& src = rec.source.empty() ? std::string("record") : rec.source;
+  const std::string src = (rec.source.empty() ? std::string("record") : rec.source) +
+                          (rec.controller.empty() ? std::string() : fmt::format(" (controller '{}')", rec.controller));
   if (static_cast<int>(rec.level_m.size()) != np || static_cast<int>(rec.opening_m.size()) != ng)
     throw IdentifyError(
         fmt::format("{}: the record has {} level and {} opening series, the site '{}' has {} "
@@ -1031,9 +1032,10 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
             fmt::format("{}: its response peaks at {:.3g} mm, under {}x the residual RMS {:.3g} mm: "
                         "the step test does not excite it enough to identify it",
                         nm, 1e3 * ef.response_peak_m, opt.min_response_snr, 1e3 * pf.rms_m));
-      // Time constant: the pole's, or for an integrator with a zero the time its ramp needs to match
-      // the immediate step (|b0/b1|).
-      const double tc = e.a > 0.0 ? 1.0 / e.a : (e.b1 != 0.0 ? std::abs(e.b0 / e.b1) : 0.0);
+      // Time constant: the pole's if the window shows it, else (an integrator, or a pole slower than the
+      // window, which acts as one) the time the ramp needs to match the immediate step, |b0/b1|.
+      const bool pole_seen = e.a > 0.0 && 1.0 / e.a <= t1 - t0;
+      const double tc = pole_seen ? 1.0 / e.a : (e.b1 != 0.0 ? std::abs(e.b0 / e.b1) : 0.0);
       const double need = e.tau_s + opt.settle_time_constants * tc;
       const double have = t1 - ef.gate_first_move_s;
       if (have < need)

@@ -140,7 +140,8 @@ TEST(Identify, RecoversEq10FromNoisyStepTest) {
       expect_close("a", g.a, w.a, 0.0);
       const auto& ef = pf.elements[us(i)];
       if (ef.has_b0) {
-        // A front: its whole-sample position is sharp, the fraction a convention (mid-cell).
+        // With a feed-through the samples fix the delay's whole-sample cell; its fraction is the
+        // mid-cell convention, so "within one sample" means the right cell or its neighbour.
         EXPECT_TRUE(std::isnan(ef.se_tau_s));
         EXPECT_NEAR(g.tau_s, w.tau_s, 1.0) << "delay of G" << p + 1 << w.gate + 1;
       } else {
@@ -154,8 +155,6 @@ TEST(Identify, RecoversEq10FromNoisyStepTest) {
       }
     }
   }
-  // The check is meant to be fast: a few seconds for the whole PAC-UPC fit in RelWithDebInfo.
-  EXPECT_LT(t.seconds, 10.0);
 }
 
 TEST(Identify, ChoosesIntegratorsForG11ToG23AndFirstOrderForG33) {

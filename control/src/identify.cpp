@@ -495,7 +495,12 @@ class PoolFitter {
     const Mat As = d.asDiagonal() * A * d.asDiagonal();
     const Mat inv = d.asDiagonal() * As.ldlt().solve(Mat::Identity(L.n, L.n)) * d.asDiagonal();
     const double s2 = f.rss / static_cast<double>(std::max<long>(n_ - L.n, 1));
-    auto se = [&](int i) { return i < 0 ? 0.0 : std::sqrt(std::max(inv(i, i), 0.0) * s2); };
+    // A singular Jacobian (a parameter the record does not determine) shows as an infinite error.
+    auto se = [&](int i) {
+      if (i < 0) return 0.0;
+      const double v = inv(i, i) * s2;
+      return std::isfinite(v) ? std::sqrt(std::max(v, 0.0)) : kInf;
+    };
     // A feed-through element's delay is known to its cell only: NaN marks "not a continuous estimate".
     for (int e = 0; e < m_; ++e) {
       f.b0.push_back(s[us(e)].has_b0 ? beta(1 + 2 * e) : 0.0);
@@ -711,8 +716,9 @@ StepRecord read_trace_csv(const std::string& path, const PlantModel& site, const
 Identification identify(const PlantModel& site, const StepRecord& rec, const IdentifyOptions& opt) {
   const auto clock0 = std::chrono::steady_clock::now();
   const int np = site.n_pools, ng = site.n_gates;
-  const std::string src = (rec.source.empty() ? std::string("record") : rec.source) +
-                          (rec.controller.empty() ? std::string() : fmt::format(" (controller '{}')", rec.controller));
+  const std::string src =
+      (rec.source.empty() ? std::string("record") : rec.source) +
+      (rec.controller.empty() ? std::string() : fmt::format(" (controller '{}')", rec.controller));
   if (static_cast<int>(rec.level_m.size()) != np || static_cast<int>(rec.opening_m.size()) != ng)
     throw IdentifyError(
         fmt::format("{}: the record has {} level and {} opening series, the site '{}' has {} "

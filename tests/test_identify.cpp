@@ -233,6 +233,16 @@ TEST(Identify, RefusesAMoveLostInTheOpeningsNoise) {
   EXPECT_NE(msg.find("10x its sample noise"), std::string::npos) << msg;
 }
 
+// Told that gate 2 acts on pool 3 too (it does not): the element's fitted response stays in the noise.
+TEST(Identify, RefusesAnElementTheRecordDoesNotShow) {
+  control::IdentifyOptions o;
+  o.pool_gates = {{0, 1}, {1, 2}, {1, 2}};
+  const std::string msg = refusal(site(), pac_upc_record(), o);
+  EXPECT_NE(msg.find("G32 (gate 2 on pool 3): its response peaks at"), std::string::npos) << msg;
+  EXPECT_NE(msg.find("does not excite it enough to identify it"), std::string::npos) << msg;
+  EXPECT_EQ(msg.find("G33"), std::string::npos) << msg;
+}
+
 TEST(Identify, RefusesATooShortRecord) {
   control::IdentifyOptions o;
   o.window_t1_s = 400.0;

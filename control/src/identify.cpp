@@ -1034,10 +1034,10 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
       const std::string nm =
           fmt::format("{} (gate {} on pool {})", element_name(pf.pool, e.gate), e.gate + 1, pf.pool + 1);
       if (ef.response_peak_m < opt.min_response_snr * pf.rms_m)
-        problems.push_back(
-            fmt::format("{}: its response peaks at {:.3g} mm, under {}x the residual RMS {:.3g} mm: "
-                        "the step test does not excite it enough to identify it",
-                        nm, 1e3 * ef.response_peak_m, opt.min_response_snr, 1e3 * pf.rms_m));
+        problems.push_back(fmt::format(
+            "{}: its response peaks at {:.3g} mm, under {}x the residual RMS {:.3g} mm: the step "
+            "test does not excite it enough to identify it (or gate {} does not act on pool {})",
+            nm, 1e3 * ef.response_peak_m, opt.min_response_snr, 1e3 * pf.rms_m, e.gate + 1, pf.pool + 1));
       // Time constant: the pole's if the window shows it, else (an integrator, or a pole slower than the
       // window, which acts as one) the time the ramp needs to match the immediate step, |b0/b1|.
       const bool pole_seen = e.a > 0.0 && 1.0 / e.a <= t1 - t0;

@@ -240,11 +240,15 @@ class PoolFitter {
   }
 
   // Delay of element e over [lo, hi]. With a feed-through (b0 != 0) only the whole-sample part d of
-  // the delay is identifiable from ZOH samples: on a delay cell tau = (d + theta/T) T, theta in (0, T],
-  // the response is exactly y = c' X(k) + (b0 + c gamma2(theta)) u(k - d - 1) with X the full-sample
-  // state (derivation in format_report's note), so theta trades against b0 and the search is over d,
-  // theta fixed at frac_ T. Without b0 the cost is smooth in tau: a grid at `step`, then a golden section
-  // around the best point.
+  // the delay is identifiable from ZOH samples. On the cell tau = d T + theta, theta in (0, T]:
+  //   x(k+1) = phi x(k) + gamma1 u(k-d-1) + gamma2 u(k-d),  y(k) = c x(k) + b0 u(k-d-1).
+  // With x' = x - gamma2 u(k-d-1):  x'(k+1) = phi x'(k) + (phi gamma2 + gamma1) u(k-d-1), and
+  // phi gamma2 + gamma1 = e^{-a(T-theta)} (1 - e^{-aT})/a, so x' = e^{-a(T-theta)} X with X the state of
+  // the whole-sample delay d + 1, and
+  //   y = c e^{-a(T-theta)} X(k) + (b0 + c gamma2) u(k-d-1):
+  // two numbers fixed by the data for three unknowns (c, b0, theta). The search is therefore over d, with
+  // theta fixed at frac_ T. Without b0 the cost is smooth in tau: a grid at `step`, then a golden
+  // section around the best point.
   bool search_tau(std::vector<Spec>& s, int e, double lo, double hi, double step) {
     Spec& sp = s[us(e)];
     lo = std::max(lo, tau_lo_);

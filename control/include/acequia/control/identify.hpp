@@ -10,6 +10,10 @@
 // deviations. For fixed (a, tau) of every element the fit is linear in (b0, b1, c) and solved exactly
 // (variable projection); the delays and poles are searched (grids, then golden sections per coordinate,
 // then a Levenberg-Marquardt polish of all parameters, whose Jacobian gives the standard errors).
+// Sampled with a ZOH, an element with a feed-through (b0 != 0) fixes only the whole-sample part of its
+// delay: the fraction trades exactly against b0 (see search_tau in identify.cpp), so such delays are
+// searched by whole samples and reported at a fixed fraction of their cell; without b0 the delay is a
+// continuous parameter.
 #include <iosfwd>
 #include <limits>
 #include <stdexcept>
@@ -84,8 +88,7 @@ struct IdentifyOptions {
   bool prune_b0 = true;                // drop b0 when the fit's BIC does not get worse without it
   // With a feed-through (b0 != 0) the ZOH samples fix only the whole-sample part d of a delay (a
   // fraction of a sample trades exactly against b0); such delays are reported as (d + this) periods.
-  // 0.5: the middle of the cell, which is also where a gate ramping between samples puts it (the held
-  // samples lag the ramp by half a period).
+  // 0.5, the middle of the cell, halves the worst case: tau within T/2, b0 within |b1 - a b0| T/2.
   double feedthrough_delay_fraction = 0.5;
 };
 

@@ -5,6 +5,7 @@
 // sensor period with Gaussian sensor noise on the levels.
 #include <fmt/format.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <fstream>

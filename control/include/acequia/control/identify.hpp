@@ -95,7 +95,8 @@ struct IdentifyOptions {
 struct ElementFit {
   Element element;  // identified; gate 0-based
   bool has_b0 = true;
-  // Standard errors (0: fixed; se_tau_s NaN: a feed-through element's delay, known to its cell).
+  // Standard errors (0: fixed; se_tau_s NaN: a feed-through element's delay, known to its cell; se_b0
+  // then includes the spread |b1 - a b0| T / sqrt(12) that the unknown fraction leaves in b0).
   double se_b0 = 0.0, se_b1 = 0.0, se_a = 0.0, se_tau_s = 0.0;
   double gate_move_m = 0.0;        // largest |opening deviation| of its gate in the window
   double gate_first_move_s = 0.0;  // when its gate first moved

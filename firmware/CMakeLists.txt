@@ -36,7 +36,7 @@ target_link_libraries(acequia-sim PRIVATE acequia_simrun CLI11::CLI11 fmt::fmt a
 
 # Offline identification from step tests (not part of the firmware; links no loop code).
 add_executable(acequia-identify apps/acequia_identify.cpp)
-target_link_libraries(acequia-identify PRIVATE acequia_identify acequia_config CLI11::CLI11 fmt::fmt OpenSSL::Crypto
+target_link_libraries(acequia-identify PRIVATE acequia_identify acequia_site CLI11::CLI11 fmt::fmt
   acequia_warnings)
 
 install(TARGETS acequia-design acequia-sim acequia-identify RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

@@ -68,7 +68,7 @@ set_tests_properties(cli_design_bad_site_exit PROPERTIES WILL_FAIL TRUE)
 # identified from it, and the designer taking that model as it is; help, version, refusals and their exit
 # codes (1 refused, 2 bad input).
 add_executable(identify_trace_gen identify_trace_gen.cpp)
-target_link_libraries(identify_trace_gen PRIVATE acequia_identify acequia_config fmt::fmt)
+target_link_libraries(identify_trace_gen PRIVATE acequia_identify acequia_site fmt::fmt)
 set(ID_DIR ${CMAKE_CURRENT_BINARY_DIR})
 add_test(NAME cli_identify_trace COMMAND identify_trace_gen ${S}/site.toml ${ID_DIR}/id_trace.csv)
 set_tests_properties(cli_identify_trace PROPERTIES FIXTURES_SETUP id_trace)

@@ -9,6 +9,7 @@
 #include <fstream>
 #include <sstream>
 
+#include "acequia/config/design_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
 #include "acequia/control/chain_sim.hpp"

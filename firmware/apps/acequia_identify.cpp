@@ -3,7 +3,6 @@
 // simulation, and writes the site file with the identified elements (ready for acequia-design) and a
 // report. Offline; never part of the firmware.
 #include <fmt/format.h>
-#include <openssl/evp.h>
 
 #include <CLI/CLI.hpp>
 #include <cstdio>
@@ -13,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
 #include "acequia/control/identify.hpp"
@@ -23,20 +23,11 @@ namespace fs = std::filesystem;
 namespace {
 
 std::string sha256_file(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) return "";
-  EVP_MD_CTX* ctx = EVP_MD_CTX_new();
-  EVP_DigestInit_ex(ctx, EVP_sha256(), nullptr);
-  char buf[65536];
-  while (f.read(buf, sizeof buf) || f.gcount() > 0)
-    EVP_DigestUpdate(ctx, buf, static_cast<std::size_t>(f.gcount()));
-  unsigned char md[EVP_MAX_MD_SIZE];
-  unsigned int n = 0;
-  EVP_DigestFinal_ex(ctx, md, &n);
-  EVP_MD_CTX_free(ctx);
-  std::string hex;
-  for (unsigned int i = 0; i < n; ++i) hex += fmt::format("{:02x}", md[i]);
-  return hex;
+  try {
+    return config::sha256_hex(config::read_file(path, 1U << 30));
+  } catch (const config::ConfigError&) {
+    return "";
+  }
 }
 
 // "t0:t1", either side may be empty.

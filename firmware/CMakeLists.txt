@@ -45,8 +45,23 @@ find_package(PkgConfig REQUIRED)
 pkg_check_modules(SYSTEMD REQUIRED IMPORTED_TARGET libsystemd)
 pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
 find_package(Threads REQUIRED)
-add_library(acequia_runtime runtime/src/box_config.cpp runtime/src/state_file.cpp runtime/src/rt.cpp
-  runtime/src/services.cpp runtime/src/schedule.cpp runtime/src/scada.cpp runtime/src/field_setup.cpp)
+# The firmware's non-RT side, one file per part (docs/ARCHITECTURE.md, "The firmware process").
+add_library(acequia_runtime
+  runtime/src/box_config.cpp
+  runtime/src/field_setup.cpp
+  runtime/src/state_file.cpp
+  runtime/src/rt.cpp
+  runtime/src/instance_lock.cpp
+  runtime/src/log.cpp
+  runtime/src/logger.cpp
+  runtime/src/rotating_file.cpp
+  runtime/src/telemetry.cpp
+  runtime/src/status_text.cpp
+  runtime/src/operator_command.cpp
+  runtime/src/control_server.cpp
+  runtime/src/notifier.cpp
+  runtime/src/schedule.cpp
+  runtime/src/scada.cpp)
 target_include_directories(acequia_runtime PUBLIC runtime/include)
 target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_site acequia_scenario spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
   PRIVATE fmt::fmt PkgConfig::MODBUS acequia_warnings)

@@ -21,6 +21,8 @@ acequia_test(test_sim_hal test_sim_hal.cpp)
 acequia_test(test_chain test_chain.cpp)
 acequia_test(test_supervision test_supervision.cpp)
 acequia_test(test_codec test_codec.cpp)
+acequia_test(test_runtime test_runtime.cpp)
+target_link_libraries(test_runtime PRIVATE acequia_runtime)
 acequia_test(test_identify test_identify.cpp)
 target_link_libraries(test_identify PRIVATE acequia_identify)
 
@@ -213,3 +215,10 @@ add_test(NAME input_hardening COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/
 set_tests_properties(input_hardening PROPERTIES TIMEOUT 300 LABELS "firmware"
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
   PASS_REGULAR_EXPRESSION "all cases refused cleanly")
+
+# The operator socket survives its clients: early close on every command, strict numbers, silent
+# and trickling clients, too many clients, a second controller on the same state directory, and
+# acequiactl against controllers that do not answer properly.
+add_test(NAME operator_socket COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/operator_socket_test.py)
+set_tests_properties(operator_socket PROPERTIES TIMEOUT 180 LABELS "firmware"
+  ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")

@@ -21,12 +21,17 @@
 #include "acequia/config/toml_util.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
+#include "acequia/runtime/control_server.hpp"
+#include "acequia/runtime/instance_lock.hpp"
+#include "acequia/runtime/log.hpp"
+#include "acequia/runtime/logger.hpp"
+#include "acequia/runtime/notifier.hpp"
 #include "acequia/runtime/realtime_sim.hpp"
 #include "acequia/runtime/rt.hpp"
 #include "acequia/runtime/scada.hpp"
 #include "acequia/runtime/schedule.hpp"
-#include "acequia/runtime/services.hpp"
 #include "acequia/runtime/state_file.hpp"
+#include "acequia/runtime/telemetry.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 
 using namespace acequia;
@@ -40,19 +45,6 @@ extern "C" void on_signal(int sig) {
 }
 std::size_t us(int i) {
   return static_cast<std::size_t>(i);
-}
-
-std::shared_ptr<spdlog::logger> make_logger(const std::string& level) {
-  auto sink = std::make_shared<spdlog::sinks::stderr_sink_mt>();
-  auto log = std::make_shared<spdlog::logger>("acequia", sink);
-  // Under systemd (journald reads stderr) the journal adds time and unit; print a syslog priority.
-  if (std::getenv("JOURNAL_STREAM") != nullptr)
-    log->set_pattern("%^<%l>%$ %v");
-  else
-    log->set_pattern("%Y-%m-%dT%H:%M:%S.%e %-5l %v");
-  log->set_level(spdlog::level::from_str(level));
-  log->flush_on(spdlog::level::info);
-  return log;
 }
 
 void print_summary(const runtime::Loaded& L) {
@@ -243,9 +235,21 @@ int main(int argc, char** argv) {
   }
   if (scale > 0.0) L.cfg.time_scale = scale;
   if (monitor) L.cfg.loop.monitor_only = true;
-  auto log = make_logger(L.cfg.log_level);
+  auto log = runtime::make_logger(L.cfg.log_level, runtime::running_under_journald());
   std::signal(SIGTERM, on_signal);
   std::signal(SIGINT, on_signal);
+  // No signal from a client, a field device or a SCADA peer may end the process: a peer that
+  // closes early makes a write fail with EPIPE (handled where it happens), never SIGPIPE.
+  std::signal(SIGPIPE, SIG_IGN);
+  // One controller per state directory (gates, state file and socket are this instance's alone).
+  runtime::InstanceLock instance;
+  {
+    std::string why;
+    if (!instance.acquire(L.cfg.state_dir, &why)) {
+      log->critical("refusing to start: {}", why);
+      return 3;
+    }
+  }
 
   // HAL: the simulated canal, or field devices on Modbus/CAN. The loop cannot tell them apart.
   std::unique_ptr<sim_hal::SimCanal> sim;
@@ -362,7 +366,8 @@ int main(int argc, char** argv) {
       return 3;
     }
   }
-  runtime::Logger logger(L, *lp, bus, log);
+  auto telemetry = std::make_unique<runtime::TelemetryRing>();
+  runtime::Logger logger(L, *lp, bus, *telemetry, log);
   logger.start();
   runtime::ControlServer server(L, *lp, bus, log);
   if (L.cfg.hal_kind == runtime::HalKind::kField)
@@ -399,6 +404,10 @@ int main(int argc, char** argv) {
     if (virtual_time) {
       lp->tick(sim->time_ns());
       bus.publish(lp->snapshot());
+      // Virtual time has no deadline: wait for the logger rather than drop a telemetry row.
+      while (!L.cfg.telemetry.empty() && telemetry->free_slots() == 0)
+        std::this_thread::sleep_for(std::chrono::milliseconds(1));
+      if (!L.cfg.telemetry.empty()) telemetry->push(runtime::telemetry_row(lp->snapshot()));
       for (long i = 0; i < fine_per_tick; ++i) sim->advance();
       continue;
     }
@@ -415,6 +424,7 @@ int main(int argc, char** argv) {
     }
     lp->note_timing(static_cast<double>(end - start) * 1e-9, overran, skipped, wake_latency_s);
     bus.publish(lp->snapshot());
+    if (!L.cfg.telemetry.empty()) telemetry->push(runtime::telemetry_row(lp->snapshot()));  // never waits
     while (!g_stop.load(std::memory_order_relaxed) && !runtime::sleep_until_ns(next)) {
     }
   }

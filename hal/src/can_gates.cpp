@@ -24,7 +24,7 @@ void CanGates::start(std::int64_t now_ns, bool thread) {
     for (int g = 0; g < cfg_.n_gates; ++g) send_nmt_start(g, now_ns);
   if (!thread) return;
   stop_ = false;
-  th_ = std::thread([this] { run(); });
+  th_.start("acq-can", kServiceStackBytes, [this] { run(); });
 }
 
 void CanGates::stop() {

@@ -15,7 +15,7 @@ ModbusLink::ModbusLink(const ModbusLinkConfig& cfg, std::unique_ptr<ModbusIo> io
 
 void ModbusLink::start() {
   stop_ = false;
-  th_ = std::thread([this] { run(); });
+  th_.start("acq-modbus", kServiceStackBytes, [this] { run(); });
 }
 
 void ModbusLink::stop() {

@@ -190,6 +190,8 @@ void ControlLoop::apply(const Command& c) noexcept {
   const CommandError e = validate_command(c, *site_, cfg_);
   snap_.last_command_id = c.id;
   snap_.last_command_result = e;
+  snap_.recent_results[snap_.recent_head % kRecentCommandResults] = CommandResult{c.id, e, 0};
+  ++snap_.recent_head;
   ++snap_.commands;
   if (e != CommandError::kOk) {
     emit(EventKind::kCommandRefused, c.index, static_cast<std::uint32_t>(e), c.value);
@@ -450,6 +452,17 @@ const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept {
       return "stopped";
   }
   return "?";
+}
+
+bool find_command_result(const Snapshot& s, std::uint32_t id, CommandResult* out) noexcept {
+  for (std::size_t k = 0; k < kRecentCommandResults; ++k) {
+    const CommandResult& r = s.recent_results[k];
+    if (id != 0 && r.id == id) {
+      *out = r;
+      return true;
+    }
+  }
+  return false;
 }
 
 }  // namespace acequia::loop

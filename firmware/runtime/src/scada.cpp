@@ -18,7 +18,7 @@
 #include "acequia/hal/codec.hpp"
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/rt.hpp"
-#include "acequia/runtime/services.hpp"
+#include "acequia/runtime/status_text.hpp"
 
 namespace acequia::runtime {
 namespace {
@@ -222,7 +222,7 @@ bool ScadaServer::start(std::string* err) {
              : allow.empty()       ? std::string("refused (empty allowlist)")
                                    : "allowed to " + allow);
   I.last_change_ns = mono_ns();
-  th_ = std::thread([this] { run(); });
+  th_.start("acq-scada", hal::kServiceStackBytes, [this] { run(); });
   return true;
 }
 

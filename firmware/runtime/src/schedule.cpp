@@ -5,50 +5,60 @@
 
 #include <chrono>
 #include <cmath>
-#include <fstream>
-#include <sstream>
+#include <string_view>
+#include <thread>
 
+#include "acequia/config/strict_number.hpp"
 #include "acequia/config/toml_util.hpp"
 
 namespace acequia::runtime {
 
 std::vector<ScheduleEntry> load_schedule(const std::string& path, const control::PlantModel& site,
                                          double max_ramp_m_s) {
-  std::ifstream f(path);
-  if (!f) throw config::ConfigError(fmt::format("{}: cannot open file", path));
+  const std::string text = config::read_file(path);  // regular files only, bounded
   std::vector<ScheduleEntry> out;
-  std::string line;
   int n = 0;
   double last_t = -1.0;
-  while (std::getline(f, line)) {
+  std::size_t from = 0;
+  while (from < text.size()) {
+    std::size_t eol = text.find('\n', from);
+    if (eol == std::string::npos) eol = text.size();
+    std::string_view line(text.data() + from, eol - from);
+    from = eol + 1;
     ++n;
+    if (!line.empty() && line.back() == '\r') line.remove_suffix(1);
     if (line.empty() || line[0] == '#' || line.rfind("t_s", 0) == 0) continue;
     auto bad = [&](const std::string& what) {
       throw config::ConfigError(fmt::format("{}:{}: {}", path, n, what));
     };
-    std::stringstream ss(line);
-    std::vector<std::string> cells;
-    for (std::string c; std::getline(ss, c, ',');) cells.push_back(c);
+    std::vector<std::string_view> cells;
+    for (std::size_t i = 0;;) {
+      const std::size_t c = line.find(',', i);
+      std::string_view cell = line.substr(i, c == std::string_view::npos ? std::string_view::npos : c - i);
+      while (!cell.empty() && (cell.front() == ' ' || cell.front() == '\t')) cell.remove_prefix(1);
+      while (!cell.empty() && (cell.back() == ' ' || cell.back() == '\t')) cell.remove_suffix(1);
+      cells.push_back(cell);
+      if (c == std::string_view::npos) break;
+      i = c + 1;
+    }
     if (cells.size() < 3 || cells.size() > 4) bad("expected t_s,pool,level_m[,ramp_m_s]");
     ScheduleEntry e;
-    try {
-      std::size_t used = 0;
-      e.t_s = std::stod(cells[0], &used);
-      e.pool = std::stoi(cells[1]) - 1;
-      e.level_m = std::stod(cells[2]);
-      e.ramp_m_s = cells.size() == 4 ? std::stod(cells[3]) : 0.0;
-    } catch (const std::exception&) {
-      bad("not a number");
-    }
-    if (!std::isfinite(e.t_s) || e.t_s < 0.0) bad(fmt::format("t_s must be >= 0, got {}", e.t_s));
+    long pool = 0;
+    if (!config::parse_real(cells[0], &e.t_s)) bad(fmt::format("t_s must be a number, got '{}'", cells[0]));
+    if (!config::parse_int(cells[1], 1, site.n_pools, &pool))
+      bad(fmt::format("pool must be a whole number 1..{}, got '{}'", site.n_pools, cells[1]));
+    e.pool = static_cast<int>(pool - 1);
+    if (!config::parse_real(cells[2], &e.level_m))
+      bad(fmt::format("level_m must be a number, got '{}'", cells[2]));
+    if (cells.size() == 4 && !config::parse_real(cells[3], &e.ramp_m_s))
+      bad(fmt::format("ramp_m_s must be a number, got '{}'", cells[3]));
+    if (e.t_s < 0.0) bad(fmt::format("t_s must be >= 0, got {}", e.t_s));
     if (e.t_s < last_t) bad(fmt::format("t_s must not go back in time ({} after {})", e.t_s, last_t));
-    if (e.pool < 0 || e.pool >= site.n_pools)
-      bad(fmt::format("pool must be 1..{}, got {}", site.n_pools, e.pool + 1));
     const auto& pl = site.pools[static_cast<std::size_t>(e.pool)];
-    if (!std::isfinite(e.level_m) || e.level_m < pl.sensor_min_m || e.level_m > pl.sensor_max_m)
+    if (e.level_m < pl.sensor_min_m || e.level_m > pl.sensor_max_m)
       bad(fmt::format("level_m must lie in the sensor range [{}, {}], got {}", pl.sensor_min_m,
                       pl.sensor_max_m, e.level_m));
-    if (!std::isfinite(e.ramp_m_s) || e.ramp_m_s < 0.0 || e.ramp_m_s > max_ramp_m_s)
+    if (e.ramp_m_s < 0.0 || e.ramp_m_s > max_ramp_m_s)
       bad(fmt::format("ramp_m_s must be in [0, {}], got {}", max_ramp_m_s, e.ramp_m_s));
     last_t = e.t_s;
     out.push_back(e);
@@ -66,7 +76,7 @@ ScheduleRunner::~ScheduleRunner() {
 
 void ScheduleRunner::start() {
   if (e_.empty()) return;
-  th_ = std::thread([this] {
+  th_.start("acq-schedule", hal::kServiceStackBytes, [this] {
     std::size_t i = 0;
     while (!stop_ && i < e_.size()) {
       if (now_() >= e_[i].t_s) {

@@ -17,13 +17,13 @@
 #include <cstdint>
 #include <memory>
 #include <string>
-#include <thread>
 
 #include "acequia/hal/can_bus.hpp"
 #include "acequia/hal/codec.hpp"
 #include "acequia/hal/command_box.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/seqlock.hpp"
+#include "acequia/hal/thread.hpp"
 
 namespace acequia::hal {
 
@@ -115,7 +115,7 @@ class CanGates final : public GateBackend {
   std::atomic<std::uint64_t> bus_off_{0}, restarted_{0}, warnings_{0}, passive_{0}, other_{0}, unknown_{0},
       tx_rejected_{0};
   std::atomic<bool> stop_{false};
-  std::thread th_;
+  Thread th_;
 };
 
 }  // namespace acequia::hal

@@ -20,13 +20,13 @@
 #include <memory>
 #include <mutex>
 #include <string>
-#include <thread>
 
 #include "acequia/hal/codec.hpp"
 #include "acequia/hal/command_box.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_io.hpp"
 #include "acequia/hal/seqlock.hpp"
+#include "acequia/hal/thread.hpp"
 
 namespace acequia::hal {
 
@@ -120,7 +120,7 @@ class ModbusLink final : public LevelSource, public GateBackend {
   mutable std::mutex err_mu_;  // non-RT: the I/O thread and log readers only
   std::string err_;
   std::atomic<bool> stop_{false};
-  std::thread th_;
+  Thread th_;
 };
 
 }  // namespace acequia::hal

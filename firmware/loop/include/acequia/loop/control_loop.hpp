@@ -81,6 +81,15 @@ struct TimingStats {
   std::array<std::uint64_t, 8> hist{};  // tick time: <10us, <100us, <1ms, <10ms, <100ms, <1s, <10s, more
 };
 
+// The outcome of one operator command, as the loop applied it. `detail` qualifies a refusal (for
+// kStillLatched: bit p for a pool, bit 8 + g for a gate, still latched).
+struct CommandResult {
+  std::uint32_t id = 0;
+  CommandError error = CommandError::kOk;
+  std::uint32_t detail = 0;
+};
+inline constexpr std::size_t kRecentCommandResults = 32;
+
 struct Snapshot {
   std::int64_t stamp_ns = 0;
   std::uint64_t tick = 0;
@@ -92,6 +101,10 @@ struct Snapshot {
   std::uint64_t invalid_samples = 0, hal_errors = 0, events_dropped = 0, commands = 0;
   std::uint32_t last_command_id = 0;
   CommandError last_command_result = CommandError::kOk;
+  // The last kRecentCommandResults commands applied, newest at recent_results[(recent_head - 1) % N]:
+  // several front ends can each find their own command's outcome.
+  std::array<CommandResult, kRecentCommandResults> recent_results{};
+  std::uint32_t recent_head = 0;
   TimingStats timing{};
   std::array<PoolSnapshot, control::kMaxPools> pools{};
   std::array<GateSnapshot, control::kMaxGates> gates{};
@@ -179,6 +192,9 @@ class ControlLoop {
   Snapshot snap_{};
   bool stopped_ = false;
 };
+
+// The outcome of command `id` if it is among the recent ones (RT-safe, any thread with a copy).
+bool find_command_result(const Snapshot& s, std::uint32_t id, CommandResult* out) noexcept;
 
 // What drives a gate, for logs, telemetry and traces ("gpc-gpi", "manual", "fault-hold", ...).
 const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept;

@@ -10,10 +10,10 @@
 #include <memory>
 #include <string>
 #include <string_view>
-#include <thread>
 #include <vector>
 
 #include "acequia/control/model.hpp"
+#include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/spsc.hpp"
 
@@ -83,7 +83,7 @@ class ScadaServer {
   std::shared_ptr<spdlog::logger> log_;
   std::unique_ptr<Impl> impl_;
   std::atomic<bool> stop_{false};
-  std::thread th_;
+  hal::Thread th_;
 };
 
 }  // namespace acequia::runtime

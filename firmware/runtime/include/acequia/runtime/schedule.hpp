@@ -7,10 +7,10 @@
 #include <functional>
 #include <memory>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "acequia/control/model.hpp"
+#include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
 
 namespace spdlog {
@@ -43,7 +43,7 @@ class ScheduleRunner {
   std::function<double()> now_;
   std::shared_ptr<spdlog::logger> log_;
   std::atomic<bool> stop_{false};
-  std::thread th_;
+  hal::Thread th_;
 };
 
 }  // namespace acequia::runtime

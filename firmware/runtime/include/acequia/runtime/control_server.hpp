@@ -1,0 +1,58 @@
+#pragma once
+// The local operator socket (acequiactl): a Unix stream socket, one command line per connection,
+// one answer back. Served on a thread of its own, every client at once (poll), each with its own
+// deadlines: a client that is silent or trickles bytes holds only its own connection, never the
+// server and never the loop; at the client limit the longest-idle client is dropped for the new
+// one. Writes never raise SIGPIPE (MSG_NOSIGNAL): a client that closes without reading its answer
+// costs nothing. Commands go to the loop through its lock-free command ring; the answer waits for
+// the loop's verdict on that very command (the snapshot's recent results), without blocking the
+// other clients.
+#include <atomic>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "acequia/hal/thread.hpp"
+#include "acequia/loop/control_loop.hpp"
+#include "acequia/runtime/box_config.hpp"
+
+namespace spdlog {
+class logger;
+}
+
+namespace acequia::runtime {
+
+using SnapshotBus = loop::Seqlock<loop::Snapshot>;
+
+class ControlServer {
+ public:
+  ControlServer(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
+                std::shared_ptr<spdlog::logger> log);
+  ~ControlServer();
+  bool start(std::string* err);
+  void stop();
+  // Extra lines for `status` (the HAL's per-device diagnostics); called on the server's thread.
+  void set_status_extra(std::function<std::vector<std::string>()> f) { extra_ = std::move(f); }
+  // Connections dropped at the client limit, and for missing their deadlines (for tests and status).
+  [[nodiscard]] std::uint64_t evicted() const noexcept { return evicted_.load(); }
+  [[nodiscard]] std::uint64_t timed_out() const noexcept { return timed_out_.load(); }
+
+ private:
+  struct Client;
+  void run();
+  void on_line(Client& c, std::int64_t now);
+  const Loaded& box_;
+  loop::ControlLoop& lp_;
+  const SnapshotBus& bus_;
+  std::shared_ptr<spdlog::logger> log_;
+  std::function<std::vector<std::string>()> extra_;
+  int fd_ = -1;
+  std::uint32_t next_id_ = 1;
+  std::atomic<std::uint64_t> evicted_{0}, timed_out_{0};
+  std::atomic<bool> stop_{false};
+  hal::Thread th_;
+};
+
+}  // namespace acequia::runtime

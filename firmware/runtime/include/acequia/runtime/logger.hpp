@@ -1,0 +1,55 @@
+#pragma once
+// The logger thread: drains the loop's event ring into the log (real priorities, structured
+// fields) and the rotating action log, writes every telemetry row the loop handed over (rotating
+// CSV; rows that did not fit the ring are counted and reported), and saves the persisted state
+// periodically. It talks to the loop only through lock-free rings and the seqlock snapshot.
+#include <atomic>
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "acequia/hal/thread.hpp"
+#include "acequia/loop/control_loop.hpp"
+#include "acequia/runtime/box_config.hpp"
+#include "acequia/runtime/rotating_file.hpp"
+#include "acequia/runtime/telemetry.hpp"
+
+namespace spdlog {
+class logger;
+}
+
+namespace acequia::runtime {
+
+using SnapshotBus = loop::Seqlock<loop::Snapshot>;
+
+class Logger {
+ public:
+  Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus, TelemetryRing& telemetry,
+         std::shared_ptr<spdlog::logger> log);
+  ~Logger();
+  void start();
+  void stop();  // drains what is left, saves the state once more
+  bool save_state_now(std::string* err);
+  // Telemetry rows written, and rows the loop could not hand over (ring full).
+  [[nodiscard]] std::uint64_t telemetry_rows() const noexcept { return rows_.load(); }
+  [[nodiscard]] std::uint64_t telemetry_dropped() const noexcept { return tele_ring_.dropped(); }
+
+ private:
+  void run();
+  void drain_events();
+  void drain_telemetry();
+  const Loaded& box_;
+  loop::ControlLoop& lp_;
+  const SnapshotBus& bus_;
+  TelemetryRing& tele_ring_;
+  std::shared_ptr<spdlog::logger> log_;
+  std::unique_ptr<RotatingFile> actions_, tele_;
+  bool header_written_ = false;
+  std::atomic<std::uint64_t> rows_{0};
+  std::uint64_t reported_dropped_ = 0;
+  std::int64_t last_save_ns_ = 0, last_drop_report_ns_ = 0;
+  std::atomic<bool> stop_{false};
+  hal::Thread th_;
+};
+
+}  // namespace acequia::runtime

@@ -1,0 +1,185 @@
+#include "acequia/runtime/logger.hpp"
+
+#include <fmt/format.h>
+#include <spdlog/spdlog.h>
+
+#include <chrono>
+#include <filesystem>
+
+#include "acequia/runtime/log.hpp"
+#include "acequia/runtime/rt.hpp"
+#include "acequia/runtime/state_file.hpp"
+#include "acequia/runtime/status_text.hpp"
+
+namespace acequia::runtime {
+
+Logger::Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus, TelemetryRing& telemetry,
+               std::shared_ptr<spdlog::logger> log)
+    : box_(box), lp_(lp), bus_(bus), tele_ring_(telemetry), log_(std::move(log)) {}
+
+Logger::~Logger() {
+  stop();
+}
+
+void Logger::start() {
+  const auto& c = box_.cfg;
+  std::error_code ec;
+  std::filesystem::create_directories(c.log_dir, ec);
+  const std::string ap = (std::filesystem::path(c.log_dir) / c.action_log).string();
+  actions_ = std::make_unique<RotatingFile>(ap, c.action_log_max_bytes, c.action_log_files);
+  std::string err;
+  if (!actions_->open(&err)) {
+    log_->warn("action log {}: {}; gate actions go to the main log only", ap, err);
+    actions_.reset();
+  }
+  if (!c.telemetry.empty()) {
+    std::string h = "tick,t_s,box_faults,tick_us";
+    for (int i = 1; i <= box_.site.n_pools; ++i) h += fmt::format(",h{0}_m,w{0}_m,q{0},f{0}", i);
+    for (int i = 1; i <= box_.site.n_gates; ++i) h += fmt::format(",u{0}_cmd_m,u{0}_pos_m,mode{0},gf{0}", i);
+    h += "\n";
+    const std::string tp = (std::filesystem::path(c.log_dir) / c.telemetry).string();
+    tele_ = std::make_unique<RotatingFile>(tp, c.telemetry_max_bytes, c.telemetry_files, h);
+    if (!tele_->open(&err)) {
+      log_->warn("telemetry {}: {}; no telemetry is written", tp, err);
+      tele_.reset();
+    }
+  }
+  last_save_ns_ = mono_ns();
+  th_.start("acq-logger", hal::kServiceStackBytes, [this] { run(); });
+}
+
+void Logger::stop() {
+  if (!th_.joinable()) return;
+  stop_ = true;
+  th_.join();
+  drain_events();
+  drain_telemetry();
+  std::string err;
+  if (!save_state_now(&err)) log_->error("state not saved: {}", err);
+  if (tele_ring_.dropped() > 0)
+    log_->warn("telemetry: {} rows written, {} rows dropped in all (the logger fell behind the loop)",
+               rows_.load(), tele_ring_.dropped());
+  actions_.reset();
+  tele_.reset();
+}
+
+bool Logger::save_state_now(std::string* err) {
+  loop::Snapshot s;
+  if (!bus_.read(&s)) {
+    *err = "no snapshot yet";
+    return false;
+  }
+  const auto st = state_from_snapshot(s, box_.config_hash, wall_unix_s());
+  const std::string path = (std::filesystem::path(box_.cfg.state_dir) / "state.toml").string();
+  return write_state(path, st, err);
+}
+
+void Logger::drain_events() {
+  loop::Event e;
+  while (lp_.events().pop(&e)) {
+    const double t = static_cast<double>(e.t_ns) * 1e-9;
+    switch (e.kind) {
+      case loop::EventKind::kStarted:
+        log_->info("loop started");
+        break;
+      case loop::EventKind::kStopped:
+        log_->info("loop stopped, motors stopped");
+        break;
+      case loop::EventKind::kFaultLatched:
+        if (e.index >= 100) {
+          const std::string f = gate_faults_text(static_cast<std::uint16_t>(e.code));
+          LogFields lf{{"ACEQUIA_GATE", std::to_string(e.index - 99)}, {"ACEQUIA_FAULT", f}};
+          log_->warn("gate {}: fault latched: {} (opening {:.4f} m)", e.index - 99, f, e.a);
+        } else {
+          const std::string f = level_faults_text(static_cast<std::uint16_t>(e.code));
+          LogFields lf{{"ACEQUIA_POOL", std::to_string(e.index + 1)}, {"ACEQUIA_FAULT", f}};
+          log_->warn("pool {}: level fault latched: {} (reading {})", e.index + 1, f, e.a);
+        }
+        break;
+      case loop::EventKind::kFaultCleared:
+        log_->info("{} re-armed", e.index < 0      ? std::string("box")
+                                  : e.index >= 100 ? fmt::format("gate {}", e.index - 99)
+                                                   : fmt::format("pool {}", e.index + 1));
+        break;
+      case loop::EventKind::kAlarmAcked:
+        log_->info("alarms acknowledged");
+        break;
+      case loop::EventKind::kModeChanged:
+        log_->info("{}: mode {}{}",
+                   e.index < 0 ? std::string("all gates") : fmt::format("gate {}", e.index + 1),
+                   loop::mode_name(static_cast<loop::Mode>(e.code)),
+                   e.a != 0.0 ? fmt::format(" opening {:.4f} m", e.a) : "");
+        break;
+      case loop::EventKind::kSetpointChanged:
+        log_->info("pool {}: setpoint {:.4f} m{}", e.index + 1, e.a,
+                   e.b > 0 ? fmt::format(" (ramp {} m/s)", e.b) : "");
+        break;
+      case loop::EventKind::kGateCommand:
+        if (actions_) {
+          static const char* kReason[] = {"control",      "manual", "hold", "fault-hold",
+                                          "fault-preset", "local",  "stop"};
+          actions_->write(fmt::format("{:.1f} gate={} target_m={:.5f} measured_m={:.5f} reason={}\n", t,
+                                      e.index + 1, e.a, e.b, kReason[e.code < 7 ? e.code : 0]));
+        }
+        break;
+      case loop::EventKind::kOverrun:
+        log_->warn("overrun: tick took {:.3f} s ({} in a row)", e.a, e.code);
+        break;
+      case loop::EventKind::kCommandRefused:
+        log_->warn("command refused: {} (index {}, value {})",
+                   loop::command_error_name(static_cast<loop::CommandError>(e.code)), e.index, e.a);
+        break;
+      case loop::EventKind::kSampleRejected:
+        break;
+      case loop::EventKind::kBoxFault:
+        log_->error("box fault latched: consecutive overruns; every gate stopped");
+        break;
+    }
+  }
+  if (actions_) actions_->flush();
+}
+
+void Logger::drain_telemetry() {
+  TelemetryRow r;
+  bool any = false;
+  while (tele_ring_.pop(&r)) {
+    if (!tele_) continue;
+    std::string row = fmt::format("{},{:.3f},{},{:.1f}", r.tick, r.t_s, r.box_faults, r.tick_us);
+    for (int i = 0; i < r.n_pools; ++i) {
+      const auto& p = r.pools[static_cast<std::size_t>(i)];
+      row += fmt::format(",{:.5f},{:.5f},{},{}", p.level_m, p.setpoint_m, p.quality, p.faults);
+    }
+    for (int i = 0; i < r.n_gates; ++i) {
+      const auto& g = r.gates[static_cast<std::size_t>(i)];
+      row += fmt::format(",{:.5f},{:.5f},{},{}", g.command_m, g.position_m, g.label, g.faults);
+    }
+    row += "\n";
+    tele_->write(row);
+    rows_.fetch_add(1, std::memory_order_relaxed);
+    any = true;
+  }
+  if (any && tele_) tele_->flush();
+  const std::uint64_t dropped = tele_ring_.dropped();
+  if (dropped > reported_dropped_ && mono_ns() - last_drop_report_ns_ > 10'000'000'000LL) {
+    log_->warn(
+        "telemetry: {} rows dropped since the last report ({} in all): the logger fell behind the loop",
+        dropped - reported_dropped_, dropped);
+    reported_dropped_ = dropped;
+    last_drop_report_ns_ = mono_ns();
+  }
+}
+
+void Logger::run() {
+  while (!stop_) {
+    drain_events();
+    drain_telemetry();
+    if (static_cast<double>(mono_ns() - last_save_ns_) * 1e-9 > box_.cfg.state_save_period_s) {
+      last_save_ns_ = mono_ns();
+      std::string err;
+      if (!save_state_now(&err)) log_->warn("state not saved: {}", err);
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+}
+
+}  // namespace acequia::runtime

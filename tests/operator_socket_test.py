@@ -1,0 +1,193 @@
+#!/usr/bin/env python3
+"""The controller survives its clients (issue: nothing kills it): the operator socket against
+clients that close early, send garbage, numbers that used to be truncated, stay silent, trickle
+bytes, or come too many at once; a second controller on the same state directory; acequiactl
+against controllers that do not answer properly."""
+import os
+import re
+import shutil
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import unittest
+
+sys.path.insert(0, os.path.dirname(__file__))
+from testlib import ACEQUIA, CTL, Box, ctl, raw_client, read_all, sim_config, wait_for  # noqa: E402
+
+COMMANDS = ["status", "setpoint 1 0.81", "setpoint 2 0.80 0.001", "mode 1 hold", "mode all auto",
+            "manual 2 0.30", "mode 2 auto", "ack", "rearm", "bogus", "setpoint 9 1", ""]
+
+
+class OperatorSocket(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.d = tempfile.mkdtemp(prefix="acequia_sock_")
+        extra = "[control]\nmax_clients = 4\nclient_timeout_s = 1.0\n"
+        cls.box = Box(cls.d, sim_config(cls.d, extra=extra, scale=10.0))
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.box.kill()
+        shutil.rmtree(cls.d, ignore_errors=True)
+
+    def setpoint(self, pool):
+        st = self.box.status()
+        m = re.search(rf"pool {pool} \([^)]*\): level [-0-9.]+ m setpoint ([-0-9.]+) m", st)
+        return float(m.group(1))
+
+    def test_1_clients_that_close_without_reading_never_kill_it(self):
+        for cmd in COMMANDS:
+            for rst in (False, True):
+                with self.subTest(cmd=cmd, reset=rst):
+                    s = raw_client(self.box.sock)
+                    s.sendall((cmd + "\n").encode())
+                    if rst:  # close with a reset: the server's write fails with EPIPE/ECONNRESET
+                        s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                    s.close()
+        time.sleep(1.0)  # every answer has been attempted by now (the loop ticks at 10 Hz)
+        self.assertTrue(self.box.alive(), "acequia died:\n" + self.box.log())
+        self.assertIn("tick", self.box.status())
+
+    def test_2_numbers_are_parsed_strictly(self):
+        before = self.setpoint(1)
+        bad = [
+            ("setpoint", "65537", "0.85"), ("setpoint", "-2147483648", "0.85"), ("setpoint", "10abc", "0.85"),
+            ("setpoint", "1.9", "0.85"), ("setpoint", str(2 ** 40 + 1), "0.85"), ("setpoint", "+1", "0.85"),
+            ("setpoint", "0", "0.85"), ("setpoint", "1", "0.85abc"), ("setpoint", "1", "nan"),
+            ("setpoint", "1", "inf"), ("setpoint", "1", "0x1p-1"), ("setpoint", "1", "0.85", "0.001", "extra"),
+            ("mode", "65538", "hold"), ("mode", "1.0", "hold"), ("mode", "1", "fast"),
+            ("manual", "65539", "0.3"), ("manual", "1", "0.3", "x"), ("manual", "-1", "0.3"),
+        ]
+        for words in bad:
+            with self.subTest(words=" ".join(words)):
+                rc, out = self.box.ctl(*words)
+                self.assertEqual(rc, 1, out)
+                self.assertTrue(out.startswith("refused:"), out)
+        self.assertEqual(self.setpoint(1), before, "a refused command changed a setpoint")
+        rc, out = self.box.ctl("setpoint", "1", "0.8123")
+        self.assertEqual((rc, out.strip()), (0, "ok"))
+        self.assertAlmostEqual(self.setpoint(1), 0.8123, places=4)
+
+    def test_3_a_silent_or_trickling_client_does_not_hold_the_others(self):
+        silent = raw_client(self.box.sock)
+        stop = threading.Event()
+
+        def trickle():
+            s = raw_client(self.box.sock)
+            for ch in "status\n":
+                if stop.is_set():
+                    break
+                try:
+                    s.send(ch.encode())
+                except OSError:
+                    break
+                time.sleep(0.3)
+            s.close()
+
+        t = threading.Thread(target=trickle)
+        t.start()
+        try:
+            for _ in range(3):
+                t0 = time.monotonic()
+                rc, out = self.box.ctl("status", timeout=10)
+                dt = time.monotonic() - t0
+                self.assertEqual(rc, 0, out)
+                self.assertLess(dt, 0.8, f"status took {dt:.2f} s beside a silent and a trickling client")
+        finally:
+            stop.set()
+            t.join()
+        # The silent client is told off and disconnected at its deadline (client_timeout_s = 1).
+        silent.settimeout(5)
+        self.assertIn("error: no whole command line within 1 s", read_all(silent))
+        silent.close()
+
+    def test_4_too_many_idle_clients_are_evicted(self):
+        idle = [raw_client(self.box.sock) for _ in range(6)]  # more than max_clients = 4
+        time.sleep(0.2)
+        rc, out = self.box.ctl("status", timeout=10)
+        self.assertEqual(rc, 0, out)
+        dropped = 0
+        for s in idle:
+            s.settimeout(3)
+            if "disconnected to make room" in read_all(s):
+                dropped += 1
+            s.close()
+        self.assertGreaterEqual(dropped, 2)
+        self.assertTrue(self.box.alive())
+
+    def test_5_a_second_controller_on_the_same_state_directory_is_refused(self):
+        r = subprocess.run([ACEQUIA, "run", "--config", self.box.cfg], capture_output=True, text=True, timeout=30)
+        self.assertEqual(r.returncode, 3, r.stdout + r.stderr)
+        self.assertRegex(r.stdout + r.stderr, r"another acequia \(pid \d+\) is already running with the state "
+                                              r"directory")
+        self.assertTrue(self.box.alive())
+        self.assertIn("tick", self.box.status())  # and the first one still has its socket
+
+
+class Acequiactl(unittest.TestCase):
+    """acequiactl fails on anything but a whole answer, and never waits past --timeout."""
+
+    def setUp(self):
+        self.d = tempfile.mkdtemp(prefix="acequia_ctl_")
+        self.path = os.path.join(self.d, "fake.sock")
+        self.srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.srv.bind(self.path)
+        self.srv.listen(4)
+
+    def tearDown(self):
+        self.srv.close()
+        shutil.rmtree(self.d, ignore_errors=True)
+
+    def serve(self, answer, close=True, delay=0.0):
+        def run():
+            c, _ = self.srv.accept()
+            c.recv(1024)
+            time.sleep(delay)
+            if answer is not None:
+                c.sendall(answer)
+            if close:
+                c.close()
+            else:
+                time.sleep(5)
+                c.close()
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        return t
+
+    def test_never_answers(self):
+        self.serve(None, close=False)
+        t0 = time.monotonic()
+        rc, out = ctl(self.path, "status", "--timeout", "1")
+        self.assertEqual(rc, 2, out)
+        self.assertIn("no whole answer within 1 s", out)
+        self.assertLess(time.monotonic() - t0, 3.0)
+
+    def test_empty_answer(self):
+        self.serve(b"")
+        rc, out = ctl(self.path, "status")
+        self.assertEqual(rc, 2, out)
+        self.assertIn("closed without a whole answer", out)
+
+    def test_answer_without_newline(self):
+        self.serve(b"ok")
+        rc, out = ctl(self.path, "ack")
+        self.assertEqual(rc, 2, out)
+
+    def test_whole_answers(self):
+        self.serve(b"ok\n")
+        self.assertEqual(ctl(self.path, "ack")[0], 0)
+        self.serve(b"refused: bad index\n")
+        self.assertEqual(ctl(self.path, "ack")[0], 1)
+
+    def test_no_controller(self):
+        rc, out = ctl(os.path.join(self.d, "nothing.sock"), "status")
+        self.assertEqual(rc, 2)
+        self.assertIn("is acequia running?", out)
+
+
+if __name__ == "__main__":
+    unittest.main(verbosity=2)

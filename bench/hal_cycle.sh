@@ -2,7 +2,7 @@
 # Field-bus timing against acequia-rig (docs/BENCHMARKS.md):
 #   1. one full HAL cycle over Modbus TCP loopback (read 3 sensors, read 3 gates, write 3 gates),
 #      p50/p99/max, with a single-register read as the baseline in the same process;
-#   2. the CAN command -> status echo round trip on vcan0 inside the VM (../shared/tools/vcan-vm).
+#   2. the CAN command -> status echo round trip on vcan0 inside the VM (tests/vm/vcan-vm).
 # Usage: bench/hal_cycle.sh [BUILD_DIR] [CYCLES]
 set -eu
 B=$(realpath "${1:-build}")
@@ -19,7 +19,7 @@ echo "== Modbus TCP loopback (acequia-rig in another process) =="
 kill $RIG; wait $RIG 2>/dev/null || true
 echo
 echo "== CAN on vcan0 inside the VM (qemu TCG: every instruction emulated, so slower than hardware) =="
-"$SRC/../shared/tools/vcan-vm" --share "$B" --share "$SRC" --add "$B/sim_hal/acequia-rig" \
+"$SRC/tests/vm/vcan-vm" --share "$B" --share "$SRC" --add "$B/sim_hal/acequia-rig" \
   --add "$B/bench/acequia-bench-hal" --timeout 200 -- sh -c \
   "$B/sim_hal/acequia-rig --site $SITE --gates can --can-if vcan0 > /tmp/rig.log 2>&1 & RP=\$!; sleep 1; \
    $B/bench/acequia-bench-hal can --if vcan0 --node 1 --count 500; kill \$RP"

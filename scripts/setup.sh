@@ -14,7 +14,7 @@ missing=()
 for p in "${PKGS[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed' || missing+=("$p")
 done
-# linux-image-amd64 is only needed by the vcan VM (tools/vcan-vm); install it without an initrd.
+# linux-image-amd64 is only needed by the vcan VM (tests/vm/vcan-vm); install it without an initrd.
 if ! dpkg-query -W -f='${Status}' linux-image-amd64 2>/dev/null | grep -q 'install ok installed'; then
   missing+=(linux-image-amd64)
 fi

@@ -80,11 +80,15 @@ target_compile_definitions(test_modbus_peer PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_
 add_test(NAME modbus_pymodbus_peer COMMAND test_modbus_peer)
 set_tests_properties(modbus_pymodbus_peer PROPERTIES TIMEOUT 120 LABELS "hil")
 
-# SocketCAN on a real vcan interface, inside the qemu VM of ../shared/tools (this kernel has no
+# SocketCAN on a real vcan interface, inside the qemu VM of tests/vm/vcan-vm (this kernel has no
 # AF_CAN), and a frame check against can-utils' candump in that VM. One VM at a time.
 add_executable(test_can_vcan test_can_vcan.cpp)
 target_link_libraries(test_can_vcan PRIVATE acequia_hal GTest::gtest GTest::gtest_main)
-set(VCAN_VM "${CMAKE_SOURCE_DIR}/../shared/tools/vcan-vm")
+set(VCAN_VM "${CMAKE_SOURCE_DIR}/tests/vm/vcan-vm")
+# The harness itself: exit status, stdout/stderr, a CAN_RAW round trip, --share, --add, timeout.
+add_test(NAME vm_selftest COMMAND bash ${CMAKE_SOURCE_DIR}/tests/vm/selftest.sh)
+set_tests_properties(vm_selftest PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "hil"
+                     PASS_REGULAR_EXPRESSION " passed, 0 failed")
 add_test(NAME can_vcan COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --timeout 240 --
          $<TARGET_FILE:test_can_vcan> --gtest_filter=-Can.SendOneCommandForCandump)
 set_tests_properties(can_vcan PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "hil" PASS_REGULAR_EXPRESSION "PASSED  \\] 2 tests")
@@ -113,7 +117,7 @@ add_test(NAME rig_modbus COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/rig_
 set_tests_properties(rig_modbus PROPERTIES LABELS "hil" TIMEOUT 180
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 if(NOT DEFINED VCAN_VM)
-  set(VCAN_VM "${CMAKE_SOURCE_DIR}/../shared/tools/vcan-vm")
+  set(VCAN_VM "${CMAKE_SOURCE_DIR}/tests/vm/vcan-vm")
 endif()
 add_test(NAME rig_can_vm COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --share ${CMAKE_SOURCE_DIR}
          --add /usr/bin/socat --add $<TARGET_FILE:acequia-rig> --timeout 150 --

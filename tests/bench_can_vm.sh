@@ -1,6 +1,6 @@
 #!/bin/bash
 # The HIL bench with the gates on CAN: acequia (level sensors on Modbus TCP, gates on the real
-# SocketCAN code) and acequia-rig on a real vcan0. Runs INSIDE ../shared/tools/vcan-vm (this
+# SocketCAN code) and acequia-rig on a real vcan0. Runs INSIDE tests/vm/vcan-vm (this
 # host kernel has no AF_CAN); tests/bench_test.py `can` writes the configuration into DIR,
 # starts the VM and checks what this script leaves in DIR.
 #   1. S1 for DURATION plant seconds (compared with the virtual-time run on the host)

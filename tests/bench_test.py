@@ -403,7 +403,7 @@ controller_node = 100"""
 def test_can(d):
     """Gates on CAN inside the vcan VM; sensors on Modbus TCP (the VM's loopback)."""
     d = tempfile.mkdtemp(prefix="bench-can-", dir=BUILD)  # shared with the VM
-    vm = os.path.join(SRC, "..", "shared", "tools", "vcan-vm")
+    vm = os.path.join(SRC, "tests", "vm", "vcan-vm")
     sched = os.path.join(d, "s1.csv")
     with open(sched, "w") as f:
         f.write(f"t_s,pool,level_m\n{SCHED_T},1,{0.80 + STEP:.2f}\n")

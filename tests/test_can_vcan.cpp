@@ -1,4 +1,4 @@
-// The SocketCAN code on a real vcan interface (run inside tools' vcan-vm: this kernel has no
+// The SocketCAN code on a real vcan interface (run inside tests/vm/vcan-vm: this kernel has no
 // AF_CAN). A controller socket and an emulated actuator on vcan0: NMT start, heartbeat, command
 // and status with the sequence echo, a short frame, a synthesised bus-off error frame.
 #include <gtest/gtest.h>

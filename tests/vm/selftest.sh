@@ -1,8 +1,8 @@
 #!/bin/bash
 # End-to-end check of tests/vm/vcan-vm: exit status, stdout/stderr kept apart, a CAN_RAW frame
 # round trip on vcan0 (a small C program built here, and can-utils if installed), --share,
-# --add, --env/--vcan, the timeout (124) and no process left behind. Prints "N passed, M failed";
-# exits non-zero on any failure. About 30 s (each check boots a VM).
+# --add, --env/--vcan, the timeout (124), signals, and no process left behind. Prints "N passed, M failed";
+# exits non-zero on any failure. About 70 s (each check boots a VM).
 set -u
 VM=$(realpath "$(dirname "$0")/vcan-vm")
 T=$(mktemp -d /tmp/vcan-vm-selftest.XXXXXX)
@@ -112,6 +112,27 @@ sleep 0.5
 result "no qemu left behind"
 [ -z "$(ls -A "$TMPDIR")" ]
 result "run files removed"
+
+# 7. interrupted: SIGTERM gives 143; after a SIGKILL qemu and the timer die too (PR_SET_PDEATHSIG)
+"$VM" --timeout 333 -- sleep 100 > /dev/null 2>&1 &
+p=$!
+sleep 6
+kill -TERM $p
+wait $p
+rc=$?
+sleep 0.5
+[ $rc = 143 ] && [ -z "$(pgrep -f "$TMPDIR/")" ] && [ -z "$(pgrep -fx 'sleep 333')" ]
+result "SIGTERM: exit 143, nothing left running"
+"$VM" --timeout 333 -- sleep 100 > /dev/null 2>&1 &
+p=$!
+sleep 6
+{ kill -KILL $p; wait $p; } 2> /dev/null
+sleep 1
+[ -z "$(pgrep -f "$TMPDIR/")" ] && [ -z "$(pgrep -fx 'sleep 333')" ]
+result "SIGKILL: qemu and the timer gone too"
+vm -- true
+[ $rc = 0 ] && [ -z "$(ls -A "$TMPDIR")" ]
+result "the next run removes the files a killed run left"
 
 echo "$passed passed, $failed failed"
 [ $failed = 0 ]

@@ -132,7 +132,7 @@ class ScadaReadWrite(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         cls.d = tempfile.mkdtemp(prefix="acequia_scada_")
-        cls.box = Box(cls.d, base_config(cls.d, scada_section(PORT_RW)))
+        cls.box = Box(cls.d, base_config(cls.d, scada_section(PORT_RW, extra="max_clients_per_peer = 3\n")))
         cls.mb = ModbusTcpClient("127.0.0.1", port=PORT_RW, timeout=2)
         assert cls.mb.connect()
 
@@ -237,19 +237,74 @@ class ScadaReadWrite(unittest.TestCase):
         self.assertEqual(self.box.pool(1)[2], before)
         self.assertIn("value outside the allowed range", self.box.log())
 
-    def test_7_connections_beyond_max_clients_are_closed(self):
-        extra = [socket.create_connection(("127.0.0.1", PORT_RW), timeout=2) for _ in range(3)]  # + self.mb = 4
+    def _connect_from(self, ip):
+        c = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        c.bind((ip, 0))  # every 127.x.y.z is this machine: distinct peers for the per-peer bound
+        c.settimeout(2)
+        c.connect(("127.0.0.1", PORT_RW))
+        return c
+
+    def _closed_by_server(self, c):
+        c.settimeout(2)
+        try:
+            return c.recv(16) == b""
+        except (ConnectionResetError, socket.timeout):
+            return False
+
+    def test_7_idle_clients_make_room_at_max_clients(self):
+        """Four idle connections used to lock every SCADA client out for 60 s: now the longest-idle
+        one makes room for the newcomer, which is served."""
+        idle = [self._connect_from(f"127.0.0.{i}") for i in (5, 6, 7)]  # + self.mb = max_clients = 4
         try:
             time.sleep(0.3)
-            fifth = socket.create_connection(("127.0.0.1", PORT_RW), timeout=2)
-            fifth.settimeout(2)
-            self.assertEqual(fifth.recv(16), b"", "a fifth client was served (max_clients = 4)")
+            self.assertFalse(self.mb.read_input_registers(IR_POOL, 2, slave=1).isError())  # mb is busy, not idle
+            fifth = self._connect_from("127.0.0.8")
+            pdu = bytes([4]) + struct.pack(">HH", 0, 3)
+            fifth.sendall(struct.pack(">HHHB", 7, 0, len(pdu) + 1, 1) + pdu)
+            reply = fifth.recv(64)
+            self.assertEqual(reply[:2], b"\x00\x07", "the fifth client was not served")
+            self.assertEqual(reply[7], 4)
             fifth.close()
+            self.assertTrue(self._closed_by_server(idle[0]), "the longest-idle client was not the one dropped")
             self.assertFalse(self.mb.read_input_registers(IR_POOL, 2, slave=1).isError())
+            self.assertIn("(the limit): 127.0.0.5:", self.box.log())
         finally:
-            for s in extra:
-                s.close()
+            for c in idle:
+                c.close()
             time.sleep(0.3)  # the server notices the closes
+
+    def test_7e_connections_per_peer_are_bounded(self):
+        mine = [self._connect_from("127.0.0.9") for _ in range(3)]  # max_clients_per_peer = 3
+        other = self._connect_from("127.0.0.10")
+        try:
+            time.sleep(0.2)
+            fourth = self._connect_from("127.0.0.9")
+            self.assertTrue(self._closed_by_server(mine[0]), "the peer's oldest idle connection was kept")
+            pdu = bytes([4]) + struct.pack(">HH", 0, 1)
+            other.sendall(struct.pack(">HHHB", 9, 0, len(pdu) + 1, 1) + pdu)
+            self.assertEqual(other.recv(64)[:2], b"\x00\x09", "another peer lost its connection")
+            fourth.close()
+            self.assertIn("clients from 127.0.0.9 (the limit)", self.box.log())
+        finally:
+            for c in mine + [other]:
+                c.close()
+            time.sleep(0.3)
+
+    def test_7f_function_codes_of_0x80_and_above_get_illegal_function(self):
+        """libmodbus answered FC 0x83 with what looked like a normal FC 3 reply (0x83 + 0x80 wraps to
+        0x03); a function code with the top bit set is an exception code, never a request."""
+        c = self._connect_from("127.0.0.11")
+        try:
+            for fc in (0x80, 0x83, 0x84, 0x90, 0xFF, 0x2B, 0x05):
+                with self.subTest(fc=hex(fc)):
+                    pdu = bytes([fc]) + struct.pack(">HH", 0, 1)
+                    c.sendall(struct.pack(">HHHB", fc, 0, len(pdu) + 1, 1) + pdu)
+                    r = c.recv(64)
+                    self.assertEqual(len(r), 9, r.hex())
+                    self.assertEqual(r[7], fc | 0x80, r.hex())
+                    self.assertEqual(r[8], 0x01, r.hex())  # ILLEGAL FUNCTION
+        finally:
+            c.close()
 
     def test_7b_a_client_that_never_reads_its_replies_is_dropped(self):
         """Found in review: a client flooding requests without reading the replies filled the

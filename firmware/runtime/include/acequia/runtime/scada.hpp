@@ -7,12 +7,14 @@
 #include <array>
 #include <atomic>
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <string>
 #include <string_view>
 #include <vector>
 
 #include "acequia/control/model.hpp"
+#include "acequia/hal/modbus_server.hpp"
 #include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/spsc.hpp"
@@ -62,6 +64,54 @@ inline constexpr int kHrManualBase = 300;    // 2 registers per gate (float, m)
 inline constexpr int kHrSize = kHrManualBase + 2 * control::kMaxGates;
 }  // namespace scada_map
 
+// The SCADA register map as a request handler (docs/SCADA.md is this, in words): reads are answered
+// from the latest snapshot, writes are checked (enabled, allowlisted, whole floats, the loop's
+// command rules) and queued all or nothing through `submit`. A pure object, no I/O: the server
+// calls it for every request, and so do the tests and the fuzzer.
+class ScadaMap {
+ public:
+  using Submit = std::function<bool(const loop::Command* c, std::size_t n)>;  // all or none
+  using Log = std::function<void(int level, const std::string& line)>;        // 2 info, 3 warn
+  ScadaMap(const control::PlantModel& site, const loop::LoopConfig& loop_cfg, const ScadaConfig& cfg,
+           Submit submit, Log log);
+  // The latest snapshot and whether the loop is alive (its tick advanced recently).
+  void set_snapshot(const loop::Snapshot& s, bool alive, std::size_t clients);
+  // One request PDU (function code first) for `unit` from `peer`; returns the response PDU's
+  // length in out (room for hal::mb::kMaxPdu bytes; 0 never: every request is answered).
+  std::size_t handle(std::uint8_t unit, const std::uint8_t* pdu, std::size_t n, std::uint8_t* out,
+                     const std::string& peer);
+  [[nodiscard]] std::uint64_t accepted() const noexcept { return accepted_; }
+  [[nodiscard]] std::uint64_t refused() const noexcept { return refused_; }
+
+ private:
+  struct HrReg {
+    bool used = false;     // part of an item (else reserved)
+    bool present = false;  // the pool or gate exists on this site
+    ScadaItem item;
+    int word = 0, width = 1;  // which register of the item, and how many it has
+  };
+  void fill();
+  std::uint8_t check_write(int addr, const std::uint16_t* v, int n, const std::string& peer);
+  std::uint8_t refuse(const std::string& peer, std::uint8_t code, const std::string& why);
+  const control::PlantModel& site_;
+  loop::LoopConfig loop_;
+  ScadaConfig cfg_;
+  Submit submit_;
+  Log log_;
+  std::array<HrReg, scada_map::kHrSize> hr_map_{};
+  std::vector<ScadaItem> allowed_;
+  std::array<std::uint16_t, scada_map::kIrSize> ir_{};
+  std::array<std::uint16_t, scada_map::kHrSize> hr_{};
+  loop::Snapshot snap_{};
+  bool have_snap_ = false, alive_ = false;
+  std::size_t clients_ = 0;
+  std::uint32_t next_id_;
+  std::uint64_t accepted_ = 0, refused_ = 0;
+  std::int64_t refuse_window_ns_ = 0;
+  int refuse_logged_ = 0;
+  std::uint64_t refuse_suppressed_ = 0;
+};
+
 class ScadaServer {
  public:
   ScadaServer(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
@@ -74,14 +124,19 @@ class ScadaServer {
   void stop();
 
  private:
-  struct Client;
-  struct Impl;
   void run();
+  void refresh();
   const Loaded& box_;
   loop::ControlLoop& lp_;
   const SnapshotBus& bus_;
   std::shared_ptr<spdlog::logger> log_;
-  std::unique_ptr<Impl> impl_;
+  std::unique_ptr<ScadaMap> map_;
+  hal::mb::ModbusTcpServer tcp_;
+  loop::Snapshot tmp_{};
+  std::uint64_t last_tick_ = ~0ULL;
+  std::int64_t last_change_ns_ = 0;
+  std::uint32_t last_checked_id_ = 0;
+  double stall_s_ = 1.0;
   std::atomic<bool> stop_{false};
   hal::Thread th_;
 };

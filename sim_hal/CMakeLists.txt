@@ -11,7 +11,8 @@ target_link_libraries(acequia_hydraulics_file PUBLIC acequia_sim_hal acequia_sit
 # acequia-rig: the simulated bench (plant in real time, field devices on Modbus TCP/RTU and CAN).
 pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
 find_package(Threads REQUIRED)
-add_executable(acequia-rig rig/acequia_rig.cpp rig/rig_devices.cpp)
+add_executable(acequia-rig rig/acequia_rig.cpp rig/rig.cpp rig/rig_modbus.cpp rig/rig_can.cpp rig/rig_control.cpp
+  rig/rig_devices.cpp)
 target_link_libraries(acequia-rig PRIVATE acequia_sim_hal acequia_hal acequia_scenario CLI11::CLI11 fmt::fmt
   PkgConfig::MODBUS Threads::Threads acequia_warnings)
 install(TARGETS acequia-rig RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

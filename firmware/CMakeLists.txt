@@ -61,7 +61,9 @@ add_library(acequia_runtime
   runtime/src/control_server.cpp
   runtime/src/notifier.cpp
   runtime/src/schedule.cpp
-  runtime/src/scada.cpp)
+  runtime/src/scada.cpp
+  runtime/src/hal_factory.cpp
+  runtime/src/periodic.cpp)
 target_include_directories(acequia_runtime PUBLIC runtime/include)
 target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_site acequia_scenario spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
   PRIVATE fmt::fmt PkgConfig::MODBUS acequia_warnings)

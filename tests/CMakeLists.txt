@@ -36,7 +36,7 @@ gtest_discover_tests(test_saint_venant DISCOVERY_TIMEOUT 60)
 
 # The allocation counter replaces operator new/malloc for its whole binary: its own executable.
 add_executable(test_no_alloc test_no_alloc.cpp)
-target_link_libraries(test_no_alloc PRIVATE acequia_simrun GTest::gtest fmt::fmt)
+target_link_libraries(test_no_alloc PRIVATE acequia_simrun acequia_runtime GTest::gtest fmt::fmt)
 target_compile_definitions(test_no_alloc PRIVATE ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
 add_test(NAME no_alloc_after_init COMMAND test_no_alloc)
 

@@ -242,7 +242,7 @@ def run_s1(d, label, rig_args, sensors, gates):
         rig.stop()
     log = box.log()
     check(rc == 0, f"{label}: the firmware ran S1 and stopped cleanly (exit {rc})")
-    check("field HAL:" in log, f"{label}: the firmware ran on the field HAL")
+    check("hal: sensors Modbus" in log, f"{label}: the firmware ran on the field HAL")
     tele = box.telemetry()
     faults = [r for r in tele if any(r[k] != "0" for k in ("f1", "f2", "f3", "gf1", "gf2", "gf3"))]
     check(not faults, f"{label}: no fault during the run ({len(faults)} rows with faults)")

@@ -16,6 +16,7 @@
 #include "acequia/hal/modbus_link.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/spsc.hpp"
+#include "acequia/runtime/loop_clock.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 
 #include <deque>
@@ -138,7 +139,12 @@ TEST(RealTime, NoAllocationAfterInit) {
     lp->tick();
     // What the firmware's loop thread does besides the tick: timing, snapshot publication, and an
     // operator command through the queue; the logger's side of the event ring is drained here too.
-    lp->note_timing(1e-5, i % 5000 == 4999, 0, 1e-6);
+    loop::TickTiming tt;
+    tt.tick_s = 1e-5;
+    tt.wake_latency_s = 1e-6;
+    tt.overran = tt.late_wakeup = i % 5000 == 4999;
+    tt.consecutive = tt.overran ? 1 : 0;
+    lp->note_timing(tt);
     bus->publish(lp->snapshot());
     if (i % 4000 == 0) {
       loop::Command c;
@@ -271,7 +277,8 @@ TEST(NoAlloc, FieldHalLoopAllocatesNothing) {
   link.poll_once(0);
   can.step(0);
   hal::FieldHal fh(3, 3, link, can, &fake_clock);
-  fh.set_time_base(0, 20.0);  // the loop runs on plant time, 20 x the backends' clock
+  runtime::ScaledLoopClock loop_clock(0, 20.0);  // the loop runs on plant time, 20 x the backends' clock
+  fh.set_clock(&loop_clock);
   auto lp = std::make_unique<loop::ControlLoop>();
   std::string err;
   ASSERT_TRUE(lp->init(site, *gains, fh, control::Law::kGpcGpi, &err)) << err;

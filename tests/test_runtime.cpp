@@ -160,3 +160,89 @@ TEST(JournalSink, RealPrioritiesAndStructuredFields) {
   EXPECT_TRUE(has(g_sent[4], "ACEQUIA_FAULT=stuck"));
   EXPECT_FALSE(has(g_sent[5], "ACEQUIA_POOL=2"));  // fields end with their scope
 }
+
+// ---- the periodic scheduler, on a fake clock ----
+#include "acequia/runtime/periodic.hpp"
+
+namespace {
+std::int64_t g_now = 0;
+std::vector<std::int64_t> g_slept;
+std::int64_t fake_now() noexcept {
+  return g_now;
+}
+bool fake_sleep(std::int64_t deadline) noexcept {
+  g_slept.push_back(deadline);
+  if (deadline > g_now) g_now = deadline;
+  return true;
+}
+constexpr std::int64_t kMs = 1'000'000;
+}  // namespace
+
+TEST(PeriodicScheduler, AbsoluteDeadlinesMissedPeriodsSkippedWhatWasLateAndEscalation) {
+  g_now = 1000 * kMs;
+  g_slept.clear();
+  runtime::PeriodicScheduler s(100 * kMs, 3, &fake_now, &fake_sleep);
+  std::atomic<bool> stop{false};
+  s.start();
+  // A tick of 10 ms: on time, next deadline one period after the first.
+  auto o = s.account(g_now, g_now + 10 * kMs);
+  EXPECT_FALSE(o.overran);
+  EXPECT_EQ(s.deadline_ns(), 1100 * kMs);
+  g_now += 10 * kMs;
+  ASSERT_TRUE(s.sleep_until_next(stop));
+  EXPECT_EQ(g_now, 1100 * kMs);
+  // Woken 30 ms late: latency counted, the deadline does not drift (absolute, not relative).
+  g_now += 30 * kMs;
+  o = s.account(g_now, g_now + 5 * kMs);
+  EXPECT_NEAR(o.wake_latency_s, 0.030, 1e-12);
+  EXPECT_FALSE(o.overran);
+  EXPECT_EQ(s.deadline_ns(), 1200 * kMs);
+  // A tick that takes 250 ms: an overrun of the tick itself; two periods skipped, never run back to back.
+  g_now = 1200 * kMs;
+  o = s.account(g_now, g_now + 250 * kMs);
+  EXPECT_TRUE(o.overran);
+  EXPECT_TRUE(o.late_tick);
+  EXPECT_FALSE(o.late_wakeup);
+  EXPECT_EQ(o.skipped, 2U);
+  EXPECT_EQ(o.consecutive, 1U);
+  EXPECT_EQ(s.deadline_ns(), 1500 * kMs);
+  // A wake-up 150 ms late with a short tick: the wake-up was late.
+  g_now = 1650 * kMs;
+  o = s.account(g_now, g_now + 1 * kMs);
+  EXPECT_TRUE(o.overran);
+  EXPECT_TRUE(o.late_wakeup);
+  EXPECT_FALSE(o.late_tick);
+  EXPECT_EQ(o.consecutive, 2U);
+  EXPECT_FALSE(o.escalate);
+  // The third in a row escalates; an on-time tick resets the count.
+  g_now = s.deadline_ns() + 120 * kMs;
+  o = s.account(g_now, g_now + 1 * kMs);
+  EXPECT_TRUE(o.escalate);
+  EXPECT_EQ(o.consecutive, 3U);
+  g_now = s.deadline_ns();
+  o = s.account(g_now, g_now + 1 * kMs);
+  EXPECT_FALSE(o.overran);
+  EXPECT_EQ(o.consecutive, 0U);
+  EXPECT_FALSE(o.escalate);
+}
+
+TEST(PeriodicScheduler, ClockStepsForwardSkipAndBackwardReanchors) {
+  g_now = 0;
+  runtime::PeriodicScheduler s(100 * kMs, 3, &fake_now, &fake_sleep);
+  s.start();
+  (void)s.account(0, 1 * kMs);  // deadline 100 ms
+  // The clock jumps an hour ahead (a suspended machine): one overrun, 36 000 periods skipped, and
+  // the next deadline lies in the future again, not an hour of back-to-back ticks.
+  g_now = 3600'000 * kMs + 100 * kMs;
+  auto o = s.account(g_now, g_now + 1 * kMs);
+  EXPECT_TRUE(o.overran);
+  EXPECT_TRUE(o.late_wakeup);
+  EXPECT_GE(o.skipped, 35999U);
+  EXPECT_GT(s.deadline_ns(), g_now);
+  EXPECT_LE(s.deadline_ns(), g_now + 100 * kMs + 1 * kMs);
+  // A clock that reads earlier than a period before the deadline: re-anchored at now + period.
+  const std::int64_t back = 1000 * kMs;
+  o = s.account(back, back + 1 * kMs);
+  EXPECT_FALSE(o.overran);
+  EXPECT_EQ(s.deadline_ns(), back + 101 * kMs);
+}

@@ -324,11 +324,20 @@ TEST(Supervision, PresetFaultAction) {
 TEST(Supervision, OverrunsRaiseABoxFault) {
   Rig r({});
   r.run_until(20.0);
-  r.lp->note_timing(2.0, true, 1);
-  r.lp->note_timing(2.0, true, 1);
+  auto over = [](std::uint32_t n) {
+    loop::TickTiming t;
+    t.tick_s = 2.0;
+    t.overran = t.late_tick = true;
+    t.skipped = 1;
+    t.consecutive = n;
+    t.escalate = n >= 3;
+    return t;
+  };
+  r.lp->note_timing(over(1));
+  r.lp->note_timing(over(2));
   r.run_until(21.0);
   EXPECT_EQ(r.snap().box_faults, 0);
-  r.lp->note_timing(2.0, true, 1);
+  r.lp->note_timing(over(3));
   r.run_until(22.0);
   EXPECT_TRUE(r.snap().box_faults & loop::kBoxOverrun);
   for (int g = 0; g < 3; ++g) EXPECT_EQ(r.snap().gates[us(g)].reason, GateReason::kFaultHold);

@@ -22,11 +22,14 @@
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/control_server.hpp"
+#include "acequia/runtime/field_setup.hpp"
+#include "acequia/runtime/hal_factory.hpp"
 #include "acequia/runtime/instance_lock.hpp"
 #include "acequia/runtime/log.hpp"
 #include "acequia/runtime/logger.hpp"
+#include "acequia/runtime/loop_clock.hpp"
 #include "acequia/runtime/notifier.hpp"
-#include "acequia/runtime/realtime_sim.hpp"
+#include "acequia/runtime/periodic.hpp"
 #include "acequia/runtime/rt.hpp"
 #include "acequia/runtime/scada.hpp"
 #include "acequia/runtime/schedule.hpp"
@@ -58,10 +61,9 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  hal {} (time scale {}){}{}\n", runtime::hal_kind_name(c.hal_kind), c.time_scale,
              c.loop.monitor_only ? ", MONITOR ONLY" : "",
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));
-  if (c.hal_kind == runtime::HalKind::kField) {
-    fmt::print("  field: {}\n", runtime::describe_field(c.field));
-    for (const auto& w : runtime::field_warnings(c.field, L.site, c.can_restart_ms))
-      fmt::print("  WARNING: {}\n", w);
+  if (const auto* b = runtime::hal_backend(c.hal_kind)) {
+    for (const auto& l : b->describe(L)) fmt::print("  {}\n", l);
+    for (const auto& w : b->warnings(L)) fmt::print("  WARNING: {}\n", w);
   }
   fmt::print("  loop: AUTO runs {}, initial mode {}, {} overruns in a row raise a fault\n",
              control::law_name(c.loop.auto_law), loop::mode_name(c.loop.initial_mode),
@@ -87,6 +89,39 @@ void print_summary(const runtime::Loaded& L) {
                !sc.writes_enabled ? std::string("refused (writes_enabled = false)")
                : allow.empty()    ? std::string("refused (empty allowlist)")
                                   : "allowed to " + allow);
+}
+// Persisted state: used only if whole, for this config and recent; the measurements already won
+// (levels and openings come from the devices, never from the file).
+void restore_state(const runtime::Loaded& L, loop::ControlLoop& lp, spdlog::logger& log) {
+  runtime::PersistedState st;
+  std::string why;
+  const std::string sp = (std::filesystem::path(L.cfg.state_dir) / "state.toml").string();
+  const auto r =
+      runtime::read_state(sp, L.config_hash, runtime::wall_unix_s(), L.cfg.state_max_age_s, &st, &why);
+  if (r != runtime::StateLoad::kOk || st.n_pools != L.site.n_pools || st.n_gates != L.site.n_gates) {
+    log.info("state {}: not used ({}: {}); starting from the configuration", sp, runtime::state_load_name(r),
+             why);
+    return;
+  }
+  log.info("state {}: restored ({}): setpoints, modes, latched faults", sp, why);
+  for (int p = 0; p < st.n_pools; ++p) {
+    loop::Command c;
+    c.kind = loop::CommandKind::kSetpoint;
+    c.index = static_cast<std::int16_t>(p);
+    c.value = st.setpoint_m[us(p)];
+    lp.submit(c);
+  }
+  for (int g = 0; g < st.n_gates; ++g) {
+    loop::Command c;
+    c.kind = st.gate_mode[us(g)] == loop::Mode::kManual ? loop::CommandKind::kManualOpening
+                                                        : loop::CommandKind::kMode;
+    c.index = static_cast<std::int16_t>(g);
+    c.mode = st.gate_mode[us(g)];
+    c.value = st.manual_m[us(g)];
+    lp.submit(c);
+  }
+  lp.restore_faults(st.level_faults.data(), st.gate_faults.data(), st.box_faults);
+  lp.restore_disturbance(st.disturbance_rate_m_s.data());
 }
 }  // namespace
 
@@ -192,7 +227,15 @@ int main(int argc, char** argv) {
     }
   }
   if (safe->parsed()) {
-    if (L.cfg.hal_kind != runtime::HalKind::kField) {
+    // Open the buses and command every actuator to halt where it stands; whatever happens, the
+    // actuators' own loss-of-signal stop follows once this controller's heartbeat is gone.
+    std::string err;
+    runtime::HalHandle h = runtime::make_hal(L, runtime::HalOptions{}, &err);
+    if (!h.hal) {
+      fmt::print(stderr, "acequia safe-stop: {}\n", err);
+      return 3;
+    }
+    if (!h.external_devices) {
       // With the simulated canal the plant lives inside the controller process: when that process
       // is gone there is nothing outside to stop.
       fmt::print(
@@ -200,38 +243,28 @@ int main(int argc, char** argv) {
           runtime::hal_kind_name(L.cfg.hal_kind));
       return 0;
     }
-    // Open the buses and command every actuator to halt where it stands; whatever happens, the
-    // actuators' own loss-of-signal stop follows once this controller's heartbeat is gone.
     if (L.cfg.loop.monitor_only) {
       fmt::print("acequia safe-stop: monitor-only configuration: this controller commands nothing\n");
       return 0;
     }
-    runtime::FieldRuntime fr;
-    std::string err;
-    if (!fr.start(L.cfg.field, L.site, &err)) {
+    if (!h.hal->on_configure(&err)) {
       fmt::print(stderr, "acequia safe-stop: {}; the actuators stop on loss of signal\n", err);
       return 3;
     }
-    std::string missing;
-    const bool all = fr.wait_ready(2.0, &missing, /*gates_only=*/true);
-    fr.hal().enter_safe_state();
-    const bool sent = fr.flush_commands(3.0);
-    fr.stop();
+    std::string missing, why;
+    const bool all = h.hal->wait_for_gates(2.0, &missing);
+    const bool sent = h.hal->on_deactivate(3.0, &why);
+    h.hal->on_shutdown();
     if (!all || !sent) {
       fmt::print(
           stderr,
-          "acequia safe-stop: halt commanded; no answer from {}: it may not have arrived (the actuators "
-          "stop on loss of signal)\n",
-          missing);
+          "acequia safe-stop: halt commanded; {}: it may not have arrived (the actuators stop on loss of "
+          "signal)\n",
+          !all ? "no answer from " + missing : why);
       return 3;
     }
     fmt::print("acequia safe-stop: every gate commanded to halt\n");
     return 0;
-  }
-  if (virtual_time && L.cfg.hal_kind == runtime::HalKind::kField) {
-    fmt::print(stderr,
-               "acequia: --virtual runs the simulated canal; this configuration has hal.kind = field\n");
-    return 2;
   }
   if (scale > 0.0) L.cfg.time_scale = scale;
   if (monitor) L.cfg.loop.monitor_only = true;
@@ -251,56 +284,39 @@ int main(int argc, char** argv) {
     }
   }
 
-  // HAL: the simulated canal, or field devices on Modbus/CAN. The loop cannot tell them apart.
-  std::unique_ptr<sim_hal::SimCanal> sim;
-  std::unique_ptr<runtime::RealtimeSim> rt_sim;
-  runtime::FieldRuntime field;
-  hal::Hal* hal_ptr = nullptr;
+  // The HAL, chosen once from the configuration (the loop cannot tell the kinds apart). The I/O
+  // threads stop refreshing commands (and the CAN heartbeat) when the loop has not commanded for 5
+  // periods: a hung loop leaves the actuators to their loss-of-signal stop.
   std::string err;
-  std::int64_t t0 = runtime::mono_ns();  // plant time 0 (for field devices: when the loop starts)
-  if (L.cfg.hal_kind == runtime::HalKind::kField) {
-    // The I/O threads stop refreshing commands (and the CAN heartbeat) when the loop has not
-    // commanded for 5 periods: a hung loop leaves the actuators to their loss-of-signal stop.
-    const double loop_timeout_s = std::max(0.5, 5.0 * L.gains->sensor_period_s / L.cfg.time_scale);
-    if (!field.start(L.cfg.field, L.site, &err, loop_timeout_s, L.cfg.loop.monitor_only)) {
-      log->critical("field HAL: {}; nothing was commanded", err);
-      return 3;
-    }
-    log->info("field HAL: {}", runtime::describe_field(L.cfg.field));
-    for (const auto& w : runtime::field_warnings(L.cfg.field, L.site, L.cfg.can_restart_ms))
-      log->warn("field HAL: {}", w);
-    if (L.cfg.time_scale != 1.0)
-      log->warn("time scale {} with field devices: only a simulated rig runs at that speed",
-                L.cfg.time_scale);
-    std::string missing;
-    if (!field.wait_ready(10.0, &missing)) {
-      log->critical("start-up: no good reading within 10 s from {}; nothing was commanded", missing);
-      for (const auto& l : field.health_lines()) log->info("  {}", l);
-      return 3;
-    }
-    // Plant time starts with the loop, not with the buses: tick k is at k sensor periods, so the
-    // control periods (and schedule times) fall where they would in a virtual-time run.
-    t0 = runtime::mono_ns();
-    field.set_time_base(t0, L.cfg.time_scale);
-    hal_ptr = &field.hal();
-  } else {
-    sim = std::make_unique<sim_hal::SimCanal>();
-    control::PlantModel plant = L.site;
-    sim_hal::SimSettings ss;
-    std::vector<sim_hal::PlantEvent> ev;
-    if (L.scenario) {
-      plant = control::perturbed(L.site, L.scenario->gain_scale, L.scenario->delay_scale);
-      ss = L.scenario->sim;
-      ev = L.scenario->plant_events;
-    }
-    if (!sim->configure(plant, ss, ev, &err)) {
-      log->critical("simulated canal: {}", err);
-      return 3;
-    }
-    rt_sim = std::make_unique<runtime::RealtimeSim>(*sim, L.cfg.time_scale, t0);
-    hal_ptr = virtual_time ? static_cast<hal::Hal*>(sim.get()) : static_cast<hal::Hal*>(rt_sim.get());
+  runtime::HalOptions ho;
+  ho.virtual_time = virtual_time;
+  ho.listen_only = L.cfg.loop.monitor_only;
+  ho.loop_timeout_s = std::max(0.5, 5.0 * L.gains->sensor_period_s / L.cfg.time_scale);
+  runtime::HalHandle hh = runtime::make_hal(L, ho, &err);
+  if (!hh.hal) {
+    log->critical("{}", err);
+    return virtual_time ? 2 : 3;
   }
-  hal::Hal& hal = *hal_ptr;
+  hal::Hal& hal = *hh.hal;
+  runtime::ScaledLoopClock clock(runtime::mono_ns(), virtual_time ? 1.0 : L.cfg.time_scale);
+  hal.set_clock(&clock);
+  if (!hal.on_configure(&err)) {
+    log->critical("HAL: {}; nothing was commanded", err);
+    return 3;
+  }
+  log->info("hal: {}", hh.description);
+  if (const auto* b = runtime::hal_backend(L.cfg.hal_kind))
+    for (const auto& w : b->warnings(L)) log->warn("hal: {}", w);
+  if (!hal.on_activate(10.0, &err)) {
+    log->critical("start-up: {}; nothing was commanded", err);
+    for (const auto& d : hal.diagnostics()) log->info("  {}: {}", d.device, d.detail);
+    hal.on_shutdown();
+    return 3;
+  }
+  // Loop time starts with the loop, not with the buses: tick k is at k sensor periods, so the
+  // control periods (and schedule times) fall where they would in a virtual-time run.
+  clock.restart(runtime::mono_ns());
+  auto loop_now = [&]() -> std::int64_t { return virtual_time ? hh.stepped->time_ns() : clock.now_ns(); };
 
   auto lp = std::make_unique<loop::ControlLoop>();
   if (!lp->init(L.site, *L.gains, hal, L.cfg.loop, &err)) {
@@ -308,51 +324,11 @@ int main(int argc, char** argv) {
     return 3;
   }
   // Nothing moves at start-up: the controller starts from the measured levels and openings.
-  // The loop's clock is plant time: monotonic time since start-up times the time scale, so every
-  // supervision time constant means plant seconds at any scale.
-  const double tscale = L.cfg.time_scale;
-  auto loop_now = [&]() -> std::int64_t {
-    return virtual_time
-               ? sim->time_ns()
-               : 1 + static_cast<std::int64_t>(static_cast<double>(runtime::mono_ns() - t0) * tscale);
-  };
   if (!lp->start(loop_now(), &err)) {
     log->critical("start-up: {}", err);
     return 3;
   }
-  std::filesystem::create_directories(L.cfg.state_dir);
-  // Persisted state: used only if whole, for this config and recent; measurements already won.
-  {
-    runtime::PersistedState st;
-    std::string why;
-    const std::string sp = (std::filesystem::path(L.cfg.state_dir) / "state.toml").string();
-    const auto r =
-        runtime::read_state(sp, L.config_hash, runtime::wall_unix_s(), L.cfg.state_max_age_s, &st, &why);
-    if (r == runtime::StateLoad::kOk && st.n_pools == L.site.n_pools && st.n_gates == L.site.n_gates) {
-      log->info("state {}: restored ({}): setpoints, modes, latched faults", sp, why);
-      for (int p = 0; p < st.n_pools; ++p) {
-        loop::Command c;
-        c.kind = loop::CommandKind::kSetpoint;
-        c.index = static_cast<std::int16_t>(p);
-        c.value = st.setpoint_m[us(p)];
-        lp->submit(c);
-      }
-      for (int g = 0; g < st.n_gates; ++g) {
-        loop::Command c;
-        c.kind = st.gate_mode[us(g)] == loop::Mode::kManual ? loop::CommandKind::kManualOpening
-                                                            : loop::CommandKind::kMode;
-        c.index = static_cast<std::int16_t>(g);
-        c.mode = st.gate_mode[us(g)];
-        c.value = st.manual_m[us(g)];
-        lp->submit(c);
-      }
-      lp->restore_faults(st.level_faults.data(), st.gate_faults.data(), st.box_faults);
-      lp->restore_disturbance(st.disturbance_rate_m_s.data());
-    } else {
-      log->info("state {}: not used ({}: {}); starting from the configuration", sp,
-                runtime::state_load_name(r), why);
-    }
-  }
+  restore_state(L, *lp, *log);
 
   runtime::SnapshotBus bus;
   bus.publish(lp->snapshot());
@@ -370,8 +346,11 @@ int main(int argc, char** argv) {
   runtime::Logger logger(L, *lp, bus, *telemetry, log);
   logger.start();
   runtime::ControlServer server(L, *lp, bus, log);
-  if (L.cfg.hal_kind == runtime::HalKind::kField)
-    server.set_status_extra([&field] { return field.health_lines(); });
+  server.set_status_extra([&hal] {
+    std::vector<std::string> lines;
+    for (const auto& d : hal.diagnostics()) lines.push_back(d.device + ": " + d.detail);
+    return lines;
+  });
   if (!server.start(&err)) log->warn("{}: the operator socket is off", err);
   runtime::Notifier notifier(bus);
   runtime::ScheduleRunner schedule(
@@ -396,36 +375,38 @@ int main(int argc, char** argv) {
   notifier.ready(fmt::format("running site {}", L.site.site_name));
 
   // ---- the loop ----
-  const auto period_ns = static_cast<std::int64_t>(std::llround(period_real_s * 1e9));
   const long max_ticks = duration > 0.0 ? std::lround(duration / L.gains->sensor_period_s) : -1;
-  const long fine_per_tick = sim ? std::lround(L.gains->sensor_period_s / sim->step_s()) : 0;
-  std::int64_t next = runtime::mono_ns();
-  for (long k = 0; !g_stop.load(std::memory_order_relaxed) && (max_ticks < 0 || k < max_ticks); ++k) {
-    if (virtual_time) {
-      lp->tick(sim->time_ns());
-      bus.publish(lp->snapshot());
-      // Virtual time has no deadline: wait for the logger rather than drop a telemetry row.
-      while (!L.cfg.telemetry.empty() && telemetry->free_slots() == 0)
-        std::this_thread::sleep_for(std::chrono::milliseconds(1));
-      if (!L.cfg.telemetry.empty()) telemetry->push(runtime::telemetry_row(lp->snapshot()));
-      for (long i = 0; i < fine_per_tick; ++i) sim->advance();
-      continue;
-    }
-    const std::int64_t start = runtime::mono_ns();
-    const double wake_latency_s = k == 0 ? 0.0 : static_cast<double>(start - next) * 1e-9;
-    lp->tick(loop_now());
-    const std::int64_t end = runtime::mono_ns();
-    std::uint64_t skipped = 0;
-    next += period_ns;  // the next absolute deadline
-    const bool overran = end > next;
-    if (overran) {  // missed periods are skipped, never run back to back
-      skipped = static_cast<std::uint64_t>((end - next) / period_ns + 1);
-      next += static_cast<std::int64_t>(skipped) * period_ns;
-    }
-    lp->note_timing(static_cast<double>(end - start) * 1e-9, overran, skipped, wake_latency_s);
+  const char* fatal = nullptr;
+  auto publish = [&] {
     bus.publish(lp->snapshot());
-    if (!L.cfg.telemetry.empty()) telemetry->push(runtime::telemetry_row(lp->snapshot()));  // never waits
-    while (!g_stop.load(std::memory_order_relaxed) && !runtime::sleep_until_ns(next)) {
+    if (L.cfg.telemetry.empty()) return;
+    // Virtual time has no deadline: wait for the logger rather than drop a telemetry row. In real
+    // time the push never waits; a row that does not fit is counted (and reported).
+    while (virtual_time && telemetry->free_slots() == 0)
+      std::this_thread::sleep_for(std::chrono::milliseconds(1));
+    telemetry->push(runtime::telemetry_row(lp->snapshot()));
+  };
+  if (virtual_time) {
+    const long fine_per_tick = std::lround(L.gains->sensor_period_s / hh.stepped->step_s());
+    for (long k = 0; !g_stop.load(std::memory_order_relaxed) && (max_ticks < 0 || k < max_ticks); ++k) {
+      lp->tick(hh.stepped->time_ns());
+      publish();
+      if ((fatal = hal.fatal_error()) != nullptr) break;
+      for (long i = 0; i < fine_per_tick; ++i) hh.stepped->advance();
+    }
+  } else {
+    runtime::PeriodicScheduler sched(
+        static_cast<std::int64_t>(std::llround(period_real_s * 1e9)),
+        static_cast<std::uint32_t>(L.cfg.loop.supervision.max_consecutive_overruns), &runtime::mono_ns,
+        &runtime::sleep_until_ns);
+    sched.start();
+    for (long k = 0; !g_stop.load(std::memory_order_relaxed) && (max_ticks < 0 || k < max_ticks); ++k) {
+      const std::int64_t wake = runtime::mono_ns();
+      lp->tick(loop_now());
+      lp->note_timing(sched.account(wake, runtime::mono_ns()));
+      publish();
+      if ((fatal = hal.fatal_error()) != nullptr) break;
+      if (!sched.sleep_until_next(g_stop)) break;
     }
   }
   // ---- shutdown: stop motors, persist, tell systemd ----
@@ -433,14 +414,11 @@ int main(int argc, char** argv) {
   schedule.stop();
   lp->safe_stop();
   bus.publish(lp->snapshot());
-  if (L.cfg.hal_kind == runtime::HalKind::kField) {
-    if (!L.cfg.loop.monitor_only && !field.flush_commands(2.0))
-      log->warn(
-          "field: the halt may not have reached every gate (link down?); the actuators stop on loss of "
-          "signal");
-    for (const auto& l : field.health_lines()) log->info("field: {}", l);
-    field.stop();
-  }
+  if (fatal != nullptr) log->critical("the simulated plant stopped: {}; every gate stopped", fatal);
+  if (!L.cfg.loop.monitor_only && !hal.on_deactivate(2.0, &err))
+    log->warn("hal: {}; the actuators stop on loss of signal", err);
+  for (const auto& d : hal.diagnostics()) log->info("hal: {}: {}", d.device, d.detail);
+  hal.on_shutdown();
   server.stop();
   if (scada) scada->stop();
   logger.stop();
@@ -461,5 +439,5 @@ int main(int argc, char** argv) {
   }
   log->info("stopped{}: motors stopped, state saved",
             g_signal != 0 ? fmt::format(" on signal {}", g_signal.load()) : "");
-  return 0;
+  return fatal != nullptr ? 3 : 0;
 }

@@ -250,28 +250,26 @@ void ControlLoop::apply(const Command& c) noexcept {
   }
 }
 
-void ControlLoop::note_timing(double tick_s, bool overran, std::uint64_t skipped,
-                              double wake_latency_s) noexcept {
+void ControlLoop::note_timing(const TickTiming& tt) noexcept {
   TimingStats& t = snap_.timing;
-  t.last_wake_latency_s = wake_latency_s;
-  t.max_wake_latency_s = std::max(t.max_wake_latency_s, wake_latency_s);
-  t.last_tick_s = tick_s;
-  t.max_tick_s = std::max(t.max_tick_s, tick_s);
+  t.last_wake_latency_s = tt.wake_latency_s;
+  t.max_wake_latency_s = std::max(t.max_wake_latency_s, tt.wake_latency_s);
+  t.last_tick_s = tt.tick_s;
+  t.max_tick_s = std::max(t.max_tick_s, tt.tick_s);
   int b = 0;
-  for (double lim = 1e-5; b < 7 && tick_s >= lim; lim *= 10.0) ++b;
+  for (double lim = 1e-5; b < 7 && tt.tick_s >= lim; lim *= 10.0) ++b;
   ++t.hist[idx(b)];
-  t.skipped_periods += skipped;
-  if (overran) {
+  t.skipped_periods += tt.skipped;
+  t.consecutive_overruns = tt.consecutive;
+  if (tt.overran) {
     ++t.overruns;
-    ++t.consecutive_overruns;
-    emit(EventKind::kOverrun, -1, t.consecutive_overruns, tick_s);
-    if (static_cast<int>(t.consecutive_overruns) >= cfg_.supervision.max_consecutive_overruns &&
-        (snap_.box_faults & kBoxOverrun) == 0) {
+    // index: what was late (1 the wake-up, 2 the tick, 3 both); a: tick [s]; b: wake latency [s]
+    emit(EventKind::kOverrun, static_cast<std::int16_t>((tt.late_wakeup ? 1 : 0) | (tt.late_tick ? 2 : 0)),
+         tt.consecutive, tt.tick_s, tt.wake_latency_s);
+    if (tt.escalate && (snap_.box_faults & kBoxOverrun) == 0) {
       snap_.box_faults |= kBoxOverrun;
       emit(EventKind::kBoxFault, -1, snap_.box_faults);
     }
-  } else {
-    t.consecutive_overruns = 0;
   }
 }
 

@@ -413,136 +413,38 @@ std::vector<std::string> field_warnings(const FieldConfig& f, const control::Pla
   return out;
 }
 
-bool FieldRuntime::start(const FieldConfig& f, const control::PlantModel& site, std::string* err,
-                         double loop_timeout_s, bool listen_only) {
-  cfg_ = f;
-  n_pools_ = site.n_pools;
-  n_gates_ = site.n_gates;
-  hal::ModbusLinkConfig sc = link_config(f.sensors);
-  sc.loop_timeout_s = loop_timeout_s;
-  sc.n_sensors = n_pools_;
-  for (int p = 0; p < n_pools_; ++p) sc.sensor_unit[us(p)] = f.sensors.unit_ids[us(p)];
-  const bool shared =
-      f.gate_bus == GateBus::kModbus && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
-  auto fill_gates = [&](hal::ModbusLinkConfig& c) {
-    c.n_gates = n_gates_;
-    for (int g = 0; g < n_gates_; ++g) {
-      c.gate_unit[us(g)] = f.gates_modbus.unit_ids[us(g)];
-      c.gate_min_m[us(g)] = site.gates[us(g)].min_opening_m;
-      c.gate_max_m[us(g)] = site.gates[us(g)].max_opening_m;
+hal::FieldHalConfig field_hal_config(const FieldConfig& f, const control::PlantModel& site,
+                                     double loop_timeout_s, bool listen_only) {
+  hal::FieldHalConfig c;
+  c.n_pools = site.n_pools;
+  c.n_gates = site.n_gates;
+  c.sensors = link_config(f.sensors);
+  c.sensors.loop_timeout_s = loop_timeout_s;
+  c.sensors.n_sensors = site.n_pools;
+  for (int p = 0; p < site.n_pools; ++p) c.sensors.sensor_unit[us(p)] = f.sensors.unit_ids[us(p)];
+  c.gates_on_modbus = f.gate_bus == GateBus::kModbus;
+  c.gates_share_sensor_link = c.gates_on_modbus && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
+  if (c.gates_on_modbus) {
+    c.gates_modbus = link_config(f.gates_modbus);
+    c.gates_modbus.loop_timeout_s = loop_timeout_s;
+    c.gates_modbus.n_gates = site.n_gates;
+    for (int g = 0; g < site.n_gates; ++g) {
+      c.gates_modbus.gate_unit[us(g)] = f.gates_modbus.unit_ids[us(g)];
+      c.gates_modbus.gate_min_m[us(g)] = site.gates[us(g)].min_opening_m;
+      c.gates_modbus.gate_max_m[us(g)] = site.gates[us(g)].max_opening_m;
     }
-  };
-  if (shared) fill_gates(sc);
-  links_.push_back(std::make_unique<hal::ModbusLink>(sc, hal::make_libmodbus_io(sc.endpoint)));
-  sensor_link_ = links_.back().get();
-  hal::GateBackend* gates = nullptr;
-  if (f.gate_bus == GateBus::kModbus) {
-    if (shared) {
-      gate_link_ = sensor_link_;
-    } else {
-      hal::ModbusLinkConfig gc = link_config(f.gates_modbus);
-      gc.loop_timeout_s = loop_timeout_s;
-      fill_gates(gc);
-      links_.push_back(std::make_unique<hal::ModbusLink>(gc, hal::make_libmodbus_io(gc.endpoint)));
-      gate_link_ = links_.back().get();
-    }
-    gates = gate_link_;
   } else {
-    hal::CanGatesConfig cc = f.gates_can;
-    cc.n_gates = n_gates_;
-    cc.loop_timeout_s = loop_timeout_s;
-    cc.listen_only = listen_only;
-    std::vector<std::uint32_t> ids;
-    for (int g = 0; g < n_gates_; ++g) {
-      cc.node[us(g)] = f.node_ids[us(g)];
-      cc.gate_min_m[us(g)] = site.gates[us(g)].min_opening_m;
-      cc.gate_max_m[us(g)] = site.gates[us(g)].max_opening_m;
-      ids.push_back(hal::codec::kCobStatus + static_cast<std::uint32_t>(cc.node[us(g)]));
-      ids.push_back(hal::codec::kCobHeartbeat + static_cast<std::uint32_t>(cc.node[us(g)]));
+    c.gates_can = f.gates_can;
+    c.gates_can.n_gates = site.n_gates;
+    c.gates_can.loop_timeout_s = loop_timeout_s;
+    c.gates_can.listen_only = listen_only;
+    for (int g = 0; g < site.n_gates; ++g) {
+      c.gates_can.node[us(g)] = f.node_ids[us(g)];
+      c.gates_can.gate_min_m[us(g)] = site.gates[us(g)].min_opening_m;
+      c.gates_can.gate_max_m[us(g)] = site.gates[us(g)].max_opening_m;
     }
-    auto bus = std::make_unique<hal::CanBus>();
-    if (!bus->open(cc.interface, ids, err)) {
-      *err = "CAN " + *err;
-      return false;
-    }
-    can_ = std::make_unique<hal::CanGates>(cc, std::move(bus));
-    can_->start(hal::mono_ns());
-    gates = can_.get();
   }
-  for (auto& l : links_) l->start();
-  hal_ = std::make_unique<hal::FieldHal>(n_pools_, n_gates_, *sensor_link_, *gates, &hal::mono_ns);
-  return true;
-}
-
-bool FieldRuntime::flush_commands(double timeout_s) {
-  if (can_) return can_->wait_sent(timeout_s);
-  return gate_link_ != nullptr && gate_link_->wait_written(timeout_s);
-}
-
-void FieldRuntime::stop() {
-  if (can_) can_->stop();
-  for (auto& l : links_) l->stop();
-}
-
-bool FieldRuntime::wait_ready(double timeout_s, std::string* missing, bool gates_only) {
-  const std::int64_t end = hal::mono_ns() + static_cast<std::int64_t>(timeout_s * 1e9);
-  hal::InputFrame in;
-  for (;;) {
-    (void)hal_->read_inputs(in);
-    std::string m;
-    for (int p = 0; p < (gates_only ? 0 : n_pools_); ++p)
-      if (in.levels[us(p)].quality != hal::Quality::kGood)
-        m += fmt::format("{}level sensor {} (unit {})", m.empty() ? "" : ", ", p + 1,
-                         cfg_.sensors.unit_ids[us(p)]);
-    for (int g = 0; g < n_gates_; ++g)
-      if (in.gates[us(g)].quality != hal::Quality::kGood)
-        m += fmt::format(
-            "{}gate {} ({} {})", m.empty() ? "" : ", ", g + 1,
-            cfg_.gate_bus == GateBus::kCan ? "node" : "unit",
-            cfg_.gate_bus == GateBus::kCan ? cfg_.node_ids[us(g)] : cfg_.gates_modbus.unit_ids[us(g)]);
-    if (m.empty()) return true;
-    if (hal::mono_ns() > end) {
-      *missing = m;
-      return false;
-    }
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
-  }
-}
-
-std::vector<std::string> FieldRuntime::health_lines() const {
-  std::vector<std::string> out;
-  auto line = [](const std::string& what, const hal::DeviceHealth& h) {
-    return fmt::format(
-        "{}: ok {} timeouts {} exceptions {} bad replies {} bad values {} link errors {} echo errors {} "
-        "writes {} "
-        "write errors {}",
-        what, h.ok, h.timeouts, h.exceptions, h.bad_replies, h.bad_values, h.link_errors, h.echo_errors,
-        h.writes, h.write_errors);
-  };
-  for (int p = 0; p < n_pools_; ++p)
-    out.push_back(line(fmt::format("level sensor {} (unit {})", p + 1, cfg_.sensors.unit_ids[us(p)]),
-                       sensor_link_->sensor_health(p)));
-  for (int g = 0; g < n_gates_; ++g) {
-    if (gate_link_ != nullptr)
-      out.push_back(line(fmt::format("gate {} (unit {})", g + 1, cfg_.gates_modbus.unit_ids[us(g)]),
-                         gate_link_->gate_health(g)));
-    else if (can_)
-      out.push_back(
-          line(fmt::format("gate {} (node {})", g + 1, cfg_.node_ids[us(g)]), can_->gate_health(g)));
-  }
-  for (const auto& l : links_)
-    out.push_back(fmt::format("link {}: {}, connection failures {}{}", l->config().endpoint.key(),
-                              l->connected() ? "connected" : "DOWN", l->reconnects(),
-                              l->connected() ? "" : " (" + l->last_error() + ")"));
-  if (can_) {
-    const auto b = can_->bus_health();
-    out.push_back(fmt::format(
-        "CAN {}: {} bus-off {} restarted {} warnings {} passive {} other errors {} unknown frames {} "
-        "tx rejected {} interface lost {}",
-        cfg_.gates_can.interface, b.up ? "up" : "DOWN", b.bus_off, b.restarted, b.warnings, b.passive,
-        b.other_errors, b.unknown_frames, b.tx_rejected, b.link_down));
-  }
-  return out;
+  return c;
 }
 
 }  // namespace acequia::runtime

@@ -122,9 +122,18 @@ void Logger::drain_events() {
                                       e.index + 1, e.a, e.b, kReason[e.code < 7 ? e.code : 0]));
         }
         break;
-      case loop::EventKind::kOverrun:
-        log_->warn("overrun: tick took {:.3f} s ({} in a row)", e.a, e.code);
+      case loop::EventKind::kOverrun: {
+        // index: 1 the wake-up was late (the loop was not scheduled in time), 2 the tick's own work.
+        const double period = box_.cfg.sensor_period_s / box_.cfg.time_scale;
+        const char* what = (e.index & 3) == 3   ? "the wake-up and the tick were both late"
+                           : (e.index & 1) != 0 ? "the wake-up was late (the loop was not scheduled in time)"
+                                                : "the tick's own work took longer than the period";
+        log_->warn(
+            "overrun ({} in a row): {}: woke {:.3f} s after its deadline, the tick took {:.3f} s, period "
+            "{:.3f} s",
+            e.code, what, e.b, e.a, period);
         break;
+      }
       case loop::EventKind::kCommandRefused:
         log_->warn("command refused: {} (index {}, value {})",
                    loop::command_error_name(static_cast<loop::CommandError>(e.code)), e.index, e.a);

@@ -18,10 +18,10 @@
 #include <memory>
 #include <string>
 
+#include "acequia/hal/backend.hpp"
 #include "acequia/hal/can_bus.hpp"
 #include "acequia/hal/codec.hpp"
 #include "acequia/hal/command_box.hpp"
-#include "acequia/hal/field.hpp"
 #include "acequia/hal/seqlock.hpp"
 #include "acequia/hal/thread.hpp"
 

@@ -1,101 +1,90 @@
 #pragma once
-// The field HAL's building blocks. A `LevelSource` gives the latest stamped sample of each level
-// sensor, a `GateBackend` the latest state of each gate actuator and takes its commands; the
-// backends (Modbus, CAN) do their bus work on I/O threads of their own and meet the loop only
-// through seqlocks, so every method here is RT-safe: no allocation, no lock, no wait on a bus.
-// `FieldHal` composes one of each into the loop's `Hal` (sensors from one backend, gates from
-// another, as the configuration says).
-#include <atomic>
+// The field HAL: level sensors from one backend, gate actuators from another (sensors always on
+// Modbus, gates on CAN or Modbus), as one `Hal` for the loop.
 #include <cstdint>
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
 
+#include "acequia/hal/backend.hpp"
+#include "acequia/hal/can_bus.hpp"
+#include "acequia/hal/can_gates.hpp"
 #include "acequia/hal/hal.hpp"
+#include "acequia/hal/modbus_io.hpp"
+#include "acequia/hal/modbus_link.hpp"
 
 namespace acequia::hal {
 
-// Per-device counters, readable from any thread.
-struct DeviceHealth {
-  std::uint64_t ok = 0;           // good replies / frames
-  std::uint64_t timeouts = 0;     // no reply in time
-  std::uint64_t exceptions = 0;   // Modbus exception replies
-  std::uint64_t bad_replies = 0;  // malformed: wrong unit id, CRC, length, short or unknown frame
-  std::uint64_t bad_values = 0;   // well-formed but unusable: NaN, out of range, fault bits
-  std::uint64_t link_errors = 0;  // connection lost / bus off
-  std::uint64_t echo_errors = 0;  // a command the actuator did not acknowledge
-  std::uint64_t writes = 0, write_errors = 0;
+// The field HAL as the configuration describes it: level sensors on a Modbus link, gate actuators
+// on CAN or on Modbus (on the sensors' link when the endpoint is the same: one poller per line).
+struct FieldHalConfig {
+  int n_pools = 0, n_gates = 0;
+  ModbusLinkConfig sensors{};  // the sensors' link (and the gates', when they share it)
+  bool gates_on_modbus = false;
+  bool gates_share_sensor_link = false;
+  ModbusLinkConfig gates_modbus{};  // the gates' own link (on Modbus, not shared)
+  CanGatesConfig gates_can{};       // gates on CAN
+  std::string can_interface;
+  // Tests replace the transports; the defaults open libmodbus and SocketCAN.
+  std::function<std::unique_ptr<ModbusIo>(const ModbusEndpoint&)> make_modbus_io;
+  std::function<std::unique_ptr<CanPort>(const std::string& ifname, const std::vector<std::uint32_t>& ids,
+                                         std::string* err)>
+      open_can;
 };
 
-struct AtomicHealth {
-  std::atomic<std::uint64_t> ok{0}, timeouts{0}, exceptions{0}, bad_replies{0}, bad_values{0}, link_errors{0},
-      echo_errors{0}, writes{0}, write_errors{0};
-  [[nodiscard]] DeviceHealth load() const noexcept {
-    return DeviceHealth{ok.load(),          timeouts.load(),   exceptions.load(),
-                        bad_replies.load(), bad_values.load(), link_errors.load(),
-                        echo_errors.load(), writes.load(),     write_errors.load()};
-  }
-  static void inc(std::atomic<std::uint64_t>& c) noexcept { c.fetch_add(1, std::memory_order_relaxed); }
-};
-
-// Quality from the age of the last good exchange with a device.
-inline Quality age_quality(Quality q, std::int64_t age_ns, double uncertain_after_s,
-                           double bad_after_s) noexcept {
-  const double age = 1e-9 * static_cast<double>(age_ns);
-  if (age > bad_after_s) return Quality::kBad;
-  if (age > uncertain_after_s && q == Quality::kGood) return Quality::kUncertain;
-  return q;
-}
-
-class LevelSource {
- public:
-  virtual ~LevelSource() = default;
-  // RT-safe. Sensor i (0-based); quality kBad until a first good reading.
-  [[nodiscard]] virtual LevelSample level(int i, std::int64_t now_ns) const noexcept = 0;
-};
-
-class GateBackend {
- public:
-  virtual ~GateBackend() = default;
-  // RT-safe. Gate i (0-based).
-  [[nodiscard]] virtual GateSample gate(int i, std::int64_t now_ns) const noexcept = 0;
-  // RT-safe: hands the command to the I/O thread (sent on its next cycle). False if the backend
-  // cannot command now (bus off, link down); the command is still kept as the latest.
-  virtual bool command(int i, const GateCommand& c) noexcept = 0;
-  // RT-safe: every actuator halts where it stands.
-  virtual void halt_all() noexcept = 0;
-  // RT-safe: the loop is alive at `now_ns` (monotonic); called once per write. Backends stop
-  // keeping a hung loop's commands alive when this stops coming.
-  virtual void loop_alive(std::int64_t now_ns) noexcept { (void)now_ns; }
-};
-
+// The loop's Hal over field devices. Two ways to make one:
+//  - from a FieldHalConfig: it owns its links and CAN backend and has the whole lifecycle
+//    (on_configure opens the buses and starts the I/O threads; on_activate waits for a good sample
+//    from every device; on_deactivate halts every gate and waits until the halts have gone out;
+//    on_shutdown stops the threads);
+//  - over backends someone else owns and drives (tests and benchmarks that step them by hand).
+// read_inputs/write_outputs/enter_safe_state are RT-safe either way: no bus access, no lock.
 class FieldHal final : public Hal {
  public:
+  explicit FieldHal(FieldHalConfig cfg);
   FieldHal(int n_pools, int n_gates, LevelSource& levels, GateBackend& gates,
-           std::int64_t (*clock)() noexcept)
-      : n_pools_(n_pools), n_gates_(n_gates), levels_(levels), gates_(gates), clock_(clock) {}
+           std::int64_t (*clock)() noexcept);
+  ~FieldHal() override;
+  FieldHal(const FieldHal&) = delete;
+  FieldHal& operator=(const FieldHal&) = delete;
+
+  bool on_configure(std::string* err) override;
+  bool on_activate(double timeout_s, std::string* err) override;
+  bool on_deactivate(double timeout_s, std::string* err) override;
+  void on_shutdown() noexcept override;
+  [[nodiscard]] std::vector<DeviceDiagnostic> diagnostics() const override;
+  void set_clock(const LoopClock* clock) noexcept override { loop_clock_ = clock; }
+
   [[nodiscard]] int n_pools() const noexcept override { return n_pools_; }
   [[nodiscard]] int n_gates() const noexcept override { return n_gates_; }
   [[nodiscard]] Status read_inputs(InputFrame& in) noexcept override;
   [[nodiscard]] Status write_outputs(const OutputFrame& out) noexcept override;
-  void enter_safe_state() noexcept override { gates_.halt_all(); }
-  [[nodiscard]] Health health() const noexcept override { return health_; }
-  // The loop's clock is plant time: 1 + (monotonic - t0) x scale (a bench rig runs at k x real
-  // time). Sample stamps are handed over on that clock so that motion and age are judged in plant
-  // seconds; the backends' own timeouts stay in wall time.
-  void set_time_base(std::int64_t t0_ns, double scale) noexcept {
-    t0_ns_ = t0_ns;
-    scale_ = scale;
+  void enter_safe_state() noexcept override {
+    if (gates_ != nullptr) gates_->halt_all();
   }
+  [[nodiscard]] Health health() const noexcept override { return health_; }
+  bool wait_for_gates(double timeout_s, std::string* missing) override;
 
  private:
   [[nodiscard]] std::int64_t to_loop(std::int64_t stamp) const noexcept {
     if (stamp <= 0) return 0;
-    return 1 + static_cast<std::int64_t>(static_cast<double>(stamp - t0_ns_) * scale_);
+    return loop_clock_ != nullptr ? loop_clock_->to_loop_ns(stamp) : 1 + stamp;
   }
-  std::int64_t t0_ns_ = 0;
-  double scale_ = 1.0;
-  int n_pools_, n_gates_;
-  LevelSource& levels_;
-  GateBackend& gates_;
-  std::int64_t (*clock_)() noexcept;
+  bool wait_ready(double timeout_s, bool gates_only, std::string* missing);
+  [[nodiscard]] std::string sensor_name(int p) const;
+  [[nodiscard]] std::string gate_name(int g) const;
+  FieldHalConfig cfg_{};
+  bool owning_ = false, configured_ = false;
+  std::vector<std::unique_ptr<ModbusLink>> links_;
+  ModbusLink* sensor_link_ = nullptr;
+  ModbusLink* gate_link_ = nullptr;
+  std::unique_ptr<CanGates> can_;
+  int n_pools_ = 0, n_gates_ = 0;
+  LevelSource* levels_ = nullptr;
+  GateBackend* gates_ = nullptr;
+  std::int64_t (*clock_)() noexcept = nullptr;
+  const LoopClock* loop_clock_ = nullptr;
   Health health_{};
 };
 

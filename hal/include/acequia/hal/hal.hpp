@@ -105,6 +105,13 @@ class Hal {
   }
   // Stops the I/O threads and closes the buses; idempotent.
   virtual void on_shutdown() noexcept {}
+  // Waits up to timeout_s until every gate actuator answers (safe-stop from outside a dead
+  // controller needs the gates only); false with *missing naming the silent ones.
+  virtual bool wait_for_gates(double timeout_s, std::string* missing) {
+    (void)timeout_s;
+    (void)missing;
+    return true;
+  }
   // Per-device diagnostics (non-RT).
   [[nodiscard]] virtual std::vector<DeviceDiagnostic> diagnostics() const { return {}; }
   // Stamps are handed over on this clock from now on (call before on_activate()).

@@ -21,9 +21,9 @@
 #include <mutex>
 #include <string>
 
+#include "acequia/hal/backend.hpp"
 #include "acequia/hal/codec.hpp"
 #include "acequia/hal/command_box.hpp"
-#include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_io.hpp"
 #include "acequia/hal/seqlock.hpp"
 #include "acequia/hal/thread.hpp"

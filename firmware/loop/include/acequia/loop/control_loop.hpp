@@ -72,6 +72,18 @@ struct GateSnapshot {
   bool acked = false;
 };
 
+// How one tick went, as the scheduler saw it (runtime::PeriodicScheduler).
+struct TickTiming {
+  double tick_s = 0.0;            // the tick's own duration
+  double wake_latency_s = 0.0;    // how late it started after its deadline
+  bool overran = false;           // it ended past the next deadline
+  bool late_wakeup = false;       // ... mostly because it started late (the loop was not scheduled)
+  bool late_tick = false;         // ... mostly because its work took longer than the period
+  std::uint64_t skipped = 0;      // periods skipped after it
+  std::uint32_t consecutive = 0;  // overruns in a row, this one included
+  bool escalate = false;          // that many in a row that the loop must stop every gate
+};
+
 struct TimingStats {
   std::uint64_t overruns = 0, skipped_periods = 0;
   std::uint32_t consecutive_overruns = 0;
@@ -147,8 +159,8 @@ class ControlLoop {
   // RT-safe shortcuts used by simulations (applied immediately).
   void set_setpoint_m(int pool, double level_m, double ramp_m_s = 0.0) noexcept;
   void set_law(control::Law law) noexcept;
-  // RT-safe: the scheduler reports each tick's duration and whether it overran.
-  void note_timing(double tick_s, bool overran, std::uint64_t skipped, double wake_latency_s = 0.0) noexcept;
+  // RT-safe: the scheduler reports how each tick went; an escalation latches the box fault.
+  void note_timing(const TickTiming& t) noexcept;
   // Start-up: re-latch faults from a persisted state (they stay until an operator re-arms).
   void restore_faults(const std::uint16_t* level, const std::uint16_t* gate, std::uint16_t box) noexcept {
     for (int p = 0; p < n_pools_; ++p) sup_.restore_latched(p, -1, level[p]);

@@ -2,7 +2,7 @@
 // The field HAL as the box configuration describes it: level sensors on a Modbus link (TCP or
 // RTU), gate actuators on CAN or on Modbus; links to the same endpoint are shared (one RS-485
 // line, one TCP connection). Parsing happens with the rest of the configuration (start-up,
-// throws ConfigError); FieldRuntime opens the buses and starts their I/O threads.
+// throws ConfigError); hal::FieldHal opens the buses and runs their I/O threads.
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -56,35 +56,9 @@ std::vector<config::SectionDoc> field_reference_sections();
 std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site,
                                         long can_restart_ms);
 
-class FieldRuntime {
- public:
-  ~FieldRuntime() { stop(); }
-  // Opens the CAN socket (if any) and starts every I/O thread. False with *err on failure.
-  // `loop_timeout_s`: the I/O threads stop refreshing commands (and the CAN heartbeat) when the
-  // loop has not commanded for this long; `listen_only`: commissioning, never command (CAN: no
-  // NMT start, no heartbeat either).
-  bool start(const FieldConfig& f, const control::PlantModel& site, std::string* err,
-             double loop_timeout_s = 0.0, bool listen_only = false);
-  // Non-RT: waits until the commands handed to the backends have gone out (shutdown, safe-stop).
-  bool flush_commands(double timeout_s);
-  void stop();
-  hal::Hal& hal() { return *hal_; }
-  // Sample stamps on the loop's clock (plant time = (monotonic - t0) x scale).
-  void set_time_base(std::int64_t t0_ns, double scale) { hal_->set_time_base(t0_ns, scale); }
-  // Waits (non-RT, start-up only) until every device has given a good sample or `timeout_s`
-  // passes; on timeout *missing names the silent devices.
-  bool wait_ready(double timeout_s, std::string* missing, bool gates_only = false);
-  // One line per device: counters and quality (logs, acequiactl).
-  std::vector<std::string> health_lines() const;
-
- private:
-  FieldConfig cfg_{};
-  int n_pools_ = 0, n_gates_ = 0;
-  std::vector<std::unique_ptr<hal::ModbusLink>> links_;
-  hal::ModbusLink* sensor_link_ = nullptr;
-  hal::ModbusLink* gate_link_ = nullptr;
-  std::unique_ptr<hal::CanGates> can_;
-  std::unique_ptr<hal::FieldHal> hal_;
-};
+// The field HAL's configuration for this site: links, unit and node ids, gate limits (the travel
+// a command must lie in), the loop-liveness timeout, listen-only for commissioning.
+hal::FieldHalConfig field_hal_config(const FieldConfig& f, const control::PlantModel& site,
+                                     double loop_timeout_s, bool listen_only);
 
 }  // namespace acequia::runtime

@@ -23,7 +23,7 @@ target_link_libraries(acequia_loop PUBLIC acequia_control acequia_hal PRIVATE fm
 
 add_library(acequia_scenario sim/src/scenario.cpp)
 target_include_directories(acequia_scenario PUBLIC sim/include)
-target_link_libraries(acequia_scenario PUBLIC acequia_site acequia_sim_hal PRIVATE fmt::fmt acequia_warnings)
+target_link_libraries(acequia_scenario PUBLIC acequia_site acequia_sim_hal acequia_sim_plant PRIVATE fmt::fmt acequia_warnings)
 
 add_library(acequia_simrun sim/src/runner.cpp)
 target_link_libraries(acequia_simrun PUBLIC acequia_scenario acequia_loop PRIVATE fmt::fmt acequia_warnings)

@@ -1,4 +1,4 @@
-add_library(acequia_sim_hal src/sim_canal.cpp src/saint_venant.cpp)
+add_library(acequia_sim_hal src/sim_canal.cpp src/plant.cpp src/saint_venant.cpp)
 target_include_directories(acequia_sim_hal PUBLIC include)
 target_link_libraries(acequia_sim_hal PUBLIC acequia_hal acequia_control PRIVATE fmt::fmt acequia_warnings)
 
@@ -7,6 +7,11 @@ target_link_libraries(acequia_sim_hal PUBLIC acequia_hal acequia_control PRIVATE
 add_library(acequia_hydraulics_file src/hydraulics_file.cpp)
 target_include_directories(acequia_hydraulics_file PUBLIC include)
 target_link_libraries(acequia_hydraulics_file PUBLIC acequia_sim_hal acequia_site PRIVATE fmt::fmt acequia_warnings)
+
+# make_sim_canal(): the plant of a PlantSpec (its hydraulics file loaded) behind the simulated HAL, for
+# acequia-sim, the firmware's simulated HAL and the rig.
+add_library(acequia_sim_plant src/sim_factory.cpp)
+target_link_libraries(acequia_sim_plant PUBLIC acequia_hydraulics_file PRIVATE fmt::fmt acequia_warnings)
 
 # acequia-rig: the simulated bench (plant in real time, field devices on Modbus TCP/RTU and CAN).
 pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)

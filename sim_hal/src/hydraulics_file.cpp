@@ -112,7 +112,7 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
     const toml::table& t = *pools.get(p)->as_table();
     r.allowed(t,
               {"name", "length_m", "bottom_width_m", "side_slope", "manning_n", "bed_elevation_m",
-               "bed_slope", "offtake"},
+               "bed_slope", "offtake", "offtake_event"},
               w);
     PoolSpec ps;
     ps.name = r.string_or(t, "name", w, fmt::format("pool-{}", p + 1));
@@ -128,6 +128,17 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
     ps.bed_slope = c.in_or(t, "bed_slope", w, -0.1, 0.1, 0.0);
     if (const toml::table* o = r.opt_table(t, "offtake", w))
       ps.offtake = read_offtake(r, c, *o, join_key(w, "offtake"));
+    const std::string ev = r.string_or(t, "offtake_event", w, "flow");
+    if (ev == "flow") {
+      ps.offtake_event = OfftakeEvent::kFlow;
+    } else if (ev == "orifice") {
+      ps.offtake_event = OfftakeEvent::kOrifice;
+      if (ps.offtake.mode != OfftakeMode::kOrifice)
+        r.fail(join_key(w, "offtake_event"),
+               "= \"orifice\" opens the pool's offtake orifice, but offtake.mode is not \"orifice\"");
+    } else {
+      r.fail(join_key(w, "offtake_event"), fmt::format("must be one of flow, orifice, got '{}'", ev));
+    }
     h.pools.push_back(ps);
   }
   for (std::size_t g = 0; g < np; ++g) {

@@ -3,8 +3,8 @@
 #include <fmt/format.h>
 
 #include <time.h>
-#include <algorithm>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 
@@ -48,15 +48,53 @@ bool parse_event_kind(const std::string& s, EventKind* k) noexcept {
 
 bool SimCanal::configure(const control::PlantModel& plant, const SimSettings& s,
                          const std::vector<PlantEvent>& events, std::string* err) {
-  plant_ = plant;
-  s_ = s;
-  h_ = s.fine_step_s;
-  h_ns_ = std::llround(h_ * 1e9);
-  if (!sim_.configure(plant, h_, err)) return false;
+  PlantSettings ps;
+  ps.fine_step_s = s.fine_step_s;
+  std::unique_ptr<Plant> p = make_plant(PlantKind::kLinear, plant, nullptr, ps, err);
+  if (!p) return false;
+  return configure(plant, std::move(p), s, events, err);
+}
+
+bool SimCanal::configure(const control::PlantModel& site, std::unique_ptr<Plant> plant, const SimSettings& s,
+                         const std::vector<PlantEvent>& events, std::string* err) {
+  if (!plant) {
+    *err = "no plant";
+    return false;
+  }
+  if (plant->n_pools() != site.n_pools || plant->n_gates() != site.n_gates) {
+    *err = fmt::format("the {} plant has {} pools / {} gates, the site '{}' {} / {}",
+                       plant_kind_name(plant->kind()), plant->n_pools(), plant->n_gates(), site.site_name,
+                       site.n_pools, site.n_gates);
+    return false;
+  }
+  if (!(s.fine_step_s > 0.0)) {
+    *err = fmt::format("fine step {} s must be > 0", s.fine_step_s);
+    return false;
+  }
+  const double ratio = plant->step_s() / s.fine_step_s;
+  const double m = std::round(ratio);
+  if (m < 1.0 || std::abs(ratio - m) > 1e-9 * std::max(1.0, ratio)) {
+    *err = fmt::format("the {} plant's step {} s is not a whole multiple of the fine step {} s",
+                       plant_kind_name(plant->kind()), plant->step_s(), s.fine_step_s);
+    return false;
+  }
   if (events.size() > static_cast<std::size_t>(kMaxEvents)) {
     *err = fmt::format("{} plant events, at most {}", events.size(), kMaxEvents);
     return false;
   }
+  for (const PlantEvent& e : events)
+    if (e.kind == EventKind::kOfftake && !plant->check_offtake(e.index, e.value, err)) return false;
+  site_ = site;
+  plant_ = std::move(plant);
+  m_ = static_cast<int>(m);
+  sub_ = 0;
+  failed_ = false;
+  held_sum_.fill(0.0);
+  held_mean_.fill(0.0);
+  for (int p = 0; p < site.n_pools; ++p) level_prev_[idx(p)] = plant_->level_m(p);
+  s_ = s;
+  h_ = s.fine_step_s;
+  h_ns_ = std::llround(h_ * 1e9);
   std::vector<PlantEvent> ev = events;
   std::stable_sort(ev.begin(), ev.end(),
                    [](const PlantEvent& a, const PlantEvent& b) { return a.t_s < b.t_s; });
@@ -64,8 +102,8 @@ bool SimCanal::configure(const control::PlantModel& plant, const SimSettings& s,
   for (std::size_t i = 0; i < ev.size(); ++i) events_[i] = ev[i];
   next_event_ = 0;
   k_ = 0;
-  for (int g = 0; g < plant.n_gates; ++g) {
-    pos_[idx(g)] = target_[idx(g)] = plant.gates[idx(g)].opening_op_m;
+  for (int g = 0; g < site.n_gates; ++g) {
+    pos_[idx(g)] = target_[idx(g)] = plant_->initial_opening_m(g);
     enabled_[idx(g)] = false;
     stalled_[idx(g)] = false;
     afault_[idx(g)] = false;
@@ -81,7 +119,10 @@ bool SimCanal::configure(const control::PlantModel& plant, const SimSettings& s,
 }
 
 double SimCanal::true_level_m(int p) const noexcept {
-  return plant_.pools[idx(p)].level_op_m + sim_.level(p);
+  const double l = plant_->level_m(p);
+  if (sub_ == 0) return l;  // at a plant step (always, for a plant stepping at the fine step)
+  const double f = static_cast<double>(sub_) / static_cast<double>(m_);
+  return l + f * (l - level_prev_[idx(p)]);
 }
 
 void SimCanal::apply(const PlantEvent& e) noexcept {
@@ -134,24 +175,37 @@ void SimCanal::apply(const PlantEvent& e) noexcept {
 }
 
 void SimCanal::advance() noexcept {
+  if (failed_) return;  // the plant refused to go on: the canal stands still
   const double t = time_s();
   while (next_event_ < n_events_ && events_[idx(next_event_)].t_s <= t + 1e-9)
     apply(events_[idx(next_event_++)]);
   // Gate motors: travel towards the target at the rate limit; the plant sees the opening held
   // over the fine step (the motor's ramp sampled at h).
-  std::array<double, hal::kMaxGates> u{};
-  for (int g = 0; g < plant_.n_gates; ++g) {
+  for (int g = 0; g < site_.n_gates; ++g) {
     const std::size_t i = idx(g);
-    const control::Gate& gt = plant_.gates[i];
-    u[i] = pos_[i] - gt.opening_op_m;
+    const control::Gate& gt = site_.gates[i];
+    if (m_ == 1)
+      held_mean_[i] = pos_[i];
+    else
+      held_sum_[i] += pos_[i];
     if (enabled_[i] && !stalled_[i] && !afault_[i] && !local_[i]) {
       const double step = gt.max_rate_m_s * h_;
       pos_[i] += std::clamp(target_[i] - pos_[i], -step, step);
     }
     pos_[i] = std::clamp(pos_[i] + drift_[i] * h_, gt.min_opening_m, gt.max_opening_m);
   }
-  sim_.step(u.data(), q_.data());
   ++k_;
+  if (++sub_ < m_) return;
+  sub_ = 0;
+  if (m_ > 1) {
+    for (int g = 0; g < site_.n_gates; ++g) {
+      held_mean_[idx(g)] = held_sum_[idx(g)] / static_cast<double>(m_);
+      held_sum_[idx(g)] = 0.0;
+    }
+    for (int p = 0; p < site_.n_pools; ++p) level_prev_[idx(p)] = plant_->level_m(p);
+  }
+  // A refusal leaves the plant at its last good levels (sub_ = 0: no continuation is added).
+  if (!plant_->step(GateInputs{held_mean_.data(), pos_.data()}, q_.data())) failed_ = true;
 }
 
 hal::Status SimCanal::read_inputs(hal::InputFrame& in) noexcept {
@@ -162,7 +216,17 @@ hal::Status SimCanal::read_inputs(hal::InputFrame& in) noexcept {
   }
   const std::int64_t now = time_ns();
   in.stamp_ns = now;
-  for (int p = 0; p < plant_.n_pools; ++p) {
+  if (failed_) {
+    // No water to measure any more: the last good levels, marked bad, no new measurement.
+    for (int p = 0; p < site_.n_pools; ++p) {
+      hal::LevelSample& ls = in.levels[idx(p)];
+      ls.level_m = plant_->level_m(p);
+      ls.counter = counter_[idx(p)];
+      ls.stamp_ns = stamp_[idx(p)];
+      ls.quality = hal::Quality::kBad;
+    }
+  }
+  for (int p = 0; p < site_.n_pools && !failed_; ++p) {
     const std::size_t i = idx(p);
     hal::LevelSample& ls = in.levels[i];
     double v = true_level_m(p);
@@ -195,7 +259,7 @@ hal::Status SimCanal::read_inputs(hal::InputFrame& in) noexcept {
     }
     ls.quality = hal::Quality::kGood;  // the device does not know it is wrong
   }
-  for (int g = 0; g < plant_.n_gates; ++g) {
+  for (int g = 0; g < site_.n_gates; ++g) {
     const std::size_t i = idx(g);
     hal::GateSample& gs = in.gates[i];
     gs.opening_m = pos_[i];
@@ -206,12 +270,16 @@ hal::Status SimCanal::read_inputs(hal::InputFrame& in) noexcept {
     gs.local = local_[i];
     gs.quality = hal::Quality::kGood;
   }
+  if (failed_) {
+    ++health_.read_errors;
+    return hal::Status::kError;
+  }
   ++health_.reads;
   return hal::Status::kOk;
 }
 
 hal::Status SimCanal::write_outputs(const hal::OutputFrame& out) noexcept {
-  for (int g = 0; g < plant_.n_gates; ++g) {
+  for (int g = 0; g < site_.n_gates; ++g) {
     const std::size_t i = idx(g);
     const double t = out.gates[i].target_m;
     if (!std::isfinite(t)) {  // an actuator refuses garbage and stops
@@ -227,7 +295,7 @@ hal::Status SimCanal::write_outputs(const hal::OutputFrame& out) noexcept {
 }
 
 void SimCanal::enter_safe_state() noexcept {
-  for (int g = 0; g < plant_.n_gates; ++g) enabled_[idx(g)] = false;
+  for (int g = 0; g < site_.n_gates; ++g) enabled_[idx(g)] = false;
 }
 
 }  // namespace acequia::sim_hal

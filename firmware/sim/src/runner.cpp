@@ -8,6 +8,7 @@
 #include "acequia/config/toml_util.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
+#include "acequia/sim_hal/sim_factory.hpp"
 
 namespace acequia::sim {
 using loop::ControlLoop;
@@ -23,10 +24,10 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   check_scenario(sc, site);
   if (const std::string why = check_scenario_timing(sc, site, gains.sensor_period_s); !why.empty())
     throw config::ConfigError(sc.path + ": " + why);
-  const control::PlantModel plant = control::perturbed(site, sc.gain_scale, sc.delay_scale);
-  auto sim = std::make_unique<sim_hal::SimCanal>();
   std::string err;
-  if (!sim->configure(plant, sc.sim, sc.plant_events, &err)) throw config::ConfigError(sc.path + ": " + err);
+  const sim_hal::PlantSpec spec = sc.plant_spec(sc.site_path);
+  std::unique_ptr<sim_hal::SimCanal> sim = sim_hal::make_sim_canal(site, spec, sc.sim, sc.plant_events, &err);
+  if (!sim) throw config::ConfigError(sc.path + ": " + err);
   auto lp = std::make_unique<ControlLoop>();
   if (!lp->init(site, gains, *sim, law, &err)) throw config::ConfigError(sc.path + ": " + err);
   if (!lp->start(&err)) throw config::ConfigError(sc.path + ": " + err);
@@ -44,6 +45,21 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   res.law = law;
   res.n_pools = site.n_pools;
   res.n_gates = site.n_gates;
+  res.plant = sim->plant().describe();
+  res.plant_kind = spec.kind;
+  res.flow_scale = spec.flow_scale;
+  for (int g = 0; g < site.n_gates; ++g) {
+    res.initial_opening_m[us(g)] = sim->gate_position_m(g);
+    res.min_opening_m[us(g)] = res.max_opening_m[us(g)] = sim->gate_position_m(g);
+  }
+  // Operator gate commands, in time order; "auto" gives the gate back to the run's own law (PI runs
+  // have every gate in the PI mode).
+  std::vector<GateCommandEvent> gc = sc.gate_commands;
+  std::stable_sort(gc.begin(), gc.end(), [](const auto& a, const auto& b) { return a.t_s < b.t_s; });
+  std::size_t next_gc = 0;
+  const loop::Mode auto_mode = law == control::Law::kPi     ? loop::Mode::kPi
+                               : law == control::Law::kHold ? loop::Mode::kHold
+                                                            : loop::Mode::kAuto;
   std::vector<sim::SetpointEvent> sp = sc.setpoints;
   std::stable_sort(sp.begin(), sp.end(), [](const auto& a, const auto& b) { return a.t_s < b.t_s; });
   double t0 = sc.duration_s;
@@ -77,6 +93,21 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
         w_dev[us(e.pool)] = e.step_m;
         lp->set_setpoint_m(e.pool, site.pools[us(e.pool)].level_op_m + e.step_m);
       }
+      while (next_gc < gc.size() && gc[next_gc].t_s <= t + 1e-9) {
+        const auto& e = gc[next_gc++];
+        loop::Command c;
+        c.index = static_cast<std::int16_t>(e.gate);
+        if (e.kind == GateCommandEvent::Kind::kOpening) {
+          c.kind = loop::CommandKind::kManualOpening;
+          c.value = e.opening_m;
+        } else {
+          c.kind = loop::CommandKind::kMode;
+          c.mode = auto_mode;
+        }
+        if (!lp->submit(c))
+          throw config::ConfigError(
+              fmt::format("{}: gate command at t_s = {}: the loop's queue is full", sc.path, e.t_s));
+      }
       lp->tick();
       const Snapshot& s = lp->snapshot();
       if (s.control_tick)
@@ -85,7 +116,7 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
           const double c = s.gates[us(g)].command_m;
           res.max_abs_du_m[us(p)] = std::max(res.max_abs_du_m[us(p)], std::abs(c - prev_cmd[us(g)]));
           res.max_abs_u_m[us(p)] =
-              std::max(res.max_abs_u_m[us(p)], std::abs(c - site.gates[us(g)].opening_op_m));
+              std::max(res.max_abs_u_m[us(p)], std::abs(c - res.initial_opening_m[us(g)]));
         }
       if (s.control_tick)
         for (int g = 0; g < site.n_gates; ++g) prev_cmd[us(g)] = s.gates[us(g)].command_m;
@@ -117,11 +148,21 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
       res.max_gate_speed_m_s[us(g)] =
           std::max(res.max_gate_speed_m_s[us(g)], std::abs(pos - prev_pos[us(g)]) / h);
       res.max_gate_excursion_m[us(g)] =
-          std::max(res.max_gate_excursion_m[us(g)], std::abs(pos - site.gates[us(g)].opening_op_m));
+          std::max(res.max_gate_excursion_m[us(g)], std::abs(pos - res.initial_opening_m[us(g)]));
+      res.min_opening_m[us(g)] = std::min(res.min_opening_m[us(g)], pos);
+      res.max_opening_m[us(g)] = std::max(res.max_opening_m[us(g)], pos);
       prev_pos[us(g)] = pos;
     }
-    if (k < n_steps) sim->advance();
+    if (k < n_steps) {
+      sim->advance();
+      if (const char* why = sim->fatal_error())
+        throw PlantFailure(fmt::format("{}: the {} plant stopped the run ({}, {}): {}", sc.path,
+                                       sim_hal::plant_kind_name(spec.kind), sc.name, control::law_name(law),
+                                       why));
+    }
   }
+  res.plant_notices = sim->plant().notices();
+  if (res.plant_notices > 0) res.last_notice = sim->plant().notice();
   for (int p = 0; p < site.n_pools; ++p) {
     res.metrics[us(p)] = acc[us(p)].finish(sc.duration_s);
     res.final_abs_dev_m[us(p)] = tail_n > 0 ? tail_sum[us(p)] / static_cast<double>(tail_n) : 0.0;

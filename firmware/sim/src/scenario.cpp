@@ -35,7 +35,15 @@ Scenario load_scenario(const std::string& path) {
   const std::string site = r.string_or(sc, "site", "scenario", "");
   if (!site.empty()) s.site_path = resolve(dir_of(path), site);
   if (const toml::table* pl = r.opt_table(root, "plant", "")) {
-    r.allowed(*pl, {"gain_scale", "delay_scale"}, "plant");
+    r.allowed(*pl, {"kind", "hydraulics", "flow_scale", "gain_scale", "delay_scale"}, "plant");
+    const std::string kind = r.string_or(*pl, "kind", "plant", "linear");
+    if (!sim_hal::parse_plant_kind(kind, &s.plant_kind))
+      r.fail("plant.kind", fmt::format("must be one of {}, got '{}'", sim_hal::plant_kind_names(), kind));
+    const std::string hyd = r.string_or(*pl, "hydraulics", "plant", "");
+    if (!hyd.empty()) s.hydraulics_path = resolve(dir_of(path), hyd);
+    s.flow_scale = r.number_or(*pl, "flow_scale", "plant", 1.0);
+    if (!(s.flow_scale > 0.0 && s.flow_scale <= 3.0))
+      r.fail("plant.flow_scale", fmt::format("must be in (0, 3], got {}", s.flow_scale));
     s.gain_scale = r.number_or(*pl, "gain_scale", "plant", 1.0);
     s.delay_scale = r.number_or(*pl, "delay_scale", "plant", 1.0);
     if (!(s.gain_scale > 0.0)) r.fail("plant.gain_scale", fmt::format("must be > 0, got {}", s.gain_scale));
@@ -71,12 +79,26 @@ Scenario load_scenario(const std::string& path) {
             SetpointEvent{ts, static_cast<int>(r.integer(t, "pool", w)) - 1, r.number(t, "value", w)});
         continue;
       }
+      if (kind == "gate_opening" || kind == "gate_auto") {
+        GateCommandEvent gc;
+        gc.t_s = ts;
+        gc.gate = static_cast<int>(r.integer(t, "gate", w)) - 1;
+        if (kind == "gate_opening") {
+          gc.kind = GateCommandEvent::Kind::kOpening;
+          gc.opening_m = r.number(t, "value", w);
+        } else {
+          gc.kind = GateCommandEvent::Kind::kAuto;
+          if (t.contains("value")) r.fail(join_key(w, "value"), "is not used by gate_auto");
+        }
+        s.gate_commands.push_back(gc);
+        continue;
+      }
       sim_hal::PlantEvent pe;
       if (!sim_hal::parse_event_kind(kind, &pe.kind))
         r.fail(join_key(w, "kind"),
-               fmt::format("unknown event kind '{}' (setpoint_step, offtake, sensor_stuck, sensor_nan, "
-                           "sensor_spike, sensor_stale, sensor_ok, gate_stall, gate_ok, gate_drift, "
-                           "gate_fault, gate_local, gate_remote)",
+               fmt::format("unknown event kind '{}' (setpoint_step, gate_opening, gate_auto, offtake, "
+                           "sensor_stuck, sensor_nan, sensor_spike, sensor_stale, sensor_ok, gate_stall, "
+                           "gate_ok, gate_drift, gate_fault, gate_local, gate_remote, hal_hang)",
                            kind));
       pe.t_s = ts;
       const bool gate_ev = sim_hal::is_gate_event(pe.kind);
@@ -94,6 +116,17 @@ void check_scenario(const Scenario& s, const control::PlantModel& site) {
     if (e.pool < 0 || e.pool >= site.n_pools)
       bad(fmt::format("setpoint_step at t_s = {}: pool {} does not exist (site has {})", e.t_s, e.pool + 1,
                       site.n_pools));
+  for (const auto& e : s.gate_commands) {
+    const char* what = e.kind == GateCommandEvent::Kind::kOpening ? "gate_opening" : "gate_auto";
+    if (e.gate < 0 || e.gate >= site.n_gates)
+      bad(fmt::format("{} at t_s = {}: gate {} does not exist (site has {})", what, e.t_s, e.gate + 1,
+                      site.n_gates));
+    const control::Gate& g = site.gates[us(e.gate)];
+    if (e.kind == GateCommandEvent::Kind::kOpening &&
+        !(e.opening_m >= g.min_opening_m && e.opening_m <= g.max_opening_m))
+      bad(fmt::format("gate_opening at t_s = {}: {} m is outside gate {}'s travel [{}, {}] m", e.t_s,
+                      e.opening_m, e.gate + 1, g.min_opening_m, g.max_opening_m));
+  }
   for (const auto& e : s.plant_events) {
     const bool gate_ev = sim_hal::is_gate_event(e.kind);
     const int n = gate_ev ? site.n_gates : site.n_pools;
@@ -103,6 +136,17 @@ void check_scenario(const Scenario& s, const control::PlantModel& site) {
     if (e.kind == sim_hal::EventKind::kOfftake && !site.pools[us(e.index)].has_offtake)
       bad(fmt::format("offtake at t_s = {}: pool {} has no offtake in the site model", e.t_s, e.index + 1));
   }
+}
+
+sim_hal::PlantSpec Scenario::plant_spec(const std::string& site) const {
+  sim_hal::PlantSpec p;
+  p.kind = plant_kind;
+  p.hydraulics_path = hydraulics_path;
+  if (p.hydraulics_path.empty() && !site.empty()) p.hydraulics_path = sim_hal::default_hydraulics_path(site);
+  p.flow_scale = flow_scale;
+  p.gain_scale = gain_scale;
+  p.delay_scale = delay_scale;
+  return p;
 }
 
 std::string check_scenario_timing(const Scenario& s, const control::PlantModel& site,

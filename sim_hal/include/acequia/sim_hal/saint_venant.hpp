@@ -47,6 +47,11 @@ struct OfftakeSpec {
   double outlet_height_m = 0.0;  // free-outfall level above the local bed (the head's datum)
 };
 
+// How a scenario's offtake event on a pool is applied by the simulated HAL's Saint-Venant plant
+// (plant.hpp): as a prescribed outflow, or as the opening of the pool's offtake orifice that passes
+// the same flow at the operating level (then the flow falls with the level, as a real one does).
+enum class OfftakeEvent : std::uint8_t { kFlow, kOrifice };
+
 struct PoolSpec {
   std::string name;
   double length_m = 0.0;
@@ -56,6 +61,7 @@ struct PoolSpec {
   double bed_elevation_m = 0.0;  // bed at the upstream end of the pool
   double bed_slope = 0.0;        // positive when the bed falls downstream
   OfftakeSpec offtake{};         // at the downstream end (a lateral outflow on the last reach)
+  OfftakeEvent offtake_event = OfftakeEvent::kFlow;  // the simulated HAL's mapping; the solver ignores it
 };
 
 // Gate g sits at the upstream end of pool g; its sill is the bed just upstream of it (pool g-1's

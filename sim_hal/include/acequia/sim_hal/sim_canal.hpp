@@ -1,14 +1,29 @@
 #pragma once
-// The simulated canal: a complete HAL over the Eq. 10 plant (ArduPilot SITL style). The plant runs
-// at a fine step (0.1 s by default) exactly for inputs held over each step; gates are motors with a
-// rate-limited travel; sensors add noise and quantisation; unmeasured offtakes and device faults
-// are scheduled events, injected by the simulated devices themselves (a stuck or NaN sensor, a
-// stalled gate), so the controller above needs no test hooks.
+// The simulated canal: a complete HAL (ArduPilot SITL style) bound to a separate physics model, a
+// Plant (plant.hpp: the linear Eq. 10 plant or the Saint-Venant plant). The HAL itself runs at a fine
+// step (0.1 s by default): gates are motors with a rate-limited travel; sensors add noise and
+// quantisation; unmeasured offtakes and device faults are scheduled events, injected by the
+// simulated devices themselves (a stuck or NaN sensor, a stalled gate), so the controller above
+// needs no test hooks. All of that behaves the same whatever the plant.
+//
+// The plant steps at its own step, a whole multiple m of the fine step (m = 1 for the linear plant,
+// dt / fine step for the Saint-Venant plant). Over each plant step SimCanal collects the openings
+// held over the fine steps (their mean) and the openings reached at the end (plant.hpp says which
+// plant uses which) and the offtake inputs in force on the last fine step. Between plant steps the
+// levels are the linear continuation of the last plant step (L_n + (t - t_n) (L_n - L_n-1) / dt):
+// exact at every plant step, where the sensor reads fall when the sensor period is a multiple of the
+// plant step, and within O(dt^2 d2L/dt2) in between, where a hold would be O(dt dL/dt) off.
+//
+// If the plant refuses a step (a pool running dry, near-critical flow, Newton failing), the canal
+// stops: advance() does nothing more, fatal_error() returns the plant's message (pool, node, time),
+// read_inputs() returns Status::kError with every level at its last good value and quality bad --
+// never NaN, never good.
 //
 // advance() is called by whoever owns time: the scenario runner in virtual time, a real-time
 // thread in the firmware or the rig.
 #include <array>
 #include <cstdint>
+#include <memory>
 #include <random>
 #include <string>
 #include <vector>
@@ -16,6 +31,7 @@
 #include "acequia/control/chain_sim.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/hal/hal.hpp"
+#include "acequia/sim_hal/plant.hpp"
 
 namespace acequia::sim_hal {
 
@@ -57,11 +73,17 @@ inline constexpr int kMaxEvents = 256;
 
 class SimCanal final : public hal::Hal {
  public:
-  // Start-up. `plant` is the true plant (may differ from the site model the controller uses).
+  // Start-up over the linear plant: `plant` is the true Eq. 10 model (it may differ from the site
+  // model the controller uses).
   bool configure(const control::PlantModel& plant, const SimSettings& s,
                  const std::vector<PlantEvent>& events, std::string* err);
+  // Start-up over any plant. `site` gives the gates (travel limits and rate) and the pool and gate
+  // counts the plant must match; the gates start at the plant's initial openings. The plant's step
+  // must be a whole multiple of s.fine_step_s.
+  bool configure(const control::PlantModel& site, std::unique_ptr<Plant> plant, const SimSettings& s,
+                 const std::vector<PlantEvent>& events, std::string* err);
 
-  // RT-safe. One fine step: due events, gate motors, plant.
+  // RT-safe. One fine step: due events, gate motors, and every m-th step the plant.
   void advance() noexcept;
   [[nodiscard]] double time_s() const noexcept { return static_cast<double>(k_) * h_; }
   [[nodiscard]] std::int64_t time_ns() const noexcept { return k_ * h_ns_; }
@@ -70,10 +92,15 @@ class SimCanal final : public hal::Hal {
   [[nodiscard]] double gate_position_m(int g) const noexcept { return pos_[idx(g)]; }
   [[nodiscard]] double gate_target_m(int g) const noexcept { return target_[idx(g)]; }
   [[nodiscard]] double offtake(int p) const noexcept { return q_[idx(p)]; }
+  [[nodiscard]] const Plant& plant() const noexcept { return *plant_; }
+  [[nodiscard]] int plant_substeps() const noexcept { return m_; }  // fine steps per plant step
 
   // hal::Hal
-  [[nodiscard]] int n_pools() const noexcept override { return plant_.n_pools; }
-  [[nodiscard]] int n_gates() const noexcept override { return plant_.n_gates; }
+  [[nodiscard]] const char* fatal_error() const noexcept override {
+    return failed_ ? plant_->error() : nullptr;
+  }
+  [[nodiscard]] int n_pools() const noexcept override { return site_.n_pools; }
+  [[nodiscard]] int n_gates() const noexcept override { return site_.n_gates; }
   [[nodiscard]] hal::Status read_inputs(hal::InputFrame& in) noexcept override;
   [[nodiscard]] hal::Status write_outputs(const hal::OutputFrame& out) noexcept override;
   void enter_safe_state() noexcept override;
@@ -84,8 +111,12 @@ class SimCanal final : public hal::Hal {
   enum class SensorFault : std::uint8_t { kNone, kStuck, kNan, kStale };
   void apply(const PlantEvent& e) noexcept;
 
-  control::PlantModel plant_;
-  control::ChainSim sim_;
+  control::PlantModel site_;
+  std::unique_ptr<Plant> plant_;
+  int m_ = 1, sub_ = 0;  // fine steps per plant step; fine steps taken in the current plant step
+  bool failed_ = false;
+  std::array<double, hal::kMaxGates> held_sum_{}, held_mean_{};
+  std::array<double, hal::kMaxPools> level_prev_{};  // plant levels one plant step back
   SimSettings s_;
   double h_ = 0.1;
   std::int64_t h_ns_ = 100'000'000;

@@ -1,12 +1,15 @@
 #pragma once
-// Scenario files (TOML): what happens to the simulated canal -- duration, plant perturbation,
-// sensor noise and quantisation, setpoint steps, offtakes, sensor and gate faults. Read by the
-// scenario runner (acequia-sim), the firmware's simulated HAL and the bench rig.
+// Scenario files (TOML): what happens to the simulated canal -- duration, which plant (linear or
+// saint-venant, its hydraulics file, operating flow) and its perturbation, sensor noise and
+// quantisation, setpoint steps, operator gate commands (open-loop step tests), offtakes, sensor and
+// gate faults. Read by the scenario runner (acequia-sim), the firmware's simulated HAL and the bench
+// rig; plant_spec() is what sim_hal::make_sim_canal() takes.
 #include <string>
 #include <vector>
 
 #include "acequia/control/model.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
+#include "acequia/sim_hal/sim_factory.hpp"
 
 namespace acequia::sim {
 
@@ -16,17 +19,36 @@ struct SetpointEvent {
   double step_m = 0.0;  // relative to the operating level
 };
 
+// An operator command at a time, as the control socket would submit it: gate_opening puts the gate
+// in MANUAL at `opening_m` (absolute); gate_auto gives it back to the run's controller.
+struct GateCommandEvent {
+  enum class Kind : std::uint8_t { kOpening, kAuto };
+  double t_s = 0.0;
+  Kind kind = Kind::kOpening;
+  int gate = 0;  // 0-based
+  double opening_m = 0.0;
+};
+
 struct Scenario {
   std::string path;
   std::string name;
   std::string description;
   std::string site_path;  // resolved; empty: the runner's --site
   double duration_s = 0.0;
-  double gain_scale = 1.0;
-  double delay_scale = 1.0;
+  double gain_scale = 1.0;                                      // [plant] gain_scale (linear plant only)
+  double delay_scale = 1.0;                                     // [plant] delay_scale (linear plant only)
+  sim_hal::PlantKind plant_kind = sim_hal::PlantKind::kLinear;  // [plant] kind
+  // [plant] hydraulics, resolved against the scenario's folder; empty: hydraulics.toml beside the site.
+  std::string hydraulics_path;
+  double flow_scale = 1.0;  // [plant] flow_scale (saint-venant plant only)
   sim_hal::SimSettings sim;
   std::vector<SetpointEvent> setpoints;
+  std::vector<GateCommandEvent> gate_commands;
   std::vector<sim_hal::PlantEvent> plant_events;
+
+  // What make_sim_canal() takes; a missing hydraulics path becomes hydraulics.toml beside site_path
+  // (the site actually run, which may differ from the scenario's own).
+  [[nodiscard]] sim_hal::PlantSpec plant_spec(const std::string& site_path) const;
 };
 
 // Throws config::ConfigError naming file and key.

@@ -22,6 +22,8 @@ acequia_test(test_chain test_chain.cpp)
 acequia_test(test_supervision test_supervision.cpp)
 acequia_test(test_codec test_codec.cpp)
 acequia_test(test_identify test_identify.cpp)
+# The plants behind the simulated HAL (linear bit for bit, Saint-Venant), on either plant closed loop.
+acequia_test(test_plant test_plant.cpp)
 target_link_libraries(test_identify PRIVATE acequia_identify)
 
 # The Saint-Venant plant: solver verification and the PAC-UPC calibration (own operator new to

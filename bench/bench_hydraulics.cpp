@@ -1,6 +1,7 @@
 // Benchmarks (figures, not assertions): the Saint-Venant plant of PAC-UPC at the node spacing and
 // time step of deploy/sites/pac-upc/hydraulics.toml, against the linear Eq. 10 plant (ChainSim at
-// the simulated HAL's 0.1 s fine step) in the same process, with the ratios printed at the end.
+// the simulated HAL's 0.1 s fine step) in the same process, with the ratios printed at the end; and
+// one sensor period (1 s: read, write, ten fine steps) of the simulated HAL over either plant.
 // Run: ./build/bench/acequia-bench-hydraulics
 #include <benchmark/benchmark.h>
 #include <fmt/format.h>
@@ -13,7 +14,9 @@
 #include "acequia/config/site.hpp"
 #include "acequia/control/chain_sim.hpp"
 #include "acequia/sim_hal/hydraulics_file.hpp"
+#include "acequia/sim_hal/plant.hpp"
 #include "acequia/sim_hal/saint_venant.hpp"
+#include "acequia/sim_hal/sim_canal.hpp"
 
 using namespace acequia;
 
@@ -121,6 +124,38 @@ static void BM_ChainSim_Eq10_Step(benchmark::State& st) {
 }
 BENCHMARK(BM_ChainSim_Eq10_Step);
 
+// One sensor period of the simulated HAL (SimCanal) over each plant: read the sensors, write the
+// commands (gates moving as above), ten 0.1 s fine steps (motors; the linear plant each step, the
+// Saint-Venant plant once at its 1 s dt). Arg 0: linear, 1: saint-venant.
+static void BM_SimCanal_SensorPeriod(benchmark::State& st) {
+  const World& w = world();
+  const auto kind = st.range(0) == 0 ? sim_hal::PlantKind::kLinear : sim_hal::PlantKind::kSaintVenant;
+  std::string err;
+  auto plant = sim_hal::make_plant(kind, w.site, &w.hyd, {}, &err);
+  auto canal = std::make_unique<sim_hal::SimCanal>();
+  if (!plant || !canal->configure(w.site, std::move(plant), {}, {}, &err)) {
+    st.SkipWithError(err.c_str());
+    return;
+  }
+  hal::InputFrame in;
+  hal::OutputFrame out;
+  double open[3];
+  for (auto _ : st) {
+    benchmark::DoNotOptimize(canal->read_inputs(in));
+    moving_gates(canal->time_s() + 1.0, open);
+    for (int g = 0; g < 3; ++g) out.gates[static_cast<std::size_t>(g)] = {open[g], true};
+    benchmark::DoNotOptimize(canal->write_outputs(out));
+    for (int k = 0; k < 10; ++k) canal->advance();
+    if (canal->fatal_error() != nullptr) {
+      st.SkipWithError(canal->fatal_error());
+      break;
+    }
+  }
+  st.SetLabel(sim_hal::plant_kind_name(kind));
+  st.counters["x_realtime"] = benchmark::Counter(1.0, benchmark::Counter::kIsIterationInvariantRate);
+}
+BENCHMARK(BM_SimCanal_SensorPeriod)->Arg(0)->Arg(1);
+
 namespace {
 // Keeps each run's CPU time per iteration (the counters' basis too: on a shared machine wall time
 // also counts other processes) so main() can print the ratios.
@@ -161,6 +196,12 @@ int main(int argc, char** argv) {
     fmt::print("ratio per step: {:.0f}; per simulated second: {:.1f} (Saint-Venant / linear)\n", sv / lin,
                (sv / dt) / (lin / 0.1));
   }
+  const double hal_lin = get("BM_SimCanal_SensorPeriod/0"), hal_sv = get("BM_SimCanal_SensorPeriod/1");
+  if (hal_lin > 0.0 && hal_sv > 0.0)
+    fmt::print(
+        "Simulated HAL, one 1 s sensor period (read, write, 10 fine steps): linear {:.2f} us = {:.0f}x real "
+        "time, saint-venant {:.1f} us = {:.0f}x real time ({:.0f}x the linear)\n",
+        hal_lin / 1e3, 1e9 / hal_lin, hal_sv / 1e3, 1e9 / hal_sv, hal_sv / hal_lin);
   benchmark::Shutdown();
   return 0;
 }

@@ -66,6 +66,25 @@ set_tests_properties(cli_design_bad_site PROPERTIES PASS_REGULAR_EXPRESSION "con
 add_test(NAME cli_design_bad_site_exit COMMAND acequia-design --site ${S}/controller.toml --controller ${S}/controller.toml
          --out ${CMAKE_CURRENT_BINARY_DIR}/x.toml)
 set_tests_properties(cli_design_bad_site_exit PROPERTIES WILL_FAIL TRUE)
+# acequia-sim on the Saint-Venant plant: a pool run dry stops the run naming pool, node and time
+# (exit 3); a bad --plant is refused (exit 2); the step test on the hydraulic plant writes the trace with
+# the historical PAC-UPC header (h{p}_m levels, u{g}_pos_m openings).
+file(WRITE ${CMAKE_CURRENT_BINARY_DIR}/sv_dry.toml "[scenario]\nname = \"dry\"\nduration_s = 300\n\
+site = \"${S}/site.toml\"\n[plant]\nkind = \"saint-venant\"\n[[events]]\nt_s = 60.0\nkind = \"offtake\"\n\
+pool = 2\nvalue = 40.0\n")
+add_test(NAME cli_sim_plant_refusal COMMAND sh -c "$<TARGET_FILE:acequia-sim> --scenario ${CMAKE_CURRENT_BINARY_DIR}/sv_dry.toml \
+  --controller gpc-gpi --no-plot --out ${CMAKE_CURRENT_BINARY_DIR}/cli_dry; echo exit=$?")
+set_tests_properties(cli_sim_plant_refusal PROPERTIES
+  PASS_REGULAR_EXPRESSION "the saint-venant plant stopped the run \\(dry, gpc-gpi\\): t=61.000 s: pool 2 node 52[^\n]*runs dry.*exit=3")
+add_test(NAME cli_sim_bad_plant COMMAND sh -c "$<TARGET_FILE:acequia-sim> --scenario ${S}/scenarios/s1_pool1_step.toml \
+  --plant hydraulic --out ${CMAKE_CURRENT_BINARY_DIR}/cli_bad; echo exit=$?")
+set_tests_properties(cli_sim_bad_plant PROPERTIES
+  PASS_REGULAR_EXPRESSION "--plant: 'hydraulic' is not one of linear, saint-venant.*exit=2")
+add_test(NAME cli_sim_id_steps_sv COMMAND sh -c "$<TARGET_FILE:acequia-sim> --scenario ${S}/scenarios/id_steps.toml \
+  --plant saint-venant --controller gpc-gpi --no-plot --out ${CMAKE_CURRENT_BINARY_DIR}/cli_id_sv > /dev/null && \
+  head -1 ${CMAKE_CURRENT_BINARY_DIR}/cli_id_sv/trace.csv")
+set_tests_properties(cli_sim_id_steps_sv PROPERTIES PASS_REGULAR_EXPRESSION
+  "^controller,t_s,h1_m,w1_m,u1_cmd_m,u1_pos_m,d1_est_m_s,mode1,h2_m,w2_m,u2_cmd_m,u2_pos_m,d2_est_m_s,mode2,h3_m,w3_m,u3_cmd_m,u3_pos_m,d3_est_m_s,mode3\n$")
 # acequia-identify end to end: a step-test trace of the linear plant (two controllers in it), the model
 # identified from it, and the designer taking that model as it is; help, version, refusals and their exit
 # codes (1 refused, 2 bad input).

@@ -286,6 +286,18 @@ TEST(PlantRegistry, MakeSimCanalNamesTheFileAndKey) {
   EXPECT_FALSE(sim_hal::make_sim_canal(site(), spec, {}, {}, &err));
   EXPECT_NE(err.find("pools[0].offtake_event must be one of flow, orifice, got 'pipe'"), std::string::npos)
       << err;
+  spec.hydraulics_path = write_tmp(
+      "no_orifice.toml",
+      replace_all(replace_all(slurp(kSite + "/hydraulics.toml"), "offtake_event = \"flow\"",
+                              "offtake_event = \"orifice\""),
+                  "offtake = { mode = \"orifice\", width_m = 0.10, cd = 0.6, outlet_height_m = 0.0 }",
+                  "offtake = { mode = \"none\" }"));
+  EXPECT_FALSE(sim_hal::make_sim_canal(site(), spec, {}, {}, &err));
+  EXPECT_NE(
+      err.find(
+          "pools[0].offtake_event = \"orifice\" opens the pool's offtake orifice, but offtake.mode is not"),
+      std::string::npos)
+      << err;
   spec.hydraulics_path = sim_hal::default_hydraulics_path(test::site_path());
   EXPECT_EQ(spec.hydraulics_path, kSite + "/hydraulics.toml");
   auto c = sim_hal::make_sim_canal(site(), spec, {}, {}, &err);

@@ -5,8 +5,6 @@
 #include <algorithm>
 #include <cmath>
 
-#include "acequia/control/discretize.hpp"
-
 namespace acequia::sim_hal {
 
 namespace {
@@ -182,7 +180,10 @@ bool SaintVenantPlant::solve_operating_point(const control::PlantModel& site, do
     }
   }
   // Leave the solver at exactly this operating point.
-  if (!eval(a, &r)) return false;
+  if (!eval(a, &r)) {
+    *err = fmt::format("flow_scale = {}: the operating point found does not hold", flow_scale);
+    return false;
+  }
   open0_ = a;
   return true;
 }

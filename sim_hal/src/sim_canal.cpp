@@ -180,7 +180,8 @@ void SimCanal::advance() noexcept {
   while (next_event_ < n_events_ && events_[idx(next_event_)].t_s <= t + 1e-9)
     apply(events_[idx(next_event_++)]);
   // Gate motors: travel towards the target at the rate limit; the plant sees the opening held
-  // over the fine step (the motor's ramp sampled at h).
+  // over the fine step (the motor's ramp sampled at h) -- for a plant with a longer step, the mean
+  // of those over its step and the opening reached at its end.
   for (int g = 0; g < site_.n_gates; ++g) {
     const std::size_t i = idx(g);
     const control::Gate& gt = site_.gates[i];

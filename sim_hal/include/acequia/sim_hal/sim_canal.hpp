@@ -28,7 +28,6 @@
 #include <string>
 #include <vector>
 
-#include "acequia/control/chain_sim.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/hal/hal.hpp"
 #include "acequia/sim_hal/plant.hpp"

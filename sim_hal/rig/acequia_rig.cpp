@@ -16,6 +16,7 @@
 
 #include "acequia/config/site.hpp"
 #include "acequia/sim/scenario.hpp"
+#include "acequia/sim_hal/sim_factory.hpp"
 #include "rig_transports.hpp"
 
 namespace {
@@ -50,7 +51,7 @@ int main(int argc, char** argv) {
       "  acequia-rig --site deploy/sites/pac-upc/site.toml --modbus-tcp 127.0.0.1:1502 --gates can \\\n"
       "      --can-if vcan0 --control /run/acequia-rig.sock --time-scale 10\n\n"
       "Exit status: 0 done (--duration reached, SIGTERM or SIGINT), 2 bad option or input file,\n"
-      "3 a transport could not be opened."};
+      "3 a transport could not be opened or the plant refused to go on."};
   Options o;
   app.add_option("--site", o.site_path, "site file (TOML); default: the scenario's site");
   app.add_option("--scenario", o.scenario_path,
@@ -91,6 +92,16 @@ int main(int argc, char** argv) {
   app.add_option("--gate-node-base", o.gate_node_base, "CAN gate i is node BASE+i")
       ->capture_default_str()
       ->check(CLI::Range(0, 119));
+  app.add_option(
+         "--plant", o.plant,
+         "the canal's physics: linear (the site's Eq. 10 model) or saint-venant (the hydraulic plant); "
+         "default: the scenario's, else linear")
+      ->check(CLI::IsMember({"linear", "saint-venant"}));
+  app.add_option("--hydraulics", o.hydraulics_path,
+                 "hydraulics file for --plant saint-venant (default: hydraulics.toml beside the site file)");
+  app.add_option("--flow-scale", o.flow_scale,
+                 "saint-venant: operating flow as a multiple of the nominal one")
+      ->check(CLI::Range(0.3, 2.0));
   app.add_option("--trace", o.trace_path, "CSV trace file (written every sensor period)");
   app.add_option("--control", o.control_path, "fault-injection control socket (Unix stream socket path)");
   try {
@@ -115,31 +126,35 @@ int main(int argc, char** argv) {
     return bad("nothing to serve: give --modbus-tcp and/or --modbus-rtu (and --gates)");
   std::vector<sim_hal::PlantEvent> events;
   sim_hal::SimSettings ss;
-  control::PlantModel plant;
+  sim_hal::PlantSpec spec;
+  std::string site_path = o.site_path;
   try {
     std::optional<sim::Scenario> sc;
     if (!o.scenario_path.empty()) sc = sim::load_scenario(o.scenario_path);
-    std::string site_path = o.site_path;
     if (site_path.empty() && sc) site_path = sc->site_path;
     if (site_path.empty()) return bad("--site is required (or a scenario that names its site)");
     rig.site = config::load_site(site_path);
-    plant = rig.site;
     if (sc) {
       sim::check_scenario(*sc, rig.site);
-      plant = control::perturbed(rig.site, sc->gain_scale, sc->delay_scale);
+      spec = sc->plant_spec(site_path);
       ss = sc->sim;
       events = sc->plant_events;
     }
   } catch (const std::exception& e) {
     return bad(e.what());
   }
+  if (!o.plant.empty()) (void)sim_hal::parse_plant_kind(o.plant, &spec.kind);
+  if (!o.hydraulics_path.empty()) spec.hydraulics_path = o.hydraulics_path;
+  if (spec.hydraulics_path.empty()) spec.hydraulics_path = sim_hal::default_hydraulics_path(site_path);
+  if (o.flow_scale > 0.0) spec.flow_scale = o.flow_scale;
   std::string err;
-  if (!rig.sim.configure(plant, ss, events, &err)) return bad("simulated canal: " + err);
+  rig.sim = sim_hal::make_sim_canal(rig.site, spec, ss, events, &err);
+  if (!rig.sim) return bad("simulated canal: " + err);
   {
-    const double m = o.sensor_period_s / rig.sim.step_s();
+    const double m = o.sensor_period_s / rig.sim->step_s();
     if (std::abs(m - std::round(m)) > 1e-6 || std::round(m) < 1.0)
       return bad(fmt::format("--sensor-period {} s is not a multiple of the plant step {} s",
-                             o.sensor_period_s, rig.sim.step_s()));
+                             o.sensor_period_s, rig.sim->step_s()));
     rig.steps_per_measure = static_cast<std::int64_t>(std::llround(m));
   }
   const int np = rig.n_pools(), ng = rig.n_gates();
@@ -158,7 +173,7 @@ int main(int argc, char** argv) {
   }
   for (int g = 0; g < ng; ++g) {
     Gate gt;
-    gt.target_m = rig.sim.gate_position_m(g);
+    gt.target_m = rig.sim->gate_position_m(g);
     gt.unit = o.gate_unit_base + g + 1;
     gt.node = o.gate_node_base + g + 1;
     if (rig.gates_mode == GatesMode::kModbus)
@@ -221,10 +236,10 @@ int main(int argc, char** argv) {
     map += fmt::format(", gates on CAN {} nodes {}..{} (controller node {})", o.can_if, o.gate_node_base + 1,
                        o.gate_node_base + ng, o.controller_node);
   rig.t0_ns = mono_ns();
-  rig.log("site '{}' ({} pools, {} gates){}, time scale {}, sensor period {} s, LOS {} s; {}{}{}{}",
-          rig.site.site_name, np, ng, o.scenario_path.empty() ? "" : ", scenario " + o.scenario_path,
-          o.time_scale, o.sensor_period_s, o.los_timeout_s, map,
-          o.modbus_tcp.empty() ? "" : "; Modbus TCP " + o.modbus_tcp,
+  rig.log("site '{}' ({} pools, {} gates), {} plant{}, time scale {}, sensor period {} s, LOS {} s; {}{}{}{}",
+          rig.site.site_name, np, ng, sim_hal::plant_kind_name(spec.kind),
+          o.scenario_path.empty() ? "" : ", scenario " + o.scenario_path, o.time_scale, o.sensor_period_s,
+          o.los_timeout_s, map, o.modbus_tcp.empty() ? "" : "; Modbus TCP " + o.modbus_tcp,
           o.modbus_rtu.empty() ? "" : fmt::format("; Modbus RTU {} {} 8{}1", o.modbus_rtu, o.baud, o.parity),
           o.control_path.empty() ? "" : "; control " + o.control_path);
 
@@ -245,5 +260,5 @@ int main(int argc, char** argv) {
   else
     rig.log("--duration {} s reached: stopping", o.duration_s);
   if (rig.trace != nullptr) std::fclose(rig.trace);
-  return 0;
+  return rig.failed.load() ? 3 : 0;
 }

@@ -33,13 +33,13 @@ void Rig::apply_gates_locked() {
     out.gates[us(g)].target_m = gates[us(g)].target_m;
     out.gates[us(g)].enable = enable_eff(g);
   }
-  (void)sim.write_outputs(out);
+  (void)sim->write_outputs(out);
 }
 
 std::uint16_t Rig::gate_status_locked(int g) const {
   const Gate& gt = gates[us(g)];
   const control::Gate& d = gate_def(g);
-  const double pos = sim.gate_position_m(g);
+  const double pos = sim->gate_position_m(g);
   std::uint16_t s = 0;
   if (gt.moved) s |= codec::kStMoving;
   if (std::abs(gt.target_m - pos) < 0.5e-6) s |= codec::kStReached;
@@ -65,7 +65,7 @@ void Rig::refresh_gate_regs_locked() {
   for (int g = 0; g < n_gates(); ++g) {
     Gate& gt = gates[us(g)];
     std::uint16_t* ir = gt.ir.data();
-    codec::put_f32(static_cast<float>(sim.gate_position_m(g)), codec::WordOrder::kHighFirst, ir);
+    codec::put_f32(static_cast<float>(sim->gate_position_m(g)), codec::WordOrder::kHighFirst, ir);
     ir[2] = gate_status_locked(g);
     ir[3] = gt.echo;
   }
@@ -73,7 +73,7 @@ void Rig::refresh_gate_regs_locked() {
 
 void Rig::measure_locked() {
   hal::InputFrame in;
-  (void)sim.read_inputs(in);
+  (void)sim->read_inputs(in);
   for (int p = 0; p < n_pools(); ++p) {
     Sensor& s = sensors[us(p)];
     const hal::LevelSample& ls = in.levels[us(p)];
@@ -108,9 +108,9 @@ void Rig::measure_locked() {
     gates[us(g)].sim_local = in.gates[us(g)].local;
   }
   if (trace != nullptr) {
-    std::string row = fmt::format("{:.3f}", sim.time_s());
-    for (int p = 0; p < n_pools(); ++p) row += fmt::format(",{:.9f}", sim.true_level_m(p));
-    for (int g = 0; g < n_gates(); ++g) row += fmt::format(",{:.9f}", sim.gate_position_m(g));
+    std::string row = fmt::format("{:.3f}", sim->time_s());
+    for (int p = 0; p < n_pools(); ++p) row += fmt::format(",{:.9f}", sim->true_level_m(p));
+    for (int g = 0; g < n_gates(); ++g) row += fmt::format(",{:.9f}", sim->gate_position_m(g));
     std::fprintf(trace, "%s\n", row.c_str());
     std::fflush(trace);
   }
@@ -197,14 +197,14 @@ void Rig::modbus_los_locked(std::int64_t now) {
       ++c.los_stops;
       apply_gates_locked();
       log("gate {} (unit {}): no write for {:.2f} s: loss of signal, motor stopped at {:.4f} m", g + 1,
-          gt.unit, sec(now - gt.last_write_ns), sim.gate_position_m(g));
+          gt.unit, sec(now - gt.last_write_ns), sim->gate_position_m(g));
     }
   }
 }
 
 std::string Rig::status_line_locked() {
-  std::string s = fmt::format("ok t={:.1f} levels=", sim.time_s());
-  for (int p = 0; p < n_pools(); ++p) s += fmt::format("{}{:.4f}", p ? "," : "", sim.true_level_m(p));
+  std::string s = fmt::format("ok t={:.1f} levels=", sim->time_s());
+  for (int p = 0; p < n_pools(); ++p) s += fmt::format("{}{:.4f}", p ? "," : "", sim->true_level_m(p));
   s += " sensors=";
   for (int p = 0; p < n_pools(); ++p) {
     const Sensor& x = sensors[us(p)];
@@ -212,7 +212,7 @@ std::string Rig::status_line_locked() {
                      silent_units.count(x.unit) ? "/silent" : "");
   }
   s += " gates=";
-  for (int g = 0; g < n_gates(); ++g) s += fmt::format("{}{:.4f}", g ? "," : "", sim.gate_position_m(g));
+  for (int g = 0; g < n_gates(); ++g) s += fmt::format("{}{:.4f}", g ? "," : "", sim->gate_position_m(g));
   s += " targets=";
   for (int g = 0; g < n_gates(); ++g) s += fmt::format("{}{:.4f}", g ? "," : "", gates[us(g)].target_m);
   s += " enabled=";
@@ -244,7 +244,7 @@ std::string Rig::control_command(const std::string& line) {
   std::lock_guard<std::mutex> lk(mu);
   const std::string& cmd = w[0];
   if (cmd == "time" && w.size() == 1)
-    return fmt::format("ok plant_s={:.3f} wall_s={:.3f} scale={}", sim.time_s(), sec(mono_ns() - t0_ns),
+    return fmt::format("ok plant_s={:.3f} wall_s={:.3f} scale={}", sim->time_s(), sec(mono_ns() - t0_ns),
                        o.time_scale);
   if (cmd == "status" && w.size() == 1) return status_line_locked();
   if (cmd == "help")
@@ -339,7 +339,7 @@ std::string Rig::control_command(const std::string& line) {
 // ---------------------------------------------------------------------------------------------
 // plant thread
 void plant_thread(Rig& r) {
-  const double h = r.sim.step_s();
+  const double h = r.sim->step_s();
   while (!r.stop.load()) {
     const std::int64_t now = mono_ns();
     const double target = sec(now - r.t0_ns) * r.o.time_scale;
@@ -353,12 +353,20 @@ void plant_thread(Rig& r) {
           break;
         }
         std::array<double, hal::kMaxGates> before{};
-        for (int g = 0; g < r.n_gates(); ++g) before[us(g)] = r.sim.gate_position_m(g);
-        r.sim.advance();
+        for (int g = 0; g < r.n_gates(); ++g) before[us(g)] = r.sim->gate_position_m(g);
+        r.sim->advance();
+        if (const char* why = r.sim->fatal_error()) {
+          // The hydraulic plant refused to go on (dry pool, near-critical flow, no convergence): the
+          // devices stop measuring and the rig exits 3 rather than serve made-up levels.
+          r.log("the plant refused to go on: {}; stopping", why);
+          r.failed.store(true);
+          r.done.store(true);
+          break;
+        }
         ++r.steps;
         for (int g = 0; g < r.n_gates(); ++g)
-          r.gates[us(g)].moved = r.sim.gate_position_m(g) != before[us(g)];
-        r.plant_s.store(r.sim.time_s());
+          r.gates[us(g)].moved = r.sim->gate_position_m(g) != before[us(g)];
+        r.plant_s.store(r.sim->time_s());
         if (r.steps % r.steps_per_measure == 0) r.measure_locked();
       }
       r.modbus_los_locked(now);

@@ -9,6 +9,7 @@
 #include <atomic>
 #include <cstdint>
 #include <cstdio>
+#include <memory>
 #include <mutex>
 #include <set>
 #include <string>
@@ -51,6 +52,8 @@ inline const char* sensor_mode_name(SensorMode m) {
 
 struct Options {
   std::string site_path, scenario_path, trace_path, control_path;
+  std::string plant, hydraulics_path;  // empty: the scenario's plant, else linear
+  double flow_scale = 0.0;             // 0: the scenario's (saint-venant: operating flow / nominal)
   double time_scale = 1.0, duration_s = 0.0, sensor_period_s = 1.0, los_timeout_s = 1.0;
   std::string modbus_tcp, modbus_rtu, can_if;
   int baud = 19200;
@@ -110,8 +113,8 @@ class Rig {
  public:
   Options o;
   GatesMode gates_mode = GatesMode::kNone;
-  control::PlantModel site;  // the plant the devices belong to (limits, ranges)
-  sim_hal::SimCanal sim;
+  control::PlantModel site;                // the plant the devices belong to (limits, ranges)
+  std::unique_ptr<sim_hal::SimCanal> sim;  // the plant behind the devices (linear or saint-venant)
   std::mutex mu;
   std::vector<Sensor> sensors;
   std::vector<Gate> gates;
@@ -120,7 +123,7 @@ class Rig {
   std::int64_t t0_ns = 0;
   std::int64_t steps = 0, steps_per_measure = 10;
   std::FILE* trace = nullptr;
-  std::atomic<bool> stop{false}, done{false};
+  std::atomic<bool> stop{false}, done{false}, failed{false};
   std::atomic<double> plant_s{0.0};
   // CAN bus-off request from the control socket (seconds; <0 none)
   double bus_off_request_s = -1.0;

@@ -143,7 +143,7 @@ void can_thread(Rig& r, CanSide& can) {
               "gate {} (node {}): no controller heartbeat (0x{:03x}) for {:.2f} s: loss of signal, motor "
               "stopped at {:.4f} m",
               gi + 1, g.node, codec::kCobHeartbeat + static_cast<std::uint32_t>(r.o.controller_node),
-              sec(now - g.ctrl_hb_ns), r.sim.gate_position_m(gi));
+              sec(now - g.ctrl_hb_ns), r.sim->gate_position_m(gi));
         }
       }
       if (!bus_off) {
@@ -154,7 +154,7 @@ void can_thread(Rig& r, CanSide& can) {
             if (can.bus.send(codec::encode_heartbeat(g.node, 0x00))) ++r.c.can_hb_tx;
             g.last_hb_ns = now;
           }
-          const codec::Frame s = encode_status(g.node, r.sim.gate_position_m(gi), r.gate_status_locked(gi),
+          const codec::Frame s = encode_status(g.node, r.sim->gate_position_m(gi), r.gate_status_locked(gi),
                                                g.seq, r.gate_error_locked(gi));
           const bool changed = !g.status_sent || s.data != g.last_status.data;
           if ((changed && now - g.last_status_ns >= status_min_gap) ||

@@ -10,6 +10,7 @@
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/params.hpp"
 #include "acequia/config/toml_util.hpp"
+#include "acequia/sim_hal/plant.hpp"
 
 namespace acequia::runtime {
 namespace {
@@ -54,6 +55,17 @@ const P kHal[] = {
      .type = ParamType::kPath,
      .doc = "sim only: a scenario file (plant perturbation, sensor noise, offtakes, device faults)",
      .string = [](C& c) -> std::string& { return c.sim_scenario; }},
+    {.key = "plant",
+     .type = ParamType::kString,
+     .doc = "sim only: the canal's physics, linear (the site's Eq. 10 model) or saint-venant (the hydraulic "
+            "plant of the hydraulics file); empty: the scenario's, else linear",
+     .string = [](C& c) -> std::string& { return c.sim_plant; }},
+    {.key = "hydraulics",
+     .type = ParamType::kPath,
+     .doc = "sim, saint-venant only: the hydraulics file (empty: the scenario's, else hydraulics.toml beside "
+            "the "
+            "site file)",
+     .string = [](C& c) -> std::string& { return c.sim_hydraulics; }},
     {.key = "time_scale",
      .type = ParamType::kReal,
      .min = 0.01,
@@ -417,6 +429,11 @@ Loaded load_box(const std::string& path) {
            "belongs to kind = \"field\" (this configuration runs the simulated canal)");
   if (c.hal_kind == HalKind::kField && !c.sim_scenario.empty())
     r.fail("hal.scenario", "is for the simulated canal (kind = \"sim\")");
+  if (c.hal_kind == HalKind::kField && (!c.sim_plant.empty() || !c.sim_hydraulics.empty()))
+    r.fail(c.sim_plant.empty() ? "hal.hydraulics" : "hal.plant",
+           "is for the simulated canal (kind = \"sim\")");
+  if (sim_hal::PlantKind k{}; !c.sim_plant.empty() && !sim_hal::parse_plant_kind(c.sim_plant, &k))
+    r.fail("hal.plant", fmt::format("must be one of {}, got '{}'", sim_hal::plant_kind_names(), c.sim_plant));
 
   config::read_params(r, opt(r, root, "loop"), "loop", span_of(kLoop), &c, base);
   {

@@ -6,6 +6,7 @@
 #include "acequia/runtime/field_setup.hpp"
 #include "acequia/runtime/realtime_sim.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
+#include "acequia/sim_hal/sim_factory.hpp"
 
 namespace acequia::runtime {
 namespace {
@@ -13,16 +14,20 @@ namespace {
 // The simulated canal inside this process: the scenario's plant (perturbed model, noise,
 // quantisation, device faults), in real time at the loop clock or stepped in virtual time.
 HalHandle make_sim(const Loaded& L, const HalOptions& o, std::string* err) {
-  auto sim = std::make_shared<sim_hal::SimCanal>();
-  control::PlantModel plant = L.site;
+  sim_hal::PlantSpec spec;
   sim_hal::SimSettings ss;
   std::vector<sim_hal::PlantEvent> ev;
   if (L.scenario) {
-    plant = control::perturbed(L.site, L.scenario->gain_scale, L.scenario->delay_scale);
+    spec = L.scenario->plant_spec(L.cfg.site_path);
     ss = L.scenario->sim;
     ev = L.scenario->plant_events;
   }
-  if (!sim->configure(plant, ss, ev, err)) {
+  if (!L.cfg.sim_plant.empty())
+    (void)sim_hal::parse_plant_kind(L.cfg.sim_plant, &spec.kind);  // checked by load_box
+  if (!L.cfg.sim_hydraulics.empty()) spec.hydraulics_path = L.cfg.sim_hydraulics;
+  if (spec.hydraulics_path.empty()) spec.hydraulics_path = sim_hal::default_hydraulics_path(L.cfg.site_path);
+  std::shared_ptr<sim_hal::SimCanal> sim = sim_hal::make_sim_canal(L.site, spec, ss, ev, err);
+  if (!sim) {
     *err = "simulated canal: " + *err;
     return {};
   }
@@ -33,7 +38,8 @@ HalHandle make_sim(const Loaded& L, const HalOptions& o, std::string* err) {
   } else {
     h.hal = std::make_shared<RealtimeSim>(*sim);
   }
-  h.description = fmt::format("simulated canal ({}){}", o.virtual_time ? "virtual time" : "real time",
+  h.description = fmt::format("simulated canal, {} plant ({}){}", sim_hal::plant_kind_name(spec.kind),
+                              o.virtual_time ? "virtual time" : "real time",
                               L.scenario ? ", scenario " + L.cfg.sim_scenario : "");
   h.owned = sim;
   return h;
@@ -54,8 +60,11 @@ HalHandle make_field(const Loaded& L, const HalOptions& o, std::string* err) {
 }
 
 std::vector<std::string> describe_sim(const Loaded& L) {
-  return {L.cfg.sim_scenario.empty() ? "simulated canal: the site's model, no scenario"
-                                     : "simulated canal: scenario " + L.cfg.sim_scenario};
+  const std::string plant = !L.cfg.sim_plant.empty() ? L.cfg.sim_plant
+                            : L.scenario             ? sim_hal::plant_kind_name(L.scenario->plant_kind)
+                                                     : "linear";
+  return {fmt::format("simulated canal: {} plant{}", plant,
+                      L.cfg.sim_scenario.empty() ? ", no scenario" : ", scenario " + L.cfg.sim_scenario)};
 }
 std::vector<std::string> describe_field_hal(const Loaded& L) {
   return {"field: " + describe_field(L.cfg.field)};

@@ -32,8 +32,10 @@ struct BoxConfig {
   HalKind hal_kind =
       HalKind::kSim;  // sim: the simulated canal; field: Modbus/CAN ([hal.sensors], [hal.gates])
   FieldConfig field{};
-  std::string sim_scenario;  // optional: plant events, noise and perturbation for the simulated canal
-  double time_scale = 1.0;   // k x real time (the simulated canal; with field devices: a bench rig only)
+  std::string sim_scenario;    // optional: plant events, noise and perturbation for the simulated canal
+  double time_scale = 1.0;     // k x real time (the simulated canal; with field devices: a bench rig only)
+  std::string sim_plant;       // sim: linear | saint-venant (empty: the scenario's plant, else linear)
+  std::string sim_hydraulics;  // sim, saint-venant: the hydraulics file (empty: beside the site file)
   // loop
   double sensor_period_s = 1.0;
   double control_period_s = 10.0;

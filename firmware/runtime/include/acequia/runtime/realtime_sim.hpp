@@ -28,7 +28,7 @@ class RealtimeSim final : public hal::Hal {
 
  private:
   void catch_up() noexcept {
-    if (clock_ == nullptr) return;
+    if (clock_ == nullptr || sim_.fatal_error() != nullptr) return;  // a refused plant does not advance
     const double plant_t = static_cast<double>(clock_->to_loop_ns(mono_ns()) - 1) * 1e-9;
     int guard = 100000;  // never more than this per read (a stalled process must not spin forever)
     while (sim_.time_s() + 0.5 * sim_.step_s() < plant_t && guard-- > 0) sim_.advance();

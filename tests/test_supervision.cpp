@@ -270,16 +270,16 @@ TEST(Supervision, AStalledLoopDoesNotLatchItsSensorsOnItsFirstTickBack) {
     for (int k = 1; k <= 10; ++k) {  // ten good ticks
       t += 1.0;
       smp = {0.80 + 1e-4 * k, ns(t), smp.counter + 1, hal::Quality::kGood};
-      EXPECT_TRUE(sv.check_level(0, smp, ns(t), 0.0));
+      EXPECT_TRUE(sv.check_level(0, smp, ns(t), loop::LevelExpectation{}));
     }
     t += 8.0;  // held up: more than level_bad_after_s and level_stale_s (5 s) without a tick
     smp.quality = hal::Quality::kBad;  // the backend's quality by age
     if (new_counter) ++smp.counter;
-    EXPECT_FALSE(sv.check_level(0, smp, ns(t), 0.0)) << "an old sample is not used";
+    EXPECT_FALSE(sv.check_level(0, smp, ns(t), loop::LevelExpectation{})) << "an old sample is not used";
     const std::uint16_t after_stall = sv.level(0).latched;
     t += 1.0;  // the I/O thread has read the sensor again
     smp = {0.801, ns(t), smp.counter + 1, hal::Quality::kGood};
-    const bool used = sv.check_level(0, smp, ns(t), 0.0);
+    const bool used = sv.check_level(0, smp, ns(t), loop::LevelExpectation{});
     EXPECT_EQ(used, after_stall == 0);
     // Then the sensor really goes silent: latched after 5 s, not before.
     double latched_at = -1.0;
@@ -287,7 +287,7 @@ TEST(Supervision, AStalledLoopDoesNotLatchItsSensorsOnItsFirstTickBack) {
     for (int k = 0; k < 10 && latched_at < 0.0; ++k) {
       t += 1.0;
       smp.quality = hal::Quality::kBad;
-      (void)sv.check_level(0, smp, ns(t), 0.0);
+      (void)sv.check_level(0, smp, ns(t), loop::LevelExpectation{});
       if (sv.level(0).latched != 0) latched_at = t - silent_from;
     }
     return std::make_pair(after_stall, latched_at);

@@ -81,6 +81,7 @@ void Controller::reset(const double* y, const double* u_applied) noexcept {
   }
   started_ = true;
   fresh_ = true;
+  advanced_ = false;
 }
 
 void Controller::reset_pool(int p, double y) noexcept {
@@ -95,12 +96,16 @@ void Controller::reset_pool(int p, double y) noexcept {
   pi_active_[i] = false;
 }
 
-void Controller::on_sensor(const double* y, const bool* valid) noexcept {
-  if (started_ && !fresh_) {
-    // Advance the internal model over the sensor period that just ended (openings held).
-    model_.step(u_applied_.data(), nullptr);
-  }
+void Controller::advance_model() noexcept {
+  if (advanced_) return;
+  if (started_ && !fresh_) model_.step(u_applied_.data(), nullptr);
   fresh_ = false;
+  advanced_ = true;
+}
+
+void Controller::on_sensor(const double* y, const bool* valid) noexcept {
+  advance_model();
+  advanced_ = false;
   for (int p = 0; p < n_pools_; ++p) {
     const std::size_t i = idx(p);
     if (valid != nullptr && !valid[p]) continue;  // hold: nothing bad enters the observer

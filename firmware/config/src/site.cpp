@@ -89,7 +89,10 @@ control::PlantModel load_site(const std::string& path) {
     const std::string w = fmt::format("pools[{}]", p);
     if (!pools.get(p)->is_table()) r.fail(w, "must be a table");
     const toml::table& t = *pools.get(p)->as_table();
-    r.allowed(t, {"name", "level_op_m", "sensor_min_m", "sensor_max_m", "elements", "offtake"}, w);
+    r.allowed(t,
+              {"name", "level_op_m", "sensor_min_m", "sensor_max_m", "sensor_noise_std_m", "sensor_quantum_m",
+               "elements", "offtake"},
+              w);
     control::Pool& pl = m.pools[p];
     pl.name = r.string_or(t, "name", w, fmt::format("pool-{}", p + 1));
     pl.level_op_m = r.number(t, "level_op_m", w);
@@ -101,6 +104,18 @@ control::PlantModel load_site(const std::string& path) {
     if (pl.level_op_m <= pl.sensor_min_m || pl.level_op_m >= pl.sensor_max_m)
       r.fail(join_key(w, "level_op_m"), fmt::format("must lie inside the sensor range ({}, {}), got {}",
                                                     pl.sensor_min_m, pl.sensor_max_m, pl.level_op_m));
+    // The declared sensor: noise and quantum size the supervision allowances (docs/SAFETY.md).
+    pl.sensor_noise_std_m = r.number_or(t, "sensor_noise_std_m", w, 0.0);
+    pl.sensor_quantum_m = r.number_or(t, "sensor_quantum_m", w, 0.0);
+    const double span = pl.sensor_max_m - pl.sensor_min_m;
+    if (pl.sensor_noise_std_m < 0.0 || pl.sensor_noise_std_m > 0.05 * span)
+      r.fail(join_key(w, "sensor_noise_std_m"),
+             fmt::format("must be in [0, {}] m (5 % of the sensor range), got {}", 0.05 * span,
+                         pl.sensor_noise_std_m));
+    if (pl.sensor_quantum_m < 0.0 || pl.sensor_quantum_m > 0.05 * span)
+      r.fail(join_key(w, "sensor_quantum_m"),
+             fmt::format("must be in [0, {}] m (5 % of the sensor range), got {}", 0.05 * span,
+                         pl.sensor_quantum_m));
     const toml::array& els = r.array(t, "elements", w);
     if (els.empty() || els.size() > us(kMaxElementsPerPool))
       r.fail(join_key(w, "elements"),

@@ -35,12 +35,13 @@ const char* command_error_name(CommandError e) noexcept {
       return "ramp faster than the configured maximum";
     case CommandError::kQueueFull:
       return "command queue full";
+    case CommandError::kStillLatched:
+      return "still latched: the cause is still there";
   }
   return "?";
 }
 
-bool ControlLoop::init(const control::PlantModel& site, const control::Gains& gains, hal::Hal& hal,
-                       control::Law law, std::string* err) {
+LoopConfig config_for_law(control::Law law) {
   LoopConfig c;
   if (law == control::Law::kPi) {
     c.initial_mode = Mode::kPi;
@@ -49,7 +50,12 @@ bool ControlLoop::init(const control::PlantModel& site, const control::Gains& ga
   } else {
     c.auto_law = law;
   }
-  return init(site, gains, hal, c, err);
+  return c;
+}
+
+bool ControlLoop::init(const control::PlantModel& site, const control::Gains& gains, hal::Hal& hal,
+                       control::Law law, std::string* err) {
+  return init(site, gains, hal, config_for_law(law), err);
 }
 
 bool ControlLoop::init(const control::PlantModel& site, const control::Gains& gains, hal::Hal& hal,
@@ -68,7 +74,9 @@ bool ControlLoop::init(const control::PlantModel& site, const control::Gains& ga
   n_gates_ = site.n_gates;
   m_ = ctl_.sensor_ticks_per_control();
   dt_s_ = gains.sensor_period_s;
-  sup_.init(site, cfg.supervision);
+  // Whatever the configuration says, no allowance is below what the site's declared sensors need.
+  fit_to_sensors(&cfg_.supervision, site, nullptr);
+  sup_.init(site, cfg_.supervision);
   snap_ = Snapshot{};
   snap_.n_pools = n_pools_;
   snap_.n_gates = n_gates_;
@@ -109,7 +117,6 @@ bool ControlLoop::start(std::int64_t now_ns, std::string* err) {
       return false;
     }
     u_dev_[idx(g)] = gs.opening_m - site_->gates[idx(g)].opening_op_m;
-    last_pos_[idx(g)] = gs.opening_m;
     snap_.gates[idx(g)].manual_m = gs.opening_m;
     snap_.gates[idx(g)].command_m = gs.opening_m;
     snap_.gates[idx(g)].position_m = gs.opening_m;
@@ -245,6 +252,19 @@ void ControlLoop::apply(const Command& c) noexcept {
       if (snap_.box_faults != 0) emit(EventKind::kFaultCleared, -1, snap_.box_faults);
       snap_.box_faults = 0;
       snap_.timing.consecutive_overruns = 0;
+      // Never "ok" while something stays latched: bit p for a pool, bit 8 + g for a gate.
+      std::uint32_t still = 0;
+      for (int p = 0; p < n_pools_; ++p)
+        if (sup_.level(p).latched != 0) still |= 1U << p;
+      for (int g = 0; g < n_gates_; ++g)
+        if (sup_.gate(g).latched != 0) still |= 1U << (8 + g);
+      if (still != 0) {
+        snap_.last_command_result = CommandError::kStillLatched;
+        snap_.recent_results[(snap_.recent_head - 1) % kRecentCommandResults] =
+            CommandResult{c.id, CommandError::kStillLatched, still};
+        emit(EventKind::kCommandRefused, -1, static_cast<std::uint32_t>(CommandError::kStillLatched),
+             static_cast<double>(still));
+      }
       break;
     }
   }
@@ -301,15 +321,12 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
     sup_.check_gate(g, in_.gates[i], out_.gates[i].target_m, out_.gates[i].enable && snap_.tick > 0, now_ns_);
     if (std::isfinite(in_.gates[i].opening_m)) snap_.gates[i].position_m = in_.gates[i].opening_m;
   }
+  // The internal model first advances over the period that just ended, so the stuck check judges
+  // each level against what the model expects now (the observers only see the samples after).
+  ctl_.advance_model();
   for (int p = 0; p < n_pools_; ++p) {
     const std::size_t i = idx(p);
-    double travel = 0.0;
-    for (int e = 0; e < site_->pools[i].n_elements; ++e) {
-      const int g = site_->pools[i].elements[idx(e)].gate;
-      if (std::isfinite(in_.gates[idx(g)].opening_m))
-        travel += std::abs(in_.gates[idx(g)].opening_m - last_pos_[idx(g)]);
-    }
-    valid_[i] = sup_.check_level(p, in_.levels[i], now_ns_, travel);
+    valid_[i] = sup_.check_level(p, in_.levels[i], now_ns_, LevelExpectation{ctl_.model_level(p), true});
     const LevelState& ls = sup_.level(p);
     if (valid_[i])
       y_dev_[i] = ls.value_m - site_->pools[i].level_op_m;
@@ -320,6 +337,8 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
     ps.level_m = ls.value_m;
     ps.quality = ls.quality;
     ps.faults = ls.latched;
+    ps.active = ls.active;
+    ps.cause_gone = ls.cause_gone;
     ps.acked = ls.acked;
     ps.age_s = ls.age_s;
     if (const std::uint16_t nf = sup_.take_new_level_faults(p))
@@ -332,7 +351,6 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
     }
   }
   for (int g = 0; g < n_gates_; ++g) {
-    if (std::isfinite(in_.gates[idx(g)].opening_m)) last_pos_[idx(g)] = in_.gates[idx(g)].opening_m;
     if (const std::uint16_t nf = sup_.take_new_gate_faults(g))
       emit(EventKind::kFaultLatched, 100 + g, nf, in_.gates[idx(g)].opening_m);
   }

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 
 namespace acequia::loop {
 
@@ -51,6 +52,30 @@ std::int64_t measured_at(const hal::GateSample& s, std::int64_t now_ns) {
 }
 }  // namespace
 
+LevelAllowances required_allowances(const SensorSpec& s) noexcept {
+  const double sigma = std::max(0.0, s.noise_std_m), q = std::max(0.0, s.quantum_m);
+  return LevelAllowances{5.0 * std::sqrt(2.0) * sigma + q, 2.0 * q + 3.0 * sigma};
+}
+
+SensorSpec declared_sensor(const control::Pool& pool, const SensorSpec* actual) noexcept {
+  SensorSpec s{pool.sensor_noise_std_m, pool.sensor_quantum_m};
+  if (actual != nullptr) {
+    s.noise_std_m = std::max(s.noise_std_m, actual->noise_std_m);
+    s.quantum_m = std::max(s.quantum_m, actual->quantum_m);
+  }
+  return s;
+}
+
+void fit_to_sensors(SupervisorConfig* cfg, const control::PlantModel& site, const SensorSpec* actual) noexcept {
+  for (int p = 0; p < site.n_pools; ++p) {
+    const auto i = static_cast<std::size_t>(p);
+    const LevelAllowances need = required_allowances(declared_sensor(site.pools[i], actual));
+    LevelSupervision& l = cfg->levels[i];
+    l.noise_m = std::max(l.noise_m, need.noise_m);
+    l.stuck_change_m = std::max(l.stuck_change_m, need.stuck_change_m);
+  }
+}
+
 void Supervisor::init(const control::PlantModel& site, const SupervisorConfig& cfg) noexcept {
   site_ = &site;
   cfg_ = cfg;
@@ -65,7 +90,8 @@ void Supervisor::start(const hal::InputFrame& in, std::int64_t now_ns) noexcept 
     s.value_m = in.levels[idx(p)].level_m;
     t.counter = in.levels[idx(p)].counter;
     t.fresh_ns = t.good_ns = t.stuck_since_ns = now_ns;
-    t.stuck_ref_m = s.value_m;
+    // No reference yet: the first judged sample sets it (with the model's level then).
+    t.stuck_ref_m = std::numeric_limits<double>::quiet_NaN();
   }
   for (int g = 0; g < site_->n_gates; ++g) {
     gs_[idx(g)] = GateState{};
@@ -78,7 +104,7 @@ void Supervisor::start(const hal::InputFrame& in, std::int64_t now_ns) noexcept 
 }
 
 bool Supervisor::check_level(int p, const hal::LevelSample& smp, std::int64_t now_ns,
-                             double gate_travel_m) noexcept {
+                             const LevelExpectation& ex) noexcept {
   LevelState& s = lv_[idx(p)];
   LevelTrack& t = lt_[idx(p)];
   const LevelSupervision& c = cfg_.levels[idx(p)];
@@ -100,27 +126,46 @@ bool Supervisor::check_level(int p, const hal::LevelSample& smp, std::int64_t no
   const double v = smp.level_m;
   if (!fresh) {
     reject = s.active;  // nothing new to judge: not usable, but not a rejection of its own
+  } else if (std::isfinite(v) && (v < pool.sensor_min_m || v > pool.sensor_max_m)) {
+    // A value beyond the sensor's range is out of range, whatever else the device says about it
+    // (a sensor sets its status bits on exactly that).
+    reject = kLvlRange;
   } else if (smp.quality == hal::Quality::kBad) {
     reject = kLvlQuality;
   } else if (!std::isfinite(v)) {
     reject = kLvlNan;
-  } else if (v < pool.sensor_min_m || v > pool.sensor_max_m) {
-    reject = kLvlRange;
   } else if (std::abs(v - s.value_m) > c.max_rate_m_s * sec(now_ns - t.good_ns) + c.noise_m) {
     reject = kLvlRate;
   }
-  t.travel_m += gate_travel_m;
+  s.active |= reject;
   bool usable = false;
   if (fresh && reject == 0) {
-    // Stuck: exactly the same reading for a long time while the gates that act on it travelled.
-    if (v != t.stuck_ref_m) {
+    // Stuck: an identical reading while the canal should have moved. What it should have done is
+    // the internal model's change since the reading froze (it knows the dead times and gains and
+    // is driven by the applied openings) plus the residual's trend measured before the freeze (an
+    // unmeasured offtake the controller compensates makes the model drift while the level stays).
+    // The trend is known to within about stuck_change_m over its window, so the expected change
+    // must beat stuck_change_m (1 + elapsed / window). Gate travel alone is no evidence: after a
+    // long rest the gates move for a whole dead time before any level can.
+    const double residual = v - ex.model_m;
+    if (v != t.stuck_ref_m || !ex.known) {
       t.stuck_ref_m = v;
       t.stuck_since_ns = now_ns;
-      t.travel_m = 0.0;
-    } else if (sec(now_ns - t.stuck_since_ns) > c.stuck_s && t.travel_m > c.stuck_gate_travel_m) {
-      s.active |= kLvlStuck;
+      t.model_ref_m = ex.model_m;
+      t.trend_ref_m_s = t.trend_m_s(residual, now_ns, c.stuck_trend_window_s);
+      t.stuck_confirmed = false;
+    } else if (!t.stuck_confirmed) {
+      const double elapsed = sec(now_ns - t.stuck_since_ns);
+      const double expected = (ex.model_m - t.model_ref_m) + t.trend_ref_m_s * elapsed;
+      const double need = c.stuck_change_m * (1.0 + elapsed / c.stuck_trend_window_s);
+      if (elapsed > c.stuck_s && std::abs(expected) > need) t.stuck_confirmed = true;
     }
-    if ((s.active & kLvlStuck) == 0) {
+    if (t.stuck_confirmed) {
+      s.active |= kLvlStuck;
+    } else {
+      if (t.res_n == 0 || sec(now_ns - t.res_ns[idx((t.res_head + kTrendSamples - 1) % kTrendSamples)]) >=
+                              kTrendSampleS - 1e-6)
+        t.push_residual(residual, now_ns);
       s.value_m = v;
       t.good_ns = now_ns;
       usable = true;
@@ -130,12 +175,30 @@ bool Supervisor::check_level(int p, const hal::LevelSample& smp, std::int64_t no
   t.bad_ticks = usable ? 0 : t.bad_ticks + 1;
   if (usable) t.reject_bits = 0;
   s.age_s = sec(now_ns - t.good_ns);
+  s.cause_gone = usable;
   // Latch: stale and stuck at once, rejected samples after bad_after_s (and min_ticks) in a row.
   s.latched |= s.active & (kLvlStale | kLvlStuck);
   if (!usable && s.age_s > c.bad_after_s && t.bad_ticks >= min_ticks)
     s.latched |= static_cast<std::uint16_t>(t.reject_bits & ~kLvlStale);
   s.quality = s.latched != 0 ? hal::Quality::kBad : (usable ? hal::Quality::kGood : hal::Quality::kUncertain);
   return usable && s.latched == 0;
+}
+
+void Supervisor::LevelTrack::push_residual(double r, std::int64_t at_ns) noexcept {
+  res_m[idx(res_head)] = r;
+  res_ns[idx(res_head)] = at_ns;
+  res_head = (res_head + 1) % kTrendSamples;
+  res_n = std::min(res_n + 1, kTrendSamples);
+}
+
+double Supervisor::LevelTrack::trend_m_s(double r_now, std::int64_t now_ns, double window_s) const noexcept {
+  // The oldest stored residual within the window; a trend needs at least a minute of history.
+  for (int k = res_n; k > 0; --k) {
+    const std::size_t i = idx((res_head + kTrendSamples - k) % kTrendSamples);
+    const double span = sec(now_ns - res_ns[i]);
+    if (span <= window_s + 1e-6) return span >= 60.0 ? (r_now - res_m[i]) / span : 0.0;
+  }
+  return 0.0;
 }
 
 void Supervisor::check_gate(int g, const hal::GateSample& smp, double target_m, bool enabled,
@@ -211,17 +274,19 @@ std::uint32_t Supervisor::rearm(const hal::InputFrame& in, std::int64_t now_ns) 
     const hal::LevelSample& smp = in.levels[idx(p)];
     const control::Pool& pool = site_->pools[idx(p)];
     if (s.latched == 0) continue;
-    // Only a present, plausible, fresh reading re-arms a sensor; it becomes the new reference.
-    const bool ok = smp.quality != hal::Quality::kBad && std::isfinite(smp.level_m) &&
-                    smp.level_m >= pool.sensor_min_m && smp.level_m <= pool.sensor_max_m &&
-                    (s.active & (kLvlStale | kLvlStuck)) == 0;
+    // Only a reading that passed every check on its tick (the cause is gone: what status shows)
+    // and is still present and plausible re-arms a sensor; it becomes the new reference.
+    const bool ok = s.cause_gone && smp.quality != hal::Quality::kBad && std::isfinite(smp.level_m) &&
+                    smp.level_m >= pool.sensor_min_m && smp.level_m <= pool.sensor_max_m;
     if (!ok) continue;
     s = LevelState{};
     s.value_m = smp.level_m;
+    s.cause_gone = true;
     t.counter = smp.counter;
     t.fresh_ns = t.good_ns = t.stuck_since_ns = now_ns;
-    t.stuck_ref_m = smp.level_m;
-    t.travel_m = 0.0;
+    t.stuck_ref_m = std::numeric_limits<double>::quiet_NaN();
+    t.stuck_confirmed = false;
+    t.clear_trend();
     t.reject_bits = 0;
     t.stale_ticks = t.bad_ticks = 0;
     t.reported = 0;

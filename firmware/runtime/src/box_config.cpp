@@ -168,12 +168,19 @@ const P kSupervision[] = {
     ACQ_LEVEL("level_max_rate_m_s", max_rate_m_s, "m/s",
               "a level changing faster than this (plus the noise "
               "allowance) is rejected as a spike"),
-    ACQ_LEVEL("level_noise_m", noise_m, "m", "allowance for measurement noise in the rate check"),
+    ACQ_LEVEL("level_noise_m", noise_m, "m",
+              "allowance for measurement noise in the rate check; raised to what each pool's declared "
+              "sensor needs (5 sqrt(2) sigma + quantum), refused if set below it"),
     ACQ_LEVEL("level_bad_after_s", bad_after_s, "s", "rejected this long in a row: a latched level fault"),
     ACQ_LEVEL("level_stale_s", stale_s, "s", "no new measurement this long: a latched stale fault"),
-    ACQ_LEVEL("level_stuck_s", stuck_s, "s", "a level unchanged this long ..."),
-    ACQ_LEVEL("stuck_gate_travel_m", stuck_gate_travel_m, "m",
-              "... while its gates travelled this far: a latched stuck-sensor fault"),
+    ACQ_LEVEL("level_stuck_s", stuck_s, "s", "an identical reading this long ..."),
+    ACQ_LEVEL("level_stuck_change_m", stuck_change_m, "m",
+              "... while the controller's model expected the level to move this far: a latched stuck-sensor "
+              "fault; raised to what each pool's declared sensor needs (2 quantum + 3 sigma), refused if set "
+              "below it"),
+    ACQ_LEVEL("level_stuck_trend_window_s", stuck_trend_window_s, "s",
+              "the residual's trend is measured over this window; the expected change must also beat "
+              "level_stuck_change_m x elapsed / window"),
     ACQ_GATE("gate_stall_s", stall_s, "s", "a gate commanded away but not moving this long: stall"),
     ACQ_GATE("gate_stall_tol_m", stall_tol_m, "m", "travel below this counts as not moving"),
     ACQ_GATE("gate_uncommanded_m", uncommanded_m, "m",
@@ -491,6 +498,30 @@ Loaded load_box(const std::string& path) {
              fmt::format("must be > 1 (a gate at its rated speed would trip), got {}", gs.overspeed_factor));
     for (int p = 1; p < control::kMaxPools; ++p) c.loop.supervision.levels[us(p)] = ls;
     for (int g = 1; g < control::kMaxGates; ++g) c.loop.supervision.gates[us(g)] = gs;
+    // The allowances follow each pool's declared sensor (the site's, or the simulated one's when it is
+    // noisier): a value set here below what that sensor needs would latch faults on a healthy sensor.
+    loop::SensorSpec simulated{};
+    if (L.scenario) simulated = {L.scenario->sim.noise_std_m, L.scenario->sim.quantum_m};
+    const loop::SensorSpec* actual = L.scenario ? &simulated : nullptr;
+    const toml::table* sup = opt(r, root, "supervision");
+    for (int p = 0; p < L.site.n_pools; ++p) {
+      const loop::SensorSpec sensor = loop::declared_sensor(L.site.pools[us(p)], actual);
+      const loop::LevelAllowances need = loop::required_allowances(sensor);
+      const std::string who = fmt::format(
+          "pool {}'s sensor (noise {} m, quantum {} m{})", p + 1, sensor.noise_std_m, sensor.quantum_m,
+          L.scenario ? ", the larger of the site's and the scenario's" : ", declared in the site");
+      if (sup != nullptr && sup->contains("level_noise_m") && ls.noise_m < need.noise_m)
+        r.fail("supervision.level_noise_m",
+               fmt::format("is {} m, below the {:.4g} m that {} needs: a healthy sensor's readings would be "
+                           "rejected as spikes",
+                           ls.noise_m, need.noise_m, who));
+      if (sup != nullptr && sup->contains("level_stuck_change_m") && ls.stuck_change_m < need.stuck_change_m)
+        r.fail("supervision.level_stuck_change_m",
+               fmt::format("is {} m, below the {:.4g} m that {} needs: a healthy quantised sensor would "
+                           "latch as stuck",
+                           ls.stuck_change_m, need.stuck_change_m, who));
+    }
+    loop::fit_to_sensors(&c.loop.supervision, L.site, actual);
   }
 
   if (const toml::array* gates = r.opt_array(root, "gates", "")) {

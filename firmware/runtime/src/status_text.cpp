@@ -57,13 +57,22 @@ std::string format_status(const loop::Snapshot& s, const control::PlantModel& si
                    1e6 * s.timing.max_phase_s[2], 1e6 * s.timing.max_phase_s[3]);
   for (int p = 0; p < s.n_pools; ++p) {
     const auto& ps = s.pools[us(p)];
+    // A latched fault says whether its cause is still there: the supervisor judges every sample
+    // while the fault is latched, and a re-arm clears exactly when the last sample passed.
+    std::string hint;
+    if (ps.faults != 0) {
+      if (ps.cause_gone)
+        hint = " (cause gone: re-arm to clear)";
+      else if (ps.active != 0)
+        hint = " (active: " + level_faults_text(ps.active) + ")";
+      else
+        hint = " (active: no fresh sample yet)";
+    }
     o += fmt::format(
         "pool {} ({}): level {:.4f} m setpoint {:.4f} m (target {:.4f}) quality {} age {:.1f} s faults "
-        "{}{}\n",
+        "{}{}{}\n",
         p + 1, site.pools[us(p)].name, ps.level_m, ps.setpoint_m, ps.target_m, quality_name(ps.quality),
-        ps.age_s, level_faults_text(ps.faults),
-        ps.faults == 0 ? "" : (ps.valid ? " (cause gone: re-arm to clear)" : " (active)"),
-        ps.acked ? " (acknowledged)" : "");
+        ps.age_s, level_faults_text(ps.faults), hint, ps.acked ? " (acknowledged)" : "");
   }
   for (int g = 0; g < s.n_gates; ++g) {
     const auto& gs = s.gates[us(g)];

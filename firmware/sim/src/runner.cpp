@@ -29,7 +29,11 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   std::unique_ptr<sim_hal::SimCanal> sim = sim_hal::make_sim_canal(site, spec, sc.sim, sc.plant_events, &err);
   if (!sim) throw config::ConfigError(sc.path + ": " + err);
   auto lp = std::make_unique<ControlLoop>();
-  if (!lp->init(site, gains, *sim, law, &err)) throw config::ConfigError(sc.path + ": " + err);
+  // The supervision allowances follow the simulated sensors (when noisier than the site declares).
+  loop::LoopConfig cfg = loop::config_for_law(law);
+  const loop::SensorSpec simulated{sc.sim.noise_std_m, sc.sim.quantum_m};
+  loop::fit_to_sensors(&cfg.supervision, site, &simulated);
+  if (!lp->init(site, gains, *sim, cfg, &err)) throw config::ConfigError(sc.path + ": " + err);
   if (!lp->start(&err)) throw config::ConfigError(sc.path + ": " + err);
 
   const double h = sim->step_s();

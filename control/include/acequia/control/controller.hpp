@@ -68,6 +68,10 @@ class Controller {
     if (std::isfinite(rate)) psi_f_[idx(p)] = rate;
   }
 
+  // RT-safe. Advance the internal model over the sensor period that just ended (openings held), so
+  // that model_level() is the model's level now. Once per tick; on_sensor() calls it if nobody did.
+  void advance_model() noexcept;
+
   // RT-safe. One sensor tick. valid[p] == false: that pool's observer holds (a bad value never
   // enters it) and the residual keeps its last good value.
   void on_sensor(const double* y, const bool* valid) noexcept;
@@ -111,7 +115,8 @@ class Controller {
   std::array<double, kMaxPools> pi_e_prev_{};
   std::array<bool, kMaxPools> pi_active_{};
   bool started_ = false;
-  bool fresh_ = false;  // no sensor tick since reset(): the model must not advance yet
+  bool fresh_ = false;     // no sensor tick since reset(): the model must not advance yet
+  bool advanced_ = false;  // the model has advanced for this tick (advance_model())
 };
 
 }  // namespace acequia::control

@@ -26,6 +26,11 @@ struct Pool {
   double level_op_m = 0.0;    // operating level (absolute)
   double sensor_min_m = 0.0;  // valid sensor range (absolute)
   double sensor_max_m = 0.0;
+  // The installed sensor as declared by the site (not part of the dynamics, not in the model hash):
+  // white noise standard deviation and the reading's quantum, 0 when not declared. The supervision
+  // allowances are sized from these (loop::required_allowances).
+  double sensor_noise_std_m = 0.0;
+  double sensor_quantum_m = 0.0;
 };
 
 struct Gate {

@@ -26,6 +26,7 @@ enum class CommandError : std::uint8_t {
   kOutOfRange,
   kRampTooFast,
   kQueueFull,
+  kStillLatched,  // re-arm: a fault's cause is still there (CommandResult::detail says which)
 };
 const char* command_error_name(CommandError e) noexcept;
 
@@ -39,6 +40,10 @@ struct LoopConfig {
   double max_ramp_m_s = 0.01;  // operators may not ask for faster ramps
   SupervisorConfig supervision{};
 };
+
+// What the convenience init(site, gains, hal, law) runs: AUTO on `law` (kPi: every gate in PI,
+// kHold: every gate held), default supervision.
+LoopConfig config_for_law(control::Law law);
 
 // The acceptance rules for an operator command on this site: the loop applies a command only if
 // these pass, and every front end (operator socket, SCADA) checks them before submitting, so a
@@ -55,8 +60,10 @@ struct PoolSnapshot {
   double age_s = 0.0;
   hal::Quality quality = hal::Quality::kGood;
   std::uint16_t faults = 0;  // latched
+  std::uint16_t active = 0;  // conditions present on the last sample (a latched fault's cause, or not)
+  bool cause_gone = false;   // the last sample passed every check: a re-arm clears the latched faults
   bool acked = false;
-  bool valid = false;  // the last sample was usable
+  bool valid = false;  // the last sample was usable (and no fault latched)
 };
 
 struct GateSnapshot {
@@ -195,7 +202,7 @@ class ControlLoop {
   hal::OutputFrame out_{};
   std::array<double, control::kMaxPools> y_dev_{}, w_dev_{}, ramp_{};
   std::array<bool, control::kMaxPools> valid_{};
-  std::array<double, control::kMaxGates> u_dev_{}, last_pos_{};
+  std::array<double, control::kMaxGates> u_dev_{};
   std::array<control::GateDirective, control::kMaxGates> dir_{};
   SpscRing<Command, 64> commands_;
   std::mutex submit_mu_;

@@ -14,7 +14,7 @@ namespace acequia::loop {
 inline constexpr std::uint16_t kLvlNan = 1U << 0;      // not finite
 inline constexpr std::uint16_t kLvlRange = 1U << 1;    // outside the sensor range
 inline constexpr std::uint16_t kLvlRate = 1U << 2;     // faster than water can move (spike)
-inline constexpr std::uint16_t kLvlStuck = 1U << 3;    // frozen while its gates moved
+inline constexpr std::uint16_t kLvlStuck = 1U << 3;    // frozen while the canal should have moved
 inline constexpr std::uint16_t kLvlStale = 1U << 4;    // no new measurement
 inline constexpr std::uint16_t kLvlQuality = 1U << 5;  // device reports bad
 // Gate faults (bits).
@@ -33,12 +33,41 @@ const char* gate_fault_name(std::uint16_t bit) noexcept;
 enum class FaultAction : std::uint8_t { kHoldStop, kPreset };
 
 struct LevelSupervision {
-  double max_rate_m_s = 0.002;        // faster changes are rejected (plus the noise allowance)
-  double noise_m = 0.005;             // allowance for measurement noise in the rate check
-  double bad_after_s = 5.0;           // rejected this long in a row: latched fault
-  double stale_s = 5.0;               // no new measurement this long: latched fault
-  double stuck_s = 120.0;             // unchanged this long ...
-  double stuck_gate_travel_m = 0.02;  // ... while its gates travelled this far: latched fault
+  double max_rate_m_s = 0.002;  // faster changes are rejected (plus the noise allowance)
+  double noise_m = 0.005;       // allowance for measurement noise in the rate check
+  double bad_after_s = 5.0;     // rejected this long in a row: latched fault
+  double stale_s = 5.0;         // no new measurement this long: latched fault
+  double stuck_s = 120.0;       // an identical reading this long ...
+  // ... while the controller's internal model expected the level to move this far (beyond the
+  // residual's trend, see check_level): latched stuck fault.
+  double stuck_change_m = 0.01;
+  // The residual's trend is measured over this window before the reading froze; the expected change
+  // must also exceed stuck_change_m x (elapsed / window), the trend's own uncertainty.
+  double stuck_trend_window_s = 600.0;
+};
+
+// A level sensor as declared (site file, or a simulation's scenario): white noise and quantum.
+struct SensorSpec {
+  double noise_std_m = 0.0;
+  double quantum_m = 0.0;
+};
+// The smallest allowances a sensor with this noise and quantum needs, derived in docs/SAFETY.md:
+// noise_m = 5 sqrt(2) sigma + q (the difference of two readings: two noises, two roundings), and
+// stuck_change_m = 2 q + 3 sigma (a healthy reading changes once the level has moved one quantum;
+// twice that covers a plant gain 30 % below the model's).
+struct LevelAllowances {
+  double noise_m = 0.0;
+  double stuck_change_m = 0.0;
+};
+LevelAllowances required_allowances(const SensorSpec& s) noexcept;
+// The larger of the site's declared sensor and `actual` (a simulation's sensors; nullptr: none).
+SensorSpec declared_sensor(const control::Pool& pool, const SensorSpec* actual) noexcept;
+
+// What the controller's internal model says about a pool at this tick (deviation coordinates; only
+// differences are used): its level, driven by the applied openings, with the site's dead times.
+struct LevelExpectation {
+  double model_m = 0.0;
+  bool known = false;  // false: no model (the stuck check cannot judge and never fires)
 };
 
 struct GateSupervision {
@@ -61,13 +90,19 @@ struct SupervisorConfig {
   int min_ticks_to_latch = 3;
 };
 
+// Raises every pool's allowances to at least what its sensor needs (never lowers one).
+void fit_to_sensors(SupervisorConfig* cfg, const control::PlantModel& site, const SensorSpec* actual) noexcept;
+
 struct LevelState {
   hal::Quality quality = hal::Quality::kGood;
   double value_m = 0.0;       // last usable value (absolute)
   double age_s = 0.0;         // since the last usable value
-  std::uint16_t active = 0;   // conditions seen this tick
+  std::uint16_t active = 0;   // conditions present on this tick (a fault's cause, latched or not)
   std::uint16_t latched = 0;  // latched faults
   bool acked = false;
+  // This tick's sample passed every check (latch aside): a latched fault's cause is gone and a
+  // re-arm would clear it.
+  bool cause_gone = false;
 };
 
 struct GateState {
@@ -83,8 +118,8 @@ class Supervisor {
   void start(const hal::InputFrame& in, std::int64_t now_ns) noexcept;
 
   // RT-safe. Judge one level sample; returns true when the value may be used this tick.
-  // gate_travel_m: how far the gates acting on this pool moved since the last tick.
-  bool check_level(int p, const hal::LevelSample& s, std::int64_t now_ns, double gate_travel_m) noexcept;
+  // ex: the internal model's level for this pool at this tick (the stuck check judges against it).
+  bool check_level(int p, const hal::LevelSample& s, std::int64_t now_ns, const LevelExpectation& ex) noexcept;
   // RT-safe. Judge one gate against what it was told (absolute target, enabled).
   void check_gate(int g, const hal::GateSample& s, double target_m, bool enabled,
                   std::int64_t now_ns) noexcept;
@@ -110,12 +145,24 @@ class Supervisor {
 
  private:
   static std::size_t idx(int i) noexcept { return static_cast<std::size_t>(i); }
+  // Residual history for the stuck check's trend: one sample per kTrendSampleS.
+  static constexpr int kTrendSamples = 64;
+  static constexpr double kTrendSampleS = 10.0;
   struct LevelTrack {
     std::uint32_t counter = 0;
     std::int64_t fresh_ns = 0, good_ns = 0, stuck_since_ns = 0;
-    double stuck_ref_m = 0.0, travel_m = 0.0;
+    double stuck_ref_m = 0.0;    // the reading that has not changed since stuck_since_ns
+    double model_ref_m = 0.0;    // the model's level then
+    double trend_ref_m_s = 0.0;  // the residual's trend then
+    bool stuck_confirmed = false;  // the stuck condition fired; only a changed reading clears it
     std::uint16_t reject_bits = 0, reported = 0;
     int stale_ticks = 0, bad_ticks = 0;  // ticks in a row without a new / a usable sample
+    std::array<double, kTrendSamples> res_m{};  // residual (reading - model) ring ...
+    std::array<std::int64_t, kTrendSamples> res_ns{};  // ... and when
+    int res_head = 0, res_n = 0;
+    void clear_trend() noexcept { res_head = res_n = 0; }
+    void push_residual(double r, std::int64_t at_ns) noexcept;
+    [[nodiscard]] double trend_m_s(double r_now, std::int64_t now_ns, double window_s) const noexcept;
   };
   struct GateTrack {
     double last_pos_m = 0.0, last_target_m = 0.0, min_err_m = 0.0, stall_ref_m = 0.0;

@@ -22,3 +22,9 @@ target_link_libraries(acequia_design PUBLIC acequia_control Eigen3::Eigen PRIVAT
 add_library(acequia_identify src/identify.cpp)
 target_include_directories(acequia_identify PUBLIC include)
 target_link_libraries(acequia_identify PUBLIC acequia_control Eigen3::Eigen PRIVATE fmt::fmt acequia_warnings)
+
+# The online constrained QP of the GPC problem: the offline baseline the constraint-aware law is
+# measured against (acequia-sim --limits qp, tests, bench). Allocates; never linked into the firmware.
+add_library(acequia_qp src/qp_baseline.cpp)
+target_include_directories(acequia_qp PUBLIC include)
+target_link_libraries(acequia_qp PUBLIC acequia_design acequia_control Eigen3::Eigen PRIVATE fmt::fmt acequia_warnings)

@@ -26,7 +26,7 @@ target_include_directories(acequia_scenario PUBLIC sim/include)
 target_link_libraries(acequia_scenario PUBLIC acequia_site acequia_sim_hal acequia_sim_plant PRIVATE fmt::fmt acequia_warnings)
 
 add_library(acequia_simrun sim/src/runner.cpp)
-target_link_libraries(acequia_simrun PUBLIC acequia_scenario acequia_loop PRIVATE fmt::fmt acequia_warnings)
+target_link_libraries(acequia_simrun PUBLIC acequia_scenario acequia_loop PRIVATE acequia_qp fmt::fmt acequia_warnings)
 
 add_executable(acequia-design apps/acequia_design.cpp)
 target_link_libraries(acequia-design PRIVATE acequia_design_files CLI11::CLI11 fmt::fmt acequia_warnings)

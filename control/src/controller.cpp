@@ -42,7 +42,16 @@ bool Controller::init(const PlantModel& model, const Gains& gains, std::string* 
     *err = fmt::format("gains map {} model elements, the site has {}", gains.n_elements, model_.n_elements());
     return false;
   }
+  const auto want = static_cast<std::size_t>((1 << model.n_gates) * model.n_gates * gains.n_rows);
+  if (gains.n_patterns != (1 << model.n_gates) || gains.k_pattern.size() != want || gains.k_total.size() != want ||
+      gains.g_first.rows() != gains.n_rows || gains.g_first.cols() != model.n_gates) {
+    *err = fmt::format("gains carry {} constraint patterns of {} values, {} gates need {} of {}", gains.n_patterns,
+                       gains.k_pattern.size(), model.n_gates, 1 << model.n_gates, want);
+    return false;
+  }
   g_ = &gains;
+  for (int r = 0; r < gains.n_rows; ++r)  // offset of each row in its pool's window
+    row_off_[idx(r)] = r > 0 && gains.row_pool[idx(r)] == gains.row_pool[idx(r - 1)] ? row_off_[idx(r - 1)] + 1 : 0;
   n_pools_ = model.n_pools;
   n_gates_ = model.n_gates;
   m_ = static_cast<int>(m);
@@ -50,6 +59,7 @@ bool Controller::init(const PlantModel& model, const Gains& gains, std::string* 
     const Gate& gate = model.gates[idx(g)];
     lim_[idx(g)] = GateLimitsDev{gate.min_opening_m - gate.opening_op_m,
                                  gate.max_opening_m - gate.opening_op_m, gate.max_rate_m_s * gains.ts_s};
+    rate_m_s_[idx(g)] = gate.max_rate_m_s;
     if (gains.history_len[idx(g)] > kMaxHistoryTs) {
       *err = fmt::format("gate {} history {} exceeds capacity {}", g + 1, gains.history_len[idx(g)],
                          kMaxHistoryTs);
@@ -66,6 +76,7 @@ void Controller::reset(const double* y, const double* u_applied) noexcept {
   // since ever. The measured levels then enter as the initial residual (bumpless start).
   for (int g = 0; g < n_gates_; ++g) {
     u_applied_[idx(g)] = u_applied[g];
+    u_motor_[idx(g)] = u_applied[g];
     u_hist_[idx(g)].fill(u_applied[g]);
   }
   model_.reset_at_rest(u_applied);
@@ -98,7 +109,28 @@ void Controller::reset_pool(int p, double y) noexcept {
 
 void Controller::advance_model() noexcept {
   if (advanced_) return;
-  if (started_ && !fresh_) model_.step(u_applied_.data(), nullptr);
+  if (started_ && !fresh_) {
+    // The gate motors travel to their targets at their rated speed: the model is fed each gate's
+    // mean opening over the period, p0 -> target at the rate, reached after t = |target - p0| / rate:
+    // mean = (t (p0 + target) / 2 + (h - t) target) / h (t >= h: p0 + rate h / 2 towards the target).
+    // Fed the target as a step instead, the residual would show every move's ramp as a transient.
+    std::array<double, kMaxGates> mean{};
+    const double h = g_->sensor_period_s;
+    for (int g = 0; g < n_gates_; ++g) {
+      const std::size_t i = idx(g);
+      const double p0 = u_motor_[i], d = u_applied_[i] - p0, rate = rate_m_s_[i];
+      const double t = rate > 0.0 ? std::abs(d) / rate : 0.0;
+      if (t >= h) {
+        const double step = std::copysign(rate * h, d);
+        mean[i] = p0 + 0.5 * step;
+        u_motor_[i] = p0 + step;
+      } else {
+        mean[i] = (t * (p0 + u_applied_[i]) / 2.0 + (h - t) * u_applied_[i]) / h;
+        u_motor_[i] = u_applied_[i];
+      }
+    }
+    model_.step(mean.data(), nullptr);
+  }
   fresh_ = false;
   advanced_ = true;
 }
@@ -119,7 +151,16 @@ void Controller::on_sensor(const double* y, const bool* valid) noexcept {
   }
 }
 
-void Controller::gpc_moves(const double* w, bool use_gpi, double* du) const noexcept {
+double Controller::limited(int g, double d) const noexcept {
+  const GateLimitsDev& L = lim_[idx(g)];
+  const double u = u_applied_[idx(g)];
+  if (!std::isfinite(d)) d = 0.0;  // cannot happen with finite gains; never move on garbage
+  d = std::clamp(d, -L.max_move_m, L.max_move_m);
+  return std::clamp(u + d, L.min_m, L.max_m) - u;
+}
+
+void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, const bool* fixed,
+                           double* du) noexcept {
   const Gains& G = *g_;
   // Controller state z(k): element states (equal at control instants to the sensor-rate model's),
   // then per gate u(k-1) .. u(k-L).
@@ -129,20 +170,96 @@ void Controller::gpc_moves(const double* w, bool use_gpi, double* du) const noex
   int n = G.n_groups;
   for (int g = 0; g < n_gates_; ++g)
     for (int l = 0; l < G.history_len[idx(g)]; ++l) z[idx(n++)] = u_hist_[idx(g)][idx(l)];
-  // e = w - f - dist, then du = k0 e.
+  // err = w - f - dist. The disturbance is the residual held over the horizon (plain GPC); with the
+  // observers, their estimate of it continued along the disturbance model: r_hat e^(-a t) plus
+  // psi_hat (1 - e^(-a t)) / a. The estimate r_hat, not the raw residual: the observer designed for
+  // the declared noise is what keeps sensor noise off the gates.
   std::array<double, kMaxRows> err{};
   for (int row = 0; row < G.n_rows; ++row) {
     double f = 0.0;
     for (int s = 0; s < G.n_states; ++s) f += G.phi(row, s) * z[idx(s)];
     const int p = G.row_pool[idx(row)];
     double dist = r_[idx(p)];
-    if (use_gpi) dist = r_[idx(p)] * G.row_decay[idx(row)] + psi_f_[idx(p)] * G.row_ramp[idx(row)];
+    if (use_gpi) dist = xo_[idx(p)](0) * G.row_decay[idx(row)] + psi_f_[idx(p)] * G.row_ramp[idx(row)];
     err[idx(row)] = w[p] - f - dist;
   }
-  for (int g = 0; g < n_gates_; ++g) {
-    double s = 0.0;
-    for (int row = 0; row < G.n_rows; ++row) s += G.k0(g, row) * err[idx(row)];
-    du[g] = s;
+  const int rows = G.n_rows;
+  if (limit_mode_ == LimitMode::kClip) {
+    for (int g = 0; g < n_gates_; ++g) {
+      if (!mine[g]) continue;
+      double s = 0.0;
+      for (int row = 0; row < rows; ++row) s += G.k0(g, row) * err[idx(row)];
+      du[g] = limited(g, s);
+    }
+    return;
+  }
+  if (limit_mode_ == LimitMode::kSolver && solver_ != nullptr) {
+    std::array<double, kMaxGates> out{};
+    const MoveProblem pb{err.data(), u_applied_.data(), lim_.data(), fixed, du, n_gates_, rows};
+    solver_->solve(pb, out.data());
+    for (int g = 0; g < n_gates_; ++g)
+      if (mine[g]) du[g] = limited(g, out[idx(g)]);
+    return;
+  }
+  // Constraint patterns. The gates this law does not drive move by their known first move and then
+  // hold: their effect on the prediction, g_first d, leaves the error, and their moves leave the
+  // problem (held-gate mask). The free gates get the gains of that pattern. A free gate whose move
+  // would leave its travel goes to its limit and is held there. One whose plan would take it past
+  // its travel within its control horizon is planned as what it will do: travel at its rate to that
+  // limit and stay (the QP's answer for a gate pushed hard against a limit), so the others plan
+  // around where it really gets to, not around a plan it cannot carry out. Either way it joins the
+  // mask with those known moves and the others are recomputed. The mask only grows: at most
+  // n_gates + 1 passes, each at most n_gates x n_rows, plus n_rows x control horizon per ramp.
+  unsigned mask = 0;
+  auto hold = [&](int g, double d) {
+    mask |= 1U << g;
+    if (d != 0.0)
+      for (int row = 0; row < rows; ++row) err[idx(row)] -= G.g_first(row, g) * d;
+  };
+  // The response of row r to gate g's move l periods ahead is the first move's, l samples earlier in
+  // the same pool's window (zero before the window: no gate reaches the pool sooner).
+  auto ramp = [&](int g, double target) {
+    mask |= 1U << g;
+    const GateLimitsDev& L = lim_[idx(g)];
+    double u = u_applied_[idx(g)];
+    for (int l = 0; l < G.control_horizon[idx(g)]; ++l) {
+      const double d = std::clamp(target - u, -L.max_move_m, L.max_move_m);
+      if (d == 0.0) break;
+      if (l == 0) du[g] = d;
+      u += d;
+      for (int row = 0; row < rows; ++row)
+        if (row_off_[idx(row)] >= l) err[idx(row)] -= G.g_first(row - l, g) * d;
+    }
+  };
+  for (int g = 0; g < n_gates_; ++g)
+    if (fixed[g]) hold(g, du[g]);
+  for (int pass = 0; pass <= n_gates_; ++pass) {
+    const std::ptrdiff_t base = static_cast<std::ptrdiff_t>(mask) * n_gates_ * rows;
+    bool grew = false;
+    for (int g = 0; g < n_gates_; ++g) {
+      if (!mine[g] || ((mask >> g) & 1U) != 0) continue;
+      const double* kf = G.k_pattern.data() + base + static_cast<std::ptrdiff_t>(g) * rows;
+      const double* kt = G.k_total.data() + base + static_cast<std::ptrdiff_t>(g) * rows;
+      double s = 0.0, total = 0.0;
+      for (int row = 0; row < rows; ++row) {
+        s += kf[row] * err[idx(row)];
+        total += kt[row] * err[idx(row)];
+      }
+      const double d = limited(g, s);
+      du[g] = d;
+      const GateLimitsDev& L = lim_[idx(g)];
+      const double u0 = u_applied_[idx(g)];
+      const double want = u0 + std::clamp(std::isfinite(s) ? s : 0.0, -L.max_move_m, L.max_move_m);
+      const double end = u0 + (std::isfinite(total) ? total : 0.0);
+      if (want > L.max_m || want < L.min_m) {
+        hold(g, d);
+        grew = true;
+      } else if (end > L.max_m || end < L.min_m) {
+        ramp(g, end > L.max_m ? L.max_m : L.min_m);
+        grew = true;
+      }
+    }
+    if (!grew) break;
   }
 }
 
@@ -176,17 +293,16 @@ void Controller::on_control(const double* w, const GateDirective* dir, double* u
     psi_acc_[i] = 0.0;
     psi_n_[i] = 0;
   }
-  bool want_gpi = false, want_gpc = false, want_pi = false;
+  bool want_pi = false;
+  std::array<bool, kMaxGates> gpi{}, gpc{}, fixed{};
   for (int g = 0; g < n_gates_; ++g) {
     const GateDirective& d = dir[g];
-    if (d.kind != GateDirective::Kind::kLaw) continue;
-    want_gpi = want_gpi || d.law == Law::kGpcGpi;
-    want_gpc = want_gpc || d.law == Law::kGpc;
-    want_pi = want_pi || d.law == Law::kPi;
+    const bool law = d.kind == GateDirective::Kind::kLaw;
+    gpi[idx(g)] = law && d.law == Law::kGpcGpi;
+    gpc[idx(g)] = law && d.law == Law::kGpc;
+    want_pi = want_pi || (law && d.law == Law::kPi);
   }
-  std::array<double, kMaxGates> du_gpi{}, du_gpc{}, du_pi{};
-  if (want_gpi) gpc_moves(w, true, du_gpi.data());
-  if (want_gpc) gpc_moves(w, false, du_gpc.data());
+  std::array<double, kMaxGates> du_pi{}, du{};
   if (want_pi) {
     // Bumpless entry into PI: no proportional kick from a stale previous error.
     for (int p = 0; p < n_pools_; ++p) {
@@ -200,38 +316,34 @@ void Controller::on_control(const double* w, const GateDirective* dir, double* u
     const int g = g_->pi_gate[idx(p)];
     pi_active_[idx(p)] = dir[g].kind == GateDirective::Kind::kLaw && dir[g].law == Law::kPi;
   }
+  // The gates no GPC drives first: their moves are known before the GPC plans around them.
   for (int g = 0; g < n_gates_; ++g) {
     const std::size_t i = idx(g);
-    const GateLimitsDev& L = lim_[i];
     const GateDirective& gd = dir[g];
-    double target = u_applied_[i];
+    if (gpi[i] || gpc[i]) continue;
+    double d = 0.0;
     if (gd.kind == GateDirective::Kind::kFollow) {
       // The gate is not ours to move (stopped, local): the model takes what it measures.
-      if (std::isfinite(gd.value_m)) target = gd.value_m;
-    } else {
-      double d = 0.0;
-      if (gd.kind == GateDirective::Kind::kTowards) {
-        d = std::isfinite(gd.value_m) ? gd.value_m - u_applied_[i] : 0.0;
-      } else {
-        switch (gd.law) {
-          case Law::kGpcGpi:
-            d = du_gpi[i];
-            break;
-          case Law::kGpc:
-            d = du_gpc[i];
-            break;
-          case Law::kPi:
-            d = du_pi[i];
-            break;
-          case Law::kHold:
-            d = 0.0;
-            break;
-        }
-      }
-      if (!std::isfinite(d)) d = 0.0;  // cannot happen with finite gains; never move on garbage
-      d = std::clamp(d, -L.max_move_m, L.max_move_m);
-      target = std::clamp(u_applied_[i] + d, L.min_m, L.max_m);
+      d = std::isfinite(gd.value_m) ? gd.value_m - u_applied_[i] : 0.0;
+    } else if (gd.kind == GateDirective::Kind::kTowards) {
+      d = limited(g, std::isfinite(gd.value_m) ? gd.value_m - u_applied_[i] : 0.0);
+    } else if (gd.law == Law::kPi) {
+      d = limited(g, du_pi[i]);
     }
+    du[i] = d;
+    fixed[i] = true;
+  }
+  // Each GPC variant plans around the fixed gates; the other variant's gates count as free in it.
+  bool any_gpi = false, any_gpc = false;
+  for (int g = 0; g < n_gates_; ++g) {
+    any_gpi = any_gpi || gpi[idx(g)];
+    any_gpc = any_gpc || gpc[idx(g)];
+  }
+  if (any_gpi) gpc_moves(w, true, gpi.data(), fixed.data(), du.data());
+  if (any_gpc) gpc_moves(w, false, gpc.data(), fixed.data(), du.data());
+  for (int g = 0; g < n_gates_; ++g) {
+    const std::size_t i = idx(g);
+    const double target = u_applied_[i] + du[i];
     u_applied_[i] = target;
     u[g] = target;
     // Shift the Ts-rate history: [0] becomes u(k) which is u(k-1) at the next control tick.
@@ -239,6 +351,27 @@ void Controller::on_control(const double* w, const GateDirective* dir, double* u
     for (int l = kMaxHistoryTs - 1; l > 0; --l) h[idx(l)] = h[idx(l - 1)];
     h[0] = target;
   }
+}
+
+const char* limit_mode_name(LimitMode m) noexcept {
+  switch (m) {
+    case LimitMode::kClip:
+      return "clip";
+    case LimitMode::kPatterns:
+      return "patterns";
+    case LimitMode::kSolver:
+      return "qp";
+  }
+  return "?";
+}
+
+bool parse_limit_mode(const std::string& s, LimitMode* m) noexcept {
+  for (auto x : {LimitMode::kClip, LimitMode::kPatterns, LimitMode::kSolver})
+    if (s == limit_mode_name(x)) {
+      *m = x;
+      return true;
+    }
+  return false;
 }
 
 bool parse_law(const std::string& s, Law* law) noexcept {

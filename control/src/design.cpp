@@ -341,6 +341,105 @@ void design_observer(double a, const std::array<double, 3>& poles, double h, Eig
   *phi = P;
 }
 
+const char* observer_kind_name(ObserverKind k) noexcept {
+  return k == ObserverKind::kNoise ? "noise" : "poles";
+}
+
+bool design_observer_for_noise(double a, const std::array<double, 3>& poles, double h, double r_var,
+                               double q_psi, Eigen::Matrix3d* phi, Eigen::Vector3d* l) {
+  design_observer(a, poles, h, phi, l);  // the transition, and the fastest gain allowed
+  if (!(r_var > 0.0) || !(q_psi > 0.0)) return false;
+  // [r, psi] with dr/dt = -a r + psi and psi a random walk, d psi/dt = w, E[w w] = q_psi delta(t).
+  // Its discrete noise: Q = q_psi int_0^h f(t) f(t)' dt, f(t) = [g1(t), 1]' the response of [r, psi]
+  // at h to a unit impulse on psi at h - t, g1(t) = (1 - e^-at) / a (t when a = 0). Simpson's rule.
+  const Eigen::Matrix2d F = phi->topLeftCorner<2, 2>();
+  auto g1 = [a](double t) { return a == 0.0 ? t : -std::expm1(-a * t) / a; };
+  Eigen::Matrix2d Q = Eigen::Matrix2d::Zero();
+  const int n = 400;
+  for (int k = 0; k <= n; ++k) {
+    const double t = h * k / n;
+    const double wgt = (k == 0 || k == n) ? 1.0 : (k % 2 == 1 ? 4.0 : 2.0);
+    const Eigen::Vector2d f(g1(t), 1.0);
+    Q += wgt * (f * f.transpose());
+  }
+  Q *= q_psi * h / (3.0 * n);
+  // Steady-state Riccati of the current estimator x = xp + K (y - xp_0), xp = F x: iterate
+  // Pp = F Pf F' + Q, K = Pp c / (c' Pp c + R), Pf = Pp - K c' Pp until it stops changing.
+  Eigen::Matrix2d Pf = Eigen::Matrix2d::Identity() * (r_var + 1.0);
+  Eigen::Vector2d K = Eigen::Vector2d::Zero();
+  for (int it = 0; it < 2000000; ++it) {
+    const Eigen::Matrix2d Pp = F * Pf * F.transpose() + Q;
+    const Eigen::Vector2d Kn = Pp.col(0) / (Pp(0, 0) + r_var);
+    const Eigen::Matrix2d Pn = Pp - Kn * Pp.row(0);
+    const bool done = (Kn - K).cwiseAbs().maxCoeff() <= 1e-15 * (1.0 + K.cwiseAbs().maxCoeff()) && it > 10;
+    K = Kn;
+    Pf = 0.5 * (Pn + Pn.transpose());
+    if (done) break;
+  }
+  // Error dynamics (I - K c') F: the Kalman gain is used only when it is slower than the poles.
+  Eigen::Matrix2d Ek = F - K * F.row(0);
+  const double zk = Eigen::EigenSolver<Eigen::Matrix2d>(Ek, false).eigenvalues().cwiseAbs().maxCoeff();
+  Eigen::Matrix3d Ep = *phi - (*l) * phi->row(0);
+  const double zp = Eigen::EigenSolver<Eigen::Matrix3d>(Ep, false).eigenvalues().cwiseAbs().maxCoeff();
+  if (zk <= zp) return false;
+  *l = Eigen::Vector3d(K(0), K(1), 0.0);  // psi1 stays 0: the observer is second order
+  return true;
+}
+
+std::array<double, 3> observer_rates(const Eigen::Matrix3d& phi, const Eigen::Vector3d& l, double h) {
+  const Eigen::Matrix3d E = phi - l * phi.row(0);
+  const Eigen::Vector3d z = Eigen::EigenSolver<Eigen::Matrix3d>(E, false).eigenvalues().cwiseAbs();
+  std::array<double, 3> r{};
+  for (int i = 0; i < 3; ++i) r[us(i)] = z(i) > 0.0 ? -std::log(z(i)) / h : 1e9;
+  std::sort(r.begin(), r.end());
+  return r;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Constraint patterns
+
+PatternGains pattern_gains(const GpcProblem& pr, int ng) {
+  const auto rows = static_cast<int>(pr.G.rows());
+  const auto moves = static_cast<int>(pr.G.cols());
+  const int n_pat = 1 << ng;
+  PatternGains out;
+  out.first.assign(us(n_pat * ng * rows), 0.0);
+  out.total.assign(us(n_pat * ng * rows), 0.0);
+  for (int mask = 0; mask < n_pat; ++mask) {
+    std::vector<int> cols;
+    for (int c = 0; c < moves; ++c)
+      if (((mask >> pr.move_gate[us(c)]) & 1) == 0) cols.push_back(c);
+    if (cols.empty()) continue;
+    // The same cost over the free gates' moves only: du_F = (G_F' Q G_F + R_F)^-1 G_F' Q (w - f).
+    Eigen::MatrixXd Gf(rows, static_cast<Eigen::Index>(cols.size()));
+    Eigen::VectorXd rf(static_cast<Eigen::Index>(cols.size()));
+    for (std::size_t k = 0; k < cols.size(); ++k) {
+      Gf.col(static_cast<Eigen::Index>(k)) = pr.G.col(cols[k]);
+      rf(static_cast<Eigen::Index>(k)) = pr.r(cols[k]);
+    }
+    const Eigen::MatrixXd GtQ = Gf.transpose() * pr.q.asDiagonal();
+    Eigen::MatrixXd H = GtQ * Gf;
+    H.diagonal() += rf;
+    const Eigen::MatrixXd K = H.llt().solve(GtQ);
+    for (std::size_t k = 0; k < cols.size(); ++k) {
+      const int g = pr.move_gate[us(cols[k])];
+      for (int row = 0; row < rows; ++row) {
+        const double v = K(static_cast<Eigen::Index>(k), row);
+        out.total[us((mask * ng + g) * rows + row)] += v;
+        if (pr.move_l[us(cols[k])] == 0) out.first[us((mask * ng + g) * rows + row)] = v;
+      }
+    }
+  }
+  return out;
+}
+
+Eigen::MatrixXd first_move_columns(const GpcProblem& pr, int ng) {
+  Eigen::MatrixXd out = Eigen::MatrixXd::Zero(pr.G.rows(), ng);
+  for (Eigen::Index c = 0; c < pr.G.cols(); ++c)
+    if (pr.move_l[us(static_cast<int>(c))] == 0) out.col(pr.move_gate[us(static_cast<int>(c))]) = pr.G.col(c);
+  return out;
+}
+
 // ---------------------------------------------------------------------------------------------
 
 std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, DesignReport* rep,
@@ -429,13 +528,34 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
     G.row_decay[us(r)] = std::exp(-a * t);
     G.row_ramp[us(r)] = a == 0.0 ? t : -std::expm1(-a * t) / a;
   }
+  G.obs_kind = static_cast<int>(s.obs_kind);
+  G.obs_rate_step_interval_s = s.obs_rate_step_interval_s;
   for (int p = 0; p < m.n_pools; ++p) {
-    G.obs_poles[us(p)] = s.obs_poles[us(p)];
-    G.residual_pole[us(p)] = s.residual_pole[us(p)];
-    design_observer(s.residual_pole[us(p)], s.obs_poles[us(p)], s.sensor_period_s, &G.obs_phi[us(p)],
-                    &G.obs_l[us(p)]);
+    const std::size_t i = us(p);
+    G.obs_poles[i] = s.obs_poles[i];
+    G.residual_pole[i] = s.residual_pole[i];
+    G.obs_noise_std_m[i] = s.obs_noise_std_m[i];
+    G.obs_rate_step_m_s[i] = s.obs_rate_step_m_s[i];
+    if (s.obs_kind == ObserverKind::kNoise) {
+      const double q_psi = s.obs_rate_step_m_s[i] * s.obs_rate_step_m_s[i] / s.obs_rate_step_interval_s;
+      rep->obs_kalman[i] =
+          design_observer_for_noise(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s,
+                                    s.obs_noise_std_m[i] * s.obs_noise_std_m[i], q_psi, &G.obs_phi[i], &G.obs_l[i]);
+    } else {
+      design_observer(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s, &G.obs_phi[i], &G.obs_l[i]);
+      rep->obs_kalman[i] = false;
+    }
+    rep->obs_rates[i] = observer_rates(G.obs_phi[i], G.obs_l[i], s.sensor_period_s);
   }
   G.estimate_lpf_tau_s = s.estimate_lpf_tau_s;
+  // Constraint patterns: one law per set of held gates (docs/ARCHITECTURE.md, "Limits").
+  G.n_patterns = 1 << m.n_gates;
+  PatternGains pg = pattern_gains(pr, m.n_gates);
+  G.k_pattern = std::move(pg.first);
+  G.k_total = std::move(pg.total);
+  for (int g = 0; g < m.n_gates; ++g)  // nothing held: exactly the unconstrained law
+    for (int r = 0; r < rows; ++r) G.k_pattern[us(g * rows + r)] = G.k0(g, r);
+  G.g_first = first_move_columns(pr, m.n_gates);
 
   // Report: nominal closed loop of the unconstrained law, u(k) = u(k-1) + K0 (w - Phi z).
   rep->warnings.clear();
@@ -451,6 +571,18 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
   else if (rep->spectral_radius > 0.995)
     rep->warnings.push_back(
         fmt::format("marginal: nominal closed-loop spectral radius {:.6f} > 0.995", rep->spectral_radius));
+  rep->pattern_radius.assign(us(G.n_patterns), 0.0);
+  for (int mask = 0; mask < G.n_patterns; ++mask) {
+    Eigen::MatrixXd Km(m.n_gates, rows);
+    for (int g = 0; g < m.n_gates; ++g)
+      for (int r = 0; r < rows; ++r) Km(g, r) = G.k_pattern[us((mask * m.n_gates + g) * rows + r)];
+    const Eigen::MatrixXd Am = tm.A + tm.B * (E - Km * pr.Phi);
+    rep->pattern_radius[us(mask)] =
+        Eigen::EigenSolver<Eigen::MatrixXd>(Am, false).eigenvalues().cwiseAbs().maxCoeff();
+    if (rep->pattern_radius[us(mask)] > 1.0 + 1e-9)
+      rep->warnings.push_back(fmt::format("UNSTABLE with held-gate pattern {:#x}: spectral radius {:.6f}", mask,
+                                          rep->pattern_radius[us(mask)]));
+  }
   rep->unit_step_moves = Eigen::MatrixXd::Zero(m.n_gates, m.n_pools);
   for (int p = 0; p < m.n_pools; ++p)
     for (int r = 0; r < rows; ++r)

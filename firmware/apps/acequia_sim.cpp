@@ -28,19 +28,25 @@ std::string fmt_or_empty(double v, bool show) {
   return fmt::format("{:.6g}", v);
 }
 
-void write_metrics(const std::string& path, const std::vector<sim::RunResult>& runs) {
+// One row per controller and pool. The wear columns (gate_travel_m_per_h: distance the gate moved
+// per hour of run; gate_reversals: its direction reversals) are those of `gate`, the gate that holds
+// the pool (the design's PI gate: gate k for pool k on PAC-UPC).
+void write_metrics(const std::string& path, const std::vector<sim::RunResult>& runs, const control::Gains& g) {
   std::ofstream f(path);
   f << "scenario,controller,pool,settling_2pct_s,settling_5pct_s,overshoot_pct,max_abs_dev_m,iae,itse,max_"
        "abs_du_m,"
-       "max_abs_u_m\n";
+       "max_abs_u_m,itae,rms_err_m,final_abs_dev_m,gate,gate_travel_m_per_h,gate_reversals,limits\n";
   for (const auto& r : runs)
     for (int p = 0; p < r.n_pools; ++p) {
       const auto& m = r.metrics[us(p)];
-      f << fmt::format("{},{},{},{},{},{},{},{:.6g},{:.6g},{:.6g},{:.6g}\n", r.scenario,
-                       control::law_name(r.law), p + 1, fmt_or_empty(m.settling_2pct_s, m.stepped),
+      const int gate = g.pi_gate[us(p)];
+      f << fmt::format("{},{},{},{},{},{},{},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{},{:.6g},{},{}\n",
+                       r.scenario, control::law_name(r.law), p + 1, fmt_or_empty(m.settling_2pct_s, m.stepped),
                        fmt_or_empty(m.settling_5pct_s, m.stepped), fmt_or_empty(m.overshoot_pct, m.stepped),
                        fmt_or_empty(m.max_abs_dev_m, !m.stepped), m.iae, m.itse, r.max_abs_du_m[us(p)],
-                       r.max_abs_u_m[us(p)]);
+                       r.max_abs_u_m[us(p)], m.itae, m.rms_m, r.final_abs_dev_m[us(p)], gate + 1,
+                       r.gate_travel_m_per_h[us(gate)], r.gate_reversals[us(gate)],
+                       control::limit_mode_name(r.limits));
     }
 }
 
@@ -166,6 +172,11 @@ int main(int argc, char** argv) {
                  "operating flow as a multiple of the nominal one (saint-venant plant; default: the "
                  "scenario's, else 1)");
   app.add_flag("--no-plot", no_plot, "skip plot.png");
+  std::string limits = "patterns";
+  app.add_option("--limits", limits,
+                 "how the GPC meets the gate limits: patterns (the constraint-aware law, default), clip (the old "
+                 "clip-then-saturate) or qp (the online constrained QP baseline, offline only)")
+      ->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 
   try {
@@ -202,17 +213,23 @@ int main(int argc, char** argv) {
     if (sc.gain_scale != 1.0 || sc.delay_scale != 1.0)
       fmt::print("  plant perturbed: gains x{}, delays x{} against the design model\n", sc.gain_scale,
                  sc.delay_scale);
+    sim::RunOptions opt;
+    opt.keep_trace = true;
+    if (!control::parse_limit_mode(limits, &opt.limits))
+      throw config::ConfigError(fmt::format("--limits: '{}' is not one of patterns, clip, qp", limits));
     std::vector<sim::RunResult> runs;
     for (auto l : laws) {
       fmt::print("  running {} over {:.0f} s of virtual time ...\n", control::law_name(l), sc.duration_s);
-      runs.push_back(sim::run_scenario(site, *gains, sc, l, true));
+      runs.push_back(sim::run_scenario(site, *gains, sc, l, opt));
+      if (runs.size() == 1)
+        for (const auto& w : runs.back().warnings) fmt::print("  WARNING: {}\n", w);
       if (runs.size() == 1 && sc.plant_kind != sim_hal::PlantKind::kLinear)
         fmt::print("  plant: {}\n", runs.back().plant);
       if (runs.back().plant_notices > 0)
         fmt::print("  plant notices: {} (latest: {})\n", runs.back().plant_notices, runs.back().last_notice);
     }
     write_trace((fs::path(out_dir) / "trace.csv").string(), runs);
-    write_metrics((fs::path(out_dir) / "metrics.csv").string(), runs);
+    write_metrics((fs::path(out_dir) / "metrics.csv").string(), runs, *gains);
     fmt::print("\n  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10} {:>10} {:>14}\n", "ctrl", "pool",
                "settle2% [s]", "settle5% [s]", "overshoot%", "max|dev| [m]", "max|du| m", "max|u| m",
                "end|dev| [mm]");

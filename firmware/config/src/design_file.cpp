@@ -78,7 +78,10 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
 
   const toml::table* obs_p = r.opt_table(root, "observer", "");
   const toml::table& obs = obs_p != nullptr ? *obs_p : kEmpty;
-  r.allowed(obs, {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s"}, "observer");
+  r.allowed(obs,
+            {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "design", "noise_std_m",
+             "rate_step_m_s", "rate_step_interval_s"},
+            "observer");
   const toml::array* poles_p = r.opt_array(obs, "poles_rad_s", "observer");
   if (poles_p == nullptr)
     for (int p = 0; p < np; ++p) s.obs_poles[us(p)] = {-0.8, -0.8, -0.8};
@@ -100,6 +103,32 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   if (obs.contains("residual_pole_rad_s")) {
     auto rp = per(obs, "residual_pole_rad_s", "observer", np, nonneg);
     for (int p = 0; p < np; ++p) s.residual_pole[us(p)] = rp[us(p)];
+  }
+  // design = "noise": the Kalman gain for the declared measurement noise (default: each pool's
+  // sensor as the site declares it, the quantum folded in as q^2/12) and an offtake model, no faster
+  // than the poles above.
+  const std::string kind = r.string_or(obs, "design", "observer", "poles");
+  if (kind == "noise")
+    s.obs_kind = control::ObserverKind::kNoise;
+  else if (kind != "poles")
+    r.fail("observer.design", fmt::format("must be \"poles\" or \"noise\", got '{}'", kind));
+  for (const char* k : {"noise_std_m", "rate_step_m_s", "rate_step_interval_s"})
+    if (s.obs_kind != control::ObserverKind::kNoise && obs.contains(k))
+      r.fail(join_key("observer", k), "applies to design = \"noise\" only");
+  if (s.obs_kind == control::ObserverKind::kNoise) {
+    auto noise = per(obs, "noise_std_m", "observer", np, nonneg, -1.0);
+    auto step = per(obs, "rate_step_m_s", "observer", np, positive, 1.6e-4);
+    for (int p = 0; p < np; ++p) {
+      const control::Pool& pl = site.pools[us(p)];
+      s.obs_noise_std_m[us(p)] =
+          noise[us(p)] >= 0.0 ? noise[us(p)]
+                              : std::sqrt(pl.sensor_noise_std_m * pl.sensor_noise_std_m +
+                                          pl.sensor_quantum_m * pl.sensor_quantum_m / 12.0);
+      s.obs_rate_step_m_s[us(p)] = step[us(p)];
+    }
+    s.obs_rate_step_interval_s = r.number_or(obs, "rate_step_interval_s", "observer", 3600.0);
+    if (!(s.obs_rate_step_interval_s > 0.0))
+      r.fail("observer.rate_step_interval_s", fmt::format("must be > 0, got {}", s.obs_rate_step_interval_s));
   }
   s.estimate_lpf_tau_s = r.number_or(obs, "estimate_lpf_tau_s", "observer", 60.0);
   if (s.estimate_lpf_tau_s < 0.0)

@@ -88,6 +88,10 @@ std::string gains_to_text(const control::Gains& g) {
   t += "]\n";
   t += fmt::format("residual_pole_rad_s = {}\n", arrd(g.residual_pole, g.n_pools));
   t += fmt::format("estimate_lpf_tau_s = {}\n", num(g.estimate_lpf_tau_s));
+  t += fmt::format("design = \"{}\"\n", g.obs_kind == 1 ? "noise" : "poles");
+  t += fmt::format("noise_std_m = {}\n", arrd(g.obs_noise_std_m, g.n_pools));
+  t += fmt::format("rate_step_m_s = {}\n", arrd(g.obs_rate_step_m_s, g.n_pools));
+  t += fmt::format("rate_step_interval_s = {}\n", num(g.obs_rate_step_interval_s));
   t += "phi = [\n";
   for (int p = 0; p < g.n_pools; ++p) t += mat(g.obs_phi[us(p)], 3, 3) + ",\n";
   t += "]\nl = [\n";
@@ -95,7 +99,36 @@ std::string gains_to_text(const control::Gains& g) {
     const auto& l = g.obs_l[us(p)];
     t += fmt::format("  [{}, {}, {}],\n", num(l(0)), num(l(1)), num(l(2)));
   }
-  t += "]\n\n[pi]\n";
+  t += "]\n\n[constraints]\n";
+  t += fmt::format("n_patterns = {}\n", g.n_patterns);
+  t += "# k_pattern[mask]: first-move gains (gates x rows) with the gates of the mask held (bit g: gate g + 1)\n";
+  t += "k_pattern = [\n";
+  for (int mk = 0; mk < g.n_patterns; ++mk) {
+    t += "[\n";
+    for (int gi = 0; gi < g.n_gates; ++gi) {
+      t += "  [";
+      for (int row = 0; row < g.n_rows; ++row)
+        t += (row ? ", " : "") + num(g.k_pattern[us((mk * g.n_gates + gi) * g.n_rows + row)]);
+      t += "],\n";
+    }
+    t += "],\n";
+  }
+  t += "]\n";
+  t += "# k_total[mask]: the sum of all planned moves (gates x rows), same masks\n";
+  t += "k_total = [\n";
+  for (int mk = 0; mk < g.n_patterns; ++mk) {
+    t += "[\n";
+    for (int gi = 0; gi < g.n_gates; ++gi) {
+      t += "  [";
+      for (int row = 0; row < g.n_rows; ++row)
+        t += (row ? ", " : "") + num(g.k_total[us((mk * g.n_gates + gi) * g.n_rows + row)]);
+      t += "],\n";
+    }
+    t += "],\n";
+  }
+  t += "]\n";
+  t += fmt::format("g_first = {}\n", mat(g.g_first, g.n_rows, g.n_gates));
+  t += "\n[pi]\n";
   std::array<int, control::kMaxPools> gate1{};
   for (int p = 0; p < g.n_pools; ++p) gate1[us(p)] = g.pi_gate[us(p)] + 1;
   t += fmt::format("gate = {}\nkp = {}\nti_s = {}\nitse = {}\n", arr(gate1, g.n_pools),
@@ -134,7 +167,7 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   const std::string body = text.substr(0, pos + 1);
   TomlReader r(path, text);
   const toml::table& root = r.root();
-  r.allowed(root, {"provenance", "dimensions", "gpc", "observer", "pi", "checksum"}, "");
+  r.allowed(root, {"provenance", "dimensions", "gpc", "observer", "constraints", "pi", "checksum"}, "");
   const toml::table& ck = r.table(root, "checksum", "");
   r.allowed(ck, {"sha256"}, "checksum");
   const std::string want = r.string(ck, "sha256", "checksum");
@@ -303,7 +336,23 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   matrix(gp, "phi", "gpc", g->n_rows, g->n_states, [&](int i, int j, double v) { g->phi(i, j) = v; });
 
   const toml::table& ob = r.table(root, "observer", "");
-  r.allowed(ob, {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "phi", "l"}, "observer");
+  r.allowed(ob,
+            {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "design", "noise_std_m", "rate_step_m_s",
+             "rate_step_interval_s", "phi", "l"},
+            "observer");
+  {
+    const std::string kind = r.string(ob, "design", "observer");
+    if (kind != "poles" && kind != "noise")
+      bad("observer.design", fmt::format("must be \"poles\" or \"noise\", got '{}'", kind));
+    g->obs_kind = kind == "noise" ? 1 : 0;
+    auto ns = nums(ob, "noise_std_m", "observer", g->n_pools);
+    auto rs = nums(ob, "rate_step_m_s", "observer", g->n_pools);
+    for (int p = 0; p < g->n_pools; ++p) {
+      g->obs_noise_std_m[us(p)] = ns[us(p)];
+      g->obs_rate_step_m_s[us(p)] = rs[us(p)];
+    }
+    g->obs_rate_step_interval_s = r.number(ob, "rate_step_interval_s", "observer");
+  }
   matrix(ob, "poles_rad_s", "observer", g->n_pools, 3,
          [&](int i, int j, double v) { g->obs_poles[us(i)][us(j)] = v; });
   auto rpole = nums(ob, "residual_pole_rad_s", "observer", g->n_pools);
@@ -328,6 +377,50 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
     }
   }
   matrix(ob, "l", "observer", g->n_pools, 3, [&](int i, int j, double v) { g->obs_l[us(i)](j) = v; });
+
+  // Constraint patterns: one first-move gain matrix per set of held gates. Every dimension and value is
+  // checked, and so is what the law relies on: a held gate's row is zero (it is never moved by its
+  // pattern) and pattern 0 (nothing held) is the unconstrained k0.
+  const toml::table& cs = r.table(root, "constraints", "");
+  r.allowed(cs, {"n_patterns", "k_pattern", "k_total", "g_first"}, "constraints");
+  g->n_patterns = static_cast<int>(r.integer(cs, "n_patterns", "constraints"));
+  if (g->n_patterns != (1 << g->n_gates))
+    bad("constraints.n_patterns",
+        fmt::format("is {}, {} gates need 2^{} = {}", g->n_patterns, g->n_gates, g->n_gates, 1 << g->n_gates));
+  auto patterns = [&](const char* key, std::vector<double>* out, bool first) {
+    const toml::array& a = r.array(cs, key, "constraints");
+    const std::string kk = join_key("constraints", key);
+    if (static_cast<int>(a.size()) != g->n_patterns)
+      bad(kk, fmt::format("must have {} matrices, got {}", g->n_patterns, a.size()));
+    out->assign(us(g->n_patterns * g->n_gates * g->n_rows), 0.0);
+    for (int mk = 0; mk < g->n_patterns; ++mk) {
+      const toml::node* m = a.get(us(mk));
+      const std::string k = fmt::format("{}[{}]", kk, mk);
+      if (!m->is_array() || static_cast<int>(m->as_array()->size()) != g->n_gates)
+        bad(k, fmt::format("must be a matrix of {} rows (one per gate)", g->n_gates));
+      for (int gi = 0; gi < g->n_gates; ++gi) {
+        const toml::node* row = m->as_array()->get(us(gi));
+        const std::string kr = fmt::format("{}[{}]", k, gi);
+        if (!row->is_array() || static_cast<int>(row->as_array()->size()) != g->n_rows)
+          bad(kr, fmt::format("must be a row of {} numbers", g->n_rows));
+        const bool held = ((mk >> gi) & 1) != 0;
+        for (int j = 0; j < g->n_rows; ++j) {
+          const double v = r.number_at(*row->as_array(), us(j), kr);
+          if (held && v != 0.0)
+            bad(kr, fmt::format("must be zero: gate {} is held in pattern {}, got {} in column {}", gi + 1, mk, v, j));
+          if (first && mk == 0 && v != g->k0(gi, j))
+            bad(kr, fmt::format("column {} is {}, but pattern 0 (nothing held) must equal gpc.k0 ({})", j, v,
+                                g->k0(gi, j)));
+          (*out)[us((mk * g->n_gates + gi) * g->n_rows + j)] = v;
+        }
+      }
+    }
+  };
+  patterns("k_pattern", &g->k_pattern, true);
+  patterns("k_total", &g->k_total, false);
+  g->g_first.resize(g->n_rows, g->n_gates);
+  matrix(cs, "g_first", "constraints", g->n_rows, g->n_gates,
+         [&](int i, int j, double v) { g->g_first(i, j) = v; });
 
   const toml::table& pi = r.table(root, "pi", "");
   r.allowed(pi, {"gate", "kp", "ti_s", "itse"}, "pi");

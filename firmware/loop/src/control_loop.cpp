@@ -66,6 +66,8 @@ bool ControlLoop::init(const control::PlantModel& site, const control::Gains& ga
     return false;
   }
   if (!ctl_.init(site, gains, err)) return false;
+  ctl_.set_limit_mode(cfg.limits);
+  ctl_.set_move_solver(cfg.move_solver);
   site_ = &site;
   gains_ = &gains;
   hal_ = &hal;

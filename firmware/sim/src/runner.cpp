@@ -6,6 +6,7 @@
 #include <cmath>
 
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/qp_baseline.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 #include "acequia/sim_hal/sim_factory.hpp"
@@ -21,6 +22,14 @@ std::size_t us(int i) {
 
 RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const Scenario& sc,
                        control::Law law, bool keep_trace) {
+  RunOptions o;
+  o.keep_trace = keep_trace;
+  return run_scenario(site, gains, sc, law, o);
+}
+
+RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const Scenario& sc,
+                       control::Law law, const RunOptions& opt) {
+  const bool keep_trace = opt.keep_trace;
   check_scenario(sc, site);
   if (const std::string why = check_scenario_timing(sc, site, gains.sensor_period_s); !why.empty())
     throw config::ConfigError(sc.path + ": " + why);
@@ -33,6 +42,12 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   loop::LoopConfig cfg = loop::config_for_law(law);
   const loop::SensorSpec simulated{sc.sim.noise_std_m, sc.sim.quantum_m};
   loop::fit_to_sensors(&cfg.supervision, site, &simulated);
+  cfg.limits = opt.limits;
+  control::QpBaseline qp;
+  if (opt.limits == control::LimitMode::kSolver) {
+    if (!qp.init(site, gains, &err)) throw config::ConfigError(sc.path + ": the QP baseline: " + err);
+    cfg.move_solver = &qp;
+  }
   if (!lp->init(site, gains, *sim, cfg, &err)) throw config::ConfigError(sc.path + ": " + err);
   if (!lp->start(&err)) throw config::ConfigError(sc.path + ": " + err);
 
@@ -47,6 +62,15 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   RunResult res;
   res.scenario = sc.name;
   res.law = law;
+  res.limits = opt.limits;
+  for (int p = 0; p < site.n_pools; ++p) {
+    const control::Pool& pl = site.pools[us(p)];
+    if (simulated.noise_std_m > pl.sensor_noise_std_m || simulated.quantum_m > pl.sensor_quantum_m)
+      res.warnings.push_back(fmt::format(
+          "pool {}: the scenario's sensor (noise {} m, quantum {} m) is worse than the site declares ({} m, {} "
+          "m): the supervision allowances follow the scenario, the observers were designed for the site",
+          p + 1, simulated.noise_std_m, simulated.quantum_m, pl.sensor_noise_std_m, pl.sensor_quantum_m));
+  }
   res.n_pools = site.n_pools;
   res.n_gates = site.n_gates;
   res.plant = sim->plant().describe();
@@ -83,6 +107,8 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
   std::array<double, control::kMaxPools> w_dev{};
   std::array<double, control::kMaxGates> prev_cmd{}, prev_pos{};
   for (int g = 0; g < site.n_gates; ++g) prev_cmd[us(g)] = prev_pos[us(g)] = sim->gate_position_m(g);
+  std::array<control::GateWear, control::kMaxGates> wear{};
+  for (int g = 0; g < site.n_gates; ++g) wear[us(g)].begin(sim->gate_position_m(g));
   std::array<double, control::kMaxPools> tail_sum{};
   long tail_n = 0;
   const double tail_from = sc.duration_s - 300.0;
@@ -156,6 +182,7 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
       res.min_opening_m[us(g)] = std::min(res.min_opening_m[us(g)], pos);
       res.max_opening_m[us(g)] = std::max(res.max_opening_m[us(g)], pos);
       prev_pos[us(g)] = pos;
+      wear[us(g)].add(pos);
     }
     if (k < n_steps) {
       sim->advance();
@@ -165,6 +192,11 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
                                        why));
     }
   }
+  for (int g = 0; g < site.n_gates; ++g) {
+    res.gate_travel_m_per_h[us(g)] = wear[us(g)].travel_m() * 3600.0 / sc.duration_s;
+    res.gate_reversals[us(g)] = wear[us(g)].reversals();
+  }
+  if (opt.limits == control::LimitMode::kSolver) res.qp_iterations_max = qp.stats().max_iterations;
   res.plant_notices = sim->plant().notices();
   if (res.plant_notices > 0) res.last_notice = sim->plant().notice();
   for (int p = 0; p < site.n_pools; ++p) {

@@ -6,7 +6,8 @@
 // and, every ts_s / sensor_period_s ticks, right after it:       on_control(w, law, u)
 // All values are deviations from the operating point: levels y [m], setpoints w [m], openings u [m].
 //
-// The internal model runs at the sensor rate on the applied (limited) openings, so clipping never
+// The internal model runs at the sensor rate on the applied (limited) openings, reached at the motors'
+// rated speed (as the gates travel), so clipping never
 // winds anything up; the residual r = y - y_model is what the observers and the GPC's disturbance
 // prediction see.
 #include <array>
@@ -43,6 +44,42 @@ struct GateLimitsDev {  // gate limits in deviation coordinates
   double max_move_m = 0.0;  // per control period (rate limit x Ts)
 };
 
+// How the GPC's moves meet the gate limits.
+enum class LimitMode : std::uint8_t {
+  // The unconstrained move, clipped to the rate limit and then to the travel (the old law; kept as
+  // the baseline it is measured against).
+  kClip = 0,
+  // Constraint-aware (the default): gates that this law does not drive (held, in local, in manual,
+  // faulted, on another law) and gates that would leave their travel are taken out of the problem
+  // with their known first move, and the others' moves come from the gain set precomputed for that
+  // pattern of held gates (Gains::k_pattern). At most n_gates + 1 evaluations of n_gates x n_rows
+  // products per control tick; no iteration count depends on the data beyond that bound.
+  kPatterns = 1,
+  // An external solver of the same constrained problem (MoveSolver): offline baselines only.
+  kSolver = 2,
+};
+const char* limit_mode_name(LimitMode m) noexcept;
+bool parse_limit_mode(const std::string& s, LimitMode* m) noexcept;  // "clip", "patterns", "qp"
+
+// The GPC problem of one control tick for an external solver (the online QP baseline): minimise
+// |G du - err|^2_delta + |du|^2_lambda over every gate's moves within the rate and travel limits,
+// with the fixed gates' first move given and their later moves zero.
+struct MoveProblem {
+  const double* err = nullptr;  // n_rows: w - f - dist
+  const double* u_prev = nullptr;  // n_gates: applied openings (deviation)
+  const GateLimitsDev* lim = nullptr;
+  const bool* fixed = nullptr;      // n_gates: not driven by this law ...
+  const double* fixed_du = nullptr;  // ... and its known first move
+  int n_gates = 0;
+  int n_rows = 0;
+};
+class MoveSolver {
+ public:
+  virtual ~MoveSolver() = default;
+  // du[g]: the first move of every gate (the fixed gates' are ignored). Not RT (may allocate).
+  virtual void solve(const MoveProblem& p, double* du) = 0;
+};
+
 class Controller {
  public:
   // Start-up: checks the gains against the model and builds the internal model. May allocate.
@@ -60,6 +97,7 @@ class Controller {
   void override_applied(int g, double u) noexcept {
     if (!std::isfinite(u)) return;
     u_applied_[idx(g)] = u;
+    u_motor_[idx(g)] = u;  // it did not travel either
     u_hist_[idx(g)][0] = u;
   }
 
@@ -83,6 +121,11 @@ class Controller {
   // in manual or in local feed their real opening to the internal model (every transfer bumpless).
   void on_control(const double* w, const GateDirective* dir, double* u) noexcept;
 
+  // How moves meet the limits (RT-safe; kSolver needs a solver, else it acts as kPatterns).
+  void set_limit_mode(LimitMode m) noexcept { limit_mode_ = m; }
+  void set_move_solver(MoveSolver* s) noexcept { solver_ = s; }
+  [[nodiscard]] LimitMode limit_mode() const noexcept { return limit_mode_; }
+
   // Read-outs for snapshots and tests.
   [[nodiscard]] double residual(int p) const noexcept { return r_[idx(p)]; }
   [[nodiscard]] double disturbance_rate(int p) const noexcept { return psi_f_[idx(p)]; }
@@ -93,8 +136,11 @@ class Controller {
 
  private:
   static std::size_t idx(int i) noexcept { return static_cast<std::size_t>(i); }
-  void gpc_moves(const double* w, bool use_gpi, double* du) const noexcept;
+  // The moves of the gates `mine` drives under GPC (use_gpi: with the observers' disturbance
+  // prediction), limited; fixed[g]: a gate this law does not drive, moving by du[g] (known).
+  void gpc_moves(const double* w, bool use_gpi, const bool* mine, const bool* fixed, double* du) noexcept;
   void pi_moves(const double* w, double* du) noexcept;
+  [[nodiscard]] double limited(int g, double d) const noexcept;  // rate, then travel
 
   const Gains* g_ = nullptr;
   int n_pools_ = 0;
@@ -102,7 +148,10 @@ class Controller {
   int m_ = 1;       // sensor ticks per control period
   ChainSim model_;  // internal model at the sensor rate
   std::array<GateLimitsDev, kMaxGates> lim_{};
-  std::array<double, kMaxGates> u_applied_{};
+  std::array<int, kMaxRows> row_off_{};  // a prediction row's offset in its pool's window
+  std::array<double, kMaxGates> u_applied_{};  // the commanded (limited) opening: the GPC's input
+  std::array<double, kMaxGates> u_motor_{};    // where the gate motor is on its way to it (the model's)
+  std::array<double, kMaxGates> rate_m_s_{};   // the motors' rated speed
   // Ts-rate input history per gate, [g][0] = u(k-1).
   std::array<std::array<double, kMaxHistoryTs>, kMaxGates> u_hist_{};
   std::array<double, kMaxPools> y_last_{};
@@ -114,6 +163,8 @@ class Controller {
   double lpf_alpha_ = 0.0;
   std::array<double, kMaxPools> pi_e_prev_{};
   std::array<bool, kMaxPools> pi_active_{};
+  LimitMode limit_mode_ = LimitMode::kPatterns;
+  MoveSolver* solver_ = nullptr;
   bool started_ = false;
   bool fresh_ = false;     // no sensor tick since reset(): the model must not advance yet
   bool advanced_ = false;  // the model has advanced for this tick (advance_model())

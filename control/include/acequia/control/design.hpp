@@ -6,6 +6,7 @@
 //  - per-pool PI gains minimising ITSE on the limited plant.
 #include <Eigen/Dense>
 #include <array>
+#include <cstdint>
 #include <memory>
 #include <string>
 #include <vector>
@@ -15,6 +16,9 @@
 #include "acequia/control/model.hpp"
 
 namespace acequia::control {
+
+enum class ObserverKind : std::uint8_t { kPoles = 0, kNoise = 1 };
+const char* observer_kind_name(ObserverKind k) noexcept;  // "poles", "noise"
 
 struct DesignSettings {
   std::string name = "paper";
@@ -26,6 +30,17 @@ struct DesignSettings {
   std::array<double, kMaxGates> lambda{};
   std::array<std::array<double, 3>, kMaxPools> obs_poles{};  // continuous, rad/s, negative real
   std::array<double, kMaxPools> residual_pole{};
+  // How the observer gain is chosen: kPoles places obs_poles; kNoise designs the steady-state Kalman
+  // filter for the declared measurement noise and an offtake model (below), and uses obs_poles only
+  // as the fastest it may be (so a noise-free declaration gives the pole placement).
+  ObserverKind obs_kind = ObserverKind::kPoles;
+  // kNoise: the measurement noise each pool's observer is designed for (white-equivalent standard
+  // deviation, quantisation folded in as q^2/12) ...
+  std::array<double, kMaxPools> obs_noise_std_m{};
+  // ... and the disturbance: the residual's rate psi steps by obs_rate_step_m_s about once every
+  // obs_rate_step_interval_s (a random walk of psi with intensity step^2 / interval).
+  std::array<double, kMaxPools> obs_rate_step_m_s{};
+  double obs_rate_step_interval_s = 3600.0;
   double estimate_lpf_tau_s = 60.0;
   std::array<int, kMaxPools> pi_gate{};       // the gate each pool's PI drives
   std::array<double, kMaxPools> pi_step_m{};  // step used for the ITSE tuning
@@ -86,9 +101,33 @@ PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, do
 // Observer: discrete disturbance model and current-estimator gain for poles mapped z = e^{s h}.
 void design_observer(double residual_pole, const std::array<double, 3>& poles_rad_s, double h,
                      Eigen::Matrix3d* phi, Eigen::Vector3d* l);
+// Observer for a declared noise: the steady-state Kalman current estimator of the residual and its
+// rate, [r, psi], measured with variance r_var, psi a random walk of intensity q_psi [m^2/s^3]
+// (psi1 is not estimated: its gain is 0). Falls back to design_observer() when that would be
+// faster than the poles (noise-free declarations). Returns true when the Kalman gain was used.
+bool design_observer_for_noise(double residual_pole, const std::array<double, 3>& poles_rad_s, double h,
+                               double r_var, double q_psi, Eigen::Matrix3d* phi, Eigen::Vector3d* l);
+// The continuous-time equivalents -ln|z| / h of the observer's error poles (slowest first).
+std::array<double, 3> observer_rates(const Eigen::Matrix3d& phi, const Eigen::Vector3d& l, double h);
+
+// Constraint patterns: the gains of the GPC with the gates of `held_mask` held (their moves removed
+// from the problem: they keep their opening over the horizon), for every mask. first: the first
+// move; total: the sum of all planned moves (where the plan takes the gate by the end of its control
+// horizon). Row g of pattern m is zero for every gate g held in m. [mask][gate][row], 2^gates patterns.
+struct PatternGains {
+  std::vector<double> first, total;
+};
+PatternGains pattern_gains(const GpcProblem& pr, int n_gates);
+// The unit response of every prediction row to a first move of each gate, held (rows x gates).
+Eigen::MatrixXd first_move_columns(const GpcProblem& pr, int n_gates);
 
 struct DesignReport {
   double spectral_radius = 0.0;     // nominal closed loop (unconstrained)
+  // Per constraint pattern (held-gate mask): the nominal closed loop with those gates held. A pool
+  // left with no free gate that acts on it keeps its open-loop pole (1 for an integrator).
+  std::vector<double> pattern_radius;
+  std::array<bool, kMaxPools> obs_kalman{};                   // kNoise: the Kalman gain was used
+  std::array<std::array<double, 3>, kMaxPools> obs_rates{};   // observer error rates [1/s]
   Eigen::MatrixXd unit_step_moves;  // gates x pools: first move for a unit setpoint step
   std::array<std::array<double, 3>, kMaxPools> obs_lambda{};  // lambda2, lambda1, lambda0
   std::array<PiResult, kMaxPools> pi{};

@@ -6,12 +6,14 @@
 #include <Eigen/Core>
 #include <array>
 #include <string>
+#include <vector>
 
 #include "acequia/control/capacity.hpp"
 
 namespace acequia::control {
 
-inline constexpr int kGainsSchemaVersion = 1;
+// 2: constraint patterns ([constraints]) and the observer's design basis ([observer] kind, noise).
+inline constexpr int kGainsSchemaVersion = 2;
 
 template <int MaxR, int MaxC>
 using MatMax = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor, MaxR, MaxC>;
@@ -56,6 +58,23 @@ struct Gains {
   std::array<Eigen::Matrix3d, kMaxPools> obs_phi{};          // disturbance model transition
   std::array<Eigen::Vector3d, kMaxPools> obs_l{};            // current-estimator gain
   double estimate_lpf_tau_s = 60.0;                          // low-pass on the period-averaged rate
+  // The observer's design basis (provenance): 0 pole placement, 1 Kalman for a declared noise.
+  int obs_kind = 0;
+  std::array<double, kMaxPools> obs_noise_std_m{};    // kind 1: the measurement noise designed for
+  std::array<double, kMaxPools> obs_rate_step_m_s{};  // kind 1: the rate step of the offtake model ...
+  double obs_rate_step_interval_s = 3600.0;           // ... about once per this interval
+
+  // --- constraint patterns (the constraint-aware law, docs/ARCHITECTURE.md "Limits") ---
+  // For every set of held gates (bit g of the mask: gate g held, its moves taken out of the GPC
+  // problem), the first-move gains of the remaining gates: du = K_mask (w - f - dist - g_first d_held).
+  // [mask][gate][row], 2^n_gates x n_gates x n_rows; pattern 0 is k0. Sized at load (start-up),
+  // read-only in the loop.
+  int n_patterns = 0;
+  std::vector<double> k_pattern;
+  // The same layout: the sum of all the pattern's planned moves, i.e. where the plan takes the gate by
+  // the end of its control horizon (a plan past the travel means the gate will saturate).
+  std::vector<double> k_total;
+  MatMax<kMaxRows, kMaxGates> g_first;  // each row's response to a unit first move of each gate, held
 
   // --- PI baseline (per pool, on its control gate) ---
   std::array<int, kMaxPools> pi_gate{};

@@ -39,6 +39,10 @@ struct LoopConfig {
   bool monitor_only = false;
   double max_ramp_m_s = 0.01;  // operators may not ask for faster ramps
   SupervisorConfig supervision{};
+  // How the GPC meets the gate limits (constraint patterns; clip and an external solver are the
+  // baselines it is measured against, offline).
+  control::LimitMode limits = control::LimitMode::kPatterns;
+  control::MoveSolver* move_solver = nullptr;  // kSolver only; not owned
 };
 
 // What the convenience init(site, gains, hal, law) runs: AUTO on `law` (kPi: every gate in PI,

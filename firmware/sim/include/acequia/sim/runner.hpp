@@ -51,12 +51,29 @@ struct RunResult {
   std::array<double, control::kMaxGates> max_gate_speed_m_s{};  // measured travel rate
   std::array<double, control::kMaxGates> max_gate_excursion_m{};            // measured |opening - initial|
   std::array<double, control::kMaxGates> min_opening_m{}, max_opening_m{};  // measured, absolute
-  std::vector<TraceRow> trace;                                              // at the sensor rate
+  // Actuator wear, from the measured openings at the fine step: travel per hour of run, reversals.
+  std::array<double, control::kMaxGates> gate_travel_m_per_h{};
+  std::array<long, control::kMaxGates> gate_reversals{};
+  control::LimitMode limits = control::LimitMode::kPatterns;
+  long qp_iterations_max = 0;  // limits = qp: the most ADMM iterations one solve took
+  // The scenario's sensors are noisier than the site declares: the supervision followed the scenario,
+  // the observers were designed for less.
+  std::vector<std::string> warnings;
+  std::vector<TraceRow> trace;  // at the sensor rate
+};
+
+struct RunOptions {
+  bool keep_trace = false;
+  // How the GPC meets the gate limits: the constraint-aware law (default), the old clip, or the
+  // online QP baseline (control::QpBaseline, rebuilt from the site and the gains).
+  control::LimitMode limits = control::LimitMode::kPatterns;
 };
 
 // Throws config::ConfigError if the scenario does not fit the site (or its plant cannot be made),
 // PlantFailure if the plant stops the run.
 RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const Scenario& sc,
                        control::Law law, bool keep_trace);
+RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const Scenario& sc,
+                       control::Law law, const RunOptions& opt);
 
 }  // namespace acequia::sim

@@ -14,6 +14,10 @@ target_include_directories(acequia_site PUBLIC config/include)
 target_link_libraries(acequia_site PUBLIC acequia_control PkgConfig::TOMLPP
   PRIVATE fmt::fmt PkgConfig::LIBMD acequia_warnings)
 
+# Device profiles (register maps of sensors and actuators): the firmware's field HAL and the rig.
+add_library(acequia_device_profiles config/src/device_profile_file.cpp)
+target_link_libraries(acequia_device_profiles PUBLIC acequia_site acequia_hal PRIVATE fmt::fmt acequia_warnings)
+
 add_library(acequia_design_files config/src/design_file.cpp)
 target_link_libraries(acequia_design_files PUBLIC acequia_site acequia_design PRIVATE fmt::fmt acequia_warnings)
 
@@ -65,7 +69,7 @@ add_library(acequia_runtime
   runtime/src/hal_factory.cpp
   runtime/src/periodic.cpp)
 target_include_directories(acequia_runtime PUBLIC runtime/include)
-target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_site acequia_scenario spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
+target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_site acequia_device_profiles acequia_scenario spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
   PRIVATE fmt::fmt PkgConfig::MODBUS acequia_warnings)
 
 add_executable(acequia apps/acequia.cpp)

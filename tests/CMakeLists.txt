@@ -22,6 +22,9 @@ acequia_test(test_chain test_chain.cpp)
 acequia_test(test_supervision test_supervision.cpp)
 acequia_test(test_codec test_codec.cpp)
 acequia_test(test_runtime test_runtime.cpp)
+acequia_test(test_profiles test_profiles.cpp)
+target_link_libraries(test_profiles PRIVATE acequia_device_profiles)
+target_compile_definitions(test_profiles PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 target_link_libraries(test_runtime PRIVATE acequia_runtime)
 acequia_test(test_identify test_identify.cpp)
 # The plants behind the simulated HAL (linear bit for bit, Saint-Venant), on either plant closed loop.
@@ -194,7 +197,7 @@ set_tests_properties(rig_can_vm PROPERTIES RUN_SERIAL TRUE TIMEOUT 180 LABELS "h
 # with the virtual-time run (settling within 10 %, levels within 5 mm); faults over the bench
 # (a silent sensor, a stalled gate, the rig killed and restarted). Ports 15130-15139. Serial:
 # they run at 20x real time and should not share the two cores with other tests.
-foreach(variant tcp rtu faults)
+foreach(variant tcp rtu faults profiles)
   add_test(NAME bench_${variant} COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py ${variant})
   set_tests_properties(bench_${variant} PROPERTIES LABELS "hil" TIMEOUT 240 RUN_SERIAL TRUE
     ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")

@@ -257,6 +257,19 @@ def test_tcp(d):
            modbus_tcp(15130, "[11, 12, 13]"), "bus = \"modbus\"\n" + modbus_tcp(15130, "[21, 22, 23]"))
 
 
+def test_profiles(d):
+    """S1 with another vendor's register maps at both ends (tests/data/devices/othervendor-*.toml:
+    level int32 mm low word first in holding registers, no counter; gate targets and openings uint16
+    in 0.1 mm, control word apart from the target, other bits): the firmware reads and writes through
+    the profiles, the rig lays out its registers from the same files."""
+    sp = os.path.join(SRC, "tests", "data", "devices", "othervendor-level-sensor.toml")
+    gp = os.path.join(SRC, "tests", "data", "devices", "othervendor-gate-actuator.toml")
+    run_s1(d, "modbus-tcp, other profiles",
+           ["--modbus-tcp", "127.0.0.1:15132", "--gates", "modbus", "--sensor-profile", sp, "--gate-profile", gp],
+           modbus_tcp(15132, "[11, 12, 13]") + f'\nprofile = "{sp}"',
+           "bus = \"modbus\"\n" + modbus_tcp(15132, "[21, 22, 23]") + f'\nprofile = "{gp}"')
+
+
 def test_rtu(d):
     a, b = os.path.join(d, "rtu-rig"), os.path.join(d, "rtu-box")
     so = subprocess.Popen(["socat", "-d", "-d", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
@@ -469,7 +482,7 @@ def main():
     which = sys.argv[1] if len(sys.argv) > 1 else "tcp"
     d = tempfile.mkdtemp(prefix=f"acequia-bench-{which}-")
     try:
-        {"tcp": test_tcp, "rtu": test_rtu, "faults": test_faults, "can": test_can}[which](d)
+        {"tcp": test_tcp, "rtu": test_rtu, "faults": test_faults, "can": test_can, "profiles": test_profiles}[which](d)
     except Exception as e:  # a crash of the harness is a failure too, with its cause
         import traceback
         traceback.print_exc()

@@ -43,7 +43,12 @@ directory = "{d}/state"
 """
 
 
+BADPROFILE = os.path.join(tempfile.gettempdir(), "acequia-bad-profile.toml")
+
+
 def main():
+    with open(os.path.join(SRC, "deploy", "devices", "acequia-level-sensor.toml")) as f, open(BADPROFILE, "w") as g:
+        g.write(f.read().replace("[level]\ntable", "[level]\nadress = 3\ntable"))
     failed = []
     d = tempfile.mkdtemp(prefix="acequia-fieldcfg-")
     p = os.path.join(d, "acequia.toml")
@@ -97,7 +102,12 @@ unit_ids = [11, 12, 13]"""
          config(d, gates='bus = "modbus"\n' + SENSORS.replace("[11, 12, 13]", "[13, 22, 23]")), "unit 13 is also a level sensor"),
         ("shared link with other settings",
          config(d, gates='bus = "modbus"\n' + SENSORS.replace("[11, 12, 13]", "[21, 22, 23]").replace("0.05", "0.02")),
-         "shares the link tcp:127.0.0.1:15190 with hal.sensors"),
+         "hal.gates.poll_period_s differs from hal.sensors.poll_period_s, but hal.gates shares the link "
+         "tcp:127.0.0.1:15190 with hal.sensors"),
+        ("profile file missing", config(d, SENSORS + '\nprofile = "/nonexistent/p.toml"'), "/nonexistent/p.toml: cannot open file"),
+        ("profile of the wrong kind", config(d, SENSORS + f'\nprofile = "{SRC}/deploy/devices/acequia-gate-actuator.toml"'),
+         'profile.kind must be "level-sensor" here'),
+        ("profile with a bad key", config(d, SENSORS + f'\nprofile = "{BADPROFILE}"'), "level.adress is not a known key"),
         ("sensor unit twice", config(d, SENSORS.replace("[11, 12, 13]", "[11, 12, 12]")), "unit 12 is listed twice"),
         ("gate node twice", config(d, gates=CAN.replace("[1, 2, 3]", "[1, 1, 2]")), "node 1 is listed twice"),
         ("quality would flap", config(d, SENSORS + "\nuncertain_after_s = 0.01"),

@@ -88,10 +88,16 @@ bool FieldHal::wait_ready(double timeout_s, bool gates_only, std::string* missin
   for (;;) {
     (void)read_inputs(in);
     std::string m;
+    // A device that answers with absurd values says what to check (word order, scale).
+    auto problem = [](const std::string& pr) { return pr.empty() ? std::string() : " (" + pr + ")"; };
     for (int p = 0; p < (gates_only ? 0 : n_pools_); ++p)
-      if (in.levels[us(p)].quality != Quality::kGood) m += (m.empty() ? "" : ", ") + sensor_name(p);
+      if (in.levels[us(p)].quality != Quality::kGood)
+        m += (m.empty() ? "" : ", ") + sensor_name(p) +
+             (sensor_link_ ? problem(sensor_link_->sensor_problem(p)) : "");
     for (int g = 0; g < n_gates_; ++g)
-      if (in.gates[us(g)].quality != Quality::kGood) m += (m.empty() ? "" : ", ") + gate_name(g);
+      if (in.gates[us(g)].quality != Quality::kGood)
+        m +=
+            (m.empty() ? "" : ", ") + gate_name(g) + (gate_link_ ? problem(gate_link_->gate_problem(g)) : "");
     if (m.empty()) return true;
     if (mono_ns() > end) {
       *missing = m;

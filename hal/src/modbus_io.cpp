@@ -93,6 +93,12 @@ class LibmodbusIo final : public ModbusIo {
     const int rc = modbus_read_input_registers(ctx_, addr, n, out);
     return result(rc, n, exception);
   }
+  MbError read_holding_registers(int unit, int addr, int n, std::uint16_t* out, int* exception) override {
+    if (ctx_ == nullptr) return MbError::kLinkLost;
+    modbus_set_slave(ctx_, unit);
+    const int rc = modbus_read_registers(ctx_, addr, n, out);
+    return result(rc, n, exception);
+  }
   MbError write_registers(int unit, int addr, int n, const std::uint16_t* v, int* exception) override {
     if (ctx_ == nullptr) return MbError::kLinkLost;
     modbus_set_slave(ctx_, unit);

@@ -5,6 +5,9 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <tuple>
+
+#include <fmt/format.h>
 
 namespace acequia::hal {
 
@@ -26,9 +29,7 @@ void ModbusLink::stop() {
     for (int g = 0; g < cfg_.n_gates; ++g) {
       BusCommand c;
       if (!cmds_.take(g, &c) || c.gen <= cmds_.done_gen(g)) continue;
-      std::uint16_t regs[3] = {0, 0, c.control};
-      codec::put_f32(static_cast<float>(c.target_m), cfg_.word_order, regs);
-      if (request(true, cfg_.gate_unit[us(g)], 0, 3, regs, gh_[us(g)]) == MbError::kOk) cmds_.done(g, c.gen);
+      if (write_gate(g, c) == MbError::kOk) cmds_.done(g, c.gen);
     }
   }
   if (io_ && connected_) io_->close();
@@ -38,6 +39,57 @@ void ModbusLink::stop() {
 std::string ModbusLink::last_error() const {
   std::lock_guard<std::mutex> g(err_mu_);
   return err_;
+}
+
+std::string ModbusLink::sensor_problem(int i) const {
+  std::lock_guard<std::mutex> g(err_mu_);
+  return sensor_problem_[us(i)];
+}
+
+std::string ModbusLink::gate_problem(int i) const {
+  std::lock_guard<std::mutex> g(err_mu_);
+  return gate_problem_[us(i)];
+}
+
+void ModbusLink::set_problem(std::string* slot, std::string text) {
+  std::lock_guard<std::mutex> g(err_mu_);
+  if (*slot != text) *slot = std::move(text);
+}
+
+template <class Profile>
+MbError ModbusLink::read_device(int unit, const Profile& p, std::uint16_t* ir, std::uint16_t* hr,
+                                AtomicHealth& h, std::int64_t* sent) {
+  const RegSpan in = read_span(p, RegTable::kInput), hold = read_span(p, RegTable::kHolding);
+  MbError e = MbError::kOk;
+  bool first = true;
+  for (const auto& [span, regs, input] : {std::tuple{in, ir, true}, std::tuple{hold, hr, false}}) {
+    if (span.count == 0) continue;
+    std::int64_t t = 0;
+    e = request(false, unit, span.first, span.count, regs, h, &t, input);
+    if (first) *sent = t;
+    first = false;
+    if (e != MbError::kOk) return e;
+  }
+  return e;
+}
+
+// The command as the device's profile lays it out: the target and the control word, in one write
+// when they are contiguous (the default map), else two.
+MbError ModbusLink::write_gate(int g, const BusCommand& c) {
+  const GateProfile& p = cfg_.gate_profile;
+  RegSpan a, b;
+  const bool one = write_spans(p, &a, &b);
+  std::array<std::uint16_t, 4> ra{}, rb{};
+  if (!encode_field(p.target, c.target_m, ra.data(), a, cfg_.word_order)) {
+    AtomicHealth::inc(gh_[us(g)].write_errors);
+    return MbError::kOther;  // the target cannot be represented in the device's type and scale
+  }
+  const std::uint16_t ctl = device_control(p, c.control);
+  (one ? ra : rb)[static_cast<std::size_t>(p.control.address - (one ? a : b).first)] = ctl;
+  const int unit = cfg_.gate_unit[us(g)];
+  const MbError e = request(true, unit, a.first, a.count, ra.data(), gh_[us(g)]);
+  if (one || e != MbError::kOk) return e;
+  return request(true, unit, b.first, b.count, rb.data(), gh_[us(g)]);
 }
 
 LevelSample ModbusLink::level(int i, std::int64_t now_ns) const noexcept {
@@ -79,13 +131,14 @@ void ModbusLink::halt_all() noexcept {
 }
 
 MbError ModbusLink::request(bool write, int unit, int addr, int n, std::uint16_t* regs, AtomicHealth& h,
-                            std::int64_t* sent_mono) {
+                            std::int64_t* sent_mono, bool input) {
   MbError e = MbError::kOther;
   for (int attempt = 0; attempt <= cfg_.retries; ++attempt) {
     int exc = 0;
     if (sent_mono != nullptr) *sent_mono = mono_ns();
-    e = write ? io_->write_registers(unit, addr, n, regs, &exc)
-              : io_->read_input_registers(unit, addr, n, regs, &exc);
+    e = write   ? io_->write_registers(unit, addr, n, regs, &exc)
+        : input ? io_->read_input_registers(unit, addr, n, regs, &exc)
+                : io_->read_holding_registers(unit, addr, n, regs, &exc);
     switch (e) {
       case MbError::kOk:
         return e;
@@ -153,11 +206,12 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
       // enable nor halt from us (control word 0), so a remote halt cannot fight the local controls.
       GateRead last;
       const bool local = gates_[us(g)].read(&last) && last.s.local;
-      std::uint16_t regs[3] = {0, 0, local && c.control == codec::kCtlHalt ? std::uint16_t{0} : c.control};
-      codec::put_f32(static_cast<float>(c.target_m), cfg_.word_order, regs);
+      BusCommand w = c;
+      if (local && (c.control & ~codec::kCtlFaultReset) == codec::kCtlHalt)
+        w.control = static_cast<std::uint16_t>(c.control & codec::kCtlFaultReset);
       AtomicHealth::inc(h.writes);
       ++asked;
-      const MbError e = request(true, unit, 0, 3, regs, h);
+      const MbError e = write_gate(g, w);
       if (e == MbError::kOk) {
         ++answered;
         cmds_.done(g, c.gen);
@@ -167,36 +221,54 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
         if (link_lost(e)) break;
       }
     }
-    std::uint16_t r[4] = {0, 0, 0, 0};
+    const GateProfile& gp = cfg_.gate_profile;
+    std::array<std::uint16_t, 125> ir{}, hr{};
     ++asked;
     std::int64_t sent = 0;
-    const MbError e = request(false, unit, 0, 4, r, h, &sent);
+    const MbError e = read_device(unit, gp, ir.data(), hr.data(), h, &sent);
     if (e != MbError::kOk) {
       if (link_lost(e)) break;
       continue;  // keep the last sample; it ages to uncertain and bad
     }
     ++answered;
-    AtomicHealth::inc(h.ok);
+    const RegSpan gin = read_span(gp, RegTable::kInput), ghold = read_span(gp, RegTable::kHolding);
+    auto regs_of = [&](const RegField& f) { return f.table == RegTable::kInput ? ir.data() : hr.data(); };
+    auto span_of = [&](const RegField& f) { return f.table == RegTable::kInput ? gin : ghold; };
+    const std::uint16_t st =
+        canonical_gate_status(gp, field_u16(gp.status, regs_of(gp.status), span_of(gp.status)));
     GateSample s;
     const std::int64_t t_read = stamp(sent);
-    s.opening_m = static_cast<double>(codec::get_f32(r, cfg_.word_order));
+    s.opening_m = decode_field(gp.position, regs_of(gp.position), span_of(gp.position), cfg_.word_order);
     s.stamp_ns = t_read;
-    s.moving = (r[2] & codec::kStMoving) != 0;
-    s.fault = (r[2] & codec::kStFault) != 0;
-    s.local = (r[2] & codec::kStLocal) != 0;
+    s.moving = (st & codec::kStMoving) != 0;
+    s.fault = (st & codec::kStFault) != 0;
+    s.local = (st & codec::kStLocal) != 0;
     s.quality = Quality::kGood;
     // Echo: a write the actuator took advances its counter; one that it did not is reported.
-    if (echo_pending_[us(g)]) {
-      echo_missed_[us(g)] = r[3] == echo_ref_[us(g)];
-      if (echo_missed_[us(g)]) AtomicHealth::inc(h.echo_errors);
-      echo_pending_[us(g)] = false;
+    if (gp.echo.present) {
+      const std::uint16_t echo = field_u16(gp.echo, regs_of(gp.echo), span_of(gp.echo));
+      if (echo_pending_[us(g)]) {
+        echo_missed_[us(g)] = echo == echo_ref_[us(g)];
+        if (echo_missed_[us(g)]) AtomicHealth::inc(h.echo_errors);
+        echo_pending_[us(g)] = false;
+      }
+      echo_ref_[us(g)] = echo;
+      have_echo_[us(g)] = true;
+      if (echo_missed_[us(g)]) s.quality = Quality::kUncertain;
     }
-    echo_ref_[us(g)] = r[3];
-    have_echo_[us(g)] = true;
-    if (echo_missed_[us(g)]) s.quality = Quality::kUncertain;
     const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
     if (!std::isfinite(s.opening_m) || (hi > lo && (s.opening_m < lo - 0.01 || s.opening_m > hi + 0.01))) {
       AtomicHealth::inc(h.bad_values);  // never passed on as a position
+      const double sw =
+          decode_field_swapped(gp.position, regs_of(gp.position), span_of(gp.position), cfg_.word_order);
+      set_problem(
+          &gate_problem_[us(g)],
+          std::isfinite(sw) && sw >= lo - 0.01 && sw <= hi + 0.01
+              ? fmt::format("gate {} reads {:.6g} m: check word_order (the other order reads {:.4f} m)",
+                            g + 1, s.opening_m, sw)
+              : fmt::format("gate {} reads {:.6g} m, outside its travel [{}, {}] m: check the profile's "
+                            "position type, scale and address",
+                            g + 1, s.opening_m, lo, hi));
       GateRead prev;
       if (gates_[us(g)].read(&prev)) {
         prev.s.quality = Quality::kBad;
@@ -204,29 +276,59 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
       }
       continue;
     }
+    AtomicHealth::inc(h.ok);
+    set_problem(&gate_problem_[us(g)], {});
     gates_[us(g)].publish(GateRead{s, t_read});
   }
   for (int p = 0; p < cfg_.n_sensors && !lost; ++p) {
     AtomicHealth& h = sh_[us(p)];
-    std::uint16_t r[4] = {0, 0, 0, 0};
+    const SensorProfile& sp = cfg_.sensor_profile;
+    std::array<std::uint16_t, 125> ir{}, hr{};
     ++asked;
     std::int64_t sent = 0;
-    const MbError e = request(false, cfg_.sensor_unit[us(p)], 0, 4, r, h, &sent);
+    const MbError e = read_device(cfg_.sensor_unit[us(p)], sp, ir.data(), hr.data(), h, &sent);
     if (e != MbError::kOk) {
       if (link_lost(e)) break;
       continue;
     }
     ++answered;
-    AtomicHealth::inc(h.ok);
+    const RegSpan sin = read_span(sp, RegTable::kInput), shold = read_span(sp, RegTable::kHolding);
+    auto regs_of = [&](const RegField& f) { return f.table == RegTable::kInput ? ir.data() : hr.data(); };
+    auto span_of = [&](const RegField& f) { return f.table == RegTable::kInput ? sin : shold; };
     LevelSample s;
     const std::int64_t t_read = stamp(sent);
-    s.level_m = static_cast<double>(codec::get_f32(r, cfg_.word_order));
+    s.level_m = decode_field(sp.level, regs_of(sp.level), span_of(sp.level), cfg_.word_order);
     s.stamp_ns = t_read;
-    s.counter = r[3];
+    // Without a counter register every read is a new measurement (staleness is the link's age).
+    s.counter = sp.counter.present ? field_u16(sp.counter, regs_of(sp.counter), span_of(sp.counter))
+                                   : ++synth_counter_[us(p)];
+    const std::uint16_t st =
+        sp.status.present
+            ? canonical_sensor_status(sp, field_u16(sp.status, regs_of(sp.status), span_of(sp.status)))
+            : 0;
     s.quality = Quality::kGood;
-    if ((r[2] & 0x3U) != 0 || !std::isfinite(s.level_m)) {
+    // A value no level sensor of this range can read (beyond the range by more than its width on
+    // either side) is a decoding error: a wrong word order, type, scale or address.
+    const double lo = cfg_.sensor_min_m[us(p)], hi = cfg_.sensor_max_m[us(p)], w = hi - lo;
+    const bool absurd = !std::isfinite(s.level_m) || (w > 0.0 && (s.level_m < lo - w || s.level_m > hi + w));
+    if (absurd && std::isfinite(s.level_m)) {
+      const double sw = decode_field_swapped(sp.level, regs_of(sp.level), span_of(sp.level), cfg_.word_order);
+      set_problem(
+          &sensor_problem_[us(p)],
+          std::isfinite(sw) && sw >= lo - w && sw <= hi + w
+              ? fmt::format("level {} reads {:.6g} m: check word_order (the other order reads {:.4f} m)",
+                            p + 1, s.level_m, sw)
+              : fmt::format("level {} reads {:.6g} m, far outside its range [{}, {}] m: check the profile's "
+                            "level type, scale and address",
+                            p + 1, s.level_m, lo, hi));
+    } else if (!absurd) {
+      set_problem(&sensor_problem_[us(p)], {});
+    }
+    if ((st & (kSensorFault | kSensorRange)) != 0 || absurd) {
       AtomicHealth::inc(h.bad_values);
       s.quality = Quality::kBad;  // the supervisor rejects it (and says why in its fault bits)
+    } else {
+      AtomicHealth::inc(h.ok);
     }
     levels_[us(p)].publish(LevelRead{s, t_read});
   }

@@ -14,6 +14,7 @@
 #include <thread>
 #include <vector>
 
+#include "acequia/config/device_profile_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/sim/scenario.hpp"
 #include "acequia/sim_hal/sim_factory.hpp"
@@ -102,6 +103,10 @@ int main(int argc, char** argv) {
   app.add_option("--flow-scale", o.flow_scale,
                  "saint-venant: operating flow as a multiple of the nominal one")
       ->check(CLI::Range(0.3, 2.0));
+  app.add_option("--sensor-profile", o.sensor_profile_path,
+                 "the level sensors' register map, a device profile file (default: acequia's own)");
+  app.add_option("--gate-profile", o.gate_profile_path,
+                 "the Modbus gate actuators' register map, a device profile file (default: acequia's own)");
   app.add_option("--trace", o.trace_path, "CSV trace file (written every sensor period)");
   app.add_option("--control", o.control_path, "fault-injection control socket (Unix stream socket path)");
   try {
@@ -147,6 +152,13 @@ int main(int argc, char** argv) {
   if (!o.hydraulics_path.empty()) spec.hydraulics_path = o.hydraulics_path;
   if (spec.hydraulics_path.empty()) spec.hydraulics_path = sim_hal::default_hydraulics_path(site_path);
   if (o.flow_scale > 0.0) spec.flow_scale = o.flow_scale;
+  try {
+    if (!o.sensor_profile_path.empty())
+      rig.sensor_profile = config::load_sensor_profile(o.sensor_profile_path);
+    if (!o.gate_profile_path.empty()) rig.gate_profile = config::load_gate_profile(o.gate_profile_path);
+  } catch (const std::exception& e) {
+    return bad(e.what());
+  }
   std::string err;
   rig.sim = sim_hal::make_sim_canal(rig.site, spec, ss, events, &err);
   if (!rig.sim) return bad("simulated canal: " + err);
@@ -176,10 +188,9 @@ int main(int argc, char** argv) {
     gt.target_m = rig.sim->gate_position_m(g);
     gt.unit = o.gate_unit_base + g + 1;
     gt.node = o.gate_node_base + g + 1;
-    if (rig.gates_mode == GatesMode::kModbus)
-      codec::put_f32(static_cast<float>(gt.target_m), codec::WordOrder::kHighFirst, gt.hr.data());
     rig.gates.push_back(gt);
   }
+  rig.size_registers();
   rig.t0_ns = mono_ns();
 
   if (!o.trace_path.empty()) {

@@ -32,6 +32,7 @@ void Rig::apply_gates_locked() {
   for (int g = 0; g < n_gates(); ++g) {
     out.gates[us(g)].target_m = gates[us(g)].target_m;
     out.gates[us(g)].enable = enable_eff(g);
+    out.gates[us(g)].fault_reset = gates[us(g)].reset;
   }
   (void)sim->write_outputs(out);
 }
@@ -62,12 +63,17 @@ std::uint8_t Rig::gate_error_locked(int g) const {
 
 void Rig::refresh_gate_regs_locked() {
   if (gates_mode != GatesMode::kModbus) return;
+  const hal::GateProfile& gp = gate_profile;
   for (int g = 0; g < n_gates(); ++g) {
     Gate& gt = gates[us(g)];
-    std::uint16_t* ir = gt.ir.data();
-    codec::put_f32(static_cast<float>(sim->gate_position_m(g)), codec::WordOrder::kHighFirst, ir);
-    ir[2] = gate_status_locked(g);
-    ir[3] = gt.echo;
+    auto tab = [&](const hal::RegField& f) {
+      return f.table == hal::RegTable::kInput ? gt.ir.data() : gt.hr.data();
+    };
+    const hal::RegSpan whole{0, 65536};
+    (void)hal::encode_field(gp.position, sim->gate_position_m(g), tab(gp.position), whole,
+                            codec::WordOrder::kHighFirst);
+    tab(gp.status)[gp.status.address] = hal::device_gate_status(gp, gate_status_locked(g));
+    if (gp.echo.present) tab(gp.echo)[gp.echo.address] = gt.echo;
   }
 }
 
@@ -101,7 +107,30 @@ void Rig::measure_locked() {
     s.last_m = v;
     s.counter = ls.counter;
     s.status = st;
-    sensor_registers(static_cast<float>(v), st, ls.counter, s.ir.data());
+    const hal::SensorProfile& sp = sensor_profile;
+    auto tab = [&](const hal::RegField& f) {
+      return f.table == hal::RegTable::kInput ? s.ir.data() : s.hr.data();
+    };
+    const hal::RegSpan whole{0, 65536};
+    if (!std::isfinite(v) && sp.level.type == hal::RegType::kFloat32) {
+      // A float register can carry the NaN a broken transmitter sends.
+      codec::put_f32(static_cast<float>(v),
+                     sp.level.order == hal::FieldOrder::kLowFirst ? codec::WordOrder::kLowFirst
+                                                                  : codec::WordOrder::kHighFirst,
+                     tab(sp.level) + sp.level.address);
+    } else if (!hal::encode_field(sp.level, v, tab(sp.level), whole, codec::WordOrder::kHighFirst)) {
+      // Not representable in the profile's integer type (NaN, far out of range): what such a
+      // transmitter does -- it saturates and flags the reading.
+      (void)hal::encode_field(sp.level, std::isnan(v) ? pd.sensor_min_m : std::clamp(v, -1e3, 1e3),
+                              tab(sp.level), whole, codec::WordOrder::kHighFirst);
+      st |= kSensorFault;
+    }
+    if (sp.status.present)
+      tab(sp.status)[sp.status.address] = hal::device_sensor_status(
+          sp, static_cast<std::uint16_t>(((st & kSensorFault) != 0 ? hal::kSensorFault : 0) |
+                                         ((st & kSensorOutOfRange) != 0 ? hal::kSensorRange : 0)));
+    if (sp.counter.present)
+      tab(sp.counter)[sp.counter.address] = static_cast<std::uint16_t>(ls.counter & 0xFFFFU);
   }
   for (int g = 0; g < n_gates(); ++g) {
     gates[us(g)].sim_fault = in.gates[us(g)].fault;
@@ -139,17 +168,26 @@ std::size_t Rig::handle_modbus_pdu(int unit, const std::uint8_t* pdu, std::size_
     ++c.modbus_silent_drops;
     return 0;
   }
-  if (gate < 0)
-    return hal::mb::respond(hal::mb::RegisterTable{sensor->ir.data(), kSensorIr, nullptr, 0}, pdu, n, out);
+  if (gate < 0) {
+    // A sensor's registers are its readings: written by nobody but itself.
+    auto read_only = [](int, const std::uint16_t*, int) -> std::uint8_t {
+      return hal::mb::kExIllegalAddress;
+    };
+    return hal::mb::respond(hal::mb::RegisterTable{sensor->ir.data(), static_cast<int>(sensor->ir.size()),
+                                                   sensor->hr.data(), static_cast<int>(sensor->hr.size())},
+                            pdu, n, out, read_only);
+  }
   Gate& gt = gates[us(gate)];
   const control::Gate& d = gate_def(gate);
   bool wrote = false, counted = false;
   // A write is checked on a copy of the holding registers before it is stored: a target outside
   // the travel (or not finite) is refused and the gate keeps its last command.
+  const hal::GateProfile& gp = gate_profile;
+  const hal::RegSpan whole{0, 65536};
   auto check = [&](int addr, const std::uint16_t* v, int cnt) -> std::uint8_t {
-    std::array<std::uint16_t, kGateHr> hr = gt.hr;
+    std::vector<std::uint16_t> hr = gt.hr;
     for (int i = 0; i < cnt; ++i) hr[us(addr + i)] = v[i];
-    const double t = static_cast<double>(codec::get_f32(hr.data(), codec::WordOrder::kHighFirst));
+    const double t = hal::decode_field(gp.target, hr.data(), whole, codec::WordOrder::kHighFirst);
     if (!std::isfinite(t) || t < d.min_opening_m - 1e-6 || t > d.max_opening_m + 1e-6) {
       ++c.modbus_rejected;
       counted = true;
@@ -161,8 +199,10 @@ std::size_t Rig::handle_modbus_pdu(int unit, const std::uint8_t* pdu, std::size_
     wrote = true;
     return 0;
   };
-  const std::size_t len = hal::mb::respond(
-      hal::mb::RegisterTable{gt.ir.data(), kGateIr, gt.hr.data(), kGateHr}, pdu, n, out, check);
+  const std::size_t len =
+      hal::mb::respond(hal::mb::RegisterTable{gt.ir.data(), static_cast<int>(gt.ir.size()), gt.hr.data(),
+                                              static_cast<int>(gt.hr.size())},
+                       pdu, n, out, check);
   const bool write_fc = n > 0 && (pdu[0] == hal::mb::kFcWriteSingle || pdu[0] == hal::mb::kFcWriteMultiple);
   if ((out[0] & 0x80U) != 0) {
     if (write_fc && !counted) ++c.modbus_rejected;  // malformed
@@ -173,10 +213,9 @@ std::size_t Rig::handle_modbus_pdu(int unit, const std::uint8_t* pdu, std::size_
   gt.last_write_ns = mono_ns();
   gt.armed = true;
   if (gt.local || gt.sim_local) return len;  // local/manual: the write is stored, not obeyed
-  gt.target_m = static_cast<double>(codec::get_f32(gt.hr.data(), codec::WordOrder::kHighFirst));
-  gt.enable = (gt.hr[2] & codec::kCtlEnable) != 0;
-  gt.halt = (gt.hr[2] & codec::kCtlHalt) != 0;
-  gt.refused = false;
+  const std::uint16_t ctl = hal::canonical_control(gp, gt.hr[us(gp.control.address)]);
+  take_command_locked(gate, hal::decode_field(gp.target, gt.hr.data(), whole, codec::WordOrder::kHighFirst),
+                      ctl);
   ++gt.echo;
   if (gt.los) {
     gt.los = false;
@@ -185,6 +224,53 @@ std::size_t Rig::handle_modbus_pdu(int unit, const std::uint8_t* pdu, std::size_
   apply_gates_locked();
   refresh_gate_regs_locked();
   return len;
+}
+
+void Rig::take_command_locked(int g, double target_m, std::uint16_t control) {
+  Gate& gt = gates[us(g)];
+  gt.target_m = target_m;
+  gt.enable = (control & codec::kCtlEnable) != 0;
+  gt.halt = (control & codec::kCtlHalt) != 0;
+  gt.refused = false;
+  const bool reset = (control & codec::kCtlFaultReset) != 0;
+  // A drive clears its latched fault on the reset bit's rising edge, unless the cause persists.
+  if (reset && !gt.reset && gt.fault) {
+    if (gt.fault_persists) {
+      log("gate {}: fault reset received; the fault persists (its cause is still there)", g + 1);
+    } else {
+      gt.fault = false;
+      log("gate {}: fault reset received: fault cleared", g + 1);
+    }
+  }
+  gt.reset = reset;
+}
+
+namespace {
+template <class Profile>
+int table_size(const Profile& p, hal::RegTable t, std::initializer_list<const hal::RegField*> fields) {
+  (void)p;
+  int n = 0;
+  for (const hal::RegField* f : fields)
+    if (f->present && f->table == t) n = std::max(n, f->address + f->width());
+  return n;
+}
+}  // namespace
+
+void Rig::size_registers() {
+  const auto& sp = sensor_profile;
+  const auto& gp = gate_profile;
+  for (Sensor& s : sensors) {
+    s.ir.assign(us(table_size(sp, hal::RegTable::kInput, {&sp.level, &sp.status, &sp.counter})), 0);
+    s.hr.assign(us(table_size(sp, hal::RegTable::kHolding, {&sp.level, &sp.status, &sp.counter})), 0);
+  }
+  for (Gate& g : gates) {
+    g.ir.assign(us(table_size(gp, hal::RegTable::kInput, {&gp.position, &gp.status, &gp.echo})), 0);
+    g.hr.assign(us(table_size(gp, hal::RegTable::kHolding,
+                              {&gp.target, &gp.control, &gp.position, &gp.status, &gp.echo})),
+                0);
+    (void)hal::encode_field(gp.target, g.target_m, g.hr.data(), hal::RegSpan{0, 65536},
+                            codec::WordOrder::kHighFirst);
+  }
 }
 
 void Rig::modbus_los_locked(std::int64_t now) {
@@ -248,7 +334,8 @@ std::string Rig::control_command(const std::string& line) {
                        o.time_scale);
   if (cmd == "status" && w.size() == 1) return status_line_locked();
   if (cmd == "help")
-    return "ok commands: sensor I stuck|nan|range|silent|fault|ok; gate I stall|local|remote|fault|ok; "
+    return "ok commands: sensor I stuck|nan|range|silent|fault|ok; gate I "
+           "stall|local|remote|fault|fault-persistent|ok; "
            "heartbeat I lost|ok; device UNIT silent|ok; bus-off SECONDS; status; time";
   if (cmd == "sensor" && w.size() == 3) {
     int p = 0;
@@ -290,10 +377,15 @@ std::string Rig::control_command(const std::string& line) {
       gt.local = false;
     } else if (a == "fault") {
       gt.fault = true;
+      gt.fault_persists = false;
+    } else if (a == "fault-persistent") {
+      gt.fault = true;
+      gt.fault_persists = true;
     } else if (a == "ok") {
-      gt.stall = gt.fault = false;
+      gt.stall = gt.fault = gt.fault_persists = false;
     } else {
-      return fmt::format("error gate action '{}' not one of stall, local, remote, fault, ok", a);
+      return fmt::format(
+          "error gate action '{}' not one of stall, local, remote, fault, fault-persistent, ok", a);
     }
     apply_gates_locked();
     refresh_gate_regs_locked();

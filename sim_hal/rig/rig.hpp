@@ -18,6 +18,7 @@
 #include "acequia/control/model.hpp"
 #include "acequia/hal/codec.hpp"
 #include "acequia/hal/command_box.hpp"
+#include "acequia/hal/device_profile.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 #include "rig_devices.hpp"
 
@@ -52,8 +53,9 @@ inline const char* sensor_mode_name(SensorMode m) {
 
 struct Options {
   std::string site_path, scenario_path, trace_path, control_path;
-  std::string plant, hydraulics_path;  // empty: the scenario's plant, else linear
-  double flow_scale = 0.0;             // 0: the scenario's (saint-venant: operating flow / nominal)
+  std::string plant, hydraulics_path;                  // empty: the scenario's plant, else linear
+  std::string sensor_profile_path, gate_profile_path;  // empty: acequia's own register maps
+  double flow_scale = 0.0;  // 0: the scenario's (saint-venant: operating flow / nominal)
   double time_scale = 1.0, duration_s = 0.0, sensor_period_s = 1.0, los_timeout_s = 1.0;
   std::string modbus_tcp, modbus_rtu, can_if;
   int baud = 19200;
@@ -62,13 +64,11 @@ struct Options {
   int sensor_unit_base = 10, gate_unit_base = 20, gate_node_base = 0, controller_node = 100;
 };
 
-// Register layouts of the rig's Modbus devices (docs/RIG.md).
-inline constexpr int kSensorIr = 4;             // IR 0-1 level, 2 status, 3 counter
-inline constexpr int kGateHr = 3, kGateIr = 4;  // HR 0-1 target, 2 control; IR 0-1 opening, 2 status, 3 echo
-
+// The rig's Modbus devices keep their registers as their device profile lays them out (by default
+// acequia's own map, docs/RIG.md; --sensor-profile/--gate-profile for another vendor's).
 struct Sensor {
   int unit = 0;
-  std::array<std::uint16_t, kSensorIr> ir{};
+  std::vector<std::uint16_t> ir, hr;
   SensorMode mode = SensorMode::kOk;
   double stuck_m = 0.0, last_m = 0.0;
   std::uint32_t counter = 0;
@@ -86,9 +86,10 @@ struct Gate {
   bool refused = false;                              // the last command was refused (out of range)
   // Modbus
   int unit = 0;
-  std::array<std::uint16_t, kGateHr> hr{};
-  std::array<std::uint16_t, kGateIr> ir{};
+  std::vector<std::uint16_t> ir, hr;
   std::uint16_t echo = 0;
+  bool reset = false;           // the fault-reset bit of the last command (a drive resets on its rising edge)
+  bool fault_persists = false;  // injected: a fault whose cause a reset cannot clear
   std::int64_t last_write_ns = 0;
   bool armed = false;  // LOS supervision starts with the first accepted write
   // CAN
@@ -120,6 +121,8 @@ class Rig {
   std::vector<Gate> gates;
   std::set<int> silent_units;
   Counters c;
+  hal::SensorProfile sensor_profile;
+  hal::GateProfile gate_profile;
   std::int64_t t0_ns = 0;
   std::int64_t steps = 0, steps_per_measure = 10;
   std::FILE* trace = nullptr;
@@ -153,6 +156,10 @@ class Rig {
   // silent or absent device on a serial line gives none) ----
   std::size_t handle_modbus_pdu(int unit, const std::uint8_t* pdu, std::size_t n, std::uint8_t* out,
                                 bool rtu);
+  // A command the gate took (Modbus or CAN): target, canonical control word (codec::kCtl*).
+  void take_command_locked(int g, double target_m, std::uint16_t control);
+  // Register tables sized to the profiles (start-up).
+  void size_registers();
 
   // Modbus gates' loss of signal (wall time); called by the plant thread.
   void modbus_los_locked(std::int64_t now);

@@ -91,11 +91,8 @@ void can_handle_frame_locked(Rig& r, const codec::Frame& f, std::int64_t now) {
       r.log("gate {} (node {}): heartbeat back and new command: loss-of-signal stop cleared", gi + 1, g.node);
     }
     ++r.c.can_commands;
-    g.target_m = cmd.target_m;
-    g.enable = (cmd.control & codec::kCtlEnable) != 0;
-    g.halt = (cmd.control & codec::kCtlHalt) != 0;
+    r.take_command_locked(gi, cmd.target_m, cmd.control);
     g.seq = cmd.seq;
-    g.refused = false;
     r.apply_gates_locked();
     return;
   }

@@ -161,6 +161,7 @@ void SimCanal::apply(const PlantEvent& e) noexcept {
       break;
     case EventKind::kGateFault:
       afault_[i] = true;
+      afault_persists_[i] = e.value != 0.0;
       break;
     case EventKind::kGateLocal:
       local_[i] = true;
@@ -290,6 +291,9 @@ hal::Status SimCanal::write_outputs(const hal::OutputFrame& out) noexcept {
     }
     enabled_[i] = out.gates[i].enable;
     if (enabled_[i]) target_[i] = t;
+    // A drive clears its latched fault on the rising edge of the reset bit, unless the cause persists.
+    if (out.gates[i].fault_reset && !reset_seen_[i] && afault_[i] && !afault_persists_[i]) afault_[i] = false;
+    reset_seen_[i] = out.gates[i].fault_reset;
   }
   ++health_.writes;
   return hal::Status::kOk;

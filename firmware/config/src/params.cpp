@@ -46,7 +46,8 @@ std::string params_markdown(const std::string& title, const std::string& intro,
   };
   std::string o = "# " + title + "\n\n" + intro + "\n";
   for (const auto& s : sections) {
-    o += fmt::format("\n## `[{}]`\n\n{}\n\n", s.name, s.doc);
+    o += s.heading.empty() ? fmt::format("\n## `[{}]`\n\n{}\n\n", s.name, s.doc)
+                           : fmt::format("\n## {}\n\n{}\n\n", s.heading, s.doc);
     o += "| key | type | default | range | unit | meaning |\n|---|---|---|---|---|---|\n";
     for (const auto& r : s.rows)
       o += fmt::format("| `{}` | {} | `{}` | {} | {} | {} |\n", r.key, cell(r.type), cell(r.def),

@@ -9,6 +9,7 @@
 #include <span>
 
 #include <thread>
+#include "acequia/config/device_profile_file.hpp"
 #include "acequia/config/params.hpp"
 
 namespace acequia::runtime {
@@ -136,6 +137,10 @@ std::vector<Param<F>> modbus_params() {
         .max = 60.0,
         .doc = "a device's last good reply older than this: quality uncertain",
         .real = [](F& f) -> double& { return (f.*Side).uncertain_after_s; }},
+      P{.key = "profile",
+        .type = ParamType::kPath,
+        .doc = "the devices' register map, a device profile file (deploy/devices/; empty: acequia's own map)",
+        .string = [](F& f) -> std::string& { return (f.*Side).profile; }},
       P{.key = "bad_after_s",
         .type = ParamType::kReal,
         .unit = "s",
@@ -264,6 +269,16 @@ hal::ModbusLinkConfig link_config(const ModbusSide& m) {
 }
 }  // namespace
 
+// A profile file's own errors, told as the configuration's key that named it.
+template <class Load>
+auto load_profile(const config::TomlReader& r, const char* key, Load&& load) {
+  try {
+    return load();
+  } catch (const config::ConfigError& e) {
+    throw config::ConfigError(fmt::format("{}: {} names {}", r.path(), key, e.what()));
+  }
+}
+
 const char* gate_bus_name(GateBus b) noexcept {
   return b == GateBus::kModbus ? "modbus" : "can";
 }
@@ -275,12 +290,18 @@ FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
   const auto sp = modbus_params<&FieldConfig::sensors>();
   config::read_params(r, &s, "hal.sensors", std::span<const Param<F>>(sp), &f);
   check_modbus(r, s, "hal.sensors", f.sensors);
+  if (!f.sensors.profile.empty())
+    f.sensor_profile = load_profile(r, "hal.sensors.profile",
+                                    [&] { return config::load_sensor_profile(f.sensors.profile); });
   const toml::table& g = r.table(hal, "gates", "hal");
   // The bus says which table describes the rest (each table reads and checks `bus` itself).
   if (r.string_or(g, "bus", "hal.gates", "can") == "modbus") {
     const auto gp = modbus_gate_params();
     config::read_params(r, &g, "hal.gates", std::span<const Param<F>>(gp), &f);
     check_modbus(r, g, "hal.gates", f.gates_modbus);
+    if (!f.gates_modbus.profile.empty())
+      f.gate_profile = load_profile(r, "hal.gates.profile",
+                                    [&] { return config::load_gate_profile(f.gates_modbus.profile); });
   } else {
     const auto gp = can_gate_params();
     config::read_params(r, &g, "hal.gates", std::span<const Param<F>>(gp), &f);
@@ -339,19 +360,29 @@ void check_field(const config::TomlReader& r, const FieldConfig& f, const contro
       // One link, one poller: its settings are the sensors'; the gates' must say the same.
       const auto& a = f.sensors;
       const auto& b = f.gates_modbus;
-      const bool same =
-          a.endpoint.baud == b.endpoint.baud && a.endpoint.parity == b.endpoint.parity &&
-          a.endpoint.data_bits == b.endpoint.data_bits && a.endpoint.stop_bits == b.endpoint.stop_bits &&
-          a.endpoint.rs485 == b.endpoint.rs485 &&
-          a.endpoint.response_timeout_s == b.endpoint.response_timeout_s &&
-          a.endpoint.byte_timeout_s == b.endpoint.byte_timeout_s && a.poll_period_s == b.poll_period_s &&
-          a.retries == b.retries && a.word_order == b.word_order &&
-          a.reconnect_max_backoff_s == b.reconnect_max_backoff_s &&
-          a.uncertain_after_s == b.uncertain_after_s && a.bad_after_s == b.bad_after_s;
+      // One link, one poller: name the first setting that differs.
+      const char* differs =
+          a.endpoint.baud != b.endpoint.baud                               ? "baud"
+          : a.endpoint.parity != b.endpoint.parity                         ? "parity"
+          : a.endpoint.data_bits != b.endpoint.data_bits                   ? "data_bits"
+          : a.endpoint.stop_bits != b.endpoint.stop_bits                   ? "stop_bits"
+          : a.endpoint.rs485 != b.endpoint.rs485                           ? "rs485"
+          : a.endpoint.response_timeout_s != b.endpoint.response_timeout_s ? "response_timeout_s"
+          : a.endpoint.byte_timeout_s != b.endpoint.byte_timeout_s         ? "byte_timeout_s"
+          : a.poll_period_s != b.poll_period_s                             ? "poll_period_s"
+          : a.retries != b.retries                                         ? "retries"
+          : a.word_order != b.word_order                                   ? "word_order"
+          : a.reconnect_max_backoff_s != b.reconnect_max_backoff_s         ? "reconnect_max_backoff_s"
+          : a.uncertain_after_s != b.uncertain_after_s                     ? "uncertain_after_s"
+          : a.bad_after_s != b.bad_after_s                                 ? "bad_after_s"
+                                                                           : nullptr;
+      const bool same = differs == nullptr;
       if (!same)
-        r.fail("hal.gates", fmt::format("shares the link {} with hal.sensors (one poller), so its link and "
-                                        "timing settings must be the same as hal.sensors'",
-                                        a.endpoint.key()));
+        r.fail(fmt::format("hal.gates.{}", differs),
+               fmt::format(
+                   "differs from hal.sensors.{0}, but hal.gates shares the link {1} with hal.sensors (one "
+                   "poller): a shared link has one {0}",
+                   differs, a.endpoint.key()));
     }
   }
   if (static_cast<int>(f.sensors.unit_ids.size()) != site.n_pools)
@@ -377,14 +408,15 @@ std::string describe_field(const FieldConfig& f) {
     }
     return s;
   };
-  std::string out = fmt::format("sensors Modbus {} units [{}], poll {} s", f.sensors.endpoint.key(),
-                                ids(f.sensors.unit_ids), f.sensors.poll_period_s);
+  std::string out =
+      fmt::format("sensors Modbus {} units [{}], profile {}, poll {} s", f.sensors.endpoint.key(),
+                  ids(f.sensors.unit_ids), f.sensor_profile.name, f.sensors.poll_period_s);
   if (f.gate_bus == GateBus::kCan)
     out += fmt::format("; gates CAN {} nodes [{}], heartbeat timeout {} s", f.gates_can.interface,
                        ids(f.node_ids), f.gates_can.heartbeat_timeout_s);
   else
-    out += fmt::format("; gates Modbus {} units [{}]", f.gates_modbus.endpoint.key(),
-                       ids(f.gates_modbus.unit_ids));
+    out += fmt::format("; gates Modbus {} units [{}], profile {}", f.gates_modbus.endpoint.key(),
+                       ids(f.gates_modbus.unit_ids), f.gate_profile.name);
   return out;
 }
 
@@ -421,13 +453,20 @@ hal::FieldHalConfig field_hal_config(const FieldConfig& f, const control::PlantM
   c.sensors = link_config(f.sensors);
   c.sensors.loop_timeout_s = loop_timeout_s;
   c.sensors.n_sensors = site.n_pools;
-  for (int p = 0; p < site.n_pools; ++p) c.sensors.sensor_unit[us(p)] = f.sensors.unit_ids[us(p)];
+  c.sensors.sensor_profile = f.sensor_profile;
+  c.sensors.gate_profile = f.gate_profile;  // the gates' when they share this link
+  for (int p = 0; p < site.n_pools; ++p) {
+    c.sensors.sensor_unit[us(p)] = f.sensors.unit_ids[us(p)];
+    c.sensors.sensor_min_m[us(p)] = site.pools[us(p)].sensor_min_m;
+    c.sensors.sensor_max_m[us(p)] = site.pools[us(p)].sensor_max_m;
+  }
   c.gates_on_modbus = f.gate_bus == GateBus::kModbus;
   c.gates_share_sensor_link = c.gates_on_modbus && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
   if (c.gates_on_modbus) {
     c.gates_modbus = link_config(f.gates_modbus);
     c.gates_modbus.loop_timeout_s = loop_timeout_s;
     c.gates_modbus.n_gates = site.n_gates;
+    c.gates_modbus.gate_profile = f.gate_profile;
     for (int g = 0; g < site.n_gates; ++g) {
       c.gates_modbus.gate_unit[us(g)] = f.gates_modbus.unit_ids[us(g)];
       c.gates_modbus.gate_min_m[us(g)] = site.gates[us(g)].min_opening_m;

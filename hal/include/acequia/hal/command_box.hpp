@@ -31,7 +31,7 @@ inline std::int64_t to_ns(double s) noexcept {
 
 struct BusCommand {
   double target_m = 0.0;
-  std::uint16_t control = 0;  // codec::kCtlEnable or codec::kCtlHalt
+  std::uint16_t control = 0;  // codec::kCtlEnable or codec::kCtlHalt, | codec::kCtlFaultReset
   std::uint64_t gen = 0;      // 0: never commanded (nothing is sent before the loop commands)
 };
 
@@ -52,7 +52,9 @@ class CommandBox {
     const bool bad = !std::isfinite(c.target_m) || (limits && (c.target_m < lo || c.target_m > hi));
     double target = std::isfinite(c.target_m) ? c.target_m : (last.gen != 0 ? last.target_m : lo);
     if (limits) target = std::clamp(target, lo, hi);
-    hand_over(i, target, (c.enable && !bad) ? codec::kCtlEnable : codec::kCtlHalt);
+    const std::uint16_t reset = c.fault_reset ? codec::kCtlFaultReset : std::uint16_t{0};
+    hand_over(i, target,
+              static_cast<std::uint16_t>(((c.enable && !bad) ? codec::kCtlEnable : codec::kCtlHalt) | reset));
     return !bad;
   }
   // Loop side, RT-safe: the loop is alive at `now_ns` (monotonic).

@@ -50,8 +50,9 @@ struct InputFrame {
 };
 
 struct GateCommand {
-  double target_m = 0.0;  // absolute target opening
-  bool enable = false;    // false: stop the motor where it is
+  double target_m = 0.0;     // absolute target opening
+  bool enable = false;       // false: stop the motor where it is
+  bool fault_reset = false;  // asks the drive to clear its latched fault (re-arm; sent as a pulse)
 };
 
 struct OutputFrame {

@@ -48,6 +48,15 @@ class ModbusIo {
   virtual void close() = 0;
   // Reads `n` input registers (FC 4) of unit `unit` from `addr`.
   virtual MbError read_input_registers(int unit, int addr, int n, std::uint16_t* out, int* exception) = 0;
+  // Reads `n` holding registers (FC 3) of unit `unit` from `addr` (profiles that keep readings there).
+  virtual MbError read_holding_registers(int unit, int addr, int n, std::uint16_t* out, int* exception) {
+    (void)unit;
+    (void)addr;
+    (void)n;
+    (void)out;
+    (void)exception;
+    return MbError::kOther;
+  }
   // Writes `n` holding registers (FC 16).
   virtual MbError write_registers(int unit, int addr, int n, const std::uint16_t* v, int* exception) = 0;
   // Drops whatever is still arriving (a late reply must not be taken for the next request's).

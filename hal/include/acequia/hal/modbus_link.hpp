@@ -2,13 +2,15 @@
 // One Modbus link (a TCP connection or an RS-485 line) polled by an I/O thread of its own: level
 // sensors and/or gate actuators on it, as the configuration says. The loop never waits on the bus:
 // it reads each device's latest stamped sample from a seqlock and leaves gate commands in another;
-// the thread writes them on its next cycle. Device maps (fixed register layout; the unit ids are
-// configuration, 10+i and 20+i on the PAC-UPC bench):
-//   level sensor (unit 10+i): IR 0-1 level [m] float32, IR 2 status (bit 0 sensor fault,
-//     bit 1 out of range), IR 3 measurement counter
-//   gate actuator (unit 20+i): HR 0-1 target [m] float32, HR 2 control word (bit 0 enable,
-//     bit 1 halt, bit 7 fault reset); IR 0-1 actual opening float32, IR 2 status word (bits as
-//     on CAN), IR 3 echo counter (+1 per accepted command write)
+// the thread writes them on its next cycle. Register maps are data: a device profile per kind
+// (hal/device_profile.hpp; deploy/devices/*.toml), by default acequia's own:
+//   level sensor: IR 0-1 level [m] float32, IR 2 status (bit 0 sensor fault, bit 1 out of range),
+//     IR 3 measurement counter
+//   gate actuator: HR 0-1 target [m] float32, HR 2 control word (bit 0 enable, bit 1 halt, bit 7
+//     fault reset); IR 0-1 actual opening float32, IR 2 status word (bits as on CAN), IR 3 echo
+//     counter (+1 per accepted command write)
+// A reading that decodes to an absurd value (a wrong word order or scale) is a bad value, never a
+// good one, and the device's diagnostics say what to check.
 // Per request: bounded retries, a flush after a timeout or a malformed reply, no retry of an
 // exception (the device has answered); a lost link is closed and reconnected with exponential
 // backoff. Quality: bad until a first good reading, with fault bits or unusable values, and once
@@ -24,6 +26,7 @@
 #include "acequia/hal/backend.hpp"
 #include "acequia/hal/codec.hpp"
 #include "acequia/hal/command_box.hpp"
+#include "acequia/hal/device_profile.hpp"
 #include "acequia/hal/modbus_io.hpp"
 #include "acequia/hal/seqlock.hpp"
 #include "acequia/hal/thread.hpp"
@@ -36,7 +39,10 @@ struct ModbusLinkConfig {
   std::array<int, kMaxPools> sensor_unit{};
   int n_gates = 0;
   std::array<int, kMaxGates> gate_unit{};
-  std::array<double, kMaxGates> gate_min_m{}, gate_max_m{};  // plausible openings (site limits)
+  std::array<double, kMaxGates> gate_min_m{}, gate_max_m{};      // plausible openings (site limits)
+  std::array<double, kMaxPools> sensor_min_m{}, sensor_max_m{};  // the sensors' ranges (site)
+  SensorProfile sensor_profile{};
+  GateProfile gate_profile{};
   codec::WordOrder word_order = codec::WordOrder::kHighFirst;
   double poll_period_s = 0.2;
   int retries = 1;
@@ -81,6 +87,10 @@ class ModbusLink final : public LevelSource, public GateBackend {
   [[nodiscard]] bool connected() const noexcept { return connected_.load(); }
   [[nodiscard]] const ModbusLinkConfig& config() const noexcept { return cfg_; }
   [[nodiscard]] std::string last_error() const;  // for logs (non-RT)
+  // What is wrong with a device's readings, for the operator ("level 1 reads -1.08e8 m: check
+  // word_order"); empty while its readings are usable. Non-RT.
+  [[nodiscard]] std::string sensor_problem(int i) const;
+  [[nodiscard]] std::string gate_problem(int i) const;
 
  private:
   static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
@@ -95,8 +105,15 @@ class ModbusLink final : public LevelSource, public GateBackend {
   // Returns kOk or the last error after the retries; counts into h.
   // `sent_mono`: when the attempt that was answered went out (the device measured no earlier).
   MbError request(bool write, int unit, int addr, int n, std::uint16_t* regs, AtomicHealth& h,
-                  std::int64_t* sent_mono = nullptr);
+                  std::int64_t* sent_mono = nullptr, bool input = true);
   void run();
+  // Reads the registers a device's fields need (its input and holding spans); stamps the first
+  // request. kOk or the last error.
+  template <class Profile>
+  MbError read_device(int unit, const Profile& p, std::uint16_t* ir, std::uint16_t* hr, AtomicHealth& h,
+                      std::int64_t* sent);
+  MbError write_gate(int g, const BusCommand& c);
+  void set_problem(std::string* slot, std::string text);
 
   ModbusLinkConfig cfg_;
   std::unique_ptr<ModbusIo> io_;
@@ -119,6 +136,9 @@ class ModbusLink final : public LevelSource, public GateBackend {
   std::atomic<std::uint64_t> reconnects_{0};
   mutable std::mutex err_mu_;  // non-RT: the I/O thread and log readers only
   std::string err_;
+  std::array<std::string, kMaxPools> sensor_problem_;
+  std::array<std::string, kMaxGates> gate_problem_;
+  std::array<std::uint32_t, kMaxPools> synth_counter_{};  // sensors without a counter register
   std::atomic<bool> stop_{false};
   Thread th_;
 };

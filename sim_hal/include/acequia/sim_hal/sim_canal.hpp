@@ -44,7 +44,8 @@ enum class EventKind : std::uint8_t {
   kGateStall,    // gate: the motor stops moving
   kGateOk,       // gate: stall, drift and actuator fault cleared
   kGateDrift,    // gate: moves by itself at value [m/s] (a slipping brake: uncommanded motion)
-  kGateFault,    // gate: the actuator reports a fault (and stops)
+  kGateFault,    // gate: the actuator reports a fault and stops; value 0: a fault-reset clears it,
+                 // value 1: the cause persists (a reset does not clear it)
   kGateLocal,    // gate: switched to local/manual at the actuator (ignores commands)
   kGateRemote,   // gate: back to remote
   kHalHang,      // the next read blocks for value [s] of wall time (a hung driver; tests the watchdog)
@@ -121,7 +122,8 @@ class SimCanal final : public hal::Hal {
   std::int64_t h_ns_ = 100'000'000;
   std::int64_t k_ = 0;
   std::array<double, hal::kMaxGates> pos_{}, target_{};
-  std::array<bool, hal::kMaxGates> enabled_{}, stalled_{}, afault_{}, local_{};
+  std::array<bool, hal::kMaxGates> enabled_{}, stalled_{}, afault_{}, afault_persists_{}, local_{},
+      reset_seen_{};
   std::array<double, hal::kMaxGates> drift_{};
   std::array<double, hal::kMaxPools> q_{};
   std::array<SensorFault, hal::kMaxPools> sfault_{};

@@ -48,7 +48,8 @@ struct Param {
 };
 
 struct SectionDoc {
-  std::string name;  // "loop", "hal.sensors", "gates[]"
+  std::string name;     // "loop", "hal.sensors", "[gates]"
+  std::string heading;  // the page's heading for it (empty: `[name]`)
   std::string doc;
   struct Row {
     std::string key, type, def, range, unit, doc;
@@ -164,7 +165,7 @@ void read_params(const TomlReader& r, const toml::table* t, const std::string& w
 template <class T>
 SectionDoc describe_params(std::string name, std::string doc, std::span<const Param<T>> params,
                            const T& defaults = T{}) {
-  SectionDoc d{std::move(name), std::move(doc), {}};
+  SectionDoc d{std::move(name), {}, std::move(doc), {}};
   T def = defaults;
   for (const auto& p : params) {
     SectionDoc::Row row;

@@ -12,6 +12,7 @@
 #include "acequia/config/toml_util.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/hal/can_gates.hpp"
+#include "acequia/hal/device_profile.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_link.hpp"
 
@@ -25,6 +26,7 @@ struct ModbusSide {
   int retries = 1;
   double reconnect_max_backoff_s = 5.0;
   double uncertain_after_s = 1.0, bad_after_s = 3.0;
+  std::string profile;  // device profile file (empty: acequia's built-in map)
 };
 
 // The bus the gate actuators are on.
@@ -33,6 +35,8 @@ const char* gate_bus_name(GateBus b) noexcept;
 
 struct FieldConfig {
   ModbusSide sensors{};
+  hal::SensorProfile sensor_profile{};  // loaded from sensors.profile
+  hal::GateProfile gate_profile{};      // loaded from gates_modbus.profile
   GateBus gate_bus = GateBus::kCan;
   ModbusSide gates_modbus{};
   hal::CanGatesConfig gates_can{};  // interface from [can]

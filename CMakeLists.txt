@@ -48,6 +48,7 @@ endif()
 
 # ---- installation and the Debian package (CPack) ----
 install(DIRECTORY deploy/sites/ DESTINATION ${CMAKE_INSTALL_DATADIR}/acequia/sites PATTERN "*.draft" EXCLUDE)
+install(DIRECTORY deploy/devices/ DESTINATION ${CMAKE_INSTALL_DATADIR}/acequia/devices)
 install(FILES deploy/config/acequia.toml DESTINATION /etc/acequia)
 install(FILES deploy/sites/pac-upc/gains.toml DESTINATION /etc/acequia)
 install(FILES systemd/80-acequia-can.network DESTINATION /lib/systemd/network)

@@ -100,6 +100,15 @@ def main():
     run("acequia check, gains with Ts below the sensor period (config at 10 s)",
         [ACEQUIA, "check", "--config", cfg(gains_path=bad_gains)], r"dimensions\.ts_s")
 
+    # Numbers from a scenario are parsed strictly: a pool of 2^40 + 1 used to be truncated to pool 1.
+    for key, val in (("pool", 2 ** 40 + 1), ("pool", 0), ("pool", -2147483648)):
+        big = os.path.join(d, f"big_{key}_{abs(val)}.toml")
+        with open(big, "w") as f:
+            f.write(f'[scenario]\nname = "x"\nduration_s = 10\nsite = "{site}"\n'
+                    f'[[events]]\nt_s = 1\nkind = "setpoint_step"\n{key} = {val}\nvalue = 0.1\n')
+        run(f"acequia-sim, setpoint_step {key} = {val}", [SIM, "--scenario", big, "--out", os.path.join(d, "o")],
+            r"events\[0\]\.pool must be a pool number 1\.\.8")
+
     if failures:
         print(f"\n{len(failures)} failures:")
         for f in failures:

@@ -17,6 +17,14 @@ using config::TomlReader;
 std::size_t us(long i) {
   return static_cast<std::size_t>(i);
 }
+// A pool or gate number (1-based in the file) as a 0-based index, never truncated: anything outside
+// 1..capacity is refused here (the site's own count is checked by check_scenario).
+int index_of(const TomlReader& r, const toml::table& t, const char* key, const std::string& where) {
+  const long v = r.integer(t, key, where);
+  if (v < 1 || v > control::kMaxPools || v > control::kMaxGates)
+    r.fail(join_key(where, key), fmt::format("must be a {} number 1..{}, got {}", key, control::kMaxPools, v));
+  return static_cast<int>(v - 1);
+}
 }  // namespace
 
 Scenario load_scenario(const std::string& path) {
@@ -76,13 +84,13 @@ Scenario load_scenario(const std::string& path) {
       const std::string kind = r.string(t, "kind", w);
       if (kind == "setpoint_step") {
         s.setpoints.push_back(
-            SetpointEvent{ts, static_cast<int>(r.integer(t, "pool", w)) - 1, r.number(t, "value", w)});
+            SetpointEvent{ts, index_of(r, t, "pool", w), r.number(t, "value", w)});
         continue;
       }
       if (kind == "gate_opening" || kind == "gate_auto") {
         GateCommandEvent gc;
         gc.t_s = ts;
-        gc.gate = static_cast<int>(r.integer(t, "gate", w)) - 1;
+        gc.gate = index_of(r, t, "gate", w);
         if (kind == "gate_opening") {
           gc.kind = GateCommandEvent::Kind::kOpening;
           gc.opening_m = r.number(t, "value", w);
@@ -102,7 +110,7 @@ Scenario load_scenario(const std::string& path) {
                            kind));
       pe.t_s = ts;
       const bool gate_ev = sim_hal::is_gate_event(pe.kind);
-      pe.index = static_cast<int>(r.integer(t, gate_ev ? "gate" : "pool", w)) - 1;
+      pe.index = index_of(r, t, gate_ev ? "gate" : "pool", w);
       pe.value = r.number_or(t, "value", w, 0.0);
       s.plant_events.push_back(pe);
     }

@@ -13,6 +13,7 @@ The CAN variant runs inside the vcan VM (tests/bench_can_vm.sh, checked by `benc
 Usage: bench_test.py tcp|rtu|faults|can-check DIR"""
 import csv
 import math
+import re
 import os
 import shutil
 import signal
@@ -376,6 +377,11 @@ def test_faults(d):
         time.sleep(3.0)  # reconnect with backoff
         st = box.status()
         check("127.0.0.1:%d: connected" % port in st, "rig back: the firmware reconnected")
+        log = box.log()
+        check(re.search(r"error +field link tcp:127\.0\.0\.1:%d is DOWN" % port, log) is not None,
+              "rig killed: the log says the link went down (at error priority)")
+        check(re.search(r"field link tcp:127\.0\.0\.1:%d is back after [0-9.]+ s" % port, log) is not None,
+              "rig back: the log says the link came back")
         r = last_row(box)
         check(r["f1"] != "0", "rig back: faults stay latched until an operator re-arms")
         ctl(box.sock, "rearm")

@@ -344,6 +344,7 @@ int main(int argc, char** argv) {
   }
   auto telemetry = std::make_unique<runtime::TelemetryRing>();
   runtime::Logger logger(L, *lp, bus, *telemetry, log);
+  logger.watch_links([&hal] { return hal.diagnostics(); });
   logger.start();
   runtime::ControlServer server(L, *lp, bus, log);
   server.set_status_extra([&hal] {

@@ -152,17 +152,25 @@ std::vector<DeviceDiagnostic> FieldHal::diagnostics() const {
   std::vector<DeviceDiagnostic> out;
   if (!owning_ || !configured_) return out;
   const std::int64_t now = clock_();
+  auto with_problem = [](std::string text, const std::string& problem) {
+    return problem.empty() ? text : text + "; " + problem;
+  };
   for (int p = 0; p < n_pools_; ++p)
-    out.push_back(
-        {sensor_name(p), levels_->level(p, now).quality, health_text(sensor_link_->sensor_health(p))});
+    out.push_back({sensor_name(p), levels_->level(p, now).quality,
+                   with_problem(health_text(sensor_link_->sensor_health(p)), sensor_link_->sensor_problem(p)),
+                   false});
   for (int g = 0; g < n_gates_; ++g) {
     const DeviceHealth h = gate_link_ != nullptr ? gate_link_->gate_health(g) : can_->gate_health(g);
-    out.push_back({gate_name(g), gates_->gate(g, now).quality, health_text(h)});
+    out.push_back(
+        {gate_name(g), gates_->gate(g, now).quality,
+         with_problem(health_text(h), gate_link_ != nullptr ? gate_link_->gate_problem(g) : std::string()),
+         false});
   }
   for (const auto& l : links_)
     out.push_back({"link " + l->config().endpoint.key(), l->connected() ? Quality::kGood : Quality::kBad,
                    fmt::format("{}, connection failures {}{}", l->connected() ? "connected" : "DOWN",
-                               l->reconnects(), l->connected() ? "" : " (" + l->last_error() + ")")});
+                               l->reconnects(), l->connected() ? "" : " (" + l->last_error() + ")"),
+                   true});
   if (can_) {
     const auto b = can_->bus_health();
     out.push_back(
@@ -170,7 +178,8 @@ std::vector<DeviceDiagnostic> FieldHal::diagnostics() const {
          fmt::format("{} bus-off {} restarted {} warnings {} passive {} other errors {} unknown frames {} "
                      "tx rejected {} interface lost {}",
                      b.up ? "up" : "DOWN", b.bus_off, b.restarted, b.warnings, b.passive, b.other_errors,
-                     b.unknown_frames, b.tx_rejected, b.link_down)});
+                     b.unknown_frames, b.tx_rejected, b.link_down),
+         true});
   }
   return out;
 }

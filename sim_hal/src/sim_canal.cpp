@@ -155,6 +155,7 @@ void SimCanal::apply(const PlantEvent& e) noexcept {
       stalled_[i] = false;
       drift_[i] = 0.0;
       afault_[i] = false;
+      afault_persists_[i] = false;
       break;
     case EventKind::kGateDrift:
       drift_[i] = e.value;

@@ -178,10 +178,31 @@ void Logger::drain_telemetry() {
   }
 }
 
+void Logger::check_links() {
+  if (!diag_ || mono_ns() - last_link_check_ns_ < 1'000'000'000LL) return;
+  last_link_check_ns_ = mono_ns();
+  for (const auto& d : diag_()) {
+    if (!d.link) continue;
+    const bool up = d.quality == hal::Quality::kGood;
+    auto it = link_down_since_.find(d.device);
+    if (!up && it == link_down_since_.end()) {
+      LogFields lf{{"ACEQUIA_LINK", d.device}};
+      log_->error("field {} is DOWN: {}", d.device, d.detail);
+      link_down_since_[d.device] = mono_ns();
+    } else if (up && it != link_down_since_.end()) {
+      LogFields lf{{"ACEQUIA_LINK", d.device}};
+      log_->warn("field {} is back after {:.1f} s: {}", d.device,
+                 1e-9 * static_cast<double>(mono_ns() - it->second), d.detail);
+      link_down_since_.erase(it);
+    }
+  }
+}
+
 void Logger::run() {
   while (!stop_) {
     drain_events();
     drain_telemetry();
+    check_links();
     if (static_cast<double>(mono_ns() - last_save_ns_) * 1e-9 > box_.cfg.state_save_period_s) {
       last_save_ns_ = mono_ns();
       std::string err;

@@ -69,6 +69,7 @@ struct DeviceDiagnostic {
   std::string device;
   Quality quality = Quality::kBad;
   std::string detail;  // counters and state, one line
+  bool link = false;   // a link (a TCP connection, a serial line, a CAN bus), not a device
 };
 
 // The loop's clock as a function of monotonic time, so that a HAL can hand over device stamps on

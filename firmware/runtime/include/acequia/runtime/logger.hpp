@@ -5,9 +5,13 @@
 // periodically. It talks to the loop only through lock-free rings and the seqlock snapshot.
 #include <atomic>
 #include <cstdint>
+#include <functional>
+#include <map>
 #include <memory>
 #include <string>
+#include <vector>
 
+#include "acequia/hal/hal.hpp"
 #include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
@@ -30,6 +34,9 @@ class Logger {
   void start();
   void stop();  // drains what is left, saves the state once more
   bool save_state_now(std::string* err);
+  // The HAL's per-device diagnostics, polled once a second on this thread: a link that goes down
+  // or comes back is logged (with how long it was down).
+  void watch_links(std::function<std::vector<hal::DeviceDiagnostic>()> f) { diag_ = std::move(f); }
   // Telemetry rows written, and rows the loop could not hand over (ring full).
   [[nodiscard]] std::uint64_t telemetry_rows() const noexcept { return rows_.load(); }
   [[nodiscard]] std::uint64_t telemetry_dropped() const noexcept { return tele_ring_.dropped(); }
@@ -38,6 +45,7 @@ class Logger {
   void run();
   void drain_events();
   void drain_telemetry();
+  void check_links();
   const Loaded& box_;
   loop::ControlLoop& lp_;
   const SnapshotBus& bus_;
@@ -47,7 +55,9 @@ class Logger {
   bool header_written_ = false;
   std::atomic<std::uint64_t> rows_{0};
   std::uint64_t reported_dropped_ = 0;
-  std::int64_t last_save_ns_ = 0, last_drop_report_ns_ = 0;
+  std::int64_t last_save_ns_ = 0, last_drop_report_ns_ = 0, last_link_check_ns_ = 0;
+  std::function<std::vector<hal::DeviceDiagnostic>()> diag_;
+  std::map<std::string, std::int64_t> link_down_since_;  // links seen down, since when (mono ns)
   std::atomic<bool> stop_{false};
   hal::Thread th_;
 };

@@ -203,8 +203,11 @@ class PoolFitter {
   // Joint grid over log-spaced poles (a factor 2 apart) and delays (every other sample) for element e,
   // then local descents from the best few grid points in distinct delay basins: a coarse pole can make
   // a wrong delay look best on the grid (a zero with b0 < 0 imitating the dead time).
-  void grid_pole_delay(std::vector<Spec>& s, int e) {
+  // nested_start = false: a refit that must leave the integrator's basin; grid points whose element e
+  // has its zero in the right half plane (b0 b1 < 0) are then not starts either.
+  void grid_pole_delay(std::vector<Spec>& s, int e, bool nested_start = true) {
     Spec& sp = s[us(e)];
+    const double tau_was = sp.tau_s;
     const int na = 16;
     struct Pt {
       double rss, a, tau;
@@ -215,7 +218,10 @@ class PoolFitter {
       for (double tau = frac_ * T_; tau <= tau_hi_[us(e)]; tau += 2.0 * T_) {
         sp.a = a;
         sp.tau_s = tau;
-        pts.push_back(Pt{rss(s), a, tau});
+        Vec beta;
+        const double r = rss(s, &beta);
+        if (!nested_start && sp.has_b0 && beta(1 + 2 * e) * beta(2 + 2 * e) < 0.0) continue;
+        pts.push_back(Pt{r, a, tau});
       }
     }
     std::sort(pts.begin(), pts.end(), [](const Pt& x, const Pt& y) { return x.rss < y.rss; });
@@ -226,6 +232,9 @@ class PoolFitter {
       if (distinct) starts.push_back(p);
       if (starts.size() == 3) break;
     }
+    // Also from where the element was (an integrator: the slowest pole, its delay), so that a first
+    // order never fits worse than the integrator it nests.
+    if (nested_start) starts.push_back(Pt{0.0, a_lo_, tau_was});
     std::vector<Spec> best_s = s;
     double best = kInf;
     for (const Pt& p : starts) {
@@ -973,6 +982,35 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
         cur = std::move(best);
       }
     }
+    // An integrator whose zero lies in the right half plane (b0 and b1 of opposite signs: the level
+    // jumps one way, then ramps the other) is no pool's own answer: its ramp holds a slower mode of
+    // another path (on the hydraulic canal G12's slow recovery as pool 2 refills), and its pole at
+    // z = 1 with a tiny b1 is nearly uncontrollable, which the designer cannot place. Such an element
+    // is taken as first order with its zero in the left half plane (the fast answer the controller
+    // needs), fitted from the grid without the integrator's start; kept only if none is found.
+    if (opt.structure == StructureChoice::kAuto) {
+      for (int e = 0; e < m; ++e) {
+        const Spec& sp = cur.specs[us(e)];
+        if (sp.first_order || !sp.has_b0 || !(cur.b0[us(e)] * cur.b1[us(e)] < 0.0)) continue;
+        std::vector<Spec> trial = cur.specs;
+        trial[us(e)].first_order = true;
+        fitter.grid_pole_delay(trial, e, false);
+        FitResult fr = fitter.fit(trial, false);
+        const bool lhp = !(fr.b0[us(e)] * fr.b1[us(e)] < 0.0);
+        const std::string stats =
+            fmt::format("residual RMS {:.4g} mm as integrator with zero at s = {:+.3g}, {:.4g} mm as first order",
+                        1e3 * cur.rms(), -cur.b1[us(e)] / cur.b0[us(e)], 1e3 * fr.rms());
+        if (lhp) {
+          why[us(e)] = "first order: the integrator's zero is in the right half plane (" + stats + ")";
+          rms_int[us(e)] = cur.rms();
+          rms_fo[us(e)] = fr.rms();
+          cur = std::move(fr);
+        } else {
+          why[us(e)] += "; its zero is in the right half plane and no first order with a left one was found (" +
+                        stats + ")";
+        }
+      }
+    }
     // Simplify: drop b0 where the fit does not get worse for it by BIC.
     if (opt.prune_b0) {
       for (int round = 0; round < m; ++round) {
@@ -1044,9 +1082,19 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
             nm, 1e3 * ef.response_peak_m, opt.min_response_snr, 1e3 * pf.rms_m, e.gate + 1, pf.pool + 1));
       // Time constant: the pole's if the window shows it, else (an integrator, or a pole slower than the
       // window, which acts as one) the time the ramp needs to match the immediate step, |b0/b1|.
+      // An integrator whose ramp is slow against its jump (|b0/b1| long: a near-static element, as a
+      // hydraulic pool's fast answer to its downstream gate is) need not be followed that long: it is
+      // enough that the ramp grows out of the noise, to min_response_snr residual RMS.
       const bool pole_seen = e.a > 0.0 && 1.0 / e.a <= t1 - t0;
-      const double tc = pole_seen ? 1.0 / e.a : (e.b1 != 0.0 ? std::abs(e.b0 / e.b1) : 0.0);
-      const double need = e.tau_s + opt.settle_time_constants * tc;
+      double need = e.tau_s;
+      if (pole_seen) {
+        need += opt.settle_time_constants / e.a;
+      } else if (e.b1 != 0.0) {
+        const double t_jump = opt.settle_time_constants * std::abs(e.b0 / e.b1);
+        const double t_seen = opt.min_response_snr * pf.rms_m / (std::abs(e.b1) * ef.gate_move_m);
+        need += std::min(t_jump, t_seen);
+      }
+      const double tc = (need - e.tau_s) / opt.settle_time_constants;
       const double have = t1 - ef.gate_first_move_s;
       if (have < need)
         problems.push_back(
@@ -1059,6 +1107,100 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
   if (!problems.empty()) refuse(src, problems);
   id.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - clock0).count();
   return id;
+}
+
+// ---- checking a model against a record ----
+
+ModelCheck check_model(const PlantModel& model, const StepRecord& rec, const IdentifyOptions& opt) {
+  const int np = model.n_pools, ng = model.n_gates;
+  const std::string src = rec.source.empty() ? std::string("record") : rec.source;
+  if (static_cast<int>(rec.level_m.size()) != np || static_cast<int>(rec.opening_m.size()) != ng)
+    throw IdentifyError(fmt::format("{}: {} level and {} opening series, the model '{}' has {} pools and {} gates",
+                                    src, rec.level_m.size(), rec.opening_m.size(), model.site_name, np, ng));
+  const long n_all = static_cast<long>(rec.t_s.size());
+  if (n_all < 3) throw IdentifyError(fmt::format("{}: only {} samples", src, n_all));
+  const double T = (rec.t_s.back() - rec.t_s.front()) / static_cast<double>(n_all - 1);
+  for (long k = 0; k < n_all; ++k)
+    if (!(std::abs(rec.t_s[us(k)] - rec.t_s.front() - static_cast<double>(k) * T) <= std::max(0.051, 1e-3 * T)))
+      throw IdentifyError(fmt::format("{}: non-uniform time at sample {} (t_s = {}), period {} s", src, k,
+                                      rec.t_s[us(k)], T));
+  long k0 = 0, k1 = n_all - 1;
+  while (k0 < n_all && rec.t_s[us(k0)] < opt.window_t0_s - 1e-9) ++k0;
+  while (k1 >= 0 && rec.t_s[us(k1)] > opt.window_t1_s + 1e-9) --k1;
+  if (k1 - k0 + 1 < 3) throw IdentifyError(fmt::format("{}: the window holds fewer than 3 samples", src));
+  const long n = k1 - k0 + 1;
+  for (long k = k0; k <= k1; ++k) {
+    for (int p = 0; p < np; ++p)
+      if (!std::isfinite(rec.level_m[us(p)][us(k)]))
+        throw IdentifyError(fmt::format("{}: t_s = {}: the level of pool {} is NaN or missing", src, rec.t_s[us(k)], p + 1));
+    for (int g = 0; g < ng; ++g)
+      if (!std::isfinite(rec.opening_m[us(g)][us(k)]))
+        throw IdentifyError(fmt::format("{}: t_s = {}: the opening of gate {} is NaN or missing", src, rec.t_s[us(k)], g + 1));
+  }
+  // Inputs as deviations from the window's start; rest ends when a gate first moves by 0.1 mm.
+  std::vector<std::vector<double>> du(us(ng), std::vector<double>(us(n)));
+  long rest = n;
+  for (int g = 0; g < ng; ++g) {
+    const double u0 = rec.opening_m[us(g)][us(k0)];
+    for (long k = 0; k < n; ++k) {
+      du[us(g)][us(k)] = rec.opening_m[us(g)][us(k0 + k)] - u0;
+      if (std::abs(du[us(g)][us(k)]) > 1e-4) rest = std::min(rest, k);
+    }
+    if (opt.input_hold == InputHold::kIntervalMean)
+      for (long k = 0; k + 1 < n; ++k)
+        du[us(g)][us(k)] = 0.5 * (du[us(g)][us(k)] + rec.opening_m[us(g)][us(k0 + k + 1)] - u0);
+  }
+  if (rest == n) throw IdentifyError(fmt::format("{}: no gate moves in the window: nothing to check", src));
+  ModelCheck c;
+  c.source = src;
+  c.period_s = T;
+  c.t0_s = rec.t_s[us(k0)];
+  c.t1_s = rec.t_s[us(k1)];
+  c.n_samples = n;
+  c.rest_samples = std::max(rest, 1L);
+  for (int p = 0; p < np; ++p) {
+    const Pool& pl = model.pools[us(p)];
+    std::vector<double> sim(us(n), 0.0);
+    for (int i = 0; i < pl.n_elements; ++i) {
+      const Element& e = pl.elements[us(i)];
+      const std::vector<double> y = simulate_element(discretize(e, T), du[us(e.gate)]);
+      for (long k = 0; k < n; ++k) sim[us(k)] += y[us(k)];
+    }
+    double y0 = 0.0;
+    for (long k = 0; k < c.rest_samples; ++k) y0 += rec.level_m[us(p)][us(k0 + k)];
+    y0 /= static_cast<double>(c.rest_samples);
+    double mean = 0.0;
+    for (long k = 0; k < n; ++k) mean += rec.level_m[us(p)][us(k0 + k)] - y0;
+    mean /= static_cast<double>(n);
+    PoolCheck pc;
+    pc.pool = p;
+    double sse = 0.0, sst = 0.0;
+    for (long k = 0; k < n; ++k) {
+      const double y = rec.level_m[us(p)][us(k0 + k)] - y0;
+      const double r = y - sim[us(k)];
+      sse += r * r;
+      sst += (y - mean) * (y - mean);
+      pc.max_abs_m = std::max(pc.max_abs_m, std::abs(r));
+    }
+    pc.r2 = sst > 0.0 ? 1.0 - sse / sst : kNaN;
+    pc.rms_m = std::sqrt(sse / static_cast<double>(n));
+    pc.response_rms_m = std::sqrt(sst / static_cast<double>(n));
+    c.pools.push_back(pc);
+  }
+  return c;
+}
+
+std::string format_check(const ModelCheck& c, const PlantModel& model) {
+  std::string s = fmt::format(
+      "Check of model '{}' against {}: window {} .. {} s, {} samples at {} s, rest level from the first {} "
+      "samples\n",
+      model.site_name, c.source, c.t0_s, c.t1_s, c.n_samples, c.period_s, c.rest_samples);
+  for (const auto& pc : c.pools)
+    s += fmt::format("  pool {} '{}': R^2 = {:.6f}, residual RMS {:.4g} mm, max |residual| {:.4g} mm "
+                     "(response RMS {:.4g} mm)\n",
+                     pc.pool + 1, model.pools[us(pc.pool)].name, pc.r2, 1e3 * pc.rms_m, 1e3 * pc.max_abs_m,
+                     1e3 * pc.response_rms_m);
+  return s;
 }
 
 // ---- output ----

@@ -8,6 +8,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -106,17 +107,28 @@ int main(int argc, char** argv) {
       "                   --out model.toml --report model-report.txt\n"
       "  acequia-design --site model.toml --controller deploy/sites/pac-upc/controller.toml --out "
       "gains.toml\n\n"
+      "Checking a model on a record it was not fitted to (the small-signal test): --check TRACE (any\n"
+      "number) simulates the identified model from that trace's openings and reports per pool R^2 and the\n"
+      "residual; with --check-only the site file itself is the model checked and nothing is fitted or\n"
+      "written (--trace, --out not needed). --min-r2 R makes a check below R on any pool exit 1.\n\n"
       "Exit status: 0 model written; 1 identification refused (the record does not excite an element, is\n"
       "too short, has NaN in the window, a non-uniform time axis, ...: the message says which); 2 bad input\n"
       "(unreadable files, a trace that does not match the site, bad options)."};
   std::string site_path, trace_path, out_path, report_path, controller, window, structure = "auto",
                                                                                 hold = "mean";
-  std::vector<std::string> gates;
-  double max_delay_s = 300.0;
+  std::vector<std::string> gates, checks;
+  double max_delay_s = 300.0, min_r2 = -1.0, min_snr = 5.0;
+  bool check_only = false;
   app.add_option("--site", site_path, "site file (TOML): pools, gates, which gates act on which pool")
       ->required();
-  app.add_option("--trace", trace_path, "step-test trace (CSV, acequia-sim's format)")->required();
-  app.add_option("--out", out_path, "identified site file to write")->required();
+  auto* trace_opt = app.add_option("--trace", trace_path, "step-test trace (CSV, acequia-sim's format)");
+  auto* out_opt = app.add_option("--out", out_path, "identified site file to write");
+  app.add_option("--check", checks, "also check the model on this trace (not used for the fit; repeatable)");
+  app.add_flag("--check-only", check_only, "check the site file as it is on the --check traces; fit nothing");
+  app.add_option("--min-snr", min_snr,
+                 "an element's response must peak at this many residual RMS or it is refused (default 5)")
+      ->check(CLI::PositiveNumber);
+  app.add_option("--min-r2", min_r2, "with --check: exit 1 if a pool's R^2 is below this");
   app.add_option("--report", report_path, "also write the report to this file");
   app.add_option("--controller", controller, "rows of this controller column (default: the first row's)");
   app.add_option("--window", window, "fit window t0:t1 in the trace's seconds (either side may be empty)");
@@ -132,9 +144,30 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"mean", "sample"}));
   app.set_version_flag("--version", std::string("acequia-identify ") + ACEQUIA_VERSION_STRING);
   CLI11_PARSE(app, argc, argv);
+  if (check_only ? checks.empty() : (trace_opt->count() == 0 || out_opt->count() == 0)) {
+    fmt::print(stderr, "acequia-identify: {}\n",
+               check_only ? "--check-only needs at least one --check TRACE" : "--trace and --out are required");
+    return 2;
+  }
 
   try {
     const control::PlantModel site = config::load_site(site_path);
+    // Checks of a model on records it was not fitted to; false if a pool is below --min-r2.
+    auto run_checks = [&](const control::PlantModel& model, const control::IdentifyOptions& o,
+                          std::string* text) {
+      bool ok = true;
+      for (const auto& path : checks) {
+        const control::StepRecord r = control::read_trace_csv(path, model, controller);
+        const control::ModelCheck c = control::check_model(model, r, o);
+        *text += "\n" + control::format_check(c, model);
+        for (const auto& pc : c.pools)
+          if (min_r2 > -1.0 && !(pc.r2 >= min_r2)) {
+            *text += fmt::format("  FAILED: pool {} R^2 {:.6f} below --min-r2 {}\n", pc.pool + 1, pc.r2, min_r2);
+            ok = false;
+          }
+      }
+      return ok;
+    };
     std::string description;
     {
       config::TomlReader r(site_path);
@@ -142,6 +175,7 @@ int main(int argc, char** argv) {
     }
     control::IdentifyOptions opt;
     opt.max_delay_s = max_delay_s;
+    opt.min_response_snr = min_snr;
     opt.structure = structure == "integrator"    ? control::StructureChoice::kIntegrator
                     : structure == "first-order" ? control::StructureChoice::kFirstOrder
                                                  : control::StructureChoice::kAuto;
@@ -163,6 +197,19 @@ int main(int argc, char** argv) {
           return 2;
         }
     }
+    if (check_only) {
+      std::string text;
+      bool ok = false;
+      try {
+        ok = run_checks(site, opt, &text);
+      } catch (const control::IdentifyError& e) {
+        fmt::print(stderr, "acequia-identify: {}\n", e.what());
+        return 1;
+      }
+      fmt::print("{}", text);
+      if (!report_path.empty()) control::write_file_atomic(report_path, text);
+      return ok ? 0 : 1;
+    }
     const control::StepRecord rec = control::read_trace_csv(trace_path, site, controller);
     control::Identification id;
     try {
@@ -178,6 +225,16 @@ int main(int argc, char** argv) {
                     site.site_name, site.n_pools, site.n_gates, site_path);
     report += fmt::format("  trace {} (sha256 {})\n", trace_path, sha.empty() ? "?" : sha);
     report += control::format_report(id, site);
+    bool checks_ok = true;
+    try {
+      control::IdentifyOptions copt = opt;
+      copt.window_t0_s = -std::numeric_limits<double>::infinity();  // the fit's window is not the check's
+      copt.window_t1_s = std::numeric_limits<double>::infinity();
+      checks_ok = run_checks(id.model, copt, &report);
+    } catch (const control::IdentifyError& e) {
+      fmt::print(stderr, "acequia-identify: --check: {}\n", e.what());
+      return 1;
+    }
 
     // Provenance in the model file's header.
     std::string header = fmt::format(
@@ -228,7 +285,7 @@ int main(int argc, char** argv) {
       fmt::print("  wrote {}\n", report_path);
     }
     fmt::print("  wrote {}\n", out_path);
-    return 0;
+    return checks_ok ? 0 : 1;
   } catch (const config::ConfigError& e) {
     fmt::print(stderr, "acequia-identify: {}\n", e.what());
     return 2;

@@ -131,6 +131,31 @@ struct Identification {
 // Throws IdentifyError naming what is wrong.
 Identification identify(const PlantModel& site, const StepRecord& rec, const IdentifyOptions& opt);
 
+// How well a model reproduces a record (the small-signal test of issue 9, on a record the model was
+// not fitted to): per pool, the level the model's elements simulate from the recorded openings (exact
+// ZOH at the record's period, openings held as opt.input_hold says) against the measured level. Both
+// are deviations from rest: the measured one from its mean before the first gate move (a single sample
+// if a gate moves at once), the simulated one from the model at rest. opt's window applies; its other
+// fields do not. Throws IdentifyError on a bad time axis, NaN in the window, a record with no gate move
+// or a record that does not match the model.
+struct PoolCheck {
+  int pool = 0;                 // 0-based
+  double r2 = 0.0;              // 1 - SSE / SST (SST about the deviation's mean)
+  double rms_m = 0.0;           // residual RMS
+  double max_abs_m = 0.0;       // largest |residual|
+  double response_rms_m = 0.0;  // RMS of the measured deviation about its mean (the scale of R^2)
+};
+struct ModelCheck {
+  std::string source;
+  double period_s = 0.0;
+  double t0_s = 0.0, t1_s = 0.0;  // window used
+  long n_samples = 0;
+  long rest_samples = 0;  // samples before the first gate move (the measured rest level)
+  std::vector<PoolCheck> pools;
+};
+ModelCheck check_model(const PlantModel& model, const StepRecord& rec, const IdentifyOptions& opt);
+std::string format_check(const ModelCheck& c, const PlantModel& model);
+
 // The ZOH simulation of discretize.hpp over a sampled input u(0..n-1), at rest before u(0) (u = 0 there):
 // y(k) as ChainSim::level() reports it after k steps.
 std::vector<double> simulate_element(const ZohElement& z, const std::vector<double>& u);

@@ -1,0 +1,288 @@
+#!/usr/bin/env python3
+"""The commissioning path of issue 9 on the Saint-Venant plant, as a script (docs/OPERATIONS.md,
+"Commissioning on a hydraulic canal"; docs/RESULTS.md, "Gains designed from the model identified on
+the Saint-Venant plant").
+
+  identify  step test on the plant (id_steps_hydraulic.toml) -> acequia-identify -> identified/site.toml,
+            checked on the +-1 cm small-signal record (id_check_hydraulic.toml); prints the timings
+  design    acequia-design from identified/site.toml with identified/controller.toml -> identified/gains.toml
+  cases     S1-S4 x flow 0.7/1.0/1.3 x GPC+GPI, GPC, PI on the Saint-Venant plant with a gains file, and
+            the same design on its own identified linear model; prints the table, writes JSON (--json)
+  check     `cases` with the identified gains, exit 1 if a target is missed (the ctest commission_targets)
+  drift     the step test with 600/1200/2400 s holds, each identified: how the parameters move with the
+            record length
+  timing    wall time of the step-test simulation and of the identification (docs/BENCHMARKS.md)
+
+Run from anywhere after a build (build/ of the checkout, or ACEQUIA_BUILD).
+"""
+import csv
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BUILD = os.path.abspath(os.environ.get("ACEQUIA_BUILD", os.path.join(ROOT, "build")))
+SIM = os.path.join(BUILD, "firmware", "acequia-sim")
+IDENT = os.path.join(BUILD, "firmware", "acequia-identify")
+DESIGN = os.path.join(BUILD, "firmware", "acequia-design")
+SITE = os.path.join(ROOT, "deploy", "sites", "pac-upc")
+IDDIR = os.path.join(SITE, "identified")
+HYD = os.path.join(SITE, "hydraulics.toml")
+OUT = os.path.abspath(os.environ.get("ACEQUIA_COMMISSION_OUT", os.path.join(ROOT, "out", "commission")))
+SCEN = ["s1_pool1_step", "s2_pool2_step", "s3_pool3_step", "s4_pool2_offtake"]
+NAMES = {"s1_pool1_step": "S1", "s2_pool2_step": "S2", "s3_pool3_step": "S3", "s4_pool2_offtake": "S4"}
+STEPPED = {"S1": 1, "S2": 2, "S3": 3}
+FLOWS = ["0.7", "1.0", "1.3"]
+LAWS = ["gpc-gpi", "gpc", "pi"]
+GATES = "--gates 1:1,2,3 --gates 2:1,2,3 --gates 3:1,2,3".split()
+GATE_MIN, GATE_MAX, GATE_RATE = 0.05, 0.55, 0.0015  # site.toml
+RUN_S = 3600.0  # every case runs an hour: the last 30 min judge sustained oscillation
+# Targets (issue 9) and the thresholds that define them here.
+TAIL_S = 1800.0          # "sustained": over the last 30 min
+MAX_LEVEL_STD_M = 0.0005  # a level still moving by more than 0.5 mm rms is oscillating
+MAX_GATE_TRAVEL_M = 0.005  # a gate travelling more than 5 mm in 30 min (10 mm/h) is hunting
+MAX_SETTLE_RATIO = 1.2   # 2 % settling on the plant / on the identified linear model, same design
+MAX_OFFSET_M = 0.001     # S4: mean |level - setpoint| over the last 10 min, every pool
+
+
+def run(cmd, **kw):
+    return subprocess.run(cmd, check=True, capture_output=True, text=True, **kw).stdout
+
+
+def read_trace(path):
+    by = {}
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            by.setdefault(r["controller"], []).append(r)
+    return by
+
+
+def scenario_copy(sc, duration_s=RUN_S):
+    """The shipped scenario, run for an hour (its own site path made absolute)."""
+    text = open(os.path.join(SITE, "scenarios", sc + ".toml")).read()
+    text = text.replace('site = "../site.toml"', f'site = "{os.path.join(SITE, "site.toml")}"')
+    text = re.sub(r"duration_s = [0-9.]+", f"duration_s = {duration_s:.0f}", text, count=1)
+    os.makedirs(os.path.join(OUT, "scenarios"), exist_ok=True)
+    path = os.path.join(OUT, "scenarios", sc + ".toml")
+    with open(path, "w") as f:
+        f.write(text)
+    return path
+
+
+def settle_2pct(rows, pool, t_step, step):
+    """Time after the step from which the level stays within 2 % of the step of its setpoint."""
+    last = None
+    for r in rows:
+        t = float(r["t_s"])
+        if t >= t_step and abs(float(r[f"h{pool}_m"]) - float(r[f"w{pool}_m"])) > 0.02 * step:
+            last = t
+    return 0.0 if last is None else last + 1.0 - t_step
+
+
+def judge(rows, name):
+    """One law's run: the numbers the targets are judged on."""
+    t_end = float(rows[-1]["t_s"])
+    tail = [r for r in rows if float(r["t_s"]) > t_end - TAIL_S]
+    last10 = [r for r in rows if float(r["t_s"]) > t_end - 600.0]
+    d = {"level_std_m": [], "gate_travel_m": [], "offset_m": [], "min_u": [], "max_u": [], "max_rate": []}
+    for p in (1, 2, 3):
+        e = [float(r[f"h{p}_m"]) - float(r[f"w{p}_m"]) for r in tail]
+        m = sum(e) / len(e)
+        d["level_std_m"].append((sum((x - m) ** 2 for x in e) / len(e)) ** 0.5)
+        e10 = [float(r[f"h{p}_m"]) - float(r[f"w{p}_m"]) for r in last10]
+        d["offset_m"].append(sum(e10) / len(e10))
+    for g in (1, 2, 3):
+        tp = [float(r[f"u{g}_pos_m"]) for r in tail]
+        d["gate_travel_m"].append(sum(abs(b - a) for a, b in zip(tp, tp[1:])))
+        pos = [float(r[f"u{g}_pos_m"]) for r in rows]
+        d["min_u"].append(min(pos))
+        d["max_u"].append(max(pos))
+        d["max_rate"].append(max(abs(b - a) for a, b in zip(pos, pos[1:])))
+    if name in STEPPED:
+        p = STEPPED[name]
+        step = 0.05 if p == 3 else 0.10
+        d["settle_s"] = settle_2pct(rows, p, 60.0, step)
+    d["oscillates"] = max(d["level_std_m"]) > MAX_LEVEL_STD_M or max(d["gate_travel_m"]) > MAX_GATE_TRAVEL_M
+    d["limits_ok"] = (min(d["min_u"]) >= GATE_MIN - 1e-9 and max(d["max_u"]) <= GATE_MAX + 1e-9
+                      and max(d["max_rate"]) <= GATE_RATE + 1e-6)
+    d["at_limit"] = [g + 1 for g in range(3) if d["max_u"][g] >= GATE_MAX - 1e-6 or d["min_u"][g] <= GATE_MIN + 1e-6]
+    return d
+
+
+def cases(site, gains, tag):
+    """Every case with one design: the Saint-Venant plant at each flow and the design's own linear model."""
+    res = {}
+    for sc in SCEN:
+        path = scenario_copy(sc)
+        name = NAMES[sc]
+        out = os.path.join(OUT, tag, "linear", sc)
+        run([SIM, "--scenario", path, "--site", site, "--gains", gains, "--plant", "linear", "--controller", "all",
+             "--no-plot", "--out", out])
+        tr = read_trace(os.path.join(out, "trace.csv"))
+        for law in LAWS:
+            res[(name, "linear", law)] = judge(tr[law], name)
+        for fs in FLOWS:
+            out = os.path.join(OUT, tag, fs, sc)
+            run([SIM, "--scenario", path, "--site", site, "--gains", gains, "--hydraulics", HYD, "--plant",
+                 "saint-venant", "--flow-scale", fs, "--controller", "all", "--no-plot", "--out", out])
+            tr = read_trace(os.path.join(out, "trace.csv"))
+            for law in LAWS:
+                res[(name, fs, law)] = judge(tr[law], name)
+    for (name, fs, law), d in res.items():
+        if fs != "linear" and "settle_s" in d:
+            ref = res[(name, "linear", law)]["settle_s"]
+            d["settle_linear_s"] = ref
+            d["settle_ratio"] = d["settle_s"] / ref if ref > 0 else float("inf")
+    return res
+
+
+def targets(d, name):
+    """Missed targets of one case (empty: every target met)."""
+    miss = []
+    if d["oscillates"]:
+        miss.append("sustained oscillation")
+    if "settle_ratio" in d and d["settle_ratio"] > MAX_SETTLE_RATIO:
+        miss.append(f"settling {d['settle_ratio']:.2f}x")
+    if name == "S4" and max(abs(x) for x in d["offset_m"]) > MAX_OFFSET_M:
+        miss.append("offset")
+    if not d["limits_ok"]:
+        miss.append("gate limits")
+    return miss
+
+
+def table(res):
+    L = ["| scenario | flow | law | settle 2 % plant / linear model [s] | ratio | level std, last 30 min [mm] | "
+         "gate travel, last 30 min [mm] | offset, last 10 min [mm] | limits | targets |", "|" + "---|" * 10]
+    for sc in SCEN:
+        name = NAMES[sc]
+        for fs in FLOWS:
+            for law in LAWS:
+                d = res[(name, fs, law)]
+                st = f"{d['settle_s']:.0f} / {d['settle_linear_s']:.0f}" if "settle_s" in d else ""
+                ra = f"{d['settle_ratio']:.2f}" if "settle_ratio" in d else ""
+                sd = " / ".join(f"{1000 * x:.2f}" for x in d["level_std_m"])
+                gt = " / ".join(f"{1000 * x:.1f}" for x in d["gate_travel_m"])
+                off = " / ".join(f"{1000 * x:+.2f}" for x in d["offset_m"])
+                lim = ("yes" if d["limits_ok"] else "NO") + (
+                    f" (gate {','.join(map(str, d['at_limit']))} at a limit)" if d["at_limit"] else "")
+                miss = targets(d, name)
+                L.append(f"| {name} | {fs} | {law} | {st} | {ra} | {sd} | {gt} | {off} | {lim} | "
+                         f"{'met' if not miss else 'MISSED: ' + ', '.join(miss)} |")
+    return "\n".join(L)
+
+
+def identify(trace, out, check=None, extra=()):
+    cmd = [IDENT, "--site", os.path.join(SITE, "site.toml"), "--trace", trace] + GATES + [
+        "--min-snr", "3", "--out", out, "--report", out + ".report.txt"] + list(extra)
+    if check:
+        cmd += ["--check", check, "--min-r2", "0.99"]
+    t0 = time.time()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    return r, time.time() - t0
+
+
+def step_test(scenario, out):
+    t0 = time.time()
+    run([SIM, "--scenario", scenario, "--controller", "gpc", "--no-plot", "--out", out])
+    return time.time() - t0
+
+
+def cmd_identify():
+    """The shipped identified model: run from the repository root so the file's provenance is relative."""
+    os.chdir(ROOT)
+    rel = lambda p: os.path.relpath(p, ROOT)
+    sim_s = step_test(rel(os.path.join(SITE, "scenarios", "id_steps_hydraulic.toml")), "out/id-sv")
+    step_test(rel(os.path.join(SITE, "scenarios", "id_check_hydraulic.toml")), "out/id-check")
+    os.makedirs(IDDIR, exist_ok=True)
+    cmd = [IDENT, "--site", rel(os.path.join(SITE, "site.toml")), "--trace", "out/id-sv/trace.csv"] + GATES + [
+        "--min-snr", "3", "--out", rel(os.path.join(IDDIR, "site.toml")), "--report",
+        rel(os.path.join(IDDIR, "identification-report.txt")), "--check", "out/id-check/trace.csv", "--min-r2", "0.99"]
+    t0 = time.time()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    print(r.stdout[-3000:] + r.stderr)
+    print(f"step test simulated in {sim_s:.2f} s, identified in {time.time() - t0:.2f} s (exit {r.returncode})")
+    return r.returncode
+
+
+def cmd_design():
+    os.chdir(ROOT)
+    rel = lambda p: os.path.relpath(p, ROOT)
+    r = subprocess.run([DESIGN, "--site", rel(os.path.join(IDDIR, "site.toml")), "--controller",
+                        rel(os.path.join(IDDIR, "controller.toml")), "--out", rel(os.path.join(IDDIR, "gains.toml"))],
+                       capture_output=True, text=True)
+    print(r.stdout + r.stderr)
+    return r.returncode
+
+
+def cmd_cases(gains=None, site=None, tag="identified", json_out=None):
+    site = site or os.path.join(IDDIR, "site.toml")
+    gains = gains or os.path.join(IDDIR, "gains.toml")
+    res = cases(site, gains, tag)
+    print(table(res))
+    if json_out:
+        with open(json_out, "w") as f:
+            json.dump({"|".join(k): v for k, v in res.items()}, f, indent=1)
+    return res
+
+
+def cmd_check():
+    res = cmd_cases()
+    missed = [(k, targets(d, k[0])) for k, d in res.items() if k[1] != "linear" and targets(d, k[0])]
+    for k, m in missed:
+        print(f"MISSED {' '.join(k)}: {', '.join(m)}")
+    n = sum(1 for k in res if k[1] != "linear")
+    print(f"{n - len(missed)} passed, {len(missed)} failed")
+    return 1 if missed else 0
+
+
+def cmd_drift():
+    """Identify from the step test with holds of 600, 1200 and 2400 s (same steps, same noise)."""
+    text = open(os.path.join(SITE, "scenarios", "id_steps_hydraulic.toml")).read()
+    text = text.replace('site = "../site.toml"', f'site = "{os.path.join(SITE, "site.toml")}"')
+    rows = {}
+    for hold in (600, 1200, 2400):
+        t, ev = 300.0, []
+        body = re.sub(r"t_s = ([0-9.]+)\n", lambda m: f"t_s = @{m.group(1)}@\n", text)
+        # every event after t = 0 is at 300 + k * 1200 in the shipped file: rescale the holds
+        body = re.sub(r"@([0-9.]+)@", lambda m: "0.0" if float(m.group(1)) == 0 else
+                      f"{300 + (float(m.group(1)) - 300) / 1200 * hold:.1f}", body)
+        body = re.sub(r"duration_s = [0-9.]+", f"duration_s = {300 + 12 * hold}", body, count=1)
+        d = os.path.join(OUT, f"drift-{hold}")
+        os.makedirs(d, exist_ok=True)
+        path = os.path.join(d, "id.toml")
+        open(path, "w").write(body)
+        step_test(path, d)
+        r, _ = identify(os.path.join(d, "trace.csv"), os.path.join(d, "model.toml"),
+                        check=os.path.join(ROOT, "out", "id-check", "trace.csv"))
+        rows[hold] = (r.returncode, r.stdout + r.stderr)
+        print(f"== hold {hold} s (exit {r.returncode})")
+        print("\n".join(l for l in (r.stdout + r.stderr).splitlines()
+                        if re.match(r"\s+(G\d\d\s+\d|pool \d|- )", l) or "R^2" in l))
+    return 0
+
+
+def cmd_timing():
+    d = os.path.join(OUT, "timing")
+    sim_s = step_test(os.path.join(SITE, "scenarios", "id_steps_hydraulic.toml"), d)
+    r, fit_s = identify(os.path.join(d, "trace.csv"), os.path.join(d, "model.toml"))
+    m = re.search(r"fit time ([0-9.]+) s", r.stdout)
+    print(f"step test (14700 s of canal, Saint-Venant plant, through the loop): {sim_s:.2f} s wall")
+    print(f"acequia-identify (9 elements, 14701 samples): {fit_s:.2f} s wall, fit {m.group(1) if m else '?'} s")
+    return r.returncode
+
+
+def main():
+    what = sys.argv[1] if len(sys.argv) > 1 else "check"
+    if what == "cases":
+        args = dict(a.split("=", 1) for a in sys.argv[2:])
+        cmd_cases(args.get("gains"), args.get("site"), args.get("tag", "identified"), args.get("json"))
+        return 0
+    return {"identify": cmd_identify, "design": cmd_design, "check": cmd_check, "drift": cmd_drift,
+            "timing": cmd_timing}[what]()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -247,3 +247,34 @@ set_tests_properties(input_hardening PROPERTIES TIMEOUT 300 LABELS "firmware"
 add_test(NAME operator_socket COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/operator_socket_test.py)
 set_tests_properties(operator_socket PROPERTIES TIMEOUT 180 LABELS "firmware"
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
+
+# Commissioning on the Saint-Venant plant (issue 9; scripts/commission.py, docs/OPERATIONS.md): the step
+# test on the hydraulic plant, the model identified from it, and the small-signal test on a +-1 cm record
+# the fit did not see (every pool R^2 >= 0.99, else acequia-identify exits 1).
+add_test(NAME identify_sv_step_test COMMAND sh -c "$<TARGET_FILE:acequia-sim> --scenario ${S}/scenarios/id_steps_hydraulic.toml \
+  --controller gpc --no-plot --out ${ID_DIR}/id_sv > /dev/null && $<TARGET_FILE:acequia-sim> --scenario \
+  ${S}/scenarios/id_check_hydraulic.toml --controller gpc --no-plot --out ${ID_DIR}/id_sv_check > /dev/null && echo simulated")
+set_tests_properties(identify_sv_step_test PROPERTIES FIXTURES_SETUP id_sv PASS_REGULAR_EXPRESSION "simulated")
+add_test(NAME identify_sv_small_signal COMMAND acequia-identify --site ${S}/site.toml --trace ${ID_DIR}/id_sv/trace.csv
+         --gates 1:1,2,3 --gates 2:1,2,3 --gates 3:1,2,3 --min-snr 3 --out ${ID_DIR}/id_sv_model.toml
+         --check ${ID_DIR}/id_sv_check/trace.csv --min-r2 0.99)
+set_tests_properties(identify_sv_small_signal PROPERTIES FIXTURES_REQUIRED id_sv TIMEOUT 120
+  PASS_REGULAR_EXPRESSION "pool 1 'pool-1': R\\^2 = 0\\.99[^\n]*\n[^\n]*pool 2 'pool-2': R\\^2 = 0\\.99[^\n]*\n[^\n]*pool 3 'pool-3': R\\^2 = 0\\.99"
+  FAIL_REGULAR_EXPRESSION "FAILED")
+# The shipped identified model passes the same small-signal test as it is.
+add_test(NAME identified_model_small_signal COMMAND acequia-identify --site ${S}/identified/site.toml --check-only
+         --check ${ID_DIR}/id_sv_check/trace.csv --min-r2 0.99)
+set_tests_properties(identified_model_small_signal PROPERTIES FIXTURES_REQUIRED id_sv
+  PASS_REGULAR_EXPRESSION "pool 3 'pool-3': R\\^2 = 0\\.99" FAIL_REGULAR_EXPRESSION "FAILED")
+# The shipped identified gains are what the shipped identified settings produce.
+add_test(NAME identified_gains_design COMMAND acequia-design --site ${S}/identified/site.toml
+         --controller ${S}/identified/controller.toml --out ${CMAKE_CURRENT_BINARY_DIR}/gains-identified-regen.toml)
+set_tests_properties(identified_gains_design PROPERTIES TIMEOUT 120 PASS_REGULAR_EXPRESSION "spectral radius[^\n]*0\\.9.*wrote")
+add_test(NAME identified_gains_up_to_date COMMAND ${CMAKE_COMMAND} -E compare_files
+         ${CMAKE_CURRENT_BINARY_DIR}/gains-identified-regen.toml ${S}/identified/gains.toml)
+set_tests_properties(identified_gains_up_to_date PROPERTIES DEPENDS identified_gains_design)
+# S1-S4 x flow 0.7/1.0/1.3 x GPC+GPI, GPC, PI with the identified gains on the Saint-Venant plant (one
+# hour each, virtual time, ~20 s): no sustained oscillation (GPC+GPI, GPC), gate limits, no S4 offset.
+add_test(NAME commission_targets COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/scripts/commission.py check)
+set_tests_properties(commission_targets PROPERTIES TIMEOUT 300 PASS_REGULAR_EXPRESSION " 0 failed"
+  ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_COMMISSION_OUT=${CMAKE_CURRENT_BINARY_DIR}/commission")

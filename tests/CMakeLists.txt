@@ -278,3 +278,9 @@ set_tests_properties(identified_gains_up_to_date PROPERTIES DEPENDS identified_g
 add_test(NAME commission_targets COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/scripts/commission.py check)
 set_tests_properties(commission_targets PROPERTIES TIMEOUT 300 PASS_REGULAR_EXPRESSION " 0 failed"
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_COMMISSION_OUT=${CMAKE_CURRENT_BINARY_DIR}/commission")
+# The bench on the commissioned canal: S1 with the firmware (field HAL, Modbus TCP) against
+# acequia-rig --plant saint-venant with the identified gains, compared with the virtual-time run on the
+# same plant (settling within 10 %, levels within 5 mm). Port 15133.
+add_test(NAME bench_sv COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py sv)
+set_tests_properties(bench_sv PROPERTIES LABELS "hil" TIMEOUT 240 RUN_SERIAL TRUE
+  ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")

@@ -6,11 +6,13 @@
          virtual-time run of the same scenario (acequia-sim): 2 % settling time within 10 %,
          levels within 5 mm of each other at all times.
   rtu    the same with the level sensors on Modbus RTU over a socat pseudo-terminal pair.
+  sv     the same over Modbus TCP with the rig on the Saint-Venant plant (--plant saint-venant) and the
+         firmware on the gains designed from the model identified on it (deploy/sites/pac-upc/identified/).
   faults over Modbus TCP: a sensor that goes silent, a stalled gate, the rig killed (comm loss)
          and restarted; each gives the response in docs/SAFETY.md and nothing bad reaches a gate.
 
 The CAN variant runs inside the vcan VM (tests/bench_can_vm.sh, checked by `bench_test.py can`).
-Usage: bench_test.py tcp|rtu|faults|can-check DIR"""
+Usage: bench_test.py tcp|rtu|sv|faults|can-check DIR"""
 import csv
 import math
 import os
@@ -76,10 +78,10 @@ def interp(ts, hs, t):
     return hs[-1]
 
 
-def reference(d):
+def reference(d, sim_args=()):
     out = os.path.join(d, "ref")
     subprocess.run([SIM, "--scenario", os.path.join(SITE, "scenarios", "s1_pool1_step.toml"), "--controller",
-                    "gpc-gpi", "--out", out], check=True, capture_output=True, timeout=120)
+                    "gpc-gpi", "--out", out] + list(sim_args), check=True, capture_output=True, timeout=120)
     return read_csv(os.path.join(out, "trace.csv"))
 
 
@@ -129,11 +131,11 @@ class Rig:
         self.logf.close()
 
 
-def box_config(d, sensors, gates, schedule=None, extra="", state=None, scale=None):
+def box_config(d, sensors, gates, schedule=None, extra="", state=None, scale=None, site=None, gains=None):
     sch = f'schedule = "{schedule}"\n' if schedule else ""
     return f"""[site]
-file = "{SITE}/site.toml"
-gains = "{SITE}/gains.toml"
+file = "{site or SITE + '/site.toml'}"
+gains = "{gains or SITE + '/gains.toml'}"
 [hal]
 kind = "field"
 time_scale = {scale or SCALE}
@@ -227,13 +229,16 @@ def compare_with_reference(ref, tele, label):
           f"{label}: levels within 5 mm of the virtual-time run at all times")
 
 
-def run_s1(d, label, rig_args, sensors, gates):
-    ref = reference(d)
+def run_s1(d, label, rig_args, sensors, gates, sim_args=(), site=None, gains=None):
+    """S1 with the firmware against the rig, compared with acequia-sim (sim_args: the same plant and
+    design for the virtual-time run; site, gains: the firmware's [site])."""
+    ref = reference(d, sim_args)
     sched = os.path.join(d, "s1.csv")
     with open(sched, "w") as f:
         f.write(f"t_s,pool,level_m\n{SCHED_T},1,{0.80 + STEP:.2f}\n")
     rig = Rig(d, rig_args)
-    box = Box(d, box_config(d, sensors, gates, schedule=sched), ["--duration", str(DURATION + 20)])
+    box = Box(d, box_config(d, sensors, gates, schedule=sched, site=site, gains=gains),
+              ["--duration", str(DURATION + 20)])
     try:
         rc = box.p.wait(timeout=(DURATION + 20) / SCALE + 60)
     finally:
@@ -255,6 +260,17 @@ def run_s1(d, label, rig_args, sensors, gates):
 def test_tcp(d):
     run_s1(d, "modbus-tcp", ["--modbus-tcp", "127.0.0.1:15130", "--gates", "modbus"],
            modbus_tcp(15130, "[11, 12, 13]"), "bus = \"modbus\"\n" + modbus_tcp(15130, "[21, 22, 23]"))
+
+
+def test_sv(d):
+    """The commissioned canal: the rig's Saint-Venant plant over Modbus TCP, the firmware with the gains
+    designed from the model identified on that plant (deploy/sites/pac-upc/identified/)."""
+    ident = os.path.join(SITE, "identified")
+    run_s1(d, "saint-venant", ["--modbus-tcp", "127.0.0.1:15133", "--gates", "modbus", "--plant", "saint-venant"],
+           modbus_tcp(15133, "[11, 12, 13]"), "bus = \"modbus\"\n" + modbus_tcp(15133, "[21, 22, 23]"),
+           sim_args=["--plant", "saint-venant", "--site", os.path.join(ident, "site.toml"), "--gains",
+                     os.path.join(ident, "gains.toml"), "--hydraulics", os.path.join(SITE, "hydraulics.toml")],
+           site=os.path.join(ident, "site.toml"), gains=os.path.join(ident, "gains.toml"))
 
 
 def test_rtu(d):
@@ -469,7 +485,7 @@ def main():
     which = sys.argv[1] if len(sys.argv) > 1 else "tcp"
     d = tempfile.mkdtemp(prefix=f"acequia-bench-{which}-")
     try:
-        {"tcp": test_tcp, "rtu": test_rtu, "faults": test_faults, "can": test_can}[which](d)
+        {"tcp": test_tcp, "rtu": test_rtu, "faults": test_faults, "can": test_can, "sv": test_sv}[which](d)
     except Exception as e:  # a crash of the harness is a failure too, with its cause
         import traceback
         traceback.print_exc()

@@ -317,7 +317,6 @@ def hydraulic_section(hyd, ol, tiny):
     L.append("- S1: ![S1 linear vs hydraulic](results/hydraulic/s1_pool1_step.png)")
     L.append("- S4: ![S4 linear vs hydraulic](results/hydraulic/s4_pool2_offtake.png)")
     L.append("- S1, GPC+GPI at the three flows: ![S1 flows](results/hydraulic/s1_flow_scales.png)\n")
-    L.append(IDENT_PLACEHOLDER)
     return L
 
 
@@ -374,19 +373,274 @@ HYD_WHY = """**Why.** The read-offs above are a plant the gains never saw:
   are about 0.7 times, the cycles smaller, and the gates near their travel.
 """
 
-IDENT_PLACEHOLDER = """## Gains designed from the model identified on the Saint-Venant plant
 
-**Not done yet: the next step of issue 9; its tables go here.** The path: the step test on this plant
-(`acequia-sim --scenario deploy/sites/pac-upc/scenarios/id_steps.toml --plant saint-venant`, moved to
-each flow's operating openings as above), `acequia-identify` on its trace, `acequia-design` from the
-identified site, then S1–S4 here with those gains, judged against the same design on its own identified
-model (no limit cycle, settling within 1.2×, no offset under offtakes, gate limits). What a first,
-unreviewed try showed: with Eq. 10's element structure `acequia-identify` refuses the trace (pools 1
-and 2 answer gates Eq. 10 leaves out, G13 and G21, so the residual stays at 4–6 mm); with
-`--gates 1:1,2,3 --gates 2:1,2,3` pools 1 and 2 fit with R² 0.993 and 0.997 as first orders with zeros,
-while pool 3 (G33 alone) reaches only R² 0.77: its rise-and-fall answer and the G31, G32 couplings
-are not in the structure.
+
+ID_INTRO = """The commissioning path of issue 9 on the hydraulic plant (`python3 scripts/commission.py identify`,
+`design`, `cases`; the steps for a real canal are in docs/OPERATIONS.md):
+
+1. **Step test** (`deploy/sites/pac-upc/scenarios/id_steps_hydraulic.toml`): open loop at the nominal flow,
+   every gate in MANUAL, each stepped in turn +2 cm, back, −2 cm, back, held 1200 s; 1 mm sensor noise;
+   4 h 5 min of canal.
+2. **Identify** (`acequia-identify --gates 1:1,2,3 --gates 2:1,2,3 --gates 3:1,2,3 --min-snr 3`): every gate
+   on every pool (nine elements; the schema allows up to four per pool, one per gate), structure chosen per
+   element by fit quality, written as `deploy/sites/pac-upc/identified/site.toml` (the site schema;
+   gates, levels and offtakes are the site's) with the report `identified/identification-report.txt`.
+3. **Small-signal test** (`--check` on `id_check_hydraulic.toml`: ±1 cm steps in another order and with
+   other holds, noise-free): every pool R² ≥ 0.99 (`--min-r2 0.99`, ctest `identify_sv_small_signal`).
+4. **Design** from the identified site with `identified/controller.toml` → `identified/gains.toml` (ctest
+   `identified_gains_up_to_date`), then S1–S4 on the plant at 70/100/130 % flow (ctest `commission_targets`).
+
+Why every gate on every pool: with Eq. 10's five elements the identifier refuses the record (pools 1 and 2
+answer gates 3 and 1, which Eq. 10 leaves out; the residual stays at 4–6 mm), and with G33 alone pool 3
+reaches R² 0.77: the canal's gates couple every pool (G21 +0.77, G31 +0.21, G32 +0.20, G13 −0.50 per metre
+in steady state). Why ±2 cm: pool 3 answers gates 1 and 2 with 4 mm for 2 cm, against 1 mm of noise; with
+±1 cm those elements peak at 2 mm and the identifier's excitation check (response peak ≥ `--min-snr`
+residual RMS) refuses them. `--min-snr 3` rather than the default 5 admits G31 and G32 (4.3 and 4.0 mm
+peaks against 1.02 mm): their standard errors (3 % and 5 % of b1) say they are determined. Both signs: the
+fit is the plant's tangent at the operating point.
 """
+
+ID_READING = """**What the table says.**
+
+- *Every element is self-regulating* (a > 0): a submerged gate's flow falls as the level behind it rises.
+  Eq. 10's integrators are the wrong structure for this canal; the identifier chose first order by fit
+  quality for all nine (each lowered the pool's residual RMS by 29–43 % and BIC by ≥ 10⁴ against an
+  integrator), except G12 — see below.
+- *Immediate gains and delays* are Eq. 10's where Eq. 10 has the element: G11 b0 0.47 (0.5), G22 0.30
+  (0.6), G23 −0.24 (−0.4), G12 −0.21 (−0.5); delays 17.5 s (24), 31.5 s (45), 0.5 s (4), 0.5 s (4) — short
+  by the c = √(g h) bound of docs/HYDRAULICS.md; the 4 s of Eq. 10's G12/G23 is a gate ramp here, in the
+  measured openings rather than in the model.
+- *Pool 3*: 0.367 (s + 0.0020)/(s + 0.0044) e^−20.5s — it jumps by 0.37 with the wave and falls back to
+  0.17 in about 230 s as pool 2 drains through gate 3; Eq. 10's 0.45/(375 s + 1) rises slowly instead.
+- *Couplings Eq. 10 lacks*: G21, G31, G32 (upstream gates filling downstream pools, 36–67 s later) and G13
+  (gate 3 draining pool 1 through pool 2).
+- *G12 and the right-half-plane rule*: the best single element for gate 2 on pool 1 by residual RMS was
+  an integrator −0.595 (s − 7e−5)/s — a jump, then a slow ramp the *other* way (pool 1 recovering over
+  ~20 min as pool 2 refills). Its zero at s = +7e−5 is in the right half plane and its pole at z = 1 with a
+  tiny b1 is all but uncontrollable: the design on it had a closed-loop spectral radius of 1.0002
+  (unstable). `acequia-identify` now refits such an integrator as first order with its zero in the left
+  half plane (grid starts with a right-half-plane zero excluded): −0.21 (s + 0.137)/(s + 0.048), the fast
+  answer the controller needs; its fit is 0.2 % worse on the record (1.305 against 1.302 mm) and better
+  on the small-signal test (pool 1 R² 0.9964 against 0.9949, max residual 1.3 against 3.6 mm).
+- *What limits the fit*: one pole per element. The plant's responses have two time scales where a pool
+  answers through another (G12's recovery above, G13 and G31 through two pools in series, the S-shaped
+  front of G21/G31), and a sharp-fronted wave the exact ZOH element smooths; the largest residuals sit in
+  the first minute after a gate move. The model is the tangent at one flow: at 70 % and 130 % the
+  plant's gains are about 1.5× and 0.7× (the open-loop table above).
+"""
+
+ID_DESIGN = """### The design
+
+`identified/controller.toml` is the shipped tuned settings (`controller.toml`: Ts 10 s, N = 15/15/40,
+δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with three changes for this model:
+
+- **PI tuning step on pool 3 2 cm instead of 5 cm**: gate 3 alone moves pool 3 by only 0.17 per metre in
+  steady state, so 5 cm needs 29 cm of gate 3 — beyond its ±25 cm — and the ITSE optimum degenerates
+  (Kp 0.05, Ti 1 s, ITSE 1.5·10⁶).
+- **PI robust to +60 % gain** (`robust_gain_scale` 1.6, was 1.3): at 70 % flow the canal's gains are
+  about 1.5× the nominal ones.
+- **Estimate low-pass 20 s instead of 60 s**: the model's errors are slow (the second time scales above),
+  and a faster estimate removes them sooner: S1 on the plant settles in 270 s against 317 s with 60 s,
+  S3 in 172 s against 353 s; 10 s makes GPC+GPI oscillate at every flow.
+
+Nominal closed-loop spectral radius 0.964; PI Kp/Ti 0.80/15 s, 1.38/29 s, 0.48/5.5 s. Heavier move
+weights (λ 10⁴, 3·10⁴) slowed the plant as much as the linear model and did not bring the ratio below 2.
+"""
+
+ID_RESULTS = """**Targets, met and missed.**
+
+- **No instability, no limit cycle: met by GPC+GPI and plain GPC in every case** (S1–S4 × 70/100/130 %):
+  after 30 min the levels are still to 0.01 mm and the gates do not move. Against the shipped Eq. 10 gains
+  (above: GPC+GPI limit-cycles at every flow with the gates swinging 55–94 mm) this is what identifying
+  the canal buys.
+- **PI: missed at 70 % flow in S1** (gates travelling 0.2–0.9 m in the last 30 min, levels ±2.6–4.9 mm rms)
+  and at the limit in S3 at the nominal flow (5.4 mm of gate travel in 30 min against 5 mm allowed, level
+  0.11 mm rms). A decentralised PI per pool sees the other gates' couplings as disturbances; with the
+  canal's gains 1.5× the model's it is too aggressive even tuned robust to +60 %.
+- **Zero steady offset under the offtake (S4): met by every law at every flow** (|offset| < 0.01 mm).
+  Plain GPC too: on a self-regulating model the offtake's effect settles to a constant, which the
+  constant-disturbance model of plain GPC removes (on Eq. 10's integrators it is a ramp, hence the 8 mm
+  offset on the linear plant above).
+- **Gate limits: met in every case** (no 1 s sample faster than 1.5 mm/s or outside [0.05, 0.55] m).
+- **Settling within 1.2× of the identified linear model: missed** except PI in S2 at 70 % and 130 %
+  (1.03, 0.91 with the earlier settings) — GPC+GPI 1.47–2.87×, GPC 1.26–5.09×, PI 1.24–1.69× where it
+  settles. Why: the 2 % band of a 10 cm step is 2 mm and the model's error is of that size: on the ±1 cm
+  small-signal record pool 1's residual reaches 1.3 mm for a 1 cm move, so for 7 cm of gate the slow
+  part of the canal the model lacks (above) shows as a 2–8 mm tail that the disturbance estimate removes
+  over minutes. It is not the steps' size: S1 with a 1 cm step settles in 227 s against 91 s on the
+  linear model (GPC), the same ratio. Meeting 1.2× needs a model with a second time scale per element
+  (more than one pole group, not in the site schema) or settings tuned for the tail at the cost of speed
+  on the model.
+- **S3 at 130 % flow: the +5 cm is not reachable** — the gates end on their travel limits (gates 2 and 3
+  at 0.55 m) with pool 2 3 mm above and pool 3 2–3 mm below their setpoints: at that flow the spill needed
+  for 0.85 m on pool 3 needs more than gate 3 can pass with pool 2 held at 0.80 m from a reservoir at a
+  fixed level (the same run with the Eq. 10 gains ends the same way). Counted as a settling miss; it is
+  a limit of the canal, not of the design.
+
+**Why the shipped Eq. 10 gains fail, one law at a time** (the section above): *GPC+GPI* — its observer
+reads the canal's self-regulation (an opening held makes the model ramp away) as a disturbance and
+compensates it with more opening: a second loop, unstable here, bounded by the gate rate; *plain GPC* —
+stable, but it treats that ramping residual as a constant and lags it by a steady offset after every step
+(6–56 mm); *PI* — pool 3's Kp = 17.5 was tuned on a slow 375 s first order, the canal's pool 3 answers at
+once with 0.28–0.37, a loop gain of about 5: gate 3 bang-bangs at its rate limit.
+"""
+
+# ---- Gains designed from the model identified on the Saint-Venant plant (scripts/commission.py) ----
+import commission  # noqa: E402  (same folder)
+
+BEGIN_ID = "<!-- BEGIN identified-design section: generated by scripts/results.py (identified_section) -->"
+END_ID = "<!-- END identified-design section -->"
+EQ10 = {(1, 1): "0.5 (s+0.007)/s e^−24s", (1, 2): "−0.5 (s+0.011)/s e^−4s", (2, 2): "0.6 (s+0.02)/s e^−45s",
+        (2, 3): "−0.4 (s+0.004)/s e^−4s", (3, 3): "0.45/(375s+1) e^−25s"}
+EQ10_K = {(1, 1): "∞ (integrator)", (1, 2): "∞", (2, 2): "∞", (2, 3): "∞", (3, 3): "0.45"}
+EQ10_T = {(3, 3): "375 s"}
+
+
+def parse_report(text):
+    """Per element (pool, gate): b0, b1, a, tau with standard errors; per pool fit R^2/RMS; the check."""
+    el, pools, check = {}, {}, {}
+    pool = None
+    num = r"([-0-9.e+]+)"
+    for line in text.splitlines():
+        m = re.match(r"pool (\d) '.*': residual RMS ([0-9.e+-]+) mm, R\^2 = ([0-9.]+)", line)
+        if m:
+            pool = int(m.group(1))
+            pools[pool] = (float(m.group(2)), float(m.group(3)))
+            continue
+        m = re.match(r"\s+pool (\d) '.*': R\^2 = ([0-9.]+), residual RMS ([0-9.e+-]+) mm, max \|residual\| ([0-9.e+-]+) mm", line)
+        if m:
+            check[int(m.group(1))] = (float(m.group(2)), float(m.group(3)), float(m.group(4)))
+            continue
+        m = re.match(r"\s+G(\d)(\d)\s+(\d)\s+(.*)$", line)
+        if m and pool is not None:
+            cells = re.findall(num + r" (?:\+- " + num + r"|\((fixed|cell)\))", m.group(4))
+            vals = [(float(v), (float(se) if se else (0.0 if tag == "fixed" else None))) for v, se, tag in cells]
+            el[(int(m.group(1)), int(m.group(3)))] = vals
+    return el, pools, check
+
+
+def pm(v, se, digits=3):
+    if se is None:
+        return f"{v:.{digits}g} (cell)"
+    if se == 0.0:
+        return "—" if v == 0.0 else f"{v:.{digits}g}"
+    return f"{v:.{digits}g} ± {se:.1g}"
+
+
+def identified_section():
+    rep = open(os.path.join(commission.IDDIR, "identification-report.txt")).read()
+    el, pools, check = parse_report(rep)
+    drift = {}
+    for hold in (600, 1200, 2400):
+        d = os.path.join(commission.OUT, f"drift-{hold}")
+        os.makedirs(d, exist_ok=True)
+        text = open(os.path.join(SITE, "scenarios", "id_steps_hydraulic.toml")).read()
+        text = text.replace('site = "../site.toml"', f'site = "{os.path.join(SITE, "site.toml")}"')
+        text = re.sub(r"t_s = ([0-9.]+)\n", lambda m: "t_s = " + ("0.0" if float(m.group(1)) == 0 else
+                      f"{300 + (float(m.group(1)) - 300) / 1200 * hold:.1f}") + "\n", text)
+        text = re.sub(r"duration_s = [0-9.]+", f"duration_s = {300 + 12 * hold}", text, count=1)
+        path = os.path.join(d, "id.toml")
+        open(path, "w").write(text)
+        commission.step_test(path, d)
+        chk = os.path.join(commission.OUT, "id-check")
+        commission.step_test(os.path.join(SITE, "scenarios", "id_check_hydraulic.toml"), chk)
+        r, secs = commission.identify(os.path.join(d, "trace.csv"), os.path.join(d, "model.toml"),
+                                      check=os.path.join(chk, "trace.csv"))
+        drift[hold] = parse_report(r.stdout) + (secs,)
+    res = commission.cases(os.path.join(commission.IDDIR, "site.toml"), os.path.join(commission.IDDIR, "gains.toml"),
+                           "identified")
+    hyd_id_plot(res)
+    L = [BEGIN_ID, "## Gains designed from the model identified on the Saint-Venant plant\n"]
+    L.append(ID_INTRO)
+    L.append("### The identified model\n")
+    L.append("Per pool: the fit on the step-test record (1 mm sensor noise, ±2 cm steps, window 0–14700 s) and the "
+             "small-signal test on the ±1 cm record the fit did not see (`id_check_hydraulic.toml`, noise-free):\n")
+    L.append("| pool | fit: residual RMS [mm] | fit: R² | small-signal test: R² | residual RMS [mm] | max residual [mm] |")
+    L.append("|---|---|---|---|---|---|")
+    for p in (1, 2, 3):
+        L.append(f"| {p} | {pools[p][0]:.3f} | {pools[p][1]:.4f} | **{check[p][0]:.4f}** | {check[p][1]:.3f} | {check[p][2]:.2f} |")
+    L.append("\nThe fit's R² is low on pool 3 only because its responses (2–7 mm) are of the order of the 1 mm "
+             "noise; its residual RMS (1.02 mm) is the noise. The test that counts is the noise-free one.\n")
+    L.append("Identified against Eq. 10, element by element (b0 [m/m], b1 [m/(m s)], a [1/s], τ [s] with standard "
+             "errors; *cell*: a feed-through element's delay is known to its 1 s sample; K = b1/a the steady gain, "
+             "T = 1/a the time constant):\n")
+    L.append("| element | Eq. 10 | identified | b0 | b1 | a | τ [s] | K, identified / Eq. 10 | T [s], identified / Eq. 10 |")
+    L.append("|---|---|---|---|---|---|---|---|---|")
+    import importlib  # noqa: F401
+    tf = {}
+    for line in rep.splitlines():
+        m = re.match(r"\s+G(\d)(\d) = (.*)$", line)
+        if m:
+            tf[(int(m.group(1)), int(m.group(2)))] = m.group(3).split("  [")[0]
+    for p in (1, 2, 3):
+        for g in (1, 2, 3):
+            v = el[(p, g)]
+            (b0, sb0), (b1, sb1), (a, sa), (tau, st) = v
+            K = b1 / a if a > 0 else float("inf")
+            L.append(f"| G{p}{g} | {EQ10.get((p, g), 'none')} | {tf[(p, g)].replace('e^-', 'e^−')} | {pm(b0, sb0)} | "
+                     f"{pm(b1, sb1)} | {pm(a, sa)} | {pm(tau, st)} | {K:+.3f} / {EQ10_K.get((p, g), '0')} | "
+                     f"{1 / a:.0f} / {EQ10_T.get((p, g), '—' if (p, g) not in EQ10 else 'integrator')} |")
+    L.append("")
+    L.append(ID_READING)
+    L.append("**Drift with the record length** (HYDRAULICS-NOTES: the integrator fits of an earlier model moved "
+             "their immediate gain 0.72 → 0.91 → 1.12 for windows of 300, 600, 1200 s). The same step test with "
+             "every hold 600, 1200 and 2400 s, each identified the same way; b0 and K = b1/a:\n")
+    L.append("| element | b0: 600 / 1200 / 2400 s | K: 600 / 1200 / 2400 s | T [s]: 600 / 1200 / 2400 s |")
+    L.append("|---|---|---|---|")
+    for p in (1, 2, 3):
+        for g in (1, 2, 3):
+            vs = [drift[h][0][(p, g)] for h in (600, 1200, 2400)]
+            L.append(f"| G{p}{g} | " + " / ".join(f"{v[0][0]:.3f}" for v in vs) + " | " +
+                     " / ".join(f"{v[1][0] / v[2][0]:+.3f}" for v in vs) + " | " +
+                     " / ".join(f"{1 / v[2][0]:.0f}" for v in vs) + " |")
+    L.append("\nSmall-signal R² of the three models (pools 1 / 2 / 3): " + "; ".join(
+        f"{h} s: " + " / ".join(f"{drift[h][2][p][0]:.4f}" for p in (1, 2, 3)) for h in (600, 1200, 2400)) +
+        ". Identification time per record: " + ", ".join(f"{drift[h][3]:.0f} s" for h in (600, 1200, 2400)) + ".\n")
+    L.append(ID_DESIGN)
+    L.append("### S1–S4 on the Saint-Venant plant with the identified gains\n")
+    L.append(f"Every case runs one hour (the shipped scenarios' events, `duration_s` 3600). Targets and how they "
+             f"are measured: *no sustained oscillation*: over the last 30 min every level's standard deviation "
+             f"≤ {1000 * commission.MAX_LEVEL_STD_M:.1f} mm and every gate's travel ≤ "
+             f"{1000 * commission.MAX_GATE_TRAVEL_M:.0f} mm (10 mm/h; the shipped GPC+GPI's limit cycle travels "
+             f"about 2 m/h); *settling*: 2 % band of the step, plant / the same gains on the identified linear "
+             f"model (`acequia-sim --site identified/site.toml --plant linear`) ≤ {commission.MAX_SETTLE_RATIO}; "
+             f"*offset*: S4, mean level − setpoint over the last 10 min ≤ {1000 * commission.MAX_OFFSET_M:.0f} mm "
+             f"in every pool; *limits*: every 1 s sample within 1.5 mm/s and [0.05, 0.55] m.\n")
+    L.append(commission.table(res))
+    L.append("")
+    L.append(ID_RESULTS)
+    L.append("### Plots\n")
+    L.append("Identified gains: the identified linear model (dashed) against the Saint-Venant plant at the nominal flow.\n")
+    L.append("- S1: ![S1 identified gains, linear vs hydraulic](results/hydraulic/s1_identified.png)")
+    L.append("- S4: ![S4 identified gains, linear vs hydraulic](results/hydraulic/s4_identified.png)\n")
+    L.append(END_ID)
+    return L
+
+
+def hyd_id_plot(res):
+    for sc, name in (("s1_pool1_step", "s1_identified.png"), ("s4_pool2_offtake", "s4_identified.png")):
+        lin = os.path.join(commission.OUT, "identified", "linear", sc, "trace.csv")
+        hyd = os.path.join(commission.OUT, "identified", "1.0", sc, "trace.csv")
+        with open(lin) as f:
+            cols = f.readline().strip().split(",")
+        col = lambda n: cols.index(n) + 1
+        L = ["set terminal pngcairo size 1400,900 font 'sans,10'", f"set output '{os.path.join(HYD_IMG, name)}'",
+             "set datafile separator ','", "set key top right", "set grid",
+             f"set multiplot layout 3,2 title '{sc}: identified gains, identified linear model vs Saint-Venant plant'"]
+        curves = [(lin, "gpc-gpi", "black", "linear gpc-gpi", "dt 2"), (hyd, "gpc-gpi", "#1f4fd8", "saint-venant gpc-gpi", ""),
+                  (hyd, "gpc", "#2ca02c", "saint-venant gpc", ""), (hyd, "pi", "#d62728", "saint-venant pi", "")]
+        for p in (1, 2, 3):
+            for what, lab in ((f"h{p}_m", f"level {p} [m]"), (f"u{p}_pos_m", f"gate {p} opening [m]")):
+                c = col(what)
+                L.append(f"set xlabel 't [min]'\nset ylabel '{lab}'")
+                L.append("plot " + ", ".join(
+                    f"'{f}' using ($2/60):(strcol(1) eq '{law}' ? ${c} : 1/0) with lines lw 1.3 {dt} lc rgb '{colr}' "
+                    f"title '{t}'" for f, law, colr, t, dt in curves))
+        L.append("unset multiplot")
+        gp = os.path.join(commission.OUT, name + ".gp")
+        with open(gp, "w") as f:
+            f.write("\n".join(L) + "\n")
+        subprocess.run(["gnuplot", gp], check=True)
 
 
 def f0(v):
@@ -478,6 +732,7 @@ def main():
     hyd_plot("s4_pool2_offtake", "S4: linear vs Saint-Venant plant, shipped gains", "s4_pool2_offtake.png")
     flow_plot("s1_pool1_step", "S1 on the Saint-Venant plant, GPC+GPI, three operating flows", "s1_flow_scales.png")
     L.extend(hydraulic_section(hyd, ol, tiny))
+    L.extend(identified_section())
     with open(os.path.join(ROOT, "docs", "RESULTS.md"), "w") as f:
         f.write("\n".join(L) + "\n")
     print("wrote docs/RESULTS.md and docs/results/*/*.png")

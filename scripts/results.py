@@ -404,7 +404,7 @@ ID_READING = """**What the table says.**
 
 - *Every element is self-regulating* (a > 0): a submerged gate's flow falls as the level behind it rises.
   Eq. 10's integrators are the wrong structure for this canal; the identifier chose first order by fit
-  quality for all nine (each lowered the pool's residual RMS by 29–43 % and BIC by ≥ 10⁴ against an
+  quality for all nine (each lowered the pool's residual RMS by 4–32 % and its BIC by 1 000–11 000 against an
   integrator), except G12 — see below.
 - *Immediate gains and delays* are Eq. 10's where Eq. 10 has the element: G11 b0 0.47 (0.5), G22 0.30
   (0.6), G23 −0.24 (−0.4), G12 −0.21 (−0.5); delays 17.5 s (24), 31.5 s (45), 0.5 s (4), 0.5 s (4) — short

@@ -80,3 +80,33 @@ set(CPACK_DEBIAN_PACKAGE_CONTROL_STRICT_PERMISSION ON)
 set(CPACK_STRIP_FILES ON)
 set(CPACK_PACKAGING_INSTALL_PREFIX "/usr")
 include(CPack)
+
+# ---- man pages, generated from each program's own --help and --version (help2man) ----
+find_program(HELP2MAN help2man)
+if(HELP2MAN)
+  set(ACEQUIA_MAN_DIR ${CMAKE_BINARY_DIR}/man)
+  set(ACEQUIA_MAN_PAGES)
+  foreach(pair
+      "acequia|the gate-controller firmware: check, run, safe-stop, install-gains"
+      "acequiactl|talk to a running acequia over its operator socket"
+      "acequia-design|design GPC, GPI observer and PI gains offline from a site and controller settings"
+      "acequia-sim|run a scenario against the simulated canal in virtual time"
+      "acequia-identify|identify a site model from a step-test trace"
+      "acequia-rig|the simulated bench: the canal behind Modbus TCP/RTU and CAN devices")
+    string(REPLACE "|" ";" parts "${pair}")
+    list(GET parts 0 prog)
+    list(GET parts 1 what)
+    add_custom_command(OUTPUT ${ACEQUIA_MAN_DIR}/${prog}.1.gz
+      COMMAND ${CMAKE_COMMAND} -E make_directory ${ACEQUIA_MAN_DIR}
+      COMMAND ${HELP2MAN} --no-info --no-discard-stderr --section=1 "--name=${what}"
+              --output=${ACEQUIA_MAN_DIR}/${prog}.1 $<TARGET_FILE:${prog}>
+      COMMAND gzip -9nf ${ACEQUIA_MAN_DIR}/${prog}.1
+      DEPENDS ${prog}
+      COMMENT "man page ${prog}.1 (help2man)")
+    list(APPEND ACEQUIA_MAN_PAGES ${ACEQUIA_MAN_DIR}/${prog}.1.gz)
+  endforeach()
+  add_custom_target(acequia_man ALL DEPENDS ${ACEQUIA_MAN_PAGES})
+  install(FILES ${ACEQUIA_MAN_PAGES} DESTINATION ${CMAKE_INSTALL_MANDIR}/man1)
+else()
+  message(WARNING "help2man not found: no man pages (scripts/setup.sh installs it)")
+endif()

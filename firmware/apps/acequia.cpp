@@ -136,6 +136,7 @@ int main(int argc, char** argv) {
       "  acequia safe-stop --config ...                      stop the gates from outside (after a crash)\n\n"
       "Exit status: 0 stopped cleanly (SIGTERM/SIGINT or --duration), 2 invalid configuration (nothing was\n"
       "commanded), 3 start-up failed (HAL or sensors), 1 other error."};
+  app.set_version_flag("--version", std::string("acequia ") + ACEQUIA_VERSION_STRING);
   app.require_subcommand(1);
   std::string cfg_path;
   auto* check =

@@ -25,6 +25,7 @@ int main(int argc, char** argv) {
       "                 --controller deploy/sites/pac-upc/controller.toml \\\n"
       "                 --out deploy/sites/pac-upc/gains.toml\n\n"
       "Exit status: 0 design written, 1 design unstable (written only with --force), 2 bad input."};
+  app.set_version_flag("--version", std::string("acequia-design ") + ACEQUIA_VERSION_STRING);
   std::string site_path, ctl_path, out_path;
   bool force = false;
   app.add_option("--site", site_path, "site file (TOML)")->required();

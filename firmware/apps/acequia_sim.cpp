@@ -150,6 +150,7 @@ int main(int argc, char** argv) {
       "              --flow-scale 0.7 --out out/s1-sv-70\n\n"
       "Exit status: 0 ran, 2 bad input (the message names the file and the key), 3 the plant refused to\n"
       "go on (a pool ran dry, near-critical flow, the solver failed: the message names pool, node, time)."};
+  app.set_version_flag("--version", std::string("acequia-sim ") + ACEQUIA_VERSION_STRING);
   std::string scenario_path, site_path, gains_path, controller = "all", out_dir, plant, hydraulics_path;
   double flow_scale = 0.0;
   bool no_plot = false;

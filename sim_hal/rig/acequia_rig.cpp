@@ -53,6 +53,7 @@ int main(int argc, char** argv) {
       "      --can-if vcan0 --control /run/acequia-rig.sock --time-scale 10\n\n"
       "Exit status: 0 done (--duration reached, SIGTERM or SIGINT), 2 bad option or input file,\n"
       "3 a transport could not be opened or the plant refused to go on."};
+  app.set_version_flag("--version", std::string("acequia-rig ") + ACEQUIA_VERSION_STRING);
   Options o;
   app.add_option("--site", o.site_path, "site file (TOML); default: the scenario's site");
   app.add_option("--scenario", o.scenario_path,

@@ -88,10 +88,16 @@ bool FieldHal::wait_ready(double timeout_s, bool gates_only, std::string* missin
   for (;;) {
     (void)read_inputs(in);
     std::string m;
+    // A device that answers with absurd values says what to check (word order, scale).
+    auto problem = [](const std::string& pr) { return pr.empty() ? std::string() : " (" + pr + ")"; };
     for (int p = 0; p < (gates_only ? 0 : n_pools_); ++p)
-      if (in.levels[us(p)].quality != Quality::kGood) m += (m.empty() ? "" : ", ") + sensor_name(p);
+      if (in.levels[us(p)].quality != Quality::kGood)
+        m += (m.empty() ? "" : ", ") + sensor_name(p) +
+             (sensor_link_ ? problem(sensor_link_->sensor_problem(p)) : "");
     for (int g = 0; g < n_gates_; ++g)
-      if (in.gates[us(g)].quality != Quality::kGood) m += (m.empty() ? "" : ", ") + gate_name(g);
+      if (in.gates[us(g)].quality != Quality::kGood)
+        m +=
+            (m.empty() ? "" : ", ") + gate_name(g) + (gate_link_ ? problem(gate_link_->gate_problem(g)) : "");
     if (m.empty()) return true;
     if (mono_ns() > end) {
       *missing = m;
@@ -146,17 +152,25 @@ std::vector<DeviceDiagnostic> FieldHal::diagnostics() const {
   std::vector<DeviceDiagnostic> out;
   if (!owning_ || !configured_) return out;
   const std::int64_t now = clock_();
+  auto with_problem = [](std::string text, const std::string& problem) {
+    return problem.empty() ? text : text + "; " + problem;
+  };
   for (int p = 0; p < n_pools_; ++p)
-    out.push_back(
-        {sensor_name(p), levels_->level(p, now).quality, health_text(sensor_link_->sensor_health(p))});
+    out.push_back({sensor_name(p), levels_->level(p, now).quality,
+                   with_problem(health_text(sensor_link_->sensor_health(p)), sensor_link_->sensor_problem(p)),
+                   false});
   for (int g = 0; g < n_gates_; ++g) {
     const DeviceHealth h = gate_link_ != nullptr ? gate_link_->gate_health(g) : can_->gate_health(g);
-    out.push_back({gate_name(g), gates_->gate(g, now).quality, health_text(h)});
+    out.push_back(
+        {gate_name(g), gates_->gate(g, now).quality,
+         with_problem(health_text(h), gate_link_ != nullptr ? gate_link_->gate_problem(g) : std::string()),
+         false});
   }
   for (const auto& l : links_)
     out.push_back({"link " + l->config().endpoint.key(), l->connected() ? Quality::kGood : Quality::kBad,
                    fmt::format("{}, connection failures {}{}", l->connected() ? "connected" : "DOWN",
-                               l->reconnects(), l->connected() ? "" : " (" + l->last_error() + ")")});
+                               l->reconnects(), l->connected() ? "" : " (" + l->last_error() + ")"),
+                   true});
   if (can_) {
     const auto b = can_->bus_health();
     out.push_back(
@@ -164,7 +178,8 @@ std::vector<DeviceDiagnostic> FieldHal::diagnostics() const {
          fmt::format("{} bus-off {} restarted {} warnings {} passive {} other errors {} unknown frames {} "
                      "tx rejected {} interface lost {}",
                      b.up ? "up" : "DOWN", b.bus_off, b.restarted, b.warnings, b.passive, b.other_errors,
-                     b.unknown_frames, b.tx_rejected, b.link_down)});
+                     b.unknown_frames, b.tx_rejected, b.link_down),
+         true});
   }
   return out;
 }

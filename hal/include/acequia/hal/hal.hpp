@@ -50,8 +50,9 @@ struct InputFrame {
 };
 
 struct GateCommand {
-  double target_m = 0.0;  // absolute target opening
-  bool enable = false;    // false: stop the motor where it is
+  double target_m = 0.0;     // absolute target opening
+  bool enable = false;       // false: stop the motor where it is
+  bool fault_reset = false;  // asks the drive to clear its latched fault (re-arm; sent as a pulse)
 };
 
 struct OutputFrame {
@@ -68,6 +69,7 @@ struct DeviceDiagnostic {
   std::string device;
   Quality quality = Quality::kBad;
   std::string detail;  // counters and state, one line
+  bool link = false;   // a link (a TCP connection, a serial line, a CAN bus), not a device
 };
 
 // The loop's clock as a function of monotonic time, so that a HAL can hand over device stamps on

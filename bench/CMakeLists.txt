@@ -1,6 +1,6 @@
 find_package(benchmark REQUIRED)
 add_executable(acequia-bench bench_control.cpp)
-target_link_libraries(acequia-bench PRIVATE acequia_simrun acequia_design_files benchmark::benchmark fmt::fmt)
+target_link_libraries(acequia-bench PRIVATE acequia_simrun acequia_qp acequia_design_files benchmark::benchmark fmt::fmt)
 target_compile_definitions(acequia-bench PRIVATE ACEQUIA_SITE_DIR="${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc")
 
 pkg_check_modules(MODBUS_B REQUIRED IMPORTED_TARGET libmodbus)

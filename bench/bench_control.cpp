@@ -5,14 +5,19 @@
 #include <fmt/format.h>
 
 #include <Eigen/Dense>
+#include <algorithm>
+#include <chrono>
+#include <ctime>
 #include <map>
 #include <memory>
+#include <vector>
 
 #include "acequia/config/design_file.hpp"
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/control/design.hpp"
+#include "acequia/control/qp_baseline.hpp"
 #include "acequia/hal/can_gates.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_link.hpp"
@@ -101,6 +106,99 @@ static void BM_GpcMove_NaiveOnlineSolve(benchmark::State& st) {
   }
 }
 BENCHMARK(BM_GpcMove_NaiveOnlineSolve);
+
+// The control tick under binding limits (S6: an offtake on pool 3 beyond gate 3's travel while pool
+// 1 steps +10 cm), per way of meeting the limits: clip, the constraint-aware law (constraint
+// patterns) and the online constrained QP of the same cost. One iteration is one hour of closed loop
+// on the Eq. 10 plant at the sensor rate; each control tick (the sensor update and the GPC move of
+// that instant) is timed on its own, and the counters give its mean and its worst case [us] over
+// every iteration. The figures, and the ratio to the QP, are in docs/BENCHMARKS.md.
+namespace {
+struct TickTimes {
+  double sum_s = 0.0, max_cpu_s = 0.0;
+  std::vector<double> wall_s;  // every control tick's wall time (percentiles)
+  // Per control tick of the hour, the least wall time over the iterations: the computation is
+  // deterministic (the same at tick k in every iteration), so the minimum is its cost without the
+  // neighbours' preemptions and cache evictions, and the largest of those is the worst-case tick.
+  std::vector<double> tick_min_s;
+  long n = 0;
+};
+// The thread's CPU time: a tick's own cost, without the time the scheduler gave others (this
+// machine is shared; wall-clock maxima there measure the neighbours).
+double thread_cpu_s() {
+  timespec ts{};
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return static_cast<double>(ts.tv_sec) + 1e-9 * static_cast<double>(ts.tv_nsec);
+}
+int limited_hour(control::LimitMode mode, control::MoveSolver* solver, TickTimes* tt) {
+  World& w = world();
+  std::string err;
+  auto ctl = std::make_unique<control::Controller>();
+  if (!ctl->init(w.site, *w.gains, &err)) return 0;
+  ctl->set_limit_mode(mode);
+  ctl->set_move_solver(solver);
+  auto plant = std::make_unique<control::ChainSim>();
+  if (!plant->configure(w.site, w.gains->sensor_period_s, &err)) return 0;
+  std::array<double, 8> y{}, u{}, wv{}, q{};
+  plant->reset_at_rest(u.data());
+  ctl->reset(y.data(), u.data());
+  const int M = ctl->sensor_ticks_per_control();
+  if (tt->tick_min_s.empty()) tt->tick_min_s.assign(static_cast<std::size_t>((3600 + M - 1) / M), 1e9);
+  std::array<control::GateDirective, 8> dir{};
+  for (auto& d : dir) d.law = control::Law::kGpcGpi;
+  for (int k = 0; k < 3600; ++k) {
+    if (k == 60) q[2] = 0.25;
+    if (k == 600) wv[0] = 0.10;
+    for (int p = 0; p < w.site.n_pools; ++p) y[static_cast<std::size_t>(p)] = plant->level(p);
+    const double c0 = thread_cpu_s();
+    const auto t0 = std::chrono::steady_clock::now();
+    ctl->on_sensor(y.data(), nullptr);
+    if (k % M == 0) ctl->on_control(wv.data(), dir.data(), u.data());
+    const double dt = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    const double dc = thread_cpu_s() - c0;
+    if (k % M == 0) {
+      tt->sum_s += dt;
+      tt->max_cpu_s = std::max(tt->max_cpu_s, dc);
+      tt->wall_s.push_back(dt);
+      double& m = tt->tick_min_s[static_cast<std::size_t>(k / M)];
+      m = std::min(m, dt);
+      ++tt->n;
+    }
+    plant->step(u.data(), q.data());
+  }
+  return ctl->max_passes();
+}
+void bm_limited(benchmark::State& st, control::LimitMode mode) {
+  World& w = world();
+  control::QpBaseline qp;
+  std::string err;
+  if (mode == control::LimitMode::kSolver && !qp.init(w.site, *w.gains, &err)) st.SkipWithError(err.c_str());
+  TickTimes tt;
+  int passes = 0;
+  for (auto _ : st) passes = std::max(passes, limited_hour(mode, &qp, &tt));
+  st.counters["max_passes"] = passes;
+  st.counters["tick_mean_us"] = tt.n > 0 ? 1e6 * tt.sum_s / static_cast<double>(tt.n) : 0.0;
+  st.counters["tick_max_cpu_us"] = 1e6 * tt.max_cpu_s;
+  if (!tt.wall_s.empty()) {
+    std::sort(tt.wall_s.begin(), tt.wall_s.end());
+    st.counters["tick_p999_us"] = 1e6 * tt.wall_s[tt.wall_s.size() * 999 / 1000];
+    st.counters["tick_max_wall_us"] = 1e6 * tt.wall_s.back();
+    st.counters["tick_worst_us"] = 1e6 * *std::max_element(tt.tick_min_s.begin(), tt.tick_min_s.end());
+  }
+}
+}  // namespace
+static void BM_LimitedTick_Clip(benchmark::State& st) {
+  bm_limited(st, control::LimitMode::kClip);
+}
+static void BM_LimitedTick_Patterns(benchmark::State& st) {
+  bm_limited(st, control::LimitMode::kPatterns);
+}
+static void BM_LimitedTick_Qp(benchmark::State& st) {
+  bm_limited(st, control::LimitMode::kSolver);
+}
+BENCHMARK(BM_LimitedTick_Clip)->Unit(benchmark::kMillisecond)->Iterations(30);
+BENCHMARK(BM_LimitedTick_Patterns)->Unit(benchmark::kMillisecond)->Iterations(30);
+BENCHMARK(BM_LimitedTick_Qp)->Unit(benchmark::kMillisecond)->Iterations(10);
 
 // Simulation speed: one hour of S1 (fine step 0.1 s, sensor tick 1 s, GPC every 10 s) per iteration.
 static void BM_SimulateOneHour(benchmark::State& st) {
@@ -247,7 +345,10 @@ class RatioReporter : public benchmark::ConsoleReporter {
  public:
   RatioReporter() : ConsoleReporter(OO_Tabular) {}
   void ReportRuns(const std::vector<Run>& runs) override {
-    for (const auto& r : runs) times_[r.benchmark_name()] = r.GetAdjustedRealTime();
+    for (const auto& r : runs) {
+      times_[r.benchmark_name()] = r.GetAdjustedRealTime();
+      for (const auto& [k, c] : r.counters) counters_[r.benchmark_name() + "." + k] = c.value;
+    }
     ConsoleReporter::ReportRuns(runs);
   }
   void Finalize() override {
@@ -261,10 +362,25 @@ class RatioReporter : public benchmark::ConsoleReporter {
           "\nGPC move from static gains vs naive online solve (same process): {:.1f}x faster "
           "({:.3g} ns vs {:.3g} ns)\n",
           naive / fast, fast, naive);
+    auto c = [&](const std::string& n) { return counters_.count(n) ? counters_[n] : 0.0; };
+    const std::string pat = "BM_LimitedTick_Patterns/iterations:30", qp = "BM_LimitedTick_Qp/iterations:10",
+                      clip = "BM_LimitedTick_Clip/iterations:30";
+    if (c(pat + ".tick_worst_us") > 0 && c(qp + ".tick_worst_us") > 0)
+      fmt::print(
+          "\nControl tick with a gate on its limit (S6), worst case over the hour [us]: constraint-aware "
+          "{:.3g}, "
+          "clip {:.3g}, online QP {:.4g}: the constraint-aware law takes {:.3g}x the QP's worst case (mean "
+          "{:.3g} "
+          "vs {:.4g} us, {:.3g}x); most passes in one tick: {:.0f}\n",
+          c(pat + ".tick_worst_us"), c(clip + ".tick_worst_us"), c(qp + ".tick_worst_us"),
+          c(pat + ".tick_worst_us") / c(qp + ".tick_worst_us"), c(pat + ".tick_mean_us"),
+          c(qp + ".tick_mean_us"), c(pat + ".tick_mean_us") / c(qp + ".tick_mean_us"),
+          c(pat + ".max_passes"));
   }
 
  private:
   std::map<std::string, double> times_;
+  std::map<std::string, double> counters_;
 };
 
 int main(int argc, char** argv) {

@@ -17,6 +17,8 @@ acequia_test(test_reference test_reference.cpp)
 acequia_test(test_design test_design.cpp)
 acequia_test(test_files test_files.cpp)
 acequia_test(test_closed_loop test_closed_loop.cpp)
+# Saturated and unavailable gates, noise and quantisation, late steps (issue 10), virtual time.
+acequia_test(test_real_conditions test_real_conditions.cpp)
 acequia_test(test_sim_hal test_sim_hal.cpp)
 acequia_test(test_chain test_chain.cpp)
 acequia_test(test_supervision test_supervision.cpp)

@@ -49,7 +49,9 @@ TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
     for (int g = 0; g < wide.n_gates; ++g) {
       wide.gates[us(g)].min_opening_m = -100;
       wide.gates[us(g)].max_opening_m = 100;
-      wide.gates[us(g)].max_rate_m_s = 100;
+      // Motors this fast reach their targets at once: the internal model (which follows the motors'
+      // ramps) then sees the same steps as the independent model below.
+      wide.gates[us(g)].max_rate_m_s = 1e6;
     }
     auto ctl = std::make_unique<control::Controller>();
     std::string err;

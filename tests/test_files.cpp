@@ -139,8 +139,8 @@ TEST(Controller, BadSettingsRefused) {
   };
   const std::vector<Case> cases = {
       {"horizon = [15, 15, 40]", "horizon = [15, 15]", {"gpc.horizon", "must have 3 entries"}},
-      {"lambda = [3000.0, 3000.0, 3000.0]",
-       "lambda = [3000.0, 0.0, 3000.0]",
+      {"lambda = [2000.0, 800.0, 3000.0]",
+       "lambda = [2000.0, 0.0, 3000.0]",
        {"gpc.lambda[1]", "must be > 0"}},
       {"horizon = [15, 15, 40]", "horizon = [15, 15, 400]", {"gpc.horizon[2]", "1..64"}},
       {"sensor_period_s = 1.0", "sensor_period_s = 3.0", {"design.sensor_period_s", "divide"}},
@@ -249,7 +249,7 @@ TEST_F(GainsFile, WrongTsRefused) {
 }
 
 TEST_F(GainsFile, WrongSchemaRefused) {
-  const std::string t = reseal(replace_once(text, "schema_version = 1", "schema_version = 9"));
+  const std::string t = reseal(replace_once(text, "schema_version = 2", "schema_version = 9"));
   expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"provenance.schema_version", "is 9"});
 }
 

@@ -115,6 +115,13 @@ TEST(RealTime, NoAllocationAfterInit) {
     ev.push_back({t + 1800, EventKind::kSensorStuck, c % 3, 0});
     ev.push_back({t + 2100, EventKind::kSensorOk, c % 3, 0});
     ev.push_back({t + 2500, EventKind::kOfftake, 1, (c % 2) * 0.05});
+    // Gate 3 on its limit (an offtake beyond its travel) and a gate in local: the constraint-aware
+    // law plans around held gates (checked below: it did). The first 8 cycles (the canal holds 256 events).
+    if (c >= 8) continue;
+    ev.push_back({t + 2600, EventKind::kOfftake, 2, 0.3});
+    ev.push_back({t + 2700, EventKind::kGateLocal, c % 2, 0});
+    ev.push_back({t + 2800, EventKind::kGateRemote, c % 2, 0});
+    ev.push_back({t + 3400, EventKind::kOfftake, 2, 0.0});
   }
   sim_hal::SimSettings st;
   st.noise_std_m = 0.0005;
@@ -159,6 +166,9 @@ TEST(RealTime, NoAllocationAfterInit) {
   EXPECT_EQ(g_allocs.load(), 0) << "allocations in " << ticks << " ticks";
   EXPECT_EQ(lp->snapshot().tick, static_cast<std::uint64_t>(ticks));
   EXPECT_GT(lp->snapshot().invalid_samples, 0u);  // the faults did happen
+  EXPECT_EQ(lp->controller().limit_mode(), control::LimitMode::kPatterns);
+  EXPECT_GT(lp->controller().constrained_ticks(), 100);  // the constraint-aware law's held patterns ran
+  EXPECT_GE(lp->controller().max_passes(), 2);
 }
 
 // The same proof over the field HAL: the loop reads Modbus sensors and CAN gates through their

@@ -453,3 +453,47 @@ TEST(Commands, SubmitAllIsAllOrNothing) {
   EXPECT_NEAR(r.snap().pools[1].target_m, 0.84, 1e-12);
   EXPECT_NEAR(r.snap().pools[2].target_m, 0.84, 1e-12);
 }
+
+// A drive that trips (its own fault bit) is re-armed through the drive: rearm sends the
+// fault-reset pulse (GateCommand.fault_reset, bit 7 of the Modbus / CAN control word), waits for the
+// drive's answer, and only then answers. A transient trip clears (rearm ok, the gate back under
+// control); a persistent one does not (rearm refused kStillLatched, detail bit 16 + g: the drive
+// answered and still reports its fault). Never "ok" while something stays latched.
+TEST(Supervision, RearmResetsATrippedDriveAndTellsTheTruth) {
+  for (const bool persistent : {false, true}) {
+    Rig r({{50.0, EventKind::kGateFault, 1, persistent ? 1.0 : 0.0}});
+    r.lp->set_setpoint_m(0, 0.85);
+    r.run_until(80.0);
+    ASSERT_TRUE(r.snap().gates[1].faults & loop::kGateActuator) << persistent;
+    ASSERT_TRUE(r.sim->gate_faulted(1));
+    r.command(loop::CommandKind::kRearm);
+    const std::uint32_t id = r.next_id;
+    int pulse_ticks = 0, ticks_to_answer = -1, n = 0;
+    loop::CommandResult res;
+    r.run_until(95.0, [&](const loop::Snapshot& s) {
+      ++n;
+      if (r.sim->last_fault_reset(1)) ++pulse_ticks;
+      EXPECT_FALSE(r.sim->last_fault_reset(0) || r.sim->last_fault_reset(2)) << "only the tripped drive";
+      if (ticks_to_answer < 0 && loop::find_command_result(s, id, &res)) ticks_to_answer = n;
+    });
+    EXPECT_EQ(pulse_ticks, loop::kResetPulseTicks) << persistent;
+    ASSERT_GT(ticks_to_answer, loop::kResetPulseTicks) << "answered only after the drive's answer";
+    EXPECT_LE(ticks_to_answer, loop::kResetPulseTicks + loop::kResetAnswerTicks);
+    if (persistent) {
+      EXPECT_EQ(res.error, loop::CommandError::kStillLatched);
+      EXPECT_TRUE(res.detail & (1U << (16 + 1))) << std::hex << res.detail;
+      EXPECT_TRUE(res.detail & (1U << (8 + 1)));
+      EXPECT_NE(loop::describe_still_latched(res.detail, 3, 3).find("gate 2: the drive still reports its fault"),
+                std::string::npos)
+          << loop::describe_still_latched(res.detail, 3, 3);
+      EXPECT_TRUE(r.sim->gate_faulted(1));
+      EXPECT_TRUE(r.snap().gates[1].faults & loop::kGateActuator);
+    } else {
+      EXPECT_EQ(res.error, loop::CommandError::kOk) << std::hex << res.detail;
+      EXPECT_FALSE(r.sim->gate_faulted(1));
+      EXPECT_EQ(r.snap().gates[1].faults, 0);
+      r.run_until(300.0);
+      EXPECT_EQ(r.snap().gates[1].reason, GateReason::kControl);
+    }
+  }
+}

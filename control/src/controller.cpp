@@ -43,15 +43,17 @@ bool Controller::init(const PlantModel& model, const Gains& gains, std::string* 
     return false;
   }
   const auto want = static_cast<std::size_t>((1 << model.n_gates) * model.n_gates * gains.n_rows);
-  if (gains.n_patterns != (1 << model.n_gates) || gains.k_pattern.size() != want || gains.k_total.size() != want ||
-      gains.g_first.rows() != gains.n_rows || gains.g_first.cols() != model.n_gates) {
-    *err = fmt::format("gains carry {} constraint patterns of {} values, {} gates need {} of {}", gains.n_patterns,
-                       gains.k_pattern.size(), model.n_gates, 1 << model.n_gates, want);
+  if (gains.n_patterns != (1 << model.n_gates) || gains.k_pattern.size() != want ||
+      gains.k_total.size() != want || gains.g_first.rows() != gains.n_rows ||
+      gains.g_first.cols() != model.n_gates) {
+    *err = fmt::format("gains carry {} constraint patterns of {} values, {} gates need {} of {}",
+                       gains.n_patterns, gains.k_pattern.size(), model.n_gates, 1 << model.n_gates, want);
     return false;
   }
   g_ = &gains;
   for (int r = 0; r < gains.n_rows; ++r)  // offset of each row in its pool's window
-    row_off_[idx(r)] = r > 0 && gains.row_pool[idx(r)] == gains.row_pool[idx(r - 1)] ? row_off_[idx(r - 1)] + 1 : 0;
+    row_off_[idx(r)] =
+        r > 0 && gains.row_pool[idx(r)] == gains.row_pool[idx(r - 1)] ? row_off_[idx(r - 1)] + 1 : 0;
   n_pools_ = model.n_pools;
   n_gates_ = model.n_gates;
   m_ = static_cast<int>(m);
@@ -233,7 +235,9 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
   };
   for (int g = 0; g < n_gates_; ++g)
     if (fixed[g]) hold(g, du[g]);
+  int passes = 0;
   for (int pass = 0; pass <= n_gates_; ++pass) {
+    ++passes;
     const std::ptrdiff_t base = static_cast<std::ptrdiff_t>(mask) * n_gates_ * rows;
     bool grew = false;
     for (int g = 0; g < n_gates_; ++g) {
@@ -261,6 +265,8 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
     }
     if (!grew) break;
   }
+  max_passes_ = std::max(max_passes_, passes);
+  if (mask != 0) ++constrained_ticks_;
 }
 
 void Controller::pi_moves(const double* w, double* du) noexcept {  // RT-safe

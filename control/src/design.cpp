@@ -538,9 +538,9 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
     G.obs_rate_step_m_s[i] = s.obs_rate_step_m_s[i];
     if (s.obs_kind == ObserverKind::kNoise) {
       const double q_psi = s.obs_rate_step_m_s[i] * s.obs_rate_step_m_s[i] / s.obs_rate_step_interval_s;
-      rep->obs_kalman[i] =
-          design_observer_for_noise(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s,
-                                    s.obs_noise_std_m[i] * s.obs_noise_std_m[i], q_psi, &G.obs_phi[i], &G.obs_l[i]);
+      rep->obs_kalman[i] = design_observer_for_noise(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s,
+                                                     s.obs_noise_std_m[i] * s.obs_noise_std_m[i], q_psi,
+                                                     &G.obs_phi[i], &G.obs_l[i]);
     } else {
       design_observer(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s, &G.obs_phi[i], &G.obs_l[i]);
       rep->obs_kalman[i] = false;
@@ -580,8 +580,8 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
     rep->pattern_radius[us(mask)] =
         Eigen::EigenSolver<Eigen::MatrixXd>(Am, false).eigenvalues().cwiseAbs().maxCoeff();
     if (rep->pattern_radius[us(mask)] > 1.0 + 1e-9)
-      rep->warnings.push_back(fmt::format("UNSTABLE with held-gate pattern {:#x}: spectral radius {:.6f}", mask,
-                                          rep->pattern_radius[us(mask)]));
+      rep->warnings.push_back(fmt::format("UNSTABLE with held-gate pattern {:#x}: spectral radius {:.6f}",
+                                          mask, rep->pattern_radius[us(mask)]));
   }
   rep->unit_step_moves = Eigen::MatrixXd::Zero(m.n_gates, m.n_pools);
   for (int p = 0; p < m.n_pools; ++p)

@@ -54,7 +54,8 @@ bool QpBaseline::init(const PlantModel& m, const Gains& g, std::string* err) {
     if (pr.move_l[us(c)] == 0)
       for (int r = 0; r < n_rows_; ++r)
         if (std::abs(pr.G(r, c) - g.g_first(r, pr.move_gate[us(c)])) > 1e-12 * (1.0 + std::abs(pr.G(r, c)))) {
-          *err = fmt::format("the first-move response of gate {} differs from the gains'", pr.move_gate[us(c)] + 1);
+          *err = fmt::format("the first-move response of gate {} differs from the gains'",
+                             pr.move_gate[us(c)] + 1);
           return false;
         }
   G_ = pr.G;

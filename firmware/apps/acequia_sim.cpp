@@ -31,7 +31,8 @@ std::string fmt_or_empty(double v, bool show) {
 // One row per controller and pool. The wear columns (gate_travel_m_per_h: distance the gate moved
 // per hour of run; gate_reversals: its direction reversals) are those of `gate`, the gate that holds
 // the pool (the design's PI gate: gate k for pool k on PAC-UPC).
-void write_metrics(const std::string& path, const std::vector<sim::RunResult>& runs, const control::Gains& g) {
+void write_metrics(const std::string& path, const std::vector<sim::RunResult>& runs,
+                   const control::Gains& g) {
   std::ofstream f(path);
   f << "scenario,controller,pool,settling_2pct_s,settling_5pct_s,overshoot_pct,max_abs_dev_m,iae,itse,max_"
        "abs_du_m,"
@@ -40,13 +41,13 @@ void write_metrics(const std::string& path, const std::vector<sim::RunResult>& r
     for (int p = 0; p < r.n_pools; ++p) {
       const auto& m = r.metrics[us(p)];
       const int gate = g.pi_gate[us(p)];
-      f << fmt::format("{},{},{},{},{},{},{},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{},{:.6g},{},{}\n",
-                       r.scenario, control::law_name(r.law), p + 1, fmt_or_empty(m.settling_2pct_s, m.stepped),
-                       fmt_or_empty(m.settling_5pct_s, m.stepped), fmt_or_empty(m.overshoot_pct, m.stepped),
-                       fmt_or_empty(m.max_abs_dev_m, !m.stepped), m.iae, m.itse, r.max_abs_du_m[us(p)],
-                       r.max_abs_u_m[us(p)], m.itae, m.rms_m, r.final_abs_dev_m[us(p)], gate + 1,
-                       r.gate_travel_m_per_h[us(gate)], r.gate_reversals[us(gate)],
-                       control::limit_mode_name(r.limits));
+      f << fmt::format(
+          "{},{},{},{},{},{},{},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{:.6g},{},{:.6g},{},{}\n",
+          r.scenario, control::law_name(r.law), p + 1, fmt_or_empty(m.settling_2pct_s, m.stepped),
+          fmt_or_empty(m.settling_5pct_s, m.stepped), fmt_or_empty(m.overshoot_pct, m.stepped),
+          fmt_or_empty(m.max_abs_dev_m, !m.stepped), m.iae, m.itse, r.max_abs_du_m[us(p)],
+          r.max_abs_u_m[us(p)], m.itae, m.rms_m, r.final_abs_dev_m[us(p)], gate + 1,
+          r.gate_travel_m_per_h[us(gate)], r.gate_reversals[us(gate)], control::limit_mode_name(r.limits));
     }
 }
 
@@ -174,9 +175,10 @@ int main(int argc, char** argv) {
                  "scenario's, else 1)");
   app.add_flag("--no-plot", no_plot, "skip plot.png");
   std::string limits = "patterns";
-  app.add_option("--limits", limits,
-                 "how the GPC meets the gate limits: patterns (the constraint-aware law, default), clip (the old "
-                 "clip-then-saturate) or qp (the online constrained QP baseline, offline only)")
+  app.add_option(
+         "--limits", limits,
+         "how the GPC meets the gate limits: patterns (the constraint-aware law, default), clip (the old "
+         "clip-then-saturate) or qp (the online constrained QP baseline, offline only)")
       ->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 

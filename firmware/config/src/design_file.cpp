@@ -120,10 +120,10 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     auto step = per(obs, "rate_step_m_s", "observer", np, positive, 1.6e-4);
     for (int p = 0; p < np; ++p) {
       const control::Pool& pl = site.pools[us(p)];
-      s.obs_noise_std_m[us(p)] =
-          noise[us(p)] >= 0.0 ? noise[us(p)]
-                              : std::sqrt(pl.sensor_noise_std_m * pl.sensor_noise_std_m +
-                                          pl.sensor_quantum_m * pl.sensor_quantum_m / 12.0);
+      s.obs_noise_std_m[us(p)] = noise[us(p)] >= 0.0
+                                     ? noise[us(p)]
+                                     : std::sqrt(pl.sensor_noise_std_m * pl.sensor_noise_std_m +
+                                                 pl.sensor_quantum_m * pl.sensor_quantum_m / 12.0);
       s.obs_rate_step_m_s[us(p)] = step[us(p)];
     }
     s.obs_rate_step_interval_s = r.number_or(obs, "rate_step_interval_s", "observer", 3600.0);

@@ -101,7 +101,8 @@ std::string gains_to_text(const control::Gains& g) {
   }
   t += "]\n\n[constraints]\n";
   t += fmt::format("n_patterns = {}\n", g.n_patterns);
-  t += "# k_pattern[mask]: first-move gains (gates x rows) with the gates of the mask held (bit g: gate g + 1)\n";
+  t += "# k_pattern[mask]: first-move gains (gates x rows) with the gates of the mask held (bit g: gate g + "
+       "1)\n";
   t += "k_pattern = [\n";
   for (int mk = 0; mk < g.n_patterns; ++mk) {
     t += "[\n";
@@ -337,8 +338,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
 
   const toml::table& ob = r.table(root, "observer", "");
   r.allowed(ob,
-            {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "design", "noise_std_m", "rate_step_m_s",
-             "rate_step_interval_s", "phi", "l"},
+            {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "design", "noise_std_m",
+             "rate_step_m_s", "rate_step_interval_s", "phi", "l"},
             "observer");
   {
     const std::string kind = r.string(ob, "design", "observer");
@@ -385,8 +386,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   r.allowed(cs, {"n_patterns", "k_pattern", "k_total", "g_first"}, "constraints");
   g->n_patterns = static_cast<int>(r.integer(cs, "n_patterns", "constraints"));
   if (g->n_patterns != (1 << g->n_gates))
-    bad("constraints.n_patterns",
-        fmt::format("is {}, {} gates need 2^{} = {}", g->n_patterns, g->n_gates, g->n_gates, 1 << g->n_gates));
+    bad("constraints.n_patterns", fmt::format("is {}, {} gates need 2^{} = {}", g->n_patterns, g->n_gates,
+                                              g->n_gates, 1 << g->n_gates));
   auto patterns = [&](const char* key, std::vector<double>* out, bool first) {
     const toml::array& a = r.array(cs, key, "constraints");
     const std::string kk = join_key("constraints", key);
@@ -407,7 +408,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
         for (int j = 0; j < g->n_rows; ++j) {
           const double v = r.number_at(*row->as_array(), us(j), kr);
           if (held && v != 0.0)
-            bad(kr, fmt::format("must be zero: gate {} is held in pattern {}, got {} in column {}", gi + 1, mk, v, j));
+            bad(kr, fmt::format("must be zero: gate {} is held in pattern {}, got {} in column {}", gi + 1,
+                                mk, v, j));
           if (first && mk == 0 && v != g->k0(gi, j))
             bad(kr, fmt::format("column {} is {}, but pattern 0 (nothing held) must equal gpc.k0 ({})", j, v,
                                 g->k0(gi, j)));

@@ -67,7 +67,8 @@ RunResult run_scenario(const control::PlantModel& site, const control::Gains& ga
     const control::Pool& pl = site.pools[us(p)];
     if (simulated.noise_std_m > pl.sensor_noise_std_m || simulated.quantum_m > pl.sensor_quantum_m)
       res.warnings.push_back(fmt::format(
-          "pool {}: the scenario's sensor (noise {} m, quantum {} m) is worse than the site declares ({} m, {} "
+          "pool {}: the scenario's sensor (noise {} m, quantum {} m) is worse than the site declares ({} m, "
+          "{} "
           "m): the supervision allowances follow the scenario, the observers were designed for the site",
           p + 1, simulated.noise_std_m, simulated.quantum_m, pl.sensor_noise_std_m, pl.sensor_quantum_m));
   }

@@ -65,10 +65,10 @@ bool parse_limit_mode(const std::string& s, LimitMode* m) noexcept;  // "clip", 
 // |G du - err|^2_delta + |du|^2_lambda over every gate's moves within the rate and travel limits,
 // with the fixed gates' first move given and their later moves zero.
 struct MoveProblem {
-  const double* err = nullptr;  // n_rows: w - f - dist
+  const double* err = nullptr;     // n_rows: w - f - dist
   const double* u_prev = nullptr;  // n_gates: applied openings (deviation)
   const GateLimitsDev* lim = nullptr;
-  const bool* fixed = nullptr;      // n_gates: not driven by this law ...
+  const bool* fixed = nullptr;       // n_gates: not driven by this law ...
   const double* fixed_du = nullptr;  // ... and its known first move
   int n_gates = 0;
   int n_rows = 0;
@@ -125,6 +125,10 @@ class Controller {
   void set_limit_mode(LimitMode m) noexcept { limit_mode_ = m; }
   void set_move_solver(MoveSolver* s) noexcept { solver_ = s; }
   [[nodiscard]] LimitMode limit_mode() const noexcept { return limit_mode_; }
+  // Control ticks on which the constraint-aware law planned around a held gate (a gate it does not
+  // drive, or one on its travel limit), and the most passes one tick took (at most n_gates + 1).
+  [[nodiscard]] long constrained_ticks() const noexcept { return constrained_ticks_; }
+  [[nodiscard]] int max_passes() const noexcept { return max_passes_; }
 
   // Read-outs for snapshots and tests.
   [[nodiscard]] double residual(int p) const noexcept { return r_[idx(p)]; }
@@ -148,7 +152,7 @@ class Controller {
   int m_ = 1;       // sensor ticks per control period
   ChainSim model_;  // internal model at the sensor rate
   std::array<GateLimitsDev, kMaxGates> lim_{};
-  std::array<int, kMaxRows> row_off_{};  // a prediction row's offset in its pool's window
+  std::array<int, kMaxRows> row_off_{};        // a prediction row's offset in its pool's window
   std::array<double, kMaxGates> u_applied_{};  // the commanded (limited) opening: the GPC's input
   std::array<double, kMaxGates> u_motor_{};    // where the gate motor is on its way to it (the model's)
   std::array<double, kMaxGates> rate_m_s_{};   // the motors' rated speed
@@ -165,6 +169,8 @@ class Controller {
   std::array<bool, kMaxPools> pi_active_{};
   LimitMode limit_mode_ = LimitMode::kPatterns;
   MoveSolver* solver_ = nullptr;
+  long constrained_ticks_ = 0;
+  int max_passes_ = 0;
   bool started_ = false;
   bool fresh_ = false;     // no sensor tick since reset(): the model must not advance yet
   bool advanced_ = false;  // the model has advanced for this tick (advance_model())

@@ -122,12 +122,12 @@ PatternGains pattern_gains(const GpcProblem& pr, int n_gates);
 Eigen::MatrixXd first_move_columns(const GpcProblem& pr, int n_gates);
 
 struct DesignReport {
-  double spectral_radius = 0.0;     // nominal closed loop (unconstrained)
+  double spectral_radius = 0.0;  // nominal closed loop (unconstrained)
   // Per constraint pattern (held-gate mask): the nominal closed loop with those gates held. A pool
   // left with no free gate that acts on it keeps its open-loop pole (1 for an integrator).
   std::vector<double> pattern_radius;
-  std::array<bool, kMaxPools> obs_kalman{};                   // kNoise: the Kalman gain was used
-  std::array<std::array<double, 3>, kMaxPools> obs_rates{};   // observer error rates [1/s]
+  std::array<bool, kMaxPools> obs_kalman{};                  // kNoise: the Kalman gain was used
+  std::array<std::array<double, 3>, kMaxPools> obs_rates{};  // observer error rates [1/s]
   Eigen::MatrixXd unit_step_moves;  // gates x pools: first move for a unit setpoint step
   std::array<std::array<double, 3>, kMaxPools> obs_lambda{};  // lambda2, lambda1, lambda0
   std::array<PiResult, kMaxPools> pi{};

@@ -10,9 +10,9 @@ struct PoolMetrics {
   double settling_5pct_s = std::numeric_limits<double>::quiet_NaN();  // +inf: never settled
   double overshoot_pct = std::numeric_limits<double>::quiet_NaN();
   double max_abs_dev_m = 0.0;
-  double iae = 0.0;   // integral |e| dt from t0 [m s]
-  double itse = 0.0;  // integral (t - t0) e^2 dt [m^2 s^2]
-  double itae = 0.0;  // integral (t - t0) |e| dt [m s^2]
+  double iae = 0.0;    // integral |e| dt from t0 [m s]
+  double itse = 0.0;   // integral (t - t0) e^2 dt [m^2 s^2]
+  double itae = 0.0;   // integral (t - t0) |e| dt [m s^2]
   double rms_m = 0.0;  // sqrt(integral e^2 dt / (t_end - t0)) [m]
 };
 

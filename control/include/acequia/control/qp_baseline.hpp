@@ -29,9 +29,9 @@ class QpBaseline final : public MoveSolver {
 
   struct Stats {
     long solves = 0;
-    long iterations = 0;     // ADMM iterations, all solves
-    int max_iterations = 0;  // of one solve
-    long polished = 0;       // solves whose active set was polished exactly
+    long iterations = 0;         // ADMM iterations, all solves
+    int max_iterations = 0;      // of one solve
+    long polished = 0;           // solves whose active set was polished exactly
     double max_violation = 0.0;  // largest constraint violation of an accepted solution [m]
   };
   [[nodiscard]] const Stats& stats() const noexcept { return stats_; }

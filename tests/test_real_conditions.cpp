@@ -6,6 +6,7 @@
 
 #include <cmath>
 #include <cstdio>
+#include <string>
 
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
@@ -31,9 +32,10 @@ Fixture& fx() {
 sim::Scenario scenario(const char* file) {
   return sim::load_scenario(test::site_file(std::string("scenarios/") + file));
 }
-sim::RunResult run(const sim::Scenario& sc, Law law, LimitMode lim) {
+sim::RunResult run(const sim::Scenario& sc, Law law, LimitMode lim, bool trace = false) {
   sim::RunOptions o;
   o.limits = lim;
+  o.keep_trace = trace;
   return sim::run_scenario(fx().site, *fx().tuned, sc, law, o);
 }
 double itae(const sim::RunResult& r, unsigned pools = ~0U) {
@@ -41,6 +43,9 @@ double itae(const sim::RunResult& r, unsigned pools = ~0U) {
   for (int p = 0; p < r.n_pools; ++p)
     if ((pools >> p) & 1U) s += r.metrics[us(p)].itae;
   return s;
+}
+std::string fmt_case(int pool, const char* sensors) {
+  return "late step pool " + std::to_string(pool + 1) + ", " + sensors;
 }
 void print(const sim::RunResult& r) {
   std::printf("  %-4s %-8s %-8s ITAE all %10.1f |", r.scenario.c_str(), control::law_name(r.law),
@@ -120,4 +125,96 @@ TEST(Limits, NothingChangesWhenNoLimitBinds) {
       EXPECT_NEAR(pat.metrics[us(p)].itae, clip.metrics[us(p)].itae, 1e-9 * (1 + clip.metrics[us(p)].itae))
           << f;
   }
+}
+
+// Noise: with sigma = 3 mm on every level sensor (the site declares 1 mm; the observers are the
+// steady-state Kalman filters designed for the declared sensors, controller.toml [observer]), GPC+GPI
+// must not turn noise into gate wear: its gates travel at most 1.5x as far as plain GPC's, the true
+// levels stay at least as close to their setpoints, and it keeps its zero-offset advantage under the
+// S4 offtake.
+TEST(Noise, TheObserverKeepsSensorNoiseOffTheGates) {
+  for (const char* f : {"s1_pool1_step.toml", "s4_pool2_offtake.toml"}) {
+    auto sc = scenario(f);
+    sc.sim.noise_std_m = 0.003;
+    sc.duration_s = 3600.0;
+    const auto gpi = run(sc, Law::kGpcGpi, LimitMode::kPatterns);
+    const auto gpc = run(sc, Law::kGpc, LimitMode::kPatterns);
+    double ss_gpi = 0.0, ss_gpc = 0.0;
+    for (int p = 0; p < gpi.n_pools; ++p) {
+      std::printf("  %s sigma 3 mm pool %d: rms %.2f / %.2f mm, end %.2f / %.2f mm (gpc-gpi / gpc)\n", f,
+                  p + 1, 1e3 * gpi.metrics[us(p)].rms_m, 1e3 * gpc.metrics[us(p)].rms_m,
+                  1e3 * gpi.final_abs_dev_m[us(p)], 1e3 * gpc.final_abs_dev_m[us(p)]);
+      ss_gpi += gpi.metrics[us(p)].rms_m * gpi.metrics[us(p)].rms_m;
+      ss_gpc += gpc.metrics[us(p)].rms_m * gpc.metrics[us(p)].rms_m;
+    }
+    for (int g = 0; g < gpi.n_gates; ++g) {
+      std::printf("  %s sigma 3 mm gate %d: travel %.3f / %.3f m/h, reversals %ld / %ld\n", f, g + 1,
+                  gpi.gate_travel_m_per_h[us(g)], gpc.gate_travel_m_per_h[us(g)], gpi.gate_reversals[us(g)],
+                  gpc.gate_reversals[us(g)]);
+      EXPECT_LE(gpi.gate_travel_m_per_h[us(g)], 1.5 * gpc.gate_travel_m_per_h[us(g)])
+          << f << " gate " << g + 1;
+      EXPECT_GT(gpi.gate_travel_m_per_h[us(g)], 0.0);
+    }
+    // True-level RMS error over all pools (the stepped pool's transient is the same for both laws).
+    EXPECT_LE(ss_gpi, ss_gpc) << f;
+    if (std::string(f) == "s4_pool2_offtake.toml") {
+      for (int p = 0; p < gpi.n_pools; ++p)
+        EXPECT_LE(gpi.metrics[us(p)].rms_m, gpc.metrics[us(p)].rms_m) << p + 1;
+      EXPECT_LT(gpi.final_abs_dev_m[1], 0.3 * gpc.final_abs_dev_m[1]);
+      EXPECT_LT(gpi.final_abs_dev_m[1], 1.5e-3);
+    }
+  }
+}
+
+// The case grid (virtual time): a setpoint step on each pool after the canal has rested for 10 min
+// (longer than the stuck-sensor window, so the level has not changed for minutes when the gates
+// start to move), with clean, quantised (0.5, 1, 5 mm), noisy (sigma 1, 3 mm) and noisy quantised
+// sensors, for every law. No fault may latch on a healthy canal, and the stepped pool must reach its
+// setpoint: its true level within what the sensor can resolve (half a quantum plus the noise's share)
+// over the last 5 min (GPC+GPI and GPC; the PI baseline, which has no noise filter, is held only to
+// "no false fault"). Figures: docs/RESULTS.md ("Late steps, quantisation and noise").
+namespace {
+struct SensorCase {
+  const char* name;
+  double noise_m, quantum_m;
+};
+constexpr SensorCase kSensorCases[] = {
+    {"clean", 0.0, 0.0},           {"q 0.5 mm", 0.0, 0.0005},     {"q 1 mm", 0.0, 0.001},
+    {"q 5 mm", 0.0, 0.005},        {"sigma 1 mm", 0.001, 0.0},    {"sigma 3 mm", 0.003, 0.0},
+    {"sigma 1 q 1", 0.001, 0.001}, {"sigma 3 q 5", 0.003, 0.005},
+};
+}  // namespace
+
+TEST(Grid, LateStepsOnEveryPoolWithEverySensorAndLaw) {
+  const double rest_s = 600.0;
+  for (int pool = 0; pool < 3; ++pool)
+    for (const auto& sc_case : kSensorCases)
+      for (Law law : {Law::kGpcGpi, Law::kGpc, Law::kPi}) {
+        sim::Scenario sc;
+        sc.path = "grid";
+        sc.name = fmt_case(pool, sc_case.name);
+        sc.duration_s = rest_s + 2400.0;
+        sc.sim.noise_std_m = sc_case.noise_m;
+        sc.sim.quantum_m = sc_case.quantum_m;
+        sc.sim.seed = 7;
+        const double step = pool == 2 ? 0.05 : 0.10;
+        sc.setpoints.push_back(sim::SetpointEvent{rest_s, pool, step});
+        const auto r = run(sc, law, LimitMode::kPatterns, true);
+        // A latched fault (a level's or a gate's) hands the gate to its fault action: never here.
+        unsigned faulted = 0;
+        for (const auto& row : r.trace)
+          for (int g = 0; g < r.n_gates; ++g)
+            if (row.mode[us(g)] != nullptr && std::string(row.mode[us(g)]).find("fault") != std::string::npos)
+              faulted |= 1U << g;
+        const double tol = 1e-3 + 0.5 * sc_case.quantum_m + 0.5 * sc_case.noise_m;
+        std::printf(
+            "  pool %d %-12s %-8s: end %.2f mm (tol %.2f), settle5 %.0f s, gates under a fault action %x\n",
+            pool + 1, sc_case.name, control::law_name(law), 1e3 * r.final_abs_dev_m[us(pool)], 1e3 * tol,
+            r.metrics[us(pool)].settling_5pct_s, faulted);
+        EXPECT_EQ(faulted, 0u) << sc.name << " " << control::law_name(law)
+                               << ": a gate went to its fault action";
+        // The PI baseline has no filter for noise: its figures are reported, not held to the tolerance.
+        if (law != Law::kPi)
+          EXPECT_LE(r.final_abs_dev_m[us(pool)], tol) << sc.name << " " << control::law_name(law);
+      }
 }

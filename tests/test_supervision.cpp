@@ -483,8 +483,9 @@ TEST(Supervision, RearmResetsATrippedDriveAndTellsTheTruth) {
       EXPECT_EQ(res.error, loop::CommandError::kStillLatched);
       EXPECT_TRUE(res.detail & (1U << (16 + 1))) << std::hex << res.detail;
       EXPECT_TRUE(res.detail & (1U << (8 + 1)));
-      EXPECT_NE(loop::describe_still_latched(res.detail, 3, 3).find("gate 2: the drive still reports its fault"),
-                std::string::npos)
+      EXPECT_NE(
+          loop::describe_still_latched(res.detail, 3, 3).find("gate 2: the drive still reports its fault"),
+          std::string::npos)
           << loop::describe_still_latched(res.detail, 3, 3);
       EXPECT_TRUE(r.sim->gate_faulted(1));
       EXPECT_TRUE(r.snap().gates[1].faults & loop::kGateActuator);

@@ -195,13 +195,18 @@ CommandError validate_command(const Command& c, const control::PlantModel& site,
   return CommandError::kBadIndex;
 }
 
+void ControlLoop::record(std::uint32_t id, CommandError e, std::uint32_t detail) noexcept {
+  snap_.last_command_id = id;
+  snap_.last_command_result = e;
+  snap_.recent_results[snap_.recent_head % kRecentCommandResults] = CommandResult{id, e, detail};
+  ++snap_.recent_head;
+}
+
 void ControlLoop::apply(const Command& c) noexcept {
   const CommandError e = validate_command(c, *site_, cfg_);
-  snap_.last_command_id = c.id;
-  snap_.last_command_result = e;
-  snap_.recent_results[snap_.recent_head % kRecentCommandResults] = CommandResult{c.id, e, 0};
-  ++snap_.recent_head;
   ++snap_.commands;
+  // A re-arm answers once it is done (finish_rearm): a tripped drive first gets its reset pulse.
+  if (!(e == CommandError::kOk && c.kind == CommandKind::kRearm)) record(c.id, e, 0);
   if (e != CommandError::kOk) {
     emit(EventKind::kCommandRefused, c.index, static_cast<std::uint32_t>(e), c.value);
     return;
@@ -242,34 +247,79 @@ void ControlLoop::apply(const Command& c) noexcept {
       emit(EventKind::kAlarmAcked, -1, 0);
       break;
     case CommandKind::kRearm: {
-      const std::uint32_t cleared = sup_.rearm(in_, now_ns_);
-      for (int p = 0; p < n_pools_; ++p)
-        if (cleared & (1U << p)) {
-          // The sensor is back: restart its observer and residual from the measurement (bumpless).
-          ctl_.reset_pool(p, in_.levels[idx(p)].level_m - site_->pools[idx(p)].level_op_m);
-          emit(EventKind::kFaultCleared, p, 0);
+      // Drives that report their own fault get the fault-reset pulse first (never in monitor-only:
+      // nothing is written there); the answer waits for theirs.
+      std::uint32_t drive = 0;
+      for (int g = 0; g < n_gates_; ++g)
+        if (in_.gates[idx(g)].fault) drive |= 1U << g;
+      if (cfg_.monitor_only) drive = 0;
+      if (n_rearms_ > 0 || drive != 0) {
+        if ((drive & ~reset_gates_) != 0) {  // (re)start the pulse: a drive not yet getting it
+          reset_gates_ |= drive;
+          rearm_ticks_ = -1;  // progress_rearm() counts this tick as the pulse's first
+          emit(EventKind::kFaultResetSent, -1, drive);
         }
-      for (int g = 0; g < n_gates_; ++g)
-        if (cleared & (1U << (16 + g))) emit(EventKind::kFaultCleared, 100 + g, 0);
-      if (snap_.box_faults != 0) emit(EventKind::kFaultCleared, -1, snap_.box_faults);
-      snap_.box_faults = 0;
-      snap_.timing.consecutive_overruns = 0;
-      // Never "ok" while something stays latched: bit p for a pool, bit 8 + g for a gate.
-      std::uint32_t still = 0;
-      for (int p = 0; p < n_pools_; ++p)
-        if (sup_.level(p).latched != 0) still |= 1U << p;
-      for (int g = 0; g < n_gates_; ++g)
-        if (sup_.gate(g).latched != 0) still |= 1U << (8 + g);
-      if (still != 0) {
-        snap_.last_command_result = CommandError::kStillLatched;
-        snap_.recent_results[(snap_.recent_head - 1) % kRecentCommandResults] =
-            CommandResult{c.id, CommandError::kStillLatched, still};
-        emit(EventKind::kCommandRefused, -1, static_cast<std::uint32_t>(CommandError::kStillLatched),
-             static_cast<double>(still));
+        if (n_rearms_ < kMaxRearmsWaiting)
+          rearm_ids_[idx(n_rearms_++)] = c.id;
+        else
+          record(c.id, CommandError::kQueueFull, 0);
+        break;
       }
+      rearm_ids_[0] = c.id;
+      n_rearms_ = 1;
+      finish_rearm();
       break;
     }
   }
+}
+
+void ControlLoop::progress_rearm() noexcept {
+  if (n_rearms_ == 0 || reset_gates_ == 0) return;
+  ++rearm_ticks_;
+  if (rearm_ticks_ == kResetPulseTicks) pulse_end_ns_ = now_ns_;  // this tick writes the fall
+  if (rearm_ticks_ <= kResetPulseTicks) return;
+  bool answered = true;
+  for (int g = 0; g < n_gates_; ++g)
+    if ((reset_gates_ >> g) & 1U) answered = answered && in_.gates[idx(g)].stamp_ns > pulse_end_ns_;
+  if (answered || rearm_ticks_ >= kResetPulseTicks + kResetAnswerTicks) finish_rearm();
+}
+
+void ControlLoop::finish_rearm() noexcept {
+  const std::uint32_t cleared = sup_.rearm(in_, now_ns_);
+  for (int p = 0; p < n_pools_; ++p)
+    if (cleared & (1U << p)) {
+      // The sensor is back: restart its observer and residual from the measurement (bumpless).
+      ctl_.reset_pool(p, in_.levels[idx(p)].level_m - site_->pools[idx(p)].level_op_m);
+      emit(EventKind::kFaultCleared, p, 0);
+    }
+  for (int g = 0; g < n_gates_; ++g)
+    if (cleared & (1U << (16 + g))) emit(EventKind::kFaultCleared, 100 + g, 0);
+  if (snap_.box_faults != 0) emit(EventKind::kFaultCleared, -1, snap_.box_faults);
+  snap_.box_faults = 0;
+  snap_.timing.consecutive_overruns = 0;
+  // Never "ok" while something stays latched: bit p for a pool, bit 8 + g for a gate.
+  std::uint32_t still = 0;
+  for (int p = 0; p < n_pools_; ++p)
+    if (sup_.level(p).latched != 0) still |= 1U << p;
+  for (int g = 0; g < n_gates_; ++g)
+    if (sup_.gate(g).latched != 0) still |= 1U << (8 + g);
+  // The drives that got the reset: which answered and still report their fault, which did not answer.
+  for (int g = 0; g < n_gates_; ++g) {
+    if (((reset_gates_ >> g) & 1U) == 0) continue;
+    const hal::GateSample& smp = in_.gates[idx(g)];
+    if (smp.stamp_ns <= pulse_end_ns_)
+      still |= 1U << (24 + g);
+    else if (smp.fault)
+      still |= 1U << (16 + g);
+  }
+  const CommandError res = still != 0 ? CommandError::kStillLatched : CommandError::kOk;
+  for (int k = 0; k < n_rearms_; ++k) record(rearm_ids_[idx(k)], res, still);
+  if (still != 0)
+    emit(EventKind::kCommandRefused, -1, static_cast<std::uint32_t>(CommandError::kStillLatched),
+         static_cast<double>(still));
+  n_rearms_ = 0;
+  reset_gates_ = 0;
+  rearm_ticks_ = 0;
 }
 
 void ControlLoop::note_timing(const TickTiming& tt) noexcept {
@@ -316,6 +366,7 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
   // read
   if (hal_->read_inputs(in_) == hal::Status::kError) ++snap_.hal_errors;  // counters stall: stale later
   now_ns_ = now_ns != 0 ? now_ns : in_.stamp_ns;
+  progress_rearm();
   const std::int64_t t_read = clk();
   // validate and supervise
   for (int g = 0; g < n_gates_; ++g) {
@@ -421,6 +472,9 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
     const bool stop = gsn.reason == GateReason::kFaultHold || gsn.reason == GateReason::kLocal ||
                       gsn.reason == GateReason::kStop;
     out_.gates[i].enable = !stop;
+    // Re-arm: the drive's fault-reset bit, held for kResetPulseTicks (the drive clears on its edge).
+    out_.gates[i].fault_reset =
+        n_rearms_ > 0 && ((reset_gates_ >> g) & 1U) != 0 && rearm_ticks_ < kResetPulseTicks;
     out_.gates[i].target_m = stop ? gsn.position_m : site_->gates[i].opening_op_m + ctl_.applied(g);
     if (cfg_.monitor_only) {
       // Nothing is commanded: show the command, and let the model see the opening the gate kept.
@@ -470,6 +524,23 @@ const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept {
       return "stopped";
   }
   return "?";
+}
+
+std::string describe_still_latched(std::uint32_t detail, int n_pools, int n_gates) {
+  std::string out;
+  auto add = [&](const std::string& t) { out += (out.empty() ? "" : "; ") + t; };
+  for (int p = 0; p < n_pools; ++p)
+    if ((detail >> p) & 1U) add("pool " + std::to_string(p + 1) + " still latched");
+  for (int g = 0; g < n_gates; ++g) {
+    const std::string n = "gate " + std::to_string(g + 1);
+    if ((detail >> (16 + g)) & 1U)
+      add(n + ": the drive still reports its fault after the reset (its cause is still there)");
+    else if ((detail >> (24 + g)) & 1U)
+      add(n + ": the drive did not answer the reset");
+    else if ((detail >> (8 + g)) & 1U)
+      add(n + " still latched");
+  }
+  return out;
 }
 
 bool find_command_result(const Snapshot& s, std::uint32_t id, CommandResult* out) noexcept {

@@ -204,7 +204,11 @@ void ControlServer::run() {
             log_->info("operator command accepted: {}", c.line);
             c.out = "ok\n";
           } else {
-            c.out = fmt::format("refused: {}\n", loop::command_error_name(res.error));
+            c.out = fmt::format(
+                "refused: {}{}\n", loop::command_error_name(res.error),
+                res.error == loop::CommandError::kStillLatched
+                    ? " (" + loop::describe_still_latched(res.detail, snap.n_pools, snap.n_gates) + ")"
+                    : std::string());
             log_refusal(c, loop::command_error_name(res.error));
           }
           c.state = Client::State::kWriting;

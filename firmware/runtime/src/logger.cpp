@@ -104,6 +104,10 @@ void Logger::drain_events() {
       case loop::EventKind::kAlarmAcked:
         log_->info("alarms acknowledged");
         break;
+      case loop::EventKind::kFaultResetSent:
+        for (int g = 0; g < 16; ++g)
+          if ((e.code >> g) & 1U) log_->info("gate {}: fault reset sent to the drive (re-arm)", g + 1);
+        break;
       case loop::EventKind::kModeChanged:
         log_->info("{}: mode {}{}",
                    e.index < 0 ? std::string("all gates") : fmt::format("gate {}", e.index + 1),

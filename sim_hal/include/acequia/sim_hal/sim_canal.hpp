@@ -91,6 +91,10 @@ class SimCanal final : public hal::Hal {
   [[nodiscard]] double true_level_m(int p) const noexcept;  // absolute, noise-free
   [[nodiscard]] double gate_position_m(int g) const noexcept { return pos_[idx(g)]; }
   [[nodiscard]] double gate_target_m(int g) const noexcept { return target_[idx(g)]; }
+  // The drive's own fault (latched until a fault-reset edge clears it, unless it persists) and the
+  // fault-reset bit of the last command written.
+  [[nodiscard]] bool gate_faulted(int g) const noexcept { return afault_[idx(g)]; }
+  [[nodiscard]] bool last_fault_reset(int g) const noexcept { return reset_seen_[idx(g)]; }
   [[nodiscard]] double offtake(int p) const noexcept { return q_[idx(p)]; }
   [[nodiscard]] const Plant& plant() const noexcept { return *plant_; }
   [[nodiscard]] int plant_substeps() const noexcept { return m_; }  // fine steps per plant step

@@ -105,13 +105,24 @@ struct TimingStats {
 };
 
 // The outcome of one operator command, as the loop applied it. `detail` qualifies a refusal (for
-// kStillLatched: bit p for a pool, bit 8 + g for a gate, still latched).
+// kStillLatched: bit p for a pool, bit 8 + g for a gate, still latched; bit 16 + g: gate g's drive
+// answered its fault-reset pulse and still reports its fault; bit 24 + g: gate g's drive did not
+// answer the pulse within the wait).
 struct CommandResult {
   std::uint32_t id = 0;
   CommandError error = CommandError::kOk;
   std::uint32_t detail = 0;
 };
 inline constexpr std::size_t kRecentCommandResults = 32;
+// Re-arm of a tripped drive: the fault-reset bit is held for kResetPulseTicks ticks (so that every
+// backend's I/O cycle sends its rising edge), then the loop waits up to kResetAnswerTicks more ticks
+// for a status the drive took after the pulse fell, and only then answers (well inside the operator
+// socket's 10 s).
+inline constexpr int kResetPulseTicks = 2;
+inline constexpr int kResetAnswerTicks = 5;
+inline constexpr int kMaxRearmsWaiting = 8;
+// "pool 1; gate 2: the drive still reports its fault after the reset" (front ends; allocates).
+std::string describe_still_latched(std::uint32_t detail, int n_pools, int n_gates);
 
 struct Snapshot {
   std::int64_t stamp_ns = 0;
@@ -190,6 +201,9 @@ class ControlLoop {
  private:
   static std::size_t idx(int i) noexcept { return static_cast<std::size_t>(i); }
   void apply(const Command& c) noexcept;
+  void record(std::uint32_t id, CommandError e, std::uint32_t detail) noexcept;
+  void progress_rearm() noexcept;
+  void finish_rearm() noexcept;
   void emit(EventKind k, int index, std::uint32_t code, double a = 0.0, double b = 0.0) noexcept;
 
   const control::PlantModel* site_ = nullptr;
@@ -213,6 +227,12 @@ class ControlLoop {
   std::int64_t (*phase_clock_)() noexcept = nullptr;
   SpscRing<Event, 1024> events_;
   Snapshot snap_{};
+  // A re-arm waiting for the drives' answer to the fault-reset pulse.
+  std::array<std::uint32_t, kMaxRearmsWaiting> rearm_ids_{};
+  int n_rearms_ = 0;
+  int rearm_ticks_ = 0;            // ticks since the pulse rose
+  std::uint32_t reset_gates_ = 0;  // bit g: gate g gets the pulse
+  std::int64_t pulse_end_ns_ = 0;  // the tick the pulse fell
   bool stopped_ = false;
 };
 

@@ -18,6 +18,7 @@ enum class EventKind : std::uint16_t {
   kCommandRefused,   // code: CommandError
   kSampleRejected,   // index: pool; code: fault bit; a: value
   kBoxFault,         // code: box fault bits
+  kFaultResetSent,   // re-arm: code: bit g, gate g's drive gets the fault-reset pulse
 };
 
 enum class GateReason : std::uint16_t { kControl, kManual, kHold, kFaultHold, kFaultPreset, kLocal, kStop };

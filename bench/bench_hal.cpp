@@ -14,16 +14,13 @@
 #include <vector>
 
 #include "acequia/hal/can_bus.hpp"
+#include "acequia/hal/clock.hpp"
 #include "acequia/hal/codec.hpp"
 
 using namespace acequia;
 
 namespace {
-std::int64_t mono_ns() {
-  timespec ts{};
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
-}
+using hal::mono_ns;
 struct Stats {
   double p50, p99, max;
 };

@@ -27,6 +27,12 @@ target_link_libraries(test_profiles PRIVATE acequia_device_profiles)
 target_compile_definitions(test_profiles PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 target_link_libraries(test_runtime PRIVATE acequia_runtime)
 acequia_test(test_identify test_identify.cpp)
+# 30 simulated days of random operation and faults in virtual time (ACEQUIA_SOAK_DAYS for more).
+add_executable(test_soak test_soak.cpp)
+target_link_libraries(test_soak PRIVATE acequia_simrun acequia_runtime GTest::gtest GTest::gtest_main fmt::fmt)
+target_compile_definitions(test_soak PRIVATE ACEQUIA_REFERENCE_DIR="${ACEQUIA_REFERENCE_DIR}"
+                                             ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
+gtest_discover_tests(test_soak DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 LABELS soak)
 # The plants behind the simulated HAL (linear bit for bit, Saint-Venant), on either plant closed loop.
 acequia_test(test_plant test_plant.cpp)
 target_link_libraries(test_identify PRIVATE acequia_identify)
@@ -249,6 +255,12 @@ set_tests_properties(input_hardening PROPERTIES TIMEOUT 300 LABELS "firmware"
 # acequiactl against controllers that do not answer properly.
 add_test(NAME operator_socket COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/operator_socket_test.py)
 set_tests_properties(operator_socket PROPERTIES TIMEOUT 180 LABELS "firmware"
+  ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
+
+# The process soak: 6 simulated hours at 1000x with operator commands and small rotation limits
+# (files bounded, RSS and descriptors flat, clean stop). ACEQUIA_SOAK_HOURS=720 for the month.
+add_test(NAME soak_firmware COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/soak_firmware.py)
+set_tests_properties(soak_firmware PROPERTIES TIMEOUT 300 LABELS "firmware;soak"
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 
 # Commissioning on the Saint-Venant plant (issue 9; scripts/commission.py, docs/OPERATIONS.md): the step

@@ -78,6 +78,10 @@ struct BadSite {
   const char* to;
   std::vector<std::string> expect;
 };
+// How gtest names a case in its output (instead of the struct's bytes).
+void PrintTo(const BadSite& b, std::ostream* os) {
+  *os << b.what;
+}
 
 class SiteErrors : public ::testing::TestWithParam<BadSite> {};
 TEST_P(SiteErrors, RefusedNamingTheKey) {
@@ -174,9 +178,13 @@ TEST(Scenario, BadScenariosRefused) {
   expect_refused([&] { sim::load_scenario(p1); }, {"events[0].kind", "unknown event kind 'flood'"});
   const std::string p2 = write_tmp("sc_time.toml", replace_once(base, "t_s = 60.0", "t_s = 99999.0"));
   expect_refused([&] { sim::load_scenario(p2); }, {"events[0].t_s", "must be within"});
-  const std::string p3 = write_tmp("sc_pool.toml", replace_once(base, "pool = 1", "pool = 9"));
+  // A pool number the format allows but the site does not have: refused against the site.
+  const std::string p3 = write_tmp("sc_pool.toml", replace_once(base, "pool = 1", "pool = 4"));
   const auto sc = sim::load_scenario(p3);
-  expect_refused([&] { sim::check_scenario(sc, site); }, {"pool 9 does not exist"});
+  expect_refused([&] { sim::check_scenario(sc, site); }, {"pool 4 does not exist"});
+  // Beyond any canal acequia supports: refused when the file is read.
+  const std::string p3b = write_tmp("sc_pool9.toml", replace_once(base, "pool = 1", "pool = 9"));
+  expect_refused([&] { sim::load_scenario(p3b); }, {"events[0].pool", "1..8", "got 9"});
   const std::string p4 = write_tmp("sc_dur.toml", replace_once(base, "duration_s = 1800", "duration_s = -5"));
   expect_refused([&] { sim::load_scenario(p4); }, {"scenario.duration_s"});
 }

@@ -14,13 +14,12 @@
 
 #include <time.h>
 
+#include "acequia/hal/clock.hpp"
 #include "acequia/hal/modbus_link.hpp"
 
 extern char** environ;
 static std::int64_t now() {
-  timespec ts{};
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
+  return acequia::hal::mono_ns();
 }
 using namespace acequia;
 

@@ -382,6 +382,12 @@ TEST(LinearPlant, BitIdenticalToTheSimulatedHalBeforePlants) {
 // ---------------------------------------------------------------------------------------------
 // Both plants behind the same devices
 
+namespace acequia::sim_hal {
+void PrintTo(PlantKind k, std::ostream* os) {  // gtest's name for a case, not the enum's byte
+  *os << plant_kind_name(k);
+}
+}  // namespace acequia::sim_hal
+
 class BothPlants : public ::testing::TestWithParam<PlantKind> {};
 INSTANTIATE_TEST_SUITE_P(Plant, BothPlants, ::testing::Values(PlantKind::kLinear, PlantKind::kSaintVenant),
                          [](const auto& info) {

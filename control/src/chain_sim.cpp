@@ -2,6 +2,8 @@
 
 #include <fmt/format.h>
 
+#include <algorithm>
+
 namespace acequia::control {
 
 bool ChainSim::configure(const PlantModel& m, double step_s, std::string* err) {
@@ -38,26 +40,32 @@ bool ChainSim::configure(const PlantModel& m, double step_s, std::string* err) {
     const Pool& pool = m.pools[static_cast<std::size_t>(p)];
     if (pool.has_offtake && !add(pool.offtake, p, kMaxGates + p, "offtake")) return false;
   }
+  // The input history holds what the longest dead time needs, allocated once here (a model at the
+  // sensor period needs tens of samples, the 0.1 s plant hundreds; the capacity is only a bound).
+  len_ = 2;
+  for (int e = 0; e < n_el_; ++e) len_ = std::max(len_, el_[static_cast<std::size_t>(e)].z.max_lag() + 1);
+  hist_.assign(static_cast<std::size_t>(kChannels * len_), 0.0);
   reset();
   return true;
 }
 
 void ChainSim::reset() noexcept {
   x_.fill(0.0);
-  for (auto& h : hist_) h.fill(0.0);
+  std::fill(hist_.begin(), hist_.end(), 0.0);
   head_ = 0;
   k_ = 0;
 }
 
 void ChainSim::reset_at_rest(const double* u) noexcept {
   reset();
-  for (int g = 0; g < n_gates_; ++g) hist_[static_cast<std::size_t>(g)].fill(u[g]);
+  for (int g = 0; g < n_gates_; ++g)
+    std::fill_n(hist_.begin() + static_cast<std::ptrdiff_t>(g * len_), len_, u[g]);
 }
 
 double ChainSim::past_input(int ch, int lag) const noexcept {
   int idx = head_ - lag;
-  if (idx < 0) idx += kMaxHistoryFine;
-  return hist_[static_cast<std::size_t>(ch)][static_cast<std::size_t>(idx)];
+  if (idx < 0) idx += len_;
+  return hist_[static_cast<std::size_t>(ch * len_ + idx)];
 }
 
 double ChainSim::level(int p) const noexcept {
@@ -85,12 +93,10 @@ void ChainSim::step(const double* u, const double* q) noexcept {
     auto& x = x_[static_cast<std::size_t>(e)];
     x = z.phi * x + z.gamma1 * ud1 + z.gamma2 * ud;
   }
-  for (int g = 0; g < n_gates_; ++g)
-    hist_[static_cast<std::size_t>(g)][static_cast<std::size_t>(head_)] = u[g];
+  for (int g = 0; g < n_gates_; ++g) hist_[static_cast<std::size_t>(g * len_ + head_)] = u[g];
   for (int p = 0; p < n_pools_; ++p)
-    hist_[static_cast<std::size_t>(kMaxGates + p)][static_cast<std::size_t>(head_)] =
-        q != nullptr ? q[p] : 0.0;
-  head_ = head_ + 1 == kMaxHistoryFine ? 0 : head_ + 1;
+    hist_[static_cast<std::size_t>((kMaxGates + p) * len_ + head_)] = q != nullptr ? q[p] : 0.0;
+  head_ = head_ + 1 == len_ ? 0 : head_ + 1;
   ++k_;
 }
 

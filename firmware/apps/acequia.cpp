@@ -285,6 +285,10 @@ int main(int argc, char** argv) {
     }
   }
 
+  // Before any thread exists (the HAL's I/O threads, the logger): one malloc arena, nothing handed
+  // back, so what mlockall locks later is what the process uses.
+  if (!virtual_time && !no_rt && L.cfg.lock_memory) runtime::prepare_process_memory();
+
   // The HAL, chosen once from the configuration (the loop cannot tell the kinds apart). The I/O
   // threads stop refreshing commands (and the CAN heartbeat) when the loop has not commanded for 5
   // periods: a hung loop leaves the actuators to their loss-of-signal stop.

@@ -1,6 +1,7 @@
 #include "acequia/runtime/rt.hpp"
 
 #include <fmt/format.h>
+#include <malloc.h>
 #include <pthread.h>
 #include <sched.h>
 #include <sys/mman.h>
@@ -11,12 +12,12 @@
 #include <cerrno>
 #include <cstring>
 
+#include "acequia/hal/clock.hpp"
+
 namespace acequia::runtime {
 
 std::int64_t mono_ns() noexcept {
-  timespec ts{};
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
+  return hal::mono_ns();
 }
 
 double wall_unix_s() noexcept {
@@ -42,10 +43,25 @@ namespace {
 }
 }  // namespace
 
+void prepare_process_memory() noexcept {
+  // The usual real-time Linux set-up: one malloc arena (no 64 MiB reservation per thread, all of it
+  // locked address space under MCL_FUTURE), memory never handed back (no trim, no mmap'd chunks),
+  // so a free() in one place cannot make the next malloc fault. Settings made again are no-ops.
+  mallopt(M_ARENA_MAX, 1);
+  mallopt(M_TRIM_THRESHOLD, -1);
+  mallopt(M_MMAP_MAX, 0);
+}
+
 RtReport rt_setup(bool lock_memory, int priority, int cpu) {
   RtReport r;
   if (lock_memory) {
-    if (mlockall(MCL_CURRENT | MCL_FUTURE) == 0) {
+    prepare_process_memory();
+    // MCL_ONFAULT: lock what is used, not every page of every mapping. Without it mlockall pulls
+    // in whole shared libraries (libstdc++, libc, ... about 14 MB resident for PAC-UPC, most of it
+    // code the process never runs); with it a page is locked when first touched. What the loop
+    // touches is touched before it starts (start-up reads, a first tick, the prefaulted stack
+    // below), so the steady state does not fault. bench/footprint.sh prints the breakdown.
+    if (mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0) {
       r.memory_locked = true;
     } else {
       r.warnings.push_back(

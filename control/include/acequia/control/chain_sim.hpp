@@ -6,9 +6,11 @@
 // Semantics of one step k -> k+1: the inputs u(k) (gate openings, offtakes) are applied on
 // [t_k, t_k + h). level(p) is y_p(t_k), which depends only on inputs before t_k: an element with no
 // dead time and a feed-through (b0 != 0) is refused at configure time.
-// Everything is fixed-size: configure() may fail, step() and level() are RT-safe.
+// configure() may fail and sizes the input history once (what the longest dead time needs, at most
+// kMaxHistoryFine steps); step() and level() are RT-safe and allocate nothing.
 #include <array>
 #include <string>
+#include <vector>
 
 #include "acequia/control/capacity.hpp"
 #include "acequia/control/discretize.hpp"
@@ -50,8 +52,9 @@ class ChainSim {
   int n_gates_ = 0;
   double h_ = 0.0;
   long k_ = 0;
-  // Ring buffer of past inputs per channel; head_ is where the next input goes.
-  std::array<std::array<double, kMaxHistoryFine>, kChannels> hist_{};
+  // Ring buffer of past inputs, len_ per channel (channel-major); head_ is where the next input goes.
+  std::vector<double> hist_;
+  int len_ = 2;
   int head_ = 0;
 };
 

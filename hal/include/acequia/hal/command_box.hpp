@@ -14,20 +14,12 @@
 #include <cstdint>
 #include <thread>
 
+#include "acequia/hal/clock.hpp"
 #include "acequia/hal/codec.hpp"
 #include "acequia/hal/hal.hpp"
 #include "acequia/hal/seqlock.hpp"
 
 namespace acequia::hal {
-
-inline std::int64_t mono_ns() noexcept {
-  timespec ts{};
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000LL + ts.tv_nsec;
-}
-inline std::int64_t to_ns(double s) noexcept {
-  return static_cast<std::int64_t>(std::llround(s * 1e9));
-}
 
 struct BusCommand {
   double target_m = 0.0;

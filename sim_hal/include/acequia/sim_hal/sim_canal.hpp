@@ -85,6 +85,11 @@ class SimCanal final : public hal::Hal {
 
   // RT-safe. One fine step: due events, gate motors, and every m-th step the plant.
   void advance() noexcept;
+  // RT-safe. An event now, beside the scheduled ones (its t_s is ignored): what a long test injects
+  // as it goes, with no bound on how many over a run. An index the canal does not have is ignored.
+  void inject(const PlantEvent& e) noexcept {
+    if (e.index >= 0 && e.index < (is_gate_event(e.kind) ? site_.n_gates : site_.n_pools)) apply(e);
+  }
   [[nodiscard]] double time_s() const noexcept { return static_cast<double>(k_) * h_; }
   [[nodiscard]] std::int64_t time_ns() const noexcept { return k_ * h_ns_; }
   [[nodiscard]] double step_s() const noexcept { return h_; }

@@ -18,5 +18,8 @@ struct RtReport {
   std::vector<std::string> warnings;
 };
 RtReport rt_setup(bool lock_memory, int priority, int cpu);
+// Start-up, before any other thread is created: malloc set for locked memory (one arena, no trim,
+// no mmap'd chunks). rt_setup() also does it, for callers that have no threads.
+void prepare_process_memory() noexcept;
 
 }  // namespace acequia::runtime

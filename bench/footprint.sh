@@ -27,13 +27,9 @@ directory = "$D/state"
 CFG
 "$BIN" run --config "$D/acequia.toml" > "$D/out.txt" 2>&1 &
 PID=$!
-# Page faults of the control thread in the second half of the run (the steady state): with memory
-# locked and pre-touched there should be none.
-minflt() {
-  for t in /proc/$PID/task/*; do
-    if [[ "$(cat "$t/comm")" == acq-control ]]; then awk '{print $10}' "$t/stat"; fi
-  done
-}
+# Page faults of the loop's thread (the main thread) in the second half of the run (the steady
+# state): with memory locked and pre-touched there should be none.
+minflt() { awk '{print $10 + $12}' "/proc/$PID/task/$PID/stat"; }
 sleep "$((DUR / 2))"
 F1=$(minflt)
 sleep "$((DUR - DUR / 2))"
@@ -46,7 +42,7 @@ fi
 echo "== acequia run (PAC-UPC, simulated canal, lock_memory = true), after ${DUR} s"
 grep -E '^(VmRSS|VmHWM|VmLck|RssAnon|RssFile|RssShmem|VmStk|Threads):' "/proc/$PID/status" | sed 's/^/  /'
 if grep -q 'mlockall failed' "$D/out.txt"; then echo "  (mlockall refused: VmLck is 0; run as root or with CAP_IPC_LOCK)"; fi
-echo "  control thread page faults in the last $((DUR - DUR / 2)) s: $((F2 - F1))"
+echo "  loop thread (main) page faults, minor + major, in the last $((DUR - DUR / 2)) s: $((F2 - F1))"
 echo "== per mapping (kB): resident, locked"
 awk '
   /^[0-9a-f]+-[0-9a-f]+ / { name = (NF >= 6) ? $6 : "[anon]"; sub(".*/", "", name); next }

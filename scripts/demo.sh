@@ -10,9 +10,8 @@ OUT=${OUT:-out/demo}
 echo "== 1/3 packages (scripts/setup.sh)"
 if [ "$(id -u)" -eq 0 ]; then bash scripts/setup.sh; else sudo bash scripts/setup.sh; fi
 
-echo "== 2/3 build (cmake --preset default)"
-cmake --preset default > /dev/null
-cmake --build --preset default
+echo "== 2/3 build"
+bash scripts/build.sh
 
 echo "== 3/3 scenarios on the simulated canal (virtual time), gains: $SITE/gains.toml"
 mkdir -p "$OUT"

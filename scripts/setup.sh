@@ -23,8 +23,14 @@ if [ ${#missing[@]} -eq 0 ]; then
   exit 0
 fi
 run() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo -E "$@"; fi; }
-echo "setup: installing ${missing[*]}"
+# apt's own output (pages of it) goes to a log; on failure its end is shown.
+LOG=${TMPDIR:-/tmp}/acequia-setup.log
+echo "setup: installing ${#missing[@]} packages: ${missing[*]} (apt log: $LOG)"
 export DEBIAN_FRONTEND=noninteractive INITRD=No
-run apt-get update -qq || echo "setup: apt-get update failed; trying with the cached lists"
-run apt-get install -y -qq --no-install-recommends "${missing[@]}"
+run apt-get update -qq > "$LOG" 2>&1 || echo "setup: apt-get update failed; trying with the cached lists"
+if ! run apt-get install -y -qq --no-install-recommends "${missing[@]}" >> "$LOG" 2>&1; then
+  echo "setup: apt-get install failed; the end of $LOG:" >&2
+  tail -n 30 "$LOG" >&2
+  exit 1
+fi
 echo "setup: done"

@@ -3,6 +3,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ "$(id -u)" -eq 0 ]; then bash scripts/setup.sh; else sudo bash scripts/setup.sh; fi
-cmake --preset default > /dev/null
-cmake --build --preset default
+bash scripts/build.sh
+echo "test: ctest --preset default"
 ctest --preset default

@@ -7,10 +7,8 @@ import subprocess
 import sys
 import tempfile
 
-BIN = os.path.abspath(os.environ.get("ACEQUIA_BIN", "build/firmware"))
-SRC = os.path.abspath(os.environ.get("ACEQUIA_SRC", os.getcwd()))
-SITE = os.path.join(SRC, "deploy", "sites", "pac-upc")
-ACEQUIA = os.path.join(BIN, "acequia")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from testlib import ACEQUIA, BIN, SITE, SRC  # noqa: E402,F401
 
 SENSORS = """transport = "tcp"
 host = "127.0.0.1"

@@ -15,72 +15,12 @@ import tempfile
 import time
 import unittest
 
-BIN = os.environ.get("ACEQUIA_BIN", "build/firmware")
-SRC = os.environ.get("ACEQUIA_SRC", os.getcwd())
-SITE = os.path.join(SRC, "deploy", "sites", "pac-upc")
-ACEQUIA = os.path.join(BIN, "acequia")
-CTL = os.path.join(BIN, "acequiactl")
+sys.path.insert(0, os.path.dirname(__file__))
+from testlib import ACEQUIA, BIN, CTL, SITE, SRC, Box, check_config, sim_config  # noqa: E402,F401
 
 
 def base_config(d, extra="", scale=20.0, gates="", scenario=None):
-    sc = f'scenario = "{scenario}"\n' if scenario else ""
-    return f"""[site]
-file = "{SITE}/site.toml"
-gains = "{SITE}/gains.toml"
-[hal]
-kind = "sim"
-time_scale = {scale}
-{sc}[realtime]
-priority = 0
-lock_memory = false
-[logging]
-directory = "{d}/log"
-[state]
-directory = "{d}/state"
-{gates}{extra}"""
-
-
-class Box:
-    """A running acequia in a temporary folder."""
-
-    def __init__(self, d, cfg_text, env=None, prefix=None):
-        self.d = d
-        self.cfg = os.path.join(d, "acequia.toml")
-        with open(self.cfg, "w") as f:
-            f.write(cfg_text)
-        self.sock = os.path.join(d, "state", "acequia.sock")
-        self.logf = open(os.path.join(d, "run.log"), "w")
-        e = dict(os.environ)
-        e.update(env or {})
-        self.p = subprocess.Popen((prefix or []) + [ACEQUIA, "run", "--config", self.cfg], stdout=self.logf,
-                                  stderr=subprocess.STDOUT, env=e)
-        t0 = time.time()
-        while not os.path.exists(self.sock):
-            if time.time() - t0 > 10 or self.p.poll() is not None:
-                raise AssertionError("acequia did not come up:\n" + self.log())
-            time.sleep(0.05)
-
-    def ctl(self, *args):
-        r = subprocess.run([CTL, "--socket", self.sock] + list(args), capture_output=True, text=True, timeout=20)
-        return r.returncode, r.stdout + r.stderr
-
-    def status(self):
-        rc, out = self.ctl("status")
-        assert rc == 0, out
-        return out
-
-    def stop(self, timeout=5.0):
-        self.p.send_signal(signal.SIGTERM)
-        t0 = time.time()
-        rc = self.p.wait(timeout=timeout)
-        self.logf.close()
-        return rc, time.time() - t0
-
-    def log(self):
-        if not self.logf.closed:
-            self.logf.flush()
-        with open(os.path.join(self.d, "run.log")) as f:
-            return f.read()
+    return sim_config(d, extra=gates + extra, scale=scale, scenario=scenario)
 
 
 def reseal(text):
@@ -97,11 +37,7 @@ class Firmware(unittest.TestCase):
         shutil.rmtree(self.d, ignore_errors=True)
 
     def check(self, text):
-        p = os.path.join(self.d, "c.toml")
-        with open(p, "w") as f:
-            f.write(text)
-        r = subprocess.run([ACEQUIA, "check", "--config", p], capture_output=True, text=True, timeout=60)
-        return r.returncode, r.stdout + r.stderr, p
+        return check_config(self.d, text)
 
     def test_check_prints_a_summary(self):
         rc, out, _ = self.check(base_config(self.d))

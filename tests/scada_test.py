@@ -12,17 +12,17 @@ import signal
 import socket
 import struct
 import subprocess
+import sys
 import tempfile
 import time
 import unittest
 
 from pymodbus.client import ModbusTcpClient
 
-BIN = os.environ.get("ACEQUIA_BIN", "build/firmware")
-SRC = os.environ.get("ACEQUIA_SRC", os.getcwd())
-SITE = os.path.join(SRC, "deploy", "sites", "pac-upc")
-ACEQUIA = os.path.join(BIN, "acequia")
-CTL = os.path.join(BIN, "acequiactl")
+sys.path.insert(0, os.path.dirname(__file__))
+from testlib import ACEQUIA, CTL, SITE, check_config, sim_config  # noqa: E402,F401
+import testlib  # noqa: E402
+
 MBPOLL = shutil.which("mbpoll")
 
 PORT_RW, PORT_RO, PORT_BUSY, PORT_CHECK = 15020, 15021, 15022, 15023
@@ -33,20 +33,7 @@ ILLEGAL_FUNCTION, ILLEGAL_DATA_ADDRESS, ILLEGAL_DATA_VALUE, GATEWAY_TARGET = 1, 
 
 
 def base_config(d, scada, scale=20.0):
-    return f"""[site]
-file = "{SITE}/site.toml"
-gains = "{SITE}/gains.toml"
-[hal]
-kind = "sim"
-time_scale = {scale}
-[realtime]
-priority = 0
-lock_memory = false
-[logging]
-directory = "{d}/log"
-[state]
-directory = "{d}/state"
-{scada}"""
+    return sim_config(d, extra=scada, scale=scale)
 
 
 def scada_section(port, writes=True, allow='["setpoint.1", "ack"]', extra=""):
@@ -54,33 +41,12 @@ def scada_section(port, writes=True, allow='["setpoint.1", "ack"]', extra=""):
             f'writes_enabled = {"true" if writes else "false"}\nallowlist = {allow}\n{extra}')
 
 
-class Box:
-    """A running acequia in a temporary folder."""
+class Box(testlib.Box):
+    """A running acequia in a temporary folder (no real-time set-up), a few ticks after it came up."""
 
     def __init__(self, d, cfg_text):
-        self.d = d
-        self.cfg = os.path.join(d, "acequia.toml")
-        with open(self.cfg, "w") as f:
-            f.write(cfg_text)
-        self.sock = os.path.join(d, "state", "acequia.sock")
-        self.logf = open(os.path.join(d, "run.log"), "w")
-        self.p = subprocess.Popen([ACEQUIA, "run", "--config", self.cfg, "--no-rt"], stdout=self.logf,
-                                  stderr=subprocess.STDOUT)
-        t0 = time.time()
-        while not os.path.exists(self.sock):
-            if time.time() - t0 > 10 or self.p.poll() is not None:
-                raise AssertionError("acequia did not come up:\n" + self.log())
-            time.sleep(0.05)
+        super().__init__(d, cfg_text, args=("--no-rt",))
         time.sleep(0.3)  # a few ticks
-
-    def ctl(self, *args):
-        r = subprocess.run([CTL, "--socket", self.sock] + list(args), capture_output=True, text=True, timeout=20)
-        return r.returncode, r.stdout + r.stderr
-
-    def status(self):
-        rc, out = self.ctl("status")
-        assert rc == 0, out
-        return out
 
     def pool(self, p):
         m = re.search(rf"^pool {p} .*level ([0-9.]+) m setpoint ([0-9.]+) m \(target ([0-9.]+)\)", self.status(),
@@ -92,14 +58,9 @@ class Box:
         if self.p.poll() is None:
             self.p.send_signal(signal.SIGTERM)
             self.p.wait(timeout=10)
-        self.logf.close()
-        return self.p.returncode
-
-    def log(self):
         if not self.logf.closed:
-            self.logf.flush()
-        with open(os.path.join(self.d, "run.log")) as f:
-            return f.read()
+            self.logf.close()
+        return self.p.returncode
 
 
 def mbpoll(port, *args, write=(), unit=1):
@@ -444,11 +405,7 @@ class ScadaConfigAndStartup(unittest.TestCase):
         shutil.rmtree(self.d, ignore_errors=True)
 
     def check(self, text):
-        p = os.path.join(self.d, "c.toml")
-        with open(p, "w") as f:
-            f.write(text)
-        r = subprocess.run([ACEQUIA, "check", "--config", p], capture_output=True, text=True, timeout=60)
-        return r.returncode, r.stdout + r.stderr, p
+        return check_config(self.d, text)
 
     def test_6_writes_disabled_refuses_every_write(self):
         box = Box(self.d, base_config(self.d, scada_section(PORT_RO, writes=False)))

@@ -51,6 +51,15 @@ directory = "{d}/state"
 {extra}"""
 
 
+def check_config(d, text, name="c.toml"):
+    """`acequia check` on a configuration written to d/name: (exit status, output, path)."""
+    p = os.path.join(d, name)
+    with open(p, "w") as f:
+        f.write(text)
+    r = subprocess.run([ACEQUIA, "check", "--config", p], capture_output=True, text=True, timeout=60)
+    return r.returncode, r.stdout + r.stderr, p
+
+
 def ctl(sock, *words, timeout=20):
     """acequiactl against sock: (exit status, stdout + stderr)."""
     r = subprocess.run([CTL, "--socket", sock] + list(words), capture_output=True, text=True, timeout=timeout)

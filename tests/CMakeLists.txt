@@ -195,8 +195,9 @@ add_test(NAME rig_can_vm COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --share 
          --add /usr/bin/socat --add $<TARGET_FILE:acequia-rig> --timeout 150 --
          bash ${CMAKE_SOURCE_DIR}/tests/rig_can_vm.sh $<TARGET_FILE:acequia-rig>
          ${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/site.toml)
+# The VM stands for the rig's own machine: qemu at SCHED_FIFO 10 where permitted (tests/vm/vcan-vm).
 set_tests_properties(rig_can_vm PROPERTIES RUN_SERIAL TRUE TIMEOUT 180 LABELS "hil"
-  PASS_REGULAR_EXPRESSION "rig_can_vm: all checks passed")
+  PASS_REGULAR_EXPRESSION "rig_can_vm: all checks passed" ENVIRONMENT "ACEQUIA_VM_RT=10")
 
 # The hardware-in-the-loop bench: the firmware on its field HAL and acequia-rig as two processes.
 # S1 over Modbus TCP, and with the sensors on Modbus RTU over a socat pty pair, each compared

@@ -35,6 +35,11 @@ CTL = os.path.join(BUILD, "firmware", "acequiactl")
 SCALE = float(os.environ.get("BENCH_SCALE", "20"))
 # Inside the VM (qemu without KVM emulates every instruction) the bench runs at half that speed.
 CAN_SCALE = float(os.environ.get("BENCH_CAN_SCALE", "10"))
+# The rig and its wires (socat) stand for hardware that does not share the controller's CPU: where
+# permitted they run at a real-time priority (chrt), so that other work on the test machine does not
+# stall the simulated canal. BENCH_RIG_RT=0 turns it off (to reproduce a starved rig).
+RIG_RT = ([shutil.which("chrt"), "-f", "10"] if shutil.which("chrt") and os.geteuid() == 0
+          and os.environ.get("BENCH_RIG_RT", "1") != "0" else [])
 DURATION = 600.0  # plant seconds of S1: the step at 60 s, settled (2 %) well before 400 s
 STEP_T, STEP = 60.0, 0.10
 # The firmware applies a schedule entry at the first tick after its time and the controller acts
@@ -96,7 +101,7 @@ class Rig:
         self.sock = os.path.join(d, name + ".sock")
         self.trace = os.path.join(d, name + ".csv")
         self.logf = open(os.path.join(d, name + ".log"), "a")
-        self.p = subprocess.Popen([RIG, "--site", os.path.join(SITE, "site.toml"), "--time-scale", str(SCALE),
+        self.p = subprocess.Popen(RIG_RT + [RIG, "--site", os.path.join(SITE, "site.toml"), "--time-scale", str(SCALE),
                                    "--control", self.sock, "--trace", self.trace] + args,
                                   stdout=self.logf, stderr=subprocess.STDOUT)
         t0 = time.time()
@@ -289,7 +294,7 @@ def test_sv(d):
 
 def test_rtu(d):
     a, b = os.path.join(d, "rtu-rig"), os.path.join(d, "rtu-box")
-    so = subprocess.Popen(["socat", "-d", "-d", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+    so = subprocess.Popen(RIG_RT + ["socat", "-d", "-d", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
                           stderr=subprocess.DEVNULL)
     try:
         t0 = time.time()
@@ -453,7 +458,8 @@ def test_can(d):
     cmd = [vm, "--share", BUILD, "--share", SRC, "--timeout", "300", "--add", "/usr/bin/socat", "--add", ACEQUIA, "--add", CTL, "--add", RIG,
            "--", "bash", os.path.join(SRC, "tests", "bench_can_vm.sh"), ACEQUIA, CTL, RIG,
            os.path.join(SITE, "site.toml"), d, str(CAN_SCALE), str(DURATION + 20)]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    env = dict(os.environ, ACEQUIA_VM_RT="10") if RIG_RT else None  # the VM is the rig's machine
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     print(r.stdout[-2000:])
     check(r.returncode == 0 and "bench_can_vm: done" in r.stdout, f"the VM ran the CAN bench (exit {r.returncode})")
     if r.returncode != 0:

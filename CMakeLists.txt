@@ -14,6 +14,10 @@ include(GNUInstallDirs)
 option(ACEQUIA_WERROR "Treat warnings as errors" ON)
 option(ACEQUIA_BUILD_TESTS "Build the tests" ON)
 option(ACEQUIA_BUILD_BENCH "Build the benchmarks" ON)
+option(ACEQUIA_BUILD_FUZZERS "Build the libFuzzer harnesses (fuzz/; needs ACEQUIA_SANITIZE=fuzzer, the fuzz preset)" OFF)
+
+# ASan+UBSan, TSan and fuzzing builds (presets asan, tsan, fuzz; docs/SAFETY.md "Sanitizers and fuzzing").
+include(cmake/Sanitizers.cmake)
 
 # Strict warnings for the project's own code; never -ffast-math (it deletes isnan checks).
 add_library(acequia_warnings INTERFACE)
@@ -44,6 +48,12 @@ if(ACEQUIA_BUILD_TESTS)
 endif()
 if(ACEQUIA_BUILD_BENCH)
   add_subdirectory(bench)
+endif()
+if(ACEQUIA_BUILD_FUZZERS)
+  if(NOT ACEQUIA_SANITIZE STREQUAL "fuzzer")
+    message(FATAL_ERROR "ACEQUIA_BUILD_FUZZERS needs ACEQUIA_SANITIZE=fuzzer (cmake --preset fuzz)")
+  endif()
+  add_subdirectory(fuzz)
 endif()
 
 # ---- installation and the Debian package (CPack) ----

@@ -14,7 +14,7 @@ include(GNUInstallDirs)
 option(ACEQUIA_WERROR "Treat warnings as errors" ON)
 option(ACEQUIA_BUILD_TESTS "Build the tests" ON)
 option(ACEQUIA_BUILD_BENCH "Build the benchmarks" ON)
-option(ACEQUIA_BUILD_FUZZERS "Build the libFuzzer harnesses (fuzz/; needs ACEQUIA_SANITIZE=fuzzer, the fuzz preset)" OFF)
+option(ACEQUIA_BUILD_FUZZERS "Build the libFuzzer harnesses (fuzz/; needs ACEQUIA_SANITIZE=address: the fuzz preset)" OFF)
 
 # ASan+UBSan, TSan and fuzzing builds (presets asan, tsan, fuzz; docs/SAFETY.md "Sanitizers and fuzzing").
 include(cmake/Sanitizers.cmake)
@@ -50,9 +50,6 @@ if(ACEQUIA_BUILD_BENCH)
   add_subdirectory(bench)
 endif()
 if(ACEQUIA_BUILD_FUZZERS)
-  if(NOT ACEQUIA_SANITIZE STREQUAL "fuzzer")
-    message(FATAL_ERROR "ACEQUIA_BUILD_FUZZERS needs ACEQUIA_SANITIZE=fuzzer (cmake --preset fuzz)")
-  endif()
   add_subdirectory(fuzz)
 endif()
 

@@ -6,7 +6,8 @@ PKGS=(
   libeigen3-dev libspdlog-dev libfmt-dev libmodbus-dev libtomlplusplus-dev libcli11-dev
   libsystemd-dev libmd-dev libnlopt-cxx-dev libnlopt-dev
   libgtest-dev libgmock-dev libbenchmark-dev
-  gnuplot-nox clang-format faketime rt-tests python3 help2man
+  gnuplot-nox clang-format faketime
+  clang libclang-rt-14-dev llvm clang-tidy rt-tests python3 help2man
   mbpoll python3-pymodbus python3-serial python3-serial-asyncio can-utils socat
   qemu-system-x86 busybox-static lintian systemd
 )

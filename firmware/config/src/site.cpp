@@ -48,7 +48,11 @@ control::Element read_element(const TomlReader& r, const toml::table& t, const s
 }  // namespace
 
 control::PlantModel load_site(const std::string& path) {
-  TomlReader r(path);
+  return parse_site(path, read_file(path));
+}
+
+control::PlantModel parse_site(const std::string& path, std::string_view text) {
+  TomlReader r(path, text);
   const toml::table& root = r.root();
   r.allowed(root, {"site", "gates", "pools"}, "");
   control::PlantModel m;

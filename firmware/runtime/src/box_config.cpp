@@ -412,7 +412,11 @@ const char* hal_kind_name(HalKind k) noexcept {
 }
 
 Loaded load_box(const std::string& path) {
-  TomlReader r(path);
+  return parse_box(path, config::read_file(path));
+}
+
+Loaded parse_box(const std::string& path, std::string_view text) {
+  TomlReader r(path, text);
   const toml::table& root = r.root();
   r.allowed(root,
             {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control", "can",

@@ -15,7 +15,11 @@ namespace acequia::runtime {
 
 std::vector<ScheduleEntry> load_schedule(const std::string& path, const control::PlantModel& site,
                                          double max_ramp_m_s) {
-  const std::string text = config::read_file(path);  // regular files only, bounded
+  return parse_schedule(path, config::read_file(path), site, max_ramp_m_s);  // regular files only, bounded
+}
+
+std::vector<ScheduleEntry> parse_schedule(const std::string& path, std::string_view text,
+                                          const control::PlantModel& site, double max_ramp_m_s) {
   std::vector<ScheduleEntry> out;
   int n = 0;
   double last_t = -1.0;

@@ -132,7 +132,11 @@ StateLoad read_state(const std::string& path, const std::string& config_hash, do
   }
   std::ostringstream ss;
   ss << f.rdbuf();
-  const std::string text = ss.str();
+  return parse_state(path, ss.str(), config_hash, now_unix_s, max_age_s, out, why);
+}
+
+StateLoad parse_state(const std::string& path, const std::string& text, const std::string& config_hash,
+                      double now_unix_s, double max_age_s, PersistedState* out, std::string* why) {
   const auto pos = text.rfind(kSum);
   if (pos == std::string::npos) {
     *why = "no checksum (torn write)";

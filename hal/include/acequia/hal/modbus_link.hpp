@@ -127,9 +127,7 @@ class ModbusLink final : public LevelSource, public GateBackend {
   std::array<std::uint16_t, kMaxGates> echo_ref_{};
   std::array<bool, kMaxGates> echo_pending_{}, echo_missed_{}, have_echo_{};
   std::array<LevelSample, kMaxPools> level_last_{};
-  std::array<std::int64_t, kMaxPools> level_good_ns_{};
   std::array<GateSample, kMaxGates> gate_last_{};
-  std::array<std::int64_t, kMaxGates> gate_good_ns_{};
   std::int64_t next_connect_ns_ = 0;
   double backoff_s_ = 0.1;
   std::atomic<bool> connected_{false};

@@ -5,6 +5,7 @@
 #include <cstdint>
 #include <memory>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include "acequia/runtime/field_setup.hpp"
@@ -83,6 +84,9 @@ struct Loaded {
 };
 
 Loaded load_box(const std::string& path);  // throws config::ConfigError
+// The same with the configuration's text already read (`path` names it in messages and is the base
+// of its relative paths); the files it names are read from disk. Tests and the fuzzer.
+Loaded parse_box(const std::string& path, std::string_view text);
 
 // The configuration reference (docs/CONFIG.md), generated from the same descriptors the parser uses.
 std::string config_reference_markdown();

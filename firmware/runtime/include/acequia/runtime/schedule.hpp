@@ -7,6 +7,7 @@
 #include <functional>
 #include <memory>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include "acequia/control/model.hpp"
@@ -28,6 +29,9 @@ struct ScheduleEntry {
 // Throws config::ConfigError naming the file and the line.
 std::vector<ScheduleEntry> load_schedule(const std::string& path, const control::PlantModel& site,
                                          double max_ramp_m_s);
+// The same from text already read (`path` names it in messages): tests and the fuzzer.
+std::vector<ScheduleEntry> parse_schedule(const std::string& path, std::string_view text,
+                                          const control::PlantModel& site, double max_ramp_m_s);
 
 class ScheduleRunner {
  public:

@@ -38,5 +38,8 @@ enum class StateLoad { kOk, kMissing, kTorn, kMismatch, kStale };
 const char* state_load_name(StateLoad s) noexcept;
 StateLoad read_state(const std::string& path, const std::string& config_hash, double now_unix_s,
                      double max_age_s, PersistedState* out, std::string* why);
+// The same on the file's text (`path` names it in messages): tests and the fuzzer. Never kMissing.
+StateLoad parse_state(const std::string& path, const std::string& text, const std::string& config_hash,
+                      double now_unix_s, double max_age_s, PersistedState* out, std::string* why);
 
 }  // namespace acequia::runtime

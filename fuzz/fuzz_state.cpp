@@ -1,0 +1,22 @@
+// The persisted state file (runtime::parse_state). First byte even: the rest is the file as read
+// (the checksum layer first); odd: the rest is a body and the harness appends the checksum the
+// firmware would write, so the fields behind it are reached. Seeds are states written for
+// config_hash "fuzz" at saved_unix_s 1e9.
+#include <string>
+
+#include "acequia/config/gains_file.hpp"
+#include "acequia/runtime/state_file.hpp"
+#include "fuzz_common.hpp"
+
+extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
+  if (size < 1) return 0;
+  std::string text(acequia::fuzz::as_text(data + 1, size - 1));
+  if ((data[0] & 1U) != 0) {
+    if (text.empty() || text.back() != '\n') text += '\n';
+    text += "[checksum]\nsha256 = \"" + acequia::config::sha256_hex(text) + "\"\n";
+  }
+  acequia::runtime::PersistedState st;
+  std::string why;
+  (void)acequia::runtime::parse_state("fuzz/state.toml", text, "fuzz", 1e9 + 10.0, 3600.0, &st, &why);
+  return 0;
+}

@@ -9,5 +9,9 @@ foreach(name ${ACEQUIA_FUZZERS})
   target_compile_definitions(fuzz_${name} PRIVATE ACEQUIA_SITE_DIR="${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc"
                                                  ACEQUIA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
   target_link_options(fuzz_${name} PRIVATE -fsanitize=fuzzer)
+  if(ACEQUIA_BUILD_TESTS)
+    add_test(NAME fuzz_${name}_corpus COMMAND fuzz_${name} -runs=0 ${CMAKE_CURRENT_SOURCE_DIR}/corpus/${name})
+    set_tests_properties(fuzz_${name}_corpus PROPERTIES LABELS "fuzz" PASS_REGULAR_EXPRESSION "Done [0-9]+ runs")
+  endif()
 endforeach()
 

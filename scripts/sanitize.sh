@@ -51,8 +51,8 @@ if want asan; then
   # the time starting ASan processes). Output kept per program, shown on failure.
   mkdir -p build-fuzz/sanitize-logs
   printf '%s\n' "${ASAN_TESTS[@]}" | xargs -P "$JOBS" -I{} sh -c \
-    'if build-fuzz/tests/{} > build-fuzz/sanitize-logs/{}.log 2>&1; then
-       echo "asan: {} $(grep -o "\[  PASSED  \] [0-9]* tests" build-fuzz/sanitize-logs/{}.log)";
+    's=$(date +%s); if build-fuzz/tests/{} > build-fuzz/sanitize-logs/{}.log 2>&1; then
+       echo "asan: {} $(grep -o "\[  PASSED  \] [0-9]* tests" build-fuzz/sanitize-logs/{}.log) in $(( $(date +%s) - s )) s";
      else echo "asan: {} FAILED"; tail -60 build-fuzz/sanitize-logs/{}.log; exit 1; fi' || fail=1
   took "ASan+UBSan tests" "$t"
   [ $fail -eq 0 ] || { echo "sanitize: ASan+UBSan tests FAILED"; exit 1; }

@@ -174,9 +174,12 @@ TEST(Scenario, BadScenariosRefused) {
   expect_refused([&] { sim::load_scenario(p1); }, {"events[0].kind", "unknown event kind 'flood'"});
   const std::string p2 = write_tmp("sc_time.toml", replace_once(base, "t_s = 60.0", "t_s = 99999.0"));
   expect_refused([&] { sim::load_scenario(p2); }, {"events[0].t_s", "must be within"});
+  // A pool number beyond any site is refused by the parser; one beyond this site by the site check.
   const std::string p3 = write_tmp("sc_pool.toml", replace_once(base, "pool = 1", "pool = 9"));
-  const auto sc = sim::load_scenario(p3);
-  expect_refused([&] { sim::check_scenario(sc, site); }, {"pool 9 does not exist"});
+  expect_refused([&] { sim::load_scenario(p3); }, {"events[0].pool", "must be a pool number 1..8, got 9"});
+  const std::string p3b = write_tmp("sc_pool5.toml", replace_once(base, "pool = 1", "pool = 5"));
+  const auto sc = sim::load_scenario(p3b);
+  expect_refused([&] { sim::check_scenario(sc, site); }, {"pool 5 does not exist"});
   const std::string p4 = write_tmp("sc_dur.toml", replace_once(base, "duration_s = 1800", "duration_s = -5"));
   expect_refused([&] { sim::load_scenario(p4); }, {"scenario.duration_s"});
 }

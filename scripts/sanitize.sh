@@ -19,10 +19,10 @@ JOBS=${ACEQUIA_JOBS:-2}
 
 # Every report fails the run. halt_on_error: stop at the first report (UBSan's -fno-sanitize-recover=all
 # makes its checks fatal too); detect_leaks: leaks count (LSan, on by default with ASan on Linux);
-# no suppression file: nothing is suppressed today.
+# no ASan/UBSan suppressions; TSan's file (tests/tsan.supp) has one entry, libfaketime, explained there.
 export ASAN_OPTIONS="halt_on_error=1:abort_on_error=1:detect_leaks=1:detect_stack_use_after_return=1:strict_init_order=1:check_initialization_order=1"
 export UBSAN_OPTIONS="halt_on_error=1:print_stacktrace=1"
-export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1"
+export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$PWD/tests/tsan.supp"
 # libFuzzer's own child processes inherit the ASan options above (abort_on_error gives a core-less abort).
 
 FUZZERS=(site box gains gains_body state schedule operator modbus modbus_respond can scada)
@@ -90,9 +90,9 @@ if want tsan; then
     build-tsan/tests/$b > build-tsan/$b.log 2>&1 || { echo "tsan: $b FAILED"; tail -80 build-tsan/$b.log; exit 1; }
     echo "tsan: $b $(grep -o '\[  PASSED  \] [0-9]* tests' build-tsan/$b.log)"
   done
-  # The firmware end to end and its SCADA server, on the TSan build of acequia (the python tests take
-  # the binaries from ACEQUIA_BIN).
-  for py in firmware_test scada_test; do
+  # The firmware end to end, its SCADA server and its operator socket (concurrent clients), on the TSan
+  # build of acequia and acequiactl (the python tests take the binaries from ACEQUIA_BIN).
+  for py in firmware_test scada_test operator_socket_test; do
     ACEQUIA_BIN="$PWD/build-tsan/firmware" ACEQUIA_SRC="$PWD" ACEQUIA_SANITIZER=tsan \
       /usr/bin/python3 tests/$py.py > build-tsan/$py.log 2>&1 ||
       { echo "tsan: $py FAILED"; tail -80 build-tsan/$py.log; exit 1; }

@@ -311,6 +311,12 @@ class Firmware(unittest.TestCase):
         st = b.status()
         rc, _ = b.stop()
         self.assertEqual(rc, 0)
+        if os.environ.get("ACEQUIA_SANITIZER"):
+            # Under ThreadSanitizer (scripts/sanitize.sh) the loop is 5-15x slower and its start-up tick is
+            # late: the run checks the threads, not real-time deadlines. Tick rate and overruns are the
+            # normal build's to check.
+            self.assertGreater(t2, t1)
+            return
         rate = (t2 - t1) / (w2 - w1)
         self.assertAlmostEqual(rate, 10.0, delta=1.5)  # 10 ticks per second at 10x, jumps or not
         self.assertRegex(st, r"overruns 0 skipped 0")

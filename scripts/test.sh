@@ -5,8 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ "$(id -u)" -eq 0 ]; then bash scripts/setup.sh; else sudo bash scripts/setup.sh; fi
-cmake --preset default > /dev/null
-cmake --build --preset default
+bash scripts/build.sh
+echo "test: ctest --preset default"
 ctest --preset default
 if [ "${ACEQUIA_NO_SANITIZE:-0}" != "1" ]; then
   bash scripts/sanitize.sh

@@ -26,8 +26,11 @@ export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$PWD/t
 # libFuzzer's own child processes inherit the ASan options above (abort_on_error gives a core-less abort).
 
 FUZZERS=(site box gains gains_body state schedule operator modbus modbus_respond can scada)
+# test_identify (about 12 min under ASan at -O1: dense Eigen least squares) is left to a full run
+# (ACEQUIA_ASAN_ALL=1) to keep CI inside its time; its parsers and I/O are covered by the others.
 ASAN_TESTS=(test_reference test_files test_closed_loop test_sim_hal test_chain test_supervision test_codec
-            test_runtime test_profiles test_identify test_plant test_saint_venant test_field_hal)
+            test_runtime test_profiles test_plant test_saint_venant test_field_hal)
+[ "${ACEQUIA_ASAN_ALL:-0}" = "1" ] && ASAN_TESTS+=(test_identify test_real_conditions)
 stamp() { date +%s; }
 t_all=$(stamp)
 took() { echo "sanitize: $1 took $(( $(stamp) - $2 )) s"; }

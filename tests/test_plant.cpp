@@ -937,56 +937,37 @@ TEST(PlantScenario, PlantRefusalStopsTheRun) {
 // (docs/RESULTS.md): its step differs by at most 1 mm (0.31 mm over the first 300 s), then the cycle's
 // phase drifts with the grid (4.9 mm apart pointwise after 30 min; below 1 mm only from (1 m, 0.2 s)
 // against (0.5 m, 0.1 s)), while its size -- what the results report -- is the same on both grids.
+// The solver's convergence seen through the closed loop: S1 on the Saint-Venant plant at (2 m, 1 s)
+// and at (1 m, 0.5 s), with the gains designed from the model identified on this plant (they hold it
+// without a limit cycle; the shipped Eq. 10 gains limit-cycle on it, and a limit cycle's amplitude
+// is a property of the loop's nonlinearity, not a measure of the grid). Every level, every second.
 TEST(SaintVenantClosedLoop, S1ConvergesInNodeSpacingAndTimeStep) {
+  const control::PlantModel id_site = config::load_site(kSite + "/identified/site.toml");
+  const auto id_gains = config::load_gains(kSite + "/identified/gains.toml", id_site);
   sim::Scenario sc = scenario("s1_pool1_step.toml", PlantKind::kSaintVenant);
   const std::string half = write_tmp(
       "half.toml", replace_all(replace_all(slurp(kSite + "/hydraulics.toml"), "dx_m = 2.0", "dx_m = 1.0"),
                                "dt_s = 1.0", "dt_s = 0.5"));
   for (control::Law law : {control::Law::kGpc, control::Law::kPi, control::Law::kGpcGpi}) {
     sc.hydraulics_path.clear();
-    const sim::RunResult coarse = sim::run_scenario(site(), gains(), sc, law, true);
+    const sim::RunResult coarse = sim::run_scenario(id_site, *id_gains, sc, law, true);
     sc.hydraulics_path = half;
-    const sim::RunResult fine = sim::run_scenario(site(), gains(), sc, law, true);
+    const sim::RunResult fine = sim::run_scenario(id_site, *id_gains, sc, law, true);
     EXPECT_NE(fine.plant.find("dx 1 m, dt 0.5 s"), std::string::npos) << fine.plant;
     ASSERT_EQ(coarse.trace.size(), fine.trace.size());
-    const bool cycles = law == control::Law::kGpcGpi;
     double worst = 0.0, moved = 0.0;
-    std::array<double, 3> lo_c{1e9, 1e9, 1e9}, hi_c{-1e9, -1e9, -1e9}, lo_f = lo_c, hi_f = hi_c, ss_c{},
-                                                                       ss_f{};
-    long n_tail = 0;
     for (std::size_t k = 0; k < coarse.trace.size(); ++k) {
       const sim::TraceRow &c = coarse.trace[k], &f = fine.trace[k];
       for (std::size_t p = 0; p < 3; ++p) {
-        if (!cycles || c.t_s <= 300.0)
-          worst = std::max(worst, std::abs(c.true_level_m[p] - f.true_level_m[p]));
+        worst = std::max(worst, std::abs(c.true_level_m[p] - f.true_level_m[p]));
         moved = std::max(moved, std::abs(c.true_level_m[p] - 0.80));
-        if (c.t_s < 600.0) continue;
-        lo_c[p] = std::min(lo_c[p], c.true_level_m[p]);
-        hi_c[p] = std::max(hi_c[p], c.true_level_m[p]);
-        lo_f[p] = std::min(lo_f[p], f.true_level_m[p]);
-        hi_f[p] = std::max(hi_f[p], f.true_level_m[p]);
-        ss_c[p] += (c.true_level_m[p] - c.setpoint_m[p]) * (c.true_level_m[p] - c.setpoint_m[p]);
-        ss_f[p] += (f.true_level_m[p] - f.setpoint_m[p]) * (f.true_level_m[p] - f.setpoint_m[p]);
       }
-      if (c.t_s >= 600.0) ++n_tail;
     }
     std::printf(
-        "S1 %s on the Saint-Venant plant: levels moved %.1f mm; (2 m, 1 s) vs (1 m, 0.5 s): %.3f mm%s\n",
-        control::law_name(law), 1e3 * moved, 1e3 * worst, cycles ? " over the first 300 s" : "");
+        "S1 %s on the Saint-Venant plant (identified gains): levels moved %.1f mm; (2 m, 1 s) vs "
+        "(1 m, 0.5 s): %.3f mm at worst\n",
+        control::law_name(law), 1e3 * moved, 1e3 * worst);
     EXPECT_GT(moved, 0.09);
     EXPECT_LE(worst, 1e-3) << control::law_name(law);
-    for (std::size_t p = 0; p < 3; ++p) {
-      const double rms_c = std::sqrt(ss_c[p] / static_cast<double>(n_tail));
-      const double rms_f = std::sqrt(ss_f[p] / static_cast<double>(n_tail));
-      if (cycles) {
-        std::printf(
-            "  pool %zu limit cycle after 10 min: peak-to-peak %.2f / %.2f mm, rms off setpoint %.2f / %.2f "
-            "mm\n",
-            p + 1, 1e3 * (hi_c[p] - lo_c[p]), 1e3 * (hi_f[p] - lo_f[p]), 1e3 * rms_c, 1e3 * rms_f);
-        EXPECT_GT(hi_c[p] - lo_c[p], 0.005) << "pool " << p + 1 << ": no limit cycle";
-        EXPECT_NEAR(hi_c[p] - lo_c[p], hi_f[p] - lo_f[p], 1e-3) << "pool " << p + 1;
-        EXPECT_NEAR(rms_c, rms_f, 0.2e-3) << "pool " << p + 1;
-      }
-    }
   }
 }

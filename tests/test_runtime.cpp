@@ -246,3 +246,81 @@ TEST(PeriodicScheduler, ClockStepsForwardSkipAndBackwardReanchors) {
   EXPECT_FALSE(o.overran);
   EXPECT_EQ(s.deadline_ns(), back + 101 * kMs);
 }
+
+// ---- status tells the truth about a latched level fault (issue 10) ----
+#include "acequia/config/gains_file.hpp"
+#include "acequia/loop/control_loop.hpp"
+#include "acequia/loop/supervisor.hpp"
+#include "acequia/runtime/status_text.hpp"
+#include "acequia/sim_hal/sim_canal.hpp"
+
+TEST(StatusText, ALatchedFaultSaysWhetherItsCauseIsGone) {
+  const control::PlantModel& site = ::site();
+  const auto gains = config::load_gains(std::string(ACEQUIA_SITE_DIR) + "/gains.toml", site);
+  std::vector<sim_hal::PlantEvent> ev(2);
+  ev[0].t_s = 20.0;
+  ev[0].kind = sim_hal::EventKind::kSensorNan;
+  ev[0].index = 1;
+  ev[1].t_s = 60.0;
+  ev[1].kind = sim_hal::EventKind::kSensorOk;
+  ev[1].index = 1;
+  sim_hal::SimCanal sim;
+  std::string err;
+  ASSERT_TRUE(sim.configure(site, {}, ev, &err)) << err;
+  loop::ControlLoop lp;
+  ASSERT_TRUE(lp.init(site, *gains, sim, loop::LoopConfig{}, &err)) << err;
+  ASSERT_TRUE(lp.start(sim.time_ns(), &err)) << err;
+  auto run_until = [&](double t_s) {
+    while (sim.time_s() < t_s - 1e-9) {
+      lp.tick(sim.time_ns());
+      for (int k = 0; k < 10; ++k) sim.advance();
+    }
+  };
+  run_until(45.0);  // NaN for 25 s: latched, and still there
+  const loop::PoolSnapshot& p2 = lp.snapshot().pools[1];
+  ASSERT_NE(p2.faults, 0);
+  EXPECT_FALSE(p2.cause_gone);
+  std::string st = runtime::format_status(lp.snapshot(), site);
+  EXPECT_NE(st.find("(active: nan)"), std::string::npos) << st;
+  EXPECT_EQ(st.find("cause gone"), std::string::npos) << st;
+  EXPECT_NE(st.find("quality BAD"), std::string::npos) << st;
+  run_until(90.0);  // the sensor is back: still latched, but the status says a re-arm clears it
+  ASSERT_NE(lp.snapshot().pools[1].faults, 0);
+  EXPECT_TRUE(lp.snapshot().pools[1].cause_gone);
+  st = runtime::format_status(lp.snapshot(), site);
+  EXPECT_NE(st.find("(cause gone: re-arm to clear)"), std::string::npos) << st;
+  EXPECT_EQ(st.find("(active:"), std::string::npos) << st;
+  loop::Command c;
+  c.kind = loop::CommandKind::kRearm;
+  c.id = 7;
+  ASSERT_TRUE(lp.submit(c));
+  run_until(100.0);
+  loop::CommandResult r;
+  ASSERT_TRUE(loop::find_command_result(lp.snapshot(), 7, &r));
+  EXPECT_EQ(r.error, loop::CommandError::kOk);
+  EXPECT_EQ(lp.snapshot().pools[1].faults, 0);
+}
+
+TEST(Supervision, AValueBeyondTheSensorRangeIsOutOfRangeNotDeviceBad) {
+  const control::PlantModel& site = ::site();
+  loop::Supervisor sup;
+  sup.init(site, loop::SupervisorConfig{});
+  hal::InputFrame in{};
+  for (int p = 0; p < site.n_pools; ++p) {
+    in.levels[static_cast<std::size_t>(p)] = {0.80, 0, 1, hal::Quality::kGood};
+  }
+  for (int g = 0; g < site.n_gates; ++g) in.gates[static_cast<std::size_t>(g)].opening_m = 0.30;
+  sup.start(in, 0);
+  const double beyond = site.pools[0].sensor_max_m + 0.2;
+  loop::LevelExpectation ex;
+  // The device flags its reading (range bit: quality bad) and the value is beyond the sensor's maximum.
+  for (int k = 1; k <= 10; ++k) {
+    const std::int64_t now = k * 1'000'000'000LL;
+    hal::LevelSample s{beyond, now, static_cast<std::uint32_t>(1 + k), hal::Quality::kBad};
+    EXPECT_FALSE(sup.check_level(0, s, now, ex));
+  }
+  const loop::LevelState& st = sup.level(0);
+  EXPECT_NE(st.latched & loop::kLvlRange, 0) << runtime::level_faults_text(st.latched);
+  EXPECT_EQ(st.latched & loop::kLvlQuality, 0) << runtime::level_faults_text(st.latched);
+  EXPECT_EQ(runtime::level_faults_text(st.latched), "out-of-range");
+}

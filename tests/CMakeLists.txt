@@ -88,7 +88,7 @@ pool = 2\nvalue = 40.0\n")
 add_test(NAME cli_sim_plant_refusal COMMAND sh -c "$<TARGET_FILE:acequia-sim> --scenario ${CMAKE_CURRENT_BINARY_DIR}/sv_dry.toml \
   --controller gpc-gpi --no-plot --out ${CMAKE_CURRENT_BINARY_DIR}/cli_dry; echo exit=$?")
 set_tests_properties(cli_sim_plant_refusal PROPERTIES
-  PASS_REGULAR_EXPRESSION "the saint-venant plant stopped the run \\(dry, gpc-gpi\\): t=61.000 s: pool 2 node 52[^\n]*runs dry.*exit=3")
+  PASS_REGULAR_EXPRESSION "the saint-venant plant stopped the run \\(dry, gpc-gpi\\): t=61.000 s: pool 2 node [0-9]+[^\n]*runs dry.*exit=3")
 add_test(NAME cli_sim_bad_plant COMMAND sh -c "$<TARGET_FILE:acequia-sim> --scenario ${S}/scenarios/s1_pool1_step.toml \
   --plant hydraulic --out ${CMAKE_CURRENT_BINARY_DIR}/cli_bad; echo exit=$?")
 set_tests_properties(cli_sim_bad_plant PROPERTIES

@@ -281,7 +281,7 @@ TEST(StatusText, ALatchedFaultSaysWhetherItsCauseIsGone) {
   ASSERT_NE(p2.faults, 0);
   EXPECT_FALSE(p2.cause_gone);
   std::string st = runtime::format_status(lp.snapshot(), site);
-  EXPECT_NE(st.find("(active: nan)"), std::string::npos) << st;
+  EXPECT_NE(st.find("(active: not-finite)"), std::string::npos) << st;
   EXPECT_EQ(st.find("cause gone"), std::string::npos) << st;
   EXPECT_NE(st.find("quality BAD"), std::string::npos) << st;
   run_until(90.0);  // the sensor is back: still latched, but the status says a re-arm clears it

@@ -70,7 +70,7 @@ TEST(Soak, MonthOfRandomOperationInVirtualTime) {
   const auto gains = config::load_gains(test::site_file("gains.toml"), site);
 
   sim_hal::SimSettings st;
-  st.noise_std_m = env_or("ACEQUIA_SOAK_NOISE_M", 0.0003);
+  st.noise_std_m = env_or("ACEQUIA_SOAK_NOISE_M", 0.001);
   st.quantum_m = env_or("ACEQUIA_SOAK_QUANTUM_M", 0.001);
   st.seed = seed;
   sim_hal::SimCanal sim;

@@ -997,17 +997,18 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
         fitter.grid_pole_delay(trial, e, false);
         FitResult fr = fitter.fit(trial, false);
         const bool lhp = !(fr.b0[us(e)] * fr.b1[us(e)] < 0.0);
-        const std::string stats =
-            fmt::format("residual RMS {:.4g} mm as integrator with zero at s = {:+.3g}, {:.4g} mm as first order",
-                        1e3 * cur.rms(), -cur.b1[us(e)] / cur.b0[us(e)], 1e3 * fr.rms());
+        const std::string stats = fmt::format(
+            "residual RMS {:.4g} mm as integrator with zero at s = {:+.3g}, {:.4g} mm as first order",
+            1e3 * cur.rms(), -cur.b1[us(e)] / cur.b0[us(e)], 1e3 * fr.rms());
         if (lhp) {
           why[us(e)] = "first order: the integrator's zero is in the right half plane (" + stats + ")";
           rms_int[us(e)] = cur.rms();
           rms_fo[us(e)] = fr.rms();
           cur = std::move(fr);
         } else {
-          why[us(e)] += "; its zero is in the right half plane and no first order with a left one was found (" +
-                        stats + ")";
+          why[us(e)] +=
+              "; its zero is in the right half plane and no first order with a left one was found (" + stats +
+              ")";
         }
       }
     }
@@ -1115,13 +1116,15 @@ ModelCheck check_model(const PlantModel& model, const StepRecord& rec, const Ide
   const int np = model.n_pools, ng = model.n_gates;
   const std::string src = rec.source.empty() ? std::string("record") : rec.source;
   if (static_cast<int>(rec.level_m.size()) != np || static_cast<int>(rec.opening_m.size()) != ng)
-    throw IdentifyError(fmt::format("{}: {} level and {} opening series, the model '{}' has {} pools and {} gates",
-                                    src, rec.level_m.size(), rec.opening_m.size(), model.site_name, np, ng));
+    throw IdentifyError(
+        fmt::format("{}: {} level and {} opening series, the model '{}' has {} pools and {} gates", src,
+                    rec.level_m.size(), rec.opening_m.size(), model.site_name, np, ng));
   const long n_all = static_cast<long>(rec.t_s.size());
   if (n_all < 3) throw IdentifyError(fmt::format("{}: only {} samples", src, n_all));
   const double T = (rec.t_s.back() - rec.t_s.front()) / static_cast<double>(n_all - 1);
   for (long k = 0; k < n_all; ++k)
-    if (!(std::abs(rec.t_s[us(k)] - rec.t_s.front() - static_cast<double>(k) * T) <= std::max(0.051, 1e-3 * T)))
+    if (!(std::abs(rec.t_s[us(k)] - rec.t_s.front() - static_cast<double>(k) * T) <=
+          std::max(0.051, 1e-3 * T)))
       throw IdentifyError(fmt::format("{}: non-uniform time at sample {} (t_s = {}), period {} s", src, k,
                                       rec.t_s[us(k)], T));
   long k0 = 0, k1 = n_all - 1;
@@ -1132,10 +1135,12 @@ ModelCheck check_model(const PlantModel& model, const StepRecord& rec, const Ide
   for (long k = k0; k <= k1; ++k) {
     for (int p = 0; p < np; ++p)
       if (!std::isfinite(rec.level_m[us(p)][us(k)]))
-        throw IdentifyError(fmt::format("{}: t_s = {}: the level of pool {} is NaN or missing", src, rec.t_s[us(k)], p + 1));
+        throw IdentifyError(
+            fmt::format("{}: t_s = {}: the level of pool {} is NaN or missing", src, rec.t_s[us(k)], p + 1));
     for (int g = 0; g < ng; ++g)
       if (!std::isfinite(rec.opening_m[us(g)][us(k)]))
-        throw IdentifyError(fmt::format("{}: t_s = {}: the opening of gate {} is NaN or missing", src, rec.t_s[us(k)], g + 1));
+        throw IdentifyError(fmt::format("{}: t_s = {}: the opening of gate {} is NaN or missing", src,
+                                        rec.t_s[us(k)], g + 1));
   }
   // Inputs as deviations from the window's start; rest ends when a gate first moves by 0.1 mm.
   std::vector<std::vector<double>> du(us(ng), std::vector<double>(us(n)));
@@ -1196,10 +1201,11 @@ std::string format_check(const ModelCheck& c, const PlantModel& model) {
       "samples\n",
       model.site_name, c.source, c.t0_s, c.t1_s, c.n_samples, c.period_s, c.rest_samples);
   for (const auto& pc : c.pools)
-    s += fmt::format("  pool {} '{}': R^2 = {:.6f}, residual RMS {:.4g} mm, max |residual| {:.4g} mm "
-                     "(response RMS {:.4g} mm)\n",
-                     pc.pool + 1, model.pools[us(pc.pool)].name, pc.r2, 1e3 * pc.rms_m, 1e3 * pc.max_abs_m,
-                     1e3 * pc.response_rms_m);
+    s += fmt::format(
+        "  pool {} '{}': R^2 = {:.6f}, residual RMS {:.4g} mm, max |residual| {:.4g} mm "
+        "(response RMS {:.4g} mm)\n",
+        pc.pool + 1, model.pools[us(pc.pool)].name, pc.r2, 1e3 * pc.rms_m, 1e3 * pc.max_abs_m,
+        1e3 * pc.response_rms_m);
   return s;
 }
 

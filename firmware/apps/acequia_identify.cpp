@@ -145,8 +145,9 @@ int main(int argc, char** argv) {
   app.set_version_flag("--version", std::string("acequia-identify ") + ACEQUIA_VERSION_STRING);
   CLI11_PARSE(app, argc, argv);
   if (check_only ? checks.empty() : (trace_opt->count() == 0 || out_opt->count() == 0)) {
-    fmt::print(stderr, "acequia-identify: {}\n",
-               check_only ? "--check-only needs at least one --check TRACE" : "--trace and --out are required");
+    fmt::print(
+        stderr, "acequia-identify: {}\n",
+        check_only ? "--check-only needs at least one --check TRACE" : "--trace and --out are required");
     return 2;
   }
 
@@ -162,7 +163,8 @@ int main(int argc, char** argv) {
         *text += "\n" + control::format_check(c, model);
         for (const auto& pc : c.pools)
           if (min_r2 > -1.0 && !(pc.r2 >= min_r2)) {
-            *text += fmt::format("  FAILED: pool {} R^2 {:.6f} below --min-r2 {}\n", pc.pool + 1, pc.r2, min_r2);
+            *text +=
+                fmt::format("  FAILED: pool {} R^2 {:.6f} below --min-r2 {}\n", pc.pool + 1, pc.r2, min_r2);
             ok = false;
           }
       }

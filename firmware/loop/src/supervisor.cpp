@@ -66,7 +66,8 @@ SensorSpec declared_sensor(const control::Pool& pool, const SensorSpec* actual) 
   return s;
 }
 
-void fit_to_sensors(SupervisorConfig* cfg, const control::PlantModel& site, const SensorSpec* actual) noexcept {
+void fit_to_sensors(SupervisorConfig* cfg, const control::PlantModel& site,
+                    const SensorSpec* actual) noexcept {
   for (int p = 0; p < site.n_pools; ++p) {
     const auto i = static_cast<std::size_t>(p);
     const LevelAllowances need = required_allowances(declared_sensor(site.pools[i], actual));

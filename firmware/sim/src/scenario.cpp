@@ -22,7 +22,8 @@ std::size_t us(long i) {
 int index_of(const TomlReader& r, const toml::table& t, const char* key, const std::string& where) {
   const long v = r.integer(t, key, where);
   if (v < 1 || v > control::kMaxPools || v > control::kMaxGates)
-    r.fail(join_key(where, key), fmt::format("must be a {} number 1..{}, got {}", key, control::kMaxPools, v));
+    r.fail(join_key(where, key),
+           fmt::format("must be a {} number 1..{}, got {}", key, control::kMaxPools, v));
   return static_cast<int>(v - 1);
 }
 }  // namespace
@@ -83,8 +84,7 @@ Scenario load_scenario(const std::string& path) {
                fmt::format("must be within [0, duration_s = {}], got {}", s.duration_s, ts));
       const std::string kind = r.string(t, "kind", w);
       if (kind == "setpoint_step") {
-        s.setpoints.push_back(
-            SetpointEvent{ts, index_of(r, t, "pool", w), r.number(t, "value", w)});
+        s.setpoints.push_back(SetpointEvent{ts, index_of(r, t, "pool", w), r.number(t, "value", w)});
         continue;
       }
       if (kind == "gate_opening" || kind == "gate_auto") {

@@ -91,7 +91,8 @@ struct SupervisorConfig {
 };
 
 // Raises every pool's allowances to at least what its sensor needs (never lowers one).
-void fit_to_sensors(SupervisorConfig* cfg, const control::PlantModel& site, const SensorSpec* actual) noexcept;
+void fit_to_sensors(SupervisorConfig* cfg, const control::PlantModel& site,
+                    const SensorSpec* actual) noexcept;
 
 struct LevelState {
   hal::Quality quality = hal::Quality::kGood;
@@ -119,7 +120,8 @@ class Supervisor {
 
   // RT-safe. Judge one level sample; returns true when the value may be used this tick.
   // ex: the internal model's level for this pool at this tick (the stuck check judges against it).
-  bool check_level(int p, const hal::LevelSample& s, std::int64_t now_ns, const LevelExpectation& ex) noexcept;
+  bool check_level(int p, const hal::LevelSample& s, std::int64_t now_ns,
+                   const LevelExpectation& ex) noexcept;
   // RT-safe. Judge one gate against what it was told (absolute target, enabled).
   void check_gate(int g, const hal::GateSample& s, double target_m, bool enabled,
                   std::int64_t now_ns) noexcept;
@@ -151,13 +153,13 @@ class Supervisor {
   struct LevelTrack {
     std::uint32_t counter = 0;
     std::int64_t fresh_ns = 0, good_ns = 0, stuck_since_ns = 0;
-    double stuck_ref_m = 0.0;    // the reading that has not changed since stuck_since_ns
-    double model_ref_m = 0.0;    // the model's level then
-    double trend_ref_m_s = 0.0;  // the residual's trend then
+    double stuck_ref_m = 0.0;      // the reading that has not changed since stuck_since_ns
+    double model_ref_m = 0.0;      // the model's level then
+    double trend_ref_m_s = 0.0;    // the residual's trend then
     bool stuck_confirmed = false;  // the stuck condition fired; only a changed reading clears it
     std::uint16_t reject_bits = 0, reported = 0;
-    int stale_ticks = 0, bad_ticks = 0;  // ticks in a row without a new / a usable sample
-    std::array<double, kTrendSamples> res_m{};  // residual (reading - model) ring ...
+    int stale_ticks = 0, bad_ticks = 0;                // ticks in a row without a new / a usable sample
+    std::array<double, kTrendSamples> res_m{};         // residual (reading - model) ring ...
     std::array<std::int64_t, kTrendSamples> res_ns{};  // ... and when
     int res_head = 0, res_n = 0;
     void clear_trend() noexcept { res_head = res_n = 0; }

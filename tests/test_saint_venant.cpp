@@ -31,34 +31,7 @@ void operator delete(void* p) noexcept {
 void operator delete(void* p, std::size_t) noexcept {
   std::free(p);
 }
-// Every form that pairs with the ones above (nothrow: std::stable_sort's temporary buffer; arrays), so
-// that nothing allocated here is freed by another allocator's delete (ASan: alloc-dealloc-mismatch).
-// The aligned forms are not replaced: they stay the library's, new and delete alike.
-void* operator new(std::size_t n, const std::nothrow_t&) noexcept {
-  try {
-    return ::operator new(n);
-  } catch (const std::bad_alloc&) {
-    return nullptr;
-  }
-}
-void* operator new[](std::size_t n) {
-  return ::operator new(n);
-}
-void* operator new[](std::size_t n, const std::nothrow_t& t) noexcept {
-  return ::operator new(n, t);
-}
-void operator delete(void* p, const std::nothrow_t&) noexcept {
-  std::free(p);
-}
-void operator delete[](void* p) noexcept {
-  std::free(p);
-}
-void operator delete[](void* p, std::size_t) noexcept {
-  std::free(p);
-}
-void operator delete[](void* p, const std::nothrow_t&) noexcept {
-  std::free(p);
-}
+#include "alloc_forms.hpp"  // the other new/delete forms, paired with the counting ones above
 
 using namespace acequia::sim_hal;
 

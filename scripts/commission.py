@@ -228,12 +228,6 @@ def cmd_cases(gains=None, site=None, tag="identified", json_out=None):
     return res
 
 
-# A regression that came with the constraint-aware GPC (issue 10), not fixed yet: GPC+GPI limit-cycles
-# on the Saint-Venant plant at 130 % flow in S2 and S3 (with --limits clip it does not). Printed as a
-# miss, every other case still asserted.
-KNOWN_OSCILLATION = {("S2", "1.3", "gpc-gpi"), ("S3", "1.3", "gpc-gpi")}
-
-
 def cmd_check():
     """What the ctest commission_targets asserts with the shipped identified gains: GPC+GPI and GPC never
     oscillate, every law holds the gate limits and S4 leaves no offset, in every case. The settling target
@@ -246,10 +240,7 @@ def cmd_check():
         if fs == "linear":
             continue
         hard = []
-        if d["oscillates"] and law != "pi" and k in KNOWN_OSCILLATION:
-            noted.append((k, ["sustained oscillation (known: the constraint-aware law's ramp-to-limit "
-                              "planning switches around gate 2 near its limit; docs/HYDRAULICS.md)"]))
-        elif d["oscillates"] and law != "pi":
+        if d["oscillates"] and law != "pi":
             hard.append("sustained oscillation")
         if not d["limits_ok"]:
             hard.append("gate limits")

@@ -462,9 +462,10 @@ ID_RESULTS = """**Targets, met and missed.**
   constant-disturbance model of plain GPC removes (on Eq. 10's integrators it is a ramp, hence the 8 mm
   offset on the linear plant above).
 - **Gate limits: met in every case** (no 1 s sample faster than 1.5 mm/s or outside [0.05, 0.55] m).
-- **Settling within 1.2× of the identified linear model: missed** except PI in S2 at 70 % and 130 %
-  (1.03, 0.91 with the earlier settings) — GPC+GPI 1.47–2.87×, GPC 1.26–5.09×, PI 1.24–1.69× where it
-  settles. Why: the 2 % band of a 10 cm step is 2 mm and the model's error is of that size: on the ±1 cm
+- **Settling within 1.2× of the identified linear model: missed in most cases** — met by GPC+GPI only
+  in S3 at the nominal flow (0.93), by GPC in S2 at the nominal flow (1.10), by PI in five cases (S1 at
+  100 and 130 %, S2 at 70 and 130 %, S3 at 70 %); otherwise GPC+GPI 1.49–3.62×, GPC 1.25–4.35×, PI
+  1.24–1.68× where it settles. Why: the 2 % band of a 10 cm step is 2 mm and the model's error is of that size: on the ±1 cm
   small-signal record pool 1's residual reaches 1.3 mm for a 1 cm move, so for 7 cm of gate the slow
   part of the canal the model lacks (above) shows as a 2–8 mm tail that the disturbance estimate removes
   over minutes. It is not the steps' size: S1 with a 1 cm step settles in 227 s against 91 s on the

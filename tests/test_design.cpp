@@ -1,4 +1,5 @@
 // The offline designer and the runtime laws it feeds.
+#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -33,9 +34,7 @@ Designed& design_for(const std::string& controller_file) {
   EXPECT_TRUE(d.gains) << err;
   return d;
 }
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 }  // namespace
 
 // With limits that never bind, the runtime move equals the first move of the GPC cost minimised

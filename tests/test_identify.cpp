@@ -1,6 +1,7 @@
 // Identification from step tests: the parameters of Eq. 10 come back from noisy open-loop steps of the
 // linear plant, the structure is chosen by fit quality, bad records are refused naming what is wrong,
 // and the identified site file is one the loader and the designer take as it is.
+#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
 #include <unistd.h>
 
@@ -24,9 +25,7 @@ using control::IdentifyError;
 using control::TraceError;
 
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 std::string tmpdir() {
   static const std::string d = [] {
     auto p = fs::temp_directory_path() / ("acequia_identify_" + std::to_string(::getpid()));

@@ -3,6 +3,7 @@
 // sensors and device faults, the Saint-Venant plant's multi-rate stepping, offtake mapping, operating
 // flows and refusals, the scenario events for open-loop step tests, and closed-loop runs on the
 // hydraulic plant (grid convergence of S1, id_steps on both plants). Virtual time throughout.
+#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -53,9 +54,7 @@ using sim_hal::EventKind;
 using sim_hal::PlantKind;
 
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 const std::string kSite = ACEQUIA_SITE_DIR;
 
 const control::PlantModel& site() {

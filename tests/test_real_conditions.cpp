@@ -2,6 +2,7 @@
 // shipped gains: a gate on its limit or unavailable must not cost the free pools their setpoints,
 // measured against the online constrained QP of the same cost (control::QpBaseline) in the same
 // process. Figures go to docs/RESULTS.md ("Control under real conditions").
+#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -18,9 +19,7 @@ using control::Law;
 using control::LimitMode;
 
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 struct Fixture {
   control::PlantModel site = config::load_site(test::site_path());
   std::unique_ptr<control::Gains> tuned = config::load_gains(test::site_file("gains.toml"), site);

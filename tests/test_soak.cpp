@@ -10,6 +10,7 @@
 //     heap in use between the first day and the last.
 // The firmware-level variant (files, RSS, the real process at a time scale) is tests/soak_firmware.py;
 // docs/SAFETY.md has the figures of both and how to run the long wall-clock one.
+#include "acequia/control/index.hpp"
 #include <fmt/format.h>
 #include <gtest/gtest.h>
 #include <malloc.h>
@@ -32,9 +33,7 @@ using namespace acequia;
 using sim_hal::EventKind;
 
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 
 double env_or(const char* name, double dflt) {
   const char* v = std::getenv(name);

@@ -1,6 +1,7 @@
 // Supervision and safe gate behaviour, against the simulated canal with faults injected by the
 // simulated devices themselves. Each test asserts the response documented in docs/SAFETY.md and
 // that no bad value ever reached a gate.
+#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -18,9 +19,7 @@ using loop::GateReason;
 using sim_hal::EventKind;
 
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 
 struct Rig {
   control::PlantModel site = config::load_site(test::site_path());

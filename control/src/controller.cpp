@@ -206,10 +206,15 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
   // Constraint patterns. The gates this law does not drive move by their known first move and then
   // hold: their effect on the prediction, g_first d, leaves the error, and their moves leave the
   // problem (held-gate mask). The free gates get the gains of that pattern. A free gate whose move
-  // would leave its travel goes to its limit and is held there. One whose plan would take it past
-  // its travel within its control horizon is planned as what it will do: travel at its rate to that
-  // limit and stay (the QP's answer for a gate pushed hard against a limit), so the others plan
-  // around where it really gets to, not around a plan it cannot carry out. Either way it joins the
+  // would leave its travel goes to its limit and is held there. One whose plan heads for a limit
+  // (first move towards it) and would take it past that limit within its control horizon is planned
+  // as what it will do: travel at its rate to that limit and stay (the QP's answer for a gate pushed
+  // hard against a limit), so the others plan around where it really gets to, not around a plan it
+  // cannot carry out. A plan that first moves away from the limit it ends beyond is left free: the
+  // QP moves such a gate away now and comes back later, and planning it as a ramp to the limit
+  // instead pinned it there (a limit cycle, or a standing offset, at 130 % flow on the hydraulic
+  // plant; docs/HYDRAULICS.md). A ramp that cannot move (the gate is at that limit already) moves
+  // nothing: its first move is zero, not the free plan's. Either way it joins the
   // mask with those known moves and the others are recomputed. The mask only grows: at most
   // n_gates + 1 passes, each at most n_gates x n_rows, plus n_rows x control horizon per ramp.
   unsigned mask = 0;
@@ -224,6 +229,7 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
     mask |= 1U << g;
     const GateLimitsDev& L = lim_[idx(g)];
     double u = u_applied_[idx(g)];
+    du[g] = 0.0;
     for (int l = 0; l < G.control_horizon[idx(g)]; ++l) {
       const double d = std::clamp(target - u, -L.max_move_m, L.max_move_m);
       if (d == 0.0) break;
@@ -258,7 +264,7 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
       if (want > L.max_m || want < L.min_m) {
         hold(g, d);
         grew = true;
-      } else if (end > L.max_m || end < L.min_m) {
+      } else if ((end > L.max_m && s > 0.0) || (end < L.min_m && s < 0.0)) {
         ramp(g, end > L.max_m ? L.max_m : L.min_m);
         grew = true;
       }

@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/control/identify.hpp"
 
 #include <fmt/format.h>
@@ -23,9 +24,7 @@ using Mat = Eigen::MatrixXd;
 constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 constexpr double kInf = std::numeric_limits<double>::infinity();
 
-std::size_t us(long i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 Eigen::Index ix(long i) {
   return static_cast<Eigen::Index>(i);
 }

@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/control/qp_baseline.hpp"
 
 #include <fmt/format.h>
@@ -10,9 +11,7 @@
 
 namespace acequia::control {
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 Eigen::Index ix(int i) {
   return static_cast<Eigen::Index>(i);
 }

@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/control/state_layout.hpp"
 
 #include <fmt/format.h>
@@ -6,9 +7,7 @@
 
 namespace acequia::control {
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 }  // namespace
 
 bool state_layout(const PlantModel& m, double ts_s, StateLayout* out, std::string* err) {

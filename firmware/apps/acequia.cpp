@@ -1,6 +1,7 @@
 // acequia: the gate-controller firmware. `acequia check` validates a configuration; `acequia run`
 // runs the control loop against the configured HAL, on absolute CLOCK_MONOTONIC deadlines (or in
 // virtual time against the simulated canal).
+#include "acequia/control/index.hpp"
 #include <fmt/format.h>
 #include <spdlog/sinks/stdout_sinks.h>
 #include <spdlog/spdlog.h>
@@ -46,9 +47,7 @@ extern "C" void on_signal(int sig) {
   g_signal = sig;
   g_stop = true;
 }
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 
 void print_summary(const runtime::Loaded& L) {
   const auto& c = L.cfg;

@@ -1,5 +1,6 @@
 // acequia-sim: run a scenario against the simulated canal in virtual time through the firmware's
 // control loop; write trace.csv, metrics.csv and plot.png to an output folder.
+#include "acequia/control/index.hpp"
 #include <fmt/format.h>
 #include <CLI/CLI.hpp>
 
@@ -18,9 +19,7 @@ using namespace acequia;
 namespace fs = std::filesystem;
 
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 
 std::string fmt_or_empty(double v, bool show) {
   if (!show) return "";

@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/hal/field.hpp"
 
 #include <fmt/format.h>
@@ -9,9 +10,7 @@
 
 namespace acequia::hal {
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 std::string health_text(const DeviceHealth& h) {
   return fmt::format(
       "ok {} timeouts {} exceptions {} bad replies {} bad values {} link errors {} echo errors {} writes {} "

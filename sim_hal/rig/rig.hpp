@@ -3,6 +3,7 @@
 // field devices, shared by the rig's threads (plant, Modbus TCP, Modbus RTU, CAN, control socket),
 // one file each. One mutex guards the plant and every device; this is a test tool, not real-time
 // code. docs/RIG.md is the manual.
+#include "acequia/control/index.hpp"
 #include <fmt/format.h>
 
 #include <array>
@@ -26,9 +27,7 @@ namespace acequia::rig {
 
 namespace codec = hal::codec;
 using hal::mono_ns;
-inline std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 inline double sec(std::int64_t ns) {
   return static_cast<double>(ns) * 1e-9;
 }

@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/sim_hal/plant.hpp"
 
 #include <fmt/format.h>
@@ -8,9 +9,7 @@
 namespace acequia::sim_hal {
 
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 
 // Small dense solve A x = b (n <= kMaxChainPools), partial pivoting; false when singular.
 bool solve_small(int n,

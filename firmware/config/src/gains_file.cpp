@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/config/gains_file.hpp"
 
 #include <fmt/format.h>
@@ -15,9 +16,7 @@
 
 namespace acequia::config {
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 constexpr const char* kChecksumHeader = "\n[checksum]\n";
 
 std::string num(double v) {

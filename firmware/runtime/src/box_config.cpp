@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/runtime/box_config.hpp"
 
 #include <arpa/inet.h>
@@ -22,9 +23,7 @@ using config::ParamType;
 using config::TomlReader;
 using C = BoxConfig;
 using P = Param<C>;
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 
 constexpr std::array<std::string_view, 5> kLogLevels = {"trace", "debug", "info", "warn", "error"};
 

@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/runtime/field_setup.hpp"
 
 #include <fmt/format.h>
@@ -14,9 +15,7 @@
 
 namespace acequia::runtime {
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 
 using config::Param;
 using config::ParamType;

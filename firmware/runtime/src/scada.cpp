@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/runtime/scada.hpp"
 
 #include <arpa/inet.h>
@@ -26,9 +27,7 @@ namespace m = scada_map;
 constexpr WordOrder kOrder = WordOrder::kHighFirst;
 constexpr std::uint32_t kIdBase = 0x80000000U;  // SCADA command ids (the operator socket counts from 1)
 
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 std::uint16_t u16(std::uint64_t v) {  // saturating
   return static_cast<std::uint16_t>(std::min<std::uint64_t>(v, 0xFFFF));
 }

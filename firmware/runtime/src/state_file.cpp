@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/runtime/state_file.hpp"
 
 #include <fcntl.h>
@@ -15,9 +16,7 @@
 
 namespace acequia::runtime {
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 constexpr const char* kSum = "\n[checksum]\n";
 }  // namespace
 

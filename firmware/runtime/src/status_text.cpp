@@ -1,12 +1,11 @@
+#include "acequia/control/index.hpp"
 #include "acequia/runtime/status_text.hpp"
 
 #include <fmt/format.h>
 
 namespace acequia::runtime {
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 }  // namespace
 
 const char* quality_name(hal::Quality q) noexcept {

@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/sim/runner.hpp"
 
 #include <fmt/format.h>
@@ -15,9 +16,7 @@ namespace acequia::sim {
 using loop::ControlLoop;
 using loop::Snapshot;
 namespace {
-std::size_t us(int i) {
-  return static_cast<std::size_t>(i);
-}
+using acequia::us;
 }  // namespace
 
 RunResult run_scenario(const control::PlantModel& site, const control::Gains& gains, const Scenario& sc,

@@ -12,6 +12,7 @@
 // resume only after the bus is back (a `restarted` error frame or traffic again) and every gate's
 // status has been received afresh. The actuators stop on their own when the controller's
 // heartbeat is missing (their loss-of-signal action), so a silent bus is a stopped canal.
+#include "acequia/control/index.hpp"
 #include <array>
 #include <atomic>
 #include <cstdint>
@@ -81,7 +82,6 @@ class CanGates final : public GateBackend {
   [[nodiscard]] CanBusHealth bus_health() const noexcept;
 
  private:
-  static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
   enum class BusState : std::uint8_t { kUp, kBusOff, kRecovering };
   struct Published {
     GateSample s{};

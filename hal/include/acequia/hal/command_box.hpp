@@ -4,6 +4,7 @@
 // the loop's limiter already guarantees it), generation-counted so the I/O thread knows what is
 // new and the shutdown path knows what has gone out, and the time of the loop's last command is
 // kept so an I/O thread does not keep a hung loop's last command alive.
+#include "acequia/control/index.hpp"
 #include <time.h>
 
 #include <algorithm>
@@ -87,7 +88,6 @@ class CommandBox {
   }
 
  private:
-  static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
   void hand_over(int i, double target, std::uint16_t ctl) noexcept {
     BusCommand& last = last_[us(i)];
     if (last.gen != 0 && last.target_m == target && last.control == ctl) return;  // nothing new

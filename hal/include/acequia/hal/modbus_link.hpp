@@ -16,6 +16,7 @@
 // backoff. Quality: bad until a first good reading, with fault bits or unusable values, and once
 // the last good exchange is older than bad_after_s; uncertain past uncertain_after_s or when an
 // actuator did not acknowledge a command.
+#include "acequia/control/index.hpp"
 #include <array>
 #include <atomic>
 #include <cstdint>
@@ -93,7 +94,6 @@ class ModbusLink final : public LevelSource, public GateBackend {
   [[nodiscard]] std::string gate_problem(int i) const;
 
  private:
-  static std::size_t us(int i) noexcept { return static_cast<std::size_t>(i); }
   struct GateRead {
     GateSample s{};
     std::int64_t good_ns = 0;

@@ -1,3 +1,4 @@
+#include "acequia/control/index.hpp"
 #include "acequia/control/controller.hpp"
 
 #include <fmt/format.h>
@@ -42,7 +43,7 @@ bool Controller::init(const PlantModel& model, const Gains& gains, std::string* 
     *err = fmt::format("gains map {} model elements, the site has {}", gains.n_elements, model_.n_elements());
     return false;
   }
-  const auto want = static_cast<std::size_t>((1 << model.n_gates) * model.n_gates * gains.n_rows);
+  const std::size_t want = (std::size_t{1} << us(model.n_gates)) * us(model.n_gates) * us(gains.n_rows);
   if (gains.n_patterns != (1 << model.n_gates) || gains.k_pattern.size() != want ||
       gains.k_total.size() != want || gains.g_first.rows() != gains.n_rows ||
       gains.g_first.cols() != model.n_gates) {

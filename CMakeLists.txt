@@ -37,6 +37,9 @@ find_package(NLopt REQUIRED)
 
 add_compile_definitions(ACEQUIA_VERSION_STRING="${PROJECT_VERSION}")
 
+# Every executable's main() goes through acequia::guarded_main (firmware/apps/include).
+add_library(acequia_app INTERFACE)
+target_include_directories(acequia_app INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/firmware/apps/include)
 add_subdirectory(control)
 add_subdirectory(hal)
 add_subdirectory(sim_hal)

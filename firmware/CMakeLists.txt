@@ -33,14 +33,14 @@ add_library(acequia_simrun sim/src/runner.cpp)
 target_link_libraries(acequia_simrun PUBLIC acequia_scenario acequia_loop PRIVATE acequia_qp fmt::fmt acequia_warnings)
 
 add_executable(acequia-design apps/acequia_design.cpp)
-target_link_libraries(acequia-design PRIVATE acequia_design_files CLI11::CLI11 fmt::fmt acequia_warnings)
+target_link_libraries(acequia-design PRIVATE acequia_app acequia_design_files CLI11::CLI11 fmt::fmt acequia_warnings)
 
 add_executable(acequia-sim apps/acequia_sim.cpp)
-target_link_libraries(acequia-sim PRIVATE acequia_simrun CLI11::CLI11 fmt::fmt acequia_warnings)
+target_link_libraries(acequia-sim PRIVATE acequia_app acequia_simrun CLI11::CLI11 fmt::fmt acequia_warnings)
 
 # Offline identification from step tests (not part of the firmware; links no loop code).
 add_executable(acequia-identify apps/acequia_identify.cpp)
-target_link_libraries(acequia-identify PRIVATE acequia_identify acequia_site CLI11::CLI11 fmt::fmt
+target_link_libraries(acequia-identify PRIVATE acequia_app acequia_identify acequia_site CLI11::CLI11 fmt::fmt
   acequia_warnings)
 
 install(TARGETS acequia-design acequia-sim acequia-identify RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
@@ -73,7 +73,7 @@ target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_site acequia_d
   PRIVATE fmt::fmt PkgConfig::MODBUS acequia_warnings)
 
 add_executable(acequia apps/acequia.cpp)
-target_link_libraries(acequia PRIVATE acequia_runtime CLI11::CLI11 fmt::fmt acequia_warnings)
+target_link_libraries(acequia PRIVATE acequia_app acequia_runtime CLI11::CLI11 fmt::fmt acequia_warnings)
 add_executable(acequiactl apps/acequiactl.cpp)
-target_link_libraries(acequiactl PRIVATE CLI11::CLI11 fmt::fmt acequia_warnings)
+target_link_libraries(acequiactl PRIVATE acequia_app CLI11::CLI11 fmt::fmt acequia_warnings)
 install(TARGETS acequia acequiactl RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

@@ -18,6 +18,6 @@ pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
 find_package(Threads REQUIRED)
 add_executable(acequia-rig rig/acequia_rig.cpp rig/rig.cpp rig/rig_modbus.cpp rig/rig_can.cpp rig/rig_control.cpp
   rig/rig_devices.cpp)
-target_link_libraries(acequia-rig PRIVATE acequia_sim_hal acequia_hal acequia_scenario acequia_device_profiles CLI11::CLI11 fmt::fmt
+target_link_libraries(acequia-rig PRIVATE acequia_app acequia_sim_hal acequia_hal acequia_scenario acequia_device_profiles CLI11::CLI11 fmt::fmt
   PkgConfig::MODBUS Threads::Threads acequia_warnings)
 install(TARGETS acequia-rig RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

@@ -27,7 +27,7 @@ acequia_test(test_runtime test_runtime.cpp)
 acequia_test(test_profiles test_profiles.cpp)
 target_link_libraries(test_profiles PRIVATE acequia_device_profiles)
 target_compile_definitions(test_profiles PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
-target_link_libraries(test_runtime PRIVATE acequia_runtime)
+target_link_libraries(test_runtime PRIVATE acequia_runtime acequia_app)
 acequia_test(test_identify test_identify.cpp)
 # 30 simulated days of random operation and faults in virtual time (ACEQUIA_SOAK_DAYS for more).
 add_executable(test_soak test_soak.cpp)
@@ -122,6 +122,11 @@ add_test(NAME cli_identify_short COMMAND sh -c "$<TARGET_FILE:acequia-identify> 
   ${ID_DIR}/id_trace.csv --controller open-loop --window 0:300 --out ${ID_DIR}/id_short.toml; echo exit=$?")
 set_tests_properties(cli_identify_short PROPERTIES FIXTURES_REQUIRED id_trace
   PASS_REGULAR_EXPRESSION "the record is too short: the window 0 .. 300 s.*exit=1")
+# --gates is parsed strictly: "2x" was read as 2 by atoi.
+add_test(NAME cli_identify_bad_gates COMMAND sh -c "$<TARGET_FILE:acequia-identify> --site ${S}/site.toml \
+  --trace ${ID_DIR}/id_trace.csv --controller open-loop --gates 1:1,2x --out ${ID_DIR}/id_bad.toml; echo exit=$?")
+set_tests_properties(cli_identify_bad_gates PROPERTIES FIXTURES_REQUIRED id_trace
+  PASS_REGULAR_EXPRESSION "--gates: '1:1,2x' is not POOL:GATE.*exit=2")
 add_test(NAME cli_identify_bad_controller COMMAND sh -c "$<TARGET_FILE:acequia-identify> --site ${S}/site.toml \
   --trace ${ID_DIR}/id_trace.csv --controller pi --out ${ID_DIR}/id_bad.toml; echo exit=$?")
 set_tests_properties(cli_identify_bad_controller PROPERTIES FIXTURES_REQUIRED id_trace

@@ -4,12 +4,14 @@
 #include <spdlog/spdlog.h>
 
 #include <filesystem>
+#include <stdexcept>
 #include <fstream>
 #include <string>
 #include <vector>
 
 #include "acequia/config/site.hpp"
 #include "acequia/config/strict_number.hpp"
+#include "acequia/guarded_main.hpp"
 #include "acequia/runtime/log.hpp"
 #include "acequia/runtime/operator_command.hpp"
 #include "acequia/runtime/rotating_file.hpp"
@@ -323,4 +325,19 @@ TEST(Supervision, AValueBeyondTheSensorRangeIsOutOfRangeNotDeviceBad) {
   EXPECT_NE(st.latched & loop::kLvlRange, 0) << runtime::level_faults_text(st.latched);
   EXPECT_EQ(st.latched & loop::kLvlQuality, 0) << runtime::level_faults_text(st.latched);
   EXPECT_EQ(runtime::level_faults_text(st.latched), "out-of-range");
+}
+
+// Every executable's main() runs through guarded_main: an exception nothing caught is named on stderr
+// and ends the program with 70 (EX_SOFTWARE) instead of an abort; a normal exit code passes through.
+TEST(GuardedMain, AnEscapedExceptionIsNamedAndExitsWithSeventy) {
+  testing::internal::CaptureStderr();
+  const int rc = guarded_main("acequia-x", []() -> int { throw std::runtime_error("boom"); });
+  const std::string err = testing::internal::GetCapturedStderr();
+  EXPECT_EQ(rc, kExitInternalError);
+  EXPECT_EQ(kExitInternalError, 70);
+  EXPECT_NE(err.find("acequia-x: internal error: boom"), std::string::npos) << err;
+  testing::internal::CaptureStderr();
+  EXPECT_EQ(guarded_main("acequia-x", []() -> int { throw 42; }), 70);
+  EXPECT_NE(testing::internal::GetCapturedStderr().find("unknown exception"), std::string::npos);
+  EXPECT_EQ(guarded_main("acequia-x", [] { return 3; }), 3);
 }

@@ -1,4 +1,5 @@
 #include "acequia/control/chain_sim.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 
@@ -44,7 +45,7 @@ bool ChainSim::configure(const PlantModel& m, double step_s, std::string* err) {
   // sensor period needs tens of samples, the 0.1 s plant hundreds; the capacity is only a bound).
   len_ = 2;
   for (int e = 0; e < n_el_; ++e) len_ = std::max(len_, el_[static_cast<std::size_t>(e)].z.max_lag() + 1);
-  hist_.assign(static_cast<std::size_t>(kChannels * len_), 0.0);
+  hist_.assign(us(kChannels) * us(len_), 0.0);
   reset();
   return true;
 }
@@ -59,13 +60,13 @@ void ChainSim::reset() noexcept {
 void ChainSim::reset_at_rest(const double* u) noexcept {
   reset();
   for (int g = 0; g < n_gates_; ++g)
-    std::fill_n(hist_.begin() + static_cast<std::ptrdiff_t>(g * len_), len_, u[g]);
+    std::fill_n(hist_.begin() + static_cast<std::ptrdiff_t>(g) * len_, len_, u[g]);
 }
 
 double ChainSim::past_input(int ch, int lag) const noexcept {
   int idx = head_ - lag;
   if (idx < 0) idx += len_;
-  return hist_[static_cast<std::size_t>(ch * len_ + idx)];
+  return hist_[us(ch) * us(len_) + us(idx)];
 }
 
 double ChainSim::level(int p) const noexcept {
@@ -93,9 +94,9 @@ void ChainSim::step(const double* u, const double* q) noexcept {
     auto& x = x_[static_cast<std::size_t>(e)];
     x = z.phi * x + z.gamma1 * ud1 + z.gamma2 * ud;
   }
-  for (int g = 0; g < n_gates_; ++g) hist_[static_cast<std::size_t>(g * len_ + head_)] = u[g];
+  for (int g = 0; g < n_gates_; ++g) hist_[us(g) * us(len_) + us(head_)] = u[g];
   for (int p = 0; p < n_pools_; ++p)
-    hist_[static_cast<std::size_t>((kMaxGates + p) * len_ + head_)] = q != nullptr ? q[p] : 0.0;
+    hist_[us(kMaxGates + p) * us(len_) + us(head_)] = q != nullptr ? q[p] : 0.0;
   head_ = head_ + 1 == len_ ? 0 : head_ + 1;
   ++k_;
 }

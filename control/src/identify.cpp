@@ -1,8 +1,9 @@
-#include "acequia/control/index.hpp"
 #include "acequia/control/identify.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 #include <unistd.h>
+#include <charconv>
 
 #include <Eigen/Dense>
 #include <algorithm>
@@ -125,7 +126,7 @@ std::pair<double, double> golden(F&& f, double lo, double hi, double tol) {
 
 class PoolFitter {
  public:
-  PoolFitter(Vec y, std::vector<Vec> du, double period_s, double a_lo, double a_hi,
+  PoolFitter(const Vec& y, std::vector<Vec> du, double period_s, double a_lo, double a_hi,
              std::vector<double> tau_hi, double frac)
       : n_(static_cast<long>(y.size())),
         T_(period_s),
@@ -214,7 +215,9 @@ class PoolFitter {
     std::vector<Pt> pts;
     for (int i = 0; i < na; ++i) {
       const double a = a_lo_ * std::pow(a_hi_ / a_lo_, static_cast<double>(i) / (na - 1));
-      for (double tau = frac_ * T_; tau <= tau_hi_[us(e)]; tau += 2.0 * T_) {
+      for (int j = 0;; ++j) {  // delays frac T, frac T + 2 T, ... up to the element's bound
+        const double tau = (frac_ + 2.0 * j) * T_;
+        if (tau > tau_hi_[us(e)]) break;
         sp.a = a;
         sp.tau_s = tau;
         Vec beta;
@@ -274,7 +277,10 @@ class PoolFitter {
       sp.tau_s = best_tau;
       return best < first * (1.0 - 1e-12);
     }
-    for (double tau = std::ceil(lo / step) * step; tau <= hi + 1e-9 * T_; tau += step) {
+    const double tau0 = std::ceil(lo / step) * step;
+    for (int j = 0;; ++j) {
+      const double tau = tau0 + j * step;
+      if (tau > hi + 1e-9 * T_) break;
       sp.tau_s = std::max(tau, tau_lo_);
       const double r = rss(s);
       if (r < best) best = r, best_tau = sp.tau_s;
@@ -642,7 +648,9 @@ StepRecord parse_trace_csv(std::istream& in, const std::string& source, const Pl
       return -1;
     const std::string mid = s.substr(pre.size(), s.size() - pre.size() - post.size());
     if (mid.empty() || mid.find_first_not_of("0123456789") != std::string::npos) return -1;
-    return std::atol(mid.c_str());
+    long v = -1;
+    const auto r = std::from_chars(mid.data(), mid.data() + mid.size(), v);
+    return r.ec == std::errc() ? v : -1;
   };
   const int np = site.n_pools, ng = site.n_gates;
   std::vector<long> hcol(us(np), -1), ucol(us(ng), -1);

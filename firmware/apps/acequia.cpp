@@ -1,11 +1,12 @@
 // acequia: the gate-controller firmware. `acequia check` validates a configuration; `acequia run`
 // runs the control loop against the configured HAL, on absolute CLOCK_MONOTONIC deadlines (or in
 // virtual time against the simulated canal).
-#include "acequia/control/index.hpp"
 #include <fmt/format.h>
 #include <spdlog/sinks/stdout_sinks.h>
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
+#include "acequia/control/index.hpp"
+#include "acequia/guarded_main.hpp"
 
 #include <unistd.h>
 #include <algorithm>
@@ -15,6 +16,7 @@
 #include <csignal>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <thread>
 
@@ -124,7 +126,7 @@ void restore_state(const runtime::Loaded& L, loop::ControlLoop& lp, spdlog::logg
 }
 }  // namespace
 
-int main(int argc, char** argv) {
+static int app_main(int argc, char** argv) {
   CLI::App app{
       "acequia: real-time controller for irrigation-canal gates (GPC + GPI observers).\n\n"
       "  acequia check --config /etc/acequia/acequia.toml     validate everything, print a summary, run "
@@ -433,7 +435,10 @@ int main(int argc, char** argv) {
     if (std::FILE* f = std::fopen("/proc/self/status", "r")) {
       char line[256];
       while (std::fgets(line, sizeof line, f) != nullptr)
-        if (std::sscanf(line, "VmHWM: %ld kB", &hwm_kb) == 1) break;
+        if (std::strncmp(line, "VmHWM:", 6) == 0) {
+          hwm_kb = std::strtol(line + 6, nullptr, 10);
+          break;
+        }
       std::fclose(f);
     }
     log->info(
@@ -445,4 +450,8 @@ int main(int argc, char** argv) {
   log->info("stopped{}: motors stopped, state saved",
             g_signal != 0 ? fmt::format(" on signal {}", g_signal.load()) : "");
   return fatal != nullptr ? 3 : 0;
+}
+
+int main(int argc, char** argv) {
+  return acequia::guarded_main("acequia", [&] { return app_main(argc, argv); });
 }

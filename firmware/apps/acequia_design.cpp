@@ -2,6 +2,7 @@
 // written as a gains file the firmware loads (static matrices, full precision, provenance, checksum).
 #include <fmt/format.h>
 #include <CLI/CLI.hpp>
+#include "acequia/guarded_main.hpp"
 
 #include <cstdio>
 
@@ -13,7 +14,7 @@
 
 using namespace acequia;
 
-int main(int argc, char** argv) {
+static int app_main(int argc, char** argv) {
   CLI::App app{
       "acequia-design: precompute the controller for a canal site.\n"
       "Reads the site (pools, gate/level transfer functions, limits) and the controller settings\n"
@@ -109,4 +110,8 @@ int main(int argc, char** argv) {
     fmt::print(stderr, "acequia-design: {}\n", e.what());
     return 2;
   }
+}
+
+int main(int argc, char** argv) {
+  return acequia::guarded_main("acequia-design", [&] { return app_main(argc, argv); });
 }

@@ -3,6 +3,7 @@
 // simulation, and writes the site file with the identified elements (ready for acequia-design) and a
 // report. Offline; never part of the firmware.
 #include <fmt/format.h>
+#include "acequia/guarded_main.hpp"
 
 #include <CLI/CLI.hpp>
 #include <cstdio>
@@ -15,6 +16,7 @@
 
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
+#include "acequia/config/strict_number.hpp"
 #include "acequia/config/toml_util.hpp"
 #include "acequia/control/identify.hpp"
 
@@ -62,13 +64,15 @@ bool parse_gates(const std::string& s, const control::PlantModel& site, std::vec
     return false;
   };
   if (c == std::string::npos) return bad();
-  const int p = std::atoi(s.substr(0, c).c_str());
-  if (p < 1 || p > site.n_pools) return bad();
+  long pl = 0;
+  if (!acequia::config::parse_int(s.substr(0, c), 1, site.n_pools, &pl)) return bad();
+  const int p = static_cast<int>(pl);
   std::vector<int> gates;
   std::stringstream ss(s.substr(c + 1));
   for (std::string g; std::getline(ss, g, ',');) {
-    const int gi = std::atoi(g.c_str());
-    if (gi < 1 || gi > site.n_gates) return bad();
+    long gl = 0;
+    if (!acequia::config::parse_int(g, 1, site.n_gates, &gl)) return bad();
+    const int gi = static_cast<int>(gl);
     gates.push_back(gi - 1);
   }
   if (gates.empty()) return bad();
@@ -78,7 +82,7 @@ bool parse_gates(const std::string& s, const control::PlantModel& site, std::vec
 
 }  // namespace
 
-int main(int argc, char** argv) {
+static int app_main(int argc, char** argv) {
   CLI::App app{
       "acequia-identify: identify the canal's model from step tests.\n"
       "For every pool and every gate acting on it (the site's elements, or --gates) it fits\n"
@@ -298,4 +302,8 @@ int main(int argc, char** argv) {
     fmt::print(stderr, "acequia-identify: {}\n", e.what());
     return 2;
   }
+}
+
+int main(int argc, char** argv) {
+  return acequia::guarded_main("acequia-identify", [&] { return app_main(argc, argv); });
 }

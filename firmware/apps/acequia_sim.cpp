@@ -1,8 +1,9 @@
 // acequia-sim: run a scenario against the simulated canal in virtual time through the firmware's
 // control loop; write trace.csv, metrics.csv and plot.png to an output folder.
-#include "acequia/control/index.hpp"
 #include <fmt/format.h>
 #include <CLI/CLI.hpp>
+#include "acequia/control/index.hpp"
+#include "acequia/guarded_main.hpp"
 
 #include <cmath>
 #include <cstdio>
@@ -137,7 +138,7 @@ bool write_plot(const fs::path& dir, const std::vector<sim::RunResult>& runs, co
 }
 }  // namespace
 
-int main(int argc, char** argv) {
+static int app_main(int argc, char** argv) {
   CLI::App app{
       "acequia-sim: run a scenario against the simulated canal, in virtual time (as fast as possible),\n"
       "through the same control loop the firmware runs.\n\n"
@@ -263,4 +264,8 @@ int main(int argc, char** argv) {
     fmt::print(stderr, "acequia-sim: {}\n", e.what());
     return 2;
   }
+}
+
+int main(int argc, char** argv) {
+  return acequia::guarded_main("acequia-sim", [&] { return app_main(argc, argv); });
 }

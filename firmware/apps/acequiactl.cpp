@@ -10,6 +10,7 @@
 #include <time.h>
 #include <unistd.h>
 #include <CLI/CLI.hpp>
+#include "acequia/guarded_main.hpp"
 
 #include <cerrno>
 #include <csignal>
@@ -37,7 +38,7 @@ bool wait_for(int fd, short events, std::int64_t deadline_ms) {
 }
 }  // namespace
 
-int main(int argc, char** argv) {
+static int app_main(int argc, char** argv) {
   CLI::App app{
       "acequiactl: talk to a running acequia.\n\n"
       "  acequiactl status\n"
@@ -127,4 +128,8 @@ int main(int argc, char** argv) {
   if (reply.rfind("refused", 0) == 0) return 1;
   if (reply.rfind("error", 0) == 0) return 2;
   return 0;
+}
+
+int main(int argc, char** argv) {
+  return acequia::guarded_main("acequiactl", [&] { return app_main(argc, argv); });
 }

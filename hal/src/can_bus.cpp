@@ -40,6 +40,7 @@ bool CanBus::open(const std::string& ifname, const std::vector<std::uint32_t>& i
     return false;
   }
   std::vector<can_filter> flt;
+  flt.reserve(ids.size());
   for (std::uint32_t id : ids) flt.push_back(can_filter{id, CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG});
   if (::setsockopt(fd_, SOL_CAN_RAW, CAN_RAW_FILTER, flt.data(),
                    static_cast<socklen_t>(flt.size() * sizeof(can_filter))) != 0) {

@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/hal/field.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 
@@ -151,7 +151,7 @@ std::vector<DeviceDiagnostic> FieldHal::diagnostics() const {
   std::vector<DeviceDiagnostic> out;
   if (!owning_ || !configured_) return out;
   const std::int64_t now = clock_();
-  auto with_problem = [](std::string text, const std::string& problem) {
+  auto with_problem = [](const std::string& text, const std::string& problem) {
     return problem.empty() ? text : text + "; " + problem;
   };
   for (int p = 0; p < n_pools_; ++p)

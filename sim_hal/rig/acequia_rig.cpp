@@ -6,6 +6,7 @@
 // devices are in rig.cpp, the transports in rig_modbus.cpp, rig_can.cpp and rig_control.cpp.
 #include <signal.h>
 #include <time.h>
+#include "acequia/guarded_main.hpp"
 
 #include <CLI/CLI.hpp>
 #include <csignal>
@@ -27,7 +28,7 @@ extern "C" void on_signal(int s) {
 }
 }  // namespace
 
-int main(int argc, char** argv) {
+static int app_main(int argc, char** argv) {
   using namespace acequia;
   using namespace acequia::rig;
   CLI::App app{
@@ -273,4 +274,8 @@ int main(int argc, char** argv) {
     rig.log("--duration {} s reached: stopping", o.duration_s);
   if (rig.trace != nullptr) std::fclose(rig.trace);
   return rig.failed.load() ? 3 : 0;
+}
+
+int main(int argc, char** argv) {
+  return acequia::guarded_main("acequia-rig", [&] { return app_main(argc, argv); });
 }

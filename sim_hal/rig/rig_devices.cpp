@@ -3,6 +3,7 @@
 #include <cmath>
 #include <cstring>
 #include <sstream>
+#include "acequia/control/index.hpp"
 
 namespace acequia::rig {
 
@@ -135,7 +136,7 @@ GateWrite apply_gate_write(const std::uint8_t* pdu, std::size_t len, const std::
       if (len < 6) return GateWrite::kMalformed;
       const int addr = be16(pdu + 1), nb = be16(pdu + 3), bc = pdu[5];
       if (nb < 1 || nb > 123 || addr + nb > kNbHr) return GateWrite::kPassThrough;
-      if (bc != 2 * nb || len < static_cast<std::size_t>(6 + bc)) return GateWrite::kMalformed;
+      if (bc != 2 * nb || len < 6U + us(bc)) return GateWrite::kMalformed;
       for (int i = 0; i < nb; ++i) hr_out[addr + i] = be16(pdu + 6 + 2 * i);
       return GateWrite::kOk;
     }
@@ -153,7 +154,7 @@ GateWrite apply_gate_write(const std::uint8_t* pdu, std::size_t len, const std::
                 bc = pdu[9];
       if (rnb < 1 || rnb > 125 || wnb < 1 || wnb > 121 || raddr + rnb > kNbHr || waddr + wnb > kNbHr)
         return GateWrite::kPassThrough;
-      if (bc != 2 * wnb || len < static_cast<std::size_t>(10 + bc)) return GateWrite::kMalformed;
+      if (bc != 2 * wnb || len < 10U + us(bc)) return GateWrite::kMalformed;
       for (int i = 0; i < wnb; ++i) hr_out[waddr + i] = be16(pdu + 10 + 2 * i);
       return GateWrite::kOk;
     }

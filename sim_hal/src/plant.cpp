@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/sim_hal/plant.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 
@@ -151,12 +151,13 @@ bool SaintVenantPlant::solve_operating_point(const control::PlantModel& site, do
     const double w0 = worst(r);
     double lambda = 1.0;
     bool moved = false;
-    for (int ls = 0; ls < 30; ++ls, lambda *= 0.5) {
+    for (int ls = 0; ls < 30; ++ls) {
       for (int g = 0; g < n; ++g) at[us(g)] = a[us(g)] + lambda * da[us(g)];
       if (eval(at, &rt) && worst(rt) < w0) {
         moved = true;
         break;
       }
+      lambda *= 0.5;
     }
     if (!moved) break;
     a = at;

@@ -403,9 +403,7 @@ bool SaintVenant::solve_band(int n) noexcept {
 double SaintVenant::assemble(double dt, const double* open, const double* off, double zres) noexcept {
   const int nu = 2 * n_nodes_;
   const double rt = 0.5 / dt;
-  const auto J = [this](int r, int c) -> double& {
-    return band_[static_cast<std::size_t>(r * kBandWidth + c - r + 2)];
-  };
+  const auto J = [this](int r, int c) -> double& { return band_[us(r) * us(kBandWidth) + us(c - r + 2)]; };
   std::fill(band_.begin(), band_.end(), 0.0);
   {  // upstream: gate 1 from the reservoir
     const StructureFlow f = gate_law(h_.gates[0], open[0], zres, zn_[0], sill(0), g_, eps_);
@@ -716,7 +714,10 @@ int SaintVenant::march_up(double head_m, const double* open, const double* off,
     const double zmin = zb_[ui] + 1e-9;
     double hi = std::max(z2, zmin + s.min_depth_m), d = 0.0;
     double step = 0.01;
-    for (int k = 0; k < 60 && f(hi, &d) > 0.0; ++k, step *= 2.0) hi += step;
+    for (int k = 0; k < 60 && f(hi, &d) > 0.0; ++k) {
+      hi += step;
+      step *= 2.0;
+    }
     if (f(hi, &d) > 0.0) return kMarchChoked;
     double lo = hi;
     bool found = false;

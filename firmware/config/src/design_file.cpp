@@ -41,7 +41,7 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   auto per = [&](const toml::table& t, const char* key, const std::string& w, int n, auto check,
                  double def = std::numeric_limits<double>::quiet_NaN()) {
     if (!t.contains(key) && !std::isnan(def)) return std::vector<double>(static_cast<std::size_t>(n), def);
-    const std::vector<double> v = r.numbers(t, key, w);
+    std::vector<double> v = r.numbers(t, key, w);
     if (static_cast<int>(v.size()) != n)
       r.fail(join_key(w, key), fmt::format("must have {} entries (one per {}), got {}", n,
                                            n == np ? "pool" : "gate", v.size()));

@@ -328,8 +328,12 @@ void ControlLoop::note_timing(const TickTiming& tt) noexcept {
   t.max_wake_latency_s = std::max(t.max_wake_latency_s, tt.wake_latency_s);
   t.last_tick_s = tt.tick_s;
   t.max_tick_s = std::max(t.max_tick_s, tt.tick_s);
-  int b = 0;
-  for (double lim = 1e-5; b < 7 && tt.tick_s >= lim; lim *= 10.0) ++b;
+  int b = 0;  // decade of the tick time: < 10 us, < 100 us, ... >= 10 ms
+  double lim = 1e-5;
+  while (b < 7 && tt.tick_s >= lim) {
+    ++b;
+    lim *= 10.0;
+  }
   ++t.hist[idx(b)];
   t.skipped_periods += tt.skipped;
   t.consecutive_overruns = tt.consecutive;

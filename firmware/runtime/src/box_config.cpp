@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/runtime/box_config.hpp"
+#include "acequia/control/index.hpp"
 
 #include <arpa/inet.h>
 #include <fmt/format.h>
@@ -17,7 +17,6 @@
 namespace acequia::runtime {
 namespace {
 using config::ConfigError;
-using config::kNoLimit;
 using config::Param;
 using config::ParamType;
 using config::TomlReader;
@@ -154,15 +153,15 @@ const P kRealtime[] = {
 
 // Supervision thresholds, the same for every pool and gate (the tables read pool 0 / gate 0, then
 // copy). All must be > 0.
-#define ACQ_LEVEL(k, field, unit_, doc_)                                                          \
-  P {                                                                                             \
-    .key = k, .type = ParamType::kReal, .unit = unit_, .min = 0.0, .min_open = true, .doc = doc_, \
-    .real = [](C& c) -> double& { return c.loop.supervision.levels[0].field; }                    \
+#define ACQ_LEVEL(k, field, unit_, doc_)                                                                \
+  P {                                                                                                   \
+    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .min_open = true, .doc = (doc_), \
+    .real = [](C& c) -> double& { return c.loop.supervision.levels[0].field; }                          \
   }
-#define ACQ_GATE(k, field, unit_, doc_)                                                           \
-  P {                                                                                             \
-    .key = k, .type = ParamType::kReal, .unit = unit_, .min = 0.0, .min_open = true, .doc = doc_, \
-    .real = [](C& c) -> double& { return c.loop.supervision.gates[0].field; }                     \
+#define ACQ_GATE(k, field, unit_, doc_)                                                                 \
+  P {                                                                                                   \
+    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .min_open = true, .doc = (doc_), \
+    .real = [](C& c) -> double& { return c.loop.supervision.gates[0].field; }                           \
   }
 const P kSupervision[] = {
     ACQ_LEVEL("level_max_rate_m_s", max_rate_m_s, "m/s",

@@ -55,6 +55,7 @@ class JournalSink final : public spdlog::sinks::base_sink<std::mutex> {
       if (!shadowed) parts.push_back(std::string(it->name) + "=" + it->value);
     }
     std::vector<iovec> iov;
+    iov.reserve(parts.size());
     for (auto& p : parts) iov.push_back(iovec{p.data(), p.size()});
     if (g_send.load()(iov.data(), static_cast<int>(iov.size())) >= 0) return;
     // No journal to talk to: the stream journald reads understands "<N>" prefixes.

@@ -160,13 +160,13 @@ directory = "{state or d + '/state'}"
 {extra}"""
 
 
-def modbus_tcp(port, units, poll=0.01):
+def modbus_tcp(port, units, poll=0.01, timeout=0.1):
     return f"""transport = "tcp"
 host = "127.0.0.1"
 port = {port}
 unit_ids = {units}
 poll_period_s = {poll}
-response_timeout_s = 0.1
+response_timeout_s = {timeout}
 uncertain_after_s = 0.2
 bad_after_s = 0.5"""
 
@@ -343,8 +343,12 @@ def gate_still(rig_trace, g, t_from, t_to, tol=0.001):
 def test_faults(d):
     port = 15132
     rig = Rig(d, ["--modbus-tcp", f"127.0.0.1:{port}", "--gates", "modbus"])
-    box = Box(d, box_config(d, modbus_tcp(port, "[11, 12, 13]"),
-                            "bus = \"modbus\"\n" + modbus_tcp(port, "[21, 22, 23]")))
+    # A silent sensor holds up the other reads on its link by (retries+1) x response_timeout_s of
+    # wall time, 20x that in plant time: with 0.1 s that was 4 s against level_stale_s = 5 s, and
+    # a loaded machine made pools 1 and 3 go stale too (the firmware now warns about such a link).
+    # 0.05 s is still 50 times a loopback reply, and holds up 2 s of plant time.
+    box = Box(d, box_config(d, modbus_tcp(port, "[11, 12, 13]", timeout=0.05),
+                            "bus = \"modbus\"\n" + modbus_tcp(port, "[21, 22, 23]", timeout=0.05)))
     try:
         box.wait_up()
         time.sleep(30 / SCALE)

@@ -68,6 +68,19 @@ def main():
     print(("ok    " if ok else "FAIL  ") + "a worst-case cycle longer than bad_after_s is warned about (not refused)")
     if not ok:
         failed.append(out)
+    # one silent sensor holds up the others by (retries+1) x response_timeout_s: 0.2 s at 20x real
+    # time is 4 s of plant time against level_stale_s = 5 s; 0.05 s is 1 s and passes quietly
+    rc, out = check(config(d, SENSORS + "\nresponse_timeout_s = 0.1", scale=20.0))
+    ok = (rc == 0 and "one silent device holds up every other read on the link by 0.20 s" in out
+          and "4.0 s of plant time at 20x" in out and "supervision.level_stale_s (5 s)" in out)
+    print(("ok    " if ok else "FAIL  ") + "a silent device holding up the link past half the stale window is warned about")
+    if not ok:
+        failed.append(out)
+    rc, out = check(config(d, SENSORS + "\nresponse_timeout_s = 0.05", scale=20.0))
+    ok = rc == 0 and "holds up every other read" not in out
+    print(("ok    " if ok else "FAIL  ") + "... and a link that fits the stale window is not")
+    if not ok:
+        failed.append(out)
     rc, out = check(config(d) + "[can]\nrestart_ms = 0\n")
     ok = rc == 0 and "WARNING: can.restart_ms = 0: after a bus-off" in out
     print(("ok    " if ok else "FAIL  ") + "CAN gates with can.restart_ms = 0 are warned about (not refused)")

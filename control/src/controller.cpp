@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/control/controller.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 

@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/control/qp_baseline.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 

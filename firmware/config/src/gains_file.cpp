@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/config/gains_file.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 #include <sha2.h>

@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/runtime/field_setup.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 #include <time.h>
@@ -420,7 +420,7 @@ std::string describe_field(const FieldConfig& f) {
 }
 
 std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site,
-                                        long can_restart_ms) {
+                                        long can_restart_ms, double time_scale, double level_stale_s) {
   std::vector<std::string> out;
   const bool shared =
       f.gate_bus == GateBus::kModbus && f.gates_modbus.endpoint.key() == f.sensors.endpoint.key();
@@ -434,6 +434,19 @@ std::vector<std::string> field_warnings(const FieldConfig& f, const control::Pla
                       what, m.endpoint.key(), devices, worst, m.bad_after_s));
   };
   check(f.sensors, site.n_pools + (shared ? site.n_gates : 0), "sensor");
+  // One silent device holds up every other read on its link by its timeouts, in wall time; the
+  // supervisor judges staleness in plant time. Past half the stale window, one dead device can
+  // make the healthy sensors on the link go stale (a bench at k x real time multiplies it by k).
+  const double hold_s = (f.sensors.retries + 1) * f.sensors.endpoint.response_timeout_s;
+  if (hold_s * time_scale > 0.5 * level_stale_s + 1e-9)
+    out.push_back(fmt::format(
+        "sensor link {}: one silent device holds up every other read on the link by {:.2f} s "
+        "((retries+1) x response_timeout_s{}), more than half of supervision.level_stale_s ({} s): "
+        "a single dead device can make the healthy sensors on the link go stale",
+        f.sensors.endpoint.key(), hold_s,
+        time_scale != 1.0 ? fmt::format(", {:.1f} s of plant time at {}x", hold_s * time_scale, time_scale)
+                          : "",
+        level_stale_s));
   if (f.gate_bus == GateBus::kModbus && !shared) check(f.gates_modbus, site.n_gates, "gate");
   if (f.gate_bus == GateBus::kCan && can_restart_ms == 0)
     out.push_back(fmt::format(

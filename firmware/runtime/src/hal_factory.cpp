@@ -73,7 +73,8 @@ std::vector<std::string> no_warnings(const Loaded&) {
   return {};
 }
 std::vector<std::string> field_hal_warnings(const Loaded& L) {
-  auto w = field_warnings(L.cfg.field, L.site, L.cfg.can_restart_ms);
+  auto w = field_warnings(L.cfg.field, L.site, L.cfg.can_restart_ms, L.cfg.time_scale,
+                          L.cfg.loop.supervision.levels[0].stale_s);
   if (L.cfg.time_scale != 1.0)
     w.push_back(fmt::format("time scale {} with field devices: only a simulated rig runs at that speed",
                             L.cfg.time_scale));

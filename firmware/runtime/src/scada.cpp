@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/runtime/scada.hpp"
+#include "acequia/control/index.hpp"
 
 #include <arpa/inet.h>
 #include <fmt/format.h>

@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/runtime/state_file.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fcntl.h>
 #include <fmt/format.h>

@@ -1,5 +1,5 @@
-#include "acequia/control/index.hpp"
 #include "acequia/sim/runner.hpp"
+#include "acequia/control/index.hpp"
 
 #include <fmt/format.h>
 

@@ -12,12 +12,12 @@
 // resume only after the bus is back (a `restarted` error frame or traffic again) and every gate's
 // status has been received afresh. The actuators stop on their own when the controller's
 // heartbeat is missing (their loss-of-signal action), so a silent bus is a stopped canal.
-#include "acequia/control/index.hpp"
 #include <array>
 #include <atomic>
 #include <cstdint>
 #include <memory>
 #include <string>
+#include "acequia/control/index.hpp"
 
 #include "acequia/hal/backend.hpp"
 #include "acequia/hal/can_bus.hpp"

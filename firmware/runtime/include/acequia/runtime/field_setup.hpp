@@ -56,9 +56,11 @@ std::vector<config::SectionDoc> field_reference_sections();
 // What is valid but unwise (printed by `acequia check`, logged at start-up): a link whose
 // worst-case cycle (every device timing out with its retries) exceeds the age at which its
 // samples turn bad, so one dead device makes the healthy ones on the link go bad too; CAN gates
-// with can.restart_ms = 0 (the kernel never restarts the controller after a bus-off).
+// with can.restart_ms = 0 (the kernel never restarts the controller after a bus-off); a sensor
+// link whose one silent device holds up the others for more than half the stale window
+// (level_stale_s, plant time; the hold is wall time x time_scale).
 std::vector<std::string> field_warnings(const FieldConfig& f, const control::PlantModel& site,
-                                        long can_restart_ms);
+                                        long can_restart_ms, double time_scale, double level_stale_s);
 
 // The field HAL's configuration for this site: links, unit and node ids, gate limits (the travel
 // a command must lie in), the loop-liveness timeout, listen-only for commissioning.

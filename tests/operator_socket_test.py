@@ -43,8 +43,20 @@ class OperatorSocket(unittest.TestCase):
         for cmd in COMMANDS:
             for rst in (False, True):
                 with self.subTest(cmd=cmd, reset=rst):
-                    s = raw_client(self.box.sock)
-                    s.sendall((cmd + "\n").encode())
+                    # The earlier clients' commands wait for the loop's next tick; with control.max_clients
+                    # of them waiting (a loaded machine), the server refuses a newcomer ("too many operator
+                    # clients at once; try again") and closes it, which this client sees as EPIPE/ECONNRESET.
+                    # That is the documented answer, so try again, as the message says, until it is taken.
+                    t0 = time.time()
+                    while True:
+                        s = raw_client(self.box.sock)
+                        try:
+                            s.sendall((cmd + "\n").encode())
+                            break
+                        except (BrokenPipeError, ConnectionResetError):
+                            s.close()
+                            self.assertLess(time.time() - t0, 10.0, "the server refused every client for 10 s")
+                            time.sleep(0.1)
                     if rst:  # close with a reset: the server's write fails with EPIPE/ECONNRESET
                         s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
                     s.close()

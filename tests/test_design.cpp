@@ -1,6 +1,6 @@
 // The offline designer and the runtime laws it feeds.
-#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
+#include "acequia/control/index.hpp"
 
 #include <cmath>
 #include <map>

@@ -1,9 +1,9 @@
 // Identification from step tests: the parameters of Eq. 10 come back from noisy open-loop steps of the
 // linear plant, the structure is chosen by fit quality, bad records are refused naming what is wrong,
 // and the identified site file is one the loader and the designer take as it is.
-#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
 #include <unistd.h>
+#include "acequia/control/index.hpp"
 
 #include <chrono>
 #include <filesystem>

@@ -3,8 +3,8 @@
 // sensors and device faults, the Saint-Venant plant's multi-rate stepping, offtake mapping, operating
 // flows and refusals, the scenario events for open-loop step tests, and closed-loop runs on the
 // hydraulic plant (grid convergence of S1, id_steps on both plants). Virtual time throughout.
-#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
+#include "acequia/control/index.hpp"
 
 #include <algorithm>
 #include <atomic>

@@ -2,8 +2,8 @@
 // shipped gains: a gate on its limit or unavailable must not cost the free pools their setpoints,
 // measured against the online constrained QP of the same cost (control::QpBaseline) in the same
 // process. Figures go to docs/RESULTS.md ("Control under real conditions").
-#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
+#include "acequia/control/index.hpp"
 
 #include <cmath>
 #include <cstdio>

@@ -4,8 +4,8 @@
 #include <spdlog/spdlog.h>
 
 #include <filesystem>
-#include <stdexcept>
 #include <fstream>
+#include <stdexcept>
 #include <string>
 #include <vector>
 

@@ -10,10 +10,10 @@
 //     heap in use between the first day and the last.
 // The firmware-level variant (files, RSS, the real process at a time scale) is tests/soak_firmware.py;
 // docs/SAFETY.md has the figures of both and how to run the long wall-clock one.
-#include "acequia/control/index.hpp"
 #include <fmt/format.h>
 #include <gtest/gtest.h>
 #include <malloc.h>
+#include "acequia/control/index.hpp"
 
 #include <cmath>
 #include <cstdio>

@@ -3,8 +3,8 @@
 // field devices, shared by the rig's threads (plant, Modbus TCP, Modbus RTU, CAN, control socket),
 // one file each. One mutex guards the plant and every device; this is a test tool, not real-time
 // code. docs/RIG.md is the manual.
-#include "acequia/control/index.hpp"
 #include <fmt/format.h>
+#include "acequia/control/index.hpp"
 
 #include <array>
 #include <atomic>
@@ -26,8 +26,8 @@
 namespace acequia::rig {
 
 namespace codec = hal::codec;
-using hal::mono_ns;
 using acequia::us;
+using hal::mono_ns;
 inline double sec(std::int64_t ns) {
   return static_cast<double>(ns) * 1e-9;
 }

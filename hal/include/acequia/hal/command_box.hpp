@@ -4,8 +4,8 @@
 // the loop's limiter already guarantees it), generation-counted so the I/O thread knows what is
 // new and the shutdown path knows what has gone out, and the time of the loop's last command is
 // kept so an I/O thread does not keep a hung loop's last command alive.
-#include "acequia/control/index.hpp"
 #include <time.h>
+#include "acequia/control/index.hpp"
 
 #include <algorithm>
 #include <array>

@@ -16,13 +16,13 @@
 // backoff. Quality: bad until a first good reading, with fault bits or unusable values, and once
 // the last good exchange is older than bad_after_s; uncertain past uncertain_after_s or when an
 // actuator did not acknowledge a command.
-#include "acequia/control/index.hpp"
 #include <array>
 #include <atomic>
 #include <cstdint>
 #include <memory>
 #include <mutex>
 #include <string>
+#include "acequia/control/index.hpp"
 
 #include "acequia/hal/backend.hpp"
 #include "acequia/hal/codec.hpp"

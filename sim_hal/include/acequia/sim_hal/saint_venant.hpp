@@ -25,11 +25,11 @@
 // The scheme (derivation in saint_venant.cpp): Preissmann four-point box, time weight theta,
 // space weight 1/2, Newton iterations on the whole chain each step, and a banded (bandwidth 2+2)
 // LU solve with partial pivoting on the unknowns ordered Z_0, Q_0, Z_1, Q_1, ... along the chain.
-#include "acequia/control/index.hpp"
 #include <array>
 #include <cstdint>
 #include <string>
 #include <vector>
+#include "acequia/control/index.hpp"
 
 namespace acequia::sim_hal {
 
@@ -215,7 +215,6 @@ class SaintVenant {
   [[nodiscard]] const VolumeBalance& balance() const noexcept { return bal_; }
 
  private:
-
   struct Sect {          // section properties at depth h
     double a, b, p, dp;  // area, top width, wetted perimeter, dP/dh
   };

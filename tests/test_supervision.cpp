@@ -1,8 +1,8 @@
 // Supervision and safe gate behaviour, against the simulated canal with faults injected by the
 // simulated devices themselves. Each test asserts the response documented in docs/SAFETY.md and
 // that no bad value ever reached a gate.
-#include "acequia/control/index.hpp"
 #include <gtest/gtest.h>
+#include "acequia/control/index.hpp"
 
 #include <cmath>
 #include <functional>

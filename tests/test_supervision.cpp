@@ -303,6 +303,64 @@ TEST(Supervision, AStalledLoopDoesNotLatchItsSensorsOnItsFirstTickBack) {
   EXPECT_EQ(run(1, false).first, loop::kLvlStale);
 }
 
+// A sensor that measures less often than the loop ticks (or at the same rate, drifting) brings
+// ticks with no new sample. After a stale fault, once its readings are good again, a re-arm must
+// clear it on any tick, not only on one that happens to bring a new sample: such a tick judges
+// nothing, so the cause stays gone (and status keeps saying so) until the sample is old enough to
+// be stale again. The bench met this under load: one re-arm, a tick without a new sample, refused.
+TEST(Supervision, RearmClearsOnATickThatBringsNoNewSample) {
+  const control::PlantModel site = config::load_site(test::site_path());
+  const auto ns = [](double t) { return static_cast<std::int64_t>(std::llround(t * 1e9)) + 1; };
+  loop::Supervisor sv;
+  sv.init(site, loop::SupervisorConfig{});
+  hal::InputFrame in;
+  for (int p = 0; p < site.n_pools; ++p) in.levels[us(p)] = {0.80, ns(0), 1, hal::Quality::kGood};
+  sv.start(in, ns(0));
+  hal::LevelSample smp = in.levels[0];
+  double t = 0.0;
+  for (int k = 1; k <= 5; ++k) {  // good, one new sample per tick
+    t += 1.0;
+    smp = {0.80, ns(t), smp.counter + 1, hal::Quality::kGood};
+    EXPECT_TRUE(sv.check_level(0, smp, ns(t), loop::LevelExpectation{}));
+  }
+  for (int k = 0; k < 8; ++k) {  // silent: the same sample, ageing
+    t += 1.0;
+    smp.quality = hal::Quality::kBad;
+    (void)sv.check_level(0, smp, ns(t), loop::LevelExpectation{});
+  }
+  ASSERT_NE(sv.level(0).latched & loop::kLvlStale, 0) << "the silent sensor latched stale";
+  // Back, measuring every 2 s while the loop ticks every second.
+  int refused_on_old_tick = 0, old_ticks = 0;
+  for (int k = 0; k < 6; ++k) {
+    t += 1.0;
+    const bool new_sample = k % 2 == 0;
+    if (new_sample) smp = {0.80, ns(t), smp.counter + 1, hal::Quality::kGood};
+    (void)sv.check_level(0, smp, ns(t), loop::LevelExpectation{});
+    EXPECT_NE(sv.level(0).latched, 0) << "latched until re-armed";
+    EXPECT_TRUE(sv.level(0).cause_gone)
+        << "tick " << k << (new_sample ? " (new sample)" : " (no new sample)");
+    if (!new_sample && k >= 1) {
+      ++old_ticks;
+      loop::Supervisor copy = sv;  // re-arm a copy on this tick, keep the original latched
+      in.levels[0] = smp;
+      if ((copy.rearm(in, ns(t)) & 1U) == 0) ++refused_on_old_tick;
+      EXPECT_EQ(copy.level(0).latched, 0);
+    }
+  }
+  EXPECT_GT(old_ticks, 0);
+  EXPECT_EQ(refused_on_old_tick, 0);
+  // A sensor that stops again: the cause is back once the sample is stale, not before.
+  const double last_new = t - 1.0;
+  bool gone_while_fresh = true;
+  for (int k = 0; k < 8; ++k) {
+    t += 1.0;
+    (void)sv.check_level(0, smp, ns(t), loop::LevelExpectation{});
+    if (t - last_new <= 5.0 && !sv.level(0).cause_gone) gone_while_fresh = false;
+  }
+  EXPECT_TRUE(gone_while_fresh) << "within level_stale_s an old sample is no new cause";
+  EXPECT_FALSE(sv.level(0).cause_gone) << "stale again: the cause is back";
+}
+
 // The per-gate fail-safe preset: the gate goes to its preset opening at the rate limit.
 TEST(Supervision, PresetFaultAction) {
   loop::LoopConfig cfg;

@@ -176,7 +176,11 @@ bool Supervisor::check_level(int p, const hal::LevelSample& smp, std::int64_t no
   t.bad_ticks = usable ? 0 : t.bad_ticks + 1;
   if (usable) t.reject_bits = 0;
   s.age_s = sec(now_ns - t.good_ns);
-  s.cause_gone = usable;
+  // The cause is gone when the last new sample passed every check. A tick that brings no new
+  // sample (the sensor's period is the tick's, or longer, or the two drift) judges nothing: it
+  // keeps the last judgement until the sample is old enough to be stale.
+  if (fresh) t.last_sample_ok = usable;
+  s.cause_gone = fresh ? usable : t.last_sample_ok && (s.active & kLvlStale) == 0;
   // Latch: stale and stuck at once, rejected samples after bad_after_s (and min_ticks) in a row.
   s.latched |= s.active & (kLvlStale | kLvlStuck);
   if (!usable && s.age_s > c.bad_after_s && t.bad_ticks >= min_ticks)
@@ -287,6 +291,7 @@ std::uint32_t Supervisor::rearm(const hal::InputFrame& in, std::int64_t now_ns) 
     t.fresh_ns = t.good_ns = t.stuck_since_ns = now_ns;
     t.stuck_ref_m = std::numeric_limits<double>::quiet_NaN();
     t.stuck_confirmed = false;
+    t.last_sample_ok = true;
     t.clear_trend();
     t.reject_bits = 0;
     t.stale_ticks = t.bad_ticks = 0;

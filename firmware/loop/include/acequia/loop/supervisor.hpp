@@ -157,6 +157,7 @@ class Supervisor {
     double model_ref_m = 0.0;      // the model's level then
     double trend_ref_m_s = 0.0;    // the residual's trend then
     bool stuck_confirmed = false;  // the stuck condition fired; only a changed reading clears it
+    bool last_sample_ok = false;   // the last new sample passed every check
     std::uint16_t reject_bits = 0, reported = 0;
     int stale_ticks = 0, bad_ticks = 0;                // ticks in a row without a new / a usable sample
     std::array<double, kTrendSamples> res_m{};         // residual (reading - model) ring ...

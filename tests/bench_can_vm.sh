@@ -4,7 +4,8 @@
 # host kernel has no AF_CAN); tests/bench_test.py `can` writes the configuration into DIR,
 # starts the VM and checks what this script leaves in DIR.
 #   1. S1 for DURATION plant seconds (compared with the virtual-time run on the host)
-#   2. faults: gate 2's heartbeat lost, then bus-off (synthesised error frames), re-arm
+#   2. faults: gate 2's heartbeat lost, drives that trip (reset over CAN), then bus-off
+#      (synthesised error frames), re-arm
 set -u
 ACEQUIA=$1; CTL=$2; RIG=$3; SITE=$4; D=$5; SCALE=$6; DURATION=$7
 S=/tmp/bench-vm  # sockets and state: Unix sockets cannot live on the 9p share
@@ -44,6 +45,24 @@ psleep 20
 timeout 10 "$CTL" --socket "$S/state/acequia.sock" rearm >> "$D/rig-commands.log" 2>&1
 psleep 20
 status 2-heartbeat-back-rearmed
+# a drive trips (its own fault bit): re-arm sends it the reset in the CAN command's control word
+# (bit 7, a rising edge) and answers only after the drive does; a persistent trip is refused
+rearm() { timeout 10 "$CTL" --socket "$S/state/acequia.sock" rearm > "$D/$1.reply" 2>&1; echo "rc $?" >> "$D/$1.reply"; }
+ctl_rig gate 1 fault
+psleep 10
+status 2a-drive-tripped
+rearm 2a-rearm
+psleep 10
+status 2b-drive-rearmed
+ctl_rig gate 2 fault-persistent
+psleep 10
+rearm 2c-rearm
+status 2c-drive-persistent
+ctl_rig gate 2 ok
+psleep 5
+rearm 2d-rearm
+psleep 10
+status 2d-drive-repaired
 ctl_rig bus-off 1.5
 psleep 10
 status 3-bus-off

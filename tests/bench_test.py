@@ -385,6 +385,35 @@ def test_faults(d):
         check("stall" in st, "stalled gate 3: the status names the stall")
         rig.cmd("gate 3 ok")
 
+        # 2b. a drive that trips (its own fault bit): re-arm sends the drive its reset (control word
+        # bit 7, a rising edge, over Modbus), waits for its answer, and says "ok" only when the drive
+        # has cleared. A transient trip clears; a persistent one is refused with the reason and stays
+        # latched until its cause is gone.
+        check(rig.cmd("gate 1 fault").startswith("ok"), "rig: drive 1 trips")
+        ok = wait_for(lambda: int((last_row(box) or {}).get("gf1", "0")) & 4, 10 / SCALE + 5)
+        check(bool(ok), "tripped drive 1: actuator fault latched")
+        reply = ctl(box.sock, "rearm")
+        check(reply.strip() == "ok", f"tripped drive 1: re-arm answers ok ({reply.strip()[:200]})")
+        check("gate 1: fault reset received: fault cleared" in open(rig.logf.name).read(),
+              "tripped drive 1: the drive received the reset over Modbus and cleared")
+        ok = wait_for(lambda: (last_row(box) or {}).get("gf1") == "0", 5)
+        check(bool(ok), "tripped drive 1: the gate's fault cleared")
+        check(rig.cmd("gate 2 fault-persistent").startswith("ok"), "rig: drive 2 trips for good")
+        ok = wait_for(lambda: int((last_row(box) or {}).get("gf2", "0")) & 4, 10 / SCALE + 5)
+        check(bool(ok), "persistent trip of drive 2: actuator fault latched")
+        reply = ctl(box.sock, "rearm")
+        check("gate 2: the drive still reports its fault after the reset" in reply and "ok" != reply.strip(),
+              f"persistent trip of drive 2: re-arm refused with the reason ({reply.strip()[:200]})")
+        check("gate 2: fault reset received; the fault persists" in open(rig.logf.name).read(),
+              "persistent trip of drive 2: the drive received the reset")
+        check(int((last_row(box) or {}).get("gf2", "0")) & 4, "persistent trip of drive 2: still latched")
+        rig.cmd("gate 2 ok")
+        time.sleep(2 / SCALE + 0.2)
+        reply = ctl(box.sock, "rearm")
+        check(reply.strip() == "ok", f"drive 2 repaired: re-arm answers ok ({reply.strip()[:200]})")
+        ok = wait_for(lambda: all((last_row(box) or {}).get(f"gf{g}") == "0" for g in (1, 2, 3)), 5)
+        check(bool(ok), "drive 2 repaired: every gate's fault cleared (gate 3's stall too, its cause gone)")
+
         # 3. the rig killed: every sensor and gate lost; the firmware keeps running, every pool's
         # fault latches, nothing is commanded; the rig restarted: reconnected, faults stay latched
         # until re-armed.
@@ -475,7 +504,9 @@ def test_can(d):
     faults = [x for x in tele if any(x[k] != "0" for k in ("f1", "f2", "f3", "gf1", "gf2", "gf3"))]
     check(not faults, f"can: no fault during S1 ({len(faults)} rows with faults)")
     compare_with_reference(ref, tele, "can")
-    st = {n: rd(n + ".status") for n in ("0-steady", "1-heartbeat-lost", "2-heartbeat-back-rearmed", "3-bus-off",
+    st = {n: rd(n + ".status") for n in ("0-steady", "1-heartbeat-lost", "2-heartbeat-back-rearmed",
+                                          "2a-drive-tripped", "2b-drive-rearmed", "2c-drive-persistent",
+                                          "2d-drive-repaired", "3-bus-off",
                                           "4-bus-back", "5-bus-back-rearmed", "6-if-down", "7-if-up",
                                           "8-if-up-rearmed")}
     gate_line = lambda s, g: next((l for l in s.splitlines() if l.startswith(f"gate {g} ")), "")
@@ -486,6 +517,20 @@ def test_can(d):
     check("unreadable" not in gate_line(st["1-heartbeat-lost"], 1) and "unreadable" not in gate_line(st["1-heartbeat-lost"], 3),
           "heartbeat of gate 2 lost: gates 1 and 3 unaffected")
     check("unreadable" not in gate_line(st["2-heartbeat-back-rearmed"], 2), "heartbeat back: re-arm clears gate 2")
+    rl = rd("rig-faults.log")
+    check("actuator-fault" in gate_line(st["2a-drive-tripped"], 1), "can: drive 1 trips: its fault latched")
+    check(rd("2a-rearm.reply").startswith("ok") and "rc 0" in rd("2a-rearm.reply"),
+          f"can: tripped drive 1: re-arm answers ok ({rd('2a-rearm.reply').strip()[:200]})")
+    check("gate 1: fault reset received: fault cleared" in rl, "can: drive 1 received the reset over CAN and cleared")
+    check("faults -" in gate_line(st["2b-drive-rearmed"], 1), "can: tripped drive 1: the gate's fault cleared")
+    r2c = rd("2c-rearm.reply")
+    check("gate 2: the drive still reports its fault after the reset" in r2c and "rc 1" in r2c,
+          f"can: persistent trip of drive 2: re-arm refused with the reason ({r2c.strip()[:200]})")
+    check("gate 2: fault reset received; the fault persists" in rl, "can: drive 2 received the reset")
+    check("actuator-fault" in gate_line(st["2c-drive-persistent"], 2), "can: persistent trip: still latched")
+    check(rd("2d-rearm.reply").startswith("ok") and all("faults -" in gate_line(st["2d-drive-repaired"], g)
+                                                         for g in (1, 2, 3)),
+          f"can: drive 2 repaired: re-arm ok, every gate clear ({rd('2d-rearm.reply').strip()[:200]})")
     s3 = st["3-bus-off"]
     check("DOWN" in s3 and "bus-off 1" in s3, "bus-off: the CAN bus is reported down, bus-off counted")
     check(all("unreadable" in gate_line(s3, g) for g in (1, 2, 3)), "bus-off: every gate's fault latched")

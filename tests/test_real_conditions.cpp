@@ -5,6 +5,7 @@
 #include <gtest/gtest.h>
 #include "acequia/control/index.hpp"
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <string>
@@ -156,6 +157,23 @@ TEST(Noise, TheObserverKeepsSensorNoiseOffTheGates) {
     }
     // True-level RMS error over all pools (the stepped pool's transient is the same for both laws).
     EXPECT_LE(ss_gpi, ss_gpc) << f;
+    // Per pool, the error the noise adds: the mean square of the true-level error beyond the same
+    // law's noise-free run (the step transient, which differs by a fraction of a millimetre between
+    // the two laws, cancels out). GPC+GPI must add no more than plain GPC on every pool.
+    auto clean = sc;
+    clean.sim.noise_std_m = 0.0;
+    const auto gpi0 = run(clean, Law::kGpcGpi, LimitMode::kPatterns);
+    const auto gpc0 = run(clean, Law::kGpc, LimitMode::kPatterns);
+    for (int p = 0; p < gpi.n_pools; ++p) {
+      const auto excess = [p](const sim::RunResult& n, const sim::RunResult& c) {
+        const double a = n.metrics[us(p)].rms_m, b = c.metrics[us(p)].rms_m;
+        return std::sqrt(std::max(0.0, a * a - b * b));
+      };
+      const double e_gpi = excess(gpi, gpi0), e_gpc = excess(gpc, gpc0);
+      std::printf("  %s sigma 3 mm pool %d: rms added by the noise %.2f / %.2f mm (gpc-gpi / gpc)\n", f, p + 1,
+                  1e3 * e_gpi, 1e3 * e_gpc);
+      EXPECT_LE(e_gpi, e_gpc) << f << " pool " << p + 1;
+    }
     if (std::string(f) == "s4_pool2_offtake.toml") {
       for (int p = 0; p < gpi.n_pools; ++p)
         EXPECT_LE(gpi.metrics[us(p)].rms_m, gpc.metrics[us(p)].rms_m) << p + 1;

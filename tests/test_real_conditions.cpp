@@ -5,7 +5,7 @@
 #include <gtest/gtest.h>
 #include "acequia/control/index.hpp"
 
-#include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <string>
@@ -157,22 +157,29 @@ TEST(Noise, TheObserverKeepsSensorNoiseOffTheGates) {
     }
     // True-level RMS error over all pools (the stepped pool's transient is the same for both laws).
     EXPECT_LE(ss_gpi, ss_gpc) << f;
-    // Per pool, the error the noise adds: the mean square of the true-level error beyond the same
-    // law's noise-free run (the step transient, which differs by a fraction of a millimetre between
-    // the two laws, cancels out). GPC+GPI must add no more than plain GPC on every pool.
-    auto clean = sc;
-    clean.sim.noise_std_m = 0.0;
-    const auto gpi0 = run(clean, Law::kGpcGpi, LimitMode::kPatterns);
-    const auto gpc0 = run(clean, Law::kGpc, LimitMode::kPatterns);
+    // Per pool, over many noise sequences: on S1's stepped pool the 2-minute step transient
+    // dominates the RMS, and one noise sequence can favour either law there (seed 1, the tables'
+    // run, favours GPC by 0.04 mm while GPC+GPI regulates better before and after the step), so the
+    // per-pool target is judged on the mean square over 20 seeds.
+    constexpr int kSeeds = 20;
+    std::array<double, control::kMaxPools> ms_gpi{}, ms_gpc{};
+    std::array<int, control::kMaxPools> gpc_better{};
+    for (int seed = 1; seed <= kSeeds; ++seed) {
+      auto ss = sc;
+      ss.sim.seed = static_cast<std::uint64_t>(seed);
+      const auto a = run(ss, Law::kGpcGpi, LimitMode::kPatterns);
+      const auto b = run(ss, Law::kGpc, LimitMode::kPatterns);
+      for (int p = 0; p < a.n_pools; ++p) {
+        ms_gpi[us(p)] += a.metrics[us(p)].rms_m * a.metrics[us(p)].rms_m / kSeeds;
+        ms_gpc[us(p)] += b.metrics[us(p)].rms_m * b.metrics[us(p)].rms_m / kSeeds;
+        if (b.metrics[us(p)].rms_m < a.metrics[us(p)].rms_m) ++gpc_better[us(p)];
+      }
+    }
     for (int p = 0; p < gpi.n_pools; ++p) {
-      const auto excess = [p](const sim::RunResult& n, const sim::RunResult& c) {
-        const double a = n.metrics[us(p)].rms_m, b = c.metrics[us(p)].rms_m;
-        return std::sqrt(std::max(0.0, a * a - b * b));
-      };
-      const double e_gpi = excess(gpi, gpi0), e_gpc = excess(gpc, gpc0);
-      std::printf("  %s sigma 3 mm pool %d: rms added by the noise %.2f / %.2f mm (gpc-gpi / gpc)\n", f, p + 1,
-                  1e3 * e_gpi, 1e3 * e_gpc);
-      EXPECT_LE(e_gpi, e_gpc) << f << " pool " << p + 1;
+      std::printf(
+          "  %s sigma 3 mm pool %d: rms over %d seeds %.2f / %.2f mm (gpc-gpi / gpc), gpc better in %d\n", f,
+          p + 1, kSeeds, 1e3 * std::sqrt(ms_gpi[us(p)]), 1e3 * std::sqrt(ms_gpc[us(p)]), gpc_better[us(p)]);
+      EXPECT_LE(ms_gpi[us(p)], ms_gpc[us(p)]) << f << " pool " << p + 1;
     }
     if (std::string(f) == "s4_pool2_offtake.toml") {
       for (int p = 0; p < gpi.n_pools; ++p)

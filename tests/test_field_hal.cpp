@@ -230,9 +230,12 @@ TEST_F(ModbusFixture, LinkLossClosesAndReconnectsWithBackoff) {
   set_f32(dev[11].ir, 0.8f);
   link->poll_once(0);
   ASSERT_TRUE(link->connected());
+  EXPECT_EQ(link->losses(), 0u);
+  EXPECT_LT(link->last_outage_s(), 0.0) << "no outage yet";
   dev[11].script = {MbError::kLinkLost};
   link->poll_once(100 * kMs);
   EXPECT_FALSE(link->connected());
+  EXPECT_EQ(link->losses(), 1u);
   io->refuse = true;
   const int c0 = io->connects;
   link->poll_once(150 * kMs);  // inside the backoff: no attempt
@@ -245,6 +248,8 @@ TEST_F(ModbusFixture, LinkLossClosesAndReconnectsWithBackoff) {
   link->poll_once(2000 * kMs);
   EXPECT_TRUE(link->connected());
   EXPECT_GE(link->reconnects(), 2u);
+  EXPECT_EQ(link->losses(), 1u) << "failed attempts are not losses";
+  EXPECT_NEAR(link->last_outage_s(), 1.9, 1e-9) << "lost at 0.1 s, back at 2.0 s";
 }
 
 TEST_F(ModbusFixture, GateCommandsAreWrittenOnlyOnceCommandedAndEchoed) {

@@ -341,3 +341,52 @@ TEST(GuardedMain, AnEscapedExceptionIsNamedAndExitsWithSeventy) {
   EXPECT_NE(testing::internal::GetCapturedStderr().find("unknown exception"), std::string::npos);
   EXPECT_EQ(guarded_main("acequia-x", [] { return 3; }), 3);
 }
+
+// The logger looks at the links once a second. A link seen down is logged down and then back with
+// how long; one lost and reconnected between two looks (the bench's rig restarted at once) is
+// logged down and back as well, from its outage counter, never left silent.
+#include "acequia/runtime/logger.hpp"
+
+TEST(LinkWatch, AnOutageShorterThanTheLookIsStillLogged) {
+  runtime::LinkWatch w;
+  const auto link = [](bool up, std::uint64_t outages, double last_s) {
+    hal::DeviceDiagnostic d;
+    d.device = "link tcp:127.0.0.1:502";
+    d.quality = up ? hal::Quality::kGood : hal::Quality::kBad;
+    d.detail = up ? "connected" : "DOWN";
+    d.link = true;
+    d.outages = outages;
+    d.last_outage_s = last_s;
+    return std::vector<hal::DeviceDiagnostic>{d};
+  };
+  const std::int64_t s = 1'000'000'000;
+  EXPECT_TRUE(w.look(link(true, 0, -1.0), 1 * s).empty()) << "up from the start: nothing to say";
+  // Seen down, then back: one line each, the second with the time between the looks.
+  auto l = w.look(link(false, 1, -1.0), 2 * s);
+  ASSERT_EQ(l.size(), 1u);
+  EXPECT_TRUE(l[0].error);
+  EXPECT_EQ(l[0].text, "field link tcp:127.0.0.1:502 is DOWN: DOWN");
+  EXPECT_EQ(l[0].device, "link tcp:127.0.0.1:502");
+  EXPECT_TRUE(w.look(link(false, 1, -1.0), 3 * s).empty()) << "still down: said once";
+  l = w.look(link(true, 1, 2.5), 5 * s);
+  ASSERT_EQ(l.size(), 1u);
+  EXPECT_FALSE(l[0].error);
+  EXPECT_EQ(l[0].text, "field link tcp:127.0.0.1:502 is back after 3.0 s: connected");
+  // Lost and back between two looks: down (error) and back, with the backend's outage length.
+  l = w.look(link(true, 2, 0.4), 6 * s);
+  ASSERT_EQ(l.size(), 2u);
+  EXPECT_TRUE(l[0].error);
+  EXPECT_NE(l[0].text.find("is DOWN: lost 1 time since the last look"), std::string::npos) << l[0].text;
+  EXPECT_FALSE(l[1].error);
+  EXPECT_EQ(l[1].text, "field link tcp:127.0.0.1:502 is back after 0.4 s: connected");
+  EXPECT_TRUE(w.look(link(true, 2, 0.4), 7 * s).empty()) << "nothing new: nothing said";
+  // Several between two looks, length unknown (a CAN bus-off): still said.
+  l = w.look(link(true, 5, -1.0), 8 * s);
+  ASSERT_EQ(l.size(), 2u);
+  EXPECT_NE(l[0].text.find("lost 3 times"), std::string::npos) << l[0].text;
+  EXPECT_NE(l[1].text.find("is back (after less than a second)"), std::string::npos) << l[1].text;
+  // Devices that are not links are never reported here.
+  auto dev = link(false, 9, -1.0);
+  dev[0].link = false;
+  EXPECT_TRUE(w.look(dev, 9 * s).empty());
+}

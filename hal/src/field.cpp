@@ -157,19 +157,19 @@ std::vector<DeviceDiagnostic> FieldHal::diagnostics() const {
   for (int p = 0; p < n_pools_; ++p)
     out.push_back({sensor_name(p), levels_->level(p, now).quality,
                    with_problem(health_text(sensor_link_->sensor_health(p)), sensor_link_->sensor_problem(p)),
-                   false});
+                   false, 0, -1.0});
   for (int g = 0; g < n_gates_; ++g) {
     const DeviceHealth h = gate_link_ != nullptr ? gate_link_->gate_health(g) : can_->gate_health(g);
     out.push_back(
         {gate_name(g), gates_->gate(g, now).quality,
          with_problem(health_text(h), gate_link_ != nullptr ? gate_link_->gate_problem(g) : std::string()),
-         false});
+         false, 0, -1.0});
   }
   for (const auto& l : links_)
     out.push_back({"link " + l->config().endpoint.key(), l->connected() ? Quality::kGood : Quality::kBad,
                    fmt::format("{}, connection failures {}{}", l->connected() ? "connected" : "DOWN",
                                l->reconnects(), l->connected() ? "" : " (" + l->last_error() + ")"),
-                   true});
+                   true, l->losses(), l->last_outage_s()});
   if (can_) {
     const auto b = can_->bus_health();
     out.push_back(
@@ -178,7 +178,7 @@ std::vector<DeviceDiagnostic> FieldHal::diagnostics() const {
                      "tx rejected {} interface lost {}",
                      b.up ? "up" : "DOWN", b.bus_off, b.restarted, b.warnings, b.passive, b.other_errors,
                      b.unknown_frames, b.tx_rejected, b.link_down),
-         true});
+         true, b.bus_off + b.link_down, -1.0});
   }
   return out;
 }

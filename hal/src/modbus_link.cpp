@@ -179,6 +179,8 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
       return;
     }
     backoff_s_ = 0.1;
+    if (lost_at_ns_ >= 0) last_outage_s_ = static_cast<double>(now_ns - lost_at_ns_) * 1e-9;
+    lost_at_ns_ = -1;
     connected_ = true;
   }
   bool lost = false;
@@ -342,6 +344,8 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
   }
   if (lost) {
     io_->close();
+    lost_at_ns_ = now_ns;
+    losses_.fetch_add(1);
     connected_ = false;
     next_connect_ns_ = now_ns + to_ns(backoff_s_);
     reconnects_.fetch_add(1);

@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <chrono>
 #include <filesystem>
 
@@ -182,23 +183,48 @@ void Logger::drain_telemetry() {
   }
 }
 
+std::vector<LinkWatch::Line> LinkWatch::look(const std::vector<hal::DeviceDiagnostic>& diag,
+                                             std::int64_t now_ns) {
+  std::vector<Line> out;
+  for (const auto& d : diag) {
+    if (!d.link) continue;
+    const bool up = d.quality == hal::Quality::kGood;
+    const auto seen = outages_.find(d.device);
+    const std::uint64_t missed = seen == outages_.end() ? 0 : d.outages - std::min(d.outages, seen->second);
+    outages_[d.device] = d.outages;
+    auto it = down_since_.find(d.device);
+    if (!up && it == down_since_.end()) {
+      out.push_back({true, d.device, fmt::format("field {} is DOWN: {}", d.device, d.detail)});
+      down_since_[d.device] = now_ns;
+    } else if (up && it != down_since_.end()) {
+      out.push_back({false, d.device,
+                     fmt::format("field {} is back after {:.1f} s: {}", d.device,
+                                 1e-9 * static_cast<double>(now_ns - it->second), d.detail)});
+      down_since_.erase(it);
+    } else if (up && missed > 0) {
+      out.push_back({true, d.device,
+                     fmt::format("field {} is DOWN: lost {} time{} since the last look a second ago, "
+                                 "reconnected already",
+                                 d.device, missed, missed == 1 ? "" : "s")});
+      out.push_back(
+          {false, d.device,
+           d.last_outage_s >= 0.0
+               ? fmt::format("field {} is back after {:.1f} s: {}", d.device, d.last_outage_s, d.detail)
+               : fmt::format("field {} is back (after less than a second): {}", d.device, d.detail)});
+    }
+  }
+  return out;
+}
+
 void Logger::check_links() {
   if (!diag_ || mono_ns() - last_link_check_ns_ < 1'000'000'000LL) return;
   last_link_check_ns_ = mono_ns();
-  for (const auto& d : diag_()) {
-    if (!d.link) continue;
-    const bool up = d.quality == hal::Quality::kGood;
-    auto it = link_down_since_.find(d.device);
-    if (!up && it == link_down_since_.end()) {
-      LogFields lf{{"ACEQUIA_LINK", d.device}};
-      log_->error("field {} is DOWN: {}", d.device, d.detail);
-      link_down_since_[d.device] = mono_ns();
-    } else if (up && it != link_down_since_.end()) {
-      LogFields lf{{"ACEQUIA_LINK", d.device}};
-      log_->warn("field {} is back after {:.1f} s: {}", d.device,
-                 1e-9 * static_cast<double>(mono_ns() - it->second), d.detail);
-      link_down_since_.erase(it);
-    }
+  for (const auto& l : links_.look(diag_(), mono_ns())) {
+    LogFields lf{{"ACEQUIA_LINK", l.device}};
+    if (l.error)
+      log_->error("{}", l.text);
+    else
+      log_->warn("{}", l.text);
   }
 }
 

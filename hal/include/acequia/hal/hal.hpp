@@ -70,6 +70,11 @@ struct DeviceDiagnostic {
   Quality quality = Quality::kBad;
   std::string detail;  // counters and state, one line
   bool link = false;   // a link (a TCP connection, a serial line, a CAN bus), not a device
+  // Links: how often it was lost since start (a connection reset, a bus-off, an interface lost),
+  // so that an outage shorter than the logger's check is still told; and how long the last one
+  // that ended lasted (< 0: not known).
+  std::uint64_t outages = 0;
+  double last_outage_s = -1.0;
 };
 
 // The loop's clock as a function of monotonic time, so that a HAL can hand over device stamps on

@@ -86,6 +86,9 @@ class ModbusLink final : public LevelSource, public GateBackend {
   // Failed connection attempts plus links lost.
   [[nodiscard]] std::uint64_t reconnects() const noexcept { return reconnects_.load(); }
   [[nodiscard]] bool connected() const noexcept { return connected_.load(); }
+  // Connections lost (after having been up), and how long the last outage that ended lasted.
+  [[nodiscard]] std::uint64_t losses() const noexcept { return losses_.load(); }
+  [[nodiscard]] double last_outage_s() const noexcept { return last_outage_s_.load(); }
   [[nodiscard]] const ModbusLinkConfig& config() const noexcept { return cfg_; }
   [[nodiscard]] std::string last_error() const;  // for logs (non-RT)
   // What is wrong with a device's readings, for the operator ("level 1 reads -1.08e8 m: check
@@ -132,7 +135,10 @@ class ModbusLink final : public LevelSource, public GateBackend {
   double backoff_s_ = 0.1;
   std::atomic<bool> connected_{false};
   std::atomic<std::uint64_t> reconnects_{0};
-  mutable std::mutex err_mu_;  // non-RT: the I/O thread and log readers only
+  std::atomic<std::uint64_t> losses_{0};
+  std::atomic<double> last_outage_s_{-1.0};
+  std::int64_t lost_at_ns_ = -1;  // I/O thread: when the connection was last lost (-1: up, or never)
+  mutable std::mutex err_mu_;     // non-RT: the I/O thread and log readers only
   std::string err_;
   std::array<std::string, kMaxPools> sensor_problem_;
   std::array<std::string, kMaxGates> gate_problem_;

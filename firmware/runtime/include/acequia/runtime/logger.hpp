@@ -26,6 +26,23 @@ namespace acequia::runtime {
 
 using SnapshotBus = loop::Seqlock<loop::Snapshot>;
 
+// What to log about the field links, from one look at the HAL's diagnostics (the logger looks once
+// a second). A link seen down is logged down, and back with how long; a link that was lost and
+// came back between two looks (its outage counter moved, it is up again) is logged too, down and
+// back, with the outage's length when the backend knows it, so a short outage is never silent.
+class LinkWatch {
+ public:
+  struct Line {
+    bool error = false;  // error priority (down), else warning (back)
+    std::string device, text;
+  };
+  std::vector<Line> look(const std::vector<hal::DeviceDiagnostic>& diag, std::int64_t now_ns);
+
+ private:
+  std::map<std::string, std::int64_t> down_since_;  // links seen down, since when (mono ns)
+  std::map<std::string, std::uint64_t> outages_;    // each link's outage counter at the last look
+};
+
 class Logger {
  public:
   Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus, TelemetryRing& telemetry,
@@ -57,7 +74,7 @@ class Logger {
   std::uint64_t reported_dropped_ = 0;
   std::int64_t last_save_ns_ = 0, last_drop_report_ns_ = 0, last_link_check_ns_ = 0;
   std::function<std::vector<hal::DeviceDiagnostic>()> diag_;
-  std::map<std::string, std::int64_t> link_down_since_;  // links seen down, since when (mono ns)
+  LinkWatch links_;
   std::atomic<bool> stop_{false};
   hal::Thread th_;
 };

@@ -63,10 +63,12 @@ psleep 5
 rearm 2d-rearm
 psleep 10
 status 2d-drive-repaired
-ctl_rig bus-off 1.5
+# 4 s of bus-off: the status below (1 s into it) must land inside it also on a loaded machine (with
+# 1.5 s the VM's status call once came after the restart); the bus is back well before 4-bus-back.
+ctl_rig bus-off 4
 psleep 10
 status 3-bus-off
-sleep 2
+sleep 4.5
 psleep 20
 status 4-bus-back
 timeout 10 "$CTL" --socket "$S/state/acequia.sock" rearm >> "$D/rig-commands.log" 2>&1

@@ -37,7 +37,7 @@ NAMES = {"s1_pool1_step": "S1", "s2_pool2_step": "S2", "s3_pool3_step": "S3", "s
 STEPPED = {"S1": 1, "S2": 2, "S3": 3}
 FLOWS = ["0.7", "1.0", "1.3"]
 LAWS = ["gpc-gpi", "gpc", "pi"]
-GATES = "--gates 1:1,2,3 --gates 2:1,2,3 --gates 3:1,2,3".split()
+GATES = "--gates 1:1,2,2,3 --gates 2:1,2,3 --gates 3:1,2,3".split()  # gate 2 twice on pool 1: G12', its slow recovery
 GATE_MIN, GATE_MAX, GATE_RATE = 0.05, 0.55, 0.0015  # site.toml
 RUN_S = 3600.0  # every case runs an hour: the last 30 min judge sustained oscillation
 # Targets (issue 9) and the thresholds that define them here.
@@ -229,10 +229,10 @@ def cmd_cases(gains=None, site=None, tag="identified", json_out=None):
 
 
 def cmd_check():
-    """What the ctest commission_targets asserts with the shipped identified gains: GPC+GPI and GPC never
-    oscillate, every law holds the gate limits and S4 leaves no offset, in every case. The settling target
-    (1.2x the identified linear model) and PI's oscillation at 70 % flow are missed today
-    (docs/RESULTS.md says by how much and why): they are printed, not asserted."""
+    """What the ctest commission_targets asserts with the shipped identified gains: no law oscillates
+    (GPC+GPI, GPC and PI), every law holds the gate limits and S4 leaves no offset, in every case. The
+    settling target (1.2x the identified linear model) is missed by GPC+GPI and GPC in most cases today
+    (docs/RESULTS.md says by how much and why): it is printed, not asserted."""
     res = cmd_cases()
     failed, noted = [], []
     for k, d in res.items():
@@ -240,15 +240,13 @@ def cmd_check():
         if fs == "linear":
             continue
         hard = []
-        if d["oscillates"] and law != "pi":
+        if d["oscillates"]:
             hard.append("sustained oscillation")
         if not d["limits_ok"]:
             hard.append("gate limits")
         if name == "S4" and max(abs(x) for x in d["offset_m"]) > MAX_OFFSET_M:
             hard.append("S4 offset")
         soft = [m for m in targets(d, name) if m not in ("sustained oscillation", "gate limits", "offset")]
-        if d["oscillates"] and law == "pi":
-            soft.append("sustained oscillation (PI)")
         if hard:
             failed.append((k, hard))
         if soft:

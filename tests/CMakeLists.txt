@@ -279,7 +279,7 @@ add_test(NAME identify_sv_step_test COMMAND sh -c "$<TARGET_FILE:acequia-sim> --
   ${S}/scenarios/id_check_hydraulic.toml --controller gpc --no-plot --out ${ID_DIR}/id_sv_check > /dev/null && echo simulated")
 set_tests_properties(identify_sv_step_test PROPERTIES FIXTURES_SETUP id_sv PASS_REGULAR_EXPRESSION "simulated")
 add_test(NAME identify_sv_small_signal COMMAND acequia-identify --site ${S}/site.toml --trace ${ID_DIR}/id_sv/trace.csv
-         --gates 1:1,2,3 --gates 2:1,2,3 --gates 3:1,2,3 --min-snr 3 --out ${ID_DIR}/id_sv_model.toml
+         --gates 1:1,2,2,3 --gates 2:1,2,3 --gates 3:1,2,3 --min-snr 3 --out ${ID_DIR}/id_sv_model.toml
          --check ${ID_DIR}/id_sv_check/trace.csv --min-r2 0.99)
 set_tests_properties(identify_sv_small_signal PROPERTIES FIXTURES_REQUIRED id_sv TIMEOUT 120
   PASS_REGULAR_EXPRESSION "pool 1 'pool-1': R\\^2 = 0\\.99[^\n]*\n[^\n]*pool 2 'pool-2': R\\^2 = 0\\.99[^\n]*\n[^\n]*pool 3 'pool-3': R\\^2 = 0\\.99"
@@ -292,7 +292,7 @@ set_tests_properties(identified_model_small_signal PROPERTIES FIXTURES_REQUIRED 
 # The shipped identified gains are what the shipped identified settings produce.
 add_test(NAME identified_gains_design COMMAND acequia-design --site ${S}/identified/site.toml
          --controller ${S}/identified/controller.toml --out ${CMAKE_CURRENT_BINARY_DIR}/gains-identified-regen.toml)
-set_tests_properties(identified_gains_design PROPERTIES TIMEOUT 120 PASS_REGULAR_EXPRESSION "spectral radius[^\n]*0\\.9.*wrote")
+set_tests_properties(identified_gains_design PROPERTIES TIMEOUT 600 PASS_REGULAR_EXPRESSION "spectral radius[^\n]*0\\.9.*wrote")
 add_test(NAME identified_gains_up_to_date COMMAND ${CMAKE_COMMAND} -E compare_files
          ${CMAKE_CURRENT_BINARY_DIR}/gains-identified-regen.toml ${S}/identified/gains.toml)
 set_tests_properties(identified_gains_up_to_date PROPERTIES DEPENDS identified_gains_design)

@@ -220,6 +220,60 @@ TEST(Pi, PlainItseOptimumIsALocalMinimum) {
     EXPECT_GE(control::pi_itse(d.site, 1, 1, pi.kp, pi.ti_s * ft, 0.10, 10.0, 1.0) * (1 + 1e-9), pi.itse);
 }
 
+// Sequential loop closing on a coupled canal (the model identified on the Saint-Venant plant, where
+// every gate acts on every pool): each pool's PI tuned on the whole canal with the upstream PIs closed
+// holds the three loops together on the robustness plant (gains +60 %, delays +20 %, the gate ramp as
+// Ts/2 of dead time); the decentralised PIs, each tuned on its own loop, do not (on the hydraulic plant
+// at 70 % flow they limit-cycle, docs/RESULTS.md). 1 s simulation step here for speed (0.1 s shipped).
+TEST(Pi, SequentialTuningHoldsTheCoupledCanal) {
+  const control::PlantModel site = config::load_site(test::site_file("identified/site.toml"));
+  control::DesignSettings s = config::load_design_settings(test::site_file("identified/controller.toml"), site);
+  ASSERT_TRUE(s.pi_sequential) << "the identified design is shipped with sequential PI tuning";
+  s.pi_sim_step_s = 1.0;
+  const control::PlantModel worst = control::perturbed(site, s.pi_robust_gain_scale, s.pi_robust_delay_scale);
+  control::PlantModel lag = worst;
+  for (int p = 0; p < lag.n_pools; ++p)
+    for (int i = 0; i < lag.pools[us(p)].n_elements; ++i) lag.pools[us(p)].elements[us(i)].tau_s += 0.5 * s.ts_s;
+  auto tune = [&](bool sequential) {
+    control::PiLoops loops;
+    for (int p = 0; p < site.n_pools; ++p) {
+      const auto pi = control::tune_pi_itse(site, p, p, s.pi_step_m[us(p)], s.ts_s, s.pi_sim_step_s,
+                                            s.pi_robust_gain_scale, s.pi_robust_delay_scale,
+                                            sequential ? &loops : nullptr);
+      EXPECT_LT(pi.itse, 1e29) << "pool " << p + 1;
+      loops.pool[us(loops.n)] = p;
+      loops.gate[us(loops.n)] = p;
+      loops.kp[us(loops.n)] = pi.kp;
+      loops.ti_s[us(loops.n++)] = pi.ti_s;
+    }
+    return loops;
+  };
+  // The three loops closed together: pool 1 stepped 10 cm with pools 2 and 3 held by their PIs.
+  auto judge = [&](const control::PiLoops& all, bool* settles) {
+    control::PiLoops others;
+    for (int i = 1; i < all.n; ++i) {
+      others.pool[us(others.n)] = all.pool[us(i)];
+      others.gate[us(others.n)] = all.gate[us(i)];
+      others.kp[us(others.n)] = all.kp[us(i)];
+      others.ti_s[us(others.n++)] = all.ti_s[us(i)];
+    }
+    double h = 0.0;
+    control::pi_itse(worst, 0, 0, all.kp[0], all.ti_s[0], 0.10, s.ts_s, s.pi_sim_step_s, &h, settles, &others);
+    *settles = *settles && h <= 4.0 * 3600.0;
+    return control::pi_linear_radius(lag, 0, 0, all.kp[0], all.ti_s[0], s.ts_s, &others);
+  };
+  bool seq_settles = false, dec_settles = true;
+  const double r_seq = judge(tune(true), &seq_settles);
+  const double r_dec = judge(tune(false), &dec_settles);
+  std::printf("three loops on the robustness plant: sequential radius %.4f (settles: %d), decentralised %.4f "
+              "(settles: %d)\n",
+              r_seq, seq_settles, r_dec, dec_settles);
+  EXPECT_TRUE(seq_settles);
+  EXPECT_LE(r_seq, 0.99);
+  EXPECT_TRUE(!dec_settles || r_dec > 0.99) << "the decentralised PIs hold the coupled canal too: the test "
+                                               "proves nothing";
+}
+
 TEST(Design, RefusesWhatDoesNotFit) {
   Designed& d = design_for("controller-paper.toml");
   control::DesignSettings s = d.settings;

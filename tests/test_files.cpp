@@ -59,6 +59,18 @@ std::string reseal(const std::string& text) {
 }
 }  // namespace
 
+// A second element of a gate on a pool with another pole: a second time scale, taken.
+TEST(Site, AGateListedTwiceWithTwoPolesLoads) {
+  const std::string text =
+      replace_once(slurp(test::site_path()), "{ gate = 2, b0 = -0.5, b1 = -0.0055, a = 0.0, tau_s = 4.0 },",
+                   "{ gate = 2, b0 = -0.5, b1 = -0.0055, a = 0.0, tau_s = 4.0 },\n"
+                   "  { gate = 2, b1 = -0.0001, a = 0.002, tau_s = 40.0 },");
+  const auto m = config::load_site(write_tmp("site_gate_twice.toml", text));
+  ASSERT_EQ(m.pools[0].n_elements, 3);
+  EXPECT_EQ(m.pools[0].elements[2].gate, 1);
+  EXPECT_EQ(m.pools[0].elements[2].a, 0.002);
+}
+
 TEST(Site, ShippedSiteLoads) {
   const auto m = config::load_site(test::site_path());
   EXPECT_EQ(m.n_pools, 3);
@@ -99,38 +111,51 @@ TEST_P(SiteErrors, RefusedNamingTheKey) {
 }
 INSTANTIATE_TEST_SUITE_P(
     Kinds, SiteErrors,
-    ::testing::Values(BadSite{"unknown_key",
-                              "max_rate_m_s = 0.0015\n",
-                              "max_rate_m_s = 0.0015\nspeed = 3\n",
-                              {"gates[0].speed", "not a known key"}},
-                      BadSite{"wrong_type",
-                              "opening_op_m = 0.30",
-                              "opening_op_m = \"open\"",
-                              {"gates[0].opening_op_m", "must be a number"}},
-                      BadSite{"negative_rate",
-                              "max_rate_m_s = 0.0015",
-                              "max_rate_m_s = -1",
-                              {"gates[0].max_rate_m_s", "must be > 0, got -1"}},
-                      BadSite{"negative_delay",
-                              "tau_s = 45.0",
-                              "tau_s = -45.0",
-                              {"pools[1].elements[0].tau_s", "must be >= 0"}},
-                      BadSite{"bad_gate_ref",
-                              "{ gate = 3, b0 = -0.4",
-                              "{ gate = 7, b0 = -0.4",
-                              {"pools[1].elements[1].gate", "1..3, got 7"}},
-                      BadSite{
-                          "missing_key", "level_op_m = 0.80\n", "\n", {"pools[0].level_op_m", "is missing"}},
-                      BadSite{"op_outside_range",
-                              "min_opening_m = 0.05",
-                              "min_opening_m = 0.35",
-                              {"gates[0].opening_op_m", "must lie within"}},
-                      BadSite{"syntax", "[site]", "[site", {"TOML syntax error"}},
-                      BadSite{"nan", "b1 = 0.0035", "b1 = nan", {"pools[0].elements[0].b1", "finite"}},
-                      BadSite{"feedthrough_no_delay",
-                              "b1 = -0.0055, a = 0.0, tau_s = 4.0",
-                              "b1 = -0.0055, a = 0.0, tau_s = 0.0",
-                              {"pools[0].elements[1].b0", "needs a dead time"}}),
+    ::testing::Values(
+        BadSite{"unknown_key",
+                "max_rate_m_s = 0.0015\n",
+                "max_rate_m_s = 0.0015\nspeed = 3\n",
+                {"gates[0].speed", "not a known key"}},
+        BadSite{"wrong_type",
+                "opening_op_m = 0.30",
+                "opening_op_m = \"open\"",
+                {"gates[0].opening_op_m", "must be a number"}},
+        BadSite{"negative_rate",
+                "max_rate_m_s = 0.0015",
+                "max_rate_m_s = -1",
+                {"gates[0].max_rate_m_s", "must be > 0, got -1"}},
+        BadSite{"negative_delay",
+                "tau_s = 45.0",
+                "tau_s = -45.0",
+                {"pools[1].elements[0].tau_s", "must be >= 0"}},
+        BadSite{"bad_gate_ref",
+                "{ gate = 3, b0 = -0.4",
+                "{ gate = 7, b0 = -0.4",
+                {"pools[1].elements[1].gate", "1..3, got 7"}},
+        BadSite{"missing_key", "level_op_m = 0.80\n", "\n", {"pools[0].level_op_m", "is missing"}},
+        BadSite{"op_outside_range",
+                "min_opening_m = 0.05",
+                "min_opening_m = 0.35",
+                {"gates[0].opening_op_m", "must lie within"}},
+        BadSite{"syntax", "[site]", "[site", {"TOML syntax error"}},
+        BadSite{"nan", "b1 = 0.0035", "b1 = nan", {"pools[0].elements[0].b1", "finite"}},
+        BadSite{"feedthrough_no_delay",
+                "b1 = -0.0055, a = 0.0, tau_s = 4.0",
+                "b1 = -0.0055, a = 0.0, tau_s = 0.0",
+                {"pools[0].elements[1].b0", "needs a dead time"}},
+        // A gate may act on a pool twice (two time scales), but not with one pole, and
+        // not three times.
+        BadSite{"gate_twice_same_pole",
+                "{ gate = 2, b0 = -0.5, b1 = -0.0055, a = 0.0, tau_s = 4.0 },",
+                "{ gate = 2, b0 = -0.5, b1 = -0.0055, a = 0.0, tau_s = 4.0 },\n"
+                "  { gate = 2, b1 = -0.001, a = 0.0, tau_s = 40.0 },",
+                {"pools[0].elements[2].a", "gate 2 is already listed for this pool with the same pole"}},
+        BadSite{"gate_three_times",
+                "{ gate = 2, b0 = -0.5, b1 = -0.0055, a = 0.0, tau_s = 4.0 },",
+                "{ gate = 2, b0 = -0.5, b1 = -0.0055, a = 0.0, tau_s = 4.0 },\n"
+                "  { gate = 2, b1 = -0.001, a = 0.01, tau_s = 40.0 },\n"
+                "  { gate = 2, b1 = -0.001, a = 0.001, tau_s = 40.0 },",
+                {"pools[0].elements[3].gate", "gate 2 is already listed twice for this pool"}}),
     [](const auto& i) { return std::string(i.param.what); });
 
 TEST(Controller, BadSettingsRefused) {
@@ -151,6 +176,7 @@ TEST(Controller, BadSettingsRefused) {
       {"[-1.0, -1.0, -1.0]", "[-1.0, 1.0, -1.0]", {"observer.poles_rad_s[2][1]", "stable"}},
       {"gate = [1, 2, 3]", "gate = [1, 2, 4]", {"pi.gate[2]", "gate number 1..3"}},
       {"[pi]", "[pid]", {"pid", "not a known key"}},
+      {"gate = [1, 2, 3]", "gate = [1, 2, 3]\ntuning = \"joint\"", {"pi.tuning", "\"sequential\""}},
   };
   int i = 0;
   for (const auto& c : cases) {

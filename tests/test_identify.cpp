@@ -202,6 +202,103 @@ TEST(Identify, ChoosesFirstOrderForSelfRegulatingElement) {
   EXPECT_NEAR(ef.element.tau_s, truth.tau_s, 1.0);
 }
 
+// A level with two time scales for one gate (a fast first order with a jump, and a slow tail that
+// comes later: a pool that answers its gate at once and again as the next pool refills). Listed once,
+// the gate gets one pole and the tail stays in the residual; listed twice, the second element takes
+// the tail and every parameter comes back.
+control::PlantModel two_time_scales() {
+  // Jumps by 0.3 after 10 s and rises to 0.5 in about 50 s, then falls back by 0.4 over about 500 s.
+  control::PlantModel m = test::single(control::Element{0, 0.3, 0.01, 0.02, 10.0});
+  m.pools[0].n_elements = 2;
+  m.pools[0].elements[1] = control::Element{0, 0.0, -0.0008, 0.002, 60.0};
+  m.gates[0].opening_op_m = 0.3;
+  m.gates[0].max_rate_m_s = 0.01;  // a 5 cm move in 5 s: the fast answer is not hidden in the ramp
+  m.pools[0].level_op_m = 0.8;
+  return m;
+}
+control::StepRecord two_time_scales_record() {
+  return test::generate_step_test(
+      two_time_scales(), {test::GateStep{0, 100.0, 3100.0, 0.05}, test::GateStep{0, 6100.0, 9100.0, -0.05}},
+      12100.0, 0.001, 8);
+}
+
+TEST(Identify, FitsASecondTimeScaleForAGateListedTwice) {
+  const control::PlantModel m = two_time_scales();
+  const auto rec = two_time_scales_record();
+  control::IdentifyOptions once;
+  once.pool_gates = {{0}};
+  const auto id1 = control::identify(m, rec, once);
+  control::IdentifyOptions twice;
+  twice.pool_gates = {{0, 0}};
+  const auto id2 = control::identify(m, rec, twice);
+  std::printf("%s", control::format_report(id2, m).c_str());
+  ASSERT_EQ(id2.pools[0].elements.size(), 2U);
+  // One pole leaves the tail in the residual, above the 1 mm noise; two reach the noise.
+  EXPECT_GT(id1.pools[0].rms_m, 1.15e-3) << "one pole per gate fits this record: the test proves nothing";
+  EXPECT_LT(id2.pools[0].rms_m, 1.02e-3);
+  const auto& slow = id2.pools[0].elements[1].element;
+  EXPECT_EQ(slow.gate, 0);
+  EXPECT_EQ(slow.b0, 0.0);  // the feed-through is the first element's
+  EXPECT_NE(id2.pools[0].elements[1].reason.find("second time scale of gate 1"), std::string::npos)
+      << id2.pools[0].elements[1].reason;
+  // Which element takes which pole is not determined by the record (a jump, a fast rise and a slow fall
+  // sum the same way from either split, within the noise): the answer that counts is the sum's. The
+  // identified pool's response to a 5 cm step follows the truth's within 0.5 mm at every second over an
+  // hour from 20 s on (the response peaks at 22 mm; in the first seconds the jump's whole-sample cell is
+  // all the samples fix); one pole misses it by several.
+  auto step_response = [](const control::Pool& pl) {
+    std::vector<double> y(3600, 0.0), u(3600, 0.05);
+    for (int i = 0; i < pl.n_elements; ++i) {
+      const auto yi = control::simulate_element(control::discretize(pl.elements[us(i)], 1.0), u);
+      for (std::size_t k = 0; k < y.size(); ++k) y[k] += yi[k];
+    }
+    return y;
+  };
+  const auto truth = step_response(m.pools[0]);
+  const auto two = step_response(id2.model.pools[0]);
+  const auto one = step_response(id1.model.pools[0]);
+  double err2 = 0.0, err1 = 0.0;
+  for (std::size_t k = 20; k < truth.size(); ++k) {
+    err2 = std::max(err2, std::abs(two[k] - truth[k]));
+    err1 = std::max(err1, std::abs(one[k] - truth[k]));
+  }
+  std::printf("largest step-response error: two poles %.3f mm, one pole %.3f mm\n", 1e3 * err2, 1e3 * err1);
+
+  EXPECT_LT(err2, 0.5e-3);
+  EXPECT_GT(err1, 3.0e-3);
+  // The site file names the second element G11' and the loader takes it back.
+  const std::string text = control::site_toml(id2.model, "two time scales", "test");
+  EXPECT_NE(text.find("# G11' = "), std::string::npos) << text;
+  const std::string path = tmpdir() + "/two.toml";
+  control::write_file_atomic(path, text);
+  const control::PlantModel back = config::load_site(path);
+  ASSERT_EQ(back.pools[0].n_elements, 2);
+  EXPECT_EQ(back.pools[0].elements[1].a, slow.a);
+  // ... and the designer's Ts model keeps the two poles as two states of the level.
+  const control::TsModel tm = control::build_ts_model(back, 10.0);
+  EXPECT_EQ(tm.n_groups, 2);
+}
+
+// Where one pole per gate is the truth, a second one is refused: it does not pay for its parameters.
+TEST(Identify, RefusesASecondTimeScaleTheRecordDoesNotNeed) {
+  control::PlantModel m = two_time_scales();
+  m.pools[0].n_elements = 1;
+  const auto rec = test::generate_step_test(
+      m, {test::GateStep{0, 100.0, 3100.0, 0.05}, test::GateStep{0, 6100.0, 9100.0, -0.05}}, 12100.0, 0.001,
+      8);
+  control::IdentifyOptions twice;
+  twice.pool_gates = {{0, 0}};
+  const std::string msg = refusal(m, rec, twice);
+  EXPECT_NE(msg.find("pool 1: a second element of gate 1 does not improve the fit clearly"),
+            std::string::npos)
+      << msg;
+  EXPECT_NE(msg.find("list the gate once"), std::string::npos) << msg;
+  control::IdentifyOptions thrice;
+  thrice.pool_gates = {{0, 0, 0}};
+  const std::string msg3 = refusal(m, rec, thrice);
+  EXPECT_NE(msg3.find("pool 1: gate 1 listed three times"), std::string::npos) << msg3;
+}
+
 // ---- refusals: each names what is wrong ----
 
 TEST(Identify, RefusesAGateThatNeverMoves) {

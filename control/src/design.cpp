@@ -156,45 +156,83 @@ PlantModel siso_plant(const PlantModel& m, int pool, int gate) {
   return siso;
 }
 
+namespace {
+// The loops of one PI evaluation: the ones already closed (sequential tuning) and the one tuned, last.
+struct Loop {
+  int pool = 0, gate = 0;
+  double kp = 0.0, ti_s = 1.0;
+};
+std::vector<Loop> loops_of(const PiLoops* closed, int pool, int gate, double kp, double ti_s) {
+  std::vector<Loop> v;
+  if (closed != nullptr)
+    for (int i = 0; i < closed->n; ++i)
+      v.push_back(Loop{closed->pool[us(i)], closed->gate[us(i)], closed->kp[us(i)], closed->ti_s[us(i)]});
+  v.push_back(Loop{pool, gate, kp, ti_s});
+  return v;
+}
+// The plant a PI is tuned on: the pool's own loop alone (decentralised), or, with loops already
+// closed, every element of the canal (their couplings are what sequential tuning is for); no offtakes.
+PlantModel pi_plant(const PlantModel& m, int pool, int gate, const PiLoops* closed) {
+  if (closed == nullptr || closed->n == 0) return siso_plant(m, pool, gate);
+  PlantModel full = m;
+  for (int p = 0; p < full.n_pools; ++p) full.pools[us(p)].has_offtake = false;
+  return full;
+}
+}  // namespace
+
 double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
-               double sim_step_s, double* horizon_used_s, bool* converged) {
+               double sim_step_s, double* horizon_used_s, bool* converged, const PiLoops* closed) {
   if (converged != nullptr) *converged = false;
-  double tail_max = 0.0;  // largest |e| over the second half of the horizon
-  const PlantModel siso = siso_plant(m, pool, gate);
+  double tail_max = 0.0;  // largest |e| of any loop over the second half of the horizon
+  const PlantModel plant = pi_plant(m, pool, gate, closed);
+  const std::vector<Loop> loops = loops_of(closed, pool, gate, kp, ti_s);
   ChainSim sim;
   std::string err;
-  if (!sim.configure(siso, sim_step_s, &err)) return 1e30;
-  const Gate& gt = m.gates[us(gate)];
-  const double umin = gt.min_opening_m - gt.opening_op_m, umax = gt.max_opening_m - gt.opening_op_m;
-  const double max_move = gt.max_rate_m_s * ts_s, step_rate = gt.max_rate_m_s * sim_step_s;
+  if (!sim.configure(plant, sim_step_s, &err)) return 1e30;
+  struct LoopState {
+    double umin, umax, max_move, step_rate, target = 0.0, e_prev = 0.0, w = 0.0;
+  };
+  std::vector<LoopState> ls;
+  for (const Loop& l : loops) {
+    const Gate& gt = m.gates[us(l.gate)];
+    ls.push_back(LoopState{gt.min_opening_m - gt.opening_op_m, gt.max_opening_m - gt.opening_op_m,
+                           gt.max_rate_m_s * ts_s, gt.max_rate_m_s * sim_step_s});
+  }
+  ls.back().w = step_m;  // the tuned loop is stepped; the closed ones hold their levels
   const long per = std::lround(ts_s / sim_step_s);
   std::array<double, kMaxGates> pos{};
-  double target = 0.0, e_prev = 0.0, J = 0.0, J_half = 0.0;
+  double J = 0.0, J_half = 0.0;
   double horizon = 4.0 * 3600.0;
   long k = 0;
-  const double w = step_m;
   for (;;) {
     const long n_end = std::lround(horizon / sim_step_s);
     for (; k < n_end; ++k) {
       const double t = static_cast<double>(k) * sim_step_s;
-      const double y = sim.level(pool);
-      const double e = w - y;
-      if (!std::isfinite(y) || std::abs(e) > 100.0 * std::abs(step_m) + 10.0) return 1e30;
-      J += t * e * e * sim_step_s;
-      if (2 * k >= n_end) tail_max = std::max(tail_max, std::abs(e));
-      if (k % per == 0) {
-        double du = kp * (e - e_prev) + kp * ts_s / ti_s * e;
-        e_prev = e;
-        du = std::clamp(du, -max_move, max_move);
-        target = std::clamp(target + du, umin, umax);
+      for (std::size_t i = 0; i < loops.size(); ++i) {
+        const Loop& l = loops[i];
+        LoopState& st = ls[i];
+        const double y = sim.level(l.pool);
+        const double e = st.w - y;
+        if (!std::isfinite(y) || std::abs(e) > 100.0 * std::abs(step_m) + 10.0) return 1e30;
+        if (i + 1 == loops.size()) J += t * e * e * sim_step_s;
+        if (2 * k >= n_end) tail_max = std::max(tail_max, std::abs(e));
+        if (k % per == 0) {
+          double du = l.kp * (e - st.e_prev) + l.kp * ts_s / l.ti_s * e;
+          st.e_prev = e;
+          du = std::clamp(du, -st.max_move, st.max_move);
+          st.target = std::clamp(st.target + du, st.umin, st.umax);
+        }
       }
-      // As the simulated canal: the plant sees the opening at the start of the step, then the
-      // motor travels towards the target at its rate limit.
+      // As the simulated canal: the plant sees the openings at the start of the step, then the
+      // motors travel towards their targets at their rate limits.
       sim.step(pos.data(), nullptr);
-      pos[us(gate)] += std::clamp(target - pos[us(gate)], -step_rate, step_rate);
+      for (std::size_t i = 0; i < loops.size(); ++i) {
+        double& u = pos[us(loops[i].gate)];
+        u += std::clamp(ls[i].target - u, -ls[i].step_rate, ls[i].step_rate);
+      }
       if (k + 1 == n_end / 2 && horizon <= 4.0 * 3600.0) J_half = J;
     }
-    // Converged: the integral has stopped growing and the loop has settled (a limit cycle of the
+    // Converged: the integral has stopped growing and the loops have settled (a limit cycle of the
     // rate-limited loop can keep a small oscillation that ITSE alone would let pass).
     if (J > 0.0 && std::abs(J - J_half) <= 1e-4 * J) {
       if (converged != nullptr) *converged = tail_max <= 0.01 * std::abs(step_m);
@@ -210,46 +248,51 @@ double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, 
   return J;
 }
 
-double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, double ti_s, double ts_s) {
-  // The small-signal loop (limits inactive): SISO Ts model of the pool from its gate, closed by the
-  // velocity-form PI u(k) = u(k-1) + kp (e(k) - e(k-1)) + kp Ts/Ti e(k), e = -y.
-  const TsModel tm = build_ts_model(siso_plant(m, pool, gate), ts_s);
+double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, double ti_s, double ts_s,
+                        const PiLoops* closed) {
+  // The small-signal loops (limits inactive): Ts model of the plant, closed by the velocity-form PIs
+  // u(k) = u(k-1) + kp (e(k) - e(k-1)) + kp Ts/Ti e(k), e = -y of each loop's pool.
+  const TsModel tm = build_ts_model(pi_plant(m, pool, gate, closed), ts_s);
+  const std::vector<Loop> loops = loops_of(closed, pool, gate, kp, ti_s);
   const auto n = tm.A.rows();
-  // Closed-loop state [z; e(k-1)]; y(k) = C z(k) (no feed-through at Ts).
-  Eigen::MatrixXd Acl = Eigen::MatrixXd::Zero(n + 1, n + 1);
-  const Eigen::RowVectorXd cy = tm.C.row(pool);
-  Eigen::RowVectorXd du = Eigen::RowVectorXd::Zero(n + 1);  // du as a function of the state
-  du.head(n) = -(kp + kp * ts_s / ti_s) * cy;
-  du(n) = -kp;  // - kp e(k-1)
-  Eigen::RowVectorXd u = du;
-  u(tm.offset[us(gate)]) += 1.0;  // u(k) = u(k-1) + du
+  const auto nl = static_cast<Eigen::Index>(loops.size());
+  // Closed-loop state [z; e_l(k-1) per loop]; y(k) = C z(k) (no feed-through at Ts).
+  Eigen::MatrixXd Acl = Eigen::MatrixXd::Zero(n + nl, n + nl);
   Acl.topLeftCorner(n, n) = tm.A;
-  Acl.topRows(n) += tm.B.col(gate) * u;
-  // e(k) = -C z(k) becomes the next e(k-1).
-  Acl.block(n, 0, 1, n) = -cy;
+  for (Eigen::Index i = 0; i < nl; ++i) {
+    const Loop& l = loops[us(static_cast<int>(i))];
+    const Eigen::RowVectorXd cy = tm.C.row(l.pool);
+    Eigen::RowVectorXd u = Eigen::RowVectorXd::Zero(n + nl);  // u(k) as a function of the state
+    u.head(n) = -(l.kp + l.kp * ts_s / l.ti_s) * cy;
+    u(n + i) = -l.kp;                 // - kp e(k-1)
+    u(tm.offset[us(l.gate)]) += 1.0;  // u(k) = u(k-1) + du
+    Acl.topRows(n) += tm.B.col(l.gate) * u;
+    // e(k) = -C z(k) becomes the next e(k-1).
+    Acl.block(n + i, 0, 1, n) = -cy;
+  }
   Eigen::EigenSolver<Eigen::MatrixXd> es(Acl, false);
   return es.eigenvalues().cwiseAbs().maxCoeff();
 }
 
 bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, double ti_s, double step_m,
-                   double ts_s, double sim_step_s, double nominal_itse) {
+                   double ts_s, double sim_step_s, double nominal_itse, const PiLoops* closed) {
   // Large signal: the same PI settles on the mismatched plant within the base horizon, with an
   // ITSE of the same order as on the nominal plant (the admissible set's edge is a limit cycle of
   // the rate-limited loop; the optimiser would otherwise sit on it).
   bool ok = false;
   double hz = 0.0;
-  const double Jw = pi_itse(worst, pool, gate, kp, ti_s, step_m, ts_s, sim_step_s, &hz, &ok);
+  const double Jw = pi_itse(worst, pool, gate, kp, ti_s, step_m, ts_s, sim_step_s, &hz, &ok, closed);
   if (!ok || hz > 4.0 * 3600.0 || Jw > 4.0 * nominal_itse) return false;
   // Small signal, with the motor's ramp as Ts/2 of extra dead time.
   PlantModel lag = worst;
   for (int p = 0; p < lag.n_pools; ++p)
     for (int i = 0; i < lag.pools[us(p)].n_elements; ++i)
       lag.pools[us(p)].elements[us(i)].tau_s += 0.5 * ts_s;
-  return pi_linear_radius(lag, pool, gate, kp, ti_s, ts_s) <= kPiMaxRadius;
+  return pi_linear_radius(lag, pool, gate, kp, ti_s, ts_s, closed) <= kPiMaxRadius;
 }
 
 PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s, double sim_step_s,
-                      double robust_gain_scale, double robust_delay_scale) {
+                      double robust_gain_scale, double robust_delay_scale, const PiLoops* closed) {
   PiResult res;
   const PlantModel worst = perturbed(m, robust_gain_scale, robust_delay_scale);
   const bool robust = robust_gain_scale != 1.0 || robust_delay_scale != 1.0;
@@ -262,13 +305,15 @@ PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, do
     int evals;
     double best_J;
     std::vector<double> best_x;
-  } ctx{&m, &worst, robust, pool, gate, step_m, ts_s, sim_step_s, 0, 1e300, {0.0, 0.0}};
+    const PiLoops* closed;
+  } ctx{&m, &worst, robust, pool, gate, step_m, ts_s, sim_step_s, 0, 1e300, {0.0, 0.0}, closed};
   auto f = [](const std::vector<double>& x, std::vector<double>&, void* d) -> double {
     auto* c = static_cast<Ctx*>(d);
     ++c->evals;
     const double kp = std::exp(x[0]), ti = std::exp(x[1]);
-    const double J = pi_itse(*c->m, c->pool, c->gate, kp, ti, c->step, c->ts, c->h);
-    if (c->robust && !pi_admissible(*c->worst, c->pool, c->gate, kp, ti, c->step, c->ts, c->h, J))
+    const double J =
+        pi_itse(*c->m, c->pool, c->gate, kp, ti, c->step, c->ts, c->h, nullptr, nullptr, c->closed);
+    if (c->robust && !pi_admissible(*c->worst, c->pool, c->gate, kp, ti, c->step, c->ts, c->h, J, c->closed))
       return 1e30;
     if (J < c->best_J) {  // the optimiser's own answer is not trusted: keep the best point seen
       c->best_J = J;
@@ -305,8 +350,8 @@ PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, do
   best = ctx.best_x;
   res.kp = std::exp(best[0]);
   res.ti_s = std::exp(best[1]);
-  res.itse =
-      pi_itse(m, pool, gate, res.kp, res.ti_s, step_m, ts_s, sim_step_s, &res.horizon_s, &res.converged);
+  res.itse = pi_itse(m, pool, gate, res.kp, res.ti_s, step_m, ts_s, sim_step_s, &res.horizon_s,
+                     &res.converged, closed);
   res.evaluations = ctx.evals;
   return res;
 }
@@ -586,6 +631,7 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
   for (int p = 0; p < m.n_pools; ++p)
     for (int r = 0; r < rows; ++r)
       if (pr.row_pool[us(r)] == p) rep->unit_step_moves.col(p) += K0.col(r);
+  PiLoops closed_pis;
   for (int p = 0; p < m.n_pools; ++p) {
     const auto& po = s.obs_poles[us(p)];
     // (s - p1)(s - p2)(s - p3) = s^3 + l2 s^2 + l1 s + l0 (with the residual pole folded in).
@@ -595,8 +641,18 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
       *err = fmt::format("pool {}: PI gate {} does not exist", p + 1, s.pi_gate[us(p)] + 1);
       return nullptr;
     }
+    // Sequential loop closing: pool p's PI is tuned with the PIs of pools 0..p-1 already closed, on
+    // every element of the canal; decentralised: on its own loop alone (the paper's baseline).
     PiResult pi = tune_pi_itse(m, p, s.pi_gate[us(p)], s.pi_step_m[us(p)], s.ts_s, s.pi_sim_step_s,
-                               s.pi_robust_gain_scale, s.pi_robust_delay_scale);
+                               s.pi_robust_gain_scale, s.pi_robust_delay_scale,
+                               s.pi_sequential ? &closed_pis : nullptr);
+    if (s.pi_sequential && pi.itse < 1e29) {
+      const auto i = us(closed_pis.n++);
+      closed_pis.pool[i] = p;
+      closed_pis.gate[i] = s.pi_gate[us(p)];
+      closed_pis.kp[i] = pi.kp;
+      closed_pis.ti_s[i] = pi.ti_s;
+    }
     rep->pi[us(p)] = pi;
     G.pi_gate[us(p)] = s.pi_gate[us(p)];
     G.pi_kp[us(p)] = pi.kp;

@@ -36,6 +36,14 @@ std::string element_name(int pool, int gate) {
                               : fmt::format("G{},{}", pool + 1, gate + 1);
 }
 
+// "G11'" for the second element of a gate on a pool (its second time scale).
+template <class Seq, class GateOf>
+std::string element_label(int pool, const Seq& els, std::size_t i, GateOf gate_of) {
+  int before = 0;
+  for (std::size_t j = 0; j < i; ++j) before += gate_of(els[j]) == gate_of(els[i]) ? 1 : 0;
+  return element_name(pool, gate_of(els[i])) + (before > 0 ? "'" : "");
+}
+
 // ---- the ZOH simulation (ChainSim::step / level at one element, input zero before the record) ----
 
 // x(k) of  x(k+1) = phi x(k) + gamma1 u(k-d-1) + gamma2 u(k-d),  x(0) = 0.
@@ -823,9 +831,9 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
           bad.push_back(fmt::format("pool {}: gate {} does not exist (the site has {})", p + 1, g + 1, ng));
           continue;
         }
-        if (std::find(pg[p].begin(), pg[p].begin() + static_cast<std::ptrdiff_t>(i), g) !=
-            pg[p].begin() + static_cast<std::ptrdiff_t>(i))
-          bad.push_back(fmt::format("pool {}: gate {} listed twice", p + 1, g + 1));
+        if (std::count(pg[p].begin(), pg[p].begin() + static_cast<std::ptrdiff_t>(i), g) >= 2)
+          bad.push_back(
+              fmt::format("pool {}: gate {} listed three times (twice: a second time scale)", p + 1, g + 1));
         used[us(g)] = true;
       }
     }
@@ -912,8 +920,11 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
   // Pole range: from a time constant of 20 windows (indistinguishable from an integrator) to 2 samples.
   const double a_lo = 0.05 / dur, a_hi = 0.5 / T;
   for (int p = 0; p < np; ++p) {
-    const auto& gates = pg[us(p)];
-    const int m = static_cast<int>(gates.size());
+    // A gate listed twice for the pool: its second element is fitted after the others (below).
+    std::vector<int> gates, second;
+    for (int g : pg[us(p)])
+      (std::find(gates.begin(), gates.end(), g) == gates.end() ? gates : second).push_back(g);
+    int m = static_cast<int>(gates.size());
     Vec y(ix(n));
     const double y0 = rec.level_m[us(p)][us(k0)];
     for (long k = 0; k < n; ++k) y(ix(k)) = rec.level_m[us(p)][us(k0 + k)] - y0;
@@ -1044,6 +1055,56 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
       }
     }
 
+    // Second time scales. A level that answers a gate through another pool (pool 1 refilling as pool 2
+    // does, a wave's front and its slow tail) has two time scales, and one pole per element keeps the
+    // tail out of the model: the loop then removes it as a disturbance, over minutes. A gate listed
+    // twice gets a second element, first order without feed-through (a feed-through is the first
+    // element's), fitted jointly with all the others from a grid for its pole and delay; it is kept
+    // only if it is clearly better by the criterion of IdentifyOptions, as a first order is against an
+    // integrator.
+    long evals_extra = 0;
+    if (!second.empty()) {
+      std::vector<Vec> dup2 = dup;
+      std::vector<double> tau_hi2 = tau_hi;
+      for (int g : second) {
+        dup2.push_back(du[us(g)]);
+        tau_hi2.push_back(std::max(2.0 * T, std::min(opt.max_delay_s, 0.5 * (t1 - first_move[us(g)]))));
+      }
+      PoolFitter f2(y, dup2, T, a_lo, a_hi, tau_hi2, opt.feedthrough_delay_fraction);
+      std::vector<Spec> s2 = cur.specs;
+      for (int g : second) {
+        Spec sp;
+        sp.gate = g;
+        sp.first_order = true;
+        sp.has_b0 = false;
+        sp.a = std::sqrt(a_lo * a_hi);
+        sp.tau_s = opt.feedthrough_delay_fraction * T;
+        s2.push_back(sp);
+      }
+      for (int e = m; e < static_cast<int>(s2.size()); ++e) f2.grid_pole_delay(s2, e);
+      FitResult fr = f2.fit(s2, false);
+      evals_extra = f2.evaluations();
+      const double gain = 1.0 - fr.rms() / cur.rms();
+      const double dbic = fr.bic() - cur.bic();
+      const bool take = std::isfinite(fr.rss) && gain >= opt.min_rms_gain && dbic <= -opt.min_bic_gain;
+      const std::string stats = fmt::format(
+          "residual RMS {:.4g} mm with one element per gate, {:.4g} mm with the second time scale "
+          "({:+.2f} %, needs <= {:+.2f} %), BIC {:+.1f} (needs <= {:+.1f})",
+          1e3 * cur.rms(), 1e3 * fr.rms(), -100.0 * gain, -100.0 * opt.min_rms_gain, dbic, -opt.min_bic_gain);
+      if (!take)
+        problems.push_back(fmt::format(
+            "pool {}: a second element of gate {} does not improve the fit clearly ({}): list the gate once",
+            p + 1, second.size() == 1 ? std::to_string(second[0] + 1) : std::string("s listed twice"),
+            stats));
+      for (std::size_t i = 0; i < second.size(); ++i) {
+        rms_int.push_back(kNaN);
+        rms_fo.push_back(fr.rms());
+        why.push_back("second time scale of gate " + std::to_string(second[i] + 1) + ": " + stats);
+      }
+      cur = std::move(fr);
+      m = static_cast<int>(cur.specs.size());
+    }
+
     PoolFit pf;
     pf.pool = p;
     pf.offset_m = cur.offset;
@@ -1052,7 +1113,7 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
     const double mean = y.mean();
     const double sst = (y.array() - mean).square().sum();
     pf.r2 = sst > 0.0 ? 1.0 - cur.rss / sst : kNaN;
-    pf.evaluations = fitter.evaluations();
+    pf.evaluations = fitter.evaluations() + evals_extra;
     Pool& mp = id.model.pools[us(p)];
     mp.n_elements = m;
     for (int e = 0; e < m; ++e) {
@@ -1079,10 +1140,13 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
 
   // After the fit: each element must stand out of the noise, and the window must hold its response.
   for (const auto& pf : id.pools)
-    for (const auto& ef : pf.elements) {
+    for (std::size_t i = 0; i < pf.elements.size(); ++i) {
+      const ElementFit& ef = pf.elements[i];
       const Element& e = ef.element;
-      const std::string nm =
-          fmt::format("{} (gate {} on pool {})", element_name(pf.pool, e.gate), e.gate + 1, pf.pool + 1);
+      const std::string nm = fmt::format(
+          "{} (gate {} on pool {})",
+          element_label(pf.pool, pf.elements, i, [](const ElementFit& f) { return f.element.gate; }),
+          e.gate + 1, pf.pool + 1);
       if (ef.response_peak_m < opt.min_response_snr * pf.rms_m)
         problems.push_back(fmt::format(
             "{}: its response peaks at {:.3g} mm, under {}x the residual RMS {:.3g} mm: the step "
@@ -1275,20 +1339,24 @@ std::string format_report(const Identification& id, const PlantModel& site) {
         pf.pool + 1, pl.name, 1e3 * pf.rms_m, pf.r2, 1e3 * pf.offset_m, 1e3 * pf.se_offset_m, pf.evaluations);
     s += fmt::format("  {:<6} {:>4}  {:>24}  {:>24}  {:>24}  {:>18}\n", "elem", "gate", "b0 [m/m]",
                      "b1 [m/(m s)]", "a [1/s]", "tau [s]");
-    for (const auto& ef : pf.elements) {
+    const auto gate_of = [](const ElementFit& f) { return f.element.gate; };
+    for (std::size_t i = 0; i < pf.elements.size(); ++i) {
+      const ElementFit& ef = pf.elements[i];
       const Element& e = ef.element;
       auto pm = [](double v, double se, bool fixed) {
         return fixed ? fmt::format("{:.6g} (fixed)", v) : fmt::format("{:.6g} +- {:.2g}", v, se);
       };
-      s += fmt::format("  {:<6} {:>4}  {:>24}  {:>24}  {:>24}  {:>18}\n", element_name(pf.pool, e.gate),
-                       e.gate + 1, pm(e.b0, ef.se_b0, !ef.has_b0), pm(e.b1, ef.se_b1, false),
-                       pm(e.a, ef.se_a, e.a == 0.0),
-                       std::isnan(ef.se_tau_s) ? fmt::format("{:.4g} (cell)", e.tau_s)
-                                               : fmt::format("{:.4f} +- {:.2g}", e.tau_s, ef.se_tau_s));
+      s += fmt::format(
+          "  {:<6} {:>4}  {:>24}  {:>24}  {:>24}  {:>18}\n", element_label(pf.pool, pf.elements, i, gate_of),
+          e.gate + 1, pm(e.b0, ef.se_b0, !ef.has_b0), pm(e.b1, ef.se_b1, false), pm(e.a, ef.se_a, e.a == 0.0),
+          std::isnan(ef.se_tau_s) ? fmt::format("{:.4g} (cell)", e.tau_s)
+                                  : fmt::format("{:.4f} +- {:.2g}", e.tau_s, ef.se_tau_s));
     }
-    for (const auto& ef : pf.elements) {
+    for (std::size_t i = 0; i < pf.elements.size(); ++i) {
+      const ElementFit& ef = pf.elements[i];
       const Element& e = ef.element;
-      s += fmt::format("  {} = {}\n", element_name(pf.pool, e.gate), transfer_function_text(e));
+      s += fmt::format("  {} = {}\n", element_label(pf.pool, pf.elements, i, gate_of),
+                       transfer_function_text(e));
       s += fmt::format("      {}: {}\n", ef.structure, ef.reason);
       s += fmt::format("      gate {} moved {:.4g} m from t = {} s; response peak {:.4g} mm\n", e.gate + 1,
                        ef.gate_move_m, ef.gate_first_move_s, 1e3 * ef.response_peak_m);
@@ -1319,7 +1387,8 @@ std::string site_toml(const PlantModel& m, const std::string& description, const
         toml_double(pl.sensor_max_m));
     for (int i = 0; i < pl.n_elements; ++i) {
       const Element& e = pl.elements[us(i)];
-      s += fmt::format("  {},  # {} = {}\n", element_toml(e, true), element_name(p, e.gate),
+      s += fmt::format("  {},  # {} = {}\n", element_toml(e, true),
+                       element_label(p, pl.elements, us(i), [](const Element& x) { return x.gate; }),
                        transfer_function_text(e));
     }
     s += "]\n";

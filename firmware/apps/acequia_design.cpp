@@ -83,7 +83,10 @@ static int app_main(int argc, char** argv) {
           p + 1, s.obs_poles[i][0], s.obs_poles[i][1], s.obs_poles[i][2], l[0], l[1], l[2],
           gains->obs_l[i](0), gains->obs_l[i](1), gains->obs_l[i](2));
     }
-    fmt::print("  PI baseline (ITSE-optimal with the gate limits, {} s simulation step):\n", s.pi_sim_step_s);
+    fmt::print("  PI baseline (ITSE-optimal with the gate limits, {} s simulation step, {}):\n",
+               s.pi_sim_step_s,
+               s.pi_sequential ? "sequential: each pool's PI on the whole canal with the upstream PIs closed"
+                               : "decentralised: each PI on its own loop");
     for (int p = 0; p < site.n_pools; ++p) {
       const auto& pi = rep.pi[static_cast<std::size_t>(p)];
       fmt::print(

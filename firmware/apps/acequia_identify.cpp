@@ -95,7 +95,11 @@ static int app_main(int argc, char** argv) {
       "when the BIC does not get worse without it. With an immediate gain (b0) the samples fix a delay\n"
       "to its whole sample only (the fraction trades exactly against b0): such delays are reported at\n"
       "mid-sample and b0's standard error includes the trade. Openings are held at their mean over each\n"
-      "period ((u_k + u_k+1)/2: a gate ramps between samples; --input-hold sample for gates that jump).\n\n"
+      "period ((u_k + u_k+1)/2: a gate ramps between samples; --input-hold sample for gates that jump).\n"
+      "A gate listed twice for a pool (--gates 1:1,1,2,3) gets a second element, first order without b0,\n"
+      "fitted with the others after the first pass: a second time scale of that level's answer (a pool\n"
+      "that answers at once and again as the next pool refills). It is kept only if it lowers the pool's\n"
+      "residual RMS by >= 1 % and its BIC by >= 10; otherwise the identification is refused.\n\n"
       "Input: the trace CSV that acequia-sim writes: header 'controller,t_s,' then per pool p\n"
       "  h{p}_m,w{p}_m,u{p}_cmd_m,u{p}_pos_m,d{p}_est_m_s,mode{p}\n"
       "of which h{p}_m (pool p's measured level, absolute m) and u{g}_pos_m (gate g's measured opening,\n"
@@ -139,7 +143,8 @@ static int app_main(int argc, char** argv) {
   app.add_option("--structure", structure, "auto (default), integrator or first-order for every element")
       ->check(CLI::IsMember({"auto", "integrator", "first-order"}));
   app.add_option("--gates", gates,
-                 "POOL:GATE[,GATE...] (1-based): the gates acting on a pool (default: the site's)");
+                 "POOL:GATE[,GATE...] (1-based): the gates acting on a pool (default: the site's); a gate "
+                 "listed twice gets a second time scale");
   app.add_option("--max-delay", max_delay_s, "longest delay searched [s] (default 300)")
       ->check(CLI::PositiveNumber);
   app.add_option(

@@ -136,7 +136,8 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
            fmt::format("must be >= 0 (0: no filter), got {}", s.estimate_lpf_tau_s));
 
   const toml::table& pi = r.table(root, "pi", "");
-  r.allowed(pi, {"gate", "itse_step_m", "sim_step_s", "robust_gain_scale", "robust_delay_scale"}, "pi");
+  r.allowed(pi, {"gate", "itse_step_m", "sim_step_s", "robust_gain_scale", "robust_delay_scale", "tuning"},
+            "pi");
   auto gate = per(pi, "gate", "pi", np, [&](double v, const std::string& k) {
     if (v != std::floor(v) || v < 1 || v > ng)
       r.fail(k, fmt::format("must be a gate number 1..{}, got {}", ng, v));
@@ -155,6 +156,12 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     r.fail("pi.robust_gain_scale", fmt::format("must be in [1, 3], got {}", s.pi_robust_gain_scale));
   if (s.pi_robust_delay_scale < 1.0 || s.pi_robust_delay_scale > 3.0)
     r.fail("pi.robust_delay_scale", fmt::format("must be in [1, 3], got {}", s.pi_robust_delay_scale));
+  const std::string tuning = r.string_or(pi, "tuning", "pi", "decentralised");
+  if (tuning != "decentralised" && tuning != "sequential")
+    r.fail("pi.tuning", fmt::format("must be \"decentralised\" (each PI on its own loop, the paper's) or "
+                                    "\"sequential\" (pool by pool with the upstream PIs closed), got \"{}\"",
+                                    tuning));
+  s.pi_sequential = tuning == "sequential";
   if (!(s.pi_sim_step_s > 0.0) || s.pi_sim_step_s > s.ts_s)
     r.fail("pi.sim_step_s", fmt::format("must be in (0, ts_s], got {}", s.pi_sim_step_s));
   // The same period checks the runtime makes, before the designer discretises anything.

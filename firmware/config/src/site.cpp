@@ -129,10 +129,24 @@ control::PlantModel parse_site(const std::string& path, std::string_view text) {
       const std::string we = fmt::format("{}.elements[{}]", w, i);
       if (!els.get(i)->is_table()) r.fail(we, "must be a table");
       pl.elements[i] = read_element(r, *els.get(i)->as_table(), we, m.n_gates, false);
-      for (std::size_t j = 0; j < i; ++j)
-        if (pl.elements[j].gate == pl.elements[i].gate)
+      // A gate may act on a pool through two elements with different poles: the second is a second time
+      // scale of the same answer (the identifier's slow tail of a level that answers through another
+      // pool). Two with one pole are one element.
+      int seen = 0;
+      for (std::size_t j = 0; j < i; ++j) {
+        if (pl.elements[j].gate != pl.elements[i].gate) continue;
+        if (++seen >= 2)
           r.fail(join_key(we, "gate"),
-                 fmt::format("gate {} is already listed for this pool", pl.elements[i].gate + 1));
+                 fmt::format("gate {} is already listed twice for this pool (at most two elements per gate: "
+                             "two time scales)",
+                             pl.elements[i].gate + 1));
+        else if (pl.elements[j].a == pl.elements[i].a)
+          r.fail(
+              join_key(we, "a"),
+              fmt::format("gate {} is already listed for this pool with the same pole a = {}: two elements "
+                          "of one gate must differ in their pole (a second time scale), or be one element",
+                          pl.elements[i].gate + 1, pl.elements[i].a));
+      }
     }
     if (const toml::table* o = r.opt_table(t, "offtake", w)) {
       pl.has_offtake = true;

@@ -49,6 +49,10 @@ struct DesignSettings {
   // (1, 1: plain ITSE).
   double pi_robust_gain_scale = 1.0;
   double pi_robust_delay_scale = 1.0;
+  // false: each pool's PI is tuned on its own loop (decentralised, the paper's baseline); true:
+  // sequential loop closing, pool p's PI tuned and checked on the whole canal with the PIs of pools
+  // 1..p-1 closed, so the couplings between the loops are in its ITSE and in its robustness checks.
+  bool pi_sequential = false;
 };
 
 // Ts-rate model z(k+1) = A z + B u, y = C z; z = [pole-group states, per-gate u(k-1..k-L_g)].
@@ -84,19 +88,31 @@ struct PiResult {
   int evaluations = 0;
   bool converged = false;
 };
+// PI loops already closed when another pool's PI is tuned (sequential loop closing).
+struct PiLoops {
+  int n = 0;
+  std::array<int, kMaxPools> pool{}, gate{};
+  std::array<double, kMaxPools> kp{}, ti_s{};
+};
 // ITSE of pool p under PI on gate g for a setpoint step, with the gate's rate and travel limits,
-// over a horizon doubled until the integral converges (relative change < 1e-4).
+// over a horizon doubled until the integral converges (relative change < 1e-4). closed = nullptr or
+// empty: on the pool's own loop (its elements from gate g); else on every element of the canal with
+// the closed loops holding their levels (converged: every loop settled).
 double pi_itse(const PlantModel& m, int pool, int gate, double kp, double ti_s, double step_m, double ts_s,
-               double sim_step_s, double* horizon_used_s = nullptr, bool* converged = nullptr);
-// Spectral radius of the small-signal PI loop (limits inactive) of pool p on gate g at Ts.
-double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, double ti_s, double ts_s);
+               double sim_step_s, double* horizon_used_s = nullptr, bool* converged = nullptr,
+               const PiLoops* closed = nullptr);
+// Spectral radius of the small-signal PI loop (limits inactive) of pool p on gate g at Ts, with the
+// closed loops (as pi_itse) closed too.
+double pi_linear_radius(const PlantModel& m, int pool, int gate, double kp, double ti_s, double ts_s,
+                        const PiLoops* closed = nullptr);
 // Whether a PI qualifies under the robust ITSE tuning on the mismatched plant `worst`: it settles
 // there (large signal, with the limits) and its small-signal loop, with the gate motor's ramp as
 // Ts/2 of extra dead time, has all poles within |z| <= 0.99.
 bool pi_admissible(const PlantModel& worst, int pool, int gate, double kp, double ti_s, double step_m,
-                   double ts_s, double sim_step_s, double nominal_itse);
+                   double ts_s, double sim_step_s, double nominal_itse, const PiLoops* closed = nullptr);
 PiResult tune_pi_itse(const PlantModel& m, int pool, int gate, double step_m, double ts_s, double sim_step_s,
-                      double robust_gain_scale = 1.0, double robust_delay_scale = 1.0);
+                      double robust_gain_scale = 1.0, double robust_delay_scale = 1.0,
+                      const PiLoops* closed = nullptr);
 
 // Observer: discrete disturbance model and current-estimator gain for poles mapped z = e^{s h}.
 void design_observer(double residual_pole, const std::array<double, 3>& poles_rad_s, double h,

@@ -71,7 +71,9 @@ struct IdentifyOptions {
   // from the window's first sample).
   double window_t0_s = -std::numeric_limits<double>::infinity();
   double window_t1_s = std::numeric_limits<double>::infinity();
-  // 0-based gates acting on each pool; empty: the site's elements' gates.
+  // 0-based gates acting on each pool; empty: the site's elements' gates. A gate listed twice gets a
+  // second element (first order, no b0), fitted after the first pass with all the others: a second
+  // time scale of the pool's answer; refused unless it is clearly better (min_rms_gain, min_bic_gain).
   std::vector<std::vector<int>> pool_gates;
   StructureChoice structure = StructureChoice::kAuto;
   InputHold input_hold = InputHold::kIntervalMean;

@@ -19,6 +19,8 @@ struct Element {
 
 struct Pool {
   std::string name;
+  // A level's answer to its gates: the sum of the elements. A gate may appear twice with two poles
+  // (two time scales of one answer); the site loader refuses more, or one pole twice.
   std::array<Element, kMaxElementsPerPool> elements{};
   int n_elements = 0;
   bool has_offtake = false;

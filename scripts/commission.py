@@ -292,7 +292,7 @@ def cmd_timing():
     r, fit_s = identify(os.path.join(d, "trace.csv"), os.path.join(d, "model.toml"))
     m = re.search(r"fit time ([0-9.]+) s", r.stdout)
     print(f"step test (14700 s of canal, Saint-Venant plant, through the loop): {sim_s:.2f} s wall")
-    print(f"acequia-identify (9 elements, 14701 samples): {fit_s:.2f} s wall, fit {m.group(1) if m else '?'} s")
+    print(f"acequia-identify (10 elements, 14701 samples): {fit_s:.2f} s wall, fit {m.group(1) if m else '?'} s")
     return r.returncode
 
 

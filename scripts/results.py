@@ -381,10 +381,11 @@ ID_INTRO = """The commissioning path of issue 9 on the hydraulic plant (`python3
 1. **Step test** (`deploy/sites/pac-upc/scenarios/id_steps_hydraulic.toml`): open loop at the nominal flow,
    every gate in MANUAL, each stepped in turn +2 cm, back, −2 cm, back, held 1200 s; 1 mm sensor noise;
    4 h 5 min of canal.
-2. **Identify** (`acequia-identify --gates 1:1,2,3 --gates 2:1,2,3 --gates 3:1,2,3 --min-snr 3`): every gate
-   on every pool (nine elements; the schema allows up to four per pool, one per gate), structure chosen per
-   element by fit quality, written as `deploy/sites/pac-upc/identified/site.toml` (the site schema;
-   gates, levels and offtakes are the site's) with the report `identified/identification-report.txt`.
+2. **Identify** (`acequia-identify --gates 1:1,2,2,3 --gates 2:1,2,3 --gates 3:1,2,3 --min-snr 3`): every
+   gate on every pool, and gate 2 twice on pool 1 (a second time scale, G12', below): ten elements (the
+   schema allows up to four per pool, a gate at most twice with two poles), structure chosen per element
+   by fit quality, written as `deploy/sites/pac-upc/identified/site.toml` (the site schema; gates, levels
+   and offtakes are the site's) with the report `identified/identification-report.txt`.
 3. **Small-signal test** (`--check` on `id_check_hydraulic.toml`: ±1 cm steps in another order and with
    other holds, noise-free): every pool R² ≥ 0.99 (`--min-r2 0.99`, ctest `identify_sv_small_signal`).
 4. **Design** from the identified site with `identified/controller.toml` → `identified/gains.toml` (ctest
@@ -421,57 +422,78 @@ ID_READING = """**What the table says.**
   (unstable). `acequia-identify` now refits such an integrator as first order with its zero in the left
   half plane (grid starts with a right-half-plane zero excluded): −0.21 (s + 0.137)/(s + 0.048), the fast
   answer the controller needs; its fit is 0.2 % worse on the record (1.305 against 1.302 mm) and better
-  on the small-signal test (pool 1 R² 0.9964 against 0.9949, max residual 1.3 against 3.6 mm).
-- *What limits the fit*: one pole per element. The plant's responses have two time scales where a pool
-  answers through another (G12's recovery above, G13 and G31 through two pools in series, the S-shaped
-  front of G21/G31), and a sharp-fronted wave the exact ZOH element smooths; the largest residuals sit in
-  the first minute after a gate move. The model is the tangent at one flow: at 70 % and 130 % the
-  plant's gains are about 1.5× and 0.7× (the open-loop table above).
+  on the small-signal test (pool 1 R² 0.9964 against 0.9949, max residual 1.3 against 3.6 mm). With the
+  second time scale G12' (next) taking the slow recovery, the joint fit moves G12 to the table's
+  −0.26 (s + 0.040)/(s + 0.011).
+- *G12', pool 1's second time scale*: with gate 2 listed twice for pool 1, `acequia-identify` fits a
+  second element for it after the first pass, first order without b0: +0.41/(136 s + 1) e^−87s, the
+  recovery of pool 1 as pool 2 refills behind gate 2. It lowers pool 1's residual RMS from 1.305 to
+  1.212 mm (−7 %, BIC −2144) and on the small-signal record the fit did not see R² 0.9964 → 0.9987, the
+  largest residual 1.27 → 0.88 mm. Second elements were tried for every gate on every pool (one at a time,
+  the schema holds four elements per pool): only G12' stands out; the others lowered their pool's
+  residual by under 1 % or peaked under 3× the residual RMS, and the identifier refuses them (the
+  message names which and why).
+- *What limits the fit now*: the sharp-fronted wave the exact ZOH element smooths (the largest
+  residuals sit in the first minute after a gate move) and the canal's nonlinearity (the ±2 cm steps
+  are fitted by one tangent; pool 1's rest of 0.8 mm RMS above the 1 mm noise is of that size). The model
+  is the tangent at one flow: at 70 % and 130 % the plant's gains are about 1.5× and 0.7× (the open-loop
+  table above).
 """
 
 ID_DESIGN = """### The design
 
 `identified/controller.toml` is the shipped tuned settings (`controller.toml`: Ts 10 s, N = 15/15/40,
-δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with three changes for this model:
+δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with four changes for this model:
 
 - **PI tuning step on pool 3 2 cm instead of 5 cm**: gate 3 alone moves pool 3 by only 0.17 per metre in
   steady state, so 5 cm needs 29 cm of gate 3 — beyond its ±25 cm — and the ITSE optimum degenerates
   (Kp 0.05, Ti 1 s, ITSE 1.5·10⁶).
 - **PI robust to +60 % gain** (`robust_gain_scale` 1.6, was 1.3): at 70 % flow the canal's gains are
   about 1.5× the nominal ones.
-- **Estimate low-pass 20 s instead of 60 s**: the model's errors are slow (the second time scales above),
-  and a faster estimate removes them sooner: S1 on the plant settles in 270 s against 317 s with 60 s,
-  S3 in 172 s against 353 s; 10 s makes GPC+GPI oscillate at every flow.
+- **PI tuned sequentially** (`[pi] tuning = "sequential"`): pool 1's PI on its own loop, pool 2's on the
+  whole canal with pool 1's PI closed, pool 3's with both — the ITSE, the robust settling and the
+  small-signal radius are those of all the loops closed so far. Every gate acts on every pool here;
+  tuned each on its own loop (the paper's decentralised baseline) the three PIs are stable one by one
+  and unstable together: on the robustness plant (gains +60 %, delays +20 %, the gate ramp as Ts/2 of
+  dead time) their joint small-signal radius is 1.038, and on the hydraulic plant at 70 % flow they
+  limit-cycled (gates travelling 0.2–0.9 m in 30 min); sequentially 0.981 (test
+  `Pi.SequentialTuningHoldsTheCoupledCanal`). Raising the robustness instead did not do it: 1.8 kept the
+  limit cycle (15 mm of gate 2 travel in 30 min); 2.0 and 2.2 removed it but left slow oscillations of
+  5–17 mm of gate travel in 30 min in S2 and S3.
+- **Estimate low-pass 20 s instead of 60 s**: the model's errors are slow, and a faster estimate
+  removes them sooner: S1 on the plant settles in 270 s against 317 s with 60 s, S3 in 172 s against
+  353 s (figures of the nine-element model); 10 s makes GPC+GPI oscillate at every flow.
 
-Nominal closed-loop spectral radius 0.964; PI Kp/Ti 0.80/15 s, 1.38/29 s, 0.48/5.5 s. Heavier move
-weights (λ 10⁴, 3·10⁴) slowed the plant as much as the linear model and did not bring the ratio below 2.
+Nominal closed-loop spectral radius 0.964; PI Kp/Ti 0.80/15 s, 0.99/47 s, 0.58/7.0 s. The design takes
+about a minute, most of it the sequential PI search on the whole canal. Heavier move weights (λ 10⁴,
+3·10⁴) slowed the plant as much as the linear model and did not bring the ratio below 2.
 """
 
 ID_RESULTS = """**Targets, met and missed.**
 
-- **No instability, no limit cycle: met by GPC+GPI and plain GPC in every case** (S1–S4 × 70/100/130 %):
-  after 30 min the levels are still to 0.01 mm and the gates do not move. Against the shipped Eq. 10 gains
-  (above: GPC+GPI limit-cycles at every flow with the gates swinging 55–94 mm) this is what identifying
-  the canal buys.
-- **PI: missed at 70 % flow in S1** (gates travelling 0.2–0.9 m in the last 30 min, levels ±2.6–4.9 mm rms)
-  and at the limit in S3 at the nominal flow (5.4 mm of gate travel in 30 min against 5 mm allowed, level
-  0.11 mm rms). A decentralised PI per pool sees the other gates' couplings as disturbances; with the
-  canal's gains 1.5× the model's it is too aggressive even tuned robust to +60 %.
+- **No instability, no limit cycle: met by every law in every case** (S1–S4 × 70/100/130 %, GPC+GPI,
+  GPC and PI): after 30 min the levels are still to 0.01 mm and no gate travels more than 4 mm in 30 min
+  (GPC+GPI in S1 at 70 % flow, the most: 1.8/3.9/1.7 mm). Against the shipped Eq. 10 gains (above:
+  GPC+GPI limit-cycles at every flow with the gates swinging 55–94 mm) this is what identifying the canal
+  buys. PI meets it since its tuning is sequential (the design, above); decentralised, it limit-cycled in
+  S1 at 70 % flow and was at the limit in S3 at the nominal flow.
 - **Zero steady offset under the offtake (S4): met by every law at every flow** (|offset| < 0.01 mm).
   Plain GPC too: on a self-regulating model the offtake's effect settles to a constant, which the
   constant-disturbance model of plain GPC removes (on Eq. 10's integrators it is a ramp, hence the 8 mm
   offset on the linear plant above).
 - **Gate limits: met in every case** (no 1 s sample faster than 1.5 mm/s or outside [0.05, 0.55] m).
-- **Settling within 1.2× of the identified linear model: missed in most cases** — met by GPC+GPI only
-  in S3 at the nominal flow (0.93), by GPC in S2 at the nominal flow (1.10), by PI in five cases (S1 at
-  100 and 130 %, S2 at 70 and 130 %, S3 at 70 %); otherwise GPC+GPI 1.49–3.62×, GPC 1.25–4.35×, PI
-  1.24–1.68× where it settles. Why: the 2 % band of a 10 cm step is 2 mm and the model's error is of that size: on the ±1 cm
-  small-signal record pool 1's residual reaches 1.3 mm for a 1 cm move, so for 7 cm of gate the slow
-  part of the canal the model lacks (above) shows as a 2–8 mm tail that the disturbance estimate removes
-  over minutes. It is not the steps' size: S1 with a 1 cm step settles in 227 s against 91 s on the
-  linear model (GPC), the same ratio. Meeting 1.2× needs a model with a second time scale per element
-  (more than one pole group, not in the site schema) or settings tuned for the tail at the cost of speed
-  on the model.
+- **Settling within 1.2× of the identified linear model: met by PI in every case the canal can reach
+  (0.65–1.15×); missed by GPC+GPI and GPC in most** — GPC+GPI meets it in S3 at the nominal flow (0.89),
+  GPC in S2 at the nominal flow (1.02); otherwise GPC+GPI 1.49–3.67×, GPC 1.22–4.50×. With G12' in the
+  model GPC+GPI's S1 at the nominal flow went from 2.56× to 1.64× (287 → 169 s), at 70 % from 2.60× to
+  2.15×; the other cases' settling times moved by 15 % or less. Why the GPC laws miss it: they settle on the model in
+  100–210 s, fast enough that the model's error shows: the 2 % band of a 10 cm step is 2 mm, and on the
+  ±1 cm small-signal record pool 1's residual still reaches 0.9 mm for a 1 cm move, so for 7 cm of gate
+  the part of the canal the model lacks (the wave's front, the nonlinearity) shows as a 2–5 mm tail that
+  the disturbance estimate removes over minutes. PI settles on the model in 460–810 s, slowly enough
+  that the same error is gone within its own transient. At 70 % and 130 % flow the canal's gains are
+  1.5× and 0.7× the model's, which no single linear model follows; meeting 1.2× there needs a model per
+  operating flow (gain scheduling), not built.
 - **S3 at 130 % flow: the +5 cm is not reachable** — the gates end on their travel limits (gates 2 and 3
   at 0.55 m) with pool 2 3 mm above and pool 3 2–3 mm below their setpoints: at that flow the spill needed
   for 0.85 m on pool 3 needs more than gate 3 can pass with pool 2 held at 0.80 m from a reservoir at a
@@ -514,11 +536,12 @@ def parse_report(text):
         if m:
             check[int(m.group(1))] = (float(m.group(2)), float(m.group(3)), float(m.group(4)))
             continue
-        m = re.match(r"\s+G(\d)(\d)\s+(\d)\s+(.*)$", line)
+        m = re.match(r"\s+G(\d)(\d)('?)\s+(\d)\s+(.*)$", line)
         if m and pool is not None:
-            cells = re.findall(num + r" (?:\+- " + num + r"|\((fixed|cell)\))", m.group(4))
+            cells = re.findall(num + r" (?:\+- " + num + r"|\((fixed|cell)\))", m.group(5))
             vals = [(float(v), (float(se) if se else (0.0 if tag == "fixed" else None))) for v, se, tag in cells]
-            el[(int(m.group(1)), int(m.group(3)))] = vals
+            # (pool, gate) for a gate's element, (pool, gate, "'") for its second time scale
+            el[(int(m.group(1)), int(m.group(4))) + ((m.group(3),) if m.group(3) else ())] = vals
     return el, pools, check
 
 
@@ -572,17 +595,22 @@ def identified_section():
     import importlib  # noqa: F401
     tf = {}
     for line in rep.splitlines():
-        m = re.match(r"\s+G(\d)(\d) = (.*)$", line)
+        m = re.match(r"\s+G(\d)(\d)('?) = (.*)$", line)
         if m:
-            tf[(int(m.group(1)), int(m.group(2)))] = m.group(3).split("  [")[0]
+            tf[(int(m.group(1)), int(m.group(2))) + ((m.group(3),) if m.group(3) else ())] = m.group(4).split("  [")[0]
     for p in (1, 2, 3):
         for g in (1, 2, 3):
-            v = el[(p, g)]
-            (b0, sb0), (b1, sb1), (a, sa), (tau, st) = v
-            K = b1 / a if a > 0 else float("inf")
-            L.append(f"| G{p}{g} | {EQ10.get((p, g), 'none')} | {tf[(p, g)].replace('e^-', 'e^−')} | {pm(b0, sb0)} | "
-                     f"{pm(b1, sb1)} | {pm(a, sa)} | {pm(tau, st)} | {K:+.3f} / {EQ10_K.get((p, g), '0')} | "
-                     f"{1 / a:.0f} / {EQ10_T.get((p, g), '—' if (p, g) not in EQ10 else 'integrator')} |")
+            for key in ((p, g), (p, g, "'")):
+                if key not in el:
+                    continue
+                (b0, sb0), (b1, sb1), (a, sa), (tau, st) = el[key]
+                K = b1 / a if a > 0 else float("inf")
+                eq = EQ10.get((p, g), "none") if len(key) == 2 else "(its second time scale)"
+                eqk = EQ10_K.get((p, g), "0") if len(key) == 2 else "—"
+                eqt = EQ10_T.get((p, g), "—" if (p, g) not in EQ10 else "integrator") if len(key) == 2 else "—"
+                name = f"G{p}{g}" + ("'" if len(key) == 3 else "")
+                L.append(f"| {name} | {eq} | {tf[key].replace('e^-', 'e^−')} | {pm(b0, sb0)} | "
+                         f"{pm(b1, sb1)} | {pm(a, sa)} | {pm(tau, st)} | {K:+.3f} / {eqk} | {1 / a:.0f} / {eqt} |")
     L.append("")
     L.append(ID_READING)
     L.append("**Drift with the record length** (HYDRAULICS-NOTES: the integrator fits of an earlier model moved "
@@ -590,12 +618,12 @@ def identified_section():
              "every hold 600, 1200 and 2400 s, each identified the same way; b0 and K = b1/a:\n")
     L.append("| element | b0: 600 / 1200 / 2400 s | K: 600 / 1200 / 2400 s | T [s]: 600 / 1200 / 2400 s |")
     L.append("|---|---|---|---|")
-    for p in (1, 2, 3):
-        for g in (1, 2, 3):
-            vs = [drift[h][0][(p, g)] for h in (600, 1200, 2400)]
-            L.append(f"| G{p}{g} | " + " / ".join(f"{v[0][0]:.3f}" for v in vs) + " | " +
-                     " / ".join(f"{v[1][0] / v[2][0]:+.3f}" for v in vs) + " | " +
-                     " / ".join(f"{1 / v[2][0]:.0f}" for v in vs) + " |")
+    keys = [k for p in (1, 2, 3) for g in (1, 2, 3) for k in ((p, g), (p, g, "'")) if k in el]
+    for key in keys:
+        vs = [drift[h][0][key] for h in (600, 1200, 2400)]
+        L.append(f"| G{key[0]}{key[1]}{key[2] if len(key) == 3 else ''} | " + " / ".join(f"{v[0][0]:.3f}" for v in vs) +
+                 " | " + " / ".join(f"{v[1][0] / v[2][0]:+.3f}" for v in vs) + " | " +
+                 " / ".join(f"{1 / v[2][0]:.0f}" for v in vs) + " |")
     L.append("\nSmall-signal R² of the three models (pools 1 / 2 / 3): " + "; ".join(
         f"{h} s: " + " / ".join(f"{drift[h][2][p][0]:.4f}" for p in (1, 2, 3)) for h in (600, 1200, 2400)) +
         ". Identification time per record: " + ", ".join(f"{drift[h][3]:.0f} s" for h in (600, 1200, 2400)) + ".\n")

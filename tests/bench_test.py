@@ -40,6 +40,7 @@ CAN_SCALE = float(os.environ.get("BENCH_CAN_SCALE", "10"))
 # stall the simulated canal. BENCH_RIG_RT=0 turns it off (to reproduce a starved rig).
 RIG_RT = ([shutil.which("chrt"), "-f", "10"] if shutil.which("chrt") and os.geteuid() == 0
           and os.environ.get("BENCH_RIG_RT", "1") != "0" else [])
+SETTLE_LEVEL_TOL_M = 0.0005  # settling compared with the band's edge known to 0.5 mm (compare_with_reference)
 DURATION = 600.0  # plant seconds of S1: the step at 60 s, settled (2 %) well before 400 s
 STEP_T, STEP = 60.0, 0.10
 # The firmware applies a schedule entry at the first tick after its time and the controller acts
@@ -216,8 +217,20 @@ def compare_with_reference(ref, tele, label):
     t_ref = settling(ref, "t_s", "h1_m", 0.80 + STEP, STEP_T, band)
     t_bench = settling(tele, "t_s", "h1_m", 0.80 + STEP, STEP_T, band)
     print(f"      {label}: 2 % settling of pool 1: bench {t_bench} s, virtual time {t_ref} s")
-    check(t_ref is not None and t_bench is not None and abs(t_bench - t_ref) <= 0.10 * t_ref,
-          f"{label}: settling time within 10 % of the virtual-time run ({t_bench} vs {t_ref} s)")
+    # A settling time is discontinuous where the level grazes the band's edge: a trajectory that comes
+    # back to 1.9 mm of a 2 mm band settles minutes earlier than one that comes back to 2.1 mm. Within
+    # 10 % of the virtual-time run's, or, where the run grazes the band, between the run's settling
+    # times into the band widened and narrowed by SETTLE_LEVEL_TOL_M (the levels themselves must agree
+    # within 5 mm throughout, below).
+    ok = t_ref is not None and t_bench is not None and abs(t_bench - t_ref) <= 0.10 * t_ref
+    why = ""
+    if not ok and t_ref is not None and t_bench is not None:
+        t_wide = settling(ref, "t_s", "h1_m", 0.80 + STEP, STEP_T, band + SETTLE_LEVEL_TOL_M)
+        t_narrow = settling(ref, "t_s", "h1_m", 0.80 + STEP, STEP_T, band - SETTLE_LEVEL_TOL_M)
+        ok = t_wide is not None and t_narrow is not None and 0.9 * t_wide <= t_bench <= 1.1 * t_narrow
+        why = (f"; the virtual-time run grazes the band: it settles into ±{1000 * (band + SETTLE_LEVEL_TOL_M):.1f} mm "
+               f"at {t_wide} s and ±{1000 * (band - SETTLE_LEVEL_TOL_M):.1f} mm at {t_narrow} s")
+    check(ok, f"{label}: settling time within 10 % of the virtual-time run ({t_bench} vs {t_ref} s{why})")
     ts = [float(r["t_s"]) for r in ref]
     hs = [[float(r[f"h{p + 1}_m"]) for r in ref] for p in range(3)]
     worst = [0.0, 0.0, 0.0]

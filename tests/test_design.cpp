@@ -227,13 +227,15 @@ TEST(Pi, PlainItseOptimumIsALocalMinimum) {
 // at 70 % flow they limit-cycle, docs/RESULTS.md). 1 s simulation step here for speed (0.1 s shipped).
 TEST(Pi, SequentialTuningHoldsTheCoupledCanal) {
   const control::PlantModel site = config::load_site(test::site_file("identified/site.toml"));
-  control::DesignSettings s = config::load_design_settings(test::site_file("identified/controller.toml"), site);
+  control::DesignSettings s =
+      config::load_design_settings(test::site_file("identified/controller.toml"), site);
   ASSERT_TRUE(s.pi_sequential) << "the identified design is shipped with sequential PI tuning";
   s.pi_sim_step_s = 1.0;
   const control::PlantModel worst = control::perturbed(site, s.pi_robust_gain_scale, s.pi_robust_delay_scale);
   control::PlantModel lag = worst;
   for (int p = 0; p < lag.n_pools; ++p)
-    for (int i = 0; i < lag.pools[us(p)].n_elements; ++i) lag.pools[us(p)].elements[us(i)].tau_s += 0.5 * s.ts_s;
+    for (int i = 0; i < lag.pools[us(p)].n_elements; ++i)
+      lag.pools[us(p)].elements[us(i)].tau_s += 0.5 * s.ts_s;
   auto tune = [&](bool sequential) {
     control::PiLoops loops;
     for (int p = 0; p < site.n_pools; ++p) {
@@ -258,16 +260,18 @@ TEST(Pi, SequentialTuningHoldsTheCoupledCanal) {
       others.ti_s[us(others.n++)] = all.ti_s[us(i)];
     }
     double h = 0.0;
-    control::pi_itse(worst, 0, 0, all.kp[0], all.ti_s[0], 0.10, s.ts_s, s.pi_sim_step_s, &h, settles, &others);
+    control::pi_itse(worst, 0, 0, all.kp[0], all.ti_s[0], 0.10, s.ts_s, s.pi_sim_step_s, &h, settles,
+                     &others);
     *settles = *settles && h <= 4.0 * 3600.0;
     return control::pi_linear_radius(lag, 0, 0, all.kp[0], all.ti_s[0], s.ts_s, &others);
   };
   bool seq_settles = false, dec_settles = true;
   const double r_seq = judge(tune(true), &seq_settles);
   const double r_dec = judge(tune(false), &dec_settles);
-  std::printf("three loops on the robustness plant: sequential radius %.4f (settles: %d), decentralised %.4f "
-              "(settles: %d)\n",
-              r_seq, seq_settles, r_dec, dec_settles);
+  std::printf(
+      "three loops on the robustness plant: sequential radius %.4f (settles: %d), decentralised %.4f "
+      "(settles: %d)\n",
+      r_seq, seq_settles, r_dec, dec_settles);
   EXPECT_TRUE(seq_settles);
   EXPECT_LE(r_seq, 0.99);
   EXPECT_TRUE(!dec_settles || r_dec > 0.99) << "the decentralised PIs hold the coupled canal too: the test "

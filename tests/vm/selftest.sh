@@ -13,7 +13,10 @@ passed=0 failed=0
 ok() { echo "PASS $*"; passed=$((passed + 1)); }
 ko() { echo "FAIL $*"; failed=$((failed + 1)); }
 result() { if [ $? = 0 ]; then ok "$1"; else ko "$1"; show; fi; }  # after a test: its verdict
-vm() { "$VM" "$@" > "$T/out" 2> "$T/err"; rc=$?; }
+# Every run with a timeout well inside ctest's 300 s for the whole script (a later --timeout wins): a VM
+# that does not come back is then reported with its exit 124 and console tail, not killed by ctest
+# silently (load attempt 7: one run hung after the guest had powered down, docs/SAFETY.md).
+vm() { "$VM" --timeout "${VM_RUN_TIMEOUT_S:-90}" "$@" > "$T/out" 2> "$T/err"; rc=$?; }
 show() { echo "  exit $rc; stdout: $(head -c 300 "$T/out" | tr -d '\000' | tr '\n' '|')"; echo "  stderr: $(tail -c 600 "$T/err" | tr '\n' '|')"; }
 
 "$VM" --build-only || { echo "FAIL: building the VM image"; exit 1; }

@@ -919,6 +919,10 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
 
   // Pole range: from a time constant of 20 windows (indistinguishable from an integrator) to 2 samples.
   const double a_lo = 0.05 / dur, a_hi = 0.5 / T;
+  // A delay must leave at least half of what follows its gate's first move to show the response.
+  const auto delay_bound = [&](int g) {
+    return std::max(2.0 * T, std::min(opt.max_delay_s, 0.5 * (t1 - first_move[us(g)])));
+  };
   for (int p = 0; p < np; ++p) {
     // A gate listed twice for the pool: its second element is fitted after the others (below).
     std::vector<int> gates, second;
@@ -932,8 +936,7 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
     std::vector<double> tau_hi;
     for (int g : gates) {
       dup.push_back(du[us(g)]);
-      // A delay must leave at least half of what follows its gate's first move to show the response.
-      tau_hi.push_back(std::max(2.0 * T, std::min(opt.max_delay_s, 0.5 * (t1 - first_move[us(g)]))));
+      tau_hi.push_back(delay_bound(g));
     }
     PoolFitter fitter(y, dup, T, a_lo, a_hi, tau_hi, opt.feedthrough_delay_fraction);
     std::vector<Spec> specs(us(m));
@@ -1068,7 +1071,7 @@ Identification identify(const PlantModel& site, const StepRecord& rec, const Ide
       std::vector<double> tau_hi2 = tau_hi;
       for (int g : second) {
         dup2.push_back(du[us(g)]);
-        tau_hi2.push_back(std::max(2.0 * T, std::min(opt.max_delay_s, 0.5 * (t1 - first_move[us(g)]))));
+        tau_hi2.push_back(delay_bound(g));
       }
       PoolFitter f2(y, dup2, T, a_lo, a_hi, tau_hi2, opt.feedthrough_delay_fraction);
       std::vector<Spec> s2 = cur.specs;

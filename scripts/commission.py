@@ -46,6 +46,9 @@ MAX_LEVEL_STD_M = 0.0005  # a level still moving by more than 0.5 mm rms is osci
 MAX_GATE_TRAVEL_M = 0.005  # a gate travelling more than 5 mm in 30 min (10 mm/h) is hunting
 MAX_SETTLE_RATIO = 1.2   # 2 % settling on the plant / on the identified linear model, same design
 MAX_OFFSET_M = 0.001     # S4: mean |level - setpoint| over the last 10 min, every pool
+# Where `check` asserts the settling target (the rest is printed): GPC+GPI in S1 at every flow and in
+# S1-S3 at the nominal flow, met since the identified design's reference trajectory (60 s).
+SETTLING_ASSERTED = {("S1", f, "gpc-gpi") for f in FLOWS} | {(n, "1.0", "gpc-gpi") for n in ("S2", "S3")}
 
 
 def run(cmd, **kw):
@@ -231,8 +234,9 @@ def cmd_cases(gains=None, site=None, tag="identified", json_out=None):
 def cmd_check():
     """What the ctest commission_targets asserts with the shipped identified gains: no law oscillates
     (GPC+GPI, GPC and PI), every law holds the gate limits and S4 leaves no offset, in every case. The
-    settling target (1.2x the identified linear model) is missed by GPC+GPI and GPC in most cases today
-    (docs/RESULTS.md says by how much and why): it is printed, not asserted."""
+    settling target (1.2x the identified linear model) is asserted where GPC+GPI meets it since the
+    reference trajectory (SETTLING_ASSERTED); elsewhere it is missed by GPC+GPI and GPC today
+    (docs/RESULTS.md says by how much and why) and is printed, not asserted."""
     res = cmd_cases()
     failed, noted = [], []
     for k, d in res.items():
@@ -247,6 +251,9 @@ def cmd_check():
         if name == "S4" and max(abs(x) for x in d["offset_m"]) > MAX_OFFSET_M:
             hard.append("S4 offset")
         soft = [m for m in targets(d, name) if m not in ("sustained oscillation", "gate limits", "offset")]
+        if (name, fs, law) in SETTLING_ASSERTED and soft:
+            hard += soft
+            soft = []
         if hard:
             failed.append((k, hard))
         if soft:

@@ -443,8 +443,21 @@ ID_READING = """**What the table says.**
 ID_DESIGN = """### The design
 
 `identified/controller.toml` is the shipped tuned settings (`controller.toml`: Ts 10 s, N = 15/15/40,
-δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with four changes for this model:
+δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with five changes for this model:
 
+- **A reference trajectory of 60 s on every pool** (`[gpc] reference_tau_s`): the GPC approaches a new
+  setpoint along w_f(k+1) = a w_f(k) + (1 − a) w, a = e^(−Ts/τ), and plans for that path (row j's target
+  w − a^j (w − w_f)) instead of for a step. It is a setpoint prefilter — w_f never sees the levels — so
+  the feedback, the closed-loop poles and the designer's checks are unchanged, and with no setpoint
+  change a run is the same to the last bit (test `ClosedLoop.ReferenceTrajectoryShapesTheStepAndNothingElse`).
+  What it buys: the fast approach drove the canal hard where the linear model is wrong (the wave's
+  front; the orifice law over a 10 cm step, for which the plant needs 7.4 cm of gate 1 where the model
+  says 5.3), and the error came back as a 2–5 mm tail. On the model the steps now settle in 215–250 s
+  instead of 100–210 s (still inside the paper's 3/5/7 min for S1/S2/S3 except S1, 3.7 min) and the
+  coupled pools' excursions halve (S1 on Eq. 10: pool 2 8 mm instead of 16). Tried: 30 s (GPC+GPI
+  1.21–2.80× in S1), 45 s (1.17–2.39× in S1), 90 s (S1–S3 at the nominal flow 0.90–0.94×, but GPC+GPI
+  limit-cycles in S2 at 130 % flow with gate 2 on its travel limit), 60/120/90 s per pool (the same
+  limit cycle).
 - **PI tuning step on pool 3 2 cm instead of 5 cm**: gate 3 alone moves pool 3 by only 0.17 per metre in
   steady state, so 5 cm needs 29 cm of gate 3 — beyond its ±25 cm — and the ITSE optimum degenerates
   (Kp 0.05, Ti 1 s, ITSE 1.5·10⁶).
@@ -472,8 +485,8 @@ about a minute, most of it the sequential PI search on the whole canal. Heavier 
 ID_RESULTS = """**Targets, met and missed.**
 
 - **No instability, no limit cycle: met by every law in every case** (S1–S4 × 70/100/130 %, GPC+GPI,
-  GPC and PI): after 30 min the levels are still to 0.01 mm and no gate travels more than 4 mm in 30 min
-  (GPC+GPI in S1 at 70 % flow, the most: 1.8/3.9/1.7 mm). Against the shipped Eq. 10 gains (above:
+  GPC and PI): after 30 min the levels are still to 0.01 mm and no gate travels more than 2 mm in 30 min
+  (GPC+GPI in S1 at 70 % flow, the most: 0.8/1.9/0.8 mm). Against the shipped Eq. 10 gains (above:
   GPC+GPI limit-cycles at every flow with the gates swinging 55–94 mm) this is what identifying the canal
   buys. PI meets it since its tuning is sequential (the design, above); decentralised, it limit-cycled in
   S1 at 70 % flow and was at the limit in S3 at the nominal flow.
@@ -483,17 +496,24 @@ ID_RESULTS = """**Targets, met and missed.**
   offset on the linear plant above).
 - **Gate limits: met in every case** (no 1 s sample faster than 1.5 mm/s or outside [0.05, 0.55] m).
 - **Settling within 1.2× of the identified linear model: met by PI in every case the canal can reach
-  (0.65–1.15×); missed by GPC+GPI and GPC in most** — GPC+GPI meets it in S3 at the nominal flow (0.89),
-  GPC in S2 at the nominal flow (1.02); otherwise GPC+GPI 1.49–3.67×, GPC 1.22–4.50×. With G12' in the
-  model GPC+GPI's S1 at the nominal flow went from 2.56× to 1.64× (287 → 169 s), at 70 % from 2.60× to
-  2.15×; the other cases' settling times moved by 15 % or less. Why the GPC laws miss it: they settle on the model in
-  100–210 s, fast enough that the model's error shows: the 2 % band of a 10 cm step is 2 mm, and on the
-  ±1 cm small-signal record pool 1's residual still reaches 0.9 mm for a 1 cm move, so for 7 cm of gate
-  the part of the canal the model lacks (the wave's front, the nonlinearity) shows as a 2–5 mm tail that
-  the disturbance estimate removes over minutes. PI settles on the model in 460–810 s, slowly enough
-  that the same error is gone within its own transient. At 70 % and 130 % flow the canal's gains are
-  1.5× and 0.7× the model's, which no single linear model follows; meeting 1.2× there needs a model per
-  operating flow (gain scheduling), not built.
+  (0.65–1.15×) and by GPC+GPI in S1 at every flow (1.10/0.98/0.93×) and in S1–S3 at the nominal flow
+  (0.98/0.94/0.99×) — asserted there by `commission_targets`; missed by GPC+GPI in S2 and S3 off the
+  nominal flow (1.33–2.06×) and by plain GPC in most cases (1.29–2.79×; met in S1 and S3 at 70 %, S2 at
+  the nominal flow).** Before the reference trajectory GPC+GPI met it only in S3 at the nominal flow
+  (1.49–3.67× elsewhere). Why the rest misses: (1) *plain GPC* holds the residual constant over the
+  horizon; the model's error after a step is a slowly growing one (the plant needs more gate than the
+  model says), which this disturbance model follows only at the canal's own pace (a time constant of
+  130–180 s), hence its tail of 1–4 mm over minutes; the GPI observer's rate estimate follows it. (2) *Off
+  the nominal flow* the canal's gains are 1.5× (70 %) and 0.7× (130 %) the model's. A model per flow
+  does not fix it: identified at 70 % and 130 % flow and designed each on its own (the same settings,
+  before the reference trajectory), GPC+GPI came to 1.28–3.15× at 70 % (S1 3.15×: that model settles
+  S1 in 96 s), no better than the nominal model there (1.49–2.21×), and 1.40–1.78× at 130 % (S1, S2;
+  against 2.64–3.67×): better, still above 1.2×. (3) What is left at small
+  steps is the wave: at 70 % flow a +2 cm step on pool 1 overshoots by 2 mm on the plant, a resonance
+  the first-order elements do not have. The remedies not built: a discharge (flow) input — the gate
+  opening computed from a commanded flow through the orifice law and the measured heads, the usual
+  structure in canal control — which removes the orifice nonlinearity and most of the flow dependence,
+  and higher-order (resonant) elements in the identifier.
 - **S3 at 130 % flow: the +5 cm is not reachable** — the gates end on their travel limits (gates 2 and 3
   at 0.55 m) with pool 2 3 mm above and pool 3 2–3 mm below their setpoints: at that flow the spill needed
   for 0.85 m on pool 3 needs more than gate 3 can pass with pool 2 held at 0.80 m from a reservoir at a

@@ -112,6 +112,44 @@ TEST(ClosedLoop, OfftakeRejectedByGpiNotByPlainGpc) {
   expect_limits(gpi);
 }
 
+// The reference trajectory ([gpc] reference_tau_s): the GPC approaches a new setpoint along a first-
+// order path of that time constant instead of as fast as the weights allow. A setpoint prefilter only:
+// with no setpoint change (S4, the offtake) the run is the same to the last bit, and after a step the
+// level follows the path (within a few mm) without the overshoot, and settles later.
+TEST(ClosedLoop, ReferenceTrajectoryShapesTheStepAndNothingElse) {
+  control::Gains slow = *fx().tuned;
+  for (int p = 0; p < 3; ++p) slow.reference_tau_s[static_cast<std::size_t>(p)] = 60.0;
+  const auto sc1 = sim::load_scenario(test::site_file("scenarios/s1_pool1_step.toml"));
+  const auto sc4 = sim::load_scenario(test::site_file("scenarios/s4_pool2_offtake.toml"));
+  for (Law law : {Law::kGpcGpi, Law::kGpc}) {
+    const auto step = sim::run_scenario(fx().site, *fx().tuned, sc1, law, false);
+    const auto path = sim::run_scenario(fx().site, slow, sc1, law, true);
+    print(step), print(path);
+    EXPECT_GT(path.metrics[0].settling_2pct_s, step.metrics[0].settling_2pct_s + 30.0);
+    EXPECT_LT(path.metrics[0].settling_2pct_s, 600.0);
+    EXPECT_LE(path.metrics[0].overshoot_pct, 1.0);
+    EXPECT_LT(path.final_abs_dev_m[0], 0.001);
+    // The level follows w_f(t) = 0.1 (1 - exp(-(t - 60) / 60)), some tens of seconds behind it (the
+    // gates' delay and rate), never ahead of it by more than 2 mm.
+    double worst_ahead = -1.0;
+    const double base = path.trace.front().setpoint_m[0];
+    for (const auto& row : path.trace) {
+      if (row.t_s < 60.0) continue;
+      const double wf = 0.1 * -std::expm1(-(row.t_s - 60.0) / 60.0);
+      worst_ahead = std::max(worst_ahead, row.level_m[0] - (base + wf));
+    }
+    EXPECT_LT(worst_ahead, 0.002) << control::law_name(law);
+    expect_limits(path);
+    const auto a = sim::run_scenario(fx().site, *fx().tuned, sc4, law, false);
+    const auto b = sim::run_scenario(fx().site, slow, sc4, law, false);
+    for (int p = 0; p < 3; ++p) {
+      const auto i = static_cast<std::size_t>(p);
+      EXPECT_EQ(a.metrics[i].max_abs_dev_m, b.metrics[i].max_abs_dev_m) << control::law_name(law) << p;
+      EXPECT_EQ(a.final_abs_dev_m[i], b.final_abs_dev_m[i]) << control::law_name(law) << p;
+    }
+  }
+}
+
 // S5: gains +30 %, delays +20 % against the design model: every controller stays stable.
 TEST(ClosedLoop, MismatchedPlantStaysStable) {
   for (const char* file : {"s5_1_pool1_step_mismatch.toml", "s5_2_pool2_step_mismatch.toml",

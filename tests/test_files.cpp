@@ -177,6 +177,12 @@ TEST(Controller, BadSettingsRefused) {
       {"gate = [1, 2, 3]", "gate = [1, 2, 4]", {"pi.gate[2]", "gate number 1..3"}},
       {"[pi]", "[pid]", {"pid", "not a known key"}},
       {"gate = [1, 2, 3]", "gate = [1, 2, 3]\ntuning = \"joint\"", {"pi.tuning", "\"sequential\""}},
+      {"horizon = [15, 15, 40]",
+       "horizon = [15, 15, 40]\nreference_tau_s = [60.0, -1.0, 60.0]",
+       {"gpc.reference_tau_s[1]", "must be >= 0"}},
+      {"horizon = [15, 15, 40]",
+       "horizon = [15, 15, 40]\nreference_tau_s = [60.0]",
+       {"gpc.reference_tau_s", "must have 3 entries"}},
   };
   int i = 0;
   for (const auto& c : cases) {
@@ -287,6 +293,28 @@ TEST_F(GainsFile, WrongSchemaRefused) {
   expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"provenance.schema_version", "is 9"});
 }
 
+// The reference trajectory: absent from a design without one (the shipped file), written and read
+// back exactly when there is one, refused when negative or of the wrong length.
+TEST_F(GainsFile, ReferenceTrajectoryRoundTripsAndIsChecked) {
+  auto g = config::load_gains(path, site, 10.0);
+  EXPECT_EQ(text.find("reference_tau_s"), std::string::npos);
+  for (int p = 0; p < 3; ++p) EXPECT_EQ(g->reference_tau_s[static_cast<std::size_t>(p)], 0.0);
+  const std::string lam = text.substr(text.find("\nlambda = ") + 1);
+  const std::string lam_line = lam.substr(0, lam.find('\n') + 1);
+  const std::string t = reseal(replace_once(text, lam_line, lam_line + "reference_tau_s = [60, 45.5, 0]\n"));
+  auto r = config::parse_gains("ref.toml", t, site);
+  EXPECT_EQ(r->reference_tau_s[0], 60.0);
+  EXPECT_EQ(r->reference_tau_s[1], 45.5);
+  EXPECT_EQ(r->reference_tau_s[2], 0.0);
+  const std::string back = config::gains_to_text(*r);
+  EXPECT_NE(back.find("reference_tau_s = [60, 45.5, 0]"), std::string::npos) << back.substr(0, 2000);
+  EXPECT_EQ(config::parse_gains("back.toml", back, site)->reference_tau_s[1], 45.5);
+  const std::string neg = reseal(replace_once(text, lam_line, lam_line + "reference_tau_s = [60, -1, 0]\n"));
+  expect_refused([&] { config::parse_gains("neg.toml", neg, site); }, {"gpc.reference_tau_s[1]", ">= 0"});
+  const std::string two = reseal(replace_once(text, lam_line, lam_line + "reference_tau_s = [60, 60]\n"));
+  expect_refused([&] { config::parse_gains("two.toml", two, site); }, {"gpc.reference_tau_s", "3 entries"});
+}
+
 TEST_F(GainsFile, UnknownKeyRefused) {
   const std::string t = reseal(replace_once(text, "[pi]\n", "[pi]\nkd = [1, 2, 3]\n"));
   expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"pi.kd", "not a known key"});
@@ -307,6 +335,7 @@ TEST(Controller, PaperValuesAreTheDefaults) {
     EXPECT_EQ(s.delta[k], 1111.0);
     EXPECT_EQ(s.lambda[k], 4444.0);
     EXPECT_EQ(s.obs_poles[k][0], -0.8);
+    EXPECT_EQ(s.reference_tau_s[k], 0.0);  // a step target, as the paper
   }
   EXPECT_EQ(s.estimate_lpf_tau_s, 60.0);
 }

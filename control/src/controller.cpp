@@ -70,6 +70,18 @@ bool Controller::init(const PlantModel& model, const Gains& gains, std::string* 
     }
   }
   lpf_alpha_ = gains.estimate_lpf_tau_s > 0.0 ? std::exp(-gains.ts_s / gains.estimate_lpf_tau_s) : 0.0;
+  for (int p = 0; p < n_pools_; ++p) {
+    const double tau = gains.reference_tau_s[idx(p)];
+    if (!(tau >= 0.0) || !std::isfinite(tau)) {
+      *err = fmt::format("pool {}: reference_tau_s {} must be >= 0", p + 1, tau);
+      return false;
+    }
+    ref_a_[idx(p)] = tau > 0.0 ? std::exp(-gains.ts_s / tau) : 0.0;
+  }
+  for (int r = 0; r < gains.n_rows; ++r) {
+    const int p = gains.row_pool[idx(r)];
+    row_ref_[idx(r)] = ref_a_[idx(p)] > 0.0 ? std::pow(ref_a_[idx(p)], gains.row_j[idx(r)]) : 0.0;
+  }
   started_ = false;
   return true;
 }
@@ -85,6 +97,7 @@ void Controller::reset(const double* y, const double* u_applied) noexcept {
   model_.reset_at_rest(u_applied);
   for (int p = 0; p < n_pools_; ++p) {
     y_last_[idx(p)] = y[p];
+    w_ref_[idx(p)] = std::isfinite(y[p]) ? y[p] : 0.0;
     r_[idx(p)] = y[p] - model_.level(p);
     xo_[idx(p)] = Eigen::Vector3d(r_[idx(p)], 0.0, 0.0);
     psi_acc_[idx(p)] = 0.0;
@@ -184,7 +197,9 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
     const int p = G.row_pool[idx(row)];
     double dist = r_[idx(p)];
     if (use_gpi) dist = xo_[idx(p)](0) * G.row_decay[idx(row)] + psi_f_[idx(p)] * G.row_ramp[idx(row)];
-    err[idx(row)] = w[p] - f - dist;
+    double target = w[p];  // the setpoint, or the reference trajectory's point j samples ahead
+    if (row_ref_[idx(row)] != 0.0) target -= row_ref_[idx(row)] * (w[p] - w_ref_[idx(p)]);
+    err[idx(row)] = target - f - dist;
   }
   const int rows = G.n_rows;
   if (limit_mode_ == LimitMode::kClip) {
@@ -305,6 +320,10 @@ void Controller::on_control(const double* w, const GateDirective* dir, double* u
     }
     psi_acc_[i] = 0.0;
     psi_n_[i] = 0;
+    // The reference trajectory's step towards the setpoint (w_f(k) from w_f(k-1)); without one it
+    // is the setpoint. A setpoint that is not a number leaves it where it is.
+    if (std::isfinite(w[p]))
+      w_ref_[i] = ref_a_[i] > 0.0 ? ref_a_[i] * w_ref_[i] + (1.0 - ref_a_[i]) * w[p] : w[p];
   }
   bool want_pi = false;
   std::array<bool, kMaxGates> gpi{}, gpc{}, fixed{};

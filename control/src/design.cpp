@@ -592,6 +592,7 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
     rep->obs_rates[i] = observer_rates(G.obs_phi[i], G.obs_l[i], s.sensor_period_s);
   }
   G.estimate_lpf_tau_s = s.estimate_lpf_tau_s;
+  G.reference_tau_s = s.reference_tau_s;
   // Constraint patterns: one law per set of held gates (docs/ARCHITECTURE.md, "Limits").
   G.n_patterns = 1 << m.n_gates;
   PatternGains pg = pattern_gains(pr, m.n_gates);

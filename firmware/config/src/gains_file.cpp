@@ -76,6 +76,10 @@ std::string gains_to_text(const control::Gains& g) {
   t += fmt::format("n1 = {}\nhorizon = {}\ncontrol_horizon = {}\n", arr(g.n1, g.n_pools),
                    arr(g.horizon, g.n_pools), arr(g.control_horizon, g.n_gates));
   t += fmt::format("delta = {}\nlambda = {}\n", arrd(g.delta, g.n_pools), arrd(g.lambda, g.n_gates));
+  // Written only when a pool has one, so a design without it keeps its bytes (and its checksum).
+  bool has_ref = false;
+  for (int p = 0; p < g.n_pools; ++p) has_ref = has_ref || g.reference_tau_s[us(p)] != 0.0;
+  if (has_ref) t += fmt::format("reference_tau_s = {}\n", arrd(g.reference_tau_s, g.n_pools));
   t += fmt::format("row_pool = {}\nrow_j = {}\n", arr(g.row_pool, g.n_rows), arr(g.row_j, g.n_rows));
   t +=
       fmt::format("row_decay = {}\nrow_ramp = {}\n", arrd(g.row_decay, g.n_rows), arrd(g.row_ramp, g.n_rows));
@@ -269,8 +273,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
 
   const toml::table& gp = r.table(root, "gpc", "");
   r.allowed(gp,
-            {"n1", "horizon", "control_horizon", "delta", "lambda", "row_pool", "row_j", "row_decay",
-             "row_ramp", "k0", "phi"},
+            {"n1", "horizon", "control_horizon", "delta", "lambda", "reference_tau_s", "row_pool", "row_j",
+             "row_decay", "row_ramp", "k0", "phi"},
             "gpc");
   auto ints = [&](const toml::table& t, const char* key, const std::string& w, int n) {
     auto v = r.integers(t, key, w);
@@ -317,6 +321,15 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   for (int gi = 0; gi < g->n_gates; ++gi) {
     g->control_horizon[us(gi)] = static_cast<int>(chz[us(gi)]);
     g->lambda[us(gi)] = lambda[us(gi)];
+  }
+  if (gp.contains("reference_tau_s")) {  // absent: no reference trajectory
+    auto rt = nums(gp, "reference_tau_s", "gpc", g->n_pools);
+    for (int p = 0; p < g->n_pools; ++p) {
+      if (!(rt[us(p)] >= 0.0))
+        bad(fmt::format("gpc.reference_tau_s[{}]", p),
+            fmt::format("must be >= 0 (0: none), got {}", rt[us(p)]));
+      g->reference_tau_s[us(p)] = rt[us(p)];
+    }
   }
   auto rp = ints(gp, "row_pool", "gpc", g->n_rows);
   auto rj = ints(gp, "row_j", "gpc", g->n_rows);

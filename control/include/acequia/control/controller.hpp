@@ -86,7 +86,8 @@ class Controller {
   bool init(const PlantModel& model, const Gains& gains, std::string* err);
 
   // RT-safe. Bumpless (re)initialisation from measured levels and gate openings: the internal model
-  // is put at rest at the measured openings and the residual starts at the measured offset.
+  // is put at rest at the measured openings and the residual starts at the measured offset; a
+  // reference trajectory starts from the measured level.
   void reset(const double* y, const double* u_applied) noexcept;
 
   // RT-safe. Restart one pool's residual and observer from a measurement (a re-armed sensor).
@@ -135,6 +136,8 @@ class Controller {
   [[nodiscard]] double disturbance_rate(int p) const noexcept { return psi_f_[idx(p)]; }
   [[nodiscard]] double model_level(int p) const noexcept { return model_.level(p); }
   [[nodiscard]] double applied(int g) const noexcept { return u_applied_[idx(g)]; }
+  // Where pool p's reference trajectory is now (the setpoint itself without one).
+  [[nodiscard]] double reference(int p) const noexcept { return w_ref_[idx(p)]; }
   [[nodiscard]] const GateLimitsDev& limits(int g) const noexcept { return lim_[idx(g)]; }
   [[nodiscard]] int sensor_ticks_per_control() const noexcept { return m_; }
 
@@ -165,6 +168,11 @@ class Controller {
   std::array<int, kMaxPools> psi_n_{};
   std::array<double, kMaxPools> psi_f_{};  // period-averaged, low-passed rate
   double lpf_alpha_ = 0.0;
+  // Reference trajectory (Gains::reference_tau_s): per pool the filter's pole a and its value w_f, and
+  // per prediction row a^j (0 for a pool without one: its target is the setpoint itself).
+  std::array<double, kMaxPools> ref_a_{};
+  std::array<double, kMaxPools> w_ref_{};
+  std::array<double, kMaxRows> row_ref_{};
   std::array<double, kMaxPools> pi_e_prev_{};
   std::array<bool, kMaxPools> pi_active_{};
   LimitMode limit_mode_ = LimitMode::kPatterns;

@@ -28,6 +28,7 @@ struct DesignSettings {
   std::array<int, kMaxGates> control_horizon{};  // Nu per gate
   std::array<double, kMaxPools> delta{};
   std::array<double, kMaxGates> lambda{};
+  std::array<double, kMaxPools> reference_tau_s{};           // GPC reference trajectory (Gains), 0: none
   std::array<std::array<double, 3>, kMaxPools> obs_poles{};  // continuous, rad/s, negative real
   std::array<double, kMaxPools> residual_pole{};
   // How the observer gain is chosen: kPoles places obs_poles; kNoise designs the steady-state Kalman

@@ -51,6 +51,11 @@ struct Gains {
   MatMax<kMaxRows, kMaxStates> phi;          // free response: f = phi z(k)
   std::array<double, kMaxRows> row_decay{};  // residual r(k) * row_decay[row] ...
   std::array<double, kMaxRows> row_ramp{};   // ... + psi_hat * row_ramp[row]
+  // Reference trajectory per pool [s]: the GPC approaches a new setpoint w along the first-order
+  // path w_f(k+1) = a w_f(k) + (1 - a) w, a = exp(-ts_s / tau), and plans for it: row j's target is
+  // w - a^j (w - w_f(k)). A setpoint prefilter (w_f never sees the levels), so the closed loop and
+  // everything the designer checks about it are unchanged. 0: none (the paper's GPC, a step target).
+  std::array<double, kMaxPools> reference_tau_s{};
 
   // --- GPI observers (per pool, discretised at the sensor period) ---
   std::array<std::array<double, 3>, kMaxPools> obs_poles{};  // continuous poles [rad/s] (provenance)

@@ -323,21 +323,22 @@ def hydraulic_section(hyd, ol, tiny):
 HYD_FINDINGS = """### What happens
 
 - **GPC+GPI, the shipped law, is unstable on the hydraulic plant at every flow.** Every run ends in a
-  limit cycle of about 2 min period: the gates swing 67–94 mm peak to peak at their full 1.5 mm/s (the
-  rate limit is what bounds the cycle), the worst pool 18–36 mm. A 1 mm step grows into the same cycle
+  limit cycle of about 2 min period: the worst gate swings 95–109 mm peak to peak at its full 1.5 mm/s
+  (the rate limit is what bounds the cycle), the worst pool 27–52 mm. A 1 mm step grows into the same cycle
   (second table below), and so does S4's 7 l/s offtake: it is the loop, not the size of the
-  disturbance. The cycle stays centred on the setpoints (mean offsets within 2 mm: the GPI's rate
-  estimate still removes the offset). The one run that stops cycling, S3 at 130 %, does so with gate 3
+  disturbance. The cycle's mean stays within 9 mm of the setpoints at the nominal and the high flow
+  and drifts up to 20 mm at 70 % (pool 3). The one run that stops cycling, S3 at 130 %, does so with gate 3
   on its 0.55 m limit.
-- **Plain GPC is stable and settles, but off its setpoints**: 6–56 mm in the worst pool, the more the
-  larger the steady opening change a step needs (worst at 130 %: 56 mm on pool 2 in S2 and S3).
+- **Plain GPC is stable and settles, but off its setpoints**: 5–52 mm in the worst pool, the more the
+  larger the steady opening change a step needs (worst at 130 %: 50–52 mm on pool 2 in S2 and S3).
 - **PI: pools 1 and 2 stable, pool 3 not.** Pool 3's PI (Kp = 17.5) cycles with a 20 s period, gate 3
   reversing every control period (three 1.5 cm moves, 45 mm peak to peak), and the swing reaches pool 2
   (10–18 mm) and pool 1 (2–4 mm) through gate 3. The cycle's mean leaves pool 3 up to 13 mm off its
   setpoint. S1's pool 1 overshoots 13–24 % (21 % at the nominal flow; 18 % on the linear plant).
-- **Flow.** The lower the flow, the larger the cycles (GPC+GPI gates 82–94 mm at 70 %, 67–71 mm at 130 %).
+- **Flow.** The lower the flow, the larger the level cycles (GPC+GPI: worst pool 36–52 mm at 70 %,
+  29–42 mm at 130 %; the worst gate 103–109 mm and 95–109 mm).
   At 130 % the gates run out of travel: S3 (+5 cm on pool 3) needs more spill than gate 3 at 0.55 m
-  passes from a reservoir at a fixed level, so pool 3 stays 1.4–26 mm short with gate 3 on its limit;
+  passes from a reservoir at a fixed level, so pool 3 stays 3–25 mm short with gate 3 on its limit;
   in S1 and S2 gates 1 and 2 touch 0.55 m on the way.
 - **Gate limits were respected in every case**: no 1 s sample moved faster than 1.5 mm/s or left
   [0.05, 0.55] m. No run was refused by the plant (no pool ran dry, the flow stayed subcritical).
@@ -445,19 +446,23 @@ ID_DESIGN = """### The design
 `identified/controller.toml` is the shipped tuned settings (`controller.toml`: Ts 10 s, N = 15/15/40,
 δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with five changes for this model:
 
-- **A reference trajectory of 60 s on every pool** (`[gpc] reference_tau_s`): the GPC approaches a new
-  setpoint along w_f(k+1) = a w_f(k) + (1 − a) w, a = e^(−Ts/τ), and plans for that path (row j's target
-  w − a^j (w − w_f)) instead of for a step. It is a setpoint prefilter — w_f never sees the levels — so
-  the feedback, the closed-loop poles and the designer's checks are unchanged, and with no setpoint
-  change a run is the same to the last bit (test `ClosedLoop.ReferenceTrajectoryShapesTheStepAndNothingElse`).
-  What it buys: the fast approach drove the canal hard where the linear model is wrong (the wave's
-  front; the orifice law over a 10 cm step, for which the plant needs 7.4 cm of gate 1 where the model
-  says 5.3), and the error came back as a 2–5 mm tail. On the model the steps now settle in 215–250 s
-  instead of 100–210 s (still inside the paper's 3/5/7 min for S1/S2/S3 except S1, 3.7 min) and the
-  coupled pools' excursions halve (S1 on Eq. 10: pool 2 8 mm instead of 16). Tried: 30 s (GPC+GPI
-  1.21–2.80× in S1), 45 s (1.17–2.39× in S1), 90 s (S1–S3 at the nominal flow 0.90–0.94×, but GPC+GPI
-  limit-cycles in S2 at 130 % flow with gate 2 on its travel limit), 60/120/90 s per pool (the same
-  limit cycle).
+- **A reference trajectory of 60/120/90 s on pools 1/2/3** (`[gpc] reference_tau_s`): the GPC approaches
+  a new setpoint along w_f(k+1) = a w_f(k) + (1 − a) w, a = e^(−Ts/τ), and plans for that path (row j's
+  target w − a^j (w − w_f)) instead of for a step. It is a setpoint prefilter — w_f never sees the
+  levels — so the feedback, the closed-loop poles and the designer's checks are unchanged, and with no
+  setpoint change a run is the same to the last bit (test
+  `ClosedLoop.ReferenceTrajectoryShapesTheStepAndNothingElse`). What it buys: the fast approach drove
+  the canal hard where the linear model is wrong (the wave's front; the orifice law over a 10 cm step,
+  for which the plant needs 7.4 cm of gate 1 where the model says 5.3), and the error came back as a
+  2–5 mm tail. What it costs: on the model S1/S2/S3 settle in 220/458/342 s instead of 103/165/208 s
+  (the paper's 3/5/7 min: S1 and S2 slower), on the plant at the nominal flow in 215/452/309 s instead
+  of 169/295/186 s — still faster than PI (576/537/530 s), and now what the model says is what the
+  canal does, within 1.2×, at every flow. The coupled pools' excursions halve (S1 on Eq. 10: pool 2
+  8 mm instead of 16). Tried (settling ratio of GPC+GPI): 30 s on every pool 1.21–2.80× in S1; 45 s
+  1.17–2.39× in S1; 60 s faster (214–248 s on the model) and within 1.2× in S1 at every flow and
+  S1–S3 at the nominal flow, but 1.33–2.13× in S2 and S3 off it; 90 s within 1.2× except S2 at 70 %
+  (1.31×); 60/100/90 s 1.20× there, on the edge. Before the fix in the law's limit planning (below,
+  and docs/HYDRAULICS.md) 90 s on pool 2 made GPC+GPI limit-cycle in S2 at 130 % flow.
 - **PI tuning step on pool 3 2 cm instead of 5 cm**: gate 3 alone moves pool 3 by only 0.17 per metre in
   steady state, so 5 cm needs 29 cm of gate 3 — beyond its ±25 cm — and the ITSE optimum degenerates
   (Kp 0.05, Ti 1 s, ITSE 1.5·10⁶).
@@ -487,7 +492,7 @@ ID_RESULTS = """**Targets, met and missed.**
 - **No instability, no limit cycle: met by every law in every case** (S1–S4 × 70/100/130 %, GPC+GPI,
   GPC and PI): after 30 min the levels are still to 0.01 mm and no gate travels more than 2 mm in 30 min
   (GPC+GPI in S1 at 70 % flow, the most: 0.8/1.9/0.8 mm). Against the shipped Eq. 10 gains (above:
-  GPC+GPI limit-cycles at every flow with the gates swinging 55–94 mm) this is what identifying the canal
+  GPC+GPI limit-cycles in all but one case with the worst gate swinging 95–109 mm) this is what identifying the canal
   buys. PI meets it since its tuning is sequential (the design, above); decentralised, it limit-cycled in
   S1 at 70 % flow and was at the limit in S3 at the nominal flow.
 - **Zero steady offset under the offtake (S4): met by every law at every flow** (|offset| < 0.01 mm).
@@ -495,25 +500,27 @@ ID_RESULTS = """**Targets, met and missed.**
   constant-disturbance model of plain GPC removes (on Eq. 10's integrators it is a ramp, hence the 8 mm
   offset on the linear plant above).
 - **Gate limits: met in every case** (no 1 s sample faster than 1.5 mm/s or outside [0.05, 0.55] m).
-- **Settling within 1.2× of the identified linear model: met by PI in every case the canal can reach
-  (0.65–1.15×) and by GPC+GPI in S1 at every flow (1.10/0.98/0.93×) and in S1–S3 at the nominal flow
-  (0.98/0.94/0.99×) — asserted there by `commission_targets`; missed by GPC+GPI in S2 and S3 off the
-  nominal flow (1.33–2.06×) and by plain GPC in most cases (1.29–2.79×; met in S1 and S3 at 70 %, S2 at
-  the nominal flow).** Before the reference trajectory GPC+GPI met it only in S3 at the nominal flow
-  (1.49–3.67× elsewhere). Why the rest misses: (1) *plain GPC* holds the residual constant over the
+- **Settling within 1.2× of the identified linear model: met by GPC+GPI (0.78–1.17×) and PI
+  (0.65–1.15×) in every case the canal can reach** — asserted by `commission_targets`; **missed by plain
+  GPC in three** (S1 at 100 % and 130 % flow, 1.54× and 2.25×; S2 at 130 %, 1.48×; met in the other six,
+  0.61–1.18×). Before the reference trajectory GPC+GPI met it only in S3 at the nominal flow
+  (1.49–3.67× elsewhere). Why plain GPC misses: (1) it holds the residual constant over the
   horizon; the model's error after a step is a slowly growing one (the plant needs more gate than the
   model says), which this disturbance model follows only at the canal's own pace (a time constant of
-  130–180 s), hence its tail of 1–4 mm over minutes; the GPI observer's rate estimate follows it. (2) *Off
-  the nominal flow* the canal's gains are 1.5× (70 %) and 0.7× (130 %) the model's. A model per flow
-  does not fix it: identified at 70 % and 130 % flow and designed each on its own (the same settings,
+  130–180 s), hence its tail of 1–4 mm over minutes; the GPI observer's rate estimate follows it. Slower
+  references do not cure it (120 s on pool 1: still 1.17× and 1.38× in S1 at 100/130 %). (2) *Off
+  the nominal flow* the canal's gains are 1.5× (70 %) and 0.7× (130 %) the model's; the reference
+  trajectory is what copes with it, not a model per flow, which does not fix it: identified at 70 % and 130 % flow and designed each on its own (the same settings,
   before the reference trajectory), GPC+GPI came to 1.28–3.15× at 70 % (S1 3.15×: that model settles
   S1 in 96 s), no better than the nominal model there (1.49–2.21×), and 1.40–1.78× at 130 % (S1, S2;
   against 2.64–3.67×): better, still above 1.2×. (3) What is left at small
   steps is the wave: at 70 % flow a +2 cm step on pool 1 overshoots by 2 mm on the plant, a resonance
-  the first-order elements do not have. The remedies not built: a discharge (flow) input — the gate
-  opening computed from a commanded flow through the orifice law and the measured heads, the usual
-  structure in canal control — which removes the orifice nonlinearity and most of the flow dependence,
-  and higher-order (resonant) elements in the identifier.
+  the first-order elements do not have. Tried as an experiment and not kept: ideal discharge-controlled
+  gates (each gate passing exactly the flow its opening gives at the operating heads, whatever the
+  heads: a perfect inversion of the orifice law, put into the plant for the test). The identified
+  model then has Eq. 10's structure (integrators, G13/G21/G31/G32 too small to identify), but GPC+GPI
+  designed on it settled at 0.81–1.76× and PI limit-cycled: the head dependence of the orifice law is
+  also what damps the pools' waves.
 - **S3 at 130 % flow: the +5 cm is not reachable** — the gates end on their travel limits (gates 2 and 3
   at 0.55 m) with pool 2 3 mm above and pool 3 2–3 mm below their setpoints: at that flow the spill needed
   for 0.85 m on pool 3 needs more than gate 3 can pass with pool 2 held at 0.80 m from a reservoir at a

@@ -102,6 +102,9 @@ TEST(RealTime, NoAllocationAfterInit) {
   const std::string dir = ACEQUIA_SITE_DIR;
   const auto site = config::load_site(dir + "/site.toml");
   const auto gains = config::load_gains(dir + "/gains.toml", site);
+  // With a reference trajectory on two pools, so the setpoint changes below go through it too.
+  gains->reference_tau_s[0] = 60.0;
+  gains->reference_tau_s[2] = 90.0;
   std::vector<sim_hal::PlantEvent> ev;
   for (int c = 0; c < 20; ++c) {
     const double t = 2000.0 + 4000.0 * c;
@@ -115,10 +118,12 @@ TEST(RealTime, NoAllocationAfterInit) {
     ev.push_back({t + 1800, EventKind::kSensorStuck, c % 3, 0});
     ev.push_back({t + 2100, EventKind::kSensorOk, c % 3, 0});
     ev.push_back({t + 2500, EventKind::kOfftake, 1, (c % 2) * 0.05});
-    // Gate 3 on its limit (an offtake beyond its travel) and a gate in local: the constraint-aware
-    // law plans around held gates (checked below: it did). The first 8 cycles (the canal holds 256 events).
+    // Gate 3 on its limit (an offtake beyond its travel: 2.0, it reaches 0.55 m; 0.3 no longer
+    // does since a ramp is planned only for a gate pushed at its rate) and a gate in local: the
+    // constraint-aware law plans around held gates, in more than one pass (checked below: it did).
+    // The first 8 cycles (the canal holds 256 events).
     if (c >= 8) continue;
-    ev.push_back({t + 2600, EventKind::kOfftake, 2, 0.3});
+    ev.push_back({t + 2600, EventKind::kOfftake, 2, 2.0});
     ev.push_back({t + 2700, EventKind::kGateLocal, c % 2, 0});
     ev.push_back({t + 2800, EventKind::kGateRemote, c % 2, 0});
     ev.push_back({t + 3400, EventKind::kOfftake, 2, 0.0});

@@ -115,6 +115,43 @@ TEST(Limits, AnUnavailableGateIsPlannedAround) {
     }
 }
 
+// A gate working close to its travel limit must not limit-cycle. S2 (+10 cm on pool 2) on the
+// Saint-Venant plant at 130 % flow with the gains designed from the identified model: gate 2 ends at
+// 0.54 m of its 0.55 m. The law used to plan gate 2 as a full-rate ramp to its limit whenever its plan
+// ended beyond it, also when the unconstrained first move was small; with a reference trajectory of
+// 90 s on every pool that switching between a ramp and the free plan was a limit cycle of 200 s
+// (gates travelling 0.4-1.1 m in 30 min) where the QP and the clip law are still. Now a ramp is
+// planned only for a gate pushed at its rate (S6 above keeps that case).
+TEST(Limits, NoLimitCycleCloseToATravelLimit) {
+  const std::string dir = test::site_file("identified/");
+  const auto site = config::load_site(dir + "site.toml");
+  auto gains = config::load_gains(dir + "gains.toml", site);
+  for (int p = 0; p < 3; ++p) gains->reference_tau_s[us(p)] = 90.0;
+  auto sc = scenario("s2_pool2_step.toml");
+  sc.duration_s = 3600.0;
+  sc.plant_kind = sim_hal::PlantKind::kSaintVenant;
+  sc.hydraulics_path = test::site_file("hydraulics.toml");
+  sc.flow_scale = 1.3;
+  for (LimitMode lim : {LimitMode::kPatterns, LimitMode::kSolver}) {
+    sim::RunOptions o;
+    o.limits = lim;
+    o.keep_trace = true;
+    const auto r = sim::run_scenario(site, *gains, sc, Law::kGpcGpi, o);
+    print(r);
+    std::array<double, 3> travel{};
+    for (std::size_t k = 1; k < r.trace.size(); ++k)
+      if (r.trace[k].t_s > 1800.0)
+        for (int g = 0; g < 3; ++g)
+          travel[us(g)] += std::fabs(r.trace[k].position_m[us(g)] - r.trace[k - 1].position_m[us(g)]);
+    std::printf("  %s: gate travel over the last 30 min %.4f / %.4f / %.4f m, gate 2 up to %.4f m\n",
+                control::limit_mode_name(lim), travel[0], travel[1], travel[2], r.max_opening_m[1]);
+    for (int g = 0; g < 3; ++g)
+      EXPECT_LT(travel[us(g)], 0.005) << control::limit_mode_name(lim) << " gate " << g + 1;
+    EXPECT_GT(r.max_opening_m[1], site.gates[1].max_opening_m - 0.02);  // the case is near the limit
+    EXPECT_LT(r.final_abs_dev_m[1], 0.001) << control::limit_mode_name(lim);
+  }
+}
+
 // With no limit binding (S1, S2, S3) the constraint-aware law is the unconstrained law: the same runs.
 TEST(Limits, NothingChangesWhenNoLimitBinds) {
   for (const char* f : {"s2_pool2_step.toml", "s4_pool2_offtake.toml"}) {

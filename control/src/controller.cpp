@@ -222,17 +222,20 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
   // Constraint patterns. The gates this law does not drive move by their known first move and then
   // hold: their effect on the prediction, g_first d, leaves the error, and their moves leave the
   // problem (held-gate mask). The free gates get the gains of that pattern. A free gate whose move
-  // would leave its travel goes to its limit and is held there. One whose plan heads for a limit
-  // (first move towards it) and would take it past that limit within its control horizon is planned
-  // as what it will do: travel at its rate to that limit and stay (the QP's answer for a gate pushed
-  // hard against a limit), so the others plan around where it really gets to, not around a plan it
-  // cannot carry out. A plan that first moves away from the limit it ends beyond is left free: the
-  // QP moves such a gate away now and comes back later, and planning it as a ramp to the limit
-  // instead pinned it there (a limit cycle, or a standing offset, at 130 % flow on the hydraulic
-  // plant; docs/HYDRAULICS.md). A ramp that cannot move (the gate is at that limit already) moves
-  // nothing: its first move is zero, not the free plan's. Either way it joins the
-  // mask with those known moves and the others are recomputed. The mask only grows: at most
-  // n_gates + 1 passes, each at most n_gates x n_rows, plus n_rows x control horizon per ramp.
+  // would leave its travel goes to its limit and is held there. One pushed hard at a limit — its
+  // first move at the rate limit, towards that limit, and its plan taking it past the limit within
+  // its control horizon — is planned as what it will do: travel at its rate to that limit and stay
+  // (the QP's answer), so the others plan around where it really gets to, not around a plan it
+  // cannot carry out. A plan that ends past the limit with a first move below the rate is left free:
+  // the receding horizon revises it before it gets there, and planning it as a full-rate ramp made
+  // the law switch between the two plans — a 200 s limit cycle with gate 2 working 1-2 cm below its
+  // limit at 130 % flow on the hydraulic plant (test Limits.NoLimitCycleCloseToATravelLimit). A plan that
+  // first moves away from the limit it ends beyond is left free: the QP moves such a gate away now and comes
+  // back later, and planning it as a ramp to the limit instead pinned it there (a limit cycle, or a standing
+  // offset, at 130 % flow on the hydraulic plant; docs/HYDRAULICS.md). A ramp that cannot move (the gate is
+  // at that limit already) moves nothing: its first move is zero, not the free plan's. Either way it joins
+  // the mask with those known moves and the others are recomputed. The mask only grows: at most n_gates + 1
+  // passes, each at most n_gates x n_rows, plus n_rows x control horizon per ramp.
   unsigned mask = 0;
   auto hold = [&](int g, double d) {
     mask |= 1U << g;
@@ -280,7 +283,7 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
       if (want > L.max_m || want < L.min_m) {
         hold(g, d);
         grew = true;
-      } else if ((end > L.max_m && s > 0.0) || (end < L.min_m && s < 0.0)) {
+      } else if (std::fabs(s) >= L.max_move_m && ((end > L.max_m && s > 0.0) || (end < L.min_m && s < 0.0))) {
         ramp(g, end > L.max_m ? L.max_m : L.min_m);
         grew = true;
       }

@@ -224,6 +224,11 @@ set_tests_properties(bench_can PROPERTIES LABELS "hil" TIMEOUT 420 RUN_SERIAL TR
 # The shipped bench configuration (field HAL against acequia-rig) is valid.
 add_test(NAME cli_check_bench_config COMMAND acequia check --config ${CMAKE_SOURCE_DIR}/deploy/config/acequia-bench.toml)
 set_tests_properties(cli_check_bench_config PROPERTIES PASS_REGULAR_EXPRESSION "field: sensors Modbus tcp:127.0.0.1:1502")
+# `acequia check` names the GPC reference trajectory the installed gains carry (the identified design's).
+add_test(NAME cli_check_reference_trajectory COMMAND sh -c
+  "sed -e 's|\\.\\./sites/pac-upc/site.toml|${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/identified/site.toml|' -e 's|\\.\\./sites/pac-upc/gains.toml|${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/identified/gains.toml|' ${CMAKE_SOURCE_DIR}/deploy/config/acequia-sim.toml > ${CMAKE_CURRENT_BINARY_DIR}/check-identified.toml && $<TARGET_FILE:acequia> check --config ${CMAKE_CURRENT_BINARY_DIR}/check-identified.toml")
+set_tests_properties(cli_check_reference_trajectory PROPERTIES
+  PASS_REGULAR_EXPRESSION "design 'identified'.*GPC reference trajectory[^\n]*pool 1 60 s, pool 2 120 s, pool 3 90 s")
 # The field HAL's configuration: bad [hal.sensors]/[hal.gates] refused naming the key; devices not
 # answering at start-up refuse the start (exit 3, nothing commanded). Port 15190.
 add_test(NAME field_config COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/field_config_test.py)

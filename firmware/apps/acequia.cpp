@@ -59,6 +59,11 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path,
              L.gains->design_name, L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s,
              L.gains->n_rows);
+  std::string ref;
+  for (int p = 0; p < L.site.n_pools; ++p)
+    if (L.gains->reference_tau_s[us(p)] > 0.0)
+      ref += fmt::format("{}pool {} {} s", ref.empty() ? "" : ", ", p + 1, L.gains->reference_tau_s[us(p)]);
+  if (!ref.empty()) fmt::print("  GPC reference trajectory (a new setpoint approached along it): {}\n", ref);
   fmt::print("  hal {} (time scale {}){}{}\n", runtime::hal_kind_name(c.hal_kind), c.time_scale,
              c.loop.monitor_only ? ", MONITOR ONLY" : "",
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));

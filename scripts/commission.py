@@ -46,12 +46,13 @@ MAX_LEVEL_STD_M = 0.0005  # a level still moving by more than 0.5 mm rms is osci
 MAX_GATE_TRAVEL_M = 0.005  # a gate travelling more than 5 mm in 30 min (10 mm/h) is hunting
 MAX_SETTLE_RATIO = 1.2   # 2 % settling on the plant / on the identified linear model, same design
 MAX_OFFSET_M = 0.001     # S4: mean |level - setpoint| over the last 10 min, every pool
-# Where `check` asserts the settling target (the rest is printed): GPC+GPI and PI in every case the
-# canal can reach — S3 at 130 % flow cannot (the gates end on their travel limits short of +5 cm on
-# pool 3, with every law and with the Eq. 10 gains too; docs/RESULTS.md). Plain GPC misses it in S1 at
-# 100/130 % and S2 at 130 % (its constant-disturbance model; docs/RESULTS.md): printed.
+# Where `check` asserts the settling target (the rest is printed): every law in every case the canal
+# can reach — S3 at 130 % flow cannot (the gates end on their travel limits short of +5 cm on pool 3,
+# with every law and with the Eq. 10 gains too; docs/RESULTS.md). Plain GPC meets it with its
+# disturbance model ([gpc] disturbance_tau_s in identified/controller.toml); with the residual held
+# constant it missed S1 at 100/130 % and S2 at 130 % flow.
 UNREACHABLE = {("S3", "1.3")}
-SETTLING_ASSERTED = {(n, f, law) for n in ("S1", "S2", "S3") for f in FLOWS for law in ("gpc-gpi", "pi")
+SETTLING_ASSERTED = {(n, f, law) for n in ("S1", "S2", "S3") for f in FLOWS for law in LAWS
                      if (n, f) not in UNREACHABLE}
 
 
@@ -238,9 +239,9 @@ def cmd_cases(gains=None, site=None, tag="identified", json_out=None):
 def cmd_check():
     """What the ctest commission_targets asserts with the shipped identified gains: no law oscillates
     (GPC+GPI, GPC and PI), every law holds the gate limits and S4 leaves no offset, in every case. The
-    settling target (1.2x the identified linear model) is asserted for GPC+GPI and PI wherever the canal
-    can reach the setpoint (SETTLING_ASSERTED); plain GPC's misses and the unreachable case are printed
-    (docs/RESULTS.md says by how much and why)."""
+    settling target (1.2x the identified linear model) is asserted for every law wherever the canal can
+    reach the setpoint (SETTLING_ASSERTED); the unreachable case is printed (docs/RESULTS.md says by how
+    much and why)."""
     res = cmd_cases()
     failed, noted = [], []
     for k, d in res.items():

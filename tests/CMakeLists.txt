@@ -228,7 +228,7 @@ set_tests_properties(cli_check_bench_config PROPERTIES PASS_REGULAR_EXPRESSION "
 add_test(NAME cli_check_reference_trajectory COMMAND sh -c
   "sed -e 's|\\.\\./sites/pac-upc/site.toml|${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/identified/site.toml|' -e 's|\\.\\./sites/pac-upc/gains.toml|${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/identified/gains.toml|' ${CMAKE_SOURCE_DIR}/deploy/config/acequia-sim.toml > ${CMAKE_CURRENT_BINARY_DIR}/check-identified.toml && $<TARGET_FILE:acequia> check --config ${CMAKE_CURRENT_BINARY_DIR}/check-identified.toml")
 set_tests_properties(cli_check_reference_trajectory PROPERTIES
-  PASS_REGULAR_EXPRESSION "design 'identified'.*GPC reference trajectory[^\n]*pool 1 60 s, pool 2 120 s, pool 3 90 s")
+  PASS_REGULAR_EXPRESSION "design 'identified'.*GPC reference trajectory[^\n]*pool 1 60 s, pool 2 120 s, pool 3 90 s\n  plain GPC disturbance model[^\n]*pool 1 180 s \\(T filter 20 s\\), pool 2 180 s \\(T filter 20 s\\), pool 3 180 s \\(T filter 20 s\\)")
 # The field HAL's configuration: bad [hal.sensors]/[hal.gates] refused naming the key; devices not
 # answering at start-up refuse the start (exit 3, nothing commanded). Port 15190.
 add_test(NAME field_config COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/field_config_test.py)

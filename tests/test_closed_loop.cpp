@@ -150,6 +150,48 @@ TEST(ClosedLoop, ReferenceTrajectoryShapesTheStepAndNothingElse) {
   }
 }
 
+// Plain GPC's disturbance model ([gpc] disturbance_tau_s): the residual's change continued over the
+// horizon. S4's offtake on Eq. 10's integrating pool 2 makes the residual a ramp, which a residual
+// held constant lags by a steady offset (about 7 mm); followed with a slow decay (600 s, T filter 20 s)
+// the offset is a fraction of it. GPC+GPI, which has its observer instead, is the same to the last bit;
+// and with no disturbance but the sensors' noise and quantum (S1 on its own model) plain GPC settles
+// and deviates as without the model (within 10 s and 0.5 mm).
+TEST(ClosedLoop, PlainGpcDisturbanceModelFollowsARampingResidual) {
+  control::Gains dm = *fx().tuned;
+  for (int p = 0; p < 3; ++p) {
+    dm.disturbance_tau_s[static_cast<std::size_t>(p)] = 600.0;
+    dm.disturbance_filter_tau_s[static_cast<std::size_t>(p)] = 20.0;
+  }
+  const auto sc4 = sim::load_scenario(test::site_file("scenarios/s4_pool2_offtake.toml"));
+  const auto held = sim::run_scenario(fx().site, *fx().tuned, sc4, Law::kGpc, false);
+  const auto followed = sim::run_scenario(fx().site, dm, sc4, Law::kGpc, false);
+  print(held), print(followed);
+  EXPECT_GT(held.final_abs_dev_m[1], 0.004);  // the offset the held residual leaves
+  EXPECT_LT(followed.final_abs_dev_m[1], 0.25 * held.final_abs_dev_m[1]);
+  for (int p = 0; p < 3; ++p) {
+    const auto i = static_cast<std::size_t>(p);
+    EXPECT_LT(followed.final_abs_dev_m[i], 0.002) << "pool " << p + 1;
+    EXPECT_LT(followed.metrics[i].max_abs_dev_m, 0.01) << "pool " << p + 1;
+  }
+  expect_limits(followed);
+  const auto a = sim::run_scenario(fx().site, *fx().tuned, sc4, Law::kGpcGpi, false);
+  const auto b = sim::run_scenario(fx().site, dm, sc4, Law::kGpcGpi, false);
+  for (int p = 0; p < 3; ++p) {
+    const auto i = static_cast<std::size_t>(p);
+    EXPECT_EQ(a.metrics[i].max_abs_dev_m, b.metrics[i].max_abs_dev_m) << p;
+    EXPECT_EQ(a.final_abs_dev_m[i], b.final_abs_dev_m[i]) << p;
+  }
+  const auto sc1 = sim::load_scenario(test::site_file("scenarios/s1_pool1_step.toml"));
+  const auto s1a = sim::run_scenario(fx().site, *fx().tuned, sc1, Law::kGpc, false);
+  const auto s1b = sim::run_scenario(fx().site, dm, sc1, Law::kGpc, false);
+  print(s1a), print(s1b);
+  EXPECT_NEAR(s1a.metrics[0].settling_2pct_s, s1b.metrics[0].settling_2pct_s, 10.0);
+  for (int p = 0; p < 3; ++p) {
+    const auto i = static_cast<std::size_t>(p);
+    EXPECT_NEAR(s1a.metrics[i].max_abs_dev_m, s1b.metrics[i].max_abs_dev_m, 0.0005) << p;
+  }
+}
+
 // S5: gains +30 %, delays +20 % against the design model: every controller stays stable.
 TEST(ClosedLoop, MismatchedPlantStaysStable) {
   for (const char* file : {"s5_1_pool1_step_mismatch.toml", "s5_2_pool2_step_mismatch.toml",

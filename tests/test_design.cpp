@@ -39,11 +39,26 @@ using acequia::us;
 
 // With limits that never bind, the runtime move equals the first move of the GPC cost minimised
 // directly: free response simulated forward on an independent Ts-rate model, forced response from
-// simulated unit steps, and the normal equations solved here.
+// simulated unit steps, and the normal equations solved here. Also with plain GPC's disturbance model
+// (Gains::disturbance_tau_s): the residual then continues by v (1 - p^j) / (1 - p), v from the CARIMA
+// predictor v = t v + (p - t) dr run here on the period means of the residual.
 TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
-  for (const char* file : {"controller-paper.toml", "controller.toml"}) {
+  for (const auto& [file, with_dist] :
+       {std::pair{"controller-paper.toml", false}, std::pair{"controller.toml", false},
+        std::pair{"controller.toml", true}}) {
     Designed& d = design_for(file);
     ASSERT_TRUE(d.gains);
+    control::Gains gains = *d.gains;
+    const std::array<double, 3> dtau{180.0, 120.0, 300.0}, dfilt{20.0, 0.0, 40.0};
+    std::array<double, 3> pd{}, td{}, v{}, acc{}, prev{};
+    std::array<int, 3> cnt{};
+    if (with_dist)
+      for (int p = 0; p < 3; ++p) {
+        gains.disturbance_tau_s[us(p)] = dtau[us(p)];
+        gains.disturbance_filter_tau_s[us(p)] = dfilt[us(p)];
+        pd[us(p)] = std::exp(-gains.ts_s / dtau[us(p)]);
+        td[us(p)] = dfilt[us(p)] > 0.0 ? std::exp(-gains.ts_s / dfilt[us(p)]) : 0.0;
+      }
     control::PlantModel wide = d.site;
     for (int g = 0; g < wide.n_gates; ++g) {
       wide.gates[us(g)].min_opening_m = -100;
@@ -54,10 +69,11 @@ TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
     }
     auto ctl = std::make_unique<control::Controller>();
     std::string err;
-    ASSERT_TRUE(ctl->init(wide, *d.gains, &err)) << err;
+    ASSERT_TRUE(ctl->init(wide, gains, &err)) << err;
     const int np = wide.n_pools, ng = wide.n_gates;
     std::array<double, 8> y{}, u{}, w{};
     ctl->reset(y.data(), u.data());
+    for (int p = 0; p < np; ++p) prev[us(p)] = ctl->residual(p);
     control::ChainSim ts_model;  // independent Ts-rate model of the same plant
     ASSERT_TRUE(ts_model.configure(wide, d.gains->ts_s, &err)) << err;
     const int M = ctl->sensor_ticks_per_control();
@@ -66,7 +82,18 @@ TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
     for (int i = 0; i <= periods * M; ++i) {
       for (int p = 0; p < np; ++p) y[us(p)] = 0.01 * std::sin(0.07 * i + p) + 0.002 * p;
       ctl->on_sensor(y.data(), nullptr);
+      for (int p = 0; p < np; ++p) {
+        acc[us(p)] += ctl->residual(p);
+        cnt[us(p)] += 1;
+      }
       if (i % M != 0) continue;
+      for (int p = 0; p < np; ++p) {  // the period closes: its mean residual's change
+        const double mean = acc[us(p)] / cnt[us(p)];
+        v[us(p)] = td[us(p)] * v[us(p)] + (pd[us(p)] - td[us(p)]) * (mean - prev[us(p)]);
+        prev[us(p)] = mean;
+        acc[us(p)] = 0.0;
+        cnt[us(p)] = 0;
+      }
       if (i == periods * M) {
         // Direct solve at this instant.
         Eigen::VectorXd f, wv, q;
@@ -80,7 +107,9 @@ TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
           for (int j = 1; j <= d.gains->n1[us(p)] + d.gains->horizon[us(p)] - 1; ++j) {
             fwd->step(uh.data(), nullptr);
             if (j >= d.gains->n1[us(p)]) {
-              fr.push_back(fwd->level(p) + r);
+              const double cont =
+                  with_dist ? v[us(p)] * (1.0 - std::pow(pd[us(p)], j)) / (1.0 - pd[us(p)]) : 0.0;
+              fr.push_back(fwd->level(p) + r + cont);
               rp.push_back(p);
               rj.push_back(j);
             }
@@ -131,7 +160,12 @@ TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
         ctl->on_control(w.data(), control::Law::kGpc, u.data());
         for (int g = 0; g < ng; ++g)
           EXPECT_NEAR(u[us(g)] - before[us(g)], du(first[us(g)]), 1e-9 * (1.0 + std::abs(du(first[us(g)]))))
-              << file << " gate " << g + 1;
+              << file << (with_dist ? " with the disturbance model" : "") << " gate " << g + 1;
+        if (with_dist)  // and it matters here: the residual is changing
+          for (int p = 0; p < np; ++p) {
+            EXPECT_NEAR(ctl->disturbance_change(p), v[us(p)], 1e-12) << "pool " << p + 1;
+            EXPECT_GT(std::abs(v[us(p)]), 1e-5) << "pool " << p + 1;
+          }
         break;
       }
       ctl->on_control(w.data(), control::Law::kGpc, u.data());

@@ -11,6 +11,7 @@
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/controller.hpp"
 #include "acequia/sim/scenario.hpp"
 #include "test_util.hpp"
 
@@ -183,6 +184,20 @@ TEST(Controller, BadSettingsRefused) {
       {"horizon = [15, 15, 40]",
        "horizon = [15, 15, 40]\nreference_tau_s = [60.0]",
        {"gpc.reference_tau_s", "must have 3 entries"}},
+      {"horizon = [15, 15, 40]",
+       "horizon = [15, 15, 40]\ndisturbance_tau_s = [180.0, -1.0, 180.0]",
+       {"gpc.disturbance_tau_s[1]", "must be >= 0"}},
+      {"horizon = [15, 15, 40]",
+       "horizon = [15, 15, 40]\ndisturbance_tau_s = [180.0, 0.0, 180.0]\ndisturbance_filter_tau_s = [20.0, "
+       "20.0, 20.0]",
+       {"gpc.disturbance_filter_tau_s[1]", "needs disturbance_tau_s > 0"}},
+      {"horizon = [15, 15, 40]",
+       "horizon = [15, 15, 40]\ndisturbance_tau_s = [180.0, 180.0, 180.0]\ndisturbance_filter_tau_s = [20.0, "
+       "20.0, 180.0]",
+       {"gpc.disturbance_filter_tau_s[2]", "must be below disturbance_tau_s"}},
+      {"horizon = [15, 15, 40]",
+       "horizon = [15, 15, 40]\ndisturbance_tau_s = [180.0, 180.0]",
+       {"gpc.disturbance_tau_s", "must have 3 entries"}},
   };
   int i = 0;
   for (const auto& c : cases) {
@@ -315,6 +330,51 @@ TEST_F(GainsFile, ReferenceTrajectoryRoundTripsAndIsChecked) {
   expect_refused([&] { config::parse_gains("two.toml", two, site); }, {"gpc.reference_tau_s", "3 entries"});
 }
 
+// Plain GPC's disturbance model: the same — absent from a design without it (the shipped file: the
+// residual held), written and read back exactly, refused when negative, a filter without it or not
+// faster than it, or of the wrong length. The controller refuses the same values handed to it directly.
+TEST_F(GainsFile, DisturbanceModelRoundTripsAndIsChecked) {
+  auto g = config::load_gains(path, site, 10.0);
+  EXPECT_EQ(text.find("disturbance_tau_s"), std::string::npos);
+  for (int p = 0; p < 3; ++p) EXPECT_EQ(g->disturbance_tau_s[static_cast<std::size_t>(p)], 0.0);
+  const std::string lam = text.substr(text.find("\nlambda = ") + 1);
+  const std::string lam_line = lam.substr(0, lam.find('\n') + 1);
+  auto with = [&](const std::string& keys) { return reseal(replace_once(text, lam_line, lam_line + keys)); };
+  auto r = config::parse_gains(
+      "d.toml", with("disturbance_tau_s = [180, 0, 300.5]\ndisturbance_filter_tau_s = [20, 0, 0]\n"), site);
+  EXPECT_EQ(r->disturbance_tau_s[0], 180.0);
+  EXPECT_EQ(r->disturbance_tau_s[1], 0.0);
+  EXPECT_EQ(r->disturbance_tau_s[2], 300.5);
+  EXPECT_EQ(r->disturbance_filter_tau_s[0], 20.0);
+  const std::string back = config::gains_to_text(*r);
+  EXPECT_NE(back.find("disturbance_tau_s = [180, 0, 300.5]\ndisturbance_filter_tau_s = [20, 0, 0]"),
+            std::string::npos)
+      << back.substr(0, 2000);
+  EXPECT_EQ(config::parse_gains("back.toml", back, site)->disturbance_tau_s[2], 300.5);
+  expect_refused([&] { config::parse_gains("n.toml", with("disturbance_tau_s = [180, -1, 0]\n"), site); },
+                 {"gpc.disturbance_tau_s[1]", ">= 0"});
+  expect_refused(
+      [&] { config::parse_gains("f.toml", with("disturbance_filter_tau_s = [0, 0, 20]\n"), site); },
+      {"gpc.disturbance_filter_tau_s[2]", "needs disturbance_tau_s > 0"});
+  expect_refused(
+      [&] {
+        config::parse_gains("s.toml",
+                            with("disturbance_tau_s = [60, 60, 60]\ndisturbance_filter_tau_s = [0, 60, 0]\n"),
+                            site);
+      },
+      {"gpc.disturbance_filter_tau_s[1]", "below disturbance_tau_s"});
+  expect_refused([&] { config::parse_gains("w.toml", with("disturbance_tau_s = [60, 60]\n"), site); },
+                 {"gpc.disturbance_tau_s", "3 entries"});
+  control::Gains bad = *g;
+  bad.disturbance_tau_s[1] = 60.0;
+  bad.disturbance_filter_tau_s[1] = 90.0;
+  control::Controller c;
+  std::string err;
+  EXPECT_FALSE(c.init(site, bad, &err));
+  EXPECT_NE(err.find("pool 2: disturbance_filter_tau_s must be below disturbance_tau_s"), std::string::npos)
+      << err;
+}
+
 TEST_F(GainsFile, UnknownKeyRefused) {
   const std::string t = reseal(replace_once(text, "[pi]\n", "[pi]\nkd = [1, 2, 3]\n"));
   expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"pi.kd", "not a known key"});
@@ -335,7 +395,9 @@ TEST(Controller, PaperValuesAreTheDefaults) {
     EXPECT_EQ(s.delta[k], 1111.0);
     EXPECT_EQ(s.lambda[k], 4444.0);
     EXPECT_EQ(s.obs_poles[k][0], -0.8);
-    EXPECT_EQ(s.reference_tau_s[k], 0.0);  // a step target, as the paper
+    EXPECT_EQ(s.reference_tau_s[k], 0.0);    // a step target, as the paper
+    EXPECT_EQ(s.disturbance_tau_s[k], 0.0);  // plain GPC holds the residual
+    EXPECT_EQ(s.disturbance_filter_tau_s[k], 0.0);
   }
   EXPECT_EQ(s.estimate_lpf_tau_s, 60.0);
 }

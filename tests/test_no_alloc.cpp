@@ -105,6 +105,10 @@ TEST(RealTime, NoAllocationAfterInit) {
   // With a reference trajectory on two pools, so the setpoint changes below go through it too.
   gains->reference_tau_s[0] = 60.0;
   gains->reference_tau_s[2] = 90.0;
+  // And plain GPC's disturbance model on two pools, for the stretches the loop runs plain GPC.
+  gains->disturbance_tau_s[1] = 180.0;
+  gains->disturbance_filter_tau_s[1] = 20.0;
+  gains->disturbance_tau_s[2] = 300.0;
   std::vector<sim_hal::PlantEvent> ev;
   for (int c = 0; c < 20; ++c) {
     const double t = 2000.0 + 4000.0 * c;

@@ -22,6 +22,18 @@ const char* law_name(Law l) noexcept {
   return "?";
 }
 
+const char* disturbance_model_error(double tau_s, double filter_tau_s, bool* filter_key) noexcept {
+  *filter_key = false;
+  if (!(tau_s >= 0.0) || !std::isfinite(tau_s)) return "must be >= 0 (0: the residual held constant)";
+  *filter_key = true;
+  if (!(filter_tau_s >= 0.0) || !std::isfinite(filter_tau_s)) return "must be >= 0";
+  if (tau_s == 0.0 && filter_tau_s != 0.0)
+    return "needs disturbance_tau_s > 0 (a residual held constant has no change to filter)";
+  if (tau_s > 0.0 && !(filter_tau_s < tau_s))
+    return "must be below disturbance_tau_s (the T filter faster than the disturbance it filters)";
+  return nullptr;
+}
+
 bool Controller::init(const PlantModel& model, const Gains& gains, std::string* err) {
   if (gains.n_pools != model.n_pools || gains.n_gates != model.n_gates) {
     *err = fmt::format("gains are for {} pools / {} gates, the site has {} / {}", gains.n_pools,
@@ -78,9 +90,22 @@ bool Controller::init(const PlantModel& model, const Gains& gains, std::string* 
     }
     ref_a_[idx(p)] = tau > 0.0 ? std::exp(-gains.ts_s / tau) : 0.0;
   }
+  for (int p = 0; p < n_pools_; ++p) {
+    const double tau = gains.disturbance_tau_s[idx(p)], tf = gains.disturbance_filter_tau_s[idx(p)];
+    bool fk = false;
+    if (const char* why = disturbance_model_error(tau, tf, &fk)) {
+      *err = fmt::format("pool {}: {} {} (disturbance_tau_s {} s, disturbance_filter_tau_s {} s)", p + 1,
+                         fk ? "disturbance_filter_tau_s" : "disturbance_tau_s", why, tau, tf);
+      return false;
+    }
+    dist_p_[idx(p)] = tau > 0.0 ? std::exp(-gains.ts_s / tau) : 0.0;
+    dist_t_[idx(p)] = tf > 0.0 ? std::exp(-gains.ts_s / tf) : 0.0;
+  }
   for (int r = 0; r < gains.n_rows; ++r) {
     const int p = gains.row_pool[idx(r)];
     row_ref_[idx(r)] = ref_a_[idx(p)] > 0.0 ? std::pow(ref_a_[idx(p)], gains.row_j[idx(r)]) : 0.0;
+    const double pd = dist_p_[idx(p)];
+    row_dist_[idx(r)] = pd > 0.0 ? (1.0 - std::pow(pd, gains.row_j[idx(r)])) / (1.0 - pd) : 0.0;
   }
   started_ = false;
   return true;
@@ -105,6 +130,7 @@ void Controller::reset(const double* y, const double* u_applied) noexcept {
     psi_f_[idx(p)] = 0.0;
     pi_e_prev_[idx(p)] = 0.0;
     pi_active_[idx(p)] = false;
+    reset_disturbance(p);
   }
   started_ = true;
   fresh_ = true;
@@ -121,6 +147,16 @@ void Controller::reset_pool(int p, double y) noexcept {
   psi_f_[i] = 0.0;
   pi_e_prev_[i] = 0.0;
   pi_active_[i] = false;
+  reset_disturbance(p);
+}
+
+void Controller::reset_disturbance(int p) noexcept {
+  // The residual as it is now, not changing: the first period's change is measured from it.
+  const std::size_t i = idx(p);
+  r_mean_[i] = r_[i];
+  r_acc_[i] = 0.0;
+  r_n_[i] = 0;
+  dist_v_[i] = 0.0;
 }
 
 void Controller::advance_model() noexcept {
@@ -164,6 +200,8 @@ void Controller::on_sensor(const double* y, const bool* valid) noexcept {
     xo_[i] = xp + g_->obs_l[i] * (r_[i] - xp(0));
     psi_acc_[i] += xo_[i](1);
     psi_n_[i] += 1;
+    r_acc_[i] += r_[i];
+    r_n_[i] += 1;
   }
 }
 
@@ -186,7 +224,8 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
   int n = G.n_groups;
   for (int g = 0; g < n_gates_; ++g)
     for (int l = 0; l < G.history_len[idx(g)]; ++l) z[idx(n++)] = u_hist_[idx(g)][idx(l)];
-  // err = w - f - dist. The disturbance is the residual held over the horizon (plain GPC); with the
+  // err = w - f - dist. The disturbance is, for plain GPC, the residual held over the horizon or, with
+  // its disturbance model, the residual plus its predicted change v (1 - p^j) / (1 - p); with the
   // observers, their estimate of it continued along the disturbance model: r_hat e^(-a t) plus
   // psi_hat (1 - e^(-a t)) / a. The estimate r_hat, not the raw residual: the observer designed for
   // the declared noise is what keeps sensor noise off the gates.
@@ -195,7 +234,7 @@ void Controller::gpc_moves(const double* w, bool use_gpi, const bool* mine, cons
     double f = 0.0;
     for (int s = 0; s < G.n_states; ++s) f += G.phi(row, s) * z[idx(s)];
     const int p = G.row_pool[idx(row)];
-    double dist = r_[idx(p)];
+    double dist = r_[idx(p)] + dist_v_[idx(p)] * row_dist_[idx(row)];
     if (use_gpi) dist = xo_[idx(p)](0) * G.row_decay[idx(row)] + psi_f_[idx(p)] * G.row_ramp[idx(row)];
     double target = w[p];  // the setpoint, or the reference trajectory's point j samples ahead
     if (row_ref_[idx(row)] != 0.0) target -= row_ref_[idx(row)] * (w[p] - w_ref_[idx(p)]);
@@ -323,6 +362,19 @@ void Controller::on_control(const double* w, const GateDirective* dir, double* u
     }
     psi_acc_[i] = 0.0;
     psi_n_[i] = 0;
+    // Plain GPC's disturbance model: the period-mean residual's change dr and the predicted change
+    // v(k+1|k) = t v(k|k-1) + (p - t) dr (the CARIMA predictor with T = 1 - t z^-1). A period without
+    // a valid sample has no innovation: v(k+1|k) = p v(k|k-1). Without the model p = t = 0, v stays 0.
+    if (r_n_[i] > 0) {
+      const double mean = r_acc_[i] / r_n_[i];
+      const double dr = mean - r_mean_[i];
+      r_mean_[i] = mean;
+      dist_v_[i] = dist_t_[i] * dist_v_[i] + (dist_p_[i] - dist_t_[i]) * dr;
+    } else {
+      dist_v_[i] = dist_p_[i] * dist_v_[i];
+    }
+    r_acc_[i] = 0.0;
+    r_n_[i] = 0;
     // The reference trajectory's step towards the setpoint (w_f(k) from w_f(k-1)); without one it
     // is the setpoint. A setpoint that is not a number leaves it where it is.
     if (std::isfinite(w[p]))

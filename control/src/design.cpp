@@ -593,6 +593,8 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
   }
   G.estimate_lpf_tau_s = s.estimate_lpf_tau_s;
   G.reference_tau_s = s.reference_tau_s;
+  G.disturbance_tau_s = s.disturbance_tau_s;
+  G.disturbance_filter_tau_s = s.disturbance_filter_tau_s;
   // Constraint patterns: one law per set of held gates (docs/ARCHITECTURE.md, "Limits").
   G.n_patterns = 1 << m.n_gates;
   PatternGains pg = pattern_gains(pr, m.n_gates);

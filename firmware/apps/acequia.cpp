@@ -64,6 +64,13 @@ void print_summary(const runtime::Loaded& L) {
     if (L.gains->reference_tau_s[us(p)] > 0.0)
       ref += fmt::format("{}pool {} {} s", ref.empty() ? "" : ", ", p + 1, L.gains->reference_tau_s[us(p)]);
   if (!ref.empty()) fmt::print("  GPC reference trajectory (a new setpoint approached along it): {}\n", ref);
+  std::string dist;
+  for (int p = 0; p < L.site.n_pools; ++p)
+    if (L.gains->disturbance_tau_s[us(p)] > 0.0)
+      dist += fmt::format("{}pool {} {} s (T filter {} s)", dist.empty() ? "" : ", ", p + 1,
+                          L.gains->disturbance_tau_s[us(p)], L.gains->disturbance_filter_tau_s[us(p)]);
+  if (!dist.empty())
+    fmt::print("  plain GPC disturbance model (the residual's change continued, decaying): {}\n", dist);
   fmt::print("  hal {} (time scale {}){}{}\n", runtime::hal_kind_name(c.hal_kind), c.time_scale,
              c.loop.monitor_only ? ", MONITOR ONLY" : "",
              c.sim_scenario.empty() ? "" : fmt::format(", scenario {}", c.sim_scenario));

@@ -55,10 +55,14 @@ static int app_main(int argc, char** argv) {
     fmt::print("  GPC: {} prediction rows, {} states\n", gains->n_rows, gains->n_states);
     for (int p = 0; p < site.n_pools; ++p) {
       const auto i = static_cast<std::size_t>(p);
-      fmt::print("    pool {}: window j = {}..{}, delta = {}{}\n", p + 1, gains->n1[i],
+      fmt::print("    pool {}: window j = {}..{}, delta = {}{}{}\n", p + 1, gains->n1[i],
                  gains->n1[i] + gains->horizon[i] - 1, gains->delta[i],
                  gains->reference_tau_s[i] > 0.0
                      ? fmt::format(", reference trajectory tau = {} s", gains->reference_tau_s[i])
+                     : std::string(),
+                 gains->disturbance_tau_s[i] > 0.0
+                     ? fmt::format(", plain GPC disturbance tau = {} s (T filter {} s)",
+                                   gains->disturbance_tau_s[i], gains->disturbance_filter_tau_s[i])
                      : std::string());
     }
     for (int g = 0; g < site.n_gates; ++g) {

@@ -6,6 +6,7 @@
 #include <limits>
 
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/controller.hpp"
 #include "acequia/control/discretize.hpp"
 
 namespace acequia::config {
@@ -62,16 +63,28 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   static const toml::table kEmpty;
   const toml::table* gpc_p = r.opt_table(root, "gpc", "");
   const toml::table& gpc = gpc_p != nullptr ? *gpc_p : kEmpty;
-  r.allowed(gpc, {"horizon", "control_horizon", "delta", "lambda", "reference_tau_s"}, "gpc");
+  r.allowed(gpc,
+            {"horizon", "control_horizon", "delta", "lambda", "reference_tau_s", "disturbance_tau_s",
+             "disturbance_filter_tau_s"},
+            "gpc");
   auto hz = per(gpc, "horizon", "gpc", np, horizon, 15.0);
   auto chz = per(gpc, "control_horizon", "gpc", ng, horizon, 15.0);
   auto delta = per(gpc, "delta", "gpc", np, positive, 1111.0);
   auto lambda = per(gpc, "lambda", "gpc", ng, positive, 4444.0);
   auto ref_tau = per(gpc, "reference_tau_s", "gpc", np, nonneg, 0.0);  // 0: a step target (paper)
+  // Plain GPC's disturbance model: 0, the residual held constant (the paper's GPC here).
+  auto dist_tau = per(gpc, "disturbance_tau_s", "gpc", np, nonneg, 0.0);
+  auto dist_ftau = per(gpc, "disturbance_filter_tau_s", "gpc", np, nonneg, 0.0);
   for (int p = 0; p < np; ++p) {
     s.horizon[us(p)] = static_cast<int>(hz[us(p)]);
     s.delta[us(p)] = delta[us(p)];
     s.reference_tau_s[us(p)] = ref_tau[us(p)];
+    s.disturbance_tau_s[us(p)] = dist_tau[us(p)];
+    s.disturbance_filter_tau_s[us(p)] = dist_ftau[us(p)];
+    bool fk = false;
+    if (const char* why = control::disturbance_model_error(dist_tau[us(p)], dist_ftau[us(p)], &fk))
+      r.fail(fmt::format("gpc.disturbance_{}tau_s[{}]", fk ? "filter_" : "", p),
+             fmt::format("{}, got {}", why, fk ? dist_ftau[us(p)] : dist_tau[us(p)]));
   }
   for (int g = 0; g < ng; ++g) {
     s.control_horizon[us(g)] = static_cast<int>(chz[us(g)]);

@@ -11,6 +11,7 @@
 
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/controller.hpp"
 #include "acequia/control/discretize.hpp"
 #include "acequia/control/state_layout.hpp"
 
@@ -80,6 +81,12 @@ std::string gains_to_text(const control::Gains& g) {
   bool has_ref = false;
   for (int p = 0; p < g.n_pools; ++p) has_ref = has_ref || g.reference_tau_s[us(p)] != 0.0;
   if (has_ref) t += fmt::format("reference_tau_s = {}\n", arrd(g.reference_tau_s, g.n_pools));
+  bool has_dist = false;  // the same for plain GPC's disturbance model
+  for (int p = 0; p < g.n_pools; ++p)
+    has_dist = has_dist || g.disturbance_tau_s[us(p)] != 0.0 || g.disturbance_filter_tau_s[us(p)] != 0.0;
+  if (has_dist)
+    t += fmt::format("disturbance_tau_s = {}\ndisturbance_filter_tau_s = {}\n",
+                     arrd(g.disturbance_tau_s, g.n_pools), arrd(g.disturbance_filter_tau_s, g.n_pools));
   t += fmt::format("row_pool = {}\nrow_j = {}\n", arr(g.row_pool, g.n_rows), arr(g.row_j, g.n_rows));
   t +=
       fmt::format("row_decay = {}\nrow_ramp = {}\n", arrd(g.row_decay, g.n_rows), arrd(g.row_ramp, g.n_rows));
@@ -273,8 +280,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
 
   const toml::table& gp = r.table(root, "gpc", "");
   r.allowed(gp,
-            {"n1", "horizon", "control_horizon", "delta", "lambda", "reference_tau_s", "row_pool", "row_j",
-             "row_decay", "row_ramp", "k0", "phi"},
+            {"n1", "horizon", "control_horizon", "delta", "lambda", "reference_tau_s", "disturbance_tau_s",
+             "disturbance_filter_tau_s", "row_pool", "row_j", "row_decay", "row_ramp", "k0", "phi"},
             "gpc");
   auto ints = [&](const toml::table& t, const char* key, const std::string& w, int n) {
     auto v = r.integers(t, key, w);
@@ -330,6 +337,23 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
             fmt::format("must be >= 0 (0: none), got {}", rt[us(p)]));
       g->reference_tau_s[us(p)] = rt[us(p)];
     }
+  }
+  // Absent: plain GPC holds the residual constant (the default).
+  if (gp.contains("disturbance_tau_s")) {
+    auto dt = nums(gp, "disturbance_tau_s", "gpc", g->n_pools);
+    for (int p = 0; p < g->n_pools; ++p) g->disturbance_tau_s[us(p)] = dt[us(p)];
+  }
+  if (gp.contains("disturbance_filter_tau_s")) {
+    auto df = nums(gp, "disturbance_filter_tau_s", "gpc", g->n_pools);
+    for (int p = 0; p < g->n_pools; ++p) g->disturbance_filter_tau_s[us(p)] = df[us(p)];
+  }
+  for (int p = 0; p < g->n_pools; ++p) {
+    const double tau = g->disturbance_tau_s[us(p)], tf = g->disturbance_filter_tau_s[us(p)];
+    bool fk = false;
+    if (const char* why = control::disturbance_model_error(tau, tf, &fk))
+      bad(fmt::format("gpc.disturbance_{}tau_s[{}]", fk ? "filter_" : "", p),
+          fmt::format("{}, got {} (disturbance_tau_s {}, disturbance_filter_tau_s {})", why, fk ? tf : tau,
+                      tau, tf));
   }
   auto rp = ints(gp, "row_pool", "gpc", g->n_rows);
   auto rj = ints(gp, "row_j", "gpc", g->n_rows);

@@ -25,6 +25,10 @@ namespace acequia::control {
 enum class Law : std::uint8_t { kGpcGpi = 0, kGpc = 1, kPi = 2, kHold = 3 };
 const char* law_name(Law l) noexcept;
 bool parse_law(const std::string& s, Law* law) noexcept;  // "gpc-gpi", "gpc", "pi", "hold"
+// What is wrong with a pool's plain-GPC disturbance model (Gains::disturbance_tau_s and
+// disturbance_filter_tau_s), nullptr if nothing: both >= 0 and finite, a filter only with a disturbance
+// time constant, and below it. *filter_key: the message is about the filter's key (else the other's).
+const char* disturbance_model_error(double tau_s, double filter_tau_s, bool* filter_key) noexcept;
 
 // What one gate does at a control tick.
 struct GateDirective {
@@ -138,6 +142,8 @@ class Controller {
   [[nodiscard]] double applied(int g) const noexcept { return u_applied_[idx(g)]; }
   // Where pool p's reference trajectory is now (the setpoint itself without one).
   [[nodiscard]] double reference(int p) const noexcept { return w_ref_[idx(p)]; }
+  // Plain GPC's predicted change of pool p's residual over the next period (0 without its model).
+  [[nodiscard]] double disturbance_change(int p) const noexcept { return dist_v_[idx(p)]; }
   [[nodiscard]] const GateLimitsDev& limits(int g) const noexcept { return lim_[idx(g)]; }
   [[nodiscard]] int sensor_ticks_per_control() const noexcept { return m_; }
 
@@ -148,6 +154,7 @@ class Controller {
   void gpc_moves(const double* w, bool use_gpi, const bool* mine, const bool* fixed, double* du) noexcept;
   void pi_moves(const double* w, double* du) noexcept;
   [[nodiscard]] double limited(int g, double d) const noexcept;  // rate, then travel
+  void reset_disturbance(int p) noexcept;
 
   const Gains* g_ = nullptr;
   int n_pools_ = 0;
@@ -173,6 +180,16 @@ class Controller {
   std::array<double, kMaxPools> ref_a_{};
   std::array<double, kMaxPools> w_ref_{};
   std::array<double, kMaxRows> row_ref_{};
+  // Plain GPC's disturbance model (Gains::disturbance_tau_s): per pool the poles p and t, the
+  // residual's period sum and count, the last period mean and the predicted change v(k+1|k); per
+  // prediction row (1 - p^j) / (1 - p) (0 for a pool without one: the residual is held).
+  std::array<double, kMaxPools> dist_p_{};
+  std::array<double, kMaxPools> dist_t_{};
+  std::array<double, kMaxPools> r_acc_{};
+  std::array<int, kMaxPools> r_n_{};
+  std::array<double, kMaxPools> r_mean_{};
+  std::array<double, kMaxPools> dist_v_{};
+  std::array<double, kMaxRows> row_dist_{};
   std::array<double, kMaxPools> pi_e_prev_{};
   std::array<bool, kMaxPools> pi_active_{};
   LimitMode limit_mode_ = LimitMode::kPatterns;

@@ -29,6 +29,8 @@ struct DesignSettings {
   std::array<double, kMaxPools> delta{};
   std::array<double, kMaxGates> lambda{};
   std::array<double, kMaxPools> reference_tau_s{};           // GPC reference trajectory (Gains), 0: none
+  std::array<double, kMaxPools> disturbance_tau_s{};         // plain GPC's disturbance model (Gains), 0:
+  std::array<double, kMaxPools> disturbance_filter_tau_s{};  // held constant; its T filter
   std::array<std::array<double, 3>, kMaxPools> obs_poles{};  // continuous, rad/s, negative real
   std::array<double, kMaxPools> residual_pole{};
   // How the observer gain is chosen: kPoles places obs_poles; kNoise designs the steady-state Kalman

@@ -56,6 +56,16 @@ struct Gains {
   // w - a^j (w - w_f(k)). A setpoint prefilter (w_f never sees the levels), so the closed loop and
   // everything the designer checks about it are unchanged. 0: none (the paper's GPC, a step target).
   std::array<double, kMaxPools> reference_tau_s{};
+  // Plain GPC's disturbance model per pool [s] (GPC+GPI uses its observer instead). 0, the default:
+  // the residual y - model is held constant over the horizon (CARIMA noise 1/Delta, T = A). > 0: the
+  // residual keeps changing as it did over the last control period, the change decaying with this
+  // time constant: CARIMA noise T / ((1 - p z^-1) Delta), p = exp(-ts_s / tau), whose optimal
+  // prediction is r(k) + v(k) (1 - p^j) / (1 - p) j samples ahead, v(k+1) = t v(k) + (p - t) dr(k),
+  // dr(k) the change of the period-mean residual. The T filter T = 1 - t z^-1, t = exp(-ts_s /
+  // disturbance_filter_tau_s) (0: T = 1), must be faster than the disturbance (filter < tau): it is
+  // what keeps that rate, taken from differences, from amplifying noise into an unstable loop.
+  std::array<double, kMaxPools> disturbance_tau_s{};
+  std::array<double, kMaxPools> disturbance_filter_tau_s{};
 
   // --- GPI observers (per pool, discretised at the sensor period) ---
   std::array<std::array<double, 3>, kMaxPools> obs_poles{};  // continuous poles [rad/s] (provenance)

@@ -444,7 +444,7 @@ ID_READING = """**What the table says.**
 ID_DESIGN = """### The design
 
 `identified/controller.toml` is the shipped tuned settings (`controller.toml`: Ts 10 s, N = 15/15/40,
-δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with five changes for this model:
+δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with six changes for this model:
 
 - **A reference trajectory of 60/120/90 s on pools 1/2/3** (`[gpc] reference_tau_s`): the GPC approaches
   a new setpoint along w_f(k+1) = a w_f(k) + (1 − a) w, a = e^(−Ts/τ), and plans for that path (row j's
@@ -463,6 +463,24 @@ ID_DESIGN = """### The design
   S1–S3 at the nominal flow, but 1.33–2.13× in S2 and S3 off it; 90 s within 1.2× except S2 at 70 %
   (1.31×); 60/100/90 s 1.20× there, on the edge. Before the fix in the law's limit planning (below,
   and docs/HYDRAULICS.md) 90 s on pool 2 made GPC+GPI limit-cycle in S2 at 130 % flow.
+- **Plain GPC with a disturbance model of 180 s and a T filter of 20 s** (`[gpc] disturbance_tau_s`,
+  `disturbance_filter_tau_s`; GPC+GPI, with its observer, does not use it). Held constant over the
+  horizon — the default, CARIMA noise 1/Δ with T = A — the residual after a step lags the model's
+  error, which grows at the canal's pace (the plant needs more gate than the model says), and plain GPC
+  settled 1.48–2.25× slower than on the model in S1 at 100/130 % and S2 at 130 % flow, with a tail of
+  1–4 mm over minutes. With the model the residual's change over the last period (of the period-mean
+  residual) continues over the horizon, decaying with τ: CARIMA noise T/((1 − p z⁻¹)Δ), p = e^(−Ts/τ),
+  T = 1 − t z⁻¹, t = e^(−Ts/τ_f), predicted r + v (1 − p^j)/(1 − p) with v = t v + (p − t) Δr̄ (test
+  `Gpc.RuntimeLawEqualsDirectUnconstrainedOptimum` checks the move against a direct solve with it).
+  180 s is about the identified pools' time constants (94–230 s). Tried (worst settling ratio of plain
+  GPC over the eight reachable cases): 180–300 s with 15–30 s filters 1.10–1.15×; 120 s 1.21×, 600 s
+  1.22–1.23×, 180 s with a 40 s filter 1.21×, 90 s 1.35×; no filter (T = 1) hunts in S2 at 130 % and
+  S3 at 100 % flow (9–85 mm of gate travel in 30 min). The price is noise: with 1 mm sensor noise and a
+  1 mm quantum (S1 at the nominal flow on the plant, an hour) its gates travel 0.34/0.33/0.26 m against
+  0.25/0.23/0.20 m with the residual held. And where plain GPC was faster on the plant than on the
+  model (S2 and S3 at 70 % flow, 0.61× and 0.85×) it now goes at the model's pace (0.98×, 1.10×): the
+  model's error is followed whichever way it goes. On Eq. 10 it also removes most of S4's ramp offset (pool 2
+  0.5 mm instead of 6.7 with 600 s; test `ClosedLoop.PlainGpcDisturbanceModelFollowsARampingResidual`).
 - **PI tuning step on pool 3 2 cm instead of 5 cm**: gate 3 alone moves pool 3 by only 0.17 per metre in
   steady state, so 5 cm needs 29 cm of gate 3 — beyond its ±25 cm — and the ITSE optimum degenerates
   (Kp 0.05, Ti 1 s, ITSE 1.5·10⁶).
@@ -496,20 +514,20 @@ ID_RESULTS = """**Targets, met and missed.**
   buys. PI meets it since its tuning is sequential (the design, above); decentralised, it limit-cycled in
   S1 at 70 % flow and was at the limit in S3 at the nominal flow.
 - **Zero steady offset under the offtake (S4): met by every law at every flow** (|offset| < 0.01 mm).
-  Plain GPC too: on a self-regulating model the offtake's effect settles to a constant, which the
-  constant-disturbance model of plain GPC removes (on Eq. 10's integrators it is a ramp, hence the 8 mm
-  offset on the linear plant above).
+  Plain GPC too: on a self-regulating model the offtake's effect settles to a constant, which plain
+  GPC removes, its residual's predicted change dying out with it (on Eq. 10's integrators it is a ramp,
+  hence the 8 mm offset of the shipped gains, with the residual held, on the linear plant above).
 - **Gate limits: met in every case** (no 1 s sample faster than 1.5 mm/s or outside [0.05, 0.55] m).
-- **Settling within 1.2× of the identified linear model: met by GPC+GPI (0.78–1.17×) and PI
-  (0.65–1.15×) in every case the canal can reach** — asserted by `commission_targets`; **missed by plain
-  GPC in three** (S1 at 100 % and 130 % flow, 1.54× and 2.25×; S2 at 130 %, 1.48×; met in the other six,
-  0.61–1.18×). Before the reference trajectory GPC+GPI met it only in S3 at the nominal flow
-  (1.49–3.67× elsewhere). Why plain GPC misses: (1) it holds the residual constant over the
-  horizon; the model's error after a step is a slowly growing one (the plant needs more gate than the
-  model says), which this disturbance model follows only at the canal's own pace (a time constant of
-  130–180 s), hence its tail of 1–4 mm over minutes; the GPI observer's rate estimate follows it. Slower
-  references do not cure it (120 s on pool 1: still 1.17× and 1.38× in S1 at 100/130 %). (2) *Off
-  the nominal flow* the canal's gains are 1.5× (70 %) and 0.7× (130 %) the model's; the reference
+- **Settling within 1.2× of the identified linear model: met by every law in every case the canal can
+  reach** — GPC+GPI 0.78–1.17×, plain GPC 0.98–1.10×, PI 0.65–1.15×; asserted by `commission_targets`.
+  Before the reference trajectory GPC+GPI met it only in S3 at the nominal flow (1.49–3.67× elsewhere);
+  before its disturbance model plain GPC missed it in three cases (S1 at 100 % and 130 % flow, 1.54× and
+  2.25×; S2 at 130 %, 1.48×). Why: (1) holding the residual constant over the horizon, plain GPC
+  followed the model's error after a step — a slowly growing one, the plant needing more gate than the
+  model says — only at the canal's own pace (a time constant of 130–180 s), hence a tail of 1–4 mm over
+  minutes; the GPI observer's rate estimate follows it, and so does the disturbance model (the design,
+  above). Slower references did not cure it (120 s on pool 1: still 1.17× and 1.38× in S1 at
+  100/130 %). (2) *Off the nominal flow* the canal's gains are 1.5× (70 %) and 0.7× (130 %) the model's; the reference
   trajectory is what copes with it, not a model per flow, which does not fix it: identified at 70 % and 130 % flow and designed each on its own (the same settings,
   before the reference trajectory), GPC+GPI came to 1.28–3.15× at 70 % (S1 3.15×: that model settles
   S1 in 96 s), no better than the nominal model there (1.49–2.21×), and 1.40–1.78× at 130 % (S1, S2;

@@ -48,7 +48,8 @@ MAX_SETTLE_RATIO = 1.2   # 2 % settling on the plant / on the identified linear 
 MAX_OFFSET_M = 0.001     # S4: mean |level - setpoint| over the last 10 min, every pool
 # Where `check` asserts the settling target (the rest is printed): every law in every case the canal
 # can reach — S3 at 130 % flow cannot (the gates end on their travel limits short of +5 cm on pool 3,
-# with every law and with the Eq. 10 gains too; docs/RESULTS.md). Plain GPC meets it with its
+# with every law and with the Eq. 10 gains too; gate 3 fully open cannot pass the spill 0.85 m needs,
+# test SaintVenantPlant.PoolThreeAtPlusFiveCmIsOutOfReachAtOneThirtyPercentFlow; docs/RESULTS.md). Plain GPC meets it with its
 # disturbance model ([gpc] disturbance_tau_s in identified/controller.toml); with the residual held
 # constant it missed S1 at 100/130 % and S2 at 130 % flow.
 UNREACHABLE = {("S3", "1.3")}

@@ -542,8 +542,13 @@ ID_RESULTS = """**Targets, met and missed.**
 - **S3 at 130 % flow: the +5 cm is not reachable** — the gates end on their travel limits (gates 2 and 3
   at 0.55 m) with pool 2 3 mm above and pool 3 2–3 mm below their setpoints: at that flow the spill needed
   for 0.85 m on pool 3 needs more than gate 3 can pass with pool 2 held at 0.80 m from a reservoir at a
-  fixed level (the same run with the Eq. 10 gains ends the same way). Counted as a settling miss; it is
-  a limit of the canal, not of the design.
+  fixed level (the same run with the Eq. 10 gains ends the same way). A bound shows it, independent of
+  any controller (test `SaintVenantPlant.PoolThreeAtPlusFiveCmIsOutOfReachAtOneThirtyPercentFlow`): in
+  that steady state every gate passes the spill, and gate 3 fully open, with pool 2 at 0.802 m and
+  pool 3 as low as its band and the friction profile allow, passes at most 0.2313 m³/s where the spill
+  at 0.849 m is 0.2335 m³/s; at the nominal flow the same bound gives 0.2439 against 0.1854 (gates 1
+  and 2: 0.2562 and 0.2423 at 130 %). Counted as a settling miss; it is a limit of the canal, not of
+  the design.
 
 **Why the shipped Eq. 10 gains fail, one law at a time** (the section above): *GPC+GPI* — its observer
 reads the canal's self-regulation (an opening held makes the model ramp away) as a disturbance and

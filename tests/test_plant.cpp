@@ -29,6 +29,7 @@
 #include "acequia/sim_hal/plant.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 #include "acequia/sim_hal/sim_factory.hpp"
+#include "gvf_profile.hpp"
 #include "test_util.hpp"
 
 // Allocation counter (this binary only) for the real-time check of the hydraulic canal.
@@ -520,6 +521,59 @@ std::vector<std::array<double, 3>> ramp_levels(const sim_hal::Hydraulics& h) {
 // plant step, levels continued linearly in between. Against the same plant stepped at the fine step
 // itself, the fine-step levels of a ramping gate agree to a fraction of a millimetre (most of which is
 // the scheme's own first-order time error at theta = 0.6).
+// S3 at 130 % flow (docs/RESULTS.md) ends with gates 2 and 3 on their upper limit short of the +5 cm,
+// with every law. Not the controllers: no openings within the travel hold pool 3 at 0.85 m with pools 1
+// and 2 at 0.80 m at that flow. In that steady state every gate passes the spill Q = W(pool 3's depth),
+// and a gate passes at most its orifice law at its largest opening with the highest upstream and the
+// lowest downstream water the state allows: upstream the held pool's depth at its downstream end (+2 mm),
+// downstream the next pool's depth at its upstream end, which the gradually-varied profile carrying Q
+// raises above its downstream depth (-2 mm; pool 3 at the band's lower edge, 0.849 m, which also makes
+// Q the least). A bound below Q for one gate: out of reach. At the nominal flow the same bound leaves
+// every gate room (S3 settles there), so the bound is not one no state could pass.
+TEST(SaintVenantPlant, PoolThreeAtPlusFiveCmIsOutOfReachAtOneThirtyPercentFlow) {
+  const sim_hal::Hydraulics h0 = hydraulics();
+  std::array<double, 2> worst{};  // the tightest gate's bound / Q, per flow
+  for (const double fs : {1.0, 1.3}) {
+    sim_hal::PlantSettings ps;
+    ps.flow_scale = fs;
+    std::string err;
+    auto plant = sim_hal::make_plant(PlantKind::kSaintVenant, site(), &h0, ps, &err);
+    ASSERT_TRUE(plant) << err;
+    const auto& sv = dynamic_cast<const sim_hal::SaintVenantPlant&>(*plant);
+    const sim_hal::Hydraulics& h = sv.hydraulics();  // as run: the crest set for this flow
+    const int n = static_cast<int>(h.pools.size());
+    ASSERT_EQ(n, 3);
+    auto bed_down = [&](int p) {
+      return h.pools[us(p)].bed_elevation_m - h.pools[us(p)].bed_slope * h.pools[us(p)].length_m;
+    };
+    const std::array<double, 3> depth{0.80, 0.80, 0.85};  // the setpoints of S3
+    const double slack = 0.002, band = 0.001;
+    const double q = sim_hal::weir_law(h.spillway, bed_down(2) + depth[2] - band,
+                                       bed_down(2) + h.spillway.crest_height_m, h.g_m_s2)
+                         .q_m3_s;
+    ASSERT_GT(q, 0.0);
+    double tight = 1e9;
+    for (int g = 0; g < n; ++g) {
+      const double z_up = g == 0 ? h.reservoir.level_m : bed_down(g - 1) + depth[us(g - 1)] + slack;
+      const double sill = g == 0 ? h.pools[0].bed_elevation_m : bed_down(g - 1);
+      const double h_end = depth[us(g)] - (g == 2 ? band : slack);
+      const double h_up = test::gvf_profile(h.pools[us(g)], q, h_end, {0.0}, h.g_m_s2)[0];
+      ASSERT_GE(h_up, h_end);  // the profile rises upstream (friction on a flat bed)
+      const double z_down = h.pools[us(g)].bed_elevation_m + h_up;
+      const double q_max = sim_hal::gate_law(h.gates[us(g)], site().gates[us(g)].max_opening_m, z_up, z_down,
+                                             sill, h.g_m_s2, 1e-3)
+                               .q_m3_s;
+      std::printf(
+          "flow %.1f: gate %d passes at most %.4f m3/s at %.2f m open; the spill at 0.849 m is %.4f\n", fs,
+          g + 1, q_max, site().gates[us(g)].max_opening_m, q);
+      tight = std::min(tight, q_max / q);
+    }
+    worst[fs > 1.1 ? 1 : 0] = tight;
+  }
+  EXPECT_GT(worst[0], 1.0);  // nominal flow: within reach
+  EXPECT_LT(worst[1], 1.0);  // 130 %: beyond it
+}
+
 TEST(SaintVenantPlant, OwnStepAgainstTheFineStep) {
   sim_hal::Hydraulics fine = hydraulics();
   fine.solver.dt_s = 0.1;

@@ -15,6 +15,7 @@
 #include "acequia/config/toml_util.hpp"
 #include "acequia/sim_hal/hydraulics_file.hpp"
 #include "acequia/sim_hal/saint_venant.hpp"
+#include "gvf_profile.hpp"
 
 // Allocation counter for the allocation-free check of step(): every operator new of this binary.
 namespace {
@@ -73,35 +74,6 @@ SaintVenant make(const Hydraulics& h) {
   std::string err;
   EXPECT_TRUE(sv.configure(h, &err)) << err;
   return sv;
-}
-
-// Gradually-varied flow dh/dx = (S0 - Sf)/(1 - Fr^2) for a prismatic trapezoidal channel, RK4
-// upstream from the depth at x = L; returns the depth at each x of `xs`.
-std::vector<double> gvf_profile(const PoolSpec& p, double q, double h_end, const std::vector<double>& xs,
-                                double g) {
-  const auto dhdx = [&](double h) {
-    const double a = (p.bottom_width_m + p.side_slope * h) * h;
-    const double b = p.bottom_width_m + 2.0 * p.side_slope * h;
-    const double per = p.bottom_width_m + 2.0 * h * std::sqrt(1.0 + p.side_slope * p.side_slope);
-    const double r = a / per;
-    const double sf = p.manning_n * p.manning_n * q * std::fabs(q) / (a * a * std::pow(r, 4.0 / 3.0));
-    const double fr2 = q * q * b / (g * a * a * a);
-    return (p.bed_slope - sf) / (1.0 - fr2);
-  };
-  std::vector<double> out(xs.size());
-  double x = p.length_m, h = h_end;
-  const double dx = 0.05;
-  for (std::size_t k = xs.size(); k-- > 0;) {
-    while (x - xs[k] > 1e-12) {
-      const double step = -std::min(dx, x - xs[k]);
-      const double k1 = dhdx(h), k2 = dhdx(h + 0.5 * step * k1), k3 = dhdx(h + 0.5 * step * k2),
-                   k4 = dhdx(h + step * k3);
-      h += step / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4);
-      x += step;
-    }
-    out[k] = h;
-  }
-  return out;
 }
 
 // Immediate jump and delay read off a step response dh[k] = response at t = (k+1) dt, per unit input:
@@ -500,7 +472,7 @@ void expect_converges_to_gvf(const Hydraulics& h, const double* open, const doub
     const double q = sv.node_flow_m3_s(p, 0);
     ASSERT_GT(q, 0.01);
     const std::vector<double> ref =
-        gvf_profile(h.pools[static_cast<std::size_t>(p)], q, sv.level_m(p), xs, h.g_m_s2);
+        acequia::test::gvf_profile(h.pools[static_cast<std::size_t>(p)], q, sv.level_m(p), xs, h.g_m_s2);
     for (int j = 0; j < sv.n_nodes(p); ++j) {
       const double e = std::fabs(sv.node_depth_m(p, j) - ref[static_cast<std::size_t>(j)]);
       worst = std::max(worst, e);

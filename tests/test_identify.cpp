@@ -478,6 +478,12 @@ TEST(Identify, WritesASiteFileTheLoaderAndTheDesignerTake) {
     const auto& want = id.model.pools[us(p)];
     EXPECT_EQ(got.name, site().pools[us(p)].name);
     EXPECT_EQ(got.level_op_m, site().pools[us(p)].level_op_m);
+    // The sensor declarations too (the supervision's allowances follow them): 1 mm and 1 mm here.
+    EXPECT_EQ(got.sensor_noise_std_m, site().pools[us(p)].sensor_noise_std_m);
+    EXPECT_EQ(got.sensor_quantum_m, site().pools[us(p)].sensor_quantum_m);
+    EXPECT_GT(got.sensor_noise_std_m, 0.0);
+    EXPECT_EQ(got.sensor_min_m, site().pools[us(p)].sensor_min_m);
+    EXPECT_EQ(got.sensor_max_m, site().pools[us(p)].sensor_max_m);
     EXPECT_EQ(got.has_offtake, site().pools[us(p)].has_offtake);
     EXPECT_EQ(got.offtake.b1, site().pools[us(p)].offtake.b1);
     EXPECT_EQ(got.offtake.a, site().pools[us(p)].offtake.a);

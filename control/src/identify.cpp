@@ -1384,10 +1384,16 @@ std::string site_toml(const PlantModel& m, const std::string& description, const
   }
   for (int p = 0; p < m.n_pools; ++p) {
     const Pool& pl = m.pools[us(p)];
-    s += fmt::format(
-        "\n[[pools]]\nname = {}\nlevel_op_m = {}\nsensor_min_m = {}\nsensor_max_m = {}\nelements = [\n",
-        toml_string(pl.name), toml_double(pl.level_op_m), toml_double(pl.sensor_min_m),
-        toml_double(pl.sensor_max_m));
+    s += fmt::format("\n[[pools]]\nname = {}\nlevel_op_m = {}\nsensor_min_m = {}\nsensor_max_m = {}\n",
+                     toml_string(pl.name), toml_double(pl.level_op_m), toml_double(pl.sensor_min_m),
+                     toml_double(pl.sensor_max_m));
+    // The sensor as the site declares it: the supervision's allowances and a noise-designed observer
+    // follow it, so a site deployed from this file must not lose it (0, undeclared, is left out).
+    if (pl.sensor_noise_std_m != 0.0)
+      s += fmt::format("sensor_noise_std_m = {}\n", toml_double(pl.sensor_noise_std_m));
+    if (pl.sensor_quantum_m != 0.0)
+      s += fmt::format("sensor_quantum_m = {}\n", toml_double(pl.sensor_quantum_m));
+    s += "elements = [\n";
     for (int i = 0; i < pl.n_elements; ++i) {
       const Element& e = pl.elements[us(i)];
       s += fmt::format("  {},  # {} = {}\n", element_toml(e, true),

@@ -12,10 +12,15 @@ the Saint-Venant plant").
   drift     the step test with 600/1200/2400 s holds, each identified: how the parameters move with the
             record length
   timing    wall time of the step-test simulation and of the identification (docs/BENCHMARKS.md)
+  disturbance-sweep
+            plain GPC's disturbance model ([gpc] disturbance_tau_s, disturbance_filter_tau_s) over a grid:
+            S1-S3 x every flow with plain GPC, worst settling ratio and hunting cases per setting
+            (docs/RESULTS.md, "The design")
 
 Run from anywhere after a build (build/ of the checkout, or ACEQUIA_BUILD).
 """
 import csv
+import hashlib
 import json
 import os
 import re
@@ -309,6 +314,61 @@ def cmd_timing():
     return r.returncode
 
 
+def gains_with_disturbance(base, out, tau, tf):
+    """`base` with plain GPC's disturbance model set to tau/tf on every pool, resealed. The two keys
+    enter no gain matrix (the controller turns them into its predictor at start-up), so this is the
+    file acequia-design writes for those settings, without the minute of PI search per setting."""
+    text = open(base).read()
+    body = text[:text.index("\n[checksum]\n") + 1]
+    lines = [ln for ln in body.split("\n") if not ln.startswith(("disturbance_tau_s =", "disturbance_filter_tau_s ="))]
+    at = next(i for i, ln in enumerate(lines) if ln.startswith("row_pool ="))
+    if tau > 0:
+        lines[at:at] = [f"disturbance_tau_s = [{tau:g}, {tau:g}, {tau:g}]",
+                        f"disturbance_filter_tau_s = [{tf:g}, {tf:g}, {tf:g}]"]
+    body = "\n".join(lines)
+    with open(out, "w") as f:
+        f.write(body + f'[checksum]\nsha256 = "{hashlib.sha256(body.encode()).hexdigest()}"\n')
+    return out
+
+
+def cmd_disturbance_sweep():
+    from concurrent.futures import ThreadPoolExecutor
+    site = os.path.join(IDDIR, "site.toml")
+    d = os.path.join(OUT, "disturbance-sweep")
+    os.makedirs(d, exist_ok=True)
+    grid = [(0, 0)] + [(t, f) for t in (90, 120, 180, 240, 300, 600) for f in (0, 15, 20, 30, 40) if f < t]
+    print("| disturbance_tau_s | filter | worst settling ratio (reachable S1-S3) | over 1.2x | hunting |")
+    print("|---|---|---|---|---|")
+    for tau, tf in grid:
+        gains = gains_with_disturbance(os.path.join(IDDIR, "gains.toml"), os.path.join(d, f"g_{tau}_{tf}.toml"), tau, tf)
+        jobs = []
+        for sc in ("s1_pool1_step", "s2_pool2_step", "s3_pool3_step"):
+            path = scenario_copy(sc)
+            for fs in ["linear"] + FLOWS:
+                out = os.path.join(d, f"{tau}_{tf}", fs, sc)
+                cmd = [SIM, "--scenario", path, "--site", site, "--gains", gains, "--controller", "gpc", "--no-plot",
+                       "--out", out]
+                cmd += ["--plant", "linear"] if fs == "linear" else ["--hydraulics", HYD, "--plant", "saint-venant",
+                                                                     "--flow-scale", fs]
+                jobs.append((NAMES[sc], fs, out, cmd))
+        with ThreadPoolExecutor(2) as ex:
+            list(ex.map(lambda j: run(j[3]), jobs))
+        res = {(n, fs): judge(read_trace(os.path.join(out, "trace.csv"))["gpc"], n) for n, fs, out, _ in jobs}
+        ratios, over, hunt = [], [], []
+        for (n, fs), r in res.items():
+            if fs == "linear":
+                continue
+            if r["oscillates"]:
+                hunt.append(f"{n}@{fs}")
+            if (n, fs) not in UNREACHABLE:
+                q = r["settle_s"] / res[(n, "linear")]["settle_s"]
+                ratios.append(q)
+                if q > MAX_SETTLE_RATIO:
+                    over.append(f"{n}@{fs} {q:.2f}")
+        print(f"| {tau} | {tf} | {max(ratios):.2f} | {', '.join(over) or '-'} | {', '.join(hunt) or '-'} |")
+    return 0
+
+
 def main():
     what = sys.argv[1] if len(sys.argv) > 1 else "check"
     if what == "cases":
@@ -316,7 +376,7 @@ def main():
         cmd_cases(args.get("gains"), args.get("site"), args.get("tag", "identified"), args.get("json"))
         return 0
     return {"identify": cmd_identify, "design": cmd_design, "check": cmd_check, "drift": cmd_drift,
-            "timing": cmd_timing}[what]()
+            "timing": cmd_timing, "disturbance-sweep": cmd_disturbance_sweep}[what]()
 
 
 if __name__ == "__main__":

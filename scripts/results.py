@@ -472,10 +472,12 @@ ID_DESIGN = """### The design
   residual) continues over the horizon, decaying with τ: CARIMA noise T/((1 − p z⁻¹)Δ), p = e^(−Ts/τ),
   T = 1 − t z⁻¹, t = e^(−Ts/τ_f), predicted r + v (1 − p^j)/(1 − p) with v = t v + (p − t) Δr̄ (test
   `Gpc.RuntimeLawEqualsDirectUnconstrainedOptimum` checks the move against a direct solve with it).
-  180 s is about the identified pools' time constants (94–230 s). Tried (worst settling ratio of plain
-  GPC over the eight reachable cases): 180–300 s with 15–30 s filters 1.10–1.15×; 120 s 1.21×, 600 s
-  1.22–1.23×, 180 s with a 40 s filter 1.21×, 90 s 1.35×; no filter (T = 1) hunts in S2 at 130 % and
-  S3 at 100 % flow (9–85 mm of gate travel in 30 min). The price is noise: with 1 mm sensor noise and a
+  180 s is about the identified pools' time constants (94–230 s). The grid (`python3
+  scripts/commission.py disturbance-sweep`, a minute; worst settling ratio of plain GPC over the eight
+  reachable cases): 180–300 s with 15–30 s filters 1.10–1.15× (240–300 s also with 40 s, 1.15–1.17×);
+  600 s 1.18–1.23×, within 1.2× with 20–30 s; faster models need faster filters and still miss S1 at
+  130 % flow (90 s 1.21–1.57×; 120 s within only with 0–15 s); no filter (T = 1) hunts from 180 s on
+  (S2 at 130 %, S3 at 100 % flow: 9–85 mm of gate travel in 30 min). The price is noise: with 1 mm sensor noise and a
   1 mm quantum (S1 at the nominal flow on the plant, an hour) its gates travel 0.34/0.33/0.26 m against
   0.25/0.23/0.20 m with the residual held. And where plain GPC was faster on the plant than on the
   model (S2 and S3 at 70 % flow, 0.61× and 0.85×) it now goes at the model's pace (0.98×, 1.10×): the

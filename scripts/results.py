@@ -502,6 +502,14 @@ ID_DESIGN = """### The design
   removes them sooner: S1 on the plant settles in 270 s against 317 s with 60 s, S3 in 172 s against
   353 s (figures of the nine-element model); 10 s makes GPC+GPI oscillate at every flow.
 
+Not settled: sensor noise. The cases below are noise-free, like the paper's. With 1 mm sensor noise and
+a 1 mm quantum (S1 and S4 at the nominal flow on the plant, an hour) this design's GPC+GPI — observers
+placed at the paper's poles, designed for no noise — moves its gates 0.84–1.00 m per hour each, plain
+GPC 0.26–0.34 m. The noise-designed observer of the shipped tuned design (`[observer] design =
+"noise"`, the same offtake model) brings GPC+GPI to 0.13–0.22 m/h, but S1 then settles 2.28× and 1.97×
+slower than on the model at 70 % and 130 % flow (S3 at 70 % 1.25×): not adopted; a design that is
+both quiet and within 1.2× off the nominal flow is open.
+
 Nominal closed-loop spectral radius 0.964; PI Kp/Ti 0.80/15 s, 0.99/47 s, 0.58/7.0 s. The design takes
 about a minute, most of it the sequential PI search on the whole canal. Heavier move weights (λ 10⁴,
 3·10⁴) slowed the plant as much as the linear model and did not bring the ratio below 2.

@@ -507,8 +507,11 @@ a 1 mm quantum (S1 and S4 at the nominal flow on the plant, an hour) this design
 placed at the paper's poles, designed for no noise — moves its gates 0.84–1.00 m per hour each, plain
 GPC 0.26–0.34 m. The noise-designed observer of the shipped tuned design (`[observer] design =
 "noise"`, the same offtake model) brings GPC+GPI to 0.13–0.22 m/h, but S1 then settles 2.28× and 1.97×
-slower than on the model at 70 % and 130 % flow (S3 at 70 % 1.25×): not adopted; a design that is
-both quiet and within 1.2× off the nominal flow is open.
+slower than on the model at 70 % and 130 % flow (S3 at 70 % 1.25×); a faster offtake model (rate
+steps every 10–60 s, or 1 mm/s steps) 1.40–1.48× and 1.71–1.80×. Slower placed poles trade the
+same way: (s+0.3)³ on every pool 0.43–0.54 m/h with settling at most 1.20× (S3 at 70 % flow, on the
+edge of the target), (s+0.15)³ 0.28–0.38 m/h and 1.33× in S1 at 70 %. Not adopted: a design that is
+both quiet and clearly within 1.2× off the nominal flow is open.
 
 Nominal closed-loop spectral radius 0.964; PI Kp/Ti 0.80/15 s, 0.99/47 s, 0.58/7.0 s. The design takes
 about a minute, most of it the sequential PI search on the whole canal. Heavier move weights (λ 10⁴,

@@ -510,7 +510,7 @@ GPC 0.26–0.34 m. The noise-designed observer of the shipped tuned design (`[ob
 slower than on the model at 70 % and 130 % flow (S3 at 70 % 1.25×); a faster offtake model (rate
 steps every 10–60 s, or 1 mm/s steps) 1.40–1.48× and 1.71–1.80×. Slower placed poles trade the
 same way: (s+0.3)³ on every pool 0.43–0.54 m/h with settling at most 1.20× (S3 at 70 % flow, on the
-edge of the target), (s+0.15)³ 0.28–0.38 m/h and 1.33× in S1 at 70 %. Not adopted: a design that is
+edge of the target), (s+0.15)³ 0.27–0.38 m/h and 1.33× in S1 at 70 %. Not adopted: a design that is
 both quiet and clearly within 1.2× off the nominal flow is open.
 
 Nominal closed-loop spectral radius 0.964; PI Kp/Ti 0.80/15 s, 0.99/47 s, 0.58/7.0 s. The design takes

@@ -245,6 +245,12 @@ class GainsFile : public ::testing::Test {
     path = test::site_file("gains.toml");
     text = slurp(path);
   }
+  // The shipped file with `keys` (whole lines) added to [gpc] after its lambda line, resealed.
+  std::string with_gpc_keys(const std::string& keys) const {
+    const std::string lam = text.substr(text.find("\nlambda = ") + 1);
+    const std::string lam_line = lam.substr(0, lam.find('\n') + 1);
+    return reseal(replace_once(text, lam_line, lam_line + keys));
+  }
   control::PlantModel site;
   std::string path, text;
 };
@@ -314,9 +320,7 @@ TEST_F(GainsFile, ReferenceTrajectoryRoundTripsAndIsChecked) {
   auto g = config::load_gains(path, site, 10.0);
   EXPECT_EQ(text.find("reference_tau_s"), std::string::npos);
   for (int p = 0; p < 3; ++p) EXPECT_EQ(g->reference_tau_s[static_cast<std::size_t>(p)], 0.0);
-  const std::string lam = text.substr(text.find("\nlambda = ") + 1);
-  const std::string lam_line = lam.substr(0, lam.find('\n') + 1);
-  const std::string t = reseal(replace_once(text, lam_line, lam_line + "reference_tau_s = [60, 45.5, 0]\n"));
+  const std::string t = with_gpc_keys("reference_tau_s = [60, 45.5, 0]\n");
   auto r = config::parse_gains("ref.toml", t, site);
   EXPECT_EQ(r->reference_tau_s[0], 60.0);
   EXPECT_EQ(r->reference_tau_s[1], 45.5);
@@ -324,9 +328,9 @@ TEST_F(GainsFile, ReferenceTrajectoryRoundTripsAndIsChecked) {
   const std::string back = config::gains_to_text(*r);
   EXPECT_NE(back.find("reference_tau_s = [60, 45.5, 0]"), std::string::npos) << back.substr(0, 2000);
   EXPECT_EQ(config::parse_gains("back.toml", back, site)->reference_tau_s[1], 45.5);
-  const std::string neg = reseal(replace_once(text, lam_line, lam_line + "reference_tau_s = [60, -1, 0]\n"));
+  const std::string neg = with_gpc_keys("reference_tau_s = [60, -1, 0]\n");
   expect_refused([&] { config::parse_gains("neg.toml", neg, site); }, {"gpc.reference_tau_s[1]", ">= 0"});
-  const std::string two = reseal(replace_once(text, lam_line, lam_line + "reference_tau_s = [60, 60]\n"));
+  const std::string two = with_gpc_keys("reference_tau_s = [60, 60]\n");
   expect_refused([&] { config::parse_gains("two.toml", two, site); }, {"gpc.reference_tau_s", "3 entries"});
 }
 
@@ -337,9 +341,7 @@ TEST_F(GainsFile, DisturbanceModelRoundTripsAndIsChecked) {
   auto g = config::load_gains(path, site, 10.0);
   EXPECT_EQ(text.find("disturbance_tau_s"), std::string::npos);
   for (int p = 0; p < 3; ++p) EXPECT_EQ(g->disturbance_tau_s[static_cast<std::size_t>(p)], 0.0);
-  const std::string lam = text.substr(text.find("\nlambda = ") + 1);
-  const std::string lam_line = lam.substr(0, lam.find('\n') + 1);
-  auto with = [&](const std::string& keys) { return reseal(replace_once(text, lam_line, lam_line + keys)); };
+  auto with = [&](const std::string& keys) { return with_gpc_keys(keys); };
   auto r = config::parse_gains(
       "d.toml", with("disturbance_tau_s = [180, 0, 300.5]\ndisturbance_filter_tau_s = [20, 0, 0]\n"), site);
   EXPECT_EQ(r->disturbance_tau_s[0], 180.0);

@@ -8,7 +8,7 @@ pkg_check_modules(LIBMD REQUIRED IMPORTED_TARGET libmd)
 #  acequia_simrun        the virtual-time scenario runner -- acequia-sim, tests, benchmarks
 # The deployed firmware links runtime control + HAL + loop + runtime (+ the selectable sim HAL and
 # its scenario files), never the designer, the identifier or NLopt.
-add_library(acequia_site config/src/toml_util.cpp config/src/params.cpp config/src/site.cpp
+add_library(acequia_site config/src/toml_util.cpp config/src/params.cpp config/src/site.cpp config/src/atomic_file.cpp
   config/src/gains_file.cpp)
 target_include_directories(acequia_site PUBLIC config/include)
 target_link_libraries(acequia_site PUBLIC acequia_control PkgConfig::TOMLPP
@@ -54,6 +54,7 @@ add_library(acequia_runtime
   runtime/src/box_config.cpp
   runtime/src/field_setup.cpp
   runtime/src/state_file.cpp
+  runtime/src/state_keeper.cpp
   runtime/src/rt.cpp
   runtime/src/instance_lock.cpp
   runtime/src/log.cpp

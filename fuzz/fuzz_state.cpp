@@ -1,7 +1,7 @@
 // The persisted state file (runtime::parse_state). First byte even: the rest is the file as read
 // (the checksum layer first); odd: the rest is a body and the harness appends the checksum the
-// firmware would write, so the fields behind it are reached. Seeds are states written for
-// config_hash "fuzz" at saved_unix_s 1e9.
+// firmware would write, so the fields behind it are reached; a state that parses is judged for its
+// age. Seeds are states written for config_hash "fuzz" (versions 1 and 2).
 #include <string>
 
 #include "acequia/config/gains_file.hpp"
@@ -17,6 +17,10 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   }
   acequia::runtime::PersistedState st;
   std::string why;
-  (void)acequia::runtime::parse_state("fuzz/state.toml", text, "fuzz", 1e9 + 10.0, 3600.0, &st, &why);
+  if (acequia::runtime::parse_state("fuzz/state.toml", text, "fuzz", &st, &why) ==
+      acequia::runtime::StateLoad::kOk) {
+    acequia::runtime::SaveStamp now{7, "0f0e0d0c-0b0a-0908-0706-050403020100", 1e5, 1e9};
+    (void)acequia::runtime::judge_age(st, now, 3600.0);
+  }
   return 0;
 }

@@ -312,3 +312,11 @@ set_tests_properties(commission_targets PROPERTIES TIMEOUT 300 PASS_REGULAR_EXPR
 add_test(NAME bench_sv COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py sv)
 set_tests_properties(bench_sv PROPERTIES LABELS "hil" TIMEOUT 240 RUN_SERIAL TRUE
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
+
+# Nothing acknowledged is lost (issue 20): the firmware killed (SIGKILL) at 500 random moments around
+# commands, fault latches and saves, and restarted each time; every acknowledged item found, never a
+# torn state file (tests/crash_test.py). About 2 min.
+add_test(NAME crash_durability COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/crash_test.py)
+set_tests_properties(crash_durability PROPERTIES TIMEOUT 900 LABELS "firmware"
+  ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
+  PASS_REGULAR_EXPRESSION "crash_test: passed")

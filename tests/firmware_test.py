@@ -143,6 +143,7 @@ class Firmware(unittest.TestCase):
 
     def test_restart_with_valid_torn_stale_and_mismatched_state(self):
         saved = self._saved_state()
+        self.assertIn("version = 2", saved)
         log, st = self._state_run(saved)
         self.assertIn("restored", log)
         self.assertRegex(st, r"pool 2 .*target 0\.8700")
@@ -150,9 +151,17 @@ class Firmware(unittest.TestCase):
         log, st = self._state_run(saved[: len(saved) // 2])
         self.assertIn("not used (torn", log)
         self.assertRegex(st, r"pool 2 .*target 0\.8000")
-        stale = reseal(re.sub(r"saved_unix_s = [0-9.e+]+", "saved_unix_s = 1000.0", saved))
-        log, _ = self._state_run(stale)
-        self.assertIn("not used (stale", log)
+        self.assertTrue(os.path.exists(os.path.join(self.d, "state", "state.toml.unused")), "the torn file is kept")
+        # A file saved "in 1970" (or any wall-clock time, in another boot) is restored: its age is
+        # never judged on the wall clock. Before: thrown away as stale, faults and setpoints lost.
+        old = reseal(re.sub(r'boot_id = "[^"]*"', 'boot_id = "0f0e0d0c-0b0a-0908-0706-050403020100"',
+                            re.sub(r"wall_unix_s = [0-9.e+]+", "wall_unix_s = 1000.0", saved)))
+        log, st = self._state_run(old)
+        self.assertIn("restored", log)
+        self.assertIn("saved before this boot", log)
+        self.assertIn("1970-01-01T00:16:40Z then", log)
+        self.assertIn("the disturbance estimates are not used", log)
+        self.assertRegex(st, r"pool 2 .*target 0\.8700")
         other = reseal(re.sub(r'config_hash = "[0-9a-f]+"', 'config_hash = "00"', saved))
         log, _ = self._state_run(other)
         self.assertIn("not used (mismatched", log)
@@ -160,6 +169,90 @@ class Firmware(unittest.TestCase):
         faulted = reseal(re.sub(r"gate_faults = \[0, 0, 0\]", "gate_faults = [1, 0, 0]", saved))
         log, st = self._state_run(faulted)
         self.assertRegex(st, r"gate 1 .*driven-by fault-hold .*faults stall")
+        self.assertIn("latched faults: gate 1 stall", log)
+        # A state file of the previous firmware (version 1) is still read.
+        v1 = ("version = 1\n" + re.search(r'config_hash = "[0-9a-f]+"\n', saved).group(0) +
+               "saved_unix_s = 1000.0\nn_pools = 3\nn_gates = 3\nbox_mode = 0\nbox_faults = 0\n"
+               "setpoint_m = [0.8, 0.86, 0.8]\nlevel_faults = [0, 0, 4]\ndisturbance_rate_m_s = [0, 0, 0]\n"
+               "gate_mode = [0, 0, 0]\nmanual_m = [0.3, 0.3, 0.3]\nlast_opening_m = [0.3, 0.3, 0.3]\n"
+               "gate_faults = [0, 0, 0]\n[checksum]\nsha256 = \"\"\n")
+        log, st = self._state_run(reseal(v1))
+        self.assertIn("restored (version 1", log)
+        self.assertRegex(st, r"pool 2 .*target 0\.8600")
+        self.assertRegex(st, r"pool 3 .*faults rate")
+
+    def _faketime_env(self, spec):
+        lib = subprocess.run(["sh", "-c", "ls /usr/lib/*/faketime/libfaketime.so.1 | head -1"], capture_output=True,
+                             text=True).stdout.strip()
+        return {"LD_PRELOAD": lib, "FAKETIME": spec, "DONT_FAKE_MONOTONIC": "1"}
+
+    @unittest.skipUnless(shutil.which("faketime"), "faketime not installed")
+    def test_latched_faults_and_setpoints_survive_a_crash_and_a_wrong_clock(self):
+        # Pool 1's sensor gives NaN from plant time 2 s: its fault latches 5 s later. A setpoint is
+        # answered ok, and the controller is killed (no shutdown save). Restarts with the wall clock a
+        # day back, two hours ahead, at 1970 (an RTC reset) and in 2099 all find the fault latched
+        # and the setpoint; so does a normal start after a run whose clock read 2099. Before: the
+        # state was judged on the wall clock (and saved only every 60 s): faults cleared, setpoints
+        # at their defaults, an info line only.
+        sc = os.path.join(self.d, "nan.toml")
+        with open(sc, "w") as f:
+            f.write('[scenario]\nname = "nan"\nduration_s = 100000\n[[events]]\nt_s = 2.0\nkind = "sensor_nan"\n'
+                    'pool = 1\n')
+        cfg = base_config(self.d, scale=20.0, scenario=sc)
+        b = Box(self.d, cfg)
+        wait_for_status = time.time()
+        while "faults not-finite" not in b.status():
+            self.assertLess(time.time() - wait_for_status, 10.0, "the NaN fault did not latch")
+            time.sleep(0.05)
+        self.assertEqual(b.ctl("setpoint", "2", "0.86"), (0, "ok\n"))
+        b.kill()
+        plain = base_config(self.d, scale=20.0)  # the NaN is gone: only the latch keeps the fault
+        for spec in ["-1d", "+2h", "@1970-01-01 00:00:05", "@2099-06-01 12:00:00"]:
+            with self.subTest(clock=spec):
+                b = Box(self.d, plain, env=self._faketime_env(spec))
+                st = b.status()
+                b.kill()
+                self.assertRegex(st, r"pool 1 .*faults not-finite")
+                self.assertRegex(st, r"pool 2 .*target 0\.8600")
+                self.assertIn("restored", b.log())
+                self.assertIn("(reported only)", b.log())
+        # Saved while the clock read 2099 (the last run above), started with the right clock.
+        b = Box(self.d, plain)
+        st = b.status()
+        b.stop()
+        self.assertRegex(st, r"pool 1 .*faults not-finite")
+        self.assertRegex(st, r"pool 2 .*target 0\.8600")
+        self.assertIn("2099-06-01", b.log())
+
+    def test_write_errors_are_counted_shown_and_logged(self):
+        # The telemetry file on a full disk (/dev/full: every write fails with ENOSPC). Before: rows
+        # lost without a word. Now: counted, shown by status, warned about, and said at shutdown.
+        os.makedirs(os.path.join(self.d, "log"), exist_ok=True)
+        os.symlink("/dev/full", os.path.join(self.d, "log", "telemetry.csv"))
+        b = Box(self.d, base_config(self.d, scale=50.0))
+        time.sleep(1.0)
+        st = b.status()
+        rc, _ = b.stop()
+        self.assertEqual(rc, 0)
+        self.assertRegex(st, r"storage: telemetry .*telemetry\.csv: \d+ rows lost in \d+ failed writes "
+                             r"\(last: No space left on device\)")
+        log = b.log()
+        self.assertRegex(log, r"warning\s+write error: \d+ telemetry rows")
+        self.assertRegex(log, r"stopped on signal 15: motors stopped, state saved \(save #\d+\); \d+ telemetry "
+                              r"rows and 0 action-log lines could not be written")
+        # The state's own file cannot be replaced (its folder is read-only to the keeper: a file in
+        # the way of the temporary file). An acknowledged command then says it was not saved.
+        b = Box(self.d, base_config(self.d, scale=50.0))
+        os.mkdir(os.path.join(self.d, "state", "state.toml.tmp"))
+        rc, out = b.ctl("setpoint", "1", "0.84")
+        st = b.status()
+        rc2, _ = b.stop()
+        self.assertEqual(rc, 2, out)
+        self.assertIn("error: applied, but not saved to", out)
+        self.assertIn("it would not survive a restart", out)
+        self.assertIn("state: NOT SAVED", st)
+        self.assertIn("state NOT saved", b.log())
+        self.assertNotRegex(b.log(), r"motors stopped, state saved")
 
     def test_notify_ready_watchdog_and_watchdog_stops_when_the_loop_stalls(self):
         ns = os.path.join(self.d, "notify.sock")

@@ -120,15 +120,21 @@ class OperatorSocket(unittest.TestCase):
     def test_4_too_many_idle_clients_are_evicted(self):
         idle = [raw_client(self.box.sock) for _ in range(6)]  # more than max_clients = 4
         time.sleep(0.2)
+        t0 = time.monotonic()
         rc, out = self.box.ctl("status", timeout=10)
         self.assertEqual(rc, 0, out)
-        dropped = 0
+        # Idle clients make room once idle for 0.5 s; the others are refused (after their line) or
+        # time out: every one of them is told why it is disconnected.
+        self.assertLess(time.monotonic() - t0, 3.0)
+        told = {"disconnected to make room": 0, "try again": 0, "no whole command line": 0}
         for s in idle:
             s.settimeout(3)
-            if "disconnected to make room" in read_all(s):
-                dropped += 1
+            a = read_all(s)
+            for k in told:
+                told[k] += k in a
             s.close()
-        self.assertGreaterEqual(dropped, 2)
+        self.assertGreaterEqual(told["disconnected to make room"], 1, told)
+        self.assertEqual(sum(told.values()), 6, told)
         self.assertTrue(self.box.alive())
 
     def test_5_a_second_controller_on_the_same_state_directory_is_refused(self):
@@ -138,6 +144,56 @@ class OperatorSocket(unittest.TestCase):
                                               r"directory")
         self.assertTrue(self.box.alive())
         self.assertIn("tick", self.box.status())  # and the first one still has its socket
+
+    def test_6_parallel_commands_on_a_busy_socket_all_get_their_answer(self):
+        # 50 acequiactl at once against max_clients = 4. Before: the server closed a newcomer with its
+        # line unread (a reset: "Connection reset by peer", 4 of 50 lost) and acequiactl did not retry.
+        # Now the server reads the line before it says "try again", and acequiactl tries again.
+        results = [None] * 50
+
+        def one(i):
+            results[i] = ctl(self.box.sock, "setpoint", "1", f"{0.80 + 0.0001 * (i % 10):.4f}", timeout=60)
+
+        ts = [threading.Thread(target=one, args=(i,)) for i in range(50)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+        bad = [r for r in results if r != (0, "ok\n")]
+        self.assertEqual(bad, [], f"{len(bad)} of 50 did not get ok")
+        self.assertTrue(self.box.alive())
+
+    def test_7_a_second_controller_on_the_same_socket_is_refused(self):
+        # Another state directory, the same socket path. Before: it started without a word, took the
+        # socket over, and deleted the path when it stopped; the first kept running the gates unreachable.
+        d2 = tempfile.mkdtemp(prefix="acequia_sock2_")
+        try:
+            cfg = os.path.join(d2, "acequia.toml")
+            with open(cfg, "w") as f:
+                f.write(sim_config(d2, extra=f'[control]\nsocket = "{self.box.sock}"\n', scale=10.0))
+            r = subprocess.run([ACEQUIA, "run", "--config", cfg], capture_output=True, text=True, timeout=30)
+            self.assertEqual(r.returncode, 3, r.stdout + r.stderr)
+            self.assertRegex(r.stdout + r.stderr, r"another acequia \(pid \d+\) is already running with the "
+                                                  r"operator socket " + re.escape(self.box.sock))
+            self.assertTrue(os.path.exists(self.box.sock))
+            self.assertIn("tick", self.box.status())  # the first one still answers
+        finally:
+            shutil.rmtree(d2, ignore_errors=True)
+
+    def test_8_a_controller_never_removes_a_socket_it_did_not_bind(self):
+        d2 = tempfile.mkdtemp(prefix="acequia_sock3_")
+        try:
+            b = Box(d2, sim_config(d2, scale=10.0))
+            # Someone else's socket now sits at the path (the first one's file moved away).
+            os.rename(b.sock, b.sock + ".moved")
+            other = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            other.bind(b.sock)
+            rc, _ = b.stop()
+            self.assertEqual(rc, 0, b.log())
+            self.assertTrue(os.path.exists(b.sock), "the controller removed a socket it did not bind")
+            other.close()
+        finally:
+            shutil.rmtree(d2, ignore_errors=True)
 
 
 class Acequiactl(unittest.TestCase):
@@ -170,6 +226,30 @@ class Acequiactl(unittest.TestCase):
         t.start()
         return t
 
+    def serve_sequence(self, answers):
+        """One connection per answer, in turn; the lines received are kept in self.lines."""
+        self.lines = []
+
+        def run():
+            for answer in answers:
+                try:
+                    self.srv.settimeout(3.0)
+                    c, _ = self.srv.accept()
+                except OSError:
+                    return
+                data = b""
+                while not data.endswith(b"\n"):
+                    b = c.recv(1024)
+                    if not b:
+                        break
+                    data += b
+                self.lines.append(data.decode().strip())
+                c.sendall(answer)
+                c.close()
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        return t
+
     def test_never_answers(self):
         self.serve(None, close=False)
         t0 = time.monotonic()
@@ -194,6 +274,39 @@ class Acequiactl(unittest.TestCase):
         self.assertEqual(ctl(self.path, "ack")[0], 0)
         self.serve(b"refused: bad index\n")
         self.assertEqual(ctl(self.path, "ack")[0], 1)
+
+    def test_only_well_formed_answers_count_and_nothing_else_is_shown(self):
+        # Before: any answer not starting with "refused" exited 0, garbage included, and was printed.
+        for answer, words in [(b"OK\n", ["ack"]), (b"okay\n", ["ack"]), (b"ok\nmore\n", ["ack"]),
+                              (b"\x1b[2Jok\n", ["ack"]), (b"HTTP/1.1 200 OK\r\n\r\n", ["ack"]),
+                              (b"garbage\n", ["status"]), (b"ok\n", ["status"]), (b"tick 5 \x00\n", ["status"]),
+                              (b"refused:\n", ["ack"])]:
+            with self.subTest(answer=answer, words=words):
+                self.serve(answer)
+                rc, out = ctl(self.path, *words)
+                self.assertEqual(rc, 2, out)
+                self.assertIn("not shown", out)
+                self.assertNotIn(answer.decode(errors="replace").strip(), out.replace("acequiactl", ""))
+        self.serve(b"tick 5 mode auto\npool 1 ...\n")
+        rc, out = ctl(self.path, "status")
+        self.assertEqual((rc, out), (0, "tick 5 mode auto\npool 1 ...\n"))
+        self.serve(b"error: the loop did not answer\n")
+        self.assertEqual(ctl(self.path, "ack")[0], 2)
+
+    def test_a_busy_controller_is_asked_again(self):
+        # The first two connections are told to try again (as acequia does at its client limit, after
+        # reading the line); the third is answered. acequiactl retries with a pause and exits 0.
+        self.serve_sequence([b"error: too many operator clients at once; try again\n"] * 2 + [b"ok\n"])
+        t0 = time.monotonic()
+        rc, out = ctl(self.path, "setpoint", "1", "0.85")
+        self.assertEqual((rc, out.strip()), (0, "ok"))
+        self.assertEqual(self.lines, ["setpoint 1 0.85"] * 3)
+        self.assertLess(time.monotonic() - t0, 5.0)
+        # Busy until the deadline: exit 2, saying so.
+        self.serve_sequence([b"error: too many operator clients at once; try again\n"] * 1000)
+        rc, out = ctl(self.path, "ack", "--timeout", "1")
+        self.assertEqual(rc, 2, out)
+        self.assertIn("stayed busy", out)
 
     def test_no_controller(self):
         rc, out = ctl(os.path.join(self.d, "nothing.sock"), "status")

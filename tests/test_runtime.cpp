@@ -101,8 +101,13 @@ TEST(RotatingFile, RotatesBySizeAndKeepsTheNewestFiles) {
   runtime::RotatingFile f(p, 100, 3, "h\n");
   std::string err;
   ASSERT_TRUE(f.open(&err)) << err;
-  for (int i = 0; i < 50; ++i) ASSERT_TRUE(f.write(std::string(19, 'a' + static_cast<char>(i % 26)) + "\n"));
+  for (int i = 0; i < 50; ++i) {
+    f.append(std::string(19, 'a' + static_cast<char>(i % 26)) + "\n");
+    if (i % 3 == 0) ASSERT_TRUE(f.flush());
+  }
   f.close();
+  EXPECT_EQ(f.written_records(), 50U);
+  EXPECT_EQ(f.lost_records(), 0U);
   EXPECT_TRUE(std::filesystem::exists(p));
   EXPECT_TRUE(std::filesystem::exists(p + ".1"));
   EXPECT_TRUE(std::filesystem::exists(p + ".2"));
@@ -115,6 +120,37 @@ TEST(RotatingFile, RotatesBySizeAndKeepsTheNewestFiles) {
     EXPECT_EQ(first, "h") << q;  // every file starts with the header
   }
   EXPECT_GE(f.rotations(), 10);
+  std::filesystem::remove_all(dir);
+}
+
+// A full disk (here /dev/full: every write fails with ENOSPC) is never silent: every record that
+// could not be written is counted as lost, each failed write counted, the error kept; and once the
+// disk takes writes again, writing goes on. (Before: fwrite into stdio's buffer "succeeded" and
+// fflush's error was ignored: 100 s of telemetry went missing without a word.)
+TEST(RotatingFile, AFullDiskLosesNothingSilently) {
+  const auto dir = std::filesystem::temp_directory_path() / "acequia_rot_full";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  const std::string p = (dir / "telemetry.csv").string();
+  std::filesystem::create_symlink("/dev/full", p);
+  runtime::RotatingFile f(p, 1 << 20, 2);
+  std::string err;
+  ASSERT_TRUE(f.open(&err)) << err;
+  for (int i = 0; i < 10; ++i) f.append("row\n");
+  EXPECT_FALSE(f.flush());
+  f.append("row\n");
+  EXPECT_FALSE(f.flush());
+  EXPECT_EQ(f.lost_records(), 11U);
+  EXPECT_EQ(f.failed_writes(), 2U);
+  EXPECT_EQ(f.written_records(), 0U);
+  EXPECT_NE(f.last_error().find("No space left"), std::string::npos) << f.last_error();
+  // The disk has room again (the file is a regular one now): the next records are written.
+  f.close();
+  std::filesystem::remove(p);
+  f.append("row\n");
+  EXPECT_TRUE(f.flush());
+  EXPECT_EQ(f.written_records(), 1U);
+  EXPECT_EQ(f.lost_records(), 11U);
   std::filesystem::remove_all(dir);
 }
 

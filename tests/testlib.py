@@ -32,6 +32,18 @@ def wait_for(pred, timeout, step=0.05, what="condition"):
         time.sleep(step)
 
 
+def listening(sock_path):
+    """True when something accepts connections on the Unix socket (the connection is closed at once)."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        s.connect(sock_path)
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
 def sim_config(d, extra="", scale=20.0, scenario=None):
     """A box configuration on the simulated canal, logs and state under d."""
     sc = f'scenario = "{scenario}"\n' if scenario else ""
@@ -82,7 +94,8 @@ class Box:
         self.p = subprocess.Popen((prefix or []) + [ACEQUIA, "run", "--config", self.cfg] + list(args),
                                   stdout=self.logf, stderr=subprocess.STDOUT, env=e)
         if wait:
-            wait_for(lambda: os.path.exists(self.sock) or self.p.poll() is not None, 10, what="the socket")
+            # Listening, not merely there: a controller killed before this one leaves its socket file.
+            wait_for(lambda: listening(self.sock) or self.p.poll() is not None, 10, what="the socket")
             if self.p.poll() is not None:
                 raise AssertionError("acequia did not come up:\n" + self.log())
 

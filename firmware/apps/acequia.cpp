@@ -20,6 +20,7 @@
 #include <filesystem>
 #include <thread>
 
+#include "acequia/config/atomic_file.hpp"
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/toml_util.hpp"
 #include "acequia/loop/control_loop.hpp"
@@ -37,6 +38,8 @@
 #include "acequia/runtime/scada.hpp"
 #include "acequia/runtime/schedule.hpp"
 #include "acequia/runtime/state_file.hpp"
+#include "acequia/runtime/state_keeper.hpp"
+#include "acequia/runtime/status_text.hpp"
 #include "acequia/runtime/telemetry.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 
@@ -103,38 +106,104 @@ void print_summary(const runtime::Loaded& L) {
                : allow.empty()    ? std::string("refused (empty allowlist)")
                                   : "allowed to " + allow);
 }
-// Persisted state: used only if whole, for this config and recent; the measurements already won
-// (levels and openings come from the devices, never from the file).
-void restore_state(const runtime::Loaded& L, loop::ControlLoop& lp, spdlog::logger& log) {
+// Persisted state: used if whole and written for this configuration, whatever its age (a latched
+// fault never expires, and the wall clock is never trusted to judge an age); the disturbance
+// estimates only if the state is recent on this boot's own clock. The measurements already won
+// (levels and openings come from the devices, never from the file). Applied before the first
+// snapshot is published, so nothing ever shows (or saves) the defaults in between. Returns the
+// loaded save's number (0: none).
+std::uint64_t restore_state(const runtime::Loaded& L, loop::ControlLoop& lp, spdlog::logger& log) {
   runtime::PersistedState st;
   std::string why;
   const std::string sp = (std::filesystem::path(L.cfg.state_dir) / "state.toml").string();
-  const auto r =
-      runtime::read_state(sp, L.config_hash, runtime::wall_unix_s(), L.cfg.state_max_age_s, &st, &why);
-  if (r != runtime::StateLoad::kOk || st.n_pools != L.site.n_pools || st.n_gates != L.site.n_gates) {
-    log.info("state {}: not used ({}: {}); starting from the configuration", sp, runtime::state_load_name(r),
-             why);
-    return;
+  const auto r = runtime::read_state(sp, L.config_hash, &st, &why);
+  if (r == runtime::StateLoad::kOk && (st.n_pools != L.site.n_pools || st.n_gates != L.site.n_gates)) {
+    why = "written for another number of pools or gates";
+  } else if (r == runtime::StateLoad::kOk) {
+    const runtime::StateAge age = runtime::judge_age(st, runtime::stamp_now(0), L.cfg.state_max_age_s);
+    std::string faults;
+    for (int p = 0; p < st.n_pools; ++p)
+      if (st.level_faults[us(p)] != 0)
+        faults += fmt::format("{}pool {} {}", faults.empty() ? "" : ", ", p + 1,
+                              runtime::level_faults_text(st.level_faults[us(p)]));
+    for (int g = 0; g < st.n_gates; ++g)
+      if (st.gate_faults[us(g)] != 0)
+        faults += fmt::format("{}gate {} {}", faults.empty() ? "" : ", ", g + 1,
+                              runtime::gate_faults_text(st.gate_faults[us(g)]));
+    if (st.box_faults != 0) faults += fmt::format("{}box", faults.empty() ? "" : ", ");
+    log.info("state {}: restored ({}; {}): setpoints, modes{}; latched faults: {}", sp, why, age.note,
+             age.recent ? ", disturbance estimates" : "", faults.empty() ? "none" : faults);
+    if (!age.recent)
+      log.info(
+          "state {}: the disturbance estimates are not used (the state is not known to be recent on this "
+          "boot's clock); the observers start from zero",
+          sp);
+    for (int p = 0; p < st.n_pools; ++p) {
+      loop::Command c;
+      c.kind = loop::CommandKind::kSetpoint;
+      c.index = static_cast<std::int16_t>(p);
+      c.value = st.setpoint_m[us(p)];
+      if (lp.apply_now(c) != loop::CommandError::kOk)
+        log.warn("state {}: pool {} setpoint {} m not restored (outside what this site allows)", sp, p + 1,
+                 c.value);
+      if (st.ramp_m_s[us(p)] > 0.0 && st.target_m[us(p)] != st.setpoint_m[us(p)]) {
+        c.value = st.target_m[us(p)];
+        c.ramp_m_s = st.ramp_m_s[us(p)];
+        (void)lp.apply_now(c);  // the ramp in progress goes on from where it was
+      }
+    }
+    if (st.box_mode != L.cfg.loop.initial_mode) {
+      loop::Command c;
+      c.kind = loop::CommandKind::kBoxMode;
+      c.mode = st.box_mode;
+      (void)lp.apply_now(c);
+    }
+    for (int g = 0; g < st.n_gates; ++g) {
+      loop::Command c;
+      c.kind = st.gate_mode[us(g)] == loop::Mode::kManual ? loop::CommandKind::kManualOpening
+                                                          : loop::CommandKind::kMode;
+      c.index = static_cast<std::int16_t>(g);
+      c.mode = st.gate_mode[us(g)];
+      c.value = st.manual_m[us(g)];
+      if (lp.apply_now(c) != loop::CommandError::kOk)
+        log.warn("state {}: gate {} manual opening {} m not restored (outside the travel)", sp, g + 1,
+                 c.value);
+    }
+    std::uint32_t la = 0, ga = 0;
+    for (int p = 0; p < st.n_pools; ++p)
+      if (st.level_acked[us(p)]) la |= 1U << p;
+    for (int g = 0; g < st.n_gates; ++g)
+      if (st.gate_acked[us(g)]) ga |= 1U << g;
+    lp.restore_faults(st.level_faults.data(), st.gate_faults.data(), st.box_faults, la, ga);
+    if (age.recent) lp.restore_disturbance(st.disturbance_rate_m_s.data());
+    return st.seq;
   }
-  log.info("state {}: restored ({}): setpoints, modes, latched faults", sp, why);
-  for (int p = 0; p < st.n_pools; ++p) {
-    loop::Command c;
-    c.kind = loop::CommandKind::kSetpoint;
-    c.index = static_cast<std::int16_t>(p);
-    c.value = st.setpoint_m[us(p)];
-    lp.submit(c);
+  if (r == runtime::StateLoad::kMissing) {
+    log.info("state {}: none yet; starting from the configuration", sp);
+    return 0;
   }
-  for (int g = 0; g < st.n_gates; ++g) {
-    loop::Command c;
-    c.kind = st.gate_mode[us(g)] == loop::Mode::kManual ? loop::CommandKind::kManualOpening
-                                                        : loop::CommandKind::kMode;
-    c.index = static_cast<std::int16_t>(g);
-    c.mode = st.gate_mode[us(g)];
-    c.value = st.manual_m[us(g)];
-    lp.submit(c);
-  }
-  lp.restore_faults(st.level_faults.data(), st.gate_faults.data(), st.box_faults);
-  lp.restore_disturbance(st.disturbance_rate_m_s.data());
+  // Unusable: kept aside for whoever wants to know why (the next save replaces state.toml).
+  std::error_code ec;
+  std::filesystem::copy_file(sp, sp + ".unused", std::filesystem::copy_options::overwrite_existing, ec);
+  log.warn("state {}: not used ({}: {}); starting from the configuration (the file is kept as {}.unused)", sp,
+           runtime::state_load_name(r), why, sp);
+  return 0;
+}
+
+// A directory the controller must write (logs, state): it exists and takes a new file, or it can
+// be created. Checked by `check` and before `run` starts anything. Empty: fine; else why not.
+std::string unwritable_dir(const std::string& dir) {
+  std::filesystem::path p(dir);
+  std::error_code ec;
+  while (!p.empty() && !std::filesystem::exists(p, ec)) p = p.parent_path();
+  if (p.empty()) p = ".";
+  if (!std::filesystem::is_directory(p, ec)) return fmt::format("{} is not a directory", p.string());
+  std::string tmpl = (p / ".acequia-write-test-XXXXXX").string();
+  const int fd = ::mkstemp(tmpl.data());
+  if (fd < 0) return fmt::format("cannot create a file in {}: {}", p.string(), std::strerror(errno));
+  ::close(fd);
+  ::unlink(tmpl.c_str());
+  return {};
 }
 }  // namespace
 
@@ -199,6 +268,18 @@ static int app_main(int argc, char** argv) {
     fmt::print(stderr, "acequia: {}: {}\n", cfg_path, e.what());
     return 2;
   }
+  if (check->parsed() || run->parsed()) {
+    // What run must write, it can: a check that passes means run can keep its logs and state.
+    for (const auto& [key, dir] :
+         {std::pair<const char*, const std::string&>{"logging.directory", L.cfg.log_dir},
+          {"state.directory", L.cfg.state_dir}}) {
+      const std::string why = unwritable_dir(dir);
+      if (!why.empty()) {
+        fmt::print(stderr, "acequia: {}: {} = {}: {}\n", L.cfg.path, key, dir, why);
+        return 2;
+      }
+    }
+  }
   if (check->parsed()) {
     print_summary(L);
     return 0;
@@ -220,17 +301,10 @@ static int app_main(int argc, char** argv) {
             fmt::format("{}: dimensions.sensor_period_s is {} s, the configuration runs {} s", new_gains,
                         g->sensor_period_s, L.cfg.sensor_period_s));
       const std::string text = config::read_file(new_gains);
-      const std::string tmp = L.cfg.gains_path + ".new";
-      {
-        std::FILE* f = std::fopen(tmp.c_str(), "wb");
-        if (f == nullptr || std::fwrite(text.data(), 1, text.size(), f) != text.size() ||
-            std::fflush(f) != 0 || fsync(fileno(f)) != 0 || std::fclose(f) != 0)
-          throw config::ConfigError(fmt::format("{}: cannot write", tmp));
-      }
-      std::error_code ec;
-      std::filesystem::copy_file(L.cfg.gains_path, L.cfg.gains_path + ".bak",
-                                 std::filesystem::copy_options::overwrite_existing, ec);
-      std::filesystem::rename(tmp, L.cfg.gains_path);
+      // The previous gains first (whole, synced), then the new ones over the active file.
+      config::write_file_atomic_or_throw(L.cfg.gains_path + ".bak", config::read_file(L.cfg.gains_path),
+                                         0644);
+      config::write_file_atomic_or_throw(L.cfg.gains_path, text, 0644);
       fmt::print(
           "installed {} as {} (design '{}'; the previous gains are in {}.bak); restart acequia to use them\n",
           new_gains, L.cfg.gains_path, g->design_name, L.cfg.gains_path);
@@ -289,10 +363,14 @@ static int app_main(int argc, char** argv) {
   // closes early makes a write fail with EPIPE (handled where it happens), never SIGPIPE.
   std::signal(SIGPIPE, SIG_IGN);
   // One controller per state directory (gates, state file and socket are this instance's alone).
-  runtime::InstanceLock instance;
+  // And one per operator socket: a second controller on the same path (another state directory)
+  // would take the socket from the one running the gates, and delete it when it stopped.
+  runtime::InstanceLock instance, socket_lock;
   {
     std::string why;
-    if (!instance.acquire(L.cfg.state_dir, &why)) {
+    if (!instance.acquire(L.cfg.state_dir, &why) ||
+        !socket_lock.acquire_file(L.cfg.socket_path + ".lock", "the operator socket " + L.cfg.socket_path,
+                                  &why)) {
       log->critical("refusing to start: {}", why);
       return 3;
     }
@@ -346,10 +424,17 @@ static int app_main(int argc, char** argv) {
     log->critical("start-up: {}", err);
     return 3;
   }
-  restore_state(L, *lp, *log);
+  const std::uint64_t loaded_seq = restore_state(L, *lp, *log);
 
   runtime::SnapshotBus bus;
   bus.publish(lp->snapshot());
+  // The state keeper: everything acknowledged is on disk before it is acknowledged.
+  runtime::StateKeeper keeper((std::filesystem::path(L.cfg.state_dir) / "state.toml").string(), L.config_hash,
+                              bus, L.cfg.state_save_period_s, log, loaded_seq + 1);
+  if (!keeper.start(&err)) {
+    log->critical("state keeper: {}", err);
+    return 3;
+  }
   // SCADA (Modbus TCP), only when configured; the operator asked for it, so no bind: no run (exit 3,
   // before the loop or the logger ran: nothing commanded, the persisted state untouched).
   std::unique_ptr<runtime::ScadaServer> scada;
@@ -361,13 +446,13 @@ static int app_main(int argc, char** argv) {
     }
   }
   auto telemetry = std::make_unique<runtime::TelemetryRing>();
-  runtime::Logger logger(L, *lp, bus, *telemetry, log);
+  runtime::Logger logger(L, *lp, bus, *telemetry, log, &keeper);
   logger.watch_links([&hal] { return hal.diagnostics(); });
   logger.start();
-  runtime::ControlServer server(L, *lp, bus, log);
-  server.set_status_extra([&hal] {
-    std::vector<std::string> lines;
-    for (const auto& d : hal.diagnostics()) lines.push_back(d.device + ": " + d.detail);
+  runtime::ControlServer server(L, *lp, bus, log, &keeper);
+  server.set_status_extra([&hal, &logger] {
+    std::vector<std::string> lines = logger.write_error_lines();
+    for (const auto& d : hal.diagnostics()) lines.push_back("field: " + d.device + ": " + d.detail);
     return lines;
   });
   if (!server.start(&err)) log->warn("{}: the operator socket is off", err);
@@ -433,6 +518,8 @@ static int app_main(int argc, char** argv) {
   schedule.stop();
   lp->safe_stop();
   bus.publish(lp->snapshot());
+  // The links are stopped on purpose from here on: that is not an outage to report.
+  logger.stop_watching_links();
   if (fatal != nullptr) log->critical("the simulated plant stopped: {}; every gate stopped", fatal);
   if (!L.cfg.loop.monitor_only && !hal.on_deactivate(2.0, &err))
     log->warn("hal: {}; the actuators stop on loss of signal", err);
@@ -441,6 +528,13 @@ static int app_main(int argc, char** argv) {
   server.stop();
   if (scada) scada->stop();
   logger.stop();
+  keeper.stop();
+  std::string saved;
+  {
+    std::string why;
+    saved = keeper.save_now(&why) ? fmt::format("state saved (save #{})", keeper.stats().seq)
+                                  : fmt::format("state NOT saved: {}", why);
+  }
   {
     const auto& t = lp->snapshot().timing;
     long hwm_kb = 0;
@@ -459,8 +553,18 @@ static int app_main(int argc, char** argv) {
         lp->snapshot().tick, 1e6 * t.max_tick_s, 1e6 * t.max_wake_latency_s, t.overruns, t.skipped_periods,
         hwm_kb);
   }
-  log->info("stopped{}: motors stopped, state saved",
-            g_signal != 0 ? fmt::format(" on signal {}", g_signal.load()) : "");
+  const auto werr = logger.write_errors();
+  const std::string lost =
+      werr.telemetry_lost + werr.actions_lost > 0
+          ? fmt::format("; {} telemetry rows and {} action-log lines could not be written",
+                        werr.telemetry_lost, werr.actions_lost)
+          : std::string();
+  if (saved.rfind("state saved", 0) == 0 && lost.empty())
+    log->info("stopped{}: motors stopped, {}",
+              g_signal != 0 ? fmt::format(" on signal {}", g_signal.load()) : "", saved);
+  else
+    log->warn("stopped{}: motors stopped, {}{}",
+              g_signal != 0 ? fmt::format(" on signal {}", g_signal.load()) : "", saved, lost);
   return fatal != nullptr ? 3 : 0;
 }
 

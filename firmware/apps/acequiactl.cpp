@@ -1,6 +1,8 @@
 // acequiactl: the operator's command line for a running acequia (over its local control socket).
 // It never waits forever: connecting, sending and reading the answer share one deadline
-// (--timeout), and anything but a whole answer (ending in a newline) is a failure.
+// (--timeout). A busy controller is asked again with a growing pause until then. It exits 0 only on
+// a well-formed "ok" (or status report), 1 on "refused: ...", 2 on anything else, and never prints
+// an answer it does not understand.
 #include <fcntl.h>
 #include <fmt/format.h>
 #include <poll.h>
@@ -12,14 +14,21 @@
 #include <CLI/CLI.hpp>
 #include "acequia/guarded_main.hpp"
 
+#include <algorithm>
 #include <cerrno>
+#include <chrono>
 #include <csignal>
 #include <cstdint>
 #include <cstring>
 #include <string>
+#include <string_view>
+#include <thread>
 #include <vector>
 
 namespace {
+constexpr std::size_t kMaxAnswerBytes = 1U << 20;
+constexpr const char* kBusyAnswer = "error: too many operator clients at once; try again\n";
+constexpr const char* kEvictedAnswer = "error: disconnected to make room for another operator client\n";
 std::int64_t mono_ms() {
   timespec ts{};
   clock_gettime(CLOCK_MONOTONIC, &ts);
@@ -36,6 +45,103 @@ bool wait_for(int fd, short events, std::int64_t deadline_ms) {
     if (rc < 0 && errno != EINTR) return true;  // let the next call report the error
   }
 }
+
+enum class Attempt { kAnswer, kRetry, kFail };
+
+// One connection: send the line, read the whole answer. kRetry: the controller was busy (it said
+// so, or the connection was reset or its backlog was full) and nothing was applied.
+Attempt attempt(const std::string& socket_path, const std::string& line, std::int64_t deadline,
+                double timeout_s, std::string* reply, std::string* why) {
+  const int fd = ::socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  if (fd < 0) {
+    *why = fmt::format("socket: {}", std::strerror(errno));
+    return Attempt::kFail;
+  }
+  struct Closer {
+    int fd;
+    ~Closer() { ::close(fd); }
+  } closer{fd};
+  sockaddr_un addr{};
+  addr.sun_family = AF_UNIX;
+  std::memcpy(addr.sun_path, socket_path.c_str(), socket_path.size() + 1);
+  // A Unix-socket connect waits (up to the send timeout) while the listener's backlog is full.
+  const double left_s = std::max(0.001, static_cast<double>(deadline - mono_ms()) * 1e-3);
+  const timeval tv{
+      static_cast<time_t>(left_s),
+      static_cast<suseconds_t>((left_s - static_cast<double>(static_cast<time_t>(left_s))) * 1e6)};
+  ::setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof tv);
+  if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) {
+    const int e = errno;
+    *why = fmt::format("{}: {}", socket_path, std::strerror(e));
+    if (e == EAGAIN || e == EINTR) return Attempt::kRetry;  // backlog full: busy
+    *why += " (is acequia running?)";
+    return Attempt::kFail;
+  }
+  ::fcntl(fd, F_SETFL, ::fcntl(fd, F_GETFL) | O_NONBLOCK);
+  for (std::size_t sent = 0; sent < line.size();) {
+    if (!wait_for(fd, POLLOUT, deadline)) {
+      *why = fmt::format("{}: the controller did not take the command within {} s", socket_path, timeout_s);
+      return Attempt::kFail;
+    }
+    const ssize_t n = ::send(fd, line.data() + sent, line.size() - sent, MSG_NOSIGNAL);
+    if (n < 0 && (errno == EAGAIN || errno == EINTR)) continue;
+    if (n < 0) {
+      const int e = errno;
+      *why = fmt::format("send: {}", std::strerror(e));
+      // Reset before the line was taken: nothing was applied.
+      return e == ECONNRESET || e == EPIPE ? Attempt::kRetry : Attempt::kFail;
+    }
+    sent += static_cast<std::size_t>(n);
+  }
+  reply->clear();
+  char buf[4096];
+  for (;;) {
+    if (!wait_for(fd, POLLIN, deadline)) {
+      *why = fmt::format("{}: no whole answer within {} s{}", socket_path, timeout_s,
+                         reply->empty() ? "" : fmt::format(" (got {} bytes)", reply->size()));
+      return Attempt::kFail;
+    }
+    const ssize_t n = ::recv(fd, buf, sizeof buf, 0);
+    if (n < 0 && (errno == EAGAIN || errno == EINTR)) continue;
+    if (n < 0) {
+      const int e = errno;
+      *why = fmt::format("read: {}", std::strerror(e));
+      // The server closed with our line unread (an older controller at its client limit): retry.
+      const bool untaken = reply->empty() || std::string_view(kBusyAnswer).starts_with(*reply) ||
+                           std::string_view(kEvictedAnswer).starts_with(*reply);
+      return e == ECONNRESET && untaken ? Attempt::kRetry : Attempt::kFail;
+    }
+    if (n == 0) break;
+    reply->append(buf, static_cast<std::size_t>(n));
+    if (reply->size() > kMaxAnswerBytes) {
+      *why = fmt::format("{}: an answer longer than {} bytes", socket_path, kMaxAnswerBytes);
+      return Attempt::kFail;
+    }
+  }
+  if (*reply == kBusyAnswer || *reply == kEvictedAnswer) return Attempt::kRetry;  // its line was not taken
+  return Attempt::kAnswer;
+}
+
+// The answers acequia gives: "ok", "refused: ...", "error: ..." (one line each), and for status a
+// report whose first line is "tick ..." (after an optional MONITOR ONLY line). Only printable text.
+enum class Answer { kOk, kRefused, kError, kStatus, kNotUnderstood };
+Answer classify(const std::string& reply, bool status) {
+  if (reply.empty() || reply.back() != '\n') return Answer::kNotUnderstood;
+  for (const char ch : reply) {
+    const auto u = static_cast<unsigned char>(ch);
+    if ((u < 0x20 && ch != '\n') || u == 0x7f) return Answer::kNotUnderstood;
+  }
+  const bool one_line = reply.find('\n') == reply.size() - 1;
+  if (one_line && reply == "ok\n") return status ? Answer::kNotUnderstood : Answer::kOk;
+  if (one_line && reply.rfind("refused: ", 0) == 0 && reply.size() > 10) return Answer::kRefused;
+  if (one_line && reply.rfind("error: ", 0) == 0 && reply.size() > 8) return Answer::kError;
+  if (status) {
+    std::size_t first = 0;
+    if (reply.rfind("MONITOR ONLY", 0) == 0) first = reply.find('\n') + 1;
+    if (reply.compare(first, 5, "tick ") == 0) return Answer::kStatus;
+  }
+  return Answer::kNotUnderstood;
+}
 }  // namespace
 
 static int app_main(int argc, char** argv) {
@@ -47,8 +153,11 @@ static int app_main(int argc, char** argv) {
       "  acequiactl manual GATE OPENING_M\n"
       "  acequiactl ack                                acknowledge alarms\n"
       "  acequiactl rearm                              clear latched faults whose cause is gone\n\n"
-      "Exit status: 0 accepted, 1 refused (the reason is printed), 2 no controller answering, no whole\n"
-      "answer within --timeout, or an error."};
+      "A command answered \"ok\" has been applied and saved: it survives a restart of the controller.\n"
+      "A controller at its client limit is asked again (with a growing pause) until --timeout.\n\n"
+      "Exit status: 0 accepted (\"ok\", or the status report), 1 refused (the reason is printed), 2 no\n"
+      "controller answering, busy or no whole answer within --timeout, an error, or an answer that is not\n"
+      "acequia's (not shown)."};
   app.set_version_flag("--version", std::string("acequiactl ") + ACEQUIA_VERSION_STRING);
   std::string socket_path = "/run/acequia/acequia.sock";
   double timeout_s = 15.0;
@@ -67,67 +176,60 @@ static int app_main(int argc, char** argv) {
     fmt::print(stderr, "acequiactl: a command is one line\n");
     return 2;
   }
-  const int fd = ::socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
-  sockaddr_un addr{};
-  addr.sun_family = AF_UNIX;
-  if (socket_path.size() >= sizeof(addr.sun_path)) {
+  if (socket_path.size() >= sizeof(sockaddr_un{}.sun_path)) {
     fmt::print(stderr, "acequiactl: socket path too long ({} characters, at most {})\n", socket_path.size(),
-               sizeof(addr.sun_path) - 1);
+               sizeof(sockaddr_un{}.sun_path) - 1);
     return 2;
   }
-  std::memcpy(addr.sun_path, socket_path.c_str(), socket_path.size() + 1);
-  // A Unix-socket connect waits (up to the send timeout) while the listener's backlog is full.
-  const timeval tv{
-      static_cast<time_t>(timeout_s),
-      static_cast<suseconds_t>((timeout_s - static_cast<double>(static_cast<time_t>(timeout_s))) * 1e6)};
-  if (fd >= 0) ::setsockopt(fd, SOL_SOCKET, SO_SNDTIMEO, &tv, sizeof tv);
-  if (fd < 0 || ::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) {
-    fmt::print(stderr, "acequiactl: {}: {} (is acequia running?)\n", socket_path, std::strerror(errno));
-    return 2;
-  }
-  ::fcntl(fd, F_SETFL, ::fcntl(fd, F_GETFL) | O_NONBLOCK);
   line += "\n";
-  for (std::size_t sent = 0; sent < line.size();) {
-    if (!wait_for(fd, POLLOUT, deadline)) {
-      fmt::print(stderr, "acequiactl: {}: the controller did not take the command within {} s\n", socket_path,
-                 timeout_s);
-      return 2;
-    }
-    const ssize_t n = ::send(fd, line.data() + sent, line.size() - sent, MSG_NOSIGNAL);
-    if (n < 0 && (errno == EAGAIN || errno == EINTR)) continue;
-    if (n < 0) {
-      fmt::print(stderr, "acequiactl: send: {}\n", std::strerror(errno));
-      return 2;
-    }
-    sent += static_cast<std::size_t>(n);
-  }
-  std::string reply;
-  char buf[4096];
+  // A busy controller (its client limit reached) is asked again, with a growing pause, until the
+  // deadline: 20 ms, 40 ms, ... at most 1 s between attempts.
+  std::string reply, why;
+  std::int64_t pause_ms = 20;
+  int attempts = 0;
   for (;;) {
-    if (!wait_for(fd, POLLIN, deadline)) {
-      fmt::print(stderr, "acequiactl: {}: no whole answer within {} s{}\n", socket_path, timeout_s,
-                 reply.empty() ? "" : fmt::format(" (got {} bytes)", reply.size()));
+    ++attempts;
+    const Attempt a = attempt(socket_path, line, deadline, timeout_s, &reply, &why);
+    if (a == Attempt::kAnswer) break;
+    if (a == Attempt::kFail) {
+      fmt::print(stderr, "acequiactl: {}\n", why);
       return 2;
     }
-    const ssize_t n = ::recv(fd, buf, sizeof buf, 0);
-    if (n < 0 && (errno == EAGAIN || errno == EINTR)) continue;
-    if (n < 0) {
-      fmt::print(stderr, "acequiactl: read: {}\n", std::strerror(errno));
+    if (mono_ms() + pause_ms >= deadline) {
+      fmt::print(stderr, "acequiactl: {}: the controller stayed busy for {} s ({} attempts; last: {})\n",
+                 socket_path, timeout_s, attempts, why.empty() ? "too many operator clients" : why);
       return 2;
     }
-    if (n == 0) break;
-    reply.append(buf, static_cast<std::size_t>(n));
+    std::this_thread::sleep_for(std::chrono::milliseconds(pause_ms));
+    pause_ms = std::min<std::int64_t>(pause_ms * 2, 1000);
+    why.clear();
   }
-  ::close(fd);
   if (reply.empty() || reply.back() != '\n') {
-    fmt::print(stderr, "acequiactl: {}: the controller closed without a whole answer{}\n", socket_path,
-               reply.empty() ? "" : fmt::format(" (got '{}')", reply));
+    fmt::print(stderr, "acequiactl: {}: the controller closed without a whole answer ({} bytes, not shown)\n",
+               socket_path, reply.size());
     return 2;
   }
-  fmt::print("{}", reply);
-  if (reply.rfind("refused", 0) == 0) return 1;
-  if (reply.rfind("error", 0) == 0) return 2;
-  return 0;
+  const bool status = words.size() == 1 && words[0] == "status";
+  switch (classify(reply, status)) {
+    case Answer::kOk:
+    case Answer::kStatus:
+      fmt::print("{}", reply);
+      return 0;
+    case Answer::kRefused:
+      fmt::print("{}", reply);
+      return 1;
+    case Answer::kError:
+      fmt::print(stderr, "{}", reply);
+      return 2;
+    case Answer::kNotUnderstood:
+      break;
+  }
+  // Never shown: whatever it is, it is not an answer of acequia's.
+  fmt::print(stderr,
+             "acequiactl: {}: the answer ({} bytes) is not one acequiactl understands (is this acequia's "
+             "socket?); not shown\n",
+             socket_path, reply.size());
+  return 2;
 }
 
 int main(int argc, char** argv) {

@@ -211,12 +211,15 @@ void ControlLoop::apply(const Command& c) noexcept {
     emit(EventKind::kCommandRefused, c.index, static_cast<std::uint32_t>(e), c.value);
     return;
   }
+  // Whatever it changes must be durable before it is answered (the re-arm bumps it when it is done).
+  if (c.kind != CommandKind::kRearm) ++snap_.state_gen;
   switch (c.kind) {
     case CommandKind::kSetpoint: {
       PoolSnapshot& ps = snap_.pools[idx(c.index)];
       ps.target_m = c.value;
       const double ramp = c.ramp_m_s > 0.0 ? c.ramp_m_s : cfg_.default_ramp_m_s;
       ramp_[idx(c.index)] = ramp;
+      ps.ramp_m_s = ramp;
       if (ramp <= 0.0) {
         ps.setpoint_m = c.value;
         w_dev_[idx(c.index)] = c.value - site_->pools[idx(c.index)].level_op_m;
@@ -313,6 +316,7 @@ void ControlLoop::finish_rearm() noexcept {
       still |= 1U << (16 + g);
   }
   const CommandError res = still != 0 ? CommandError::kStillLatched : CommandError::kOk;
+  ++snap_.state_gen;  // faults cleared (or not): the answer waits until that is durable
   for (int k = 0; k < n_rearms_; ++k) record(rearm_ids_[idx(k)], res, still);
   if (still != 0)
     emit(EventKind::kCommandRefused, -1, static_cast<std::uint32_t>(CommandError::kStillLatched),
@@ -344,6 +348,7 @@ void ControlLoop::note_timing(const TickTiming& tt) noexcept {
          tt.consecutive, tt.tick_s, tt.wake_latency_s);
     if (tt.escalate && (snap_.box_faults & kBoxOverrun) == 0) {
       snap_.box_faults |= kBoxOverrun;
+      ++snap_.state_gen;
       emit(EventKind::kBoxFault, -1, snap_.box_faults);
     }
   }
@@ -398,8 +403,10 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
     ps.cause_gone = ls.cause_gone;
     ps.acked = ls.acked;
     ps.age_s = ls.age_s;
-    if (const std::uint16_t nf = sup_.take_new_level_faults(p))
+    if (const std::uint16_t nf = sup_.take_new_level_faults(p)) {
+      ++snap_.state_gen;
       emit(EventKind::kFaultLatched, p, nf, in_.levels[i].level_m);
+    }
     // setpoint ramp
     if (ramp_[i] > 0.0 && ps.setpoint_m != ps.target_m) {
       const double step = ramp_[i] * dt_s_;
@@ -408,8 +415,10 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
     }
   }
   for (int g = 0; g < n_gates_; ++g) {
-    if (const std::uint16_t nf = sup_.take_new_gate_faults(g))
+    if (const std::uint16_t nf = sup_.take_new_gate_faults(g)) {
+      ++snap_.state_gen;
       emit(EventKind::kFaultLatched, 100 + g, nf, in_.gates[idx(g)].opening_m);
+    }
   }
   // estimate
   ctl_.on_sensor(y_dev_.data(), valid_.data());

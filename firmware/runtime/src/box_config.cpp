@@ -270,14 +270,22 @@ const P kState[] = {
      .type = ParamType::kReal,
      .unit = "s",
      .min = 0.0,
+     .max = 86400.0,
      .min_open = true,
-     .doc = "an older persisted state is not used at start-up",
+     .doc = "the persisted disturbance estimates warm the observers only if saved this recently in the same "
+            "boot "
+            "(CLOCK_BOOTTIME; the wall clock is never trusted); setpoints, modes and latched faults are "
+            "restored "
+            "whatever the age",
      .real = [](C& c) -> double& { return c.state_max_age_s; }},
     {.key = "save_period_s",
      .type = ParamType::kReal,
      .unit = "s",
-     .min = 1.0,
-     .doc = "state saved this often",
+     .min = 0.01,
+     .max = 3600.0,
+     .doc =
+         "the state is also saved this often (openings, disturbance estimates); every acknowledged command, "
+         "latched fault and re-arm is saved at once, before it is acknowledged",
      .real = [](C& c) -> double& { return c.state_save_period_s; }},
 };
 

@@ -13,6 +13,7 @@
 #include <cerrno>
 #include <cstring>
 #include <filesystem>
+#include <memory>
 #include <thread>
 
 #include "acequia/runtime/operator_command.hpp"
@@ -25,20 +26,41 @@ constexpr std::int64_t kAnswerTimeoutNs = 10'000'000'000;  // the loop must have
 constexpr std::int64_t kWriteTimeoutNs = 5'000'000'000;    // a client must take its answer within this
 constexpr std::int64_t kRefusalLogWindowNs = 1'000'000'000;
 constexpr int kRefusalsLoggedPerWindow = 20;
+// How long an applied command or a status waits for the state keeper before it is answered that
+// the change is not (yet) on disk.
+constexpr std::int64_t kDurableTimeoutNs = 5'000'000'000;
+// A client over the limit: its line is read (for at most this long) before it is told to try again.
+constexpr std::int64_t kRefuseReadNs = 1'000'000'000;
+// A client still sending its line is dropped for a newcomer only once idle this long.
+constexpr std::int64_t kEvictIdleNs = 500'000'000;
+// Connections over the limit being read before their refusal (file descriptors are bounded).
+constexpr std::size_t kMaxRefusing = 64;
+constexpr const char* kBusy = "error: too many operator clients at once; try again\n";
 }  // namespace
 
 struct ControlServer::Client {
   int fd = -1;
-  enum class State : std::uint8_t { kReading, kWaiting, kWriting } state = State::kReading;
+  // kReading a line -> kWaiting for the loop's verdict -> kDurable until the keeper saved it ->
+  // kWriting the answer. kRefusing: over the client limit, its line is read and then refused.
+  enum class State : std::uint8_t {
+    kReading,
+    kWaiting,
+    kDurable,
+    kWriting,
+    kRefusing
+  } state = State::kReading;
   std::int64_t accepted_ns = 0, last_ns = 0, deadline_ns = 0;
   std::string in, out, line;
   std::size_t sent = 0;
   std::uint32_t id = 0;
+  std::uint64_t need_gen = 0;  // kDurable: the state generation that must be on disk
+  bool is_status = false;      // kDurable: a status, formatted from `snap` once durable
+  std::unique_ptr<loop::Snapshot> snap;
 };
 
 ControlServer::ControlServer(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
-                             std::shared_ptr<spdlog::logger> log)
-    : box_(box), lp_(lp), bus_(bus), log_(std::move(log)) {}
+                             std::shared_ptr<spdlog::logger> log, StateKeeper* keeper)
+    : box_(box), lp_(lp), bus_(bus), log_(std::move(log)), keeper_(keeper) {}
 
 ControlServer::~ControlServer() {
   stop();
@@ -54,7 +76,8 @@ bool ControlServer::start(std::string* err) {
     *err = fmt::format("control.socket path too long: {}", path);
     return false;
   }
-  // The instance lock (state directory) is held by now: no other controller owns this socket.
+  // The socket's lock (<socket>.lock, taken by the caller) is held by now: no other running
+  // controller owns this path, so what is there is a leftover of one that died.
   ::unlink(path.c_str());
   fd_ = ::socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC | SOCK_NONBLOCK, 0);
   addr.sun_family = AF_UNIX;
@@ -67,6 +90,11 @@ bool ControlServer::start(std::string* err) {
     return false;
   }
   ::chmod(path.c_str(), static_cast<mode_t>(box_.cfg.socket_mode));
+  struct stat st {};
+  if (::stat(path.c_str(), &st) == 0) {
+    bound_dev_ = static_cast<unsigned long>(st.st_dev);
+    bound_ino_ = static_cast<unsigned long>(st.st_ino);
+  }
   return th_.start(
       "acq-control", hal::kServiceStackBytes, [this] { run(); }, err);
 }
@@ -81,7 +109,11 @@ void ControlServer::stop() {
   th_.join();
   ::close(fd_);
   fd_ = -1;
-  ::unlink(box_.cfg.socket_path.c_str());
+  // Only the socket this server bound: never one another process put at the same path.
+  struct stat st {};
+  if (::stat(box_.cfg.socket_path.c_str(), &st) == 0 && static_cast<unsigned long>(st.st_dev) == bound_dev_ &&
+      static_cast<unsigned long>(st.st_ino) == bound_ino_)
+    ::unlink(box_.cfg.socket_path.c_str());
 }
 
 void ControlServer::on_line(Client& c, std::int64_t now) {
@@ -90,14 +122,17 @@ void ControlServer::on_line(Client& c, std::int64_t now) {
   c.state = Client::State::kWriting;
   c.deadline_ns = now + kWriteTimeoutNs;
   if (r.kind == OperatorRequest::Kind::kStatus) {
-    loop::Snapshot s;
-    if (!bus_.read(&s)) {
+    c.snap = std::make_unique<loop::Snapshot>();
+    if (!bus_.read(c.snap.get())) {
       c.out = "error: no snapshot yet\n";
       return;
     }
-    c.out = format_status(s, box_.site);
-    if (extra_)
-      for (const auto& l : extra_()) c.out += "field: " + l + "\n";
+    // What status shows (latched faults, setpoints) is on disk first.
+    c.is_status = true;
+    c.need_gen = c.snap->state_gen;
+    c.state = Client::State::kDurable;
+    c.deadline_ns = now + kDurableTimeoutNs;
+    if (keeper_ != nullptr && keeper_->durable_gen() < c.need_gen) keeper_->nudge();
     return;
   }
   if (r.kind == OperatorRequest::Kind::kRefused) {
@@ -146,10 +181,10 @@ void ControlServer::run() {
     pfd.clear();
     pfd.push_back(pollfd{fd_, POLLIN, 0});
     for (const auto& c : clients) {
-      const short ev = c.state == Client::State::kReading   ? POLLIN
-                       : c.state == Client::State::kWriting ? POLLOUT
-                                                            : 0;
-      waiting = waiting || c.state == Client::State::kWaiting;
+      const short ev = c.state == Client::State::kReading || c.state == Client::State::kRefusing ? POLLIN
+                       : c.state == Client::State::kWriting                                      ? POLLOUT
+                                                                                                 : 0;
+      waiting = waiting || c.state == Client::State::kWaiting || c.state == Client::State::kDurable;
       pfd.push_back(pollfd{c.fd, ev, 0});
     }
     const int rc = ::poll(pfd.data(), pfd.size(), waiting ? 5 : 100);
@@ -164,6 +199,25 @@ void ControlServer::run() {
     for (std::size_t k = 0; k < clients.size(); ++k) {
       Client& c = clients[k];
       const short rev = pfd[k + 1].revents;
+      if (c.state == Client::State::kRefusing) {
+        // Over the limit: take its line (so closing sends a clean end, not a reset that would lose
+        // the answer), then tell it to try again.
+        if ((rev & (POLLIN | POLLHUP | POLLERR)) != 0) {
+          char buf[256];
+          const ssize_t n = ::recv(c.fd, buf, sizeof buf, MSG_DONTWAIT);
+          if (n == 0 || (n < 0 && errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR)) {
+            gone.push_back(k);
+            continue;
+          }
+          if (n > 0) c.in.append(buf, static_cast<std::size_t>(n));
+        }
+        if (c.in.find('\n') != std::string::npos || c.in.size() > kMaxOperatorLine + 1 ||
+            now - c.accepted_ns > kRefuseReadNs) {
+          c.out = kBusy;
+          c.state = Client::State::kWriting;
+          c.deadline_ns = now + kWriteTimeoutNs;
+        }
+      }
       if (c.state == Client::State::kReading) {
         if ((rev & (POLLIN | POLLHUP | POLLERR)) != 0) {
           char buf[256];
@@ -201,8 +255,12 @@ void ControlServer::run() {
         loop::CommandResult res;
         if (have_snap && loop::find_command_result(snap, c.id, &res)) {
           if (res.error == loop::CommandError::kOk) {
-            log_->info("operator command accepted: {}", c.line);
-            c.out = "ok\n";
+            // Applied; answered once it is on disk (the snapshot that carries the verdict carries
+            // the command's state generation).
+            c.need_gen = snap.state_gen;
+            c.state = Client::State::kDurable;
+            c.deadline_ns = now + kDurableTimeoutNs;
+            if (keeper_ != nullptr && keeper_->durable_gen() < c.need_gen) keeper_->nudge();
           } else {
             c.out = fmt::format(
                 "refused: {}{}\n", loop::command_error_name(res.error),
@@ -211,12 +269,46 @@ void ControlServer::run() {
                     : std::string());
             log_refusal(c, loop::command_error_name(res.error));
           }
-          c.state = Client::State::kWriting;
-          c.deadline_ns = now + kWriteTimeoutNs;
+          if (c.state == Client::State::kWaiting) {
+            c.state = Client::State::kWriting;
+            c.deadline_ns = now + kWriteTimeoutNs;
+          }
         } else if (now > c.deadline_ns) {
           log_->warn("operator command not answered by the loop within {} s: {}",
                      1e-9 * static_cast<double>(kAnswerTimeoutNs), c.line);
           c.out = "error: the loop did not answer (is it running?)\n";
+          c.state = Client::State::kWriting;
+          c.deadline_ns = now + kWriteTimeoutNs;
+        }
+      }
+      if (c.state == Client::State::kDurable) {
+        const bool durable = keeper_ == nullptr || keeper_->durable_gen() >= c.need_gen;
+        const bool failed = !durable && keeper_->failed_gen() >= c.need_gen;
+        if (durable || failed || now > c.deadline_ns) {
+          const StateKeeper::Stats ks = keeper_ != nullptr ? keeper_->stats() : StateKeeper::Stats{};
+          const std::string why = failed ? ks.last_error
+                                         : fmt::format("the save did not complete within {} s",
+                                                       1e-9 * static_cast<double>(kDurableTimeoutNs));
+          if (c.is_status) {
+            c.out = format_status(*c.snap, box_.site);
+            if (keeper_ != nullptr)
+              c.out += durable ? fmt::format("state: durable (save #{}; {} saves, {} failed)\n", ks.seq,
+                                             ks.saves, ks.failures)
+                               : fmt::format(
+                                     "state: NOT SAVED: what is shown may not survive a restart: {} "
+                                     "({} saves, {} failed)\n",
+                                     why, ks.saves, ks.failures);
+            if (extra_)
+              for (const auto& l : extra_()) c.out += l + "\n";
+            c.snap.reset();
+          } else if (durable) {
+            log_->info("operator command accepted: {}", c.line);
+            c.out = "ok\n";
+          } else {
+            log_->warn("operator command applied but not saved: {}: {}", c.line, why);
+            c.out = fmt::format("error: applied, but not saved to {}: {}; it would not survive a restart\n",
+                                keeper_->path(), why);
+          }
           c.state = Client::State::kWriting;
           c.deadline_ns = now + kWriteTimeoutNs;
         }
@@ -247,19 +339,31 @@ void ControlServer::run() {
       for (;;) {
         const int c = ::accept4(fd_, nullptr, nullptr, SOCK_CLOEXEC | SOCK_NONBLOCK);
         if (c < 0) break;
-        if (clients.size() >= max_clients) {
-          // Make room: drop the client idle longest among those still sending their line (one that
-          // waits for the loop or takes its answer is served to the end).
+        const auto served =
+            static_cast<std::size_t>(std::count_if(clients.begin(), clients.end(), [](const Client& x) {
+              return x.state != Client::State::kRefusing;
+            }));
+        if (served >= max_clients) {
+          // Make room: drop the client idle longest among those still sending their line, if it has
+          // been idle for kEvictIdleNs (one that waits for the loop or takes its answer is served to
+          // the end, and one that has just connected may be about to send its line).
           auto victim = clients.end();
           for (auto it = clients.begin(); it != clients.end(); ++it)
-            if (it->state == Client::State::kReading &&
+            if (it->state == Client::State::kReading && now - it->last_ns > kEvictIdleNs &&
                 (victim == clients.end() || it->last_ns < victim->last_ns))
               victim = it;
           if (victim == clients.end()) {
-            const char busy[] = "error: too many operator clients at once; try again\n";
-            (void)::send(c, busy, sizeof busy - 1, MSG_NOSIGNAL | MSG_DONTWAIT);
-            ::close(c);
             ++evicted_;
+            if (clients.size() >= max_clients + kMaxRefusing) {  // even the refusals are at their limit
+              (void)::send(c, kBusy, std::strlen(kBusy), MSG_NOSIGNAL | MSG_DONTWAIT);
+              ::close(c);
+              continue;
+            }
+            Client refused;  // read its line, then tell it to try again
+            refused.fd = c;
+            refused.accepted_ns = refused.last_ns = now;
+            refused.state = Client::State::kRefusing;
+            clients.push_back(std::move(refused));
             continue;
           }
           const char bye[] = "error: disconnected to make room for another operator client\n";

@@ -16,12 +16,18 @@ InstanceLock::~InstanceLock() {
 }
 
 bool InstanceLock::acquire(const std::string& state_dir, std::string* err) {
+  return acquire_file((std::filesystem::path(state_dir) / "acequia.lock").string(),
+                      "the state directory " + state_dir, err);
+}
+
+bool InstanceLock::acquire_file(const std::string& lock_path, const std::string& what, std::string* err) {
   std::error_code ec;
-  std::filesystem::create_directories(state_dir, ec);
-  path_ = (std::filesystem::path(state_dir) / "acequia.lock").string();
+  const auto parent = std::filesystem::path(lock_path).parent_path();
+  if (!parent.empty()) std::filesystem::create_directories(parent, ec);
+  path_ = lock_path;
   fd_ = ::open(path_.c_str(), O_RDWR | O_CREAT | O_CLOEXEC | O_NOFOLLOW, 0640);
   if (fd_ < 0) {
-    *err = fmt::format("cannot open the instance lock {}: {}", path_, std::strerror(errno));
+    *err = fmt::format("cannot open the lock {} (for {}): {}", path_, what, std::strerror(errno));
     return false;
   }
   if (::flock(fd_, LOCK_EX | LOCK_NB) != 0) {
@@ -30,12 +36,11 @@ bool InstanceLock::acquire(const std::string& state_dir, std::string* err) {
     const ssize_t n = ::pread(fd_, buf, sizeof buf - 1, 0);
     std::string pid = n > 0 ? std::string(buf, static_cast<std::size_t>(n)) : "?";
     while (!pid.empty() && (pid.back() == '\n' || pid.back() == ' ')) pid.pop_back();
-    *err = e == EWOULDBLOCK
-               ? fmt::format(
-                     "another acequia (pid {}) is already running with the state directory {} ({} is "
-                     "locked); stop it first",
-                     pid, state_dir, path_)
-               : fmt::format("cannot lock {}: {}", path_, std::strerror(e));
+    *err =
+        e == EWOULDBLOCK
+            ? fmt::format("another acequia (pid {}) is already running with {} ({} is locked); stop it first",
+                          pid, what, path_)
+            : fmt::format("cannot lock {}: {}", path_, std::strerror(e));
     ::close(fd_);
     fd_ = -1;
     return false;

@@ -9,14 +9,13 @@
 
 #include "acequia/runtime/log.hpp"
 #include "acequia/runtime/rt.hpp"
-#include "acequia/runtime/state_file.hpp"
 #include "acequia/runtime/status_text.hpp"
 
 namespace acequia::runtime {
 
 Logger::Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus, TelemetryRing& telemetry,
-               std::shared_ptr<spdlog::logger> log)
-    : box_(box), lp_(lp), bus_(bus), tele_ring_(telemetry), log_(std::move(log)) {}
+               std::shared_ptr<spdlog::logger> log, const StateKeeper* keeper)
+    : box_(box), lp_(lp), bus_(bus), tele_ring_(telemetry), log_(std::move(log)), keeper_(keeper) {}
 
 Logger::~Logger() {
   stop();
@@ -29,23 +28,19 @@ void Logger::start() {
   const std::string ap = (std::filesystem::path(c.log_dir) / c.action_log).string();
   actions_ = std::make_unique<RotatingFile>(ap, c.action_log_max_bytes, c.action_log_files);
   std::string err;
-  if (!actions_->open(&err)) {
-    log_->warn("action log {}: {}; gate actions go to the main log only", ap, err);
-    actions_.reset();
-  }
+  // A file that cannot be opened now is tried again at every write; what it loses is counted.
+  if (!actions_->open(&err))
+    log_->warn("action log {}: {}; its lines are lost (counted) until it opens", ap, err);
   if (!c.telemetry.empty()) {
     std::string h = "tick,t_s,box_faults,tick_us";
     for (int i = 1; i <= box_.site.n_pools; ++i) h += fmt::format(",h{0}_m,w{0}_m,q{0},f{0}", i);
     for (int i = 1; i <= box_.site.n_gates; ++i) h += fmt::format(",u{0}_cmd_m,u{0}_pos_m,mode{0},gf{0}", i);
-    h += "\n";
+    h += ",write_errors\n";
     const std::string tp = (std::filesystem::path(c.log_dir) / c.telemetry).string();
     tele_ = std::make_unique<RotatingFile>(tp, c.telemetry_max_bytes, c.telemetry_files, h);
-    if (!tele_->open(&err)) {
-      log_->warn("telemetry {}: {}; no telemetry is written", tp, err);
-      tele_.reset();
-    }
+    if (!tele_->open(&err))
+      log_->warn("telemetry {}: {}; its rows are lost (counted) until it opens", tp, err);
   }
-  last_save_ns_ = mono_ns();
   th_.start("acq-logger", hal::kServiceStackBytes, [this] { run(); });
 }
 
@@ -55,24 +50,68 @@ void Logger::stop() {
   th_.join();
   drain_events();
   drain_telemetry();
-  std::string err;
-  if (!save_state_now(&err)) log_->error("state not saved: {}", err);
   if (tele_ring_.dropped() > 0)
     log_->warn("telemetry: {} rows written, {} rows dropped in all (the logger fell behind the loop)",
                rows_.load(), tele_ring_.dropped());
-  actions_.reset();
-  tele_.reset();
+  if (actions_) actions_->close();
+  if (tele_) tele_->close();
+  note_write_errors();
+  const WriteErrors w = write_errors();
+  if (w.telemetry_lost + w.actions_lost > 0)
+    log_->warn("write errors in all: {} telemetry rows and {} action-log lines could not be written ({}{}{})",
+               w.telemetry_lost, w.actions_lost, w.telemetry_error,
+               !w.telemetry_error.empty() && !w.actions_error.empty() ? "; " : "", w.actions_error);
 }
 
-bool Logger::save_state_now(std::string* err) {
-  loop::Snapshot s;
-  if (!bus_.read(&s)) {
-    *err = "no snapshot yet";
-    return false;
+Logger::WriteErrors Logger::write_errors() const {
+  std::lock_guard<std::mutex> g(errors_mu_);
+  return errors_;
+}
+
+std::vector<std::string> Logger::write_error_lines() const {
+  const WriteErrors w = write_errors();
+  std::vector<std::string> out;
+  if (w.telemetry_lost > 0)
+    out.push_back(fmt::format("storage: telemetry {}: {} rows lost in {} failed writes (last: {})",
+                              tele_ ? tele_->path() : std::string("?"), w.telemetry_lost,
+                              w.telemetry_failed_writes, w.telemetry_error));
+  if (w.actions_lost > 0)
+    out.push_back(fmt::format("storage: action log {}: {} lines lost in {} failed writes (last: {})",
+                              actions_ ? actions_->path() : std::string("?"), w.actions_lost,
+                              w.actions_failed_writes, w.actions_error));
+  return out;
+}
+
+// After each write: copy the files' loss counters for status, warn (at most every 10 s) while
+// something is being lost.
+void Logger::note_write_errors() {
+  WriteErrors w;
+  if (tele_) {
+    w.telemetry_lost = tele_->lost_records();
+    w.telemetry_failed_writes = tele_->failed_writes();
+    if (w.telemetry_lost > 0) w.telemetry_error = tele_->last_error();
   }
-  const auto st = state_from_snapshot(s, box_.config_hash, wall_unix_s());
-  const std::string path = (std::filesystem::path(box_.cfg.state_dir) / "state.toml").string();
-  return write_state(path, st, err);
+  if (actions_) {
+    w.actions_lost = actions_->lost_records();
+    w.actions_failed_writes = actions_->failed_writes();
+    if (w.actions_lost > 0) w.actions_error = actions_->last_error();
+  }
+  const std::uint64_t lost = w.telemetry_lost + w.actions_lost;
+  {
+    std::lock_guard<std::mutex> g(errors_mu_);
+    errors_ = w;
+  }
+  write_error_count_.store(lost + (keeper_ != nullptr ? keeper_->stats().failures : 0));
+  const std::int64_t now = mono_ns();
+  if (lost > warned_lost_ && (last_write_warn_ns_ == 0 || now - last_write_warn_ns_ > 10'000'000'000LL)) {
+    log_->warn(
+        "write error: {} telemetry rows and {} action-log lines lost so far ({} since the last report): "
+        "{}{}{}",
+        w.telemetry_lost, w.actions_lost, lost - warned_lost_, w.telemetry_error,
+        !w.telemetry_error.empty() && !w.actions_error.empty() ? "; " : "", w.actions_error);
+    warned_lost_ = lost;
+    last_write_warn_ns_ = now;
+  }
 }
 
 void Logger::drain_events() {
@@ -123,8 +162,8 @@ void Logger::drain_events() {
         if (actions_) {
           static const char* kReason[] = {"control",      "manual", "hold", "fault-hold",
                                           "fault-preset", "local",  "stop"};
-          actions_->write(fmt::format("{:.1f} gate={} target_m={:.5f} measured_m={:.5f} reason={}\n", t,
-                                      e.index + 1, e.a, e.b, kReason[e.code < 7 ? e.code : 0]));
+          actions_->append(fmt::format("{:.1f} gate={} target_m={:.5f} measured_m={:.5f} reason={}\n", t,
+                                       e.index + 1, e.a, e.b, kReason[e.code < 7 ? e.code : 0]));
         }
         break;
       case loop::EventKind::kOverrun: {
@@ -151,6 +190,7 @@ void Logger::drain_events() {
     }
   }
   if (actions_) actions_->flush();
+  note_write_errors();
 }
 
 void Logger::drain_telemetry() {
@@ -167,12 +207,15 @@ void Logger::drain_telemetry() {
       const auto& g = r.gates[static_cast<std::size_t>(i)];
       row += fmt::format(",{:.5f},{:.5f},{},{}", g.command_m, g.position_m, g.label, g.faults);
     }
-    row += "\n";
-    tele_->write(row);
+    row += fmt::format(",{}\n", write_error_count_.load());
+    tele_->append(row);
     rows_.fetch_add(1, std::memory_order_relaxed);
     any = true;
   }
-  if (any && tele_) tele_->flush();
+  if (any && tele_) {
+    tele_->flush();
+    note_write_errors();
+  }
   const std::uint64_t dropped = tele_ring_.dropped();
   if (dropped > reported_dropped_ && mono_ns() - last_drop_report_ns_ > 10'000'000'000LL) {
     log_->warn(
@@ -217,7 +260,7 @@ std::vector<LinkWatch::Line> LinkWatch::look(const std::vector<hal::DeviceDiagno
 }
 
 void Logger::check_links() {
-  if (!diag_ || mono_ns() - last_link_check_ns_ < 1'000'000'000LL) return;
+  if (!diag_ || links_off_ || mono_ns() - last_link_check_ns_ < 1'000'000'000LL) return;
   last_link_check_ns_ = mono_ns();
   for (const auto& l : links_.look(diag_(), mono_ns())) {
     LogFields lf{{"ACEQUIA_LINK", l.device}};
@@ -233,11 +276,6 @@ void Logger::run() {
     drain_events();
     drain_telemetry();
     check_links();
-    if (static_cast<double>(mono_ns() - last_save_ns_) * 1e-9 > box_.cfg.state_save_period_s) {
-      last_save_ns_ = mono_ns();
-      std::string err;
-      if (!save_state_now(&err)) log_->warn("state not saved: {}", err);
-    }
     std::this_thread::sleep_for(std::chrono::milliseconds(20));
   }
 }

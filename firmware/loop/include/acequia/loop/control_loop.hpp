@@ -59,6 +59,7 @@ struct PoolSnapshot {
   double level_m = 0.0;     // last usable level (absolute)
   double setpoint_m = 0.0;  // effective (ramped) setpoint, absolute
   double target_m = 0.0;    // where the ramp goes
+  double ramp_m_s = 0.0;    // the ramp's rate (0: a step)
   double residual_m = 0.0;
   double disturbance_rate_m_s = 0.0;
   double age_s = 0.0;
@@ -139,6 +140,11 @@ struct Snapshot {
   // several front ends can each find their own command's outcome.
   std::array<CommandResult, kRecentCommandResults> recent_results{};
   std::uint32_t recent_head = 0;
+  // Advances whenever something that must survive a restart changes: a command applied (setpoint,
+  // mode, manual opening, ack, re-arm), a fault latched or cleared, a box fault. The state keeper
+  // (runtime::StateKeeper) saves the snapshot and reports the generation it made durable; a front
+  // end answers "ok" only once its command's generation is durable.
+  std::uint64_t state_gen = 0;
   TimingStats timing{};
   std::array<PoolSnapshot, control::kMaxPools> pools{};
   std::array<GateSnapshot, control::kMaxGates> gates{};
@@ -183,11 +189,27 @@ class ControlLoop {
   void set_law(control::Law law) noexcept;
   // RT-safe: the scheduler reports how each tick went; an escalation latches the box fault.
   void note_timing(const TickTiming& t) noexcept;
-  // Start-up: re-latch faults from a persisted state (they stay until an operator re-arms).
-  void restore_faults(const std::uint16_t* level, const std::uint16_t* gate, std::uint16_t box) noexcept {
-    for (int p = 0; p < n_pools_; ++p) sup_.restore_latched(p, -1, level[p]);
-    for (int g = 0; g < n_gates_; ++g) sup_.restore_latched(-1, g, gate[g]);
+  // Start-up: re-latch faults from a persisted state (they stay until an operator re-arms), with
+  // their acknowledgement (bit p of level_acked, bit g of gate_acked).
+  void restore_faults(const std::uint16_t* level, const std::uint16_t* gate, std::uint16_t box,
+                      std::uint32_t level_acked = 0, std::uint32_t gate_acked = 0) noexcept {
+    for (int p = 0; p < n_pools_; ++p) sup_.restore_latched(p, -1, level[p], ((level_acked >> p) & 1U) != 0);
+    for (int g = 0; g < n_gates_; ++g) sup_.restore_latched(-1, g, gate[g], ((gate_acked >> g) & 1U) != 0);
     snap_.box_faults |= box;
+    for (int p = 0; p < n_pools_; ++p) {
+      snap_.pools[idx(p)].faults = sup_.level(p).latched;
+      snap_.pools[idx(p)].acked = sup_.level(p).acked;
+    }
+    for (int g = 0; g < n_gates_; ++g) {
+      snap_.gates[idx(g)].faults = sup_.gate(g).latched;
+      snap_.gates[idx(g)].acked = sup_.gate(g).acked;
+    }
+  }
+  // Start-up only (before the first tick, not concurrently with it): a command applied at once,
+  // through the same rules as a submitted one (the persisted setpoints and modes).
+  CommandError apply_now(const Command& c) noexcept {
+    apply(c);
+    return snap_.last_command_result;
   }
   // RT-safe: stop every motor where it stands (shutdown, fatal error).
   void safe_stop() noexcept;

@@ -137,9 +137,18 @@ class Supervisor {
   [[nodiscard]] bool gate_faulted(int g) const noexcept { return gs_[idx(g)].latched != 0; }
   [[nodiscard]] const SupervisorConfig& config() const noexcept { return cfg_; }
   // Start-up: faults that were latched when the state was saved stay latched (an operator re-arms).
-  void restore_latched(int p_or_minus1, int g_or_minus1, std::uint16_t bits) noexcept {
-    if (p_or_minus1 >= 0) lv_[idx(p_or_minus1)].latched |= bits;
-    if (g_or_minus1 >= 0) gs_[idx(g_or_minus1)].latched |= bits;
+  // The faults restored are not reported again as newly latched (they were, before the restart).
+  void restore_latched(int p_or_minus1, int g_or_minus1, std::uint16_t bits, bool acked = false) noexcept {
+    if (p_or_minus1 >= 0) {
+      lv_[idx(p_or_minus1)].latched |= bits;
+      lv_[idx(p_or_minus1)].acked = acked && bits != 0;
+      lt_[idx(p_or_minus1)].reported |= bits;
+    }
+    if (g_or_minus1 >= 0) {
+      gs_[idx(g_or_minus1)].latched |= bits;
+      gs_[idx(g_or_minus1)].acked = acked && bits != 0;
+      gt_[idx(g_or_minus1)].reported |= bits;
+    }
   }
   // Newly latched bits since the last call (for the event log).
   std::uint16_t take_new_level_faults(int p) noexcept;

@@ -5,8 +5,12 @@
 // server and never the loop; at the client limit the longest-idle client is dropped for the new
 // one. Writes never raise SIGPIPE (MSG_NOSIGNAL): a client that closes without reading its answer
 // costs nothing. Commands go to the loop through its lock-free command ring; the answer waits for
-// the loop's verdict on that very command (the snapshot's recent results), without blocking the
-// other clients.
+// the loop's verdict on that very command (the snapshot's recent results), and then for the state
+// keeper to have made the change durable (a command answered "ok" survives a crash), without
+// blocking the other clients. `status` too waits until what it shows is on disk (latched faults
+// included). A client over the limit has its line read before it is told to try again (closing on
+// an unread line would reset the connection and lose that answer). The socket's path is locked by
+// the caller (runtime::InstanceLock on <socket>.lock); stop() removes only the socket it bound.
 #include <atomic>
 #include <cstdint>
 #include <functional>
@@ -17,6 +21,7 @@
 #include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
+#include "acequia/runtime/state_keeper.hpp"
 
 namespace spdlog {
 class logger;
@@ -28,8 +33,9 @@ using SnapshotBus = loop::Seqlock<loop::Snapshot>;
 
 class ControlServer {
  public:
+  // keeper: nullptr answers without waiting for the disk (tests of the socket alone).
   ControlServer(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
-                std::shared_ptr<spdlog::logger> log);
+                std::shared_ptr<spdlog::logger> log, StateKeeper* keeper = nullptr);
   ~ControlServer();
   bool start(std::string* err);
   void stop();
@@ -48,7 +54,9 @@ class ControlServer {
   const SnapshotBus& bus_;
   std::shared_ptr<spdlog::logger> log_;
   std::function<std::vector<std::string>()> extra_;
+  StateKeeper* keeper_ = nullptr;
   int fd_ = -1;
+  unsigned long bound_dev_ = 0, bound_ino_ = 0;  // the socket file this server created
   std::uint32_t next_id_ = 1;
   std::atomic<std::uint64_t> evicted_{0}, timed_out_{0};
   std::atomic<bool> stop_{false};

@@ -1,13 +1,17 @@
 #pragma once
 // The logger thread: drains the loop's event ring into the log (real priorities, structured
 // fields) and the rotating action log, writes every telemetry row the loop handed over (rotating
-// CSV; rows that did not fit the ring are counted and reported), and saves the persisted state
-// periodically. It talks to the loop only through lock-free rings and the seqlock snapshot.
+// CSV; rows that did not fit the ring are counted and reported). A write that fails (a full disk)
+// is never silent: the rows and lines lost are counted, shown by `status` and in the telemetry's
+// write_errors column, and logged at warning priority (at most every 10 s while it goes on). It
+// talks to the loop only through lock-free rings and the seqlock snapshot. (The persisted state is
+// the state keeper's: runtime::StateKeeper.)
 #include <atomic>
 #include <cstdint>
 #include <functional>
 #include <map>
 #include <memory>
+#include <mutex>
 #include <string>
 #include <vector>
 
@@ -16,6 +20,7 @@
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/rotating_file.hpp"
+#include "acequia/runtime/state_keeper.hpp"
 #include "acequia/runtime/telemetry.hpp"
 
 namespace spdlog {
@@ -45,17 +50,29 @@ class LinkWatch {
 
 class Logger {
  public:
+  // keeper (optional): its failed saves are counted into the telemetry's write_errors column.
   Logger(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus, TelemetryRing& telemetry,
-         std::shared_ptr<spdlog::logger> log);
+         std::shared_ptr<spdlog::logger> log, const StateKeeper* keeper = nullptr);
   ~Logger();
   void start();
-  void stop();  // drains what is left, saves the state once more
-  bool save_state_now(std::string* err);
+  void stop();  // drains what is left
+  // What could not be written, for `status` and the shutdown message.
+  struct WriteErrors {
+    std::uint64_t telemetry_lost = 0, telemetry_failed_writes = 0, actions_lost = 0,
+                  actions_failed_writes = 0;
+    std::string telemetry_error, actions_error;  // the last error of each (empty: none)
+  };
+  [[nodiscard]] WriteErrors write_errors() const;
+  // One line per file that lost something ("storage: ..."); empty when nothing was lost.
+  [[nodiscard]] std::vector<std::string> write_error_lines() const;
   // The HAL's per-device diagnostics, polled once a second on this thread: a link that goes down
   // or comes back is logged (with how long it was down).
   void watch_links(std::function<std::vector<hal::DeviceDiagnostic>()> f) { diag_ = std::move(f); }
+  // Shutdown: the links are about to be stopped on purpose; that is not an outage to log.
+  void stop_watching_links() noexcept { links_off_ = true; }
   // Telemetry rows written, and rows the loop could not hand over (ring full).
   [[nodiscard]] std::uint64_t telemetry_rows() const noexcept { return rows_.load(); }
+  [[nodiscard]] std::uint64_t write_error_count() const noexcept { return write_error_count_.load(); }
   [[nodiscard]] std::uint64_t telemetry_dropped() const noexcept { return tele_ring_.dropped(); }
 
  private:
@@ -63,19 +80,25 @@ class Logger {
   void drain_events();
   void drain_telemetry();
   void check_links();
+  void note_write_errors();
   const Loaded& box_;
   loop::ControlLoop& lp_;
   const SnapshotBus& bus_;
   TelemetryRing& tele_ring_;
   std::shared_ptr<spdlog::logger> log_;
+  const StateKeeper* keeper_ = nullptr;
   std::unique_ptr<RotatingFile> actions_, tele_;
   bool header_written_ = false;
-  std::atomic<std::uint64_t> rows_{0};
+  std::atomic<std::uint64_t> rows_{0}, write_error_count_{0};
+  mutable std::mutex errors_mu_;
+  WriteErrors errors_;
+  std::uint64_t warned_lost_ = 0;
+  std::int64_t last_write_warn_ns_ = 0;
   std::uint64_t reported_dropped_ = 0;
-  std::int64_t last_save_ns_ = 0, last_drop_report_ns_ = 0, last_link_check_ns_ = 0;
+  std::int64_t last_drop_report_ns_ = 0, last_link_check_ns_ = 0;
   std::function<std::vector<hal::DeviceDiagnostic>()> diag_;
   LinkWatch links_;
-  std::atomic<bool> stop_{false};
+  std::atomic<bool> stop_{false}, links_off_{false};
   hal::Thread th_;
 };
 

@@ -267,6 +267,9 @@ def run_s1(d, label, rig_args, sensors, gates, sim_args=(), site=None, gains=Non
     log = box.log()
     check(rc == 0, f"{label}: the firmware ran S1 and stopped cleanly (exit {rc})")
     check("hal: sensors Modbus" in log, f"{label}: the firmware ran on the field HAL")
+    # Stopping the links at shutdown is not an outage (a normal stop once logged "is DOWN" for a link
+    # that was up: the logger's link watch looked while the HAL was deactivating).
+    check(" is DOWN" not in log, f"{label}: a normal stop logs no link as DOWN")
     tele = box.telemetry()
     faults = [r for r in tele if any(r[k] != "0" for k in ("f1", "f2", "f3", "gf1", "gf2", "gf3"))]
     check(not faults, f"{label}: no fault during the run ({len(faults)} rows with faults)")

@@ -12,7 +12,8 @@ restart each acknowledged item must be there:
     latched, unless a re-arm was sent after that status; an acknowledgement shown stays shown while
     the fault is unchanged.
 
-ACEQUIA_CRASH_SEED picks the random sequence (printed). Prints a summary line per 50 rounds and the
+ACEQUIA_CRASH_SEED picks the random sequence (printed); ACEQUIA_CRASH_SAVE_PERIOD the periodic save
+(0.05 s; an older firmware needs >= 1). Prints a summary line per 50 rounds and the
 totals; fails on the first violation with the round's history."""
 import hashlib
 import os
@@ -31,6 +32,7 @@ from testlib import CTL, Box, sim_config  # noqa: E402
 KILLS = int(os.environ.get("ACEQUIA_CRASH_KILLS", "500"))
 SEED = int(os.environ.get("ACEQUIA_CRASH_SEED", str(int(time.time()) % 100000)))
 SCALE = 100.0
+SAVE_PERIOD = float(os.environ.get("ACEQUIA_CRASH_SAVE_PERIOD", "0.05"))
 N_POOLS, N_GATES = 3, 3
 MODES = ["auto", "pi", "hold", "manual"]
 
@@ -209,7 +211,7 @@ def main():
     with open(sc, "w") as f:
         f.write(SCENARIO)
     cfg = sim_config(d, scale=SCALE, scenario=sc).replace(
-        f'[state]\ndirectory = "{d}/state"\n', f'[state]\ndirectory = "{d}/state"\nsave_period_s = 0.05\n')
+        f'[state]\ndirectory = "{d}/state"\n', f'[state]\ndirectory = "{d}/state"\nsave_period_s = {SAVE_PERIOD}\n')
     assert "save_period_s" in cfg
     state = os.path.join(d, "state", "state.toml")
     exp = Expect()

@@ -86,6 +86,13 @@ class Firmware(unittest.TestCase):
              "supervision.gate_overspeed_factor must be > 1"),
             ("overspeed window", good + "[supervision]\ngate_overspeed_window_s = 0\n",
              "supervision.gate_overspeed_window_s must be > 0"),
+            # Directories run must write: before, check passed them and run could not keep its logs.
+            ("log directory below a file", good.replace(f'directory = "{self.d}/log"', 'directory = "/etc/hostname/log"'),
+             "logging.directory = /etc/hostname/log: /etc/hostname is not a directory"),
+            ("log directory not writable", good.replace(f'directory = "{self.d}/log"', 'directory = "/proc/acequia/log"'),
+             "logging.directory = /proc/acequia/log: cannot create a file in /proc"),
+            ("state directory not writable", good.replace(f'directory = "{self.d}/state"', 'directory = "/sys/acequia"'),
+             "state.directory = /sys/acequia: cannot create a file in /sys"),
         ]
         for what, text, expect in cases:
             with self.subTest(what):

@@ -13,3 +13,8 @@ add_executable(acequia-bench-hydraulics bench_hydraulics.cpp)
 target_link_libraries(acequia-bench-hydraulics PRIVATE acequia_hydraulics_file benchmark::benchmark
   fmt::fmt acequia_warnings)
 target_compile_definitions(acequia-bench-hydraulics PRIVATE ACEQUIA_SITE_DIR="${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc")
+
+# The cost of a durable state save (fsync of file and directory) against an unsynced write, same
+# process; figures in docs/BENCHMARKS.md.
+add_executable(acequia-bench-state bench_state.cpp)
+target_link_libraries(acequia-bench-state PRIVATE acequia_runtime benchmark::benchmark fmt::fmt)

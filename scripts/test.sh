@@ -1,14 +1,69 @@
 #!/usr/bin/env bash
-# One command to build and run every test (unit, closed-loop in virtual time, file and CLI checks), then
-# the sanitizer and fuzzing part (scripts/sanitize.sh: ASan+UBSan, libFuzzer, TSan; docs/SAFETY.md).
-# and clang-tidy over the project's sources (scripts/tidy.sh, .clang-tidy; fails on any finding).
-# ACEQUIA_NO_SANITIZE=1 skips the sanitizer part, ACEQUIA_NO_TIDY=1 the clang-tidy part.
+# One command to build and run every test, in tiers (ctest labels; docs/ARCHITECTURE.md, "Tests"):
+#   unit     pure functions and single parts (parsers, codecs, the law, the supervisor, fake buses)
+#   sim      closed loop in virtual time (linear and Saint-Venant canal, identification, soak)
+#   process  the programs as processes: firmware end to end, operator socket, SCADA, crash and
+#            restart, the package, the bench (firmware and rig over Modbus)
+#   vm       SocketCAN inside the project's qemu VM (vcan)
+# then clang-tidy over the sources and tests (scripts/tidy.sh: fails on any finding or on a
+# clang-tidy that did not run), then the sanitizer and fuzz tiers (scripts/sanitize.sh: ASan+UBSan,
+# libFuzzer, TSan).
+#
+#   scripts/test.sh           everything (what CI runs: .ci/run)
+#   scripts/test.sh --quick   build, then the unit and sim tiers only: a few minutes, for a change
+#
+# Every run writes each test's duration to build/test-results/<tier>.xml (JUnit, from ctest) and
+# prints the ten slowest at the end. ACEQUIA_NO_SANITIZE=1 skips the sanitizer part, ACEQUIA_NO_TIDY=1
+# the clang-tidy part.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+quick=0
+for a in "$@"; do
+  case "$a" in
+    --quick) quick=1 ;;
+    -h | --help)
+      sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'
+      exit 0
+      ;;
+    *)
+      echo "test.sh: unknown argument '$a' (--quick, --help)" >&2
+      exit 2
+      ;;
+  esac
+done
 if [ "$(id -u)" -eq 0 ]; then bash scripts/setup.sh; else sudo bash scripts/setup.sh; fi
 bash scripts/build.sh
-echo "test: ctest --preset default"
-ctest --preset default
+RESULTS=build/test-results
+rm -rf "$RESULTS"
+mkdir -p "$RESULTS"
+t0=$(date +%s)
+status=0
+run_tier() {  # tier label, ctest options...
+  local tier=$1
+  shift
+  echo "test: ctest --preset default -L '^$tier\$' (JUnit: $RESULTS/$tier.xml)"
+  ctest --preset default -L "^$tier\$" --output-junit "$PWD/$RESULTS/$tier.xml" "$@" || status=1
+}
+if [ "$quick" -eq 1 ]; then
+  run_tier unit
+  run_tier sim
+else
+  run_tier unit
+  run_tier sim
+  run_tier process
+  run_tier vm
+  # Every test belongs to exactly one tier: a test without one would never run.
+  untiered=$(ctest --preset default -N -LE '^(unit|sim|process|vm)$' | grep -cE "^ +Test +#" || true)
+  if [ "$untiered" -ne 0 ]; then
+    echo "test: $untiered tests carry no tier label:" >&2
+    ctest --preset default -N -LE '^(unit|sim|process|vm)$' | grep -E "^ +Test +#" >&2
+    status=1
+  fi
+fi
+echo "test: ctest took $(($(date +%s) - t0)) s"
+python3 scripts/slowest.py "$RESULTS"/*.xml || status=1
+[ "$status" -eq 0 ] || { echo "test: FAILED" >&2; exit 1; }
+[ "$quick" -eq 1 ] && exit 0
 if [ "${ACEQUIA_NO_TIDY:-0}" != "1" ]; then
   echo "test: clang-tidy (scripts/tidy.sh)"
   bash scripts/tidy.sh

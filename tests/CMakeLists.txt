@@ -5,38 +5,43 @@ include(GoogleTest)
 set(ACEQUIA_REFERENCE_DIR "${CMAKE_SOURCE_DIR}/tests/data")
 set(ACEQUIA_SITE_DIR "${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc")
 
-function(acequia_test name)
+# Test tiers (ctest labels; scripts/test.sh runs them in this order, --quick only the first two):
+#   unit     pure functions and single parts     sim   closed loop in virtual time
+#   process  the programs as processes           vm    SocketCAN inside the qemu VM
+# (sanitizer and fuzz are the tiers of the sanitizer builds: scripts/sanitize.sh.) Every test has
+# exactly one; scripts/test.sh fails on a test without one.
+function(acequia_test name tier)
   add_executable(${name} ${ARGN})
   target_link_libraries(${name} PRIVATE acequia_simrun acequia_design_files GTest::gtest GTest::gtest_main fmt::fmt)
   target_compile_definitions(${name} PRIVATE ACEQUIA_REFERENCE_DIR="${ACEQUIA_REFERENCE_DIR}"
                                              ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS ${tier})
 endfunction()
 
-acequia_test(test_reference test_reference.cpp)
-acequia_test(test_design test_design.cpp)
-acequia_test(test_files test_files.cpp)
-acequia_test(test_closed_loop test_closed_loop.cpp)
+acequia_test(test_reference unit test_reference.cpp)
+acequia_test(test_design unit test_design.cpp)
+acequia_test(test_files unit test_files.cpp)
+acequia_test(test_closed_loop sim test_closed_loop.cpp)
 # Saturated and unavailable gates, noise and quantisation, late steps (issue 10), virtual time.
-acequia_test(test_real_conditions test_real_conditions.cpp)
-acequia_test(test_sim_hal test_sim_hal.cpp)
-acequia_test(test_chain test_chain.cpp)
-acequia_test(test_supervision test_supervision.cpp)
-acequia_test(test_codec test_codec.cpp)
-acequia_test(test_runtime test_runtime.cpp)
-acequia_test(test_profiles test_profiles.cpp)
+acequia_test(test_real_conditions sim test_real_conditions.cpp)
+acequia_test(test_sim_hal sim test_sim_hal.cpp)
+acequia_test(test_chain sim test_chain.cpp)
+acequia_test(test_supervision unit test_supervision.cpp)
+acequia_test(test_codec unit test_codec.cpp)
+acequia_test(test_runtime unit test_runtime.cpp)
+acequia_test(test_profiles unit test_profiles.cpp)
 target_link_libraries(test_profiles PRIVATE acequia_device_profiles)
 target_compile_definitions(test_profiles PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 target_link_libraries(test_runtime PRIVATE acequia_runtime acequia_app)
-acequia_test(test_identify test_identify.cpp)
+acequia_test(test_identify sim test_identify.cpp)
 # 30 simulated days of random operation and faults in virtual time (ACEQUIA_SOAK_DAYS for more).
 add_executable(test_soak test_soak.cpp)
 target_link_libraries(test_soak PRIVATE acequia_simrun acequia_runtime GTest::gtest GTest::gtest_main fmt::fmt)
 target_compile_definitions(test_soak PRIVATE ACEQUIA_REFERENCE_DIR="${ACEQUIA_REFERENCE_DIR}"
                                              ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
-gtest_discover_tests(test_soak DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 LABELS soak)
+gtest_discover_tests(test_soak DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 LABELS sim)
 # The plants behind the simulated HAL (linear bit for bit, Saint-Venant), on either plant closed loop.
-acequia_test(test_plant test_plant.cpp)
+acequia_test(test_plant sim test_plant.cpp)
 target_link_libraries(test_identify PRIVATE acequia_identify)
 
 # The Saint-Venant plant: solver verification and the PAC-UPC calibration (own operator new to
@@ -45,13 +50,14 @@ add_executable(test_saint_venant test_saint_venant.cpp)
 target_link_libraries(test_saint_venant PRIVATE acequia_hydraulics_file GTest::gtest GTest::gtest_main fmt::fmt
   acequia_warnings)
 target_compile_definitions(test_saint_venant PRIVATE ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
-gtest_discover_tests(test_saint_venant DISCOVERY_TIMEOUT 60)
+gtest_discover_tests(test_saint_venant DISCOVERY_TIMEOUT 60 PROPERTIES LABELS sim)
 
 # The allocation counter replaces operator new/malloc for its whole binary: its own executable.
 add_executable(test_no_alloc test_no_alloc.cpp)
 target_link_libraries(test_no_alloc PRIVATE acequia_simrun acequia_runtime GTest::gtest fmt::fmt)
 target_compile_definitions(test_no_alloc PRIVATE ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
 add_test(NAME no_alloc_after_init COMMAND test_no_alloc)
+set_tests_properties(no_alloc_after_init PROPERTIES LABELS sim)
 
 # The command-line tools: exit codes and messages on good and bad input.
 set(S ${ACEQUIA_SITE_DIR})
@@ -144,20 +150,20 @@ find_package(Python3 REQUIRED COMPONENTS Interpreter)
 add_test(NAME firmware_e2e COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/firmware_test.py)
 set_tests_properties(firmware_e2e PROPERTIES
   ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
-  RUN_SERIAL TRUE TIMEOUT 300 LABELS "firmware")
+  RUN_SERIAL TRUE TIMEOUT 300 LABELS process)
 
 # The Debian package: contents, lintian, systemd-analyze verify/security, install into a throw-away
 # root, the installed binary's check mode and the installed unit's command line under NOTIFY_SOCKET.
 add_test(NAME package COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/package_test.py)
 set_tests_properties(package PROPERTIES ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR}" RUN_SERIAL TRUE TIMEOUT 900
-  LABELS "package")
+  LABELS process)
 
 # The Modbus backend against sensors emulated by python3-pymodbus (Debian's /usr/bin/python3).
 add_executable(test_modbus_peer test_modbus_peer.cpp)
 target_link_libraries(test_modbus_peer PRIVATE acequia_hal GTest::gtest GTest::gtest_main)
 target_compile_definitions(test_modbus_peer PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
 add_test(NAME modbus_pymodbus_peer COMMAND test_modbus_peer)
-set_tests_properties(modbus_pymodbus_peer PROPERTIES TIMEOUT 120 LABELS "hil")
+set_tests_properties(modbus_pymodbus_peer PROPERTIES TIMEOUT 120 LABELS process)
 
 # SocketCAN on a real vcan interface, inside the qemu VM of tests/vm/vcan-vm (this kernel has no
 # AF_CAN), and a frame check against can-utils' candump in that VM. One VM at a time.
@@ -166,19 +172,19 @@ target_link_libraries(test_can_vcan PRIVATE acequia_hal GTest::gtest GTest::gtes
 set(VCAN_VM "${CMAKE_SOURCE_DIR}/tests/vm/vcan-vm")
 # The harness itself: exit status, stdout/stderr, a CAN_RAW round trip, --share, --add, timeout.
 add_test(NAME vm_selftest COMMAND bash ${CMAKE_SOURCE_DIR}/tests/vm/selftest.sh)
-set_tests_properties(vm_selftest PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "hil"
+set_tests_properties(vm_selftest PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS vm
                      PASS_REGULAR_EXPRESSION " passed, 0 failed")
 add_test(NAME can_vcan COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --timeout 240 --
          $<TARGET_FILE:test_can_vcan> --gtest_filter=-Can.SendOneCommandForCandump)
-set_tests_properties(can_vcan PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "hil" PASS_REGULAR_EXPRESSION "PASSED  \\] 2 tests")
+set_tests_properties(can_vcan PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS vm PASS_REGULAR_EXPRESSION "PASSED  \\] 2 tests")
 add_test(NAME can_candump COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --timeout 240 -- sh -c
          "candump -n1 -L vcan0 > ${CMAKE_BINARY_DIR}/candump.out & $<TARGET_FILE:test_can_vcan> --gtest_filter=Can.SendOneCommandForCandump > /dev/null; wait; cat ${CMAKE_BINARY_DIR}/candump.out")
-set_tests_properties(can_candump PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS "hil"
+set_tests_properties(can_candump PROPERTIES RUN_SERIAL TRUE TIMEOUT 300 LABELS vm
                      PASS_REGULAR_EXPRESSION "vcan0 202#CCA7040001000700")
 
 # The field HAL's backends with fake buses (Modbus exception/timeout/link handling, CAN heartbeat,
 # echo and bus-off): byte level, no bus needed.
-acequia_test(test_field_hal test_field_hal.cpp)
+acequia_test(test_field_hal unit test_field_hal.cpp)
 pkg_check_modules(MODBUS_T REQUIRED IMPORTED_TARGET libmodbus)
 target_link_libraries(test_field_hal PRIVATE PkgConfig::MODBUS_T)
 
@@ -187,13 +193,13 @@ target_link_libraries(test_field_hal PRIVATE PkgConfig::MODBUS_T)
 add_test(NAME scada COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/scada_test.py)
 set_tests_properties(scada PROPERTIES
   ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
-  LABELS "hil" TIMEOUT 180)
+  LABELS process TIMEOUT 180)
 
 # acequia-rig (the simulated bench) against mbpoll, python3-pymodbus (Debian's /usr/bin/python3) and a
 # socat pty pair for RTU; its CAN gates on vcan inside the VM, checked with cansend/candump. Ports
 # 15110-15119.
 add_test(NAME rig_modbus COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/rig_test.py)
-set_tests_properties(rig_modbus PROPERTIES LABELS "hil" TIMEOUT 180
+set_tests_properties(rig_modbus PROPERTIES LABELS process TIMEOUT 180
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 if(NOT DEFINED VCAN_VM)
   set(VCAN_VM "${CMAKE_SOURCE_DIR}/tests/vm/vcan-vm")
@@ -203,7 +209,7 @@ add_test(NAME rig_can_vm COMMAND ${VCAN_VM} --share ${CMAKE_BINARY_DIR} --share 
          bash ${CMAKE_SOURCE_DIR}/tests/rig_can_vm.sh $<TARGET_FILE:acequia-rig>
          ${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/site.toml)
 # The VM stands for the rig's own machine: qemu at SCHED_FIFO 10 where permitted (tests/vm/vcan-vm).
-set_tests_properties(rig_can_vm PROPERTIES RUN_SERIAL TRUE TIMEOUT 180 LABELS "hil"
+set_tests_properties(rig_can_vm PROPERTIES RUN_SERIAL TRUE TIMEOUT 180 LABELS vm
   PASS_REGULAR_EXPRESSION "rig_can_vm: all checks passed" ENVIRONMENT "ACEQUIA_VM_RT=10")
 
 # The hardware-in-the-loop bench: the firmware on its field HAL and acequia-rig as two processes.
@@ -213,13 +219,13 @@ set_tests_properties(rig_can_vm PROPERTIES RUN_SERIAL TRUE TIMEOUT 180 LABELS "h
 # they run at 20x real time and should not share the two cores with other tests.
 foreach(variant tcp rtu faults profiles)
   add_test(NAME bench_${variant} COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py ${variant})
-  set_tests_properties(bench_${variant} PROPERTIES LABELS "hil" TIMEOUT 240 RUN_SERIAL TRUE
+  set_tests_properties(bench_${variant} PROPERTIES LABELS process TIMEOUT 240 RUN_SERIAL TRUE
     ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 endforeach()
 # The same bench with the gates on CAN (the real SocketCAN backend on vcan0), inside the VM: S1
 # against the virtual-time run, then a gate's heartbeat lost and a bus-off with recovery.
 add_test(NAME bench_can COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py can)
-set_tests_properties(bench_can PROPERTIES LABELS "hil" TIMEOUT 420 RUN_SERIAL TRUE
+set_tests_properties(bench_can PROPERTIES LABELS vm TIMEOUT 420 RUN_SERIAL TRUE
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 # The shipped bench configuration (field HAL against acequia-rig) is valid.
 add_test(NAME cli_check_bench_config COMMAND acequia check --config ${CMAKE_SOURCE_DIR}/deploy/config/acequia-bench.toml)
@@ -232,7 +238,7 @@ set_tests_properties(cli_check_reference_trajectory PROPERTIES
 # The field HAL's configuration: bad [hal.sensors]/[hal.gates] refused naming the key; devices not
 # answering at start-up refuse the start (exit 3, nothing commanded). Port 15190.
 add_test(NAME field_config COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/field_config_test.py)
-set_tests_properties(field_config PROPERTIES LABELS "firmware" TIMEOUT 120
+set_tests_properties(field_config PROPERTIES LABELS process TIMEOUT 120
   ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 
 # The field-bus benchmark script itself (docs/BENCHMARKS.md) runs end to end: both parts complete
@@ -240,7 +246,7 @@ set_tests_properties(field_config PROPERTIES LABELS "firmware" TIMEOUT 120
 # of the VM's command expanded on the host).
 if(ACEQUIA_BUILD_BENCH)
   add_test(NAME bench_hal_cycle_runs COMMAND bash ${CMAKE_SOURCE_DIR}/bench/hal_cycle.sh ${CMAKE_BINARY_DIR} 50)
-  set_tests_properties(bench_hal_cycle_runs PROPERTIES LABELS "hil" TIMEOUT 300 RUN_SERIAL TRUE
+  set_tests_properties(bench_hal_cycle_runs PROPERTIES LABELS vm TIMEOUT 300 RUN_SERIAL TRUE
                        PASS_REGULAR_EXPRESSION "50 cycles, 0 errors.*500 round trips, 0 without echo")
 endif()
 
@@ -259,7 +265,7 @@ set_tests_properties(config_reference_up_to_date PROPERTIES DEPENDS config_refer
 
 # Bad input never crashes or hangs the tools: FIFOs, /dev/zero and directories as paths, tiny steps.
 add_test(NAME input_hardening COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/input_hardening_test.py)
-set_tests_properties(input_hardening PROPERTIES TIMEOUT 300 LABELS "firmware"
+set_tests_properties(input_hardening PROPERTIES TIMEOUT 300 LABELS process
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
   PASS_REGULAR_EXPRESSION "all cases refused cleanly")
 
@@ -267,13 +273,13 @@ set_tests_properties(input_hardening PROPERTIES TIMEOUT 300 LABELS "firmware"
 # and trickling clients, too many clients, a second controller on the same state directory, and
 # acequiactl against controllers that do not answer properly.
 add_test(NAME operator_socket COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/operator_socket_test.py)
-set_tests_properties(operator_socket PROPERTIES TIMEOUT 180 LABELS "firmware"
+set_tests_properties(operator_socket PROPERTIES TIMEOUT 180 LABELS process
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 
 # The process soak: 6 simulated hours at 1000x with operator commands and small rotation limits
 # (files bounded, RSS and descriptors flat, clean stop). ACEQUIA_SOAK_HOURS=720 for the month.
 add_test(NAME soak_firmware COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/soak_firmware.py)
-set_tests_properties(soak_firmware PROPERTIES TIMEOUT 300 LABELS "firmware;soak"
+set_tests_properties(soak_firmware PROPERTIES TIMEOUT 300 LABELS process
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 
 # Commissioning on the Saint-Venant plant (issue 9; scripts/commission.py, docs/OPERATIONS.md): the step
@@ -310,13 +316,25 @@ set_tests_properties(commission_targets PROPERTIES TIMEOUT 300 PASS_REGULAR_EXPR
 # acequia-rig --plant saint-venant with the identified gains, compared with the virtual-time run on the
 # same plant (settling within 10 %, levels within 5 mm). Port 15133.
 add_test(NAME bench_sv COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/bench_test.py sv)
-set_tests_properties(bench_sv PROPERTIES LABELS "hil" TIMEOUT 240 RUN_SERIAL TRUE
+set_tests_properties(bench_sv PROPERTIES LABELS process TIMEOUT 240 RUN_SERIAL TRUE
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 
 # Nothing acknowledged is lost (issue 20): the firmware killed (SIGKILL) at 500 random moments around
 # commands, fault latches and saves, and restarted each time; every acknowledged item found, never a
 # torn state file (tests/crash_test.py). About 2 min.
 add_test(NAME crash_durability COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/crash_test.py)
-set_tests_properties(crash_durability PROPERTIES TIMEOUT 900 LABELS "firmware"
+set_tests_properties(crash_durability PROPERTIES TIMEOUT 900 LABELS process
   ENVIRONMENT "ACEQUIA_BUILD=${CMAKE_BINARY_DIR};ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
   PASS_REGULAR_EXPRESSION "crash_test: passed")
+
+# The tiers of the tests above that set no properties of their own: the command-line tools run as
+# processes; the commissioning check runs acequia-sim in virtual time.
+set_tests_properties(cli_design_help cli_sim_help cli_design_writes cli_sim_runs cli_sim_bad_controller
+  cli_sim_bad_controller_exit cli_sim_missing_scenario cli_design_bad_site cli_design_bad_site_exit
+  cli_sim_plant_refusal cli_sim_bad_plant cli_sim_id_steps_sv cli_identify_trace cli_identify_writes
+  cli_identify_design cli_identify_help cli_identify_version cli_identify_short cli_identify_bad_gates
+  cli_identify_bad_controller shipped_gains_up_to_date cli_check_bench_config cli_check_reference_trajectory
+  link_boundary config_reference_generate config_reference_up_to_date identify_sv_step_test
+  identify_sv_small_signal identified_model_small_signal identified_gains_design identified_gains_up_to_date
+  PROPERTIES LABELS process)
+set_tests_properties(commission_targets PROPERTIES LABELS sim)

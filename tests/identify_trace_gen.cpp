@@ -13,13 +13,13 @@
 
 using namespace acequia;
 
-int main(int argc, char** argv) {
+static int run(int argc, char** argv) {
   if (argc < 3) {
     std::fprintf(stderr, "usage: identify_trace_gen SITE.toml OUT.csv [SEED]\n");
     return 2;
   }
   const control::PlantModel site = config::load_site(argv[1]);
-  const auto seed = argc > 3 ? static_cast<std::uint64_t>(std::atoll(argv[3])) : 42u;
+  const auto seed = argc > 3 ? static_cast<std::uint64_t>(std::strtoull(argv[3], nullptr, 10)) : 42u;
   auto plan = test::steps_in_turn(site.n_gates, 100.0, 1200.0, 1200.0, 0.02);
   plan.back().step_m = 0.05;
   const double duration = 100.0 + 2400.0 * site.n_gates;
@@ -30,4 +30,13 @@ int main(int argc, char** argv) {
   std::ofstream(argv[2]) << test::trace_csv({other, steps}, site.n_pools);
   std::printf("wrote %s\n", argv[2]);
   return 0;
+}
+
+int main(int argc, char** argv) {
+  try {
+    return run(argc, argv);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "identify_trace_gen: %s\n", e.what());
+    return 1;
+  }
 }

@@ -25,7 +25,6 @@ using control::IdentifyError;
 using control::TraceError;
 
 namespace {
-using acequia::us;
 std::string tmpdir() {
   static const std::string d = [] {
     auto p = fs::temp_directory_path() / ("acequia_identify_" + std::to_string(::getpid()));
@@ -510,9 +509,13 @@ TEST(Identify, WritesASiteFileTheLoaderAndTheDesignerTake) {
 // Not run by default: the spread over seeds of what RecoversEq10FromNoisyStepTest checks for one seed
 // (G3=<gate 3 step [m]>, NOISE=<m>, SEEDS=<n> in the environment).
 TEST(Identify, DISABLED_Seeds) {
-  const double g3 = std::getenv("G3") ? std::atof(std::getenv("G3")) : 0.05;
-  const double noise = std::getenv("NOISE") ? std::atof(std::getenv("NOISE")) : 0.001;
-  const int seeds = std::getenv("SEEDS") ? std::atoi(std::getenv("SEEDS")) : 8;
+  auto env = [](const char* name, double def) {
+    const char* v = std::getenv(name);
+    return v != nullptr ? std::strtod(v, nullptr) : def;
+  };
+  const double g3 = env("G3", 0.05);
+  const double noise = env("NOISE", 0.001);
+  const int seeds = static_cast<int>(env("SEEDS", 8.0));
   std::vector<double> worst(20, 0.0);
   int fails = 0;
   for (int seed = 1; seed <= seeds; ++seed) {

@@ -21,9 +21,11 @@
 
 #include <deque>
 
-extern "C" void* __libc_malloc(std::size_t);
-extern "C" void* __libc_calloc(std::size_t, std::size_t);
-extern "C" void* __libc_realloc(void*, std::size_t);
+// glibc's own allocator entry points, behind the counting replacements below (their names are
+// reserved to the implementation, which is the point: this binary replaces malloc itself).
+extern "C" void* __libc_malloc(std::size_t);               // NOLINT(bugprone-reserved-identifier)
+extern "C" void* __libc_calloc(std::size_t, std::size_t);  // NOLINT(bugprone-reserved-identifier)
+extern "C" void* __libc_realloc(void*, std::size_t);       // NOLINT(bugprone-reserved-identifier)
 
 namespace {
 std::atomic<bool> g_counting{false};

@@ -73,7 +73,7 @@ std::string slurp(const std::string& p) {
   return config::read_file(p);
 }
 std::string write_tmp(const std::string& name, const std::string& text) {
-  const std::string p = ::testing::TempDir() + "plant_" + name;
+  std::string p = ::testing::TempDir() + "plant_" + name;
   std::ofstream(p) << text;
   return p;
 }

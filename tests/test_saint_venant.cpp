@@ -180,7 +180,8 @@ TEST(GateLaw, ContinuousAtFreeSubmergedTransitionAndAtZeroHead) {
   EXPECT_NEAR(below, above, 1e-8 * below);
   // Through zero head (submerged side): value and slope both go to 0, no jump.
   double prev = gate_law(g, a, 0.8 + 5e-3, 0.8, 0.0, 9.81, 1e-3).q_m3_s;
-  for (double dh = 5e-3; dh > -1e-3; dh -= 1e-5) {
+  for (int k = 0; k < 600; ++k) {  // dh from 5 mm down to -1 mm in 10 um steps
+    const double dh = 5e-3 - 1e-5 * k;
     const double q = gate_law(g, a, 0.8 + dh, 0.8, 0.0, 9.81, 1e-3).q_m3_s;
     EXPECT_LE(q, prev + 1e-15);
     EXPECT_LT(std::fabs(q - prev), 2e-4);  // no step anywhere
@@ -462,12 +463,14 @@ void expect_converges_to_gvf(const Hydraulics& h, const double* open, const doub
   for (int k = 0; k < steps; ++k) ASSERT_TRUE(sv.step(open, nullptr)) << sv.error();
   // Steady: a further minute changes nothing measurable.
   std::vector<double> before;
+  before.reserve(static_cast<std::size_t>(sv.n_pools()));
   for (int p = 0; p < sv.n_pools(); ++p) before.push_back(sv.level_m(p));
   for (int k = 0; k < 60; ++k) ASSERT_TRUE(sv.step(open, nullptr));
   double worst = 0.0;
   for (int p = 0; p < sv.n_pools(); ++p) {
     ASSERT_NEAR(sv.level_m(p), before[static_cast<std::size_t>(p)], 1e-6) << "not steady yet";
     std::vector<double> xs;
+    xs.reserve(static_cast<std::size_t>(sv.n_nodes(p)));
     for (int j = 0; j < sv.n_nodes(p); ++j) xs.push_back(sv.node_x_m(p, j));
     const double q = sv.node_flow_m3_s(p, 0);
     ASSERT_GT(q, 0.01);

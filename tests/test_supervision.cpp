@@ -218,7 +218,9 @@ TEST(Supervision, OverspeedJudgedOverAWindow) {
     }
     sv.start(in, ns(0.0) + 1);
     std::uint32_t lcg = 12345;
-    for (double t = 0.2; t <= until_s + 1e-9; t += 0.2) {
+    const int n_steps = static_cast<int>(std::lround(until_s / 0.2));
+    for (int k = 1; k <= n_steps; ++k) {
+      const double t = 0.2 * k;
       lcg = lcg * 1103515245U + 12345U;
       const double lag = max_lag_s * static_cast<double>((lcg >> 16) & 0x7FFF) / 32767.0;
       hal::GateSample smp;

@@ -2,7 +2,7 @@
 # fuzz/README.md: what each harness drives, how to run it, the seed corpora in fuzz/corpus/<name>/.
 # Each harness is also registered as a ctest that runs it over its seed corpus (label "fuzz");
 # scripts/sanitize.sh runs each one for a fixed time besides.
-set(ACEQUIA_FUZZERS site box gains gains_body state schedule operator modbus modbus_respond can scada)
+set(ACEQUIA_FUZZERS site box gains gains_body state schedule operator modbus modbus_reply modbus_respond can scada)
 foreach(name ${ACEQUIA_FUZZERS})
   add_executable(fuzz_${name} fuzz_${name}.cpp)
   target_link_libraries(fuzz_${name} PRIVATE acequia_runtime acequia_warnings)

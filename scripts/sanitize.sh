@@ -25,7 +25,7 @@ export UBSAN_OPTIONS="halt_on_error=1:print_stacktrace=1"
 export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$PWD/tests/tsan.supp"
 # libFuzzer's own child processes inherit the ASan options above (abort_on_error gives a core-less abort).
 
-FUZZERS=(site box gains gains_body state schedule operator modbus modbus_respond can scada)
+FUZZERS=(site box gains gains_body state schedule operator modbus modbus_reply modbus_respond can scada)
 # test_identify (about 12 min under ASan at -O1: dense Eigen least squares) is left to a full run
 # (ACEQUIA_ASAN_ALL=1) to keep CI inside its time; its parsers and I/O are covered by the others.
 ASAN_TESTS=(test_reference test_files test_closed_loop test_sim_hal test_chain test_supervision test_codec

@@ -159,6 +159,13 @@ target_compile_definitions(test_modbus_peer PRIVATE ACEQUIA_SOURCE_DIR="${CMAKE_
 add_test(NAME modbus_pymodbus_peer COMMAND test_modbus_peer)
 set_tests_properties(modbus_pymodbus_peer PROPERTIES TIMEOUT 120 LABELS "hil")
 
+# Modbus replies are checked before a value is used: LibmodbusIo against an in-process hostile Modbus
+# TCP peer on loopback (wrong unit id, MBAP lengths, protocol id, function, byte count, transaction
+# id, truncated replies, FC 16 echoes), and the pure validator (hal/modbus_reply.hpp).
+add_executable(test_modbus_reply test_modbus_reply.cpp)
+target_link_libraries(test_modbus_reply PRIVATE acequia_hal acequia_warnings GTest::gtest GTest::gtest_main)
+gtest_discover_tests(test_modbus_reply DISCOVERY_TIMEOUT 60)
+
 # SocketCAN on a real vcan interface, inside the qemu VM of tests/vm/vcan-vm (this kernel has no
 # AF_CAN), and a frame check against can-utils' candump in that VM. One VM at a time.
 add_executable(test_can_vcan test_can_vcan.cpp)

@@ -18,6 +18,18 @@ std::string health_text(const DeviceHealth& h) {
       h.ok, h.timeouts, h.exceptions, h.bad_replies, h.bad_values, h.link_errors, h.echo_errors, h.writes,
       h.write_errors);
 }
+// Replies a link refused, in all and per check ("replies refused 3 (unit id 2, length 1)").
+std::string refusals_text(const std::array<std::uint64_t, kReplyCheckKinds>& r) {
+  std::uint64_t total = 0;
+  std::string kinds;
+  for (std::size_t k = 0; k < kReplyCheckKinds; ++k) {
+    const auto c = static_cast<ReplyCheck>(k);
+    if (!reply_refused(c) || r[k] == 0) continue;
+    total += r[k];
+    kinds += fmt::format("{}{} {}", kinds.empty() ? "" : ", ", reply_check_name(c), r[k]);
+  }
+  return fmt::format(", replies refused {}{}", total, kinds.empty() ? "" : " (" + kinds + ")");
+}
 }  // namespace
 
 FieldHal::FieldHal(FieldHalConfig cfg)
@@ -166,10 +178,11 @@ std::vector<DeviceDiagnostic> FieldHal::diagnostics() const {
          false, 0, -1.0});
   }
   for (const auto& l : links_)
-    out.push_back({"link " + l->config().endpoint.key(), l->connected() ? Quality::kGood : Quality::kBad,
-                   fmt::format("{}, connection failures {}{}", l->connected() ? "connected" : "DOWN",
-                               l->reconnects(), l->connected() ? "" : " (" + l->last_error() + ")"),
-                   true, l->losses(), l->last_outage_s()});
+    out.push_back(
+        {"link " + l->config().endpoint.key(), l->connected() ? Quality::kGood : Quality::kBad,
+         fmt::format("{}, connection failures {}{}{}", l->connected() ? "connected" : "DOWN", l->reconnects(),
+                     refusals_text(l->reply_refusals()), l->connected() ? "" : " (" + l->last_error() + ")"),
+         true, l->losses(), l->last_outage_s()});
   if (can_) {
     const auto b = can_->bus_health();
     out.push_back(

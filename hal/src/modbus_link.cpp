@@ -36,6 +36,12 @@ void ModbusLink::stop() {
   connected_ = false;
 }
 
+std::array<std::uint64_t, kReplyCheckKinds> ModbusLink::reply_refusals() const noexcept {
+  std::array<std::uint64_t, kReplyCheckKinds> r{};
+  for (std::size_t k = 0; k < kReplyCheckKinds; ++k) r[k] = refusals_[k].load(std::memory_order_relaxed);
+  return r;
+}
+
 std::string ModbusLink::last_error() const {
   std::lock_guard<std::mutex> g(err_mu_);
   return err_;
@@ -146,10 +152,15 @@ MbError ModbusLink::request(bool write, int unit, int addr, int n, std::uint16_t
         AtomicHealth::inc(h.timeouts);
         io_->flush();  // a late reply must not be taken for the next request's
         break;
-      case MbError::kBadReply:
+      case MbError::kBadReply: {
+        // Never decoded (LibmodbusIo judged it: hal/modbus_reply.hpp); counted per kind for the link.
         AtomicHealth::inc(h.bad_replies);
+        const auto k = static_cast<std::size_t>(io_->last_refusal());
+        refusals_[k < kReplyCheckKinds ? k : static_cast<std::size_t>(ReplyCheck::kOther)].fetch_add(
+            1, std::memory_order_relaxed);
         io_->flush();
         break;
+      }
       case MbError::kException:
         AtomicHealth::inc(h.exceptions);
         return e;  // the device answered: asking again gives the same answer

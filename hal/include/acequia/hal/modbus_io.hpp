@@ -7,6 +7,8 @@
 #include <memory>
 #include <string>
 
+#include "acequia/hal/modbus_reply.hpp"
+
 namespace acequia::hal {
 
 // What a failed request means to the poller.
@@ -14,7 +16,8 @@ enum class MbError : std::uint8_t {
   kOk = 0,
   kTimeout,    // no (complete) reply in time: flush before the next request
   kException,  // the device answered with a Modbus exception (illegal address, busy, ...)
-  kBadReply,   // a reply that is not the answer: bad CRC, wrong unit id, wrong length/count
+  kBadReply,   // a reply that is not the answer (hal/modbus_reply.hpp: unit id, function, transaction
+               // id, protocol id, MBAP length, byte count, FC 16 echo, CRC): never decoded
   kLinkLost,   // the connection or the port is gone: reconnect
   kOther,
 };
@@ -61,6 +64,9 @@ class ModbusIo {
   virtual MbError write_registers(int unit, int addr, int n, const std::uint16_t* v, int* exception) = 0;
   // Drops whatever is still arriving (a late reply must not be taken for the next request's).
   virtual void flush() = 0;
+  // After a kBadReply: which check refused the reply (hal/modbus_reply.hpp). The poller counts
+  // the refusals per kind; fakes that do not say report kOther.
+  [[nodiscard]] virtual ReplyCheck last_refusal() const noexcept { return ReplyCheck::kOther; }
 };
 
 std::unique_ptr<ModbusIo> make_libmodbus_io(const ModbusEndpoint& ep);

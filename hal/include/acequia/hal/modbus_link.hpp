@@ -11,6 +11,8 @@
 //     counter (+1 per accepted command write)
 // A reading that decodes to an absurd value (a wrong word order or scale) is a bad value, never a
 // good one, and the device's diagnostics say what to check.
+// Every reply is checked whole before a value is used (unit id, function, transaction id, protocol
+// id, MBAP length, byte count, FC 16 echo; hal/modbus_reply.hpp); a refused one is counted per kind.
 // Per request: bounded retries, a flush after a timeout or a malformed reply, no retry of an
 // exception (the device has answered); a lost link is closed and reconnected with exponential
 // backoff. Quality: bad until a first good reading, with fault bits or unusable values, and once
@@ -90,6 +92,8 @@ class ModbusLink final : public LevelSource, public GateBackend {
   [[nodiscard]] std::uint64_t losses() const noexcept { return losses_.load(); }
   [[nodiscard]] double last_outage_s() const noexcept { return last_outage_s_.load(); }
   [[nodiscard]] const ModbusLinkConfig& config() const noexcept { return cfg_; }
+  // Replies refused, per check that refused them (indexed by ReplyCheck; hal/modbus_reply.hpp).
+  [[nodiscard]] std::array<std::uint64_t, kReplyCheckKinds> reply_refusals() const noexcept;
   [[nodiscard]] std::string last_error() const;  // for logs (non-RT)
   // What is wrong with a device's readings, for the operator ("level 1 reads -1.08e8 m: check
   // word_order"); empty while its readings are usable. Non-RT.
@@ -136,6 +140,7 @@ class ModbusLink final : public LevelSource, public GateBackend {
   std::atomic<bool> connected_{false};
   std::atomic<std::uint64_t> reconnects_{0};
   std::atomic<std::uint64_t> losses_{0};
+  std::array<std::atomic<std::uint64_t>, kReplyCheckKinds> refusals_{};
   std::atomic<double> last_outage_s_{-1.0};
   std::int64_t lost_at_ns_ = -1;  // I/O thread: when the connection was last lost (-1: up, or never)
   mutable std::mutex err_mu_;     // non-RT: the I/O thread and log readers only

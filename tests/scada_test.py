@@ -3,8 +3,10 @@
 mbpoll (libmodbus-based command-line master) and python3-pymodbus (Debian's /usr/bin/python3), with
 `acequia run` on the simulated canal at a time scale. Reads match the operator socket, allowlisted
 writes reach the loop, everything else is refused with the documented exception and changes nothing,
-wrong unit ids get exception 0x0B, the [scada] section is validated by `acequia check`, and the
-server binds only to the configured address. Ports 15020-15029 only."""
+wrong unit ids get exception 0x0B, the [scada] section is validated by `acequia check`, the
+server binds only to the configured address, and at its connection limits an active master is never
+dropped for newcomers (idle bursts from several addresses, max_clients newcomers; idle connections
+still make room after evict_idle_after_s). Ports 15020-15029 only."""
 import os
 import re
 import shutil
@@ -14,6 +16,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import unittest
 
@@ -25,7 +28,7 @@ import testlib  # noqa: E402
 
 MBPOLL = shutil.which("mbpoll")
 
-PORT_RW, PORT_RO, PORT_BUSY, PORT_CHECK = 15020, 15021, 15022, 15023
+PORT_RW, PORT_RO, PORT_BUSY, PORT_CHECK, PORT_EVICT, PORT_EVICT_IDLE = 15020, 15021, 15022, 15023, 15024, 15025
 # The map (docs/SCADA.md): PDU addresses; mbpoll's -r is address + 1.
 IR_POOL, IR_GATE, STRIDE = 100, 300, 20
 HR_ACK, HR_SETPOINT = 1, 100
@@ -86,6 +89,76 @@ def exception_code(resp):
     return getattr(resp, "exception_code", None) if resp.isError() else None
 
 
+def connect_from(ip, port):
+    """A raw TCP connection to the server from source address ip (every 127.x.y.z is this machine:
+    distinct peers for the per-peer bound)."""
+    c = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    c.bind((ip, 0))
+    c.settimeout(2)
+    c.connect(("127.0.0.1", port))
+    return c
+
+
+def closed_by_server(c, timeout=2):
+    """True if the server closed (or reset) connection c; False if it is still open after timeout s."""
+    c.settimeout(timeout)
+    try:
+        return c.recv(16) == b""
+    except ConnectionResetError:
+        return True
+    except socket.timeout:
+        return False
+
+
+def read_ir(c, tid, addr=0, n=3):
+    """One FC 4 request on raw connection c; returns the reply (b"" if the server closed it)."""
+    pdu = bytes([4]) + struct.pack(">HH", addr, n)
+    c.sendall(struct.pack(">HHHB", tid, 0, len(pdu) + 1, 1) + pdu)
+    want, got = 7 + 2 + 2 * n, b""
+    while len(got) < want:
+        chunk = c.recv(want - len(got))
+        if not chunk:
+            return b""
+        got += chunk
+    return got
+
+
+class Poller(threading.Thread):
+    """A SCADA master polling FC 4 at about 10 Hz on one connection from source address `src`; notes
+    whether the server ever closed that connection (it never reconnects)."""
+
+    def __init__(self, port, src="127.0.0.1"):
+        super().__init__(daemon=True)
+        self.c = connect_from(src, port)
+        self.src = src
+        self.ok = 0
+        self.lost = None
+        self.halt = threading.Event()
+
+    def run(self):
+        tid = 0
+        while not self.halt.is_set():
+            tid = (tid + 1) & 0xFFFF
+            try:
+                r = read_ir(self.c, tid)
+            except OSError as e:
+                self.lost = repr(e)
+                return
+            if not r:
+                self.lost = "closed by the server"
+                return
+            if struct.unpack(">H", r[:2])[0] != tid or r[7] != 4:
+                self.lost = "wrong reply " + r.hex()
+                return
+            self.ok += 1
+            time.sleep(0.1)
+
+    def finish(self):
+        self.halt.set()
+        self.join(timeout=5)
+        self.c.close()
+
+
 @unittest.skipUnless(MBPOLL, "mbpoll not installed")
 class ScadaReadWrite(unittest.TestCase):
     """One controller with SCADA on 127.0.0.1:15020, unit 1, writes enabled for setpoint.1 and ack."""
@@ -93,7 +166,9 @@ class ScadaReadWrite(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         cls.d = tempfile.mkdtemp(prefix="acequia_scada_")
-        cls.box = Box(cls.d, base_config(cls.d, scada_section(PORT_RW, extra="max_clients_per_peer = 3\n")))
+        # Room for every client of these tests (who makes room at the limits: ScadaEviction*).
+        cls.box = Box(cls.d, base_config(cls.d, scada_section(PORT_RW, extra="max_clients = 8\n"
+                                                                           "max_clients_per_peer = 3\n")))
         cls.mb = ModbusTcpClient("127.0.0.1", port=PORT_RW, timeout=2)
         assert cls.mb.connect()
 
@@ -198,63 +273,10 @@ class ScadaReadWrite(unittest.TestCase):
         self.assertEqual(self.box.pool(1)[2], before)
         self.assertIn("value outside the allowed range", self.box.log())
 
-    def _connect_from(self, ip):
-        c = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        c.bind((ip, 0))  # every 127.x.y.z is this machine: distinct peers for the per-peer bound
-        c.settimeout(2)
-        c.connect(("127.0.0.1", PORT_RW))
-        return c
-
-    def _closed_by_server(self, c):
-        c.settimeout(2)
-        try:
-            return c.recv(16) == b""
-        except (ConnectionResetError, socket.timeout):
-            return False
-
-    def test_7_idle_clients_make_room_at_max_clients(self):
-        """Four idle connections used to lock every SCADA client out for 60 s: now the longest-idle
-        one makes room for the newcomer, which is served."""
-        idle = [self._connect_from(f"127.0.0.{i}") for i in (5, 6, 7)]  # + self.mb = max_clients = 4
-        try:
-            time.sleep(0.3)
-            self.assertFalse(self.mb.read_input_registers(IR_POOL, 2, slave=1).isError())  # mb is busy, not idle
-            fifth = self._connect_from("127.0.0.8")
-            pdu = bytes([4]) + struct.pack(">HH", 0, 3)
-            fifth.sendall(struct.pack(">HHHB", 7, 0, len(pdu) + 1, 1) + pdu)
-            reply = fifth.recv(64)
-            self.assertEqual(reply[:2], b"\x00\x07", "the fifth client was not served")
-            self.assertEqual(reply[7], 4)
-            fifth.close()
-            self.assertTrue(self._closed_by_server(idle[0]), "the longest-idle client was not the one dropped")
-            self.assertFalse(self.mb.read_input_registers(IR_POOL, 2, slave=1).isError())
-            self.assertIn("(the limit): 127.0.0.5:", self.box.log())
-        finally:
-            for c in idle:
-                c.close()
-            time.sleep(0.3)  # the server notices the closes
-
-    def test_7e_connections_per_peer_are_bounded(self):
-        mine = [self._connect_from("127.0.0.9") for _ in range(3)]  # max_clients_per_peer = 3
-        other = self._connect_from("127.0.0.10")
-        try:
-            time.sleep(0.2)
-            fourth = self._connect_from("127.0.0.9")
-            self.assertTrue(self._closed_by_server(mine[0]), "the peer's oldest idle connection was kept")
-            pdu = bytes([4]) + struct.pack(">HH", 0, 1)
-            other.sendall(struct.pack(">HHHB", 9, 0, len(pdu) + 1, 1) + pdu)
-            self.assertEqual(other.recv(64)[:2], b"\x00\x09", "another peer lost its connection")
-            fourth.close()
-            self.assertIn("clients from 127.0.0.9 (the limit)", self.box.log())
-        finally:
-            for c in mine + [other]:
-                c.close()
-            time.sleep(0.3)
-
     def test_7f_function_codes_of_0x80_and_above_get_illegal_function(self):
         """libmodbus answered FC 0x83 with what looked like a normal FC 3 reply (0x83 + 0x80 wraps to
         0x03); a function code with the top bit set is an exception code, never a request."""
-        c = self._connect_from("127.0.0.11")
+        c = connect_from("127.0.0.11", PORT_RW)
         try:
             for fc in (0x80, 0x83, 0x84, 0x90, 0xFF, 0x2B, 0x05):
                 with self.subTest(fc=hex(fc)):
@@ -394,6 +416,167 @@ class ScadaReadWrite(unittest.TestCase):
                     socket.create_connection((a, PORT_RW), timeout=2).close()
         if len(others) == 1:
             self.skipTest("no non-loopback IPv4 address on this box; checked 127.0.0.2 only")
+
+
+class ScadaEviction(unittest.TestCase):
+    """max_clients = 4, max_clients_per_peer = 2, evict_idle_after_s at its default: a newcomer may
+    take the place of a connection of its own address, or of one idle (no complete request) longer
+    than evict_idle_after_s; otherwise it is refused. So an active master keeps its connection
+    whatever idle newcomers do (docs/SCADA.md, "Connections")."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.d = tempfile.mkdtemp(prefix="acequia_scada_evict_")
+        cls.box = Box(cls.d, base_config(cls.d, scada_section(PORT_EVICT, extra="max_clients = 4\n"
+                                                                              "max_clients_per_peer = 2\n")))
+
+    @classmethod
+    def tearDownClass(cls):
+        rc = cls.box.stop()
+        log = cls.box.log()
+        shutil.rmtree(cls.d, ignore_errors=True)
+        assert rc == 0, log
+
+    def settle(self, conns):
+        for c in conns:
+            c.close()
+        time.sleep(0.3)  # the server notices the closes
+
+    def test_a_idle_bursts_from_two_addresses_never_drop_an_active_poller(self):
+        """Issue 20 item 5: bursts of 4 idle connections from 2 addresses (2 each: within
+        max_clients_per_peer) used to disconnect an active 10 Hz poller again and again (the
+        "longest idle" client was the busy one: the newcomers had just connected). Now they cannot
+        evict it: at the limit a newcomer displaces only a connection of its own address (or one
+        idle for evict_idle_after_s), else it is refused."""
+        p = Poller(PORT_EVICT)
+        p.start()
+        try:
+            testlib.wait_for(lambda: p.ok >= 3 or p.lost, 10, what="the poller's first replies")
+            t0 = time.monotonic()
+            bursts = 0
+            while time.monotonic() - t0 < 4 and p.lost is None:
+                burst = []
+                for ip in ("127.0.0.2", "127.0.0.2", "127.0.0.3", "127.0.0.3"):
+                    try:
+                        burst.append(connect_from(ip, PORT_EVICT))
+                    except OSError:
+                        pass  # refused before the connect completed: as good
+                time.sleep(0.3)
+                self.settle(burst)
+                bursts += 1
+            self.assertIsNone(p.lost, f"the active poller was disconnected after {bursts} bursts")
+            n = p.ok
+            testlib.wait_for(lambda: p.ok > n or p.lost, 5, what="the poller's next reply")
+            self.assertIsNone(p.lost)
+            self.assertGreaterEqual(bursts, 5)
+            log = self.box.log()
+            self.assertIn("(the limit)", log, "the bursts never filled the server")
+            # At the limit each newcomer displaced a connection of its own address (or was refused).
+            self.assertNotRegex(log, r"\(the limit\): 127\.0\.0\.1:", "the poller was chosen to make room")
+        finally:
+            p.finish()
+            time.sleep(0.3)
+
+    def test_b_max_clients_newcomers_do_not_evict_busy_clients(self):
+        """max_clients newcomers, each from its own address, used to evict every existing client,
+        busy or not. Now a server full of busy clients refuses them all and keeps every busy one."""
+        pollers = [Poller(PORT_EVICT, ip) for ip in ("127.0.0.4", "127.0.0.4", "127.0.0.5", "127.0.0.5")]
+        for p in pollers:
+            p.start()
+        newcomers = []
+        try:
+            testlib.wait_for(lambda: all(p.ok >= 3 or p.lost for p in pollers), 10, what="every poller's replies")
+            for ip in ("127.0.0.6", "127.0.0.7", "127.0.0.8", "127.0.0.9"):
+                try:
+                    newcomers.append(connect_from(ip, PORT_EVICT))
+                except OSError:
+                    pass
+            for c in newcomers:
+                self.assertTrue(closed_by_server(c), "a newcomer was kept on a server full of busy clients")
+            counts = [p.ok for p in pollers]
+            testlib.wait_for(lambda: all(p.ok > n or p.lost for p, n in zip(pollers, counts)), 5,
+                             what="every poller's next reply")
+            for p in pollers:
+                self.assertIsNone(p.lost, f"busy client from {p.src} evicted for a newcomer")
+            self.assertIn("refused", self.box.log())
+        finally:
+            for p in pollers:
+                p.finish()
+            self.settle(newcomers)
+
+    def test_c_a_peer_at_its_limit_gives_up_its_own_connection_only(self):
+        """A third connection from an address that holds max_clients_per_peer = 2 takes the place of
+        that address's own idlest one (never used first), never another address's."""
+        p = Poller(PORT_EVICT, "127.0.0.10")
+        p.start()
+        mine = []
+        try:
+            testlib.wait_for(lambda: p.ok >= 3 or p.lost, 10, what="the poller's first replies")
+            mine = [connect_from("127.0.0.11", PORT_EVICT) for _ in range(2)]
+            self.assertEqual(read_ir(mine[1], 5)[:2], b"\x00\x05")  # mine[1] used, mine[0] never
+            third = connect_from("127.0.0.11", PORT_EVICT)
+            mine.append(third)
+            self.assertEqual(read_ir(third, 6)[:2], b"\x00\x06", "the newcomer was not served")
+            self.assertTrue(closed_by_server(mine[0]), "the peer's never-used connection was kept")
+            self.assertEqual(read_ir(mine[1], 7)[:2], b"\x00\x07", "the peer's used connection was dropped")
+            n = p.ok
+            testlib.wait_for(lambda: p.ok > n or p.lost, 5, what="the poller's next reply")
+            self.assertIsNone(p.lost, "another address's connection was evicted")
+            self.assertIn("clients from 127.0.0.11 (the limit)", self.box.log())
+        finally:
+            p.finish()
+            self.settle(mine)
+
+
+class ScadaEvictionIdle(unittest.TestCase):
+    """evict_idle_after_s = 1: at max_clients, a connection idle (no complete request) for longer
+    makes room for a newcomer; never-used connections first, then the longest idle."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.d = tempfile.mkdtemp(prefix="acequia_scada_evict_idle_")
+        cls.box = Box(cls.d, base_config(cls.d, scada_section(
+            PORT_EVICT_IDLE, extra="max_clients = 4\nmax_clients_per_peer = 2\nevict_idle_after_s = 1.0\n")))
+
+    @classmethod
+    def tearDownClass(cls):
+        rc = cls.box.stop()
+        log = cls.box.log()
+        shutil.rmtree(cls.d, ignore_errors=True)
+        assert rc == 0, log
+
+    def test_idle_connections_make_room_once_idle_long_enough(self):
+        """Four idle connections used to lock every SCADA client out for 60 s (before the first
+        eviction rule); they still cannot hold the server beyond evict_idle_after_s."""
+        p = Poller(PORT_EVICT_IDLE)
+        p.start()
+        conns = []
+        try:
+            testlib.wait_for(lambda: p.ok >= 3 or p.lost, 10, what="the poller's first replies")
+            used = connect_from("127.0.0.5", PORT_EVICT_IDLE)
+            conns.append(used)
+            self.assertEqual(read_ir(used, 1)[:2], b"\x00\x01")
+            never1 = connect_from("127.0.0.6", PORT_EVICT_IDLE)
+            never2 = connect_from("127.0.0.7", PORT_EVICT_IDLE)
+            conns += [never1, never2]  # the server is full: the poller and these three
+            time.sleep(1.5)  # all three idle for longer than evict_idle_after_s; the poller is not
+            for ip, tid, victim, what in (("127.0.0.8", 2, never1, "the never-used connection idle longest"),
+                                          ("127.0.0.9", 3, never2, "the other never-used connection"),
+                                          ("127.0.0.12", 4, used, "the used connection idle longest")):
+                c = connect_from(ip, PORT_EVICT_IDLE)
+                conns.append(c)
+                self.assertEqual(read_ir(c, tid)[:2], struct.pack(">H", tid), f"the newcomer from {ip} was not served")
+                self.assertTrue(closed_by_server(victim), f"{what} did not make room")
+            n = p.ok
+            testlib.wait_for(lambda: p.ok > n or p.lost, 5, what="the poller's next reply")
+            self.assertIsNone(p.lost, "the active poller was evicted")
+            self.assertRegex(self.box.log(), r"\(the limit\): 127\.0\.0\.6:\d+ \(never used, connected [0-9.]+ s ago\) "
+                                             r"disconnected for 127\.0\.0\.8:")
+        finally:
+            p.finish()
+            for c in conns:
+                c.close()
+            time.sleep(0.3)
 
 
 @unittest.skipUnless(MBPOLL, "mbpoll not installed")

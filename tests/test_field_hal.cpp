@@ -1,7 +1,7 @@
 // The field HAL's backends at byte level, with fakes instead of buses: Modbus exception, timeout,
 // malformed-reply and link-loss handling; the device maps; quality by age; gate echo checks; the
 // CAN heartbeat consumer, echo check and bus-off recovery; malformed frames and impossible values
-// counted and never passed on.
+// counted and never passed on; the Modbus TCP server's admission policy.
 #include <gtest/gtest.h>
 #include <modbus/modbus.h>
 
@@ -17,6 +17,7 @@
 #include "acequia/hal/codec.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_link.hpp"
+#include "acequia/hal/modbus_server.hpp"
 
 using namespace acequia;
 using hal::MbError;
@@ -755,4 +756,64 @@ TEST_F(CanFixture, AVanishedInterfaceIsReopenedAndTheGatesRereadBeforeCommanding
   cg->step(1200 * kMs);
   EXPECT_TRUE(cg->bus_health().up);
   EXPECT_EQ(cg->gate(0, 1200 * kMs).quality, Quality::kGood);
+}
+
+// ---------------- the Modbus TCP server's admission of a new connection (pure) ----------------
+
+TEST(ModbusServerAdmission, AnActiveClientIsNeverDroppedForANewcomerOfAnotherAddress) {
+  using hal::mb::admit_connection;
+  using hal::mb::ConnectionView;
+  constexpr std::int64_t s = 1'000'000'000;
+  const std::int64_t now = 100 * s;
+  const double after = 10.0;  // evict_idle_after_s
+  // Below both limits: admitted, nobody evicted.
+  std::vector<ConnectionView> c{{1, true, now - s}};
+  auto a = admit_connection(c, 2, now, 4, 2, after);
+  EXPECT_TRUE(a.admit);
+  EXPECT_EQ(a.evict, -1);
+  // Full of active clients (a request within evict_idle_after_s) and fresh idle ones: refused.
+  c = {{1, true, now - s / 10}, {2, false, now - s}, {2, false, now - s}, {3, false, now}};
+  a = admit_connection(c, 4, now, 4, 2, after);
+  EXPECT_FALSE(a.admit) << "a newcomer of another address evicted someone not idle for 10 s";
+  // The same from address 3, which holds one of them: its own makes room, not the active client.
+  a = admit_connection(c, 3, now, 4, 2, after);
+  EXPECT_TRUE(a.admit);
+  EXPECT_EQ(a.evict, 3);
+  // Once idle for longer than evict_idle_after_s: never used first, then the longest idle.
+  c = {{1, true, now - s / 10}, {2, true, now - 50 * s}, {3, false, now - 11 * s}, {5, false, now - 12 * s}};
+  a = admit_connection(c, 4, now, 4, 2, after);
+  EXPECT_TRUE(a.admit);
+  EXPECT_EQ(a.evict, 3) << "the never-used connection idle longest, before a used one idle longer";
+  c[2].used = c[3].used = true;
+  c[2].idle_since_ns = c[3].idle_since_ns = now - s;
+  a = admit_connection(c, 4, now, 4, 2, after);
+  EXPECT_EQ(a.evict, 1) << "no never-used one past the threshold: the longest idle";
+  c[1].idle_since_ns = now - 9 * s;
+  EXPECT_FALSE(admit_connection(c, 4, now, 4, 2, after).admit) << "9 s idle is not 10";
+}
+
+TEST(ModbusServerAdmission, PerAddressCapsCannotBePooledToEvictOthers) {
+  using hal::mb::admit_connection;
+  using hal::mb::ConnectionView;
+  constexpr std::int64_t s = 1'000'000'000;
+  const std::int64_t now = 100 * s;
+  // Address 7 at its cap (2): it gives up its own idlest connection, even though address 1's is
+  // idle for longer and the server has room.
+  std::vector<ConnectionView> c{{1, false, now - 60 * s}, {7, true, now - 2 * s}, {7, false, now - s}};
+  auto a = admit_connection(c, 7, now, 8, 2, 10.0);
+  EXPECT_TRUE(a.admit);
+  EXPECT_EQ(a.evict, 2) << "its never-used one";
+  c[2].used = true;
+  a = admit_connection(c, 7, now, 8, 2, 10.0);
+  EXPECT_EQ(a.evict, 1) << "both used: its longest idle";
+  // Two addresses at their caps fill the server with busy clients: a third address is refused, and
+  // each of the two can only replace its own.
+  c = {{1, true, now}, {1, true, now}, {2, true, now}, {2, true, now}};
+  EXPECT_FALSE(admit_connection(c, 3, now, 4, 2, 10.0).admit);
+  a = admit_connection(c, 2, now, 4, 2, 10.0);
+  EXPECT_TRUE(a.admit);
+  EXPECT_GE(a.evict, 2);
+  a = admit_connection(c, 1, now, 4, 2, 10.0);
+  EXPECT_LE(a.evict, 1);
+  EXPECT_GE(a.evict, 0);
 }

@@ -88,6 +88,28 @@ std::size_t respond(const RegisterTable& t, const std::uint8_t* req, std::size_t
 
 // ---------------------------------------------------------------------------------------------
 
+Admission admit_connection(std::span<const ConnectionView> clients, std::uint32_t addr, std::int64_t now_ns,
+                           int max_clients, int max_per_peer, double evict_idle_after_s) noexcept {
+  const auto idle_ns = static_cast<std::int64_t>(evict_idle_after_s * 1e9);
+  long from_peer = 0;
+  for (const ConnectionView& c : clients) from_peer += c.addr == addr ? 1 : 0;
+  const bool peer_full = from_peer >= max_per_peer;
+  const bool server_full = static_cast<long>(clients.size()) >= max_clients;
+  if (!peer_full && !server_full) return Admission{true, -1};
+  // Never used before used, then the one idle since the longest.
+  auto idler = [](const ConnectionView& a, const ConnectionView& b) {
+    return a.used != b.used ? !a.used : a.idle_since_ns < b.idle_since_ns;
+  };
+  std::ptrdiff_t v = -1;
+  for (std::size_t i = 0; i < clients.size(); ++i) {
+    const ConnectionView& c = clients[i];
+    const bool own = c.addr == addr;
+    const bool may = peer_full ? own : own || now_ns - c.idle_since_ns > idle_ns;
+    if (may && (v < 0 || idler(c, clients[static_cast<std::size_t>(v)]))) v = static_cast<std::ptrdiff_t>(i);
+  }
+  return v < 0 ? Admission{false, -1} : Admission{true, v};
+}
+
 ModbusTcpServer::~ModbusTcpServer() {
   close_all();
 }
@@ -169,7 +191,9 @@ bool ModbusTcpServer::receive(Client& c, std::int64_t now) {
       }
     }
     if (c.have < kMbapBytes || c.have < kMbapBytes - 1 + be16(c.buf.data() + 4)) continue;
-    // A whole request: MBAP (transaction, protocol, length, unit) + PDU.
+    // A whole request: MBAP (transaction, protocol, length, unit) + PDU. The client is active.
+    c.used = true;
+    c.idle_since_ns = now;
     const std::size_t pdu_len = c.have - kMbapBytes;
     std::array<std::uint8_t, kMaxTcpAdu> reply{};
     ++n_.requests;
@@ -208,27 +232,34 @@ void ModbusTcpServer::accept_new(std::int64_t now) {
     char ip[INET_ADDRSTRLEN] = "?";
     ::inet_ntop(AF_INET, &sa.sin_addr, ip, sizeof(ip));
     const std::string peer = fmt::format("{}:{}", ip, ntohs(sa.sin_port));
-    // Per peer: a peer at its limit gives up its longest-idle connection for the new one.
-    auto longest_idle = [&](bool same_peer) {
-      auto v = clients_.end();
-      for (auto it = clients_.begin(); it != clients_.end(); ++it)
-        if ((!same_peer || it->ip == ip) && (v == clients_.end() || it->last_ns < v->last_ns)) v = it;
-      return v;
-    };
+    const std::uint32_t addr = sa.sin_addr.s_addr;
+    std::vector<ConnectionView> views;
+    views.reserve(clients_.size());
+    for (const Client& c : clients_) views.push_back(ConnectionView{c.addr, c.used, c.idle_since_ns});
     const auto from_peer =
-        std::count_if(clients_.begin(), clients_.end(), [&](const Client& c) { return c.ip == ip; });
-    auto victim = clients_.end();
-    if (from_peer >= cfg_.max_clients_per_peer)
-      victim = longest_idle(true);
-    else if (static_cast<int>(clients_.size()) >= cfg_.max_clients)
-      victim = longest_idle(false);
-    if (victim != clients_.end()) {
-      ++n_.evicted;
+        std::count_if(clients_.begin(), clients_.end(), [&](const Client& c) { return c.addr == addr; });
+    const bool peer_full = from_peer >= cfg_.max_clients_per_peer;
+    const Admission a = admit_connection(views, addr, now, cfg_.max_clients, cfg_.max_clients_per_peer,
+                                         cfg_.evict_idle_after_s);
+    if (!a.admit) {
+      ++n_.refused;
       log(3,
-          fmt::format("Modbus TCP: {} clients{} (the limit): {} idle {:.1f} s disconnected for {}",
-                      from_peer >= cfg_.max_clients_per_peer ? from_peer : static_cast<long>(clients_.size()),
-                      from_peer >= cfg_.max_clients_per_peer ? fmt::format(" from {}", ip) : std::string(),
-                      victim->peer, 1e-9 * static_cast<double>(now - victim->last_ns), peer));
+          fmt::format("Modbus TCP: {} clients (the limit), none from {} and none idle for {} s: {} refused",
+                      clients_.size(), ip, cfg_.evict_idle_after_s, peer));
+      ::close(fd);
+      continue;
+    }
+    if (a.evict >= 0) {
+      const auto victim = clients_.begin() + a.evict;
+      ++n_.evicted;
+      log(3, fmt::format("Modbus TCP: {} clients{} (the limit): {} ({}) disconnected for {}",
+                         peer_full ? from_peer : static_cast<long>(clients_.size()),
+                         peer_full ? fmt::format(" from {}", ip) : std::string(), victim->peer,
+                         victim->used ? fmt::format("idle {:.1f} s",
+                                                    1e-9 * static_cast<double>(now - victim->idle_since_ns))
+                                      : fmt::format("never used, connected {:.1f} s ago",
+                                                    1e-9 * static_cast<double>(now - victim->idle_since_ns)),
+                         peer));
       ::close(victim->fd);
       clients_.erase(victim);
     }
@@ -248,7 +279,9 @@ void ModbusTcpServer::accept_new(std::int64_t now) {
     c.fd = fd;
     c.peer = peer;
     c.ip = ip;
+    c.addr = addr;
     c.last_ns = now;
+    c.idle_since_ns = now;
     clients_.push_back(c);
   }
 }

@@ -384,6 +384,7 @@ bool ScadaServer::start(std::string* err) {
   tc.port = sc.port;
   tc.max_clients = sc.max_clients;
   tc.max_clients_per_peer = sc.max_clients_per_peer;
+  tc.evict_idle_after_s = sc.evict_idle_after_s;
   tc.idle_timeout_s = sc.idle_timeout_s;
   auto handler = [this](std::uint8_t unit, const std::uint8_t* pdu, std::size_t n, std::uint8_t* out,
                         const std::string& peer) {

@@ -6,13 +6,16 @@
 //  - `ModbusTcpServer`: the TCP side (Modbus Messaging on TCP/IP, MBAP framing). It listens on one
 //    IPv4 address, frames requests itself from non-blocking reads (a client that trickles a request
 //    holds only its own connection), answers through a handler, bounds clients in all and per peer
-//    (at the limit the longest-idle client makes room), drops idle clients, clients that do not
-//    complete a request in time and clients that do not read their replies, and never raises
-//    SIGPIPE. Its owner calls serve() from a thread of its own.
+//    address (`admit_connection`: a newcomer takes the place only of a connection of its own
+//    address or of one idle for evict_idle_after_s, else it is refused, so an active client is
+//    never dropped for newcomers), drops idle clients, clients that do not complete a request in
+//    time and clients that do not read their replies, and never raises SIGPIPE. Its owner calls
+//    serve() from a thread of its own.
 #include <array>
 #include <cstddef>
 #include <cstdint>
 #include <functional>
+#include <span>
 #include <string>
 #include <vector>
 
@@ -50,14 +53,39 @@ std::size_t respond(const RegisterTable& t, const std::uint8_t* req, std::size_t
                     const WriteCheck& check = nullptr);
 
 // ---- TCP ----
+// Who makes room for a new connection (pure; ModbusTcpServer::accept_new follows it). A
+// connection is *idle* since its last complete request, or since it connected if it never sent
+// one (*never used*).
+//  - The newcomer's address holds max_per_peer connections: one of that address's own makes room
+//    (never used first, then the longest idle), whatever the others do. An address can only ever
+//    push out its own connections.
+//  - Otherwise, the server holds max_clients: a connection of the newcomer's own address, or one
+//    idle longer than evict_idle_after_s, makes room (never used first, then the longest idle); if
+//    there is none, the newcomer is refused. A client that completes a request at least every
+//    evict_idle_after_s is therefore never dropped for a newcomer of another address, and per-peer
+//    caps cannot be pooled: connections from many addresses make room only among the idle.
+//  - Otherwise the newcomer is admitted.
+struct ConnectionView {
+  std::uint32_t addr = 0;          // the peer's IPv4 address (any fixed byte order)
+  bool used = false;               // has completed a request
+  std::int64_t idle_since_ns = 0;  // its last complete request, or its connect time if never used
+};
+struct Admission {
+  bool admit = false;
+  std::ptrdiff_t evict = -1;  // the index of the connection that makes room; -1: none
+};
+Admission admit_connection(std::span<const ConnectionView> clients, std::uint32_t addr, std::int64_t now_ns,
+                           int max_clients, int max_per_peer, double evict_idle_after_s) noexcept;
+
 struct TcpServerConfig {
   std::string bind = "127.0.0.1";  // IPv4 literal ("0.0.0.0": every interface)
   int port = 502;
   int max_clients = 4;
   int max_clients_per_peer = 2;
-  double idle_timeout_s = 60.0;    // a client silent this long is disconnected
-  double request_timeout_s = 0.5;  // a request begun must be complete within this
-  int send_buffer_bytes = 16384;   // small: a client that does not read is found quickly
+  double evict_idle_after_s = 10.0;  // at max_clients, only a connection idle this long makes room
+  double idle_timeout_s = 60.0;      // a client silent this long is disconnected
+  double request_timeout_s = 0.5;    // a request begun must be complete within this
+  int send_buffer_bytes = 16384;     // small: a client that does not read is found quickly
   double send_timeout_s = 0.5;
 };
 
@@ -92,7 +120,10 @@ class ModbusTcpServer {
   struct Client {
     int fd = -1;
     std::string peer, ip;
+    std::uint32_t addr = 0;
+    bool used = false;  // has completed a request
     std::int64_t last_ns = 0, first_byte_ns = 0;
+    std::int64_t idle_since_ns = 0;  // last complete request (or connect time)
     std::array<std::uint8_t, kMaxTcpAdu> buf{};
     std::size_t have = 0;
   };

@@ -35,8 +35,9 @@ struct ScadaConfig {
   int unit_id = 1;  // 1..247; requests for any other unit get exception 0x0B
   bool writes_enabled = false;
   std::vector<std::string> allowlist;  // writable items: setpoint.N, mode.N, manual.N, mode.box, ack, rearm
-  int max_clients = 4;                 // at the limit the longest-idle client makes room
+  int max_clients = 4;                 // at the limit: hal::mb::admit_connection (docs/SCADA.md)
   int max_clients_per_peer = 2;        // connections one IP address may hold
+  double evict_idle_after_s = 10.0;    // at max_clients only a connection idle this long makes room
   double idle_timeout_s = 60.0;        // a client silent this long is disconnected
 };
 

@@ -170,7 +170,7 @@ set_tests_properties(modbus_pymodbus_peer PROPERTIES TIMEOUT 120 LABELS process)
 # id, truncated replies, FC 16 echoes), and the pure validator (hal/modbus_reply.hpp).
 add_executable(test_modbus_reply test_modbus_reply.cpp)
 target_link_libraries(test_modbus_reply PRIVATE acequia_hal acequia_warnings GTest::gtest GTest::gtest_main)
-gtest_discover_tests(test_modbus_reply DISCOVERY_TIMEOUT 60)
+gtest_discover_tests(test_modbus_reply DISCOVERY_TIMEOUT 60 PROPERTIES LABELS unit)
 
 # SocketCAN on a real vcan interface, inside the qemu VM of tests/vm/vcan-vm (this kernel has no
 # AF_CAN), and a frame check against can-utils' candump in that VM. One VM at a time.

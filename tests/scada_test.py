@@ -28,7 +28,8 @@ import testlib  # noqa: E402
 
 MBPOLL = shutil.which("mbpoll")
 
-PORT_RW, PORT_RO, PORT_BUSY, PORT_CHECK, PORT_EVICT, PORT_EVICT_IDLE = 15020, 15021, 15022, 15023, 15024, 15025
+PORT_RW, PORT_RO, PORT_BUSY, PORT_CHECK, PORT_EVICT, PORT_EVICT_IDLE, PORT_CRASH = (15020, 15021, 15022, 15023, 15024,
+                                                                     15025, 15026)
 # The map (docs/SCADA.md): PDU addresses; mbpoll's -r is address + 1.
 IR_POOL, IR_GATE, STRIDE = 100, 300, 20
 HR_ACK, HR_SETPOINT = 1, 100
@@ -607,6 +608,40 @@ class ScadaConfigAndStartup(unittest.TestCase):
             time.sleep(0.2)
             self.assertEqual(box.pool(1)[2], before)
             self.assertIn("writes are disabled", box.log())
+        finally:
+            self.assertEqual(box.stop(), 0)
+
+    def test_10_an_answered_write_survives_a_crash_and_a_refused_rearm_is_an_exception(self):
+        # Before: a write was answered as soon as it was queued (before the loop applied it, and the
+        # state was saved every 60 s): killed right after the answer, the controller came back with the
+        # old setpoint; a re-arm the loop refused ("still latched") was answered as accepted.
+        sc = os.path.join(self.d, "nan.toml")
+        with open(sc, "w") as f:
+            f.write('[scenario]\nname = "nan"\nduration_s = 100000\n[[events]]\nt_s = 1.0\nkind = "sensor_nan"\n'
+                    'pool = 2\n')
+        cfg = sim_config(self.d, extra=scada_section(PORT_CRASH, allow='["setpoint.1", "rearm"]'), scale=20.0,
+                         scenario=sc)
+        box = Box(self.d, cfg)
+        try:
+            mb = ModbusTcpClient("127.0.0.1", port=PORT_CRASH, timeout=3)
+            self.assertTrue(mb.connect())
+            t0 = time.time()
+            while "faults not-finite" not in box.status():
+                self.assertLess(time.time() - t0, 10, "pool 2's NaN did not latch")
+                time.sleep(0.05)
+            self.assertEqual(exception_code(mb.write_register(2, 1, slave=1)), 4)  # rearm: still latched
+            self.assertRegex(box.log(), r"answered with exception 0x04: the loop refused it: still latched")
+            r = mb.write_registers(HR_SETPOINT, f32_regs(0.86), slave=1)
+            self.assertFalse(r.isError(), r)
+            box.p.send_signal(signal.SIGKILL)  # at once after the answer: no shutdown save
+            box.p.wait()
+            mb.close()
+        finally:
+            box.stop()
+        box = Box(self.d, sim_config(self.d, extra=scada_section(PORT_CRASH), scale=20.0))
+        try:
+            self.assertEqual(box.pool(1)[2], 0.86)
+            self.assertRegex(box.status(), r"pool 2 .*faults not-finite")
         finally:
             self.assertEqual(box.stop(), 0)
 

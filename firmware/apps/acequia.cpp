@@ -439,7 +439,7 @@ static int app_main(int argc, char** argv) {
   // before the loop or the logger ran: nothing commanded, the persisted state untouched).
   std::unique_ptr<runtime::ScadaServer> scada;
   if (L.cfg.scada.enabled) {
-    scada = std::make_unique<runtime::ScadaServer>(L, *lp, bus, log);
+    scada = std::make_unique<runtime::ScadaServer>(L, *lp, bus, log, &keeper);
     if (!scada->start(&err)) {
       log->critical("scada: {}", err);
       return 3;

@@ -165,8 +165,33 @@ void ModbusTcpServer::close_all() {
 
 // Reads what the client has sent (never waiting), frames requests by their MBAP header and serves
 // each complete one. False: drop the client.
+bool ModbusTcpServer::send_reply(Client& c, const std::uint8_t* hdr, std::uint8_t* reply, std::size_t pdu_len) {
+  std::memcpy(reply, hdr, 4);  // transaction and protocol ids
+  put16(reply + 4, static_cast<unsigned>(pdu_len + 1));
+  reply[6] = hdr[6];
+  const std::size_t total = kMbapBytes + pdu_len;
+  const ssize_t s = ::send(c.fd, reply, total, MSG_NOSIGNAL);
+  if (s != static_cast<ssize_t>(total)) {
+    // The client does not read its replies (the send timed out) or is gone: drop it, so it can
+    // neither stall this thread nor hold a client slot.
+    ++n_.not_reading;
+    log(3, fmt::format("Modbus TCP: {} not reading its replies, disconnected", c.peer));
+    return false;
+  }
+  return true;
+}
+
+// A deferred answer, if it is ready: sent, and the client is read again. False: drop the client.
+bool ModbusTcpServer::resume(Client& c) {
+  std::array<std::uint8_t, kMaxTcpAdu> reply{};
+  const std::size_t rl = resume_ ? resume_(c.ticket, reply.data() + kMbapBytes) : 0;
+  if (rl == kDeferReply) return true;
+  c.deferred = false;
+  return rl == 0 || send_reply(c, c.deferred_hdr.data(), reply.data(), rl);
+}
+
 bool ModbusTcpServer::receive(Client& c, std::int64_t now) {
-  for (int served = 0; served < kRequestsPerWake; ++served) {
+  for (int served = 0; served < kRequestsPerWake && !c.deferred; ++served) {
     const std::size_t frame = kMbapBytes - 1 + (c.have >= 6 ? be16(c.buf.data() + 4) : 0);
     const std::size_t want = c.have < kMbapBytes ? kMbapBytes - c.have : frame - c.have;
     const ssize_t r = ::recv(c.fd, c.buf.data() + c.have, want, MSG_DONTWAIT);
@@ -197,22 +222,18 @@ bool ModbusTcpServer::receive(Client& c, std::int64_t now) {
     const std::size_t pdu_len = c.have - kMbapBytes;
     std::array<std::uint8_t, kMaxTcpAdu> reply{};
     ++n_.requests;
+    ticket_ = ++last_ticket_;
     const std::size_t rl =
         handler_(c.buf[6], c.buf.data() + kMbapBytes, pdu_len, reply.data() + kMbapBytes, c.peer);
     c.have = 0;
-    if (rl == 0) continue;                       // the device stays silent
-    std::memcpy(reply.data(), c.buf.data(), 4);  // transaction and protocol ids
-    put16(reply.data() + 4, static_cast<unsigned>(rl + 1));
-    reply[6] = c.buf[6];
-    const std::size_t total = kMbapBytes + rl;
-    const ssize_t s = ::send(c.fd, reply.data(), total, MSG_NOSIGNAL);
-    if (s != static_cast<ssize_t>(total)) {
-      // The client does not read its replies (the send timed out) or is gone: drop it, so it can
-      // neither stall this thread nor hold a client slot.
-      ++n_.not_reading;
-      log(3, fmt::format("Modbus TCP: {} not reading its replies, disconnected", c.peer));
-      return false;
+    if (rl == kDeferReply) {  // answered later (resume); nothing more is read from it until then
+      c.deferred = true;
+      c.ticket = ticket_;
+      std::memcpy(c.deferred_hdr.data(), c.buf.data(), kMbapBytes);
+      return true;
     }
+    if (rl == 0) continue;  // the device stays silent
+    if (!send_reply(c, c.buf.data(), reply.data(), rl)) return false;
   }
   if (c.have > 0 && static_cast<double>(now - c.first_byte_ns) * 1e-9 > cfg_.request_timeout_s) {
     ++n_.slow_dropped;
@@ -260,6 +281,7 @@ void ModbusTcpServer::accept_new(std::int64_t now) {
                                       : fmt::format("never used, connected {:.1f} s ago",
                                                     1e-9 * static_cast<double>(now - victim->idle_since_ns)),
                          peer));
+      if (victim->deferred && resume_) resume_(victim->ticket, nullptr);
       ::close(victim->fd);
       clients_.erase(victim);
     }
@@ -291,14 +313,31 @@ void ModbusTcpServer::serve(int timeout_ms) {
   std::vector<pollfd> pfd;
   pfd.reserve(clients_.size() + 1);
   pfd.push_back(pollfd{listen_fd_, POLLIN, 0});
-  for (const auto& c : clients_) pfd.push_back(pollfd{c.fd, POLLIN, 0});
-  const int rc = ::poll(pfd.data(), pfd.size(), timeout_ms);
+  bool deferred = false;
+  for (const auto& c : clients_) {
+    // A client waiting for a deferred answer is not read (only its hang-up is seen).
+    pfd.push_back(pollfd{c.fd, static_cast<short>(c.deferred ? 0 : POLLIN), 0});
+    deferred = deferred || c.deferred;
+  }
+  const int rc = ::poll(pfd.data(), pfd.size(), deferred ? std::min(timeout_ms, 5) : timeout_ms);
   if (rc < 0 && errno != EINTR) return;
   const std::int64_t now = mono_ns();
   std::vector<std::size_t> gone;
   for (std::size_t k = 0; k < clients_.size(); ++k) {
     Client& c = clients_[k];
     const short ev = pfd[k + 1].revents;
+    if (c.deferred) {
+      if ((ev & (POLLHUP | POLLERR)) != 0) {
+        if (resume_) resume_(c.ticket, nullptr);  // gone before its answer
+        gone.push_back(k);
+        continue;
+      }
+      if (!resume(c)) {
+        gone.push_back(k);
+        continue;
+      }
+      if (c.deferred) continue;
+    }
     if ((ev & (POLLIN | POLLHUP | POLLERR)) != 0 || c.have > 0) {
       if (!receive(c, now)) gone.push_back(k);
     } else if (static_cast<double>(now - c.last_ns) * 1e-9 > cfg_.idle_timeout_s) {

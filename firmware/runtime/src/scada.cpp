@@ -25,7 +25,9 @@ namespace {
 using hal::codec::WordOrder;
 namespace m = scada_map;
 constexpr WordOrder kOrder = WordOrder::kHighFirst;
-constexpr std::uint32_t kIdBase = 0x80000000U;  // SCADA command ids (the operator socket counts from 1)
+constexpr std::uint32_t kIdBase = 0x80000000U;
+// A write is answered within this (applied by the loop and saved), or with exception 0x04.
+constexpr std::int64_t kWriteAnswerTimeoutNs = 5'000'000'000;  // SCADA command ids (the operator socket counts from 1)
 
 using acequia::us;
 std::uint16_t u16(std::uint64_t v) {  // saturating
@@ -321,11 +323,23 @@ std::uint8_t ScadaMap::check_write(int addr, const std::uint16_t* v, int n, cons
     if (log_) log_(3, fmt::format("scada: write from {}: command queue full; nothing applied", peer));
     return hal::mb::kExBusy;
   }
+  submitted_.clear();
+  submitted_what_.clear();
   for (std::size_t k = 0; k < nc; ++k) {
     ++accepted_;
-    if (log_) log_(2, fmt::format("operator command accepted (scada from {}): {}", peer, describe(cmds[k])));
+    submitted_.push_back(cmds[k].id);
+    submitted_what_.push_back(describe(cmds[k]));
   }
   return 0;
+}
+
+bool ScadaMap::take_submitted(std::vector<std::uint32_t>* ids, std::vector<std::string>* what) {
+  if (submitted_.empty()) return false;
+  ids->swap(submitted_);
+  what->swap(submitted_what_);
+  submitted_.clear();
+  submitted_what_.clear();
+  return true;
 }
 
 std::size_t ScadaMap::handle(std::uint8_t unit, const std::uint8_t* pdu, std::size_t n, std::uint8_t* out,
@@ -360,8 +374,8 @@ std::size_t ScadaMap::handle(std::uint8_t unit, const std::uint8_t* pdu, std::si
 // ---------------------------------------------------------------------------------------------
 
 ScadaServer::ScadaServer(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
-                         std::shared_ptr<spdlog::logger> log)
-    : box_(box), lp_(lp), bus_(bus), log_(std::move(log)) {}
+                         std::shared_ptr<spdlog::logger> log, StateKeeper* keeper)
+    : box_(box), lp_(lp), bus_(bus), log_(std::move(log)), keeper_(keeper) {}
 
 ScadaServer::~ScadaServer() {
   stop();
@@ -389,7 +403,17 @@ bool ScadaServer::start(std::string* err) {
   auto handler = [this](std::uint8_t unit, const std::uint8_t* pdu, std::size_t n, std::uint8_t* out,
                         const std::string& peer) {
     refresh();
-    return map_->handle(unit, pdu, n, out, peer);
+    const std::size_t rl = map_->handle(unit, pdu, n, out, peer);
+    Pending p;
+    if (!map_->take_submitted(&p.ids, &p.what)) return rl;
+    // A write that queued commands: answered (with this echo) once applied and durable.
+    std::copy(out, out + rl, p.echo.begin());
+    p.echo_len = rl;
+    p.fc = pdu[0];
+    p.deadline_ns = mono_ns() + kWriteAnswerTimeoutNs;
+    p.peer = peer;
+    pending_[tcp_.current_ticket()] = std::move(p);
+    return hal::mb::ModbusTcpServer::kDeferReply;
   };
   auto tcp_log = [this](int level, const std::string& line) {
     if (level >= 3)
@@ -398,6 +422,7 @@ bool ScadaServer::start(std::string* err) {
       log_->info("scada: {}", line);
   };
   if (!tcp_.listen(tc, handler, tcp_log, err)) return false;
+  tcp_.set_resume([this](std::uint64_t ticket, std::uint8_t* out) { return resume(ticket, out); });
   std::string allow;
   for (const auto& a : sc.allowlist) allow += (allow.empty() ? "" : ", ") + a;
   log_->info("scada: Modbus TCP on {}:{} unit {}; writes {}", sc.bind, sc.port, sc.unit_id,
@@ -434,6 +459,60 @@ void ScadaServer::refresh() {
   }
   const bool alive = static_cast<double>(mono_ns() - last_change_ns_) * 1e-9 < stall_s_;
   map_->set_snapshot(tmp_, alive, tcp_.clients());
+}
+
+// A deferred write: the loop's verdict on each of its commands, then the keeper's save. Answered
+// with the write's normal echo once durable; with exception 0x04 (server device failure) when the
+// loop refused a command (a re-arm whose cause is still there), the save failed, or neither came
+// within kWriteAnswerTimeoutNs.
+std::size_t ScadaServer::resume(std::uint64_t ticket, std::uint8_t* out) {
+  const auto it = pending_.find(ticket);
+  if (it == pending_.end()) return out == nullptr ? 0 : hal::mb::exception_pdu(0, hal::mb::kExServerFailure, out);
+  Pending& p = it->second;
+  if (out == nullptr) {  // the client is gone
+    pending_.erase(it);
+    return 0;
+  }
+  refresh();
+  const std::int64_t now = mono_ns();
+  auto fail = [&](const std::string& why) {
+    std::string what;
+    for (const auto& w : p.what) what += (what.empty() ? "" : ", ") + w;
+    log_->warn("scada: write from {} ({}) answered with exception 0x04: {}", p.peer, what, why);
+    const std::size_t n = hal::mb::exception_pdu(p.fc, hal::mb::kExServerFailure, out);
+    pending_.erase(it);
+    return n;
+  };
+  if (p.need_gen == 0) {
+    bool all = true;
+    for (const std::uint32_t id : p.ids) {
+      loop::CommandResult res;
+      if (!loop::find_command_result(tmp_, id, &res)) {
+        all = false;
+        continue;
+      }
+      if (res.error != loop::CommandError::kOk)
+        return fail(fmt::format("the loop refused it: {}{}", loop::command_error_name(res.error),
+                                res.error == loop::CommandError::kStillLatched
+                                    ? " (" + loop::describe_still_latched(res.detail, tmp_.n_pools, tmp_.n_gates) + ")"
+                                    : std::string()));
+    }
+    if (!all) return now > p.deadline_ns ? fail("the loop did not apply it in time") : hal::mb::ModbusTcpServer::kDeferReply;
+    p.need_gen = std::max<std::uint64_t>(tmp_.state_gen, 1);
+    if (keeper_ != nullptr) keeper_->nudge();
+  }
+  if (keeper_ != nullptr && keeper_->durable_gen() < p.need_gen) {
+    if (keeper_->failed_gen() >= p.need_gen)
+      return fail("applied, but the state could not be saved (" + keeper_->stats().last_error +
+                  "): it would not survive a restart");
+    if (now > p.deadline_ns) return fail("applied, but not saved in time: it may not survive a restart");
+    return hal::mb::ModbusTcpServer::kDeferReply;
+  }
+  for (const auto& w : p.what) log_->info("operator command accepted (scada from {}): {}", p.peer, w);
+  std::copy(p.echo.begin(), p.echo.begin() + static_cast<std::ptrdiff_t>(p.echo_len), out);
+  const std::size_t n = p.echo_len;
+  pending_.erase(it);
+  return n;
 }
 
 void ScadaServer::run() {

@@ -103,6 +103,14 @@ class ModbusTcpServer {
   // Log lines (connects, drops, malformed headers); level as spdlog: 2 info, 3 warn. The server
   // rate-limits them: at most 20 a second, the rest counted into the next line.
   using Log = std::function<void(int level, const std::string& line)>;
+  // A handler may answer later (the SCADA server answers a write once the loop has applied it and
+  // it is on disk): it returns kDeferReply, and the server keeps the request's header and reads
+  // nothing more from that client until the answer is sent (the other clients are served
+  // meanwhile). On every serve() the server asks resume(ticket, out) -- ticket: current_ticket()
+  // during the handler's call -- which returns kDeferReply while still waiting, else the response
+  // PDU's length (0: send nothing). resume(ticket, nullptr): the client is gone, forget it.
+  static constexpr std::size_t kDeferReply = static_cast<std::size_t>(-1);
+  using Resume = std::function<std::size_t(std::uint64_t ticket, std::uint8_t* out)>;
 
   ModbusTcpServer() = default;
   ~ModbusTcpServer();
@@ -110,6 +118,9 @@ class ModbusTcpServer {
   ModbusTcpServer& operator=(const ModbusTcpServer&) = delete;
 
   bool listen(const TcpServerConfig& c, Handler h, Log log, std::string* err);
+  void set_resume(Resume r) { resume_ = std::move(r); }
+  // The ticket of the request being handled (valid inside the handler).
+  [[nodiscard]] std::uint64_t current_ticket() const noexcept { return ticket_; }
   // Waits up to timeout_ms for activity and serves it; call in a loop on the owner's thread.
   void serve(int timeout_ms);
   void close_all();
@@ -126,12 +137,19 @@ class ModbusTcpServer {
     std::int64_t idle_since_ns = 0;  // last complete request (or connect time)
     std::array<std::uint8_t, kMaxTcpAdu> buf{};
     std::size_t have = 0;
+    bool deferred = false;  // its request's answer comes later (kDeferReply)
+    std::uint64_t ticket = 0;
+    std::array<std::uint8_t, kMbapBytes> deferred_hdr{};
   };
   bool receive(Client& c, std::int64_t now);
+  bool send_reply(Client& c, const std::uint8_t* hdr, std::uint8_t* reply, std::size_t pdu_len);
+  bool resume(Client& c);
   void accept_new(std::int64_t now);
   void log(int level, const std::string& line);
   TcpServerConfig cfg_;
   Handler handler_;
+  Resume resume_;
+  std::uint64_t ticket_ = 0, last_ticket_ = 0;
   Log log_;
   int listen_fd_ = -1;
   std::vector<Client> clients_;

@@ -1,13 +1,16 @@
 #pragma once
 // The SCADA-facing Modbus TCP server (docs/SCADA.md is the register map and the rules). A non-RT
 // thread of its own: it reads the loop's seqlock snapshot to answer reads and submits validated
-// operator commands to the loop's command ring for writes, so the loop never waits on it. Off by
+// operator commands to the loop's command ring for writes, so the loop never waits on it; a write is
+// answered once the loop has applied it and the state keeper has made it durable (the other clients
+// are served meanwhile), so an answered write survives a crash. Off by
 // default; binds only to the configured IPv4 address; every request's unit id is checked; writes
 // are refused unless enabled and the written register's item is in the allowlist.
 #include <array>
 #include <atomic>
 #include <cstdint>
 #include <functional>
+#include <map>
 #include <memory>
 #include <string>
 #include <string_view>
@@ -18,6 +21,7 @@
 #include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/spsc.hpp"
+#include "acequia/runtime/state_keeper.hpp"
 
 namespace spdlog {
 class logger;
@@ -83,6 +87,10 @@ class ScadaMap {
                      const std::string& peer);
   [[nodiscard]] std::uint64_t accepted() const noexcept { return accepted_; }
   [[nodiscard]] std::uint64_t refused() const noexcept { return refused_; }
+  // The ids of the commands the last handle() queued (a write), once: the server answers that
+  // write only when the loop has applied them and they are durable. False: the last request
+  // queued nothing.
+  bool take_submitted(std::vector<std::uint32_t>* ids, std::vector<std::string>* what);
 
  private:
   struct HrReg {
@@ -108,6 +116,8 @@ class ScadaMap {
   std::size_t clients_ = 0;
   std::uint32_t next_id_;
   std::uint64_t accepted_ = 0, refused_ = 0;
+  std::vector<std::uint32_t> submitted_;
+  std::vector<std::string> submitted_what_;
   std::int64_t refuse_window_ns_ = 0;
   int refuse_logged_ = 0;
   std::uint64_t refuse_suppressed_ = 0;
@@ -115,8 +125,9 @@ class ScadaMap {
 
 class ScadaServer {
  public:
+  // keeper: a write is answered once what it changed is durable (nullptr: once applied).
   ScadaServer(const Loaded& box, loop::ControlLoop& lp, const SnapshotBus& bus,
-              std::shared_ptr<spdlog::logger> log);
+              std::shared_ptr<spdlog::logger> log, StateKeeper* keeper = nullptr);
   ~ScadaServer();
   ScadaServer(const ScadaServer&) = delete;
   ScadaServer& operator=(const ScadaServer&) = delete;
@@ -127,11 +138,25 @@ class ScadaServer {
  private:
   void run();
   void refresh();
+  std::size_t resume(std::uint64_t ticket, std::uint8_t* out);
+  // A write waiting for the loop's verdict on its commands, then for the keeper.
+  struct Pending {
+    std::vector<std::uint32_t> ids;
+    std::vector<std::string> what;  // each command, for the log
+    std::array<std::uint8_t, hal::mb::kMaxPdu> echo{};  // the normal answer, sent once durable
+    std::size_t echo_len = 0;
+    std::uint8_t fc = 0;
+    std::uint64_t need_gen = 0;  // 0: the loop has not applied every command yet
+    std::int64_t deadline_ns = 0;
+    std::string peer;
+  };
   const Loaded& box_;
   loop::ControlLoop& lp_;
   const SnapshotBus& bus_;
   std::shared_ptr<spdlog::logger> log_;
+  StateKeeper* keeper_ = nullptr;
   std::unique_ptr<ScadaMap> map_;
+  std::map<std::uint64_t, Pending> pending_;
   hal::mb::ModbusTcpServer tcp_;
   loop::Snapshot tmp_{};
   std::uint64_t last_tick_ = ~0ULL;

@@ -1,8 +1,8 @@
 // The CAN side (hal): the frame codecs (codec::decode_status, decode_heartbeat, classify_error_frame,
 // encode_command) and the gate backend that consumes them (hal::CanGates::step on a fake port whose
 // received frames and error frames come from the fuzzer). Checked: every frame sent is a well-formed
-// command, NMT or heartbeat whose target lies within the travel; a sample not bad is finite and
-// within the travel (± 1 cm).
+// command, NMT or heartbeat whose target lies within the travel (or, for a halt without a target,
+// is void: INT32_MIN, never enabled); a sample not bad is finite and within the travel (± 1 cm).
 #include <fuzzer/FuzzedDataProvider.h>
 
 #include <cmath>
@@ -45,10 +45,17 @@ struct FuzzPort final : acequia::hal::CanPort {
   bool send(const codec::Frame& f) noexcept override {
     if (f.dlc > 8) std::abort();
     if ((f.id & 0x780U) == codec::kCobCommand) {  // a command: its target within the travel (0..0.5 m)
-      std::int32_t um = 0;
+      std::uint32_t raw = 0;
       for (int i = 0; i < 4; ++i)
-        um |= static_cast<std::int32_t>(f.data[static_cast<std::size_t>(i)]) << (8 * i);
-      if (um < 0 || um > 500'000) std::abort();
+        raw |= static_cast<std::uint32_t>(f.data[static_cast<std::size_t>(i)]) << (8 * i);
+      const auto um = static_cast<std::int32_t>(raw);
+      const auto ctl = static_cast<std::uint16_t>(f.data[4] | (f.data[5] << 8));
+      if ((ctl & codec::kCtlNoTarget) != 0) {
+        // No target: the field void (never a position), and never enabled.
+        if (um != codec::kNoTargetUm || (ctl & codec::kCtlEnable) != 0) std::abort();
+      } else if (um < 0 || um > 500'000) {
+        std::abort();
+      }
     }
     return in->ConsumeIntegralInRange<int>(0, 7) != 0;
   }
@@ -82,11 +89,20 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
     (void)codec::decode_heartbeat(node, f, &nmt);
     codec::Frame out;
     const double target = in.ConsumeFloatingPoint<double>();
-    if (codec::encode_command(node, target, in.ConsumeIntegral<std::uint16_t>(),
-                              in.ConsumeIntegral<std::uint8_t>(), 0.0, 0.5,
-                              &out) == codec::DecodeError::kOk &&
-        (!(target >= 0.0 && target <= 0.5) || out.dlc != 8))
-      std::abort();
+    const auto ctl = in.ConsumeIntegral<std::uint16_t>();
+    if (codec::encode_command(node, target, ctl, in.ConsumeIntegral<std::uint8_t>(), 0.0, 0.5, &out) ==
+        codec::DecodeError::kOk) {
+      if (out.dlc != 8) std::abort();
+      if ((ctl & codec::kCtlNoTarget) != 0) {
+        std::uint32_t raw = 0;
+        for (int i = 0; i < 4; ++i)
+          raw |= static_cast<std::uint32_t>(out.data[static_cast<std::size_t>(i)]) << (8 * i);
+        if (static_cast<std::int32_t>(raw) != codec::kNoTargetUm || (ctl & codec::kCtlEnable) != 0)
+          std::abort();
+      } else if (!(target >= 0.0 && target <= 0.5)) {
+        std::abort();
+      }
+    }
   }
   acequia::hal::CanGatesConfig c;
   c.n_gates = in.ConsumeIntegralInRange<int>(1, 3);

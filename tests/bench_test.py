@@ -474,6 +474,24 @@ def test_faults(d):
               + (r.stdout + r.stderr).strip()[-200:])
         st = rig.cmd("status")
         check("enabled=0,0,0" in st.replace(" ", ""), f"safe-stop: every gate halted at the rig ({st[:120]})")
+        # 5. safe-stop again with gate 2's position unreadable (its encoder failed: reads get an
+        # exception, writes are taken). Its opening is unknown, so it gets the halt with enable off
+        # and no new target: the control word only. It used to get the closed end of travel
+        # (0.05 m) as its target -- a drive acting on a target write would close its gate.
+        targets = lambda line: [float(x) for x in re.search(r"targets=([0-9.,]+)", line).group(1).split(",")]
+        before = targets(rig.cmd("status"))
+        rig.cmd("gate 2 unreadable")
+        r = subprocess.run([ACEQUIA, "safe-stop", "--config", box.cfg], capture_output=True, text=True, timeout=30)
+        check(r.returncode == 3 and "gate 2" in r.stderr, f"safe-stop, gate 2 unreadable: exit 3 naming gate 2 "
+              f"(exit {r.returncode}: {(r.stdout + r.stderr).strip()[-200:]})")
+        st = rig.cmd("status")
+        after = targets(st)
+        check(after[1] == before[1], f"safe-stop, gate 2 unreadable: its target kept ({before[1]:.4f} m), no "
+              f"new target written (now {after[1]:.4f} m)")
+        check(abs(after[1] - 0.05) > 1e-6 or abs(before[1] - 0.05) < 1e-6,
+              "safe-stop, gate 2 unreadable: not the closed end of travel")
+        check("enabled=0,0,0" in st.replace(" ", ""), f"safe-stop, gate 2 unreadable: every gate halted ({st[:120]})")
+        rig.cmd("gate 2 ok")
     finally:
         rc = box.stop()
         rig.stop()

@@ -141,6 +141,23 @@ set -- $(last_status 2)
 { [ "$1" -gt "$P1" ] && [ "$3" = 4 ]; } || fail "heartbeat back + new command: node 2 moves again ($1 um, seq $3)"
 pass "heartbeat back AND a new command: node 2 moves again ($P1 -> $1 um)"
 
+# a halt without a target (control bit 2; the target field INT32_MIN, void): node 2 stops where it
+# stands and holds there (its target becomes its position), not refused; with enable it is malformed
+cansend vcan0 "202#0000008006000500"
+sleep 0.5
+set -- $(last_status 2)
+P2=$1
+sleep 0.5
+set -- $(last_status 2)
+{ [ "$1" = "$P2" ] && [ "$3" = 5 ] && [ "$4" != 4 ]; } || fail "no-target halt: node 2 at $P2 then $1 um, seq $3, error $4"
+grep -q "gate 2: halt without a target: holds at" "$T/rig.log" || fail "no-target halt not logged"
+cansend vcan0 "202#0000008005000600"
+sleep 0.3
+ctl status | grep -q "can_malformed=3 " || fail "enable with no target must be malformed: $(ctl status)"
+set -- $(last_status 2)
+[ "$1" = "$P2" ] || fail "enable with no target moved node 2 ($P2 -> $1 um)"
+pass "halt without a target (bit 2, target field 0x80000000): node 2 holds at $P2 um; with enable: malformed"
+
 # heartbeat of node 3 lost (control socket): judged on candump's kernel timestamps
 ctl "heartbeat 3 lost" | grep -q '^ok' || fail "control heartbeat 3 lost"
 sleep 0.8

@@ -53,6 +53,14 @@ TEST(Can, CommandFrame) {
   EXPECT_EQ(encode_command(2, std::nan(""), kCtlEnable, 0, 0.05, 0.55, &f), DecodeError::kOutOfRange);
   EXPECT_EQ(encode_command(2, 0.60, kCtlEnable, 0, 0.05, 0.55, &f), DecodeError::kOutOfRange);
   EXPECT_EQ(encode_command(0, 0.30, kCtlEnable, 0, 0.05, 0.55, &f), DecodeError::kWrongId);
+  // A halt without a target (the gate's opening is unknown): bit 2, the target field INT32_MIN
+  // (outside every travel), whatever target is passed; never together with enable.
+  ASSERT_EQ(encode_command(2, std::nan(""), kCtlHalt | kCtlNoTarget, 9, 0.05, 0.55, &f), DecodeError::kOk);
+  const std::array<std::uint8_t, 8> void_target = {0x00, 0x00, 0x00, 0x80, 0x06, 0x00, 0x09, 0x00};
+  EXPECT_EQ(f.data, void_target);
+  ASSERT_EQ(encode_command(2, 0.05, kCtlHalt | kCtlNoTarget, 9, 0.05, 0.55, &f), DecodeError::kOk);
+  EXPECT_EQ(f.data, void_target) << "the target is not encoded, not even a valid one";
+  EXPECT_EQ(encode_command(2, 0.30, kCtlEnable | kCtlNoTarget, 0, 0.05, 0.55, &f), DecodeError::kOutOfRange);
 }
 
 TEST(Can, StatusHeartbeatNmt) {

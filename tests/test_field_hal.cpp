@@ -8,6 +8,7 @@
 #include <cerrno>
 #include <chrono>
 #include <cmath>
+#include <cstdint>
 #include <deque>
 #include <map>
 #include <thread>
@@ -34,7 +35,9 @@ struct FakeDevice {
   int exception = 2;           // ILLEGAL_DATA_ADDRESS
   bool echo_on_write = true;
   int reads = 0, writes = 0;
-  int reply_ms = 0;  // each read's reply comes this much later (a slow device, a busy machine)
+  int reply_ms = 0;         // each read's reply comes this much later (a slow device, a busy machine)
+  bool unreadable = false;  // reads time out, writes are taken (an actuator whose encoder failed)
+  int last_write_addr = -1, last_write_n = 0;
   std::vector<std::int64_t> asked_ns;  // CLOCK_MONOTONIC when each read request reached the device
 };
 std::int64_t steady_ns() {
@@ -69,6 +72,7 @@ struct FakeIo final : hal::ModbusIo {
     if (it == dev->end()) return MbError::kTimeout;  // nobody answers for an unknown unit
     ++it->second.reads;
     it->second.asked_ns.push_back(steady_ns());
+    if (it->second.unreadable) return MbError::kTimeout;
     if (it->second.reply_ms > 0) std::this_thread::sleep_for(std::chrono::milliseconds(it->second.reply_ms));
     const MbError e = next(it->second, exc);
     if (e != MbError::kOk) return e;
@@ -79,6 +83,8 @@ struct FakeIo final : hal::ModbusIo {
     auto it = dev->find(unit);
     if (it == dev->end()) return MbError::kTimeout;
     ++it->second.writes;
+    it->second.last_write_addr = addr;
+    it->second.last_write_n = n;
     const MbError e = next(it->second, exc);
     if (e != MbError::kOk) return e;
     for (int i = 0; i < n; ++i) it->second.hr[static_cast<std::size_t>(addr + i)] = v[i];
@@ -816,4 +822,130 @@ TEST(ModbusServerAdmission, PerAddressCapsCannotBePooledToEvictOthers) {
   a = admit_connection(c, 1, now, 4, 2, 10.0);
   EXPECT_LE(a.evict, 1);
   EXPECT_GE(a.evict, 0);
+}
+
+// ---------------- issue 20 item 11: a halt never invents a position ----------------
+// `acequia safe-stop` (and any shutdown) halts every gate; one whose opening it could not read used
+// to get the closed end of travel as its target (the site's min opening, 0.05 m on PAC-UPC): a drive
+// that acts on a target write, or is enabled before a new target arrives, would close its gate.
+TEST_F(ModbusFixture, AHaltNeverWritesATargetForAGateWhoseOpeningIsUnknown) {
+  make(0, 2);
+  set_f32(dev[21].ir, 0.3f);
+  dev[22].unreadable = true;
+  hal::codec::put_f32(0.2f, hal::codec::WordOrder::kHighFirst, dev[22].hr.data());  // its drive's target
+  link->poll_once(0);
+  ASSERT_EQ(link->gate(0, 0).quality, Quality::kGood);
+  ASSERT_EQ(link->gate(1, 0).quality, Quality::kBad) << "gate 2 never read";
+  link->halt_all();  // what safe-stop and shutdown do
+  link->poll_once(100 * kMs);
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlHalt);
+  EXPECT_FLOAT_EQ(hal::codec::get_f32(dev[21].hr.data(), hal::codec::WordOrder::kHighFirst), 0.3f)
+      << "a gate read: halted where it stands";
+  ASSERT_EQ(dev[22].writes, 1) << "the halt still goes out";
+  EXPECT_EQ(dev[22].hr[2], hal::codec::kCtlHalt) << "halt, enable off";
+  EXPECT_EQ(dev[22].last_write_addr, 2) << "the control word only";
+  EXPECT_EQ(dev[22].last_write_n, 1) << "the control word only";
+  EXPECT_FLOAT_EQ(hal::codec::get_f32(dev[22].hr.data(), hal::codec::WordOrder::kHighFirst), 0.2f)
+      << "no target written: the drive keeps its own";
+  EXPECT_TRUE(link->wait_written(0.01)) << "the halt counts as written";
+}
+
+TEST_F(ModbusFixture, AHaltHandedOverAtShutdownToAnUnreadGateIsTheControlWordOnly) {
+  make(0, 1);
+  dev[21].unreadable = true;
+  hal::codec::put_f32(0.2f, hal::codec::WordOrder::kHighFirst, dev[21].hr.data());
+  link->poll_once(0);  // connected; the gate does not answer reads
+  link->halt_all();    // shutdown: no I/O cycle runs any more; stop() writes what is pending
+  link->stop();
+  EXPECT_EQ(dev[21].writes, 1);
+  EXPECT_EQ(dev[21].last_write_addr, 2);
+  EXPECT_EQ(dev[21].last_write_n, 1) << "the control word only";
+  EXPECT_EQ(dev[21].hr[2], hal::codec::kCtlHalt);
+  EXPECT_FLOAT_EQ(hal::codec::get_f32(dev[21].hr.data(), hal::codec::WordOrder::kHighFirst), 0.2f);
+}
+
+TEST(CanSafeStop, AHaltNeverSendsATargetForAGateWhoseOpeningIsUnknown) {
+  std::deque<FakePort::Rx> rx;
+  std::vector<hal::codec::Frame> tx;
+  hal::CanGatesConfig c;
+  c.n_gates = 2;
+  c.node = {1, 2};
+  c.gate_min_m = {0.05, 0.05};  // PAC-UPC's closed end of travel
+  c.gate_max_m = {0.5, 0.5};
+  hal::CanGates cg(c, std::make_unique<FakePort>(&rx, &tx));
+  hal::codec::Frame st;
+  st.id = 0x181;
+  st.dlc = 8;
+  st.data = {0x40, 0x0D, 0x03, 0x00, 0, 0, 0, 0};  // 200000 um = 0.2 m
+  rx.push_back({1, st, {}});
+  rx.push_back({1, hal::codec::encode_heartbeat(1, 0x05), {}});
+  rx.push_back({1, hal::codec::encode_heartbeat(2, 0x05), {}});  // node 2 alive, its status never read
+  cg.step(0);
+  cg.halt_all();
+  cg.step(10 * kMs);
+  auto last = [&](std::uint32_t id) -> const hal::codec::Frame* {
+    for (auto it = tx.rbegin(); it != tx.rend(); ++it)
+      if (it->id == id) return &*it;
+    return nullptr;
+  };
+  auto target_um = [](const hal::codec::Frame& f) {
+    return static_cast<std::int32_t>(
+        static_cast<std::uint32_t>(f.data[0]) | (static_cast<std::uint32_t>(f.data[1]) << 8) |
+        (static_cast<std::uint32_t>(f.data[2]) << 16) | (static_cast<std::uint32_t>(f.data[3]) << 24));
+  };
+  const hal::codec::Frame* f1 = last(0x201);
+  ASSERT_NE(f1, nullptr);
+  EXPECT_EQ(f1->data[4], hal::codec::kCtlHalt);
+  EXPECT_EQ(target_um(*f1), 200000) << "a gate read: halted where it stands";
+  const hal::codec::Frame* f2 = last(0x202);
+  ASSERT_NE(f2, nullptr) << "the halt still goes out";
+  EXPECT_EQ(f2->data[4] & hal::codec::kCtlEnable, 0) << "enable off";
+  EXPECT_NE(f2->data[4] & hal::codec::kCtlHalt, 0) << "halt";
+  EXPECT_NE(f2->data[4] & hal::codec::kCtlNoTarget, 0)
+      << "bit 2, no target: the target field is not a target";
+  EXPECT_EQ(target_um(*f2), hal::codec::kNoTargetUm)
+      << "the target field outside every travel, never the closed end";
+  EXPECT_NE(target_um(*f2), 50000) << "the closed end of travel was sent as a target";
+  EXPECT_TRUE(cg.wait_sent(0.01));
+}
+
+TEST(CommandBoxHalt, AHaltWithoutAKnownPositionCarriesNoTarget) {
+  hal::CommandBox b;
+  std::array<double, hal::kMaxGates> lo{}, hi{};
+  lo.fill(0.05);
+  hi.fill(0.5);
+  b.set_travel(2, lo, hi);
+  b.halt(0, std::nan(""));  // never commanded, never read
+  hal::BusCommand c;
+  ASSERT_TRUE(b.take(0, &c));
+  EXPECT_NE(c.control & hal::codec::kCtlHalt, 0);
+  EXPECT_NE(c.control & hal::codec::kCtlNoTarget, 0) << "no target";
+  EXPECT_NE(c.target_m, 0.05) << "never the closed end of travel";
+  b.halt(1, 0.3);  // never commanded, read at 0.3 m
+  ASSERT_TRUE(b.take(1, &c));
+  EXPECT_EQ(c.control, hal::codec::kCtlHalt);
+  EXPECT_DOUBLE_EQ(c.target_m, 0.3);
+  // Commanded once: the halt keeps the loop's last target (the loop limits it to the travel).
+  b.put(1, hal::GateCommand{0.25, true});
+  b.halt(1, std::nan(""));
+  ASSERT_TRUE(b.take(1, &c));
+  EXPECT_EQ(c.control, hal::codec::kCtlHalt);
+  EXPECT_DOUBLE_EQ(c.target_m, 0.25);
+  // A non-finite target before any command (the loop's limiter prevents it): halt, no target.
+  hal::CommandBox b2;
+  b2.set_travel(1, lo, hi);
+  EXPECT_FALSE(b2.put(0, hal::GateCommand{std::nan(""), true}));
+  ASSERT_TRUE(b2.take(0, &c));
+  EXPECT_NE(c.control & hal::codec::kCtlNoTarget, 0) << "no target";
+  EXPECT_EQ(c.control & hal::codec::kCtlEnable, 0) << "not enabled";
+  // A halt at a "position" far outside the travel is no position: no target, not the clamped end.
+  hal::CommandBox b3;
+  b3.set_travel(1, lo, hi);
+  EXPECT_FALSE(b3.put(0, hal::GateCommand{-5.0, false}));
+  ASSERT_TRUE(b3.take(0, &c));
+  EXPECT_NE(c.control & hal::codec::kCtlNoTarget, 0) << "-5 m was clamped to the closed end";
+  EXPECT_FALSE(b3.put(0, hal::GateCommand{0.505, false})) << "just outside: counted";
+  ASSERT_TRUE(b3.take(0, &c));
+  EXPECT_EQ(c.control, hal::codec::kCtlHalt) << "a reading 5 mm past the travel: halted there, clamped";
+  EXPECT_DOUBLE_EQ(c.target_m, 0.5);
 }

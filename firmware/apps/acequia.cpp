@@ -241,8 +241,11 @@ static int app_main(int argc, char** argv) {
     }
   }
   if (safe->parsed()) {
-    // Open the buses and command every actuator to halt where it stands; whatever happens, the
-    // actuators' own loss-of-signal stop follows once this controller's heartbeat is gone.
+    // Open the buses and command every actuator to halt where it stands (at the opening read; a
+    // gate whose opening could not be read gets the halt with no new target -- Modbus: the control
+    // word only; CAN: control bit 2, no target -- never an end of travel: hal::CommandBox::halt);
+    // whatever happens, the actuators' own loss-of-signal stop follows once this controller's
+    // heartbeat is gone.
     std::string err;
     runtime::HalHandle h = runtime::make_hal(L, runtime::HalOptions{}, &err);
     if (!h.hal) {
@@ -274,7 +277,8 @@ static int app_main(int argc, char** argv) {
           stderr,
           "acequia safe-stop: halt commanded; {}: it may not have arrived (the actuators stop on loss of "
           "signal)\n",
-          !all ? "no answer from " + missing : why);
+          !all ? "no answer from " + missing + " (a gate whose opening was never read gets no new target)"
+               : why);
       return 3;
     }
     fmt::print("acequia safe-stop: every gate commanded to halt\n");

@@ -72,8 +72,8 @@ bool CanGates::wait_sent(double timeout_s) const {
 
 void CanGates::halt_all() noexcept {
   for (int g = 0; g < cfg_.n_gates; ++g) {
-    Published p;
-    cmds_.halt(g, pub_[us(g)].read(&p) ? p.s.opening_m : cfg_.gate_min_m[us(g)]);
+    Published p;  // no status ever received: no position, halted with no target (CommandBox::halt)
+    cmds_.halt(g, pub_[us(g)].read(&p) && p.status_ns >= 0 ? p.s.opening_m : std::nan(""));
   }
 }
 
@@ -230,8 +230,11 @@ void CanGates::step(std::int64_t now_ns) noexcept {
       }
       codec::Frame cf;
       const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
-      // As on Modbus: a gate in local gets neither enable nor halt (control word 0).
-      const std::uint16_t ctl = t.p.s.local && c.control == codec::kCtlHalt ? std::uint16_t{0} : c.control;
+      // As on Modbus: a gate in local gets neither enable nor halt (control word 0, or only the
+      // no-target bit, which voids the target field).
+      const std::uint16_t ctl = t.p.s.local && (c.control & ~codec::kCtlNoTarget) == codec::kCtlHalt
+                                    ? static_cast<std::uint16_t>(c.control & codec::kCtlNoTarget)
+                                    : c.control;
       if (codec::encode_command(cfg_.node[us(g)], c.target_m, ctl, t.seq, lo, hi > lo ? hi : 1e3, &cf) !=
           codec::DecodeError::kOk) {
         AtomicHealth::inc(gh_[us(g)].write_errors);  // never sent: the loop limits make this a bug

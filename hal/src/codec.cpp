@@ -50,13 +50,19 @@ bool node_ok(int node) noexcept {
 DecodeError encode_command(int node, double target_m, std::uint16_t control, std::uint8_t seq, double min_m,
                            double max_m, Frame* f) noexcept {
   if (!node_ok(node)) return DecodeError::kWrongId;
-  if (!std::isfinite(target_m) || target_m < min_m || target_m > max_m) return DecodeError::kOutOfRange;
-  const double um = std::round(target_m * 1e6);
-  if (um < -2147483648.0 || um > 2147483647.0) return DecodeError::kOutOfRange;
+  std::int32_t field = kNoTargetUm;
+  if ((control & kCtlNoTarget) != 0) {
+    if ((control & kCtlEnable) != 0) return DecodeError::kOutOfRange;  // enabled without a target
+  } else {
+    if (!std::isfinite(target_m) || target_m < min_m || target_m > max_m) return DecodeError::kOutOfRange;
+    const double um = std::round(target_m * 1e6);
+    if (um < -2147483648.0 || um > 2147483647.0) return DecodeError::kOutOfRange;
+    field = static_cast<std::int32_t>(um);
+  }
   *f = Frame{};
   f->id = kCobCommand + static_cast<std::uint32_t>(node);
   f->dlc = 8;
-  put_le32(static_cast<std::int32_t>(um), f->data.data());
+  put_le32(field, f->data.data());
   f->data[4] = static_cast<std::uint8_t>(control & 0xFFU);
   f->data[5] = static_cast<std::uint8_t>(control >> 8);
   f->data[6] = seq;

@@ -80,9 +80,15 @@ MbError ModbusLink::read_device(int unit, const Profile& p, std::uint16_t* ir, s
 }
 
 // The command as the device's profile lays it out: the target and the control word, in one write
-// when they are contiguous (the default map), else two.
+// when they are contiguous (the default map), else two. A halt without a target (kCtlNoTarget: the
+// gate's opening is not known) writes the control word only: the drive keeps the target it has.
 MbError ModbusLink::write_gate(int g, const BusCommand& c) {
   const GateProfile& p = cfg_.gate_profile;
+  const int unit = cfg_.gate_unit[us(g)];
+  if ((c.control & codec::kCtlNoTarget) != 0) {
+    std::uint16_t ctl = device_control(p, static_cast<std::uint16_t>(c.control & ~codec::kCtlNoTarget));
+    return request(true, unit, p.control.address, 1, &ctl, gh_[us(g)]);
+  }
   RegSpan a, b;
   const bool one = write_spans(p, &a, &b);
   std::array<std::uint16_t, 4> ra{}, rb{};
@@ -92,7 +98,6 @@ MbError ModbusLink::write_gate(int g, const BusCommand& c) {
   }
   const std::uint16_t ctl = device_control(p, c.control);
   (one ? ra : rb)[static_cast<std::size_t>(p.control.address - (one ? a : b).first)] = ctl;
-  const int unit = cfg_.gate_unit[us(g)];
   const MbError e = request(true, unit, a.first, a.count, ra.data(), gh_[us(g)]);
   if (one || e != MbError::kOk) return e;
   return request(true, unit, b.first, b.count, rb.data(), gh_[us(g)]);
@@ -131,8 +136,8 @@ bool ModbusLink::wait_written(double timeout_s) const {
 
 void ModbusLink::halt_all() noexcept {
   for (int g = 0; g < cfg_.n_gates; ++g) {
-    GateRead r;
-    cmds_.halt(g, gates_[us(g)].read(&r) ? r.s.opening_m : cfg_.gate_min_m[us(g)]);
+    GateRead r;  // a gate never read has no position: halted with no target (CommandBox::halt)
+    cmds_.halt(g, gates_[us(g)].read(&r) ? r.s.opening_m : std::nan(""));
   }
 }
 
@@ -220,8 +225,9 @@ void ModbusLink::poll_once(std::int64_t now_ns) {
       GateRead last;
       const bool local = gates_[us(g)].read(&last) && last.s.local;
       BusCommand w = c;
-      if (local && (c.control & ~codec::kCtlFaultReset) == codec::kCtlHalt)
-        w.control = static_cast<std::uint16_t>(c.control & codec::kCtlFaultReset);
+      constexpr auto kKeep = static_cast<std::uint16_t>(codec::kCtlFaultReset | codec::kCtlNoTarget);
+      if (local && (c.control & ~kKeep) == codec::kCtlHalt)
+        w.control = static_cast<std::uint16_t>(c.control & kKeep);
       AtomicHealth::inc(h.writes);
       ++asked;
       const MbError e = write_gate(g, w);

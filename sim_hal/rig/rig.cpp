@@ -168,6 +168,11 @@ std::size_t Rig::handle_modbus_pdu(int unit, const std::uint8_t* pdu, std::size_
     ++c.modbus_silent_drops;
     return 0;
   }
+  // An actuator whose position cannot be read (its encoder failed): reads get exception 0x04,
+  // writes are still taken.
+  if (gate >= 0 && gates[us(gate)].unreadable && n > 0 &&
+      (pdu[0] == hal::mb::kFcReadHolding || pdu[0] == hal::mb::kFcReadInput))
+    return hal::mb::exception_pdu(pdu[0], hal::mb::kExServerFailure, out);
   if (gate < 0) {
     // A sensor's registers are its readings: written by nobody but itself.
     auto read_only = [](int, const std::uint16_t*, int) -> std::uint8_t {
@@ -228,7 +233,12 @@ std::size_t Rig::handle_modbus_pdu(int unit, const std::uint8_t* pdu, std::size_
 
 void Rig::take_command_locked(int g, double target_m, std::uint16_t control) {
   Gate& gt = gates[us(g)];
-  gt.target_m = target_m;
+  // No target (CAN control bit 2): hold here -- the drive's own position becomes its target.
+  const bool hold_here = (control & codec::kCtlNoTarget) != 0 || !std::isfinite(target_m);
+  gt.target_m = hold_here ? sim->gate_position_m(g) : target_m;
+  if (hold_here && !gt.no_target)
+    log("gate {}: halt without a target: holds at {:.4f} m", g + 1, gt.target_m);
+  gt.no_target = hold_here;
   gt.enable = (control & codec::kCtlEnable) != 0;
   gt.halt = (control & codec::kCtlHalt) != 0;
   gt.refused = false;
@@ -335,7 +345,7 @@ std::string Rig::control_command(const std::string& line) {
   if (cmd == "status" && w.size() == 1) return status_line_locked();
   if (cmd == "help")
     return "ok commands: sensor I stuck|nan|range|silent|fault|ok; gate I "
-           "stall|local|remote|fault|fault-persistent|ok; "
+           "stall|local|remote|fault|fault-persistent|unreadable|ok; "
            "heartbeat I lost|ok; device UNIT silent|ok; bus-off SECONDS; status; time";
   if (cmd == "sensor" && w.size() == 3) {
     int p = 0;
@@ -381,11 +391,14 @@ std::string Rig::control_command(const std::string& line) {
     } else if (a == "fault-persistent") {
       gt.fault = true;
       gt.fault_persists = true;
+    } else if (a == "unreadable") {
+      gt.unreadable = true;
     } else if (a == "ok") {
-      gt.stall = gt.fault = gt.fault_persists = false;
+      gt.stall = gt.fault = gt.fault_persists = gt.unreadable = false;
     } else {
       return fmt::format(
-          "error gate action '{}' not one of stall, local, remote, fault, fault-persistent, ok", a);
+          "error gate action '{}' not one of stall, local, remote, fault, fault-persistent, unreadable, ok",
+          a);
     }
     apply_gates_locked();
     refresh_gate_regs_locked();

@@ -83,6 +83,8 @@ struct Gate {
   bool sim_fault = false, sim_local = false;         // reported by SimCanal (scenario events)
   bool moved = false;                                // the position changed in the last fine step
   bool refused = false;                              // the last command was refused (out of range)
+  bool no_target = false;                            // the last command was a halt without a target
+  bool unreadable = false;                           // injected: Modbus reads get exception 0x04
   // Modbus
   int unit = 0;
   std::vector<std::uint16_t> ir, hr;

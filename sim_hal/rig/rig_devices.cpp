@@ -34,10 +34,18 @@ DecodeError decode_command(int node, const Frame& f, double min_m, double max_m,
     return DecodeError::kWrongId;
   if (f.dlc < 8) return DecodeError::kShort;
   if (f.dlc > 8) return DecodeError::kLong;
-  const double t = static_cast<double>(get_le32(f.data.data())) * 1e-6;
-  if (!(t >= min_m - 0.5e-6 && t <= max_m + 0.5e-6)) return DecodeError::kOutOfRange;
-  c->target_m = t;
-  c->control = static_cast<std::uint16_t>(f.data[4] | (f.data[5] << 8));
+  const auto control = static_cast<std::uint16_t>(f.data[4] | (f.data[5] << 8));
+  if ((control & hal::codec::kCtlNoTarget) != 0) {
+    // No target (codec.hpp): the target field means nothing; the drive stops where it stands.
+    // Enabled without a target is not a command.
+    if ((control & hal::codec::kCtlEnable) != 0) return DecodeError::kOutOfRange;
+    c->target_m = std::nan("");
+  } else {
+    const double t = static_cast<double>(get_le32(f.data.data())) * 1e-6;
+    if (!(t >= min_m - 0.5e-6 && t <= max_m + 0.5e-6)) return DecodeError::kOutOfRange;
+    c->target_m = t;
+  }
+  c->control = control;
   c->seq = f.data[6];
   return DecodeError::kOk;
 }

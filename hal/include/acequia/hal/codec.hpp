@@ -6,7 +6,12 @@
 //
 // CAN (CANopen-style) gate actuator i:
 //   command 0x200+i, 8 bytes: target opening int32 LE [um]; control word u16 LE (bit 0 enable,
-//           bit 1 halt, bit 7 fault reset); sequence u8; reserved 0
+//           bit 1 halt, bit 2 no target, bit 7 fault reset); sequence u8; reserved 0. With bit 2
+//           the target field is not a target: the drive stops where it stands and keeps no new
+//           target (the controller does not know the gate's opening, e.g. `acequia safe-stop`
+//           after a crash); the field then carries INT32_MIN (0x80000000), outside every travel,
+//           so a drive that does not know bit 2 refuses the frame rather than moving. Bit 2 never
+//           comes with bit 0.
 //   status  0x180+i, 8 bytes: actual opening int32 LE [um]; status word u16 LE (bit 0 moving,
 //           bit 1 target reached, bit 2 fault, bit 3 local, bit 4 open limit, bit 5 closed limit);
 //           echo of the last command sequence u8; error code u8
@@ -34,6 +39,10 @@ inline std::int32_t get_i32(const std::uint16_t* regs, WordOrder o) noexcept {
 inline constexpr std::uint32_t kCobCommand = 0x200, kCobStatus = 0x180, kCobHeartbeat = 0x700,
                                kCobNmt = 0x000;
 inline constexpr std::uint16_t kCtlEnable = 1U << 0, kCtlHalt = 1U << 1, kCtlFaultReset = 1U << 7;
+// No target (CAN: the command's target field is INT32_MIN and means nothing; Modbus: only the
+// control word is written). Set with kCtlHalt by a halt for a gate whose opening is not known.
+inline constexpr std::uint16_t kCtlNoTarget = 1U << 2;
+inline constexpr std::int32_t kNoTargetUm = INT32_MIN;
 inline constexpr std::uint16_t kStMoving = 1U << 0, kStReached = 1U << 1, kStFault = 1U << 2,
                                kStLocal = 1U << 3, kStOpenLimit = 1U << 4, kStClosedLimit = 1U << 5;
 inline constexpr std::uint8_t kNmtOperational = 0x05, kNmtPreOperational = 0x7F;
@@ -47,7 +56,8 @@ struct Frame {           // what a SocketCAN can_frame carries, without the kern
 enum class DecodeError : std::uint8_t { kOk, kWrongId, kShort, kLong, kOutOfRange, kUnknownNmt };
 
 // Command for node `node` (1..127): target opening in m -> int32 um (rounded), refused when not
-// finite or outside [min_m, max_m].
+// finite or outside [min_m, max_m]. With kCtlNoTarget in `control` the target is not used (the
+// field is kNoTargetUm); refused if kCtlEnable is set too.
 DecodeError encode_command(int node, double target_m, std::uint16_t control, std::uint8_t seq, double min_m,
                            double max_m, Frame* f) noexcept;
 

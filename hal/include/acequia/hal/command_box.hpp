@@ -23,8 +23,8 @@
 namespace acequia::hal {
 
 struct BusCommand {
-  double target_m = 0.0;
-  std::uint16_t control = 0;  // codec::kCtlEnable or codec::kCtlHalt, | codec::kCtlFaultReset
+  double target_m = 0.0;      // NaN with codec::kCtlNoTarget
+  std::uint16_t control = 0;  // codec::kCtlEnable or codec::kCtlHalt (| kCtlNoTarget), | kCtlFaultReset
   std::uint64_t gen = 0;      // 0: never commanded (nothing is sent before the loop commands)
 };
 
@@ -35,31 +35,41 @@ class CommandBox {
     lo_ = lo;
     hi_ = hi;
   }
+  // How far outside the travel a measured position may read (the backends' plausibility check).
+  static constexpr double kReadingTolerance_m = 0.01;
   // Loop side, RT-safe. An enabled target that is not finite or outside the travel is never
-  // handed on: the gate is halted instead (returns false). A halt's target is clamped into the
-  // travel, so a position read just outside it cannot keep the halt from being encoded.
+  // handed on: the gate is halted instead (returns false), where it stands -- at the last target
+  // handed on, or with no target at all (kCtlNoTarget) -- never at a target made up here (an end
+  // of travel). A halt's target (the loop's measured position) is clamped into the travel, so a
+  // position read just outside it (by up to kReadingTolerance_m) cannot keep the halt from being
+  // encoded; one further out is no position and is treated as none.
   bool put(int i, const GateCommand& c) noexcept {
-    BusCommand& last = last_[us(i)];
     const double lo = lo_[us(i)], hi = hi_[us(i)];
     const bool limits = hi > lo;
-    const bool bad = !std::isfinite(c.target_m) || (limits && (c.target_m < lo || c.target_m > hi));
-    double target = std::isfinite(c.target_m) ? c.target_m : (last.gen != 0 ? last.target_m : lo);
-    if (limits) target = std::clamp(target, lo, hi);
+    const bool finite = std::isfinite(c.target_m);
+    const bool inside = finite && (!limits || (c.target_m >= lo && c.target_m <= hi));
+    const bool readable =
+        finite &&
+        (!limits || (c.target_m >= lo - kReadingTolerance_m && c.target_m <= hi + kReadingTolerance_m));
     const std::uint16_t reset = c.fault_reset ? codec::kCtlFaultReset : std::uint16_t{0};
-    hand_over(i, target,
-              static_cast<std::uint16_t>(((c.enable && !bad) ? codec::kCtlEnable : codec::kCtlHalt) | reset));
-    return !bad;
+    if (c.enable && inside) {
+      hand_over(i, c.target_m, static_cast<std::uint16_t>(codec::kCtlEnable | reset));
+    } else if (!c.enable && readable) {
+      hand_over(i, limits ? std::clamp(c.target_m, lo, hi) : c.target_m,
+                static_cast<std::uint16_t>(codec::kCtlHalt | reset));
+    } else {
+      halt_in_place(i, std::nan(""), reset);
+    }
+    return inside;
   }
   // Loop side, RT-safe: the loop is alive at `now_ns` (monotonic).
   void seen(std::int64_t now_ns) noexcept { loop_seen_ns_.store(now_ns, std::memory_order_relaxed); }
-  // Loop or shutdown side, RT-safe: halt where it stands (`position_m` if never commanded).
-  void halt(int i, double position_m) noexcept {
-    const BusCommand& last = last_[us(i)];
-    double target = last.gen != 0 ? last.target_m : position_m;
-    if (!std::isfinite(target)) target = lo_[us(i)];
-    if (hi_[us(i)] > lo_[us(i)]) target = std::clamp(target, lo_[us(i)], hi_[us(i)]);
-    hand_over(i, target, codec::kCtlHalt);
-  }
+  // Loop or shutdown side, RT-safe: halt where it stands. The target is the last one handed on;
+  // never commanded, the gate's measured `position_m`; if that is not known either (NaN: the
+  // gate was never read, as in `acequia safe-stop` for a gate that does not answer), no target
+  // at all (kCtlNoTarget: Modbus writes the control word only, CAN marks the target field void),
+  // never an end of travel.
+  void halt(int i, double position_m) noexcept { halt_in_place(i, position_m, 0); }
   // I/O side: the latest command of gate i (false, or gen 0: none yet).
   bool take(int i, BusCommand* c) const noexcept { return box_[us(i)].read(c) && c->gen != 0; }
   // I/O side: command `gen` of gate i has been written / sent.
@@ -88,9 +98,22 @@ class CommandBox {
   }
 
  private:
+  void halt_in_place(int i, double position_m, std::uint16_t reset) noexcept {
+    const BusCommand& last = last_[us(i)];
+    const bool had_target =
+        last.gen != 0 && (last.control & codec::kCtlNoTarget) == 0 && std::isfinite(last.target_m);
+    double target = had_target ? last.target_m : position_m;
+    if (!std::isfinite(target)) {
+      hand_over(i, std::nan(""), static_cast<std::uint16_t>(codec::kCtlHalt | codec::kCtlNoTarget | reset));
+      return;
+    }
+    if (hi_[us(i)] > lo_[us(i)]) target = std::clamp(target, lo_[us(i)], hi_[us(i)]);
+    hand_over(i, target, static_cast<std::uint16_t>(codec::kCtlHalt | reset));
+  }
   void hand_over(int i, double target, std::uint16_t ctl) noexcept {
     BusCommand& last = last_[us(i)];
-    if (last.gen != 0 && last.target_m == target && last.control == ctl) return;  // nothing new
+    const bool same_target = (ctl & codec::kCtlNoTarget) != 0 || last.target_m == target;
+    if (last.gen != 0 && last.control == ctl && same_target) return;  // nothing new
     last.target_m = target;
     last.control = ctl;
     ++last.gen;

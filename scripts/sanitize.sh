@@ -29,7 +29,7 @@ FUZZERS=(site box gains gains_body state schedule operator modbus modbus_reply m
 # test_identify (about 12 min under ASan at -O1: dense Eigen least squares) is left to a full run
 # (ACEQUIA_ASAN_ALL=1) to keep CI inside its time; its parsers and I/O are covered by the others.
 ASAN_TESTS=(test_reference test_files test_closed_loop test_sim_hal test_chain test_supervision test_codec
-            test_runtime test_profiles test_plant test_saint_venant test_field_hal)
+            test_runtime test_profiles test_plant test_saint_venant test_field_hal test_modbus_reply)
 [ "${ACEQUIA_ASAN_ALL:-0}" = "1" ] && ASAN_TESTS+=(test_identify test_real_conditions)
 stamp() { date +%s; }
 t_all=$(stamp)
@@ -86,10 +86,10 @@ fi
 if want tsan; then
   t=$(stamp)
   cmake --preset tsan > /dev/null
-  cmake --build build-tsan -j"$JOBS" --target test_field_hal test_supervision acequia acequiactl
+  cmake --build build-tsan -j"$JOBS" --target test_field_hal test_modbus_reply test_supervision acequia acequiactl
   took "TSan build" "$t"
   t=$(stamp)
-  for b in test_field_hal test_supervision; do
+  for b in test_field_hal test_modbus_reply test_supervision; do
     build-tsan/tests/$b > build-tsan/$b.log 2>&1 || { echo "tsan: $b FAILED"; tail -80 build-tsan/$b.log; exit 1; }
     echo "tsan: $b $(grep -o '\[  PASSED  \] [0-9]* tests' build-tsan/$b.log)"
   done

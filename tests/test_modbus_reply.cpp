@@ -93,6 +93,10 @@ const char* lie_name(Lie l) {
   return "?";
 }
 
+unsigned be16(const std::uint8_t* p) {
+  return (static_cast<unsigned>(p[0]) << 8) | p[1];
+}
+
 void put16(std::vector<std::uint8_t>& v, unsigned x) {
   v.push_back(static_cast<std::uint8_t>(x >> 8));
   v.push_back(static_cast<std::uint8_t>(x & 0xFF));
@@ -157,7 +161,7 @@ class HostilePeer {
       for (;;) {
         std::array<std::uint8_t, 260> req{};
         if (!read_all(c, req.data(), 7)) break;
-        const unsigned len = (req[4] << 8) | req[5];
+        const unsigned len = be16(req.data() + 4);
         if (len < 2 || len > 253 || !read_all(c, req.data() + 7, len - 1)) break;
         ++requests_;
         const std::vector<std::uint8_t> rsp = answer(req.data(), 6 + len);
@@ -169,9 +173,9 @@ class HostilePeer {
   std::vector<std::uint8_t> answer(const std::uint8_t* q, std::size_t n) {
     (void)n;
     const Lie l = lie_.load();
-    const unsigned tid = (q[0] << 8) | q[1];
+    const unsigned tid = be16(q);
     const std::uint8_t unit = q[6], fc = q[7];
-    const unsigned addr = (q[8] << 8) | q[9], qty = (q[10] << 8) | q[11];
+    const unsigned addr = be16(q + 8), qty = be16(q + 10);
     std::vector<std::uint8_t> pdu;
     const auto r = regs(l == Lie::kNone ? 0.80F : 0.33F);
     if (l == Lie::kExceptionLong || l == Lie::kExceptionZero) {

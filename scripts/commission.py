@@ -27,6 +27,7 @@ import re
 import subprocess
 import sys
 import time
+import tomllib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BUILD = os.path.abspath(os.environ.get("ACEQUIA_BUILD", os.path.join(ROOT, "build")))
@@ -43,7 +44,6 @@ STEPPED = {"S1": 1, "S2": 2, "S3": 3}
 FLOWS = ["0.7", "1.0", "1.3"]
 LAWS = ["gpc-gpi", "gpc", "pi"]
 GATES = "--gates 1:1,2,2,3 --gates 2:1,2,3 --gates 3:1,2,3".split()  # gate 2 twice on pool 1: G12', its slow recovery
-GATE_MIN, GATE_MAX, GATE_RATE = 0.05, 0.55, 0.0015  # site.toml
 RUN_S = 3600.0  # every case runs an hour: the last 30 min judge sustained oscillation
 # Targets (issue 9) and the thresholds that define them here.
 TAIL_S = 1800.0          # "sustained": over the last 30 min
@@ -86,18 +86,23 @@ def scenario_copy(sc, duration_s=RUN_S):
     return path
 
 
-def settle_2pct(rows, pool, t_step, step):
-    """Time after the step from which the level stays within 2 % of the step of its setpoint."""
-    last = None
-    for r in rows:
-        t = float(r["t_s"])
-        if t >= t_step and abs(float(r[f"h{pool}_m"]) - float(r[f"w{pool}_m"])) > 0.02 * step:
-            last = t
-    return 0.0 if last is None else last + 1.0 - t_step
+def gate_limits(site):
+    """Each gate's travel and rate, as the site file says (min_opening_m, max_opening_m, max_rate_m_s)."""
+    with open(site, "rb") as f:
+        s = tomllib.load(f)
+    return [(g["min_opening_m"], g["max_opening_m"], g["max_rate_m_s"]) for g in s["gates"]]
 
 
-def judge(rows, name):
-    """One law's run: the numbers the targets are judged on."""
+def read_metrics(out):
+    """acequia-sim's metrics.csv of a run: {(controller, pool): row}. The settling times are its own
+    (on the fine-step levels), not derived again here."""
+    with open(os.path.join(out, "metrics.csv"), newline="") as f:
+        return {(r["controller"], int(r["pool"])): r for r in csv.DictReader(f)}
+
+
+def judge(rows, name, metrics, law, limits):
+    """One law's run: the numbers the targets are judged on (settling from acequia-sim's metrics, the
+    gate limits from the site)."""
     t_end = float(rows[-1]["t_s"])
     tail = [r for r in rows if float(r["t_s"]) > t_end - TAIL_S]
     last10 = [r for r in rows if float(r["t_s"]) > t_end - 600.0]
@@ -116,35 +121,37 @@ def judge(rows, name):
         d["max_u"].append(max(pos))
         d["max_rate"].append(max(abs(b - a) for a, b in zip(pos, pos[1:])))
     if name in STEPPED:
-        p = STEPPED[name]
-        step = 0.05 if p == 3 else 0.10
-        d["settle_s"] = settle_2pct(rows, p, 60.0, step)
+        v = metrics[(law, STEPPED[name])]["settling_2pct_s"]
+        d["settle_s"] = float(v)  # "inf": never settled
+    dt = float(rows[1]["t_s"]) - float(rows[0]["t_s"])
     d["oscillates"] = max(d["level_std_m"]) > MAX_LEVEL_STD_M or max(d["gate_travel_m"]) > MAX_GATE_TRAVEL_M
-    d["limits_ok"] = (min(d["min_u"]) >= GATE_MIN - 1e-9 and max(d["max_u"]) <= GATE_MAX + 1e-9
-                      and max(d["max_rate"]) <= GATE_RATE + 1e-6)
-    d["at_limit"] = [g + 1 for g in range(3) if d["max_u"][g] >= GATE_MAX - 1e-6 or d["min_u"][g] <= GATE_MIN + 1e-6]
+    d["limits_ok"] = all(d["min_u"][g] >= lo - 1e-9 and d["max_u"][g] <= hi + 1e-9 and d["max_rate"][g] <= rate * dt + 1e-6
+                         for g, (lo, hi, rate) in enumerate(limits))
+    d["at_limit"] = [g + 1 for g, (lo, hi, _) in enumerate(limits)
+                     if d["max_u"][g] >= hi - 1e-6 or d["min_u"][g] <= lo + 1e-6]
     return d
 
 
 def cases(site, gains, tag):
     """Every case with one design: the Saint-Venant plant at each flow and the design's own linear model."""
     res = {}
+    limits = gate_limits(site)
     for sc in SCEN:
         path = scenario_copy(sc)
         name = NAMES[sc]
         out = os.path.join(OUT, tag, "linear", sc)
         run([SIM, "--scenario", path, "--site", site, "--gains", gains, "--plant", "linear", "--controller", "all",
              "--no-plot", "--out", out])
-        tr = read_trace(os.path.join(out, "trace.csv"))
+        tr, mt = read_trace(os.path.join(out, "trace.csv")), read_metrics(out)
         for law in LAWS:
-            res[(name, "linear", law)] = judge(tr[law], name)
+            res[(name, "linear", law)] = judge(tr[law], name, mt, law, limits)
         for fs in FLOWS:
             out = os.path.join(OUT, tag, fs, sc)
             run([SIM, "--scenario", path, "--site", site, "--gains", gains, "--hydraulics", HYD, "--plant",
                  "saint-venant", "--flow-scale", fs, "--controller", "all", "--no-plot", "--out", out])
-            tr = read_trace(os.path.join(out, "trace.csv"))
+            tr, mt = read_trace(os.path.join(out, "trace.csv")), read_metrics(out)
             for law in LAWS:
-                res[(name, fs, law)] = judge(tr[law], name)
+                res[(name, fs, law)] = judge(tr[law], name, mt, law, limits)
     for (name, fs, law), d in res.items():
         if fs != "linear" and "settle_s" in d:
             ref = res[(name, "linear", law)]["settle_s"]
@@ -159,7 +166,7 @@ def targets(d, name):
     if d["oscillates"]:
         miss.append("sustained oscillation")
     if "settle_ratio" in d and d["settle_ratio"] > MAX_SETTLE_RATIO:
-        miss.append(f"settling {d['settle_ratio']:.2f}x")
+        miss.append("never settles" if d["settle_ratio"] == float("inf") else f"settling {d['settle_ratio']:.2f}x")
     if name == "S4" and max(abs(x) for x in d["offset_m"]) > MAX_OFFSET_M:
         miss.append("offset")
     if not d["limits_ok"]:
@@ -175,8 +182,9 @@ def table(res):
         for fs in FLOWS:
             for law in LAWS:
                 d = res[(name, fs, law)]
-                st = f"{d['settle_s']:.0f} / {d['settle_linear_s']:.0f}" if "settle_s" in d else ""
-                ra = f"{d['settle_ratio']:.2f}" if "settle_ratio" in d else ""
+                sec = lambda v: "not settled" if v == float("inf") else f"{v:.0f}"
+                st = f"{sec(d['settle_s'])} / {sec(d['settle_linear_s'])}" if "settle_s" in d else ""
+                ra = ("-" if d["settle_ratio"] == float("inf") else f"{d['settle_ratio']:.2f}") if "settle_ratio" in d else ""
                 sd = " / ".join(f"{1000 * x:.2f}" for x in d["level_std_m"])
                 gt = " / ".join(f"{1000 * x:.1f}" for x in d["gate_travel_m"])
                 off = " / ".join(f"{1000 * x:+.2f}" for x in d["offset_m"])
@@ -353,7 +361,9 @@ def cmd_disturbance_sweep():
                 jobs.append((NAMES[sc], fs, out, cmd))
         with ThreadPoolExecutor(2) as ex:
             list(ex.map(lambda j: run(j[3]), jobs))
-        res = {(n, fs): judge(read_trace(os.path.join(out, "trace.csv"))["gpc"], n) for n, fs, out, _ in jobs}
+        limits = gate_limits(site)
+        res = {(n, fs): judge(read_trace(os.path.join(out, "trace.csv"))["gpc"], n, read_metrics(out), "gpc", limits)
+               for n, fs, out, _ in jobs}
         ratios, over, hunt = [], [], []
         for (n, fs), r in res.items():
             if fs == "linear":

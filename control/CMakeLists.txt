@@ -3,6 +3,7 @@ add_library(acequia_control
   src/discretize.cpp
   src/chain_sim.cpp
   src/state_layout.cpp
+  src/closed_loop.cpp
   src/controller.cpp
   src/metrics.cpp)
 target_include_directories(acequia_control PUBLIC include)

@@ -7,8 +7,10 @@
 #include <memory>
 
 #include "acequia/config/design_file.hpp"
+#include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/control/chain_sim.hpp"
+#include "acequia/control/closed_loop.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/control/design.hpp"
 #include "test_util.hpp"
@@ -174,12 +176,60 @@ TEST(Gpc, RuntimeLawEqualsDirectUnconstrainedOptimum) {
   }
 }
 
+// The firmware's own stability check of a gains file (control::closed_loop_radii: the runtime side,
+// no designer) agrees with the designer: the GPC loop with its report's spectral radius, the PI loops
+// with pi_linear_radius -- on PAC-UPC, where the pools are coupled in a chain (pool p answers gates p
+// and p + 1), every PI closed at once has the poles of the three loops each on its own; the observers
+// with the rates the designer reports (Gpc.ShippedDesignsAreStableAtTheNominalModel, which has the two
+// designs at hand). On the identified canal (sequential tuning), the last pool's loop with the other
+// two closed is all three: the same radius as every PI closed at once.
+void expect_the_firmware_agrees(const Designed& d, const char* file) {
+  control::ClosedLoopRadii cl;
+  std::string err;
+  ASSERT_TRUE(control::closed_loop_radii(d.site, *d.gains, &cl, &err)) << err;
+  EXPECT_NEAR(cl.gpc, d.report.spectral_radius, 1e-9) << file;
+  double pi = 0.0;
+  for (int p = 0; p < d.site.n_pools; ++p)
+    pi = std::max(pi, control::pi_linear_radius(d.site, p, d.gains->pi_gate[us(p)], d.gains->pi_kp[us(p)],
+                                                d.gains->pi_ti_s[us(p)], d.gains->ts_s));
+  EXPECT_NEAR(cl.pi, pi, 1e-9) << file;
+  for (int p = 0; p < d.site.n_pools; ++p) {
+    const auto rates =
+        control::observer_rates(d.gains->obs_phi[us(p)], d.gains->obs_l[us(p)], d.gains->sensor_period_s);
+    double slowest = 1e9;
+    for (double r : rates)
+      if (r > 0.0) slowest = std::min(slowest, r);
+    EXPECT_LE(cl.observer[us(p)], std::exp(-slowest * d.gains->sensor_period_s) + 1e-9) << file;
+  }
+}
+
+TEST(Gpc, TheFirmwaresStabilityCheckAgreesWithTheDesignerOnTheIdentifiedCanal) {
+  const control::PlantModel id = config::load_site(test::site_file("identified/site.toml"));
+  const auto g = config::load_gains(test::site_file("identified/gains.toml"), id, 10.0);
+  control::ClosedLoopRadii cl;
+  std::string err;
+  ASSERT_TRUE(control::closed_loop_radii(id, *g, &cl, &err)) << err;
+  control::PiLoops first_two;
+  for (int p = 0; p < 2; ++p) {
+    first_two.pool[us(p)] = p;
+    first_two.gate[us(p)] = g->pi_gate[us(p)];
+    first_two.kp[us(p)] = g->pi_kp[us(p)];
+    first_two.ti_s[us(p)] = g->pi_ti_s[us(p)];
+  }
+  first_two.n = 2;
+  EXPECT_NEAR(
+      cl.pi, control::pi_linear_radius(id, 2, g->pi_gate[2], g->pi_kp[2], g->pi_ti_s[2], g->ts_s, &first_two),
+      1e-9);
+  EXPECT_NEAR(cl.gpc, 0.964277, 1e-6);  // acequia-design's printed figure for the identified design
+}
+
 TEST(Gpc, ShippedDesignsAreStableAtTheNominalModel) {
   for (const char* file : {"controller-paper.toml", "controller.toml"}) {
     Designed& d = design_for(file);
     EXPECT_LT(d.report.spectral_radius, 1.0) << file;
     EXPECT_GT(d.report.spectral_radius, 0.5) << file;  // a real, slow canal loop
     EXPECT_TRUE(d.report.warnings.empty()) << file;
+    expect_the_firmware_agrees(d, file);
   }
 }
 

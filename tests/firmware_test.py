@@ -121,6 +121,45 @@ class Firmware(unittest.TestCase):
         self.assertIn("[checksum]", state)
         self.assertRegex(state, r"setpoint_m = \[0\.9")
 
+    # Issue 20, item 3: a PI gain that is wrong, not damaged, is refused whatever the checksum (kp =
+    # -0.77, 0 and 1e300 and ti_s = 1e-300 used to pass `acequia check` resealed), and so is a gains
+    # file whose gains are each in range but do not stabilise the site's model; `check` and `run` both
+    # refuse it (exit 2) naming the file, and `check` prints the radii of a good one.
+    def test_gains_that_do_not_hold_their_model_are_refused_by_check_and_run(self):
+        with open(os.path.join(SITE, "gains.toml")) as f:
+            g = f.read()
+        kp, ti = "kp = [0.77372440306113288, ", "ti_s = [13.181863275860417, "
+        cases = [
+            ("kp negative", kp, "kp = [-0.77372440306113288, ", r"pi\.kp\[0\] must be in \(0, 1000\]"),
+            ("kp zero", kp, "kp = [0, ", r"pi\.kp\[0\] must be in \(0, 1000\]"),
+            ("kp 1e300", kp, "kp = [1e300, ", r"pi\.kp\[0\] must be in \(0, 1000\]"),
+            ("ti 1e-300", ti, "ti_s = [1e-300, ", r"pi\.ti_s\[0\] must be in \[1, 86400\]"),
+            ("kp ten times: unstable", kp, "kp = [7.7372440306113288, ",
+             r"pi\.kp does not stabilise the site's model: the nominal PI closed loop has spectral radius "
+             r"1\.[0-9]+ >= 1"),
+        ]
+        for what, old, new, expect in cases:
+            with self.subTest(what):
+                self.assertIn(old, g)
+                bad = os.path.join(self.d, "gains_" + what.replace(" ", "_").replace(":", "") + ".toml")
+                with open(bad, "w") as f:
+                    f.write(reseal(g.replace(old, new, 1)))
+                text = base_config(self.d).replace(f"{SITE}/gains.toml", bad)
+                rc, out, p = self.check(text)
+                self.assertEqual(rc, 2, out)
+                self.assertIn(bad, out)
+                self.assertRegex(out, expect)
+                r = subprocess.run([ACEQUIA, "run", "--config", p], capture_output=True, text=True, timeout=30)
+                self.assertEqual(r.returncode, 2, r.stdout + r.stderr)
+                self.assertIn(bad, r.stderr)
+                self.assertRegex(r.stderr, expect)
+                self.assertFalse(os.path.exists(os.path.join(self.d, "state")), "a refused gains file started it")
+        # The shipped file: its radii (acequia-design printed 0.931457 for this design's GPC).
+        rc, out, _ = self.check(base_config(self.d))
+        self.assertEqual(rc, 0, out)
+        self.assertRegex(out, r"nominal closed-loop spectral radius on the site's model \(per control period, < 1: "
+                              r"stable\): GPC 0\.931457, GPC\+GPI 0\.931457 \(observers 0\.[0-9]+\), PI 0\.9[0-9]+")
+
     def _state_run(self, state_text):
         os.makedirs(os.path.join(self.d, "state"), exist_ok=True)
         if state_text is not None:

@@ -11,6 +11,7 @@
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/closed_loop.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/sim/scenario.hpp"
 #include "test_util.hpp"
@@ -181,6 +182,12 @@ TEST(Controller, BadSettingsRefused) {
       {"horizon = [15, 15, 40]",
        "horizon = [15, 15, 40]\nreference_tau_s = [60.0, -1.0, 60.0]",
        {"gpc.reference_tau_s[1]", "must be >= 0"}},
+      {"horizon = [15, 15, 40]",
+       "horizon = [15, 15, 40]\nreference_tau_s = [60.0, 1e9, 60.0]",
+       {"gpc.reference_tau_s[1]", "must be at most 86400 s"}},
+      {"lambda = [2000.0, 800.0, 3000.0]",
+       "lambda = [2000.0, 1e300, 3000.0]",
+       {"gpc.lambda[1]", "must be at most 1e+09"}},
       {"horizon = [15, 15, 40]",
        "horizon = [15, 15, 40]\nreference_tau_s = [60.0]",
        {"gpc.reference_tau_s", "must have 3 entries"}},
@@ -375,6 +382,121 @@ TEST_F(GainsFile, DisturbanceModelRoundTripsAndIsChecked) {
   EXPECT_FALSE(c.init(site, bad, &err));
   EXPECT_NE(err.find("pool 2: disturbance_filter_tau_s must be below disturbance_tau_s"), std::string::npos)
       << err;
+}
+
+// Item 3 of issue 20: a wrong number is refused whatever the checksum says. The PI's gains are
+// finite and within (0, 1000] (kp) and [Ts / 10, 1 day] (ti_s)...
+TEST_F(GainsFile, PiGainsOutsideTheirBoundsAreRefusedWhateverTheChecksum) {
+  const std::string kp_line = "kp = [0.77372440306113288, ";
+  const std::string ti_line = "ti_s = [13.181863275860417, ";
+  for (const char* kp : {"-0.77372440306113288", "0", "1e300"}) {
+    const std::string t = reseal(replace_once(text, kp_line, std::string("kp = [") + kp + ", "));
+    expect_refused([&] { config::parse_gains("kp.toml", t, site); },
+                   {"kp.toml", "pi.kp[0]", "must be in (0, 1000]"});
+  }
+  for (const char* ti : {"1e-300", "0.5", "1e9"}) {
+    const std::string t = reseal(replace_once(text, ti_line, std::string("ti_s = [") + ti + ", "));
+    expect_refused([&] { config::parse_gains("ti.toml", t, site); },
+                   {"ti.toml", "pi.ti_s[0]", "must be in [1, 86400]"});
+  }
+}
+
+// ... and so is every other plain number of the file: time constants at most a day, poles where a
+// canal's and a stable observer's are, weights and matrix entries within their ranges, and the
+// numbers that follow from the site (element coefficients, the rows' layout and disturbance
+// prediction) equal to what the site gives.
+TEST_F(GainsFile, OtherNumbersOutsideTheirBoundsAreRefused) {
+  struct Case {
+    std::string from, to;
+    std::vector<std::string> expect;
+  };
+  const std::vector<Case> cases = {
+      {"estimate_lpf_tau_s = 60", "estimate_lpf_tau_s = 1e9", {"observer.estimate_lpf_tau_s", "86400"}},
+      {"residual_pole_rad_s = [0, ",
+       "residual_pole_rad_s = [5, ",
+       {"observer.residual_pole_rad_s[0]", "[0, 1]"}},
+      {"poles_rad_s = [[-0.80000000000000004, ",
+       "poles_rad_s = [[-1e4, ",
+       {"observer.poles_rad_s[0][0]", "[-100, 0)"}},
+      {"rate_step_interval_s = 360", "rate_step_interval_s = 0", {"observer.rate_step_interval_s", "(0, "}},
+      {"delta = [1111, ", "delta = [0, ", {"gpc.delta[0]", "(0, 1e+09]"}},
+      {"lambda = [2000, ", "lambda = [1e300, ", {"gpc.lambda[0]", "(0, 1e+09]"}},
+      {"control_horizon = [15, ", "control_horizon = [100000, ", {"gpc.control_horizon[0]", "1..64"}},
+      {"element_coef = [0.0035000000000000001, ",
+       "element_coef = [0.0036, ",
+       {"dimensions.element_coef[0]", "the site's element"}},
+      {"row_j = [1, 2, ", "row_j = [1, 3, ", {"gpc.row_j[1]", "j = 2"}},
+      {"row_decay = [1, ", "row_decay = [0.5, ", {"gpc.row_decay[0]", "the residual pole"}},
+      {"itse = [26.963030671062835, ", "itse = [-1, ", {"pi.itse[0]", ">= 0"}},
+  };
+  for (const auto& c : cases) {
+    const std::string t = reseal(replace_once(text, c.from, c.to));
+    try {
+      config::parse_gains("g.toml", t, site);
+      ADD_FAILURE() << "accepted: " << c.to;
+    } catch (const config::ConfigError& e) {
+      const std::string m = e.what();
+      for (const auto& f : c.expect) EXPECT_NE(m.find(f), std::string::npos) << c.to << ": " << m;
+    }
+  }
+  // A matrix entry beyond +-1e6.
+  std::string t = text;
+  const auto pos = t.find("k0 = [\n  [") + 10;
+  t.replace(pos, t.find(',', pos) - pos, "2e6");
+  expect_refused([&] { config::parse_gains("big.toml", reseal(t), site); }, {"gpc.k0[0]", "1e+06"});
+}
+
+// A gains file must stabilise its own model: the nominal closed loop of every law it carries, on the
+// site's model, has spectral radius < 1 (the shipped three do), and a file whose numbers are each
+// within their bounds but do not stabilise the model is refused whatever its checksum (gains_to_text
+// writes a valid one): a PI gain, the GPC's first-move gains, a GPI observer's gain.
+TEST_F(GainsFile, EveryShippedFileStabilisesItsModel) {
+  for (const auto& [site_file, gains_file] :
+       {std::pair{"site.toml", "gains.toml"}, std::pair{"site.toml", "gains-paper.toml"},
+        std::pair{"identified/site.toml", "identified/gains.toml"}}) {
+    const auto s = config::load_site(test::site_file(site_file));
+    const auto g = config::load_gains(test::site_file(gains_file), s, 10.0);
+    control::ClosedLoopRadii cl;
+    std::string err;
+    ASSERT_TRUE(control::closed_loop_radii(s, *g, &cl, &err)) << err;
+    EXPECT_LT(cl.gpc, 1.0) << gains_file;
+    EXPECT_GT(cl.gpc, 0.5) << gains_file;  // a real, slow canal loop
+    EXPECT_LT(cl.gpc_gpi, 1.0) << gains_file;
+    EXPECT_LT(cl.observers, 1.0) << gains_file;
+    EXPECT_LT(cl.pi, 1.0) << gains_file;
+    EXPECT_GT(cl.pi, 0.5) << gains_file;
+  }
+  // acequia-design's own figures for these files ("nominal closed-loop spectral radius"), to its
+  // six printed digits; tests/test_design.cpp compares with the designer's report at full precision.
+  control::ClosedLoopRadii cl;
+  std::string err;
+  ASSERT_TRUE(control::closed_loop_radii(site, *config::load_gains(path, site), &cl, &err)) << err;
+  EXPECT_NEAR(cl.gpc, 0.931457, 1e-6);
+}
+
+TEST_F(GainsFile, AFileThatDoesNotStabiliseItsModelIsRefusedWhateverTheChecksum) {
+  const auto good = config::load_gains(path, site, 10.0);
+  {  // pool 1's PI ten times as stiff: still within (0, 1000]
+    control::Gains g = *good;
+    g.pi_kp[0] *= 10.0;
+    expect_refused([&] { config::parse_gains("pi.toml", config::gains_to_text(g), site); },
+                   {"pi.toml", "pi.kp", "does not stabilise the site's model", "PI", ">= 1"});
+  }
+  {  // the GPC's first-move gains (and pattern 0, which must equal them) twenty times as large
+    control::Gains g = *good;
+    g.k0 *= 20.0;
+    for (int gi = 0; gi < g.n_gates; ++gi)
+      for (int r = 0; r < g.n_rows; ++r)
+        g.k_pattern[static_cast<std::size_t>(gi * g.n_rows + r)] = g.k0(gi, r);
+    expect_refused([&] { config::parse_gains("gpc.toml", config::gains_to_text(g), site); },
+                   {"gpc.toml", "gpc.k0", "does not stabilise the site's model", "GPC", ">= 1"});
+  }
+  {  // pool 2's observer over-corrected: its error dynamics leave the unit circle
+    control::Gains g = *good;
+    g.obs_l[1] = Eigen::Vector3d(2.5, 0.0, 0.0);
+    expect_refused([&] { config::parse_gains("obs.toml", config::gains_to_text(g), site); },
+                   {"obs.toml", "observer.l[1]", "pool 2's GPI observer", ">= 1"});
+  }
 }
 
 TEST_F(GainsFile, UnknownKeyRefused) {

@@ -22,6 +22,7 @@
 
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/closed_loop.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/control_server.hpp"
@@ -59,6 +60,14 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path,
              L.gains->design_name, L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s,
              L.gains->n_rows);
+  // The loader refused the gains unless every law stabilises the site's nominal model; the figures.
+  control::ClosedLoopRadii cl;
+  std::string why;
+  if (control::closed_loop_radii(L.site, *L.gains, &cl, &why))
+    fmt::print(
+        "  nominal closed-loop spectral radius on the site's model (per control period, < 1: stable): GPC "
+        "{:.6f}, GPC+GPI {:.6f} (observers {:.6f}), PI {:.6f}\n",
+        cl.gpc, cl.gpc_gpi, cl.observers, cl.pi);
   std::string ref;
   for (int p = 0; p < L.site.n_pools; ++p)
     if (L.gains->reference_tau_s[us(p)] > 0.0)

@@ -5,6 +5,7 @@
 #include <cmath>
 #include <limits>
 
+#include "acequia/config/gains_file.hpp"
 #include "acequia/config/toml_util.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/control/discretize.hpp"
@@ -59,6 +60,17 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   auto nonneg = [&](double v, const std::string& k) {
     if (v < 0.0) r.fail(k, fmt::format("must be >= 0, got {}", v));
   };
+  // What a gains file may carry (GainsBounds): settings beyond it would give a file the firmware refuses.
+  using B = GainsBounds;
+  auto weight = [&](double v, const std::string& k) {
+    positive(v, k);
+    if (v > B::kMaxWeight) r.fail(k, fmt::format("must be at most {:g}, got {}", B::kMaxWeight, v));
+  };
+  auto tau = [&](double v, const std::string& k) {
+    nonneg(v, k);
+    if (v > B::kMaxTimeConstantS)
+      r.fail(k, fmt::format("must be at most {:g} s (a day), got {}", B::kMaxTimeConstantS, v));
+  };
 
   static const toml::table kEmpty;
   const toml::table* gpc_p = r.opt_table(root, "gpc", "");
@@ -69,12 +81,12 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
             "gpc");
   auto hz = per(gpc, "horizon", "gpc", np, horizon, 15.0);
   auto chz = per(gpc, "control_horizon", "gpc", ng, horizon, 15.0);
-  auto delta = per(gpc, "delta", "gpc", np, positive, 1111.0);
-  auto lambda = per(gpc, "lambda", "gpc", ng, positive, 4444.0);
-  auto ref_tau = per(gpc, "reference_tau_s", "gpc", np, nonneg, 0.0);  // 0: a step target (paper)
+  auto delta = per(gpc, "delta", "gpc", np, weight, 1111.0);
+  auto lambda = per(gpc, "lambda", "gpc", ng, weight, 4444.0);
+  auto ref_tau = per(gpc, "reference_tau_s", "gpc", np, tau, 0.0);  // 0: a step target (paper)
   // Plain GPC's disturbance model: 0, the residual held constant (the paper's GPC here).
-  auto dist_tau = per(gpc, "disturbance_tau_s", "gpc", np, nonneg, 0.0);
-  auto dist_ftau = per(gpc, "disturbance_filter_tau_s", "gpc", np, nonneg, 0.0);
+  auto dist_tau = per(gpc, "disturbance_tau_s", "gpc", np, tau, 0.0);
+  auto dist_ftau = per(gpc, "disturbance_filter_tau_s", "gpc", np, tau, 0.0);
   for (int p = 0; p < np; ++p) {
     s.horizon[us(p)] = static_cast<int>(hz[us(p)]);
     s.delta[us(p)] = delta[us(p)];
@@ -112,11 +124,19 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
       const double v = r.number_at(*n->as_array(), i, k);
       if (!(v < 0.0))
         r.fail(fmt::format("{}[{}]", k, i), fmt::format("must be < 0 (a stable real pole), got {}", v));
+      if (v < B::kMinObserverPoleRadS)
+        r.fail(fmt::format("{}[{}]", k, i),
+               fmt::format("must be >= {:g} rad/s (faster is a deadbeat estimator), got {}",
+                           B::kMinObserverPoleRadS, v));
       s.obs_poles[us(p)][i] = v;
     }
   }
   if (obs.contains("residual_pole_rad_s")) {
-    auto rp = per(obs, "residual_pole_rad_s", "observer", np, nonneg);
+    auto rp = per(obs, "residual_pole_rad_s", "observer", np, [&](double v, const std::string& k) {
+      if (!(v >= 0.0 && v <= B::kMaxResidualPoleRadS))
+        r.fail(k, fmt::format("must be in [0, {:g}] rad/s (a canal pool's pole), got {}",
+                              B::kMaxResidualPoleRadS, v));
+    });
     for (int p = 0; p < np; ++p) s.residual_pole[us(p)] = rp[us(p)];
   }
   // design = "noise": the Kalman gain for the declared measurement noise (default: each pool's
@@ -132,7 +152,13 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
       r.fail(join_key("observer", k), "applies to design = \"noise\" only");
   if (s.obs_kind == control::ObserverKind::kNoise) {
     auto noise = per(obs, "noise_std_m", "observer", np, nonneg, -1.0);
-    auto step = per(obs, "rate_step_m_s", "observer", np, positive, 1.6e-4);
+    auto step = per(
+        obs, "rate_step_m_s", "observer", np,
+        [&](double v, const std::string& k) {
+          if (!(v > 0.0 && v <= B::kMaxRateStepMS))
+            r.fail(k, fmt::format("must be in (0, {:g}] m/s, got {}", B::kMaxRateStepMS, v));
+        },
+        1.6e-4);
     for (int p = 0; p < np; ++p) {
       const control::Pool& pl = site.pools[us(p)];
       s.obs_noise_std_m[us(p)] = noise[us(p)] >= 0.0
@@ -140,15 +166,23 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
                                      : std::sqrt(pl.sensor_noise_std_m * pl.sensor_noise_std_m +
                                                  pl.sensor_quantum_m * pl.sensor_quantum_m / 12.0);
       s.obs_rate_step_m_s[us(p)] = step[us(p)];
+      const double most = B::kMaxNoiseSpanFraction * (pl.sensor_max_m - pl.sensor_min_m);
+      if (s.obs_noise_std_m[us(p)] > most)
+        r.fail(fmt::format("observer.noise_std_m[{}]", p),
+               fmt::format("must be in [0, {}] m (a tenth of pool {}'s sensor range), got {}", most, p + 1,
+                           s.obs_noise_std_m[us(p)]));
     }
     s.obs_rate_step_interval_s = r.number_or(obs, "rate_step_interval_s", "observer", 3600.0);
-    if (!(s.obs_rate_step_interval_s > 0.0))
-      r.fail("observer.rate_step_interval_s", fmt::format("must be > 0, got {}", s.obs_rate_step_interval_s));
+    if (!(s.obs_rate_step_interval_s > 0.0 && s.obs_rate_step_interval_s <= B::kMaxRateStepIntervalS))
+      r.fail("observer.rate_step_interval_s",
+             fmt::format("must be in (0, {:g}] s (at most a year), got {}", B::kMaxRateStepIntervalS,
+                         s.obs_rate_step_interval_s));
   }
   s.estimate_lpf_tau_s = r.number_or(obs, "estimate_lpf_tau_s", "observer", 60.0);
-  if (s.estimate_lpf_tau_s < 0.0)
+  if (!(s.estimate_lpf_tau_s >= 0.0 && s.estimate_lpf_tau_s <= B::kMaxTimeConstantS))
     r.fail("observer.estimate_lpf_tau_s",
-           fmt::format("must be >= 0 (0: no filter), got {}", s.estimate_lpf_tau_s));
+           fmt::format("must be in [0, {:g}] s (0: no filter; at most a day), got {}", B::kMaxTimeConstantS,
+                       s.estimate_lpf_tau_s));
 
   const toml::table& pi = r.table(root, "pi", "");
   r.allowed(pi, {"gate", "itse_step_m", "sim_step_s", "robust_gain_scale", "robust_delay_scale", "tuning"},

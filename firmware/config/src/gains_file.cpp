@@ -9,8 +9,10 @@
 #include <filesystem>
 #include <fstream>
 
+#include "acequia/config/params.hpp"
 #include "acequia/config/site.hpp"
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/closed_loop.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/control/discretize.hpp"
 #include "acequia/control/state_layout.hpp"
@@ -172,6 +174,16 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   auto bad = [&](const std::string& key, const std::string& what) {
     throw ConfigError(fmt::format("{}: {} {}", path, key, what));
   };
+  using B = GainsBounds;
+  // A plain number within [lo, hi] (an open end where asked), refused naming the key and the range.
+  auto within = [&](const std::string& key, double v, double lo, double hi, bool lo_open, bool hi_open,
+                    const char* unit, const char* why = "") {
+    const bool ok = (lo_open ? v > lo : v >= lo) && (hi_open ? v < hi : v <= hi);
+    if (!ok)
+      bad(key, fmt::format("must be in {}{:g}, {:g}{}{}{}, got {}", lo_open ? "(" : "[", lo, hi,
+                           hi_open ? ")" : "]", *unit != 0 ? std::string(" ") + unit : std::string(),
+                           *why != 0 ? std::string(" (") + why + ")" : std::string(), v));
+  };
   // Checksum first: a torn or edited file is refused before anything else is believed.
   const auto pos = text.rfind(kChecksumHeader);
   if (pos == std::string::npos) bad("checksum", "is missing (truncated file or not a gains file)");
@@ -265,6 +277,13 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
         bad(fmt::format("dimensions.element_group[{}]", e),
             fmt::format("is {}, the site gives {}", eg[us(e)], tm.element_group[us(e)]));
       g->element_group[us(e)] = tm.element_group[us(e)];
+      // The coefficient that sums the element into its group's state: the site's c at Ts (the loop
+      // forms its state with the file's, the stability check below with the site's: they must agree).
+      const double want_c = tm.element_coef[us(e)];
+      if (!(std::abs(ec[us(e)] - want_c) <= 1e-9 * std::max(std::abs(want_c), 1e-300)))
+        bad(fmt::format("dimensions.element_coef[{}]", e),
+            fmt::format("is {}, the site's element discretised at ts_s = {} gives {}", ec[us(e)], g->ts_s,
+                        want_c));
       g->element_coef[us(e)] = ec[us(e)];
     }
   }
@@ -305,7 +324,13 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
       const std::string kr = fmt::format("{}[{}]", k, i);
       if (!row->is_array() || static_cast<int>(row->as_array()->size()) != cols)
         bad(kr, fmt::format("must be a row of {} numbers", cols));
-      for (int j = 0; j < cols; ++j) set(i, j, r.number_at(*row->as_array(), us(j), kr));
+      for (int j = 0; j < cols; ++j) {
+        const double v = r.number_at(*row->as_array(), us(j), kr);
+        if (std::abs(v) > B::kMaxMatrixEntry)
+          bad(kr, fmt::format("column {} is {}, beyond the +-{:g} any design's entry stays within", j, v,
+                              B::kMaxMatrixEntry));
+        set(i, j, v);
+      }
     }
   };
   auto n1 = ints(gp, "n1", "gpc", g->n_pools);
@@ -317,7 +342,12 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   for (int p = 0; p < g->n_pools; ++p) {
     if (hz[us(p)] < 1 || hz[us(p)] > control::kMaxHorizon)
       bad(fmt::format("gpc.horizon[{}]", p), fmt::format("must be in 1..{}", control::kMaxHorizon));
-    if (n1[us(p)] < 1) bad(fmt::format("gpc.n1[{}]", p), "must be >= 1");
+    if (n1[us(p)] < 1 || n1[us(p)] > control::kMaxHorizon)
+      bad(fmt::format("gpc.n1[{}]", p),
+          fmt::format("must be in 1..{} (the first sample of the pool's window), got {}",
+                      control::kMaxHorizon, n1[us(p)]));
+    within(fmt::format("gpc.delta[{}]", p), delta[us(p)], 0.0, B::kMaxWeight, true, false, "",
+           "an output weight");
     g->n1[us(p)] = static_cast<int>(n1[us(p)]);
     g->horizon[us(p)] = static_cast<int>(hz[us(p)]);
     g->delta[us(p)] = delta[us(p)];
@@ -326,6 +356,11 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   if (rows != g->n_rows)
     bad("dimensions.n_rows", fmt::format("is {}, the horizons add up to {}", g->n_rows, rows));
   for (int gi = 0; gi < g->n_gates; ++gi) {
+    if (chz[us(gi)] < 1 || chz[us(gi)] > control::kMaxHorizon)
+      bad(fmt::format("gpc.control_horizon[{}]", gi),
+          fmt::format("must be in 1..{}, got {}", control::kMaxHorizon, chz[us(gi)]));
+    within(fmt::format("gpc.lambda[{}]", gi), lambda[us(gi)], 0.0, B::kMaxWeight, true, false, "",
+           "a move weight");
     g->control_horizon[us(gi)] = static_cast<int>(chz[us(gi)]);
     g->lambda[us(gi)] = lambda[us(gi)];
   }
@@ -335,6 +370,8 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
       if (!(rt[us(p)] >= 0.0))
         bad(fmt::format("gpc.reference_tau_s[{}]", p),
             fmt::format("must be >= 0 (0: none), got {}", rt[us(p)]));
+      within(fmt::format("gpc.reference_tau_s[{}]", p), rt[us(p)], 0.0, B::kMaxTimeConstantS, false, false,
+             "s", "0: none; at most a day");
       g->reference_tau_s[us(p)] = rt[us(p)];
     }
   }
@@ -354,11 +391,26 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
       bad(fmt::format("gpc.disturbance_{}tau_s[{}]", fk ? "filter_" : "", p),
           fmt::format("{}, got {} (disturbance_tau_s {}, disturbance_filter_tau_s {})", why, fk ? tf : tau,
                       tau, tf));
+    within(fmt::format("gpc.disturbance_tau_s[{}]", p), tau, 0.0, B::kMaxTimeConstantS, false, false, "s",
+           "0: the residual held; at most a day");
   }
   auto rp = ints(gp, "row_pool", "gpc", g->n_rows);
   auto rj = ints(gp, "row_j", "gpc", g->n_rows);
   auto rd = nums(gp, "row_decay", "gpc", g->n_rows);
   auto rr = nums(gp, "row_ramp", "gpc", g->n_rows);
+  // The rows are each pool's window in pool order, j = n1 .. n1 + horizon - 1 (the loop relies on it:
+  // a row's neighbours are the same pool's next samples).
+  for (int p = 0, i = 0; p < g->n_pools; ++p)
+    for (int k = 0; k < g->horizon[us(p)]; ++k, ++i) {
+      if (rp[us(i)] != p)
+        bad(fmt::format("gpc.row_pool[{}]", i),
+            fmt::format("is {}, the rows are each pool's window in pool order: pool index {} here", rp[us(i)],
+                        p));
+      if (rj[us(i)] != g->n1[us(p)] + k)
+        bad(fmt::format("gpc.row_j[{}]", i),
+            fmt::format("is {}, row {} of pool {}'s window starting at n1 = {} is j = {}", rj[us(i)], k,
+                        p + 1, g->n1[us(p)], g->n1[us(p)] + k));
+    }
   for (int i = 0; i < g->n_rows; ++i) {
     if (rp[us(i)] < 0 || rp[us(i)] >= g->n_pools)
       bad(fmt::format("gpc.row_pool[{}]", i), fmt::format("must be a pool index 0..{}", g->n_pools - 1));
@@ -385,17 +437,46 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
     auto ns = nums(ob, "noise_std_m", "observer", g->n_pools);
     auto rs = nums(ob, "rate_step_m_s", "observer", g->n_pools);
     for (int p = 0; p < g->n_pools; ++p) {
+      const control::Pool& pl = site.pools[us(p)];
+      within(fmt::format("observer.noise_std_m[{}]", p), ns[us(p)], 0.0,
+             B::kMaxNoiseSpanFraction * (pl.sensor_max_m - pl.sensor_min_m), false, false, "m",
+             "at most a tenth of the pool's sensor range");
+      within(fmt::format("observer.rate_step_m_s[{}]", p), rs[us(p)], 0.0, B::kMaxRateStepMS, false, false,
+             "m/s");
       g->obs_noise_std_m[us(p)] = ns[us(p)];
       g->obs_rate_step_m_s[us(p)] = rs[us(p)];
     }
     g->obs_rate_step_interval_s = r.number(ob, "rate_step_interval_s", "observer");
+    within("observer.rate_step_interval_s", g->obs_rate_step_interval_s, 0.0, B::kMaxRateStepIntervalS, true,
+           false, "s", "at most a year");
   }
-  matrix(ob, "poles_rad_s", "observer", g->n_pools, 3,
-         [&](int i, int j, double v) { g->obs_poles[us(i)][us(j)] = v; });
+  matrix(ob, "poles_rad_s", "observer", g->n_pools, 3, [&](int i, int j, double v) {
+    within(fmt::format("observer.poles_rad_s[{}][{}]", i, j), v, B::kMinObserverPoleRadS, 0.0, false, true,
+           "rad/s", "a stable real pole");
+    g->obs_poles[us(i)][us(j)] = v;
+  });
   auto rpole = nums(ob, "residual_pole_rad_s", "observer", g->n_pools);
-  for (int p = 0; p < g->n_pools; ++p) g->residual_pole[us(p)] = rpole[us(p)];
+  for (int p = 0; p < g->n_pools; ++p) {
+    within(fmt::format("observer.residual_pole_rad_s[{}]", p), rpole[us(p)], 0.0, B::kMaxResidualPoleRadS,
+           false, false, "rad/s", "0: an integrating residual");
+    g->residual_pole[us(p)] = rpole[us(p)];
+  }
   g->estimate_lpf_tau_s = r.number(ob, "estimate_lpf_tau_s", "observer");
-  if (g->estimate_lpf_tau_s < 0.0) bad("observer.estimate_lpf_tau_s", "must be >= 0");
+  within("observer.estimate_lpf_tau_s", g->estimate_lpf_tau_s, 0.0, B::kMaxTimeConstantS, false, false, "s",
+         "0: no filter; at most a day");
+  // The rows' disturbance prediction follows from the residual pole: r e^(-a t), psi (1 - e^(-a t)) / a.
+  for (int i = 0; i < g->n_rows; ++i) {
+    const double a = g->residual_pole[us(g->row_pool[us(i)])], t = g->row_j[us(i)] * g->ts_s;
+    const double decay = std::exp(-a * t), ramp = a == 0.0 ? t : -std::expm1(-a * t) / a;
+    if (!(std::abs(g->row_decay[us(i)] - decay) <= 1e-9 * decay + 1e-15))
+      bad(fmt::format("gpc.row_decay[{}]", i),
+          fmt::format("is {}, the residual pole {} rad/s gives {} at j = {}", g->row_decay[us(i)], a, decay,
+                      g->row_j[us(i)]));
+    if (!(std::abs(g->row_ramp[us(i)] - ramp) <= 1e-9 * ramp + 1e-15))
+      bad(fmt::format("gpc.row_ramp[{}]", i),
+          fmt::format("is {}, the residual pole {} rad/s gives {} at j = {}", g->row_ramp[us(i)], a, ramp,
+                      g->row_j[us(i)]));
+  }
   {
     const toml::array& a = r.array(ob, "phi", "observer");
     if (static_cast<int>(a.size()) != g->n_pools)
@@ -443,6 +524,9 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
         const bool held = ((mk >> gi) & 1) != 0;
         for (int j = 0; j < g->n_rows; ++j) {
           const double v = r.number_at(*row->as_array(), us(j), kr);
+          if (std::abs(v) > B::kMaxMatrixEntry)
+            bad(kr, fmt::format("column {} is {}, beyond the +-{:g} any design's entry stays within", j, v,
+                                B::kMaxMatrixEntry));
           if (held && v != 0.0)
             bad(kr, fmt::format("must be zero: gate {} is held in pattern {}, got {} in column {}", gi + 1,
                                 mk, v, j));
@@ -470,12 +554,125 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
     if (pg[us(p)] < 1 || pg[us(p)] > g->n_gates)
       bad(fmt::format("pi.gate[{}]", p), fmt::format("must be a gate number 1..{}", g->n_gates));
     if (!(ti[us(p)] > 0.0)) bad(fmt::format("pi.ti_s[{}]", p), fmt::format("must be > 0, got {}", ti[us(p)]));
+    within(fmt::format("pi.kp[{}]", p), kp[us(p)], 0.0, B::kMaxKp, true, false, "m/m",
+           "m of gate travel per m of level error; the PI drives the gate that raises its pool");
+    within(fmt::format("pi.ti_s[{}]", p), ti[us(p)], B::kMinTiPerTs * g->ts_s, B::kMaxTiS, false, false, "s",
+           "a tenth of ts_s to a day");
+    if (!(itse[us(p)] >= 0.0))
+      bad(fmt::format("pi.itse[{}]", p),
+          fmt::format("must be >= 0 (an integral of a square), got {}", itse[us(p)]));
     g->pi_gate[us(p)] = static_cast<int>(pg[us(p)]) - 1;
     g->pi_kp[us(p)] = kp[us(p)];
     g->pi_ti_s[us(p)] = ti[us(p)];
     g->pi_itse[us(p)] = itse[us(p)];
   }
+
+  // Whatever the checksum says, the file must stabilise the model it was made for: the nominal closed
+  // loop of every law it carries, on the site's model (docs/SAFETY.md).
+  control::ClosedLoopRadii cl;
+  std::string why;
+  if (!control::closed_loop_radii(site, *g, &cl, &why)) bad("gpc.k0", why);
+  auto unstable = [&](const char* key, const char* law, double rho, const char* how) {
+    if (!(rho < 1.0))
+      bad(key,
+          fmt::format("does not stabilise the site's model: the nominal {} closed loop has spectral radius "
+                      "{:.6f} >= 1 ({}); redesign with acequia-design",
+                      law, rho, how));
+  };
+  unstable("gpc.k0", "GPC", cl.gpc, "unconstrained, on the Ts model");
+  for (int p = 0; p < g->n_pools; ++p)
+    if (!(cl.observer[us(p)] < 1.0))
+      bad(fmt::format("observer.l[{}]", p),
+          fmt::format(
+              "does not stabilise pool {}'s GPI observer: its error dynamics have spectral radius {:.6f} "
+              ">= 1 per sensor period; redesign with acequia-design",
+              p + 1, cl.observer[us(p)]));
+  unstable("pi.kp", "PI", cl.pi, "every pool's PI closed at once on the whole model at ts_s");
   return g;
+}
+
+std::vector<SectionDoc> gains_reference() {
+  using B = GainsBounds;
+  using Row = SectionDoc::Row;
+  auto num = [](double v) { return detail::number_text(v); };
+  auto range = [&](const char* lo, double a, double b, const char* hi) {
+    return fmt::format("in {}{}, {}{}", lo, num(a), num(b), hi);
+  };
+  const std::string day = num(B::kMaxTimeConstantS);
+  std::vector<SectionDoc> out;
+  out.push_back(SectionDoc{
+      "pi",
+      "Gains files (`gains.toml`, written by acequia-design): `[pi]`",
+      "Checked after the checksum, whatever it says (docs/SAFETY.md). One entry per pool.",
+      {Row{"kp", "number list", "(designed)", range("(", 0.0, B::kMaxKp, "]"), "m/m",
+           "proportional gain: m of gate travel per m of level error; the designer tunes kp > 0 (each PI "
+           "drives "
+           "the gate that raises its pool); 1000 asks 1 m of travel for a 1 mm error"},
+       Row{"ti_s", "number list", "(designed)",
+           fmt::format("in [ts_s / {}, {}]", num(1.0 / B::kMinTiPerTs), num(B::kMaxTiS)), "s",
+           "integral time: below a tenth of the control period each period's error is integrated more than "
+           "ten "
+           "times over; above a day no offset is removed within an operating day"},
+       Row{"itse", "number list", "(designed)", ">= 0", "m^2 s^2",
+           "the ITSE the tuning reached (provenance)"}}});
+  out.push_back(SectionDoc{
+      "gpc",
+      "Gains files: `[gpc]` and `[dimensions]`",
+      "Besides the dimensions the site dictates: the rows are each pool's window in pool order "
+      "(row_pool, row_j "
+      "= n1 .. n1 + horizon - 1), row_decay and row_ramp are what the residual pole gives, "
+      "element_coef is the "
+      "site's element discretised at ts_s (to 1e-9).",
+      {Row{"delta", "number list", "(designed)", range("(", 0.0, B::kMaxWeight, "]"), "",
+           "output weights (provenance of k0)"},
+       Row{"lambda", "number list", "(designed)", range("(", 0.0, B::kMaxWeight, "]"), "",
+           "move weights (provenance of k0)"},
+       Row{"n1", "integer list", "(designed)", fmt::format("in 1..{}", control::kMaxHorizon), "",
+           "first sample of each window"},
+       Row{"control_horizon", "integer list", "(designed)", fmt::format("in 1..{}", control::kMaxHorizon), "",
+           "per gate"},
+       Row{"reference_tau_s", "number list", "(designed)", range("[", 0.0, B::kMaxTimeConstantS, "]"), "s",
+           "reference trajectory (0: none; at most a day)"},
+       Row{"disturbance_tau_s", "number list", "(designed)", range("[", 0.0, B::kMaxTimeConstantS, "]"), "s",
+           "plain GPC's disturbance model (0: the residual held); its filter below it"},
+       Row{"k0, phi (and every matrix of [observer] and [constraints])", "number matrix", "(designed)",
+           fmt::format("within +-{}", num(B::kMaxMatrixEntry)), "",
+           "the shipped designs' largest entry is below 2"}}});
+  out.push_back(SectionDoc{
+      "observer",
+      "Gains files: `[observer]`",
+      "The observers' own numbers; their gains must also make a stable estimator (below).",
+      {Row{"poles_rad_s", "number matrix", "(designed)",
+           fmt::format("in [{}, 0)", num(B::kMinObserverPoleRadS)), "rad/s",
+           "stable real poles; faster than -100 rad/s is a deadbeat estimator at any sensor period"},
+       Row{"residual_pole_rad_s", "number list", "(designed)", range("[", 0.0, B::kMaxResidualPoleRadS, "]"),
+           "rad/s", "a canal pool's pole (0: an integrating residual)"},
+       Row{"estimate_lpf_tau_s", "number", "(designed)", range("[", 0.0, B::kMaxTimeConstantS, "]"), "s",
+           "low-pass of the rate estimate (0: none; at most a day)"},
+       Row{"noise_std_m", "number list", "(designed)", "in [0, sensor range / 10]", "m",
+           "the noise the design assumed"},
+       Row{"rate_step_m_s", "number list", "(designed)", range("[", 0.0, B::kMaxRateStepMS, "]"), "m/s",
+           "the noise design's offtake model"},
+       Row{"rate_step_interval_s", "number", "(designed)", range("(", 0.0, B::kMaxRateStepIntervalS, "]"),
+           "s", "... about once per this interval (at most a year)"}}});
+  out.push_back(SectionDoc{
+      "stability",
+      "Gains files: the closed loops they promise",
+      "At load (`acequia check`, `acequia run`, `acequia install-gains`) the nominal closed loop "
+      "of every law "
+      "the file carries is computed on the site's model with the loaded gains, and the file is "
+      "refused (exit 2, "
+      "naming it) when a spectral radius is >= 1, whatever the checksum; `acequia check` prints "
+      "them. GPC: the "
+      "unconstrained law on the Ts model (acequia-design's \"nominal closed-loop spectral "
+      "radius\"); GPC+GPI: "
+      "that and each pool's observer error dynamics over one control period; PI: every pool's PI "
+      "closed at once "
+      "on the whole Eq. 10 model at ts_s.",
+      {Row{"gpc.k0", "matrix", "(designed)", "radius < 1", "", "the GPC loop"},
+       Row{"observer.l", "matrix", "(designed)", "radius < 1", "", "each pool's GPI observer"},
+       Row{"pi.kp, pi.ti_s", "number lists", "(designed)", "radius < 1", "", "every PI closed at once"}}});
+  return out;
 }
 
 }  // namespace acequia::config

@@ -85,7 +85,31 @@ class Firmware(unittest.TestCase):
             ("overspeed factor", good + "[supervision]\ngate_overspeed_factor = 1.0\n",
              "supervision.gate_overspeed_factor must be > 1"),
             ("overspeed window", good + "[supervision]\ngate_overspeed_window_s = 0\n",
-             "supervision.gate_overspeed_window_s must be > 0"),
+             "supervision.gate_overspeed_window_s must be in (0, 120] s, got 0"),
+        ]
+        # Issue 20, item 7: every threshold and period has an upper bound (level_stale_s = 1e308 used to
+        # pass and turn stale detection off), and the rules against the sensor period (1 s here) hold.
+        for key, bound in (("level_max_rate_m_s", "(0, 0.1] m/s"), ("level_noise_m", "(0, 0.1] m"),
+                           ("level_bad_after_s", "(0, 600] s"), ("level_stale_s", "(0, 600] s"),
+                           ("level_stuck_s", "(0, 3600] s"), ("level_stuck_change_m", "(0, 0.5] m"),
+                           ("level_stuck_trend_window_s", "[60, 21600] s"), ("gate_stall_s", "(0, 600] s"),
+                           ("gate_stall_tol_m", "(0, 0.1] m"), ("gate_uncommanded_m", "(0, 0.2] m"),
+                           ("gate_overspeed_factor", "(0, 10]"), ("gate_overspeed_window_s", "(0, 120] s")):
+            cases.append((f"{key} = 1e308", good + f"[supervision]\n{key} = 1e308\n",
+                          f"supervision.{key} must be in {bound}, got 1e+308"))
+        cases += [
+            ("stuck window below two sensor periods", good + "[supervision]\nlevel_stuck_s = 1.5\n",
+             "supervision.level_stuck_s must be at least two sensor periods (2 s"),
+            ("stall window below two sensor periods", good + "[supervision]\ngate_stall_s = 1\n",
+             "supervision.gate_stall_s must be at least two sensor periods (2 s"),
+            ("trend window below a minute", good + "[supervision]\nlevel_stuck_trend_window_s = 30\n",
+             "supervision.level_stuck_trend_window_s must be in [60, 21600] s, got 30"),
+            ("state kept a year", good.replace("[state]\n", "[state]\nmax_age_s = 3e7\n"),
+             "state.max_age_s must be in (0, 604800] s, got 30000000"),
+            ("state saved a day apart", good.replace("[state]\n", "[state]\nsave_period_s = 86400\n"),
+             "state.save_period_s must be in [1, 3600] s, got 86400"),
+            ("state older than its save period", good.replace("[state]\n", "[state]\nmax_age_s = 30\n"),
+             "state.max_age_s must be more than state.save_period_s = 60 s"),
         ]
         for what, text, expect in cases:
             with self.subTest(what):

@@ -152,44 +152,65 @@ const P kRealtime[] = {
 };
 
 // Supervision thresholds, the same for every pool and gate (the tables read pool 0 / gate 0, then
-// copy). All must be > 0.
-#define ACQ_LEVEL(k, field, unit_, doc_)                                                                \
+// copy). All are > 0 and at most what still detects the fault they are for (the doc says why); rules
+// against the sensor period are below, after the table is read.
+#define ACQ_LEVEL(k, field, unit_, max_, doc_)                                                          \
   P {                                                                                                   \
-    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .min_open = true, .doc = (doc_), \
+    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .max = (max_), .min_open = true, \
+    .doc = (doc_), .real = [](C& c) -> double& { return c.loop.supervision.levels[0].field; }           \
+  }
+#define ACQ_GATE(k, field, unit_, max_, doc_)                                                           \
+  P {                                                                                                   \
+    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .max = (max_), .min_open = true, \
+    .doc = (doc_), .real = [](C& c) -> double& { return c.loop.supervision.gates[0].field; }            \
+  }
+#define ACQ_LEVEL_FROM(k, field, unit_, min_, max_, doc_)                                               \
+  P {                                                                                                   \
+    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = (min_), .max = (max_), .doc = (doc_), \
     .real = [](C& c) -> double& { return c.loop.supervision.levels[0].field; }                          \
   }
-#define ACQ_GATE(k, field, unit_, doc_)                                                                 \
-  P {                                                                                                   \
-    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .min_open = true, .doc = (doc_), \
-    .real = [](C& c) -> double& { return c.loop.supervision.gates[0].field; }                           \
-  }
 const P kSupervision[] = {
-    ACQ_LEVEL("level_max_rate_m_s", max_rate_m_s, "m/s",
-              "a level changing faster than this (plus the noise "
-              "allowance) is rejected as a spike"),
-    ACQ_LEVEL("level_noise_m", noise_m, "m",
+    ACQ_LEVEL("level_max_rate_m_s", max_rate_m_s, "m/s", 0.1,
+              "a level changing faster than this (plus the noise allowance) is rejected as a spike; at most "
+              "0.1 m/s, faster than any canal level moves (above it no spike is ever rejected)"),
+    ACQ_LEVEL("level_noise_m", noise_m, "m", 0.1,
               "allowance for measurement noise in the rate check; raised to what each pool's declared "
-              "sensor needs (5 sqrt(2) sigma + quantum), refused if set below it"),
-    ACQ_LEVEL("level_bad_after_s", bad_after_s, "s", "rejected this long in a row: a latched level fault"),
-    ACQ_LEVEL("level_stale_s", stale_s, "s", "no new measurement this long: a latched stale fault"),
-    ACQ_LEVEL("level_stuck_s", stuck_s, "s", "an identical reading this long ..."),
-    ACQ_LEVEL("level_stuck_change_m", stuck_change_m, "m",
-              "... while the controller's model expected the level to move this far: a latched stuck-sensor "
-              "fault; raised to what each pool's declared sensor needs (2 quantum + 3 sigma), refused if set "
-              "below it"),
-    ACQ_LEVEL("level_stuck_trend_window_s", stuck_trend_window_s, "s",
-              "the residual's trend is measured over this window; the expected change must also beat "
-              "level_stuck_change_m x elapsed / window"),
-    ACQ_GATE("gate_stall_s", stall_s, "s", "a gate commanded away but not moving this long: stall"),
-    ACQ_GATE("gate_stall_tol_m", stall_tol_m, "m", "travel below this counts as not moving"),
-    ACQ_GATE("gate_uncommanded_m", uncommanded_m, "m",
-             "a gate this far from its target and moving away: uncommanded motion"),
-    ACQ_GATE("gate_overspeed_factor", overspeed_factor, "",
-             "measured speed above this times the rated speed ..."),
-    ACQ_GATE("gate_overspeed_window_s", overspeed_window_s, "s",
-             "... judged over at least this long (tolerates stamp jitter): overspeed"),
+              "sensor needs (5 sqrt(2) sigma + quantum), refused if set below it; at most 0.1 m (a larger "
+              "allowance lets 10 cm spikes through)"),
+    ACQ_LEVEL("level_bad_after_s", bad_after_s, "s", 600.0,
+              "rejected this long in a row: a latched level fault (a gate position unreadable this long: "
+              "a latched gate fault); at most 10 min, the longest the loop may run on a pool it cannot see"),
+    ACQ_LEVEL("level_stale_s", stale_s, "s", 600.0,
+              "no new measurement this long: a latched stale fault; at least two sensor periods, at most "
+              "10 min (beyond it a silent sensor goes unnoticed while its gate is controlled blind)"),
+    ACQ_LEVEL("level_stuck_s", stuck_s, "s", 3600.0,
+              "an identical reading this long ...; at least two sensor periods (two readings), at most an "
+              "hour"),
+    ACQ_LEVEL(
+        "level_stuck_change_m", stuck_change_m, "m", 0.5,
+        "... while the controller's model expected the level to move this far: a latched stuck-sensor "
+        "fault; raised to what each pool's declared sensor needs (2 quantum + 3 sigma), refused if set "
+        "below it; at most 0.5 m (a sensor stuck through a larger expected move is no longer detected)"),
+    ACQ_LEVEL_FROM(
+        "level_stuck_trend_window_s", stuck_trend_window_s, "s", 60.0, 21600.0,
+        "the residual's trend is measured over this window; the expected change must also beat "
+        "level_stuck_change_m x elapsed / window; at least 60 s (a trend needs a minute of history: "
+        "shorter, there is none) and at most 6 h"),
+    ACQ_GATE("gate_stall_s", stall_s, "s", 600.0,
+             "a gate commanded away but not moving this long: stall; at least two sensor periods (two "
+             "readings of its opening), at most 10 min"),
+    ACQ_GATE("gate_stall_tol_m", stall_tol_m, "m", 0.1,
+             "travel below this counts as not moving; at most 0.1 m"),
+    ACQ_GATE("gate_uncommanded_m", uncommanded_m, "m", 0.2,
+             "a gate this far from its target and moving away: uncommanded motion; at most 0.2 m"),
+    ACQ_GATE("gate_overspeed_factor", overspeed_factor, "", 10.0,
+             "measured speed above this times the rated speed ...; more than 1 (a gate at its rated speed "
+             "would trip), at most 10"),
+    ACQ_GATE("gate_overspeed_window_s", overspeed_window_s, "s", 120.0,
+             "... judged over at least this long (tolerates stamp jitter): overspeed; at most 2 min"),
 };
 #undef ACQ_LEVEL
+#undef ACQ_LEVEL_FROM
 #undef ACQ_GATE
 
 using G = loop::GateSupervision;
@@ -270,14 +291,16 @@ const P kState[] = {
      .type = ParamType::kReal,
      .unit = "s",
      .min = 0.0,
+     .max = 7.0 * 86400.0,
      .min_open = true,
-     .doc = "an older persisted state is not used at start-up",
+     .doc = "an older persisted state is not used at start-up; more than save_period_s, at most a week",
      .real = [](C& c) -> double& { return c.state_max_age_s; }},
     {.key = "save_period_s",
      .type = ParamType::kReal,
      .unit = "s",
      .min = 1.0,
-     .doc = "state saved this often",
+     .max = 3600.0,
+     .doc = "state saved this often; at most an hour",
      .real = [](C& c) -> double& { return c.state_save_period_s; }},
 };
 
@@ -496,6 +519,15 @@ Loaded parse_box(const std::string& path, std::string_view text) {
     if (ls.stale_s < 2.0 * c.sensor_period_s)
       r.fail("supervision.level_stale_s", fmt::format("must be at least two sensor periods ({} s), got {}",
                                                       2.0 * c.sensor_period_s, ls.stale_s));
+    // Judged on readings, one a sensor period: fewer than two of them judge nothing.
+    if (ls.stuck_s < 2.0 * c.sensor_period_s)
+      r.fail("supervision.level_stuck_s",
+             fmt::format("must be at least two sensor periods ({} s: two identical readings), got {}",
+                         2.0 * c.sensor_period_s, ls.stuck_s));
+    if (gs.stall_s < 2.0 * c.sensor_period_s)
+      r.fail("supervision.gate_stall_s",
+             fmt::format("must be at least two sensor periods ({} s: two readings of the opening), got {}",
+                         2.0 * c.sensor_period_s, gs.stall_s));
     if (gs.overspeed_factor <= 1.0)
       r.fail("supervision.gate_overspeed_factor",
              fmt::format("must be > 1 (a gate at its rated speed would trip), got {}", gs.overspeed_factor));
@@ -553,6 +585,12 @@ Loaded parse_box(const std::string& path, std::string_view text) {
 
   config::read_params(r, opt(r, root, "logging"), "logging", span_of(kLogging), &c, base);
   config::read_params(r, opt(r, root, "state"), "state", span_of(kState), &c, base);
+  if (!(c.state_max_age_s > c.state_save_period_s))
+    r.fail(
+        "state.max_age_s",
+        fmt::format("must be more than state.save_period_s = {} s (a state saved less often than it may be "
+                    "old is never used after a crash), got {}",
+                    c.state_save_period_s, c.state_max_age_s));
 
   config::read_params(r, opt(r, root, "can"), "can", span_of(kCan), &c, base);
   if (c.can_interface.empty() || c.can_interface.size() > 15 ||

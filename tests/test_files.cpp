@@ -86,6 +86,27 @@ TEST(Site, ShippedSiteLoads) {
   }
 }
 
+// Issue 20, item 12: every pool has an operating band that bounds its setpoints; by default the
+// sensor range less 10 % of its span at each end (PAC-UPC: 0..1.5 m -> [0.15, 1.35] m), or the
+// site's own level_min_m / level_max_m. The band is not dynamics: it leaves the model hash alone, so
+// the gains designed for the site keep loading.
+TEST(Site, EveryPoolHasAnOperatingBandOutsideTheModelHash) {
+  const auto m = config::load_site(test::site_path());
+  for (int p = 0; p < 3; ++p) {
+    const auto& pl = m.pools[static_cast<std::size_t>(p)];
+    EXPECT_NEAR(pl.band_min_m(), 0.15, 1e-12);
+    EXPECT_NEAR(pl.band_max_m(), 1.35, 1e-12);
+  }
+  const std::string text = replace_once(slurp(test::site_path()), "sensor_max_m = 1.5\n",
+                                        "sensor_max_m = 1.5\nlevel_min_m = 0.6\nlevel_max_m = 1.0\n");
+  const auto b = config::load_site(write_tmp("site_band.toml", text));
+  EXPECT_EQ(b.pools[0].band_min_m(), 0.6);
+  EXPECT_EQ(b.pools[0].band_max_m(), 1.0);
+  EXPECT_NEAR(b.pools[1].band_min_m(), 0.15, 1e-12);  // the others keep the default
+  EXPECT_EQ(config::model_hash(b), config::model_hash(m));
+  EXPECT_NO_THROW(config::parse_gains("gains.toml", slurp(test::site_file("gains.toml")), b));
+}
+
 struct BadSite {
   const char* what;
   const char* from;
@@ -140,6 +161,27 @@ INSTANTIATE_TEST_SUITE_P(
                 "min_opening_m = 0.35",
                 {"gates[0].opening_op_m", "must lie within"}},
         BadSite{"syntax", "[site]", "[site", {"TOML syntax error"}},
+        BadSite{"band_below_the_sensor",
+                "sensor_max_m = 1.5\n",
+                "sensor_max_m = 1.5\nlevel_min_m = 0.0\n",
+                {"pools[0].level_min_m", "must lie inside the sensor range (0, 1.5), got 0"}},
+        BadSite{"band_above_the_sensor",
+                "sensor_max_m = 1.5\n",
+                "sensor_max_m = 1.5\nlevel_max_m = 1.5\n",
+                {"pools[0].level_max_m", "must lie in (level_min_m = 0.15, sensor_max_m = 1.5), got 1.5"}},
+        BadSite{"band_upside_down",
+                "sensor_max_m = 1.5\n",
+                "sensor_max_m = 1.5\nlevel_min_m = 1.0\nlevel_max_m = 0.9\n",
+                {"pools[0].level_max_m", "must lie in (level_min_m = 1, "}},
+        BadSite{"op_outside_the_band",
+                "sensor_max_m = 1.5\n",
+                "sensor_max_m = 1.5\nlevel_min_m = 0.9\n",
+                {"pools[0].level_op_m",
+                 "must lie in the operating band [level_min_m = 0.9, level_max_m = 1.35]"}},
+        BadSite{"band_not_a_number",
+                "sensor_max_m = 1.5\n",
+                "sensor_max_m = 1.5\nlevel_max_m = 1e300\n",
+                {"pools[0].level_max_m", "got 1e+300"}},
         BadSite{"nan", "b1 = 0.0035", "b1 = nan", {"pools[0].elements[0].b1", "finite"}},
         BadSite{"feedthrough_no_delay",
                 "b1 = -0.0055, a = 0.0, tau_s = 4.0",

@@ -93,6 +93,36 @@ TEST(OperatorCommand, IndicesAreNeverTruncated) {
   EXPECT_EQ(parse(std::string(600, 'x')).kind, runtime::OperatorRequest::Kind::kRefused);
 }
 
+// Issue 20, item 12: a setpoint lies in its pool's operating band (PAC-UPC's default: the sensor range
+// 0..1.5 m less a tenth at each end, [0.15, 1.35] m), for every front end: the loop's own rule
+// (loop::validate_command) refuses 0 m, which only the sensor range bounded before, and the operator
+// is told the band.
+TEST(OperatorCommand, SetpointsLieInThePoolsOperatingBand) {
+  for (const char* line :
+       {"setpoint 1 0", "setpoint 1 0.0", "setpoint 2 0.1499", "setpoint 3 1.3501", "setpoint 3 1.5"}) {
+    const auto r = parse(line);
+    EXPECT_EQ(r.kind, runtime::OperatorRequest::Kind::kRefused) << line;
+    EXPECT_NE(r.reply.find("value outside the allowed range"), std::string::npos) << r.reply;
+  }
+  EXPECT_NE(parse("setpoint 1 0").reply.find("pool 1's operating band is [0.15, 1.35] m"), std::string::npos)
+      << parse("setpoint 1 0").reply;
+  for (const char* line : {"setpoint 1 0.15", "setpoint 2 0.8", "setpoint 3 1.35"})
+    EXPECT_EQ(parse(line).kind, runtime::OperatorRequest::Kind::kCommand)
+        << line << ": " << parse(line).reply;
+  loop::Command c;
+  c.kind = loop::CommandKind::kSetpoint;
+  c.index = 0;
+  c.value = 0.0;
+  EXPECT_EQ(loop::validate_command(c, site(), loop::LoopConfig{}), loop::CommandError::kOutOfRange);
+  control::PlantModel narrow = site();
+  narrow.pools[0].level_min_m = 0.7;
+  narrow.pools[0].level_max_m = 0.9;
+  c.value = 0.95;
+  EXPECT_EQ(loop::validate_command(c, narrow, loop::LoopConfig{}), loop::CommandError::kOutOfRange);
+  c.value = 0.85;
+  EXPECT_EQ(loop::validate_command(c, narrow, loop::LoopConfig{}), loop::CommandError::kOk);
+}
+
 TEST(RotatingFile, RotatesBySizeAndKeepsTheNewestFiles) {
   const auto dir = std::filesystem::temp_directory_path() / "acequia_rot_test";
   std::filesystem::remove_all(dir);

@@ -173,7 +173,8 @@ CommandError validate_command(const Command& c, const control::PlantModel& site,
       if (c.index < 0 || c.index >= site.n_pools) return CommandError::kBadIndex;
       if (!std::isfinite(c.value) || !std::isfinite(c.ramp_m_s)) return CommandError::kNotFinite;
       const control::Pool& pl = site.pools[static_cast<std::size_t>(c.index)];
-      if (c.value < pl.sensor_min_m || c.value > pl.sensor_max_m) return CommandError::kOutOfRange;
+      // The pool's operating band (within the sensor range): the site's level_min_m .. level_max_m.
+      if (c.value < pl.band_min_m() || c.value > pl.band_max_m()) return CommandError::kOutOfRange;
       if (c.ramp_m_s < 0.0 || c.ramp_m_s > cfg.max_ramp_m_s) return CommandError::kRampTooFast;
       return CommandError::kOk;
     }

@@ -110,8 +110,14 @@ OperatorRequest parse_operator_line(std::string_view line, const control::PlantM
     return refused(
         fmt::format("unknown command '{}' (status, setpoint, mode, manual, ack, rearm)", printable(verb)));
   }
-  if (const auto e = loop::validate_command(c, site, cfg); e != loop::CommandError::kOk)
+  if (const auto e = loop::validate_command(c, site, cfg); e != loop::CommandError::kOk) {
+    if (e == loop::CommandError::kOutOfRange && c.kind == loop::CommandKind::kSetpoint) {
+      const control::Pool& pl = site.pools[static_cast<std::size_t>(c.index)];
+      return refused(fmt::format("{} (pool {}'s operating band is [{}, {}] m)", loop::command_error_name(e),
+                                 c.index + 1, pl.band_min_m(), pl.band_max_m()));
+    }
     return refused(loop::command_error_name(e));
+  }
   return r;
 }
 

@@ -59,9 +59,11 @@ std::vector<ScheduleEntry> parse_schedule(const std::string& path, std::string_v
     if (e.t_s < 0.0) bad(fmt::format("t_s must be >= 0, got {}", e.t_s));
     if (e.t_s < last_t) bad(fmt::format("t_s must not go back in time ({} after {})", e.t_s, last_t));
     const auto& pl = site.pools[static_cast<std::size_t>(e.pool)];
-    if (e.level_m < pl.sensor_min_m || e.level_m > pl.sensor_max_m)
-      bad(fmt::format("level_m must lie in the sensor range [{}, {}], got {}", pl.sensor_min_m,
-                      pl.sensor_max_m, e.level_m));
+    if (e.level_m < pl.band_min_m() || e.level_m > pl.band_max_m())
+      bad(fmt::format(
+          "level_m must lie in the sensor range [{}, {}] and in pool {}'s operating band [{}, {}] "
+          "(site: level_min_m, level_max_m), got {}",
+          pl.sensor_min_m, pl.sensor_max_m, e.pool + 1, pl.band_min_m(), pl.band_max_m(), e.level_m));
     if (e.ramp_m_s < 0.0 || e.ramp_m_s > max_ramp_m_s)
       bad(fmt::format("ramp_m_s must be in [0, {}], got {}", max_ramp_m_s, e.ramp_m_s));
     last_t = e.t_s;

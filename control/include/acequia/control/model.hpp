@@ -2,7 +2,9 @@
 // The canal as data: a chain of pools whose downstream levels respond to gate openings through
 // first-order-plus-delay / IDZ elements  G(s) = (b0 s + b1) / (s + a) * exp(-tau s).
 // Levels h [m] and gate openings u [m] are deviations from the operating point; time in s.
+#include <algorithm>
 #include <array>
+#include <limits>
 #include <string>
 
 #include "acequia/control/capacity.hpp"
@@ -33,7 +35,28 @@ struct Pool {
   // allowances are sized from these (loop::required_allowances).
   double sensor_noise_std_m = 0.0;
   double sensor_quantum_m = 0.0;
+  // The operating band (absolute, not part of the dynamics, not in the model hash): every setpoint --
+  // operator, SCADA, schedule, scenario -- lies in it. The site file's level_min_m / level_max_m,
+  // by default the sensor range less a tenth of its span at each end (config::parse_site);
+  // a model built in code without one is bounded by the sensor range alone.
+  double level_min_m = -std::numeric_limits<double>::infinity();
+  double level_max_m = std::numeric_limits<double>::infinity();
+  [[nodiscard]] double band_min_m() const noexcept { return std::max(sensor_min_m, level_min_m); }
+  [[nodiscard]] double band_max_m() const noexcept { return std::min(sensor_max_m, level_max_m); }
 };
+
+// The default operating band keeps a tenth of the sensor span at each end: at the top the freeboard
+// below the sensor's full scale (a site file knows its sensor, not its bank: the top of the range is
+// where the sensor is mounted above the water), at the bottom a pool never drawn down to where its
+// sensor reads empty; and at either end a level held on the range's edge would trip the out-of-range
+// fault on its own noise. (Divided, not multiplied by 0.1: 1.5 m gives 0.15 m exactly as written.)
+inline constexpr double kDefaultBandMarginDivisor = 10.0;
+inline double default_band_min_m(const Pool& p) noexcept {
+  return p.sensor_min_m + (p.sensor_max_m - p.sensor_min_m) / kDefaultBandMarginDivisor;
+}
+inline double default_band_max_m(const Pool& p) noexcept {
+  return p.sensor_max_m - (p.sensor_max_m - p.sensor_min_m) / kDefaultBandMarginDivisor;
+}
 
 struct Gate {
   std::string name;

@@ -184,6 +184,20 @@ class Firmware(unittest.TestCase):
         self.assertRegex(out, r"nominal closed-loop spectral radius on the site's model \(per control period, < 1: "
                               r"stable\): GPC 0\.931457, GPC\+GPI 0\.931457 \(observers 0\.[0-9]+\), PI 0\.9[0-9]+")
 
+    # Issue 20, item 12: a 12.9 MB schedule used to be accepted and lock 70 MB; a schedule is at most
+    # 1 MiB (20 000 entries), refused naming the key that names it.
+    def test_an_oversized_schedule_is_refused_naming_the_key(self):
+        sched = os.path.join(self.d, "huge.csv")
+        with open(sched, "w") as f:  # a valid schedule otherwise: times forward, levels in the band
+            t = 0
+            while f.tell() < 12_900_000:
+                f.write("".join(f"{t + k},{1 + k % 3},0.8{k % 10}\n" for k in range(1000)))
+                t += 1000
+        rc, out, p = self.check(base_config(self.d, extra=f'[loop]\nschedule = "{sched}"\n'))
+        self.assertEqual(rc, 2, out)
+        self.assertIn(f"{p}: loop.schedule names {sched}: ", out)
+        self.assertIn("bytes, more than the 1048576 bytes", out)
+
     def _state_run(self, state_text):
         os.makedirs(os.path.join(self.d, "state"), exist_ok=True)
         if state_text is not None:

@@ -1,5 +1,6 @@
 // The firmware runtime's pure parts: the operator command language (strict numbers), the rotating
 // file, the journal sink's priorities and structured fields, strict number parsing.
+#include <fmt/format.h>
 #include <gtest/gtest.h>
 #include <spdlog/spdlog.h>
 
@@ -10,11 +11,13 @@
 #include <vector>
 
 #include "acequia/config/site.hpp"
+#include "acequia/config/toml_util.hpp"
 #include "acequia/config/strict_number.hpp"
 #include "acequia/guarded_main.hpp"
 #include "acequia/runtime/log.hpp"
 #include "acequia/runtime/operator_command.hpp"
 #include "acequia/runtime/rotating_file.hpp"
+#include "acequia/runtime/schedule.hpp"
 
 using namespace acequia;
 
@@ -121,6 +124,46 @@ TEST(OperatorCommand, SetpointsLieInThePoolsOperatingBand) {
   EXPECT_EQ(loop::validate_command(c, narrow, loop::LoopConfig{}), loop::CommandError::kOutOfRange);
   c.value = 0.85;
   EXPECT_EQ(loop::validate_command(c, narrow, loop::LoopConfig{}), loop::CommandError::kOk);
+}
+
+// Issue 20, item 12: a schedule is bounded (20 000 entries, 1 MiB), refused naming the file, and held
+// in exactly the memory its entries need (a 12.9 MB file used to lock 70 MB); its levels lie in the
+// pools' operating bands.
+TEST(Schedule, BoundedInEntriesAndBytesAndInProportionInMemory) {
+  std::string ok;
+  for (int i = 0; i < 1000; ++i) ok += fmt::format("{},{},0.8{}\n", i * 10, 1 + i % 3, i % 10);
+  const auto v = runtime::parse_schedule("s.csv", ok, site(), 0.01);
+  EXPECT_EQ(v.size(), 1000U);
+  EXPECT_EQ(v.capacity(), 1001U);  // the file's lines (+1 for a last line without a newline), never doubled
+  std::string many;
+  for (std::size_t i = 0; i <= runtime::kMaxScheduleEntries; ++i) many += fmt::format("{},1,0.8\n", i);
+  ASSERT_LE(many.size(), runtime::kMaxScheduleBytes);
+  try {
+    (void)runtime::parse_schedule("many.csv", many, site(), 0.01);
+    ADD_FAILURE() << "accepted " << runtime::kMaxScheduleEntries + 1 << " entries";
+  } catch (const config::ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find("many.csv:20001: more than the 20000 entries"), std::string::npos)
+        << e.what();
+  }
+  const std::string big(runtime::kMaxScheduleBytes + 1, '#');
+  try {
+    (void)runtime::parse_schedule("big.csv", big, site(), 0.01);
+    ADD_FAILURE() << "accepted a schedule over the size limit";
+  } catch (const config::ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find("big.csv: 1048577 bytes, more than the 1048576 bytes a schedule"),
+              std::string::npos)
+        << e.what();
+  }
+  try {
+    (void)runtime::parse_schedule("band.csv", "10,1,0.80\n20,2,0.05\n", site(), 0.01);
+    ADD_FAILURE() << "accepted a level outside the operating band";
+  } catch (const config::ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find(
+                  "band.csv:2: level_m must lie in the sensor range [0, 1.5] and in pool 2's "
+                  "operating band [0.15, 1.35]"),
+              std::string::npos)
+        << e.what();
+  }
 }
 
 TEST(RotatingFile, RotatesBySizeAndKeepsTheNewestFiles) {

@@ -381,9 +381,10 @@ static int app_main(int argc, char** argv) {
   });
   if (!server.start(&err)) log->warn("{}: the operator socket is off", err);
   runtime::Notifier notifier(bus);
-  runtime::ScheduleRunner schedule(
-      L.schedule, *lp, [&] { return 1e-9 * static_cast<double>(loop_now()); }, log);
   if (!L.schedule.empty()) log->info("schedule {}: {} setpoint changes", L.cfg.schedule, L.schedule.size());
+  // Moved, not copied: the entries are held once (with mlockall, every byte allocated stays locked).
+  runtime::ScheduleRunner schedule(
+      std::move(L.schedule), *lp, [&] { return 1e-9 * static_cast<double>(loop_now()); }, log);
   lp->set_phase_clock(&runtime::mono_ns);
 
   const double period_real_s = L.gains->sensor_period_s / L.cfg.time_scale;

@@ -128,7 +128,8 @@ const P kLoop[] = {
      .real = [](C& c) -> double& { return c.loop.max_ramp_m_s; }},
     {.key = "schedule",
      .type = ParamType::kPath,
-     .doc = "a setpoint schedule (CSV t_s,pool,level_m[,ramp_m_s])",
+     .doc = "a setpoint schedule (CSV t_s,pool,level_m[,ramp_m_s]; levels within each pool's operating "
+            "band); at most 20000 entries and 1 MiB",
      .string = [](C& c) -> std::string& { return c.schedule; }},
 };
 
@@ -489,7 +490,8 @@ Loaded parse_box(const std::string& path, std::string_view text) {
     } catch (const ConfigError& e) {
       const std::string what = e.what();
       if (what.rfind(file + ":", 0) == 0 && (what.find("cannot open") != std::string::npos ||
-                                             what.find("not a regular file") != std::string::npos))
+                                             what.find("not a regular file") != std::string::npos ||
+                                             what.find(" bytes, more than the ") != std::string::npos))
         throw ConfigError(fmt::format("{}: {} names {}", path, key, what));
       throw;
     }

@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <string_view>
@@ -15,12 +16,20 @@ namespace acequia::runtime {
 
 std::vector<ScheduleEntry> load_schedule(const std::string& path, const control::PlantModel& site,
                                          double max_ramp_m_s) {
-  return parse_schedule(path, config::read_file(path), site, max_ramp_m_s);  // regular files only, bounded
+  // Regular files only, at most kMaxScheduleBytes: the text is read whole.
+  return parse_schedule(path, config::read_file(path, kMaxScheduleBytes), site, max_ramp_m_s);
 }
 
 std::vector<ScheduleEntry> parse_schedule(const std::string& path, std::string_view text,
                                           const control::PlantModel& site, double max_ramp_m_s) {
+  if (text.size() > kMaxScheduleBytes)
+    throw config::ConfigError(
+        fmt::format("{}: {} bytes, more than the {} bytes a schedule may have ({} entries)", path,
+                    text.size(), kMaxScheduleBytes, kMaxScheduleEntries));
+  // Sized once to the file's lines (at most kMaxScheduleEntries): no doubling, memory in proportion.
   std::vector<ScheduleEntry> out;
+  out.reserve(std::min<std::size_t>(
+      kMaxScheduleEntries, static_cast<std::size_t>(std::count(text.begin(), text.end(), '\n')) + 1));
   int n = 0;
   double last_t = -1.0;
   std::size_t from = 0;
@@ -46,6 +55,8 @@ std::vector<ScheduleEntry> parse_schedule(const std::string& path, std::string_v
       i = c + 1;
     }
     if (cells.size() < 3 || cells.size() > 4) bad("expected t_s,pool,level_m[,ramp_m_s]");
+    if (out.size() >= kMaxScheduleEntries)
+      bad(fmt::format("more than the {} entries a schedule may have", kMaxScheduleEntries));
     ScheduleEntry e;
     long pool = 0;
     if (!config::parse_real(cells[0], &e.t_s)) bad(fmt::format("t_s must be a number, got '{}'", cells[0]));

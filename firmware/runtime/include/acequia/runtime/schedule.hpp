@@ -20,6 +20,13 @@ class logger;
 
 namespace acequia::runtime {
 
+// A schedule has at most this many entries and its file at most this many bytes (refused naming the
+// file, and by the box configuration the key loop.schedule): a setpoint change every 15 min on every
+// pool of an 8-pool canal for 2 weeks is 10 752 entries; 20 000 of them take 0.6 MB, the file's text
+// (1 MiB at most, read whole) about as much again, and with mlockall all of it stays resident.
+inline constexpr std::size_t kMaxScheduleEntries = 20000;
+inline constexpr std::size_t kMaxScheduleBytes = 1U << 20;
+
 struct ScheduleEntry {
   double t_s = 0.0;
   int pool = 0;  // 0-based

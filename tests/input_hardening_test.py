@@ -109,6 +109,28 @@ def main():
         run(f"acequia-sim, setpoint_step {key} = {val}", [SIM, "--scenario", big, "--out", os.path.join(d, "o")],
             r"events\[0\]\.pool must be a pool number 1\.\.8")
 
+    # Issue 20, items 8 and 12: scenario values are bounded by what the canal can do, refused naming the
+    # key. A setpoint step of 1e300 used to run (the step silently not applied, metrics inf); a sensor
+    # noise of 1e300 was refused as "level sensor gives no usable value", naming no key.
+    for what, events, sensors, expect in (
+            ("setpoint_step value = 1e300", 'kind = "setpoint_step"\npool = 1\nvalue = 1e300\n', "",
+             r"events\[0\]\.value must be in \[-0\.65, 0\.55\] m .*operating band"),
+            ("setpoint_step to 0 m", 'kind = "setpoint_step"\npool = 2\nvalue = -0.8\n', "",
+             r"events\[0\]\.value must be in \[-0\.65, 0\.55\] m"),
+            ("offtake value = 1e300", 'kind = "offtake"\npool = 2\nvalue = 1e300\n', "",
+             r"events\[0\]\.value must be within \+-62\.5"),
+            ("sensors.noise_std_m = 1e300", 'kind = "setpoint_step"\npool = 1\nvalue = 0.1\n',
+             "[sensors]\nnoise_std_m = 1e300\n", r"sensors\.noise_std_m must be in \[0, 0\.075\] m"),
+            ("hal_hang value = 1e300", 'kind = "hal_hang"\npool = 1\nvalue = 1e300\n', "",
+             r"events\[0\]\.value must be in \[0, 60\] s")):
+        sc = os.path.join(d, "bounded_" + re.sub(r"[^a-z0-9]+", "_", what) + ".toml")
+        with open(sc, "w") as f:
+            f.write(f'[scenario]\nname = "x"\nduration_s = 600\nsite = "{site}"\n{sensors}'
+                    f'[[events]]\nt_s = 1\n{events}')
+        run(f"acequia-sim, {what}", [SIM, "--scenario", sc, "--out", os.path.join(d, "o")], re.escape(sc) + ": " + expect)
+        run(f"acequia check, scenario with {what}", [ACEQUIA, "check", "--config", cfg(f'[hal]\nscenario = "{sc}"\n')],
+            re.escape(sc) + ": " + expect)
+
     if failures:
         print(f"\n{len(failures)} failures:")
         for f in failures:

@@ -285,6 +285,70 @@ TEST(Scenario, BadScenariosRefused) {
   expect_refused([&] { sim::load_scenario(p4); }, {"scenario.duration_s"});
 }
 
+// Issue 20, items 8 and 12: every value of a scenario is bounded by what the canal can do, and the
+// refusal names the file and the key -- a setpoint step to a setpoint outside the pool's operating
+// band (1e300 used to be silently not applied, with inf metrics), sensor noise beyond what a site may
+// declare (1e300 used to be refused as "level sensor gives no usable value", naming no key), offtakes
+// that move a level faster than 0.1 m/s, spikes beyond the sensor range, fault and hang values, and
+// model mismatches beyond 0.1..10.
+TEST(Scenario, ValuesBeyondWhatTheCanalCanDoAreRefusedNamingTheKey) {
+  const auto site = config::load_site(test::site_path());
+  const std::string s1 = slurp(test::site_file("scenarios/s1_pool1_step.toml"));
+  const std::string s4 = slurp(test::site_file("scenarios/s4_pool2_offtake.toml"));
+  struct Case {
+    std::string base, from, to;
+    std::vector<std::string> expect;
+  };
+  const std::vector<Case> cases = {
+      {s1, "value = 0.10", "value = 1e300", {"events[0].value", "must be in [-0.65, 0.55] m", "got 1e+300"}},
+      {s1, "value = 0.10", "value = 0.6", {"events[0].value", "operating band [0.15, 1.35] m"}},
+      {s1, "value = 0.10", "value = -0.8", {"events[0].value", "got -0.8"}},
+      {s1, "[[events]]", "[sensors]\nnoise_std_m = 1e300\n[[events]]", {"sensors.noise_std_m", "got 1e+300"}},
+      {s1, "[[events]]", "[sensors]\nnoise_std_m = 0.2\n[[events]]", {"sensors.noise_std_m", "[0, 0.075] m"}},
+      {s1, "[[events]]", "[sensors]\nquantum_m = 0.5\n[[events]]", {"sensors.quantum_m", "[0, 0.075] m"}},
+      {s1, "[[events]]", "[plant]\ngain_scale = 1e-300\n[[events]]", {"plant.gain_scale", "[0.1, 10]"}},
+      {s1, "[[events]]", "[plant]\ndelay_scale = 1e300\n[[events]]", {"plant.delay_scale", "[0.1, 10]"}},
+      {s4, "value = 0.1", "value = 1e300", {"events[0].value", "within +-62.5", "0.1 m/s"}},
+      {s1,
+       "kind = \"setpoint_step\"\npool = 1\nvalue = 0.10",
+       "kind = \"sensor_spike\"\npool = 1\nvalue = 9.0",
+       {"events[0].value", "within +-1.5 m"}},
+      {s1,
+       "kind = \"setpoint_step\"\npool = 1\nvalue = 0.10",
+       "kind = \"gate_fault\"\ngate = 1\nvalue = 2",
+       {"events[0].value", "must be 0"}},
+      {s1,
+       "kind = \"setpoint_step\"\npool = 1\nvalue = 0.10",
+       "kind = \"hal_hang\"\npool = 1\nvalue = 1e9",
+       {"events[0].value", "[0, 60] s"}},
+      {s1,
+       "kind = \"setpoint_step\"\npool = 1\nvalue = 0.10",
+       "kind = \"gate_drift\"\ngate = 1\nvalue = 5",
+       {"events[0].value", "+-0.1 m/s"}},
+      {s1,
+       "kind = \"setpoint_step\"\npool = 1\nvalue = 0.10",
+       "kind = \"sensor_nan\"\npool = 1\nvalue = 3",
+       {"events[0].value", "is not used by sensor_nan"}},
+      {s1,
+       "kind = \"setpoint_step\"\npool = 1\nvalue = 0.10",
+       "kind = \"gate_opening\"\ngate = 1\nvalue = 1e300",
+       {"events[0].value", "outside gate 1's travel"}},
+  };
+  int i = 0;
+  for (const auto& c : cases) {
+    const std::string p =
+        write_tmp("sc_bound_" + std::to_string(i++) + ".toml", replace_once(c.base, c.from, c.to));
+    try {
+      sim::check_scenario(sim::load_scenario(p), site);
+      ADD_FAILURE() << "accepted: " << c.to;
+    } catch (const config::ConfigError& e) {
+      const std::string m = e.what();
+      EXPECT_NE(m.find(p), std::string::npos) << m;
+      for (const auto& f : c.expect) EXPECT_NE(m.find(f), std::string::npos) << c.to << ": " << m;
+    }
+  }
+}
+
 // ---- gains file ----
 
 class GainsFile : public ::testing::Test {

@@ -55,9 +55,14 @@ Scenario load_scenario(const std::string& path) {
       r.fail("plant.flow_scale", fmt::format("must be in (0, 3], got {}", s.flow_scale));
     s.gain_scale = r.number_or(*pl, "gain_scale", "plant", 1.0);
     s.delay_scale = r.number_or(*pl, "delay_scale", "plant", 1.0);
-    if (!(s.gain_scale > 0.0)) r.fail("plant.gain_scale", fmt::format("must be > 0, got {}", s.gain_scale));
-    if (!(s.delay_scale > 0.0))
-      r.fail("plant.delay_scale", fmt::format("must be > 0, got {}", s.delay_scale));
+    // A model mismatch (the robustness cases scale by 1.3 and 1.2): a tenth to ten times the site's.
+    if (!(s.gain_scale >= 0.1 && s.gain_scale <= 10.0))
+      r.fail("plant.gain_scale",
+             fmt::format("must be in [0.1, 10] (a mismatch of the site's gains), got {}", s.gain_scale));
+    if (!(s.delay_scale >= 0.1 && s.delay_scale <= 10.0))
+      r.fail(
+          "plant.delay_scale",
+          fmt::format("must be in [0.1, 10] (a mismatch of the site's dead times), got {}", s.delay_scale));
   }
   if (const toml::table* se = r.opt_table(root, "sensors", "")) {
     r.allowed(*se, {"noise_std_m", "quantum_m", "seed", "fine_step_s"}, "sensors");
@@ -85,6 +90,7 @@ Scenario load_scenario(const std::string& path) {
       const std::string kind = r.string(t, "kind", w);
       if (kind == "setpoint_step") {
         s.setpoints.push_back(SetpointEvent{ts, index_of(r, t, "pool", w), r.number(t, "value", w)});
+        s.setpoint_at.push_back(i);
         continue;
       }
       if (kind == "gate_opening" || kind == "gate_auto") {
@@ -99,6 +105,7 @@ Scenario load_scenario(const std::string& path) {
           if (t.contains("value")) r.fail(join_key(w, "value"), "is not used by gate_auto");
         }
         s.gate_commands.push_back(gc);
+        s.gate_command_at.push_back(i);
         continue;
       }
       sim_hal::PlantEvent pe;
@@ -112,7 +119,31 @@ Scenario load_scenario(const std::string& path) {
       const bool gate_ev = sim_hal::is_gate_event(pe.kind);
       pe.index = index_of(r, t, gate_ev ? "gate" : "pool", w);
       pe.value = r.number_or(t, "value", w, 0.0);
+      // The value of each kind (those of the site's numbers are checked by check_scenario).
+      switch (pe.kind) {
+        case sim_hal::EventKind::kGateFault:
+          if (pe.value != 0.0 && pe.value != 1.0)
+            r.fail(join_key(w, "value"),
+                   fmt::format("must be 0 (a reset clears the fault) or 1 (the cause persists), got {}",
+                               pe.value));
+          break;
+        case sim_hal::EventKind::kHalHang:
+          if (!(pe.value >= 0.0 && pe.value <= 60.0))
+            r.fail(join_key(w, "value"), fmt::format("must be in [0, 60] s of wall time, got {}", pe.value));
+          break;
+        case sim_hal::EventKind::kGateDrift:
+          if (!(std::abs(pe.value) <= 0.1))
+            r.fail(join_key(w, "value"),
+                   fmt::format("must be within +-0.1 m/s (a slipping gate), got {}", pe.value));
+          break;
+        case sim_hal::EventKind::kOfftake:
+        case sim_hal::EventKind::kSensorSpike:
+          break;
+        default:
+          if (t.contains("value")) r.fail(join_key(w, "value"), fmt::format("is not used by {}", kind));
+      }
       s.plant_events.push_back(pe);
+      s.plant_event_at.push_back(i);
     }
   }
   return s;
@@ -120,11 +151,43 @@ Scenario load_scenario(const std::string& path) {
 
 void check_scenario(const Scenario& s, const control::PlantModel& site) {
   auto bad = [&](const std::string& what) { throw ConfigError(fmt::format("{}: {}", s.path, what)); };
-  for (const auto& e : s.setpoints)
+  // The key of the i-th event of a list: events[N].value when the scenario came from a file.
+  auto value_key = [](const std::vector<std::size_t>& at, std::size_t i, const char* kind, double t_s) {
+    return i < at.size() ? fmt::format("events[{}].value", at[i])
+                         : fmt::format("{} at t_s = {}: value", kind, t_s);
+  };
+  // The simulated sensor: no worse than a site may declare its own (5 % of the sensor range).
+  for (int p = 0; p < site.n_pools; ++p) {
+    const control::Pool& pl = site.pools[us(p)];
+    const double most = (pl.sensor_max_m - pl.sensor_min_m) / 20.0;  // 5 %
+    if (!(s.sim.noise_std_m <= most))
+      bad(fmt::format(
+          "sensors.noise_std_m must be in [0, {}] m (5 % of pool {}'s sensor range, as the site's own "
+          "sensors), got {}",
+          most, p + 1, s.sim.noise_std_m));
+    if (!(s.sim.quantum_m <= most))
+      bad(fmt::format(
+          "sensors.quantum_m must be in [0, {}] m (5 % of pool {}'s sensor range, as the site's own "
+          "sensors), got {}",
+          most, p + 1, s.sim.quantum_m));
+  }
+  for (std::size_t i = 0; i < s.setpoints.size(); ++i) {
+    const SetpointEvent& e = s.setpoints[i];
     if (e.pool < 0 || e.pool >= site.n_pools)
       bad(fmt::format("setpoint_step at t_s = {}: pool {} does not exist (site has {})", e.t_s, e.pool + 1,
                       site.n_pools));
-  for (const auto& e : s.gate_commands) {
+    // A step from the operating level: the setpoint it gives lies in the pool's operating band.
+    const control::Pool& pl = site.pools[us(e.pool)];
+    const double lo = pl.band_min_m() - pl.level_op_m, hi = pl.band_max_m() - pl.level_op_m;
+    if (!(e.step_m >= lo && e.step_m <= hi))
+      bad(fmt::format(
+          "{} must be in [{:.6g}, {:.6g}] m (a step from pool {}'s operating level {} m to a setpoint "
+          "within its operating band [{}, {}] m), got {}",
+          value_key(s.setpoint_at, i, "setpoint_step", e.t_s), lo, hi, e.pool + 1, pl.level_op_m,
+          pl.band_min_m(), pl.band_max_m(), e.step_m));
+  }
+  for (std::size_t i = 0; i < s.gate_commands.size(); ++i) {
+    const GateCommandEvent& e = s.gate_commands[i];
     const char* what = e.kind == GateCommandEvent::Kind::kOpening ? "gate_opening" : "gate_auto";
     if (e.gate < 0 || e.gate >= site.n_gates)
       bad(fmt::format("{} at t_s = {}: gate {} does not exist (site has {})", what, e.t_s, e.gate + 1,
@@ -132,17 +195,43 @@ void check_scenario(const Scenario& s, const control::PlantModel& site) {
     const control::Gate& g = site.gates[us(e.gate)];
     if (e.kind == GateCommandEvent::Kind::kOpening &&
         !(e.opening_m >= g.min_opening_m && e.opening_m <= g.max_opening_m))
-      bad(fmt::format("gate_opening at t_s = {}: {} m is outside gate {}'s travel [{}, {}] m", e.t_s,
-                      e.opening_m, e.gate + 1, g.min_opening_m, g.max_opening_m));
+      bad(fmt::format("{}: gate_opening at t_s = {}: {} m is outside gate {}'s travel [{}, {}] m",
+                      value_key(s.gate_command_at, i, "gate_opening", e.t_s), e.t_s, e.opening_m, e.gate + 1,
+                      g.min_opening_m, g.max_opening_m));
   }
-  for (const auto& e : s.plant_events) {
+  for (std::size_t i = 0; i < s.plant_events.size(); ++i) {
+    const sim_hal::PlantEvent& e = s.plant_events[i];
     const bool gate_ev = sim_hal::is_gate_event(e.kind);
     const int n = gate_ev ? site.n_gates : site.n_pools;
     if (e.index < 0 || e.index >= n)
       bad(fmt::format("{} at t_s = {}: {} {} does not exist (site has {})", sim_hal::event_kind_name(e.kind),
                       e.t_s, gate_ev ? "gate" : "pool", e.index + 1, n));
-    if (e.kind == sim_hal::EventKind::kOfftake && !site.pools[us(e.index)].has_offtake)
-      bad(fmt::format("offtake at t_s = {}: pool {} has no offtake in the site model", e.t_s, e.index + 1));
+    const std::string key = value_key(s.plant_event_at, i, sim_hal::event_kind_name(e.kind), e.t_s);
+    if (e.kind == sim_hal::EventKind::kOfftake) {
+      const control::Pool& pl = site.pools[us(e.index)];
+      if (!pl.has_offtake)
+        bad(fmt::format("offtake at t_s = {}: pool {} has no offtake in the site model", e.t_s, e.index + 1));
+      // In the site's units: the offtake lowers an uncontrolled level at b1 x value m/s. No offtake
+      // (nor a return flow) moves a canal level faster than 0.1 m/s, the most supervision.
+      // level_max_rate_m_s may be (a drain that empties a pool in seconds is within it: the test of
+      // the hydraulic plant running dry, cli_sim_plant_refusal, is 0.064 m/s).
+      // (An offtake element of a jump only, b1 = 0: the jump b0 x value within the sensor range.)
+      const double most = pl.offtake.b1 != 0.0
+                              ? 0.1 / std::abs(pl.offtake.b1)
+                              : (pl.sensor_max_m - pl.sensor_min_m) / std::abs(pl.offtake.b0);
+      if (!(std::abs(e.value) <= most))
+        bad(fmt::format(
+            "{} must be within +-{:.6g} (pool {}'s offtake element moves its level at b1 x value = {} "
+            "m/s; at most 0.1 m/s), got {}",
+            key, most, e.index + 1, pl.offtake.b1 * e.value, e.value));
+    }
+    if (e.kind == sim_hal::EventKind::kSensorSpike) {
+      const control::Pool& pl = site.pools[us(e.index)];
+      const double span = pl.sensor_max_m - pl.sensor_min_m;
+      if (!(std::abs(e.value) <= span))
+        bad(fmt::format("{} must be within +-{} m (pool {}'s sensor range), got {}", key, span, e.index + 1,
+                        e.value));
+    }
   }
 }
 

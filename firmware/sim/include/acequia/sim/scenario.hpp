@@ -45,6 +45,9 @@ struct Scenario {
   std::vector<SetpointEvent> setpoints;
   std::vector<GateCommandEvent> gate_commands;
   std::vector<sim_hal::PlantEvent> plant_events;
+  // Where each of the events above is in the file's [[events]] (messages name events[i]); empty for a
+  // scenario built in code.
+  std::vector<std::size_t> setpoint_at, gate_command_at, plant_event_at;
 
   // What make_sim_canal() takes; a missing hydraulics path becomes hydraulics.toml beside site_path
   // (the site actually run, which may differ from the scenario's own).
@@ -53,7 +56,9 @@ struct Scenario {
 
 // Throws config::ConfigError naming file and key.
 Scenario load_scenario(const std::string& path);
-// Checks the scenario's pool/gate indices against a site; throws config::ConfigError.
+// Checks the scenario against a site, naming file and key: pool and gate indices, setpoints within
+// each pool's operating band, openings within the travel, offtakes, spikes and drifts within what the
+// canal can do, the simulated sensor no worse than a site may declare. Throws config::ConfigError.
 void check_scenario(const Scenario& s, const control::PlantModel& site);
 // Its fine step against the loop's sensor period and the (perturbed) plant's dead times: empty if
 // fine, else why not (the one check every user of a scenario makes before simulating).

@@ -87,6 +87,61 @@ TEST(DeviceProfiles, BadFilesAreRefusedNamingTheKey) {
   refused(good + "[status]\naddress = 200\n", "within 125 registers");
 }
 
+// Issue 20, item 8: no two fields of one table share a register (a level float over its status word
+// and counter decodes them as a level; a target over the control word writes one into the other; a
+// position over the target reads the command back as the measurement); refused naming both fields.
+TEST(DeviceProfiles, OverlappingFieldsAreRefusedNamingBoth) {
+  const std::string sensor =
+      "[profile]\nname = \"x\"\nkind = \"level-sensor\"\n[level]\ntable = \"input\"\naddress = 0\ntype = "
+      "\"float32\"\n";
+  auto sensor_refused = [&](const std::string& more, const std::string& what) {
+    try {
+      config::parse_sensor_profile("s.toml", sensor + more);
+      ADD_FAILURE() << "accepted: " << more;
+    } catch (const config::ConfigError& e) {
+      EXPECT_NE(std::string(e.what()).find(what), std::string::npos) << e.what();
+    }
+  };
+  sensor_refused(
+      "[status]\naddress = 1\n[counter]\naddress = 2\n",
+      "s.toml: profile level and status overlap: level takes input registers 0..1, status takes input "
+      "register 1");
+  sensor_refused("[status]\naddress = 2\n[counter]\naddress = 1\n", "level and counter overlap");
+  sensor_refused("[status]\naddress = 5\n[counter]\naddress = 5\n", "status and counter overlap");
+  // The same registers in the other table are other registers.
+  EXPECT_NO_THROW(
+      config::parse_sensor_profile("s.toml", sensor + "[status]\ntable = \"holding\"\naddress = 0\n"));
+  const std::string gate = config::read_file(kSrc + "/deploy/devices/acequia-gate-actuator.toml");
+  auto gate_refused = [&](const std::string& from, const std::string& to, const std::string& what) {
+    std::string t = gate;
+    const auto pos = t.find(from);
+    ASSERT_NE(pos, std::string::npos) << from;
+    t.replace(pos, from.size(), to);
+    try {
+      config::parse_gate_profile("g.toml", t);
+      ADD_FAILURE() << "accepted: " << to;
+    } catch (const config::ConfigError& e) {
+      EXPECT_NE(std::string(e.what()).find(what), std::string::npos) << e.what();
+    }
+  };
+  gate_refused(
+      "[control]\ntable = \"holding\"\naddress = 2", "[control]\ntable = \"holding\"\naddress = 1",
+      "target and control overlap: target takes holding registers 0..1, control takes holding register 1");
+  gate_refused("[position]\ntable = \"input\"\naddress = 0", "[position]\ntable = \"holding\"\naddress = 0",
+               "target and position overlap");
+  gate_refused("[echo]\ntable = \"input\"\naddress = 3", "[echo]\ntable = \"input\"\naddress = 2",
+               "status and echo overlap");
+  gate_refused("[status]\ntable = \"input\"\naddress = 2", "[status]\ntable = \"input\"\naddress = 1",
+               "position and status overlap");
+  // The shipped and the other vendor's profiles have none.
+  for (const char* f :
+       {"/deploy/devices/acequia-level-sensor.toml", "/tests/data/devices/othervendor-level-sensor.toml"})
+    EXPECT_NO_THROW(config::load_sensor_profile(kSrc + f)) << f;
+  for (const char* f :
+       {"/deploy/devices/acequia-gate-actuator.toml", "/tests/data/devices/othervendor-gate-actuator.toml"})
+    EXPECT_NO_THROW(config::load_gate_profile(kSrc + f)) << f;
+}
+
 TEST(DeviceProfiles, AnotherVendorsLayoutIsReadAndWrittenThroughTheProfile) {
   std::map<int, Regs> dev;
   dev[31] = Regs{};

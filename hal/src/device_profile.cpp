@@ -4,7 +4,9 @@
 
 #include <algorithm>
 #include <cmath>
+#include <initializer_list>
 #include <limits>
+#include <utility>
 
 namespace acequia::hal {
 namespace {
@@ -200,6 +202,31 @@ std::string check_bits(std::initializer_list<std::pair<const char*, int>> bits) 
 }
 }  // namespace
 
+namespace {
+// Two fields of one table that share a register: a value read through one of them is the other's
+// bits (a level decoded from its status word and counter), a target write lands in the control word.
+// Every present field of a table is checked against every other, written and read ones alike (a read
+// field over a written one would read the command back as the measurement). Empty if none overlap.
+std::string check_overlaps(std::initializer_list<std::pair<const char*, const RegField*>> fields) {
+  auto table_name = [](RegTable t) { return t == RegTable::kHolding ? "holding" : "input"; };
+  auto regs = [&](const RegField& f) {
+    return f.width() == 1 ? fmt::format("{} register {}", table_name(f.table), f.address)
+                          : fmt::format("{} registers {}..{}", table_name(f.table), f.address, f.address + 1);
+  };
+  for (auto a = fields.begin(); a != fields.end(); ++a)
+    for (auto b = a + 1; b != fields.end(); ++b) {
+      const RegField& x = *a->second;
+      const RegField& y = *b->second;
+      if (!x.present || !y.present || x.table != y.table) continue;
+      if (x.address < y.address + y.width() && y.address < x.address + x.width())
+        return fmt::format(
+            "{} and {} overlap: {} takes {}, {} takes {} (every field needs registers of its own)", a->first,
+            b->first, a->first, regs(x), b->first, regs(y));
+    }
+  return {};
+}
+}  // namespace
+
 std::string check_profile(const SensorProfile& p) {
   for (const auto& e :
        {check_field(p.level, "level", false, false), check_field(p.status, "status", false, true),
@@ -207,6 +234,9 @@ std::string check_profile(const SensorProfile& p) {
         check_bits({{"status.fault_bit", p.fault_bit}, {"status.out_of_range_bit", p.out_of_range_bit}})})
     if (!e.empty()) return e;
   if (!p.level.present) return "level must be present";
+  if (auto e = check_overlaps({{"level", &p.level}, {"status", &p.status}, {"counter", &p.counter}});
+      !e.empty())
+    return e;
   for (RegTable t : {RegTable::kInput, RegTable::kHolding})
     if (read_span(p, t).count > 125)
       return "the fields of one table must lie within 125 registers (one request)";
@@ -230,9 +260,13 @@ std::string check_profile(const GateProfile& p) {
     if (!e.empty()) return e;
   if (!p.target.present || !p.control.present || !p.position.present || !p.status.present)
     return "target, control, position and status must be present";
-  const bool overlap =
-      p.control.address >= p.target.address && p.control.address < p.target.address + p.target.width();
-  if (overlap) return "control overlaps target";
+  if (auto e = check_overlaps({{"target", &p.target},
+                               {"control", &p.control},
+                               {"position", &p.position},
+                               {"status", &p.status},
+                               {"echo", &p.echo}});
+      !e.empty())
+    return e;
   for (RegTable t : {RegTable::kInput, RegTable::kHolding})
     if (read_span(p, t).count > 125)
       return "the read fields of one table must lie within 125 registers (one request)";

@@ -241,7 +241,10 @@ std::vector<SectionDoc> device_profile_reference() {
   std::vector<SectionDoc> out;
   out.push_back(describe_params<Header>("profile",
                                         "Device profile files (deploy/devices/*.toml), both kinds: what the "
-                                        "file describes.",
+                                        "file describes. No two fields of one table may share a register "
+                                        "(refused naming both: a level over its status word would decode "
+                                        "the status as a level, a target over the control word would write "
+                                        "one into the other).",
                                         std::span<const Param<Header>>(kHeader)));
   const auto lv = reg_params<SensorProfile, &SensorProfile::level>("the level's first register");
   out.push_back(describe_params<SensorProfile>(

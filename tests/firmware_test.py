@@ -85,7 +85,7 @@ class Firmware(unittest.TestCase):
             ("overspeed factor", good + "[supervision]\ngate_overspeed_factor = 1.0\n",
              "supervision.gate_overspeed_factor must be > 1"),
             ("overspeed window", good + "[supervision]\ngate_overspeed_window_s = 0\n",
-             "supervision.gate_overspeed_window_s must be > 0"),
+             "supervision.gate_overspeed_window_s must be in (0, 120] s, got 0"),
             # Directories run must write: before, check passed them and run could not keep its logs.
             ("log directory below a file", good.replace(f'directory = "{self.d}/log"', 'directory = "/etc/hostname/log"'),
              "logging.directory = /etc/hostname/log: /etc/hostname is not a directory"),
@@ -93,6 +93,30 @@ class Firmware(unittest.TestCase):
              "logging.directory = /proc/acequia/log: cannot create a file in /proc"),
             ("state directory not writable", good.replace(f'directory = "{self.d}/state"', 'directory = "/sys/acequia"'),
              "state.directory = /sys/acequia: cannot create a file in /sys"),
+        ]
+        # Issue 20, item 7: every threshold and period has an upper bound (level_stale_s = 1e308 used to
+        # pass and turn stale detection off), and the rules against the sensor period (1 s here) hold.
+        for key, bound in (("level_max_rate_m_s", "(0, 0.1] m/s"), ("level_noise_m", "(0, 0.1] m"),
+                           ("level_bad_after_s", "(0, 600] s"), ("level_stale_s", "(0, 600] s"),
+                           ("level_stuck_s", "(0, 3600] s"), ("level_stuck_change_m", "(0, 0.5] m"),
+                           ("level_stuck_trend_window_s", "[60, 21600] s"), ("gate_stall_s", "(0, 600] s"),
+                           ("gate_stall_tol_m", "(0, 0.1] m"), ("gate_uncommanded_m", "(0, 0.2] m"),
+                           ("gate_overspeed_factor", "(0, 10]"), ("gate_overspeed_window_s", "(0, 120] s")):
+            cases.append((f"{key} = 1e308", good + f"[supervision]\n{key} = 1e308\n",
+                          f"supervision.{key} must be in {bound}, got 1e+308"))
+        cases += [
+            ("stuck window below two sensor periods", good + "[supervision]\nlevel_stuck_s = 1.5\n",
+             "supervision.level_stuck_s must be at least two sensor periods (2 s"),
+            ("stall window below two sensor periods", good + "[supervision]\ngate_stall_s = 1\n",
+             "supervision.gate_stall_s must be at least two sensor periods (2 s"),
+            ("trend window below a minute", good + "[supervision]\nlevel_stuck_trend_window_s = 30\n",
+             "supervision.level_stuck_trend_window_s must be in [60, 21600] s, got 30"),
+            ("state kept a year", good.replace("[state]\n", "[state]\nmax_age_s = 3e7\n"),
+             "state.max_age_s must be in (0, 86400] s, got 30000000"),
+            ("state saved a day apart", good.replace("[state]\n", "[state]\nsave_period_s = 86400\n"),
+             "state.save_period_s must be in [0.01, 3600] s, got 86400"),
+            ("state older than its save period", good.replace("[state]\n", "[state]\nmax_age_s = 30\n"),
+             "state.max_age_s must be more than state.save_period_s = 60 s"),
         ]
         for what, text, expect in cases:
             with self.subTest(what):
@@ -127,6 +151,59 @@ class Firmware(unittest.TestCase):
             state = f.read()
         self.assertIn("[checksum]", state)
         self.assertRegex(state, r"setpoint_m = \[0\.9")
+
+    # Issue 20, item 3: a PI gain that is wrong, not damaged, is refused whatever the checksum (kp =
+    # -0.77, 0 and 1e300 and ti_s = 1e-300 used to pass `acequia check` resealed), and so is a gains
+    # file whose gains are each in range but do not stabilise the site's model; `check` and `run` both
+    # refuse it (exit 2) naming the file, and `check` prints the radii of a good one.
+    def test_gains_that_do_not_hold_their_model_are_refused_by_check_and_run(self):
+        with open(os.path.join(SITE, "gains.toml")) as f:
+            g = f.read()
+        kp, ti = "kp = [0.77372440306113288, ", "ti_s = [13.181863275860417, "
+        cases = [
+            ("kp negative", kp, "kp = [-0.77372440306113288, ", r"pi\.kp\[0\] must be in \(0, 1000\]"),
+            ("kp zero", kp, "kp = [0, ", r"pi\.kp\[0\] must be in \(0, 1000\]"),
+            ("kp 1e300", kp, "kp = [1e300, ", r"pi\.kp\[0\] must be in \(0, 1000\]"),
+            ("ti 1e-300", ti, "ti_s = [1e-300, ", r"pi\.ti_s\[0\] must be in \[1, 86400\]"),
+            ("kp ten times: unstable", kp, "kp = [7.7372440306113288, ",
+             r"pi\.kp does not stabilise the site's model: the nominal PI closed loop has spectral radius "
+             r"1\.[0-9]+ >= 1"),
+        ]
+        for what, old, new, expect in cases:
+            with self.subTest(what):
+                self.assertIn(old, g)
+                bad = os.path.join(self.d, "gains_" + what.replace(" ", "_").replace(":", "") + ".toml")
+                with open(bad, "w") as f:
+                    f.write(reseal(g.replace(old, new, 1)))
+                text = base_config(self.d).replace(f"{SITE}/gains.toml", bad)
+                rc, out, p = self.check(text)
+                self.assertEqual(rc, 2, out)
+                self.assertIn(bad, out)
+                self.assertRegex(out, expect)
+                r = subprocess.run([ACEQUIA, "run", "--config", p], capture_output=True, text=True, timeout=30)
+                self.assertEqual(r.returncode, 2, r.stdout + r.stderr)
+                self.assertIn(bad, r.stderr)
+                self.assertRegex(r.stderr, expect)
+                self.assertFalse(os.path.exists(os.path.join(self.d, "state")), "a refused gains file started it")
+        # The shipped file: its radii (acequia-design printed 0.931457 for this design's GPC).
+        rc, out, _ = self.check(base_config(self.d))
+        self.assertEqual(rc, 0, out)
+        self.assertRegex(out, r"nominal closed-loop spectral radius on the site's model \(per control period, < 1: "
+                              r"stable\): GPC 0\.931457, GPC\+GPI 0\.931457 \(observers 0\.[0-9]+\), PI 0\.9[0-9]+")
+
+    # Issue 20, item 12: a 12.9 MB schedule used to be accepted and lock 70 MB; a schedule is at most
+    # 1 MiB (20 000 entries), refused naming the key that names it.
+    def test_an_oversized_schedule_is_refused_naming_the_key(self):
+        sched = os.path.join(self.d, "huge.csv")
+        with open(sched, "w") as f:  # a valid schedule otherwise: times forward, levels in the band
+            t = 0
+            while f.tell() < 12_900_000:
+                f.write("".join(f"{t + k},{1 + k % 3},0.8{k % 10}\n" for k in range(1000)))
+                t += 1000
+        rc, out, p = self.check(base_config(self.d, extra=f'[loop]\nschedule = "{sched}"\n'))
+        self.assertEqual(rc, 2, out)
+        self.assertIn(f"{p}: loop.schedule names {sched}: ", out)
+        self.assertIn("bytes, more than the 1048576 bytes", out)
 
     def _state_run(self, state_text):
         os.makedirs(os.path.join(self.d, "state"), exist_ok=True)

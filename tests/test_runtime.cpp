@@ -1,5 +1,6 @@
 // The firmware runtime's pure parts: the operator command language (strict numbers), the rotating
 // file, the journal sink's priorities and structured fields, strict number parsing.
+#include <fmt/format.h>
 #include <gtest/gtest.h>
 #include <spdlog/spdlog.h>
 
@@ -10,11 +11,13 @@
 #include <vector>
 
 #include "acequia/config/site.hpp"
+#include "acequia/config/toml_util.hpp"
 #include "acequia/config/strict_number.hpp"
 #include "acequia/guarded_main.hpp"
 #include "acequia/runtime/log.hpp"
 #include "acequia/runtime/operator_command.hpp"
 #include "acequia/runtime/rotating_file.hpp"
+#include "acequia/runtime/schedule.hpp"
 
 using namespace acequia;
 
@@ -91,6 +94,76 @@ TEST(OperatorCommand, IndicesAreNeverTruncated) {
   EXPECT_NE(parse("setpoint 65537 0.8").reply.find("POOL must be a whole number 1..3, got '65537'"),
             std::string::npos);
   EXPECT_EQ(parse(std::string(600, 'x')).kind, runtime::OperatorRequest::Kind::kRefused);
+}
+
+// Issue 20, item 12: a setpoint lies in its pool's operating band (PAC-UPC's default: the sensor range
+// 0..1.5 m less a tenth at each end, [0.15, 1.35] m), for every front end: the loop's own rule
+// (loop::validate_command) refuses 0 m, which only the sensor range bounded before, and the operator
+// is told the band.
+TEST(OperatorCommand, SetpointsLieInThePoolsOperatingBand) {
+  for (const char* line :
+       {"setpoint 1 0", "setpoint 1 0.0", "setpoint 2 0.1499", "setpoint 3 1.3501", "setpoint 3 1.5"}) {
+    const auto r = parse(line);
+    EXPECT_EQ(r.kind, runtime::OperatorRequest::Kind::kRefused) << line;
+    EXPECT_NE(r.reply.find("value outside the allowed range"), std::string::npos) << r.reply;
+  }
+  EXPECT_NE(parse("setpoint 1 0").reply.find("pool 1's operating band is [0.15, 1.35] m"), std::string::npos)
+      << parse("setpoint 1 0").reply;
+  for (const char* line : {"setpoint 1 0.15", "setpoint 2 0.8", "setpoint 3 1.35"})
+    EXPECT_EQ(parse(line).kind, runtime::OperatorRequest::Kind::kCommand)
+        << line << ": " << parse(line).reply;
+  loop::Command c;
+  c.kind = loop::CommandKind::kSetpoint;
+  c.index = 0;
+  c.value = 0.0;
+  EXPECT_EQ(loop::validate_command(c, site(), loop::LoopConfig{}), loop::CommandError::kOutOfRange);
+  control::PlantModel narrow = site();
+  narrow.pools[0].level_min_m = 0.7;
+  narrow.pools[0].level_max_m = 0.9;
+  c.value = 0.95;
+  EXPECT_EQ(loop::validate_command(c, narrow, loop::LoopConfig{}), loop::CommandError::kOutOfRange);
+  c.value = 0.85;
+  EXPECT_EQ(loop::validate_command(c, narrow, loop::LoopConfig{}), loop::CommandError::kOk);
+}
+
+// Issue 20, item 12: a schedule is bounded (20 000 entries, 1 MiB), refused naming the file, and held
+// in exactly the memory its entries need (a 12.9 MB file used to lock 70 MB); its levels lie in the
+// pools' operating bands.
+TEST(Schedule, BoundedInEntriesAndBytesAndInProportionInMemory) {
+  std::string ok;
+  for (int i = 0; i < 1000; ++i) ok += fmt::format("{},{},0.8{}\n", i * 10, 1 + i % 3, i % 10);
+  const auto v = runtime::parse_schedule("s.csv", ok, site(), 0.01);
+  EXPECT_EQ(v.size(), 1000U);
+  EXPECT_EQ(v.capacity(), 1001U);  // the file's lines (+1 for a last line without a newline), never doubled
+  std::string many;
+  for (std::size_t i = 0; i <= runtime::kMaxScheduleEntries; ++i) many += fmt::format("{},1,0.8\n", i);
+  ASSERT_LE(many.size(), runtime::kMaxScheduleBytes);
+  try {
+    (void)runtime::parse_schedule("many.csv", many, site(), 0.01);
+    ADD_FAILURE() << "accepted " << runtime::kMaxScheduleEntries + 1 << " entries";
+  } catch (const config::ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find("many.csv:20001: more than the 20000 entries"), std::string::npos)
+        << e.what();
+  }
+  const std::string big(runtime::kMaxScheduleBytes + 1, '#');
+  try {
+    (void)runtime::parse_schedule("big.csv", big, site(), 0.01);
+    ADD_FAILURE() << "accepted a schedule over the size limit";
+  } catch (const config::ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find("big.csv: 1048577 bytes, more than the 1048576 bytes a schedule"),
+              std::string::npos)
+        << e.what();
+  }
+  try {
+    (void)runtime::parse_schedule("band.csv", "10,1,0.80\n20,2,0.05\n", site(), 0.01);
+    ADD_FAILURE() << "accepted a level outside the operating band";
+  } catch (const config::ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find(
+                  "band.csv:2: level_m must lie in the sensor range [0, 1.5] and in pool 2's "
+                  "operating band [0.15, 1.35]"),
+              std::string::npos)
+        << e.what();
+  }
 }
 
 TEST(RotatingFile, RotatesBySizeAndKeepsTheNewestFiles) {

@@ -23,6 +23,7 @@
 #include "acequia/config/atomic_file.hpp"
 #include "acequia/config/gains_file.hpp"
 #include "acequia/config/toml_util.hpp"
+#include "acequia/control/closed_loop.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/control_server.hpp"
@@ -62,6 +63,14 @@ void print_summary(const runtime::Loaded& L) {
   fmt::print("  gains {}: design '{}', {}, Ts = {} s, sensor period {} s, {} rows\n", c.gains_path,
              L.gains->design_name, L.gains->model_hash.substr(0, 19), L.gains->ts_s, L.gains->sensor_period_s,
              L.gains->n_rows);
+  // The loader refused the gains unless every law stabilises the site's nominal model; the figures.
+  control::ClosedLoopRadii cl;
+  std::string why;
+  if (control::closed_loop_radii(L.site, *L.gains, &cl, &why))
+    fmt::print(
+        "  nominal closed-loop spectral radius on the site's model (per control period, < 1: stable): GPC "
+        "{:.6f}, GPC+GPI {:.6f} (observers {:.6f}), PI {:.6f}\n",
+        cl.gpc, cl.gpc_gpi, cl.observers, cl.pi);
   std::string ref;
   for (int p = 0; p < L.site.n_pools; ++p)
     if (L.gains->reference_tau_s[us(p)] > 0.0)
@@ -461,9 +470,10 @@ static int app_main(int argc, char** argv) {
   });
   if (!server.start(&err)) log->warn("{}: the operator socket is off", err);
   runtime::Notifier notifier(bus);
-  runtime::ScheduleRunner schedule(
-      L.schedule, *lp, [&] { return 1e-9 * static_cast<double>(loop_now()); }, log);
   if (!L.schedule.empty()) log->info("schedule {}: {} setpoint changes", L.cfg.schedule, L.schedule.size());
+  // Moved, not copied: the entries are held once (with mlockall, every byte allocated stays locked).
+  runtime::ScheduleRunner schedule(
+      std::move(L.schedule), *lp, [&] { return 1e-9 * static_cast<double>(loop_now()); }, log);
   lp->set_phase_clock(&runtime::mono_ns);
 
   const double period_real_s = L.gains->sensor_period_s / L.cfg.time_scale;

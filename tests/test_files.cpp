@@ -87,7 +87,8 @@ TEST(Site, ShippedSiteLoads) {
 }
 
 // Issue 20, item 12: every pool has an operating band that bounds its setpoints; by default the
-// sensor range less 10 % of its span at each end (PAC-UPC: 0..1.5 m -> [0.15, 1.35] m), or the
+// sensor range less 10 % of its span at each end (PAC-UPC: 0..1.5 m -> [0.15, 1.35] m; at most half
+// the room between the operating level and that end), or the
 // site's own level_min_m / level_max_m. The band is not dynamics: it leaves the model hash alone, so
 // the gains designed for the site keep loading.
 TEST(Site, EveryPoolHasAnOperatingBandOutsideTheModelHash) {
@@ -105,6 +106,13 @@ TEST(Site, EveryPoolHasAnOperatingBandOutsideTheModelHash) {
   EXPECT_NEAR(b.pools[1].band_min_m(), 0.15, 1e-12);  // the others keep the default
   EXPECT_EQ(config::model_hash(b), config::model_hash(m));
   EXPECT_NO_THROW(config::parse_gains("gains.toml", slurp(test::site_file("gains.toml")), b));
+  // A sensor far wider than the canal (0..10 m, the pool run at 0.8 m): the default margin is at most
+  // half the room between the operating level and the range's end, so the band still holds it.
+  const std::string wide =
+      replace_once(slurp(test::site_path()), "sensor_max_m = 1.5\n", "sensor_max_m = 10\n");
+  const auto w = config::load_site(write_tmp("site_wide.toml", wide));
+  EXPECT_DOUBLE_EQ(w.pools[0].band_min_m(), 0.4);
+  EXPECT_DOUBLE_EQ(w.pools[0].band_max_m(), 9.0);
 }
 
 struct BadSite {

@@ -11,8 +11,8 @@
 #include <vector>
 
 #include "acequia/config/site.hpp"
-#include "acequia/config/toml_util.hpp"
 #include "acequia/config/strict_number.hpp"
+#include "acequia/config/toml_util.hpp"
 #include "acequia/guarded_main.hpp"
 #include "acequia/runtime/log.hpp"
 #include "acequia/runtime/operator_command.hpp"

@@ -109,7 +109,8 @@ control::PlantModel parse_site(const std::string& path, std::string_view text) {
       r.fail(join_key(w, "level_op_m"), fmt::format("must lie inside the sensor range ({}, {}), got {}",
                                                     pl.sensor_min_m, pl.sensor_max_m, pl.level_op_m));
     // The operating band: every setpoint lies in it (docs/OPERATIONS.md). Inside the sensor range, the
-    // operating level inside it; by default the sensor range less 10 % of its span at each end.
+    // operating level inside it; by default the sensor range less 10 % of its span at each end (at most
+    // half the room between the operating level and that end: the default always holds it).
     pl.level_min_m = r.number_or(t, "level_min_m", w, control::default_band_min_m(pl));
     pl.level_max_m = r.number_or(t, "level_max_m", w, control::default_band_max_m(pl));
     if (pl.level_min_m <= pl.sensor_min_m || pl.level_min_m >= pl.sensor_max_m)
@@ -121,12 +122,8 @@ control::PlantModel parse_site(const std::string& path, std::string_view text) {
                          pl.sensor_max_m, pl.level_max_m));
     if (pl.level_op_m < pl.level_min_m || pl.level_op_m > pl.level_max_m)
       r.fail(join_key(w, "level_op_m"),
-             fmt::format("must lie in the operating band [level_min_m = {}, level_max_m = {}]{}, got {}",
-                         pl.level_min_m, pl.level_max_m,
-                         t.contains("level_min_m") || t.contains("level_max_m")
-                             ? ""
-                             : " (the default: the sensor range less 10 % of its span at each end)",
-                         pl.level_op_m));
+             fmt::format("must lie in the operating band [level_min_m = {}, level_max_m = {}], got {}",
+                         pl.level_min_m, pl.level_max_m, pl.level_op_m));
     // The declared sensor: noise and quantum size the supervision allowances (docs/SAFETY.md).
     pl.sensor_noise_std_m = r.number_or(t, "sensor_noise_std_m", w, 0.0);
     pl.sensor_quantum_m = r.number_or(t, "sensor_quantum_m", w, 0.0);

@@ -37,7 +37,8 @@ struct Pool {
   double sensor_quantum_m = 0.0;
   // The operating band (absolute, not part of the dynamics, not in the model hash): every setpoint --
   // operator, SCADA, schedule, scenario -- lies in it. The site file's level_min_m / level_max_m,
-  // by default the sensor range less a tenth of its span at each end (config::parse_site);
+  // by default the sensor range less a tenth of its span at each end (at most half the room to the
+  // operating level; config::parse_site);
   // a model built in code without one is bounded by the sensor range alone.
   double level_min_m = -std::numeric_limits<double>::infinity();
   double level_max_m = std::numeric_limits<double>::infinity();
@@ -49,13 +50,17 @@ struct Pool {
 // below the sensor's full scale (a site file knows its sensor, not its bank: the top of the range is
 // where the sensor is mounted above the water), at the bottom a pool never drawn down to where its
 // sensor reads empty; and at either end a level held on the range's edge would trip the out-of-range
-// fault on its own noise. (Divided, not multiplied by 0.1: 1.5 m gives 0.15 m exactly as written.)
+// fault on its own noise. Never more than half the room between the operating level and that end,
+// though: on a sensor far wider than the canal (0..10 m on a pool run at 0.8 m) the band still holds
+// the operating level. (Divided, not multiplied by 0.1: 1.5 m gives 0.15 m exactly as written.)
 inline constexpr double kDefaultBandMarginDivisor = 10.0;
 inline double default_band_min_m(const Pool& p) noexcept {
-  return p.sensor_min_m + (p.sensor_max_m - p.sensor_min_m) / kDefaultBandMarginDivisor;
+  return p.sensor_min_m + std::min((p.sensor_max_m - p.sensor_min_m) / kDefaultBandMarginDivisor,
+                                   (p.level_op_m - p.sensor_min_m) / 2.0);
 }
 inline double default_band_max_m(const Pool& p) noexcept {
-  return p.sensor_max_m - (p.sensor_max_m - p.sensor_min_m) / kDefaultBandMarginDivisor;
+  return p.sensor_max_m - std::min((p.sensor_max_m - p.sensor_min_m) / kDefaultBandMarginDivisor,
+                                   (p.sensor_max_m - p.level_op_m) / 2.0);
 }
 
 struct Gate {

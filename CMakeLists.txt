@@ -5,6 +5,8 @@ set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
 set(CMAKE_CXX_EXTENSIONS OFF)
 set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+# Every program in one folder of the build tree (build/bin), whatever folder its source is in.
+set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
 if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE RelWithDebInfo)
 endif()
@@ -37,13 +39,19 @@ find_package(NLopt REQUIRED)
 
 add_compile_definitions(ACEQUIA_VERSION_STRING="${PROJECT_VERSION}")
 
-# Every executable's main() goes through acequia::guarded_main (firmware/apps/include).
+# Every executable's main() goes through acequia::guarded_main (hal/include/acequia/hal/guarded_main.hpp,
+# the platform's program entry as ArduPilot's AP_HAL_MAIN is): header-only, so a program that needs
+# nothing else of the HAL (acequiactl) links no HAL library for it.
 add_library(acequia_app INTERFACE)
-target_include_directories(acequia_app INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/firmware/apps/include)
-add_subdirectory(control)
-add_subdirectory(hal)
-add_subdirectory(sim_hal)
-add_subdirectory(firmware)
+target_include_directories(acequia_app INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/hal/include)
+# The layers, bottom up (docs/ARCHITECTURE.md): nothing includes or links anything above it.
+add_subdirectory(control)   # the runtime law's maths; control/offline: designer, identifier, QP
+add_subdirectory(hal)       # the HAL interface and the field backends (Modbus, CAN)
+add_subdirectory(sim_hal)   # the same interface over simulated canals
+add_subdirectory(formats)   # the files: site, gains, device profiles, design settings, scenarios, hydraulics
+add_subdirectory(firmware)  # the box: loop, supervision, runtime services, acequia, acequiactl
+add_subdirectory(tools)     # offline: acequia-design, acequia-identify, acequia-sim
+add_subdirectory(rig)       # acequia-rig, the simulated bench
 
 if(ACEQUIA_BUILD_TESTS)
   enable_testing()
@@ -98,6 +106,7 @@ if(HELP2MAN)
   set(ACEQUIA_MAN_PAGES)
   foreach(pair
       "acequia|the gate-controller firmware: check, run, safe-stop, install-gains"
+      "acequia-sitl|the gate-controller firmware on the simulated canal (software in the loop)"
       "acequiactl|talk to a running acequia over its operator socket"
       "acequia-design|design GPC, GPI observer and PI gains offline from a site and controller settings"
       "acequia-sim|run a scenario against the simulated canal in virtual time"

@@ -12,12 +12,12 @@
 #include <memory>
 #include <vector>
 
-#include "acequia/config/design_file.hpp"
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
+#include "acequia/formats/design_file.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/control/controller.hpp"
-#include "acequia/control/design.hpp"
-#include "acequia/control/qp_baseline.hpp"
+#include "acequia/offline/design.hpp"
+#include "acequia/offline/qp_baseline.hpp"
 #include "acequia/hal/can_gates.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_link.hpp"
@@ -30,9 +30,9 @@ using namespace acequia;
 namespace {
 const std::string kSite = ACEQUIA_SITE_DIR;
 struct World {
-  control::PlantModel site = config::load_site(kSite + "/site.toml");
-  std::unique_ptr<control::Gains> gains = config::load_gains(kSite + "/gains.toml", site);
-  control::DesignSettings settings = config::load_design_settings(kSite + "/controller.toml", site);
+  control::PlantModel site = formats::load_site(kSite + "/site.toml");
+  std::unique_ptr<control::Gains> gains = formats::load_gains(kSite + "/gains.toml", site);
+  control::DesignSettings settings = formats::load_design_settings(kSite + "/controller.toml", site);
 };
 World& world() {
   static World w;
@@ -203,7 +203,7 @@ BENCHMARK(BM_LimitedTick_Qp)->Unit(benchmark::kMillisecond)->Iterations(10);
 // Simulation speed: one hour of S1 (fine step 0.1 s, sensor tick 1 s, GPC every 10 s) per iteration.
 static void BM_SimulateOneHour(benchmark::State& st) {
   World& w = world();
-  sim::Scenario sc = sim::load_scenario(kSite + "/scenarios/s1_pool1_step.toml");
+  formats::Scenario sc = formats::load_scenario(kSite + "/scenarios/s1_pool1_step.toml");
   sc.duration_s = 3600.0;
   for (auto _ : st) {
     auto r = sim::run_scenario(w.site, *w.gains, sc, control::Law::kGpcGpi, false);

@@ -11,9 +11,9 @@
 #include <memory>
 #include <string>
 
-#include "acequia/config/site.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/control/chain_sim.hpp"
-#include "acequia/sim_hal/hydraulics_file.hpp"
+#include "acequia/formats/hydraulics_file.hpp"
 #include "acequia/sim_hal/plant.hpp"
 #include "acequia/sim_hal/saint_venant.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
@@ -24,8 +24,8 @@ namespace {
 const std::string kSite = ACEQUIA_SITE_DIR;
 
 struct World {
-  sim_hal::Hydraulics hyd = sim_hal::load_hydraulics(kSite + "/hydraulics.toml");
-  control::PlantModel site = config::load_site(kSite + "/site.toml");
+  sim_hal::Hydraulics hyd = formats::load_hydraulics(kSite + "/hydraulics.toml");
+  control::PlantModel site = formats::load_site(kSite + "/site.toml");
 };
 World& world() {
   static World w;

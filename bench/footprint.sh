@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 BUILD=${1:-build}
 DUR=${2:-8}
-BIN="$BUILD/firmware/acequia"
+BIN="$BUILD/bin/acequia-sitl"  # the firmware on the simulated canal (the field binary carries no simulator)
 [[ -x "$BIN" ]] || { echo "footprint: $BIN not built" >&2; exit 2; }
 D=$(mktemp -d)
 trap 'kill "$PID" 2> /dev/null || true; rm -rf "$D"' EXIT

@@ -11,7 +11,7 @@ SRC=$(realpath "$(dirname "$0")/..")
 SITE=$SRC/deploy/sites/pac-upc/site.toml
 T=$(mktemp -d)
 trap 'kill $RIG 2>/dev/null || true; rm -rf "$T"' EXIT
-"$B/sim_hal/acequia-rig" --site "$SITE" --modbus-tcp 127.0.0.1:15160 --gates modbus > "$T/rig.log" 2>&1 &
+"$B/bin/acequia-rig" --site "$SITE" --modbus-tcp 127.0.0.1:15160 --gates modbus > "$T/rig.log" 2>&1 &
 RIG=$!
 sleep 0.5
 echo "== Modbus TCP loopback (acequia-rig in another process) =="
@@ -19,7 +19,7 @@ echo "== Modbus TCP loopback (acequia-rig in another process) =="
 kill $RIG; wait $RIG 2>/dev/null || true
 echo
 echo "== CAN on vcan0 inside the VM (qemu TCG: every instruction emulated, so slower than hardware) =="
-"$SRC/tests/vm/vcan-vm" --share "$B" --share "$SRC" --add "$B/sim_hal/acequia-rig" \
+"$SRC/tests/vm/vcan-vm" --share "$B" --share "$SRC" --add "$B/bin/acequia-rig" \
   --add "$B/bench/acequia-bench-hal" --timeout 200 -- sh -c \
-  "$B/sim_hal/acequia-rig --site $SITE --gates can --can-if vcan0 > /tmp/rig.log 2>&1 & RP=\$!; sleep 1; \
+  "$B/bin/acequia-rig --site $SITE --gates can --can-if vcan0 > /tmp/rig.log 2>&1 & RP=\$!; sleep 1; \
    $B/bench/acequia-bench-hal can --if vcan0 --node 1 --count 500; kill \$RP"

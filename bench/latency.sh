@@ -23,7 +23,7 @@ telemetry = ""
 directory = "$D/state"
 CFG
 echo "== acequia: ${DUR} s at a 100 ms period, SCHED_FIFO $PRIO (where permitted)"
-./build/firmware/acequia run --config "$D/acequia.toml" --duration $((DUR * 10)) 2>&1 | grep -E "real time|timing:" | sed 's/^/  /'
+./build/bin/acequia-sitl run --config "$D/acequia.toml" --duration $((DUR * 10)) 2>&1 | grep -E "real time|timing:" | sed 's/^/  /'
 echo "== cyclictest: same period, priority, duration"
 if command -v cyclictest > /dev/null; then
   cyclictest --mlockall --priority=$PRIO --interval=100000 --loops=$((DUR * 10)) --quiet 2>&1 | sed 's/^/  /'

@@ -1,54 +1,17 @@
-pkg_check_modules(LIBMD REQUIRED IMPORTED_TARGET libmd)
-
-# Link boundaries (docs/ARCHITECTURE.md, "Parts and dependencies"):
-#  acequia_site          site and gains files, strict TOML, sha256 -- everyone
-#  acequia_design_files  the controller-design settings file -- offline (with acequia_design)
-#  acequia_loop          the control loop and supervisor -- runtime (no files, no simulator)
-#  acequia_scenario      scenario files -- the simulated canal's side (simulator, firmware's sim HAL, rig)
-#  acequia_simrun        the virtual-time scenario runner -- acequia-sim, tests, benchmarks
-# The deployed firmware links runtime control + HAL + loop + runtime (+ the selectable sim HAL and
-# its scenario files), never the designer, the identifier or NLopt.
-add_library(acequia_site config/src/toml_util.cpp config/src/params.cpp config/src/site.cpp config/src/atomic_file.cpp
-  config/src/gains_file.cpp)
-target_include_directories(acequia_site PUBLIC config/include)
-target_link_libraries(acequia_site PUBLIC acequia_control PkgConfig::TOMLPP
-  PRIVATE fmt::fmt PkgConfig::LIBMD acequia_warnings)
-
-# Device profiles (register maps of sensors and actuators): the firmware's field HAL and the rig.
-add_library(acequia_device_profiles config/src/device_profile_file.cpp)
-target_link_libraries(acequia_device_profiles PUBLIC acequia_site acequia_hal PRIVATE fmt::fmt acequia_warnings)
-
-add_library(acequia_design_files config/src/design_file.cpp)
-target_link_libraries(acequia_design_files PUBLIC acequia_site acequia_design PRIVATE fmt::fmt acequia_warnings)
-
-add_library(acequia_loop loop/src/control_loop.cpp loop/src/supervisor.cpp)
-target_include_directories(acequia_loop PUBLIC loop/include)
-target_link_libraries(acequia_loop PUBLIC acequia_control acequia_hal PRIVATE fmt::fmt acequia_warnings)
-
-add_library(acequia_scenario sim/src/scenario.cpp)
-target_include_directories(acequia_scenario PUBLIC sim/include)
-target_link_libraries(acequia_scenario PUBLIC acequia_site acequia_sim_hal acequia_sim_plant PRIVATE fmt::fmt acequia_warnings)
-
-add_library(acequia_simrun sim/src/runner.cpp)
-target_link_libraries(acequia_simrun PUBLIC acequia_scenario acequia_loop PRIVATE acequia_qp fmt::fmt acequia_warnings)
-
-add_executable(acequia-design apps/acequia_design.cpp)
-target_link_libraries(acequia-design PRIVATE acequia_app acequia_design_files CLI11::CLI11 fmt::fmt acequia_warnings)
-
-add_executable(acequia-sim apps/acequia_sim.cpp)
-target_link_libraries(acequia-sim PRIVATE acequia_app acequia_simrun CLI11::CLI11 fmt::fmt acequia_warnings)
-
-# Offline identification from step tests (not part of the firmware; links no loop code).
-add_executable(acequia-identify apps/acequia_identify.cpp)
-target_link_libraries(acequia-identify PRIVATE acequia_app acequia_identify acequia_site CLI11::CLI11 fmt::fmt
-  acequia_warnings)
-
-install(TARGETS acequia-design acequia-sim acequia-identify RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
-
+# firmware/: the box. Link boundaries (docs/ARCHITECTURE.md, "Parts and dependencies"):
+#  acequia_loop     the control loop and the supervisor -- runtime (no files, no simulator)
+#  acequia_runtime  the box configuration, the services, the persisted state -- the firmware
+# The deployed firmware links the runtime law, the HAL, the loop and the runtime, never the
+# designer, the identifier, NLopt or a simulator (tests/link_boundary.py).
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(SYSTEMD REQUIRED IMPORTED_TARGET libsystemd)
 pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
 find_package(Threads REQUIRED)
+
+add_library(acequia_loop loop/src/control_loop.cpp loop/src/supervisor.cpp loop/src/virtual_time.cpp)
+target_include_directories(acequia_loop PUBLIC loop/include)
+target_link_libraries(acequia_loop PUBLIC acequia_control acequia_hal PRIVATE fmt::fmt acequia_warnings)
+
 # The firmware's non-RT side, one file per part (docs/ARCHITECTURE.md, "The firmware process").
 add_library(acequia_runtime
   runtime/src/box_config.cpp
@@ -70,11 +33,27 @@ add_library(acequia_runtime
   runtime/src/hal_factory.cpp
   runtime/src/periodic.cpp)
 target_include_directories(acequia_runtime PUBLIC runtime/include)
-target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_site acequia_device_profiles acequia_scenario spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads
-  PRIVATE fmt::fmt PkgConfig::MODBUS acequia_warnings)
+target_link_libraries(acequia_runtime PUBLIC acequia_loop acequia_formats acequia_device_profiles
+  spdlog::spdlog PkgConfig::SYSTEMD Threads::Threads PRIVATE fmt::fmt PkgConfig::MODBUS acequia_warnings)
 
+# The application: the HAL through its lifecycle, the loop, the services, shutdown; the command line
+# shared by the field binary and acequia-sitl.
+add_library(acequia_application app/src/application.cpp app/src/restore.cpp app/src/summary.cpp app/src/cli.cpp)
+target_include_directories(acequia_application PUBLIC app/include)
+target_link_libraries(acequia_application PUBLIC acequia_runtime PRIVATE CLI11::CLI11 fmt::fmt acequia_warnings)
+
+# The field firmware: the field HAL only, no simulator (tests/link_boundary.py).
 add_executable(acequia apps/acequia.cpp)
-target_link_libraries(acequia PRIVATE acequia_app acequia_runtime CLI11::CLI11 fmt::fmt acequia_warnings)
+target_link_libraries(acequia PRIVATE acequia_app acequia_application acequia_warnings)
+
+# acequia-sitl: the same firmware with the simulated canal as one more HAL backend (software in the
+# loop: the demo, the end-to-end tests, commissioning rehearsals).
+add_library(acequia_sitl_backend sitl/src/sim_backend.cpp)
+target_include_directories(acequia_sitl_backend PUBLIC sitl/include)
+target_link_libraries(acequia_sitl_backend PUBLIC acequia_runtime acequia_sim_files PRIVATE fmt::fmt acequia_warnings)
+add_executable(acequia-sitl sitl/acequia_sitl.cpp)
+target_link_libraries(acequia-sitl PRIVATE acequia_app acequia_application acequia_sitl_backend acequia_warnings)
+install(TARGETS acequia-sitl RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 add_executable(acequiactl apps/acequiactl.cpp)
 target_link_libraries(acequiactl PRIVATE acequia_app CLI11::CLI11 fmt::fmt acequia_warnings)
 install(TARGETS acequia acequiactl RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

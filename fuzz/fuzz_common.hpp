@@ -6,19 +6,19 @@
 #include <string>
 #include <string_view>
 
-#include "acequia/config/site.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/control/model.hpp"
 
 namespace acequia::fuzz {
 
 inline const control::PlantModel& site() {
-  static const control::PlantModel m = config::load_site(ACEQUIA_SITE_DIR "/site.toml");
+  static const control::PlantModel m = formats::load_site(ACEQUIA_SITE_DIR "/site.toml");
   return m;
 }
 
 // A one-pool canal (fuzz/data/site-1pool.toml): the gains harnesses parse its 2.5 KB gains file.
 inline const control::PlantModel& site_1pool() {
-  static const control::PlantModel m = config::load_site(ACEQUIA_SOURCE_DIR "/fuzz/data/site-1pool.toml");
+  static const control::PlantModel m = formats::load_site(ACEQUIA_SOURCE_DIR "/fuzz/data/site-1pool.toml");
   return m;
 }
 

@@ -4,7 +4,7 @@
 // age. Seeds are states written for config_hash "fuzz" (versions 1 and 2).
 #include <string>
 
-#include "acequia/config/gains_file.hpp"
+#include "acequia/formats/gains_file.hpp"
 #include "acequia/runtime/state_file.hpp"
 #include "fuzz_common.hpp"
 
@@ -13,7 +13,7 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   std::string text(acequia::fuzz::as_text(data + 1, size - 1));
   if ((data[0] & 1U) != 0) {
     if (text.empty() || text.back() != '\n') text += '\n';
-    text += "[checksum]\nsha256 = \"" + acequia::config::sha256_hex(text) + "\"\n";
+    text += "[checksum]\nsha256 = \"" + acequia::formats::sha256_hex(text) + "\"\n";
   }
   acequia::runtime::PersistedState st;
   std::string why;

@@ -31,9 +31,9 @@ import tomllib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BUILD = os.path.abspath(os.environ.get("ACEQUIA_BUILD", os.path.join(ROOT, "build")))
-SIM = os.path.join(BUILD, "firmware", "acequia-sim")
-IDENT = os.path.join(BUILD, "firmware", "acequia-identify")
-DESIGN = os.path.join(BUILD, "firmware", "acequia-design")
+SIM = os.path.join(BUILD, "bin", "acequia-sim")
+IDENT = os.path.join(BUILD, "bin", "acequia-identify")
+DESIGN = os.path.join(BUILD, "bin", "acequia-design")
 SITE = os.path.join(ROOT, "deploy", "sites", "pac-upc")
 IDDIR = os.path.join(SITE, "identified")
 HYD = os.path.join(SITE, "hydraulics.toml")

@@ -16,7 +16,7 @@ bash scripts/build.sh
 echo "== 3/3 scenarios on the simulated canal (virtual time), gains: $SITE/gains.toml"
 mkdir -p "$OUT"
 for sc in s1_pool1_step s2_pool2_step s3_pool3_step s4_pool2_offtake; do
-  ./build/firmware/acequia-sim --scenario "$SITE/scenarios/$sc.toml" --controller all --out "$OUT/$sc" | sed 's/^/  /'
+  ./build/bin/acequia-sim --scenario "$SITE/scenarios/$sc.toml" --controller all --out "$OUT/$sc" | sed 's/^/  /'
 done
 echo
 echo "== results (metrics on the fine-step levels; times in s, deviations in m)"

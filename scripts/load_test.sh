@@ -19,7 +19,8 @@ echo "load_test: $RUNS runs of ctest $* with $HOGS CPU hogs ($(nproc) cores)"
 for i in $(seq "$RUNS"); do
   t0=$(date +%s)
   log=$(mktemp /tmp/acequia_load_XXXX.log)
-  if ctest --preset default --output-on-failure "$@" > "$log" 2>&1; then
+  # The sanitizer and fuzz tiers build their own trees and are not repeated under load.
+  if ctest --preset default --output-on-failure -LE '^(sanitizer|fuzz)$' "$@" > "$log" 2>&1; then
     echo "  run $i: passed in $(($(date +%s) - t0)) s ($(grep -Eo '[0-9]+ tests failed out of [0-9]+' "$log"))"
     rm -f "$log"
   else

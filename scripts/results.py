@@ -14,7 +14,7 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SIM = os.path.join(ROOT, "build", "firmware", "acequia-sim")
+SIM = os.path.join(ROOT, "build", "bin", "acequia-sim")
 SITE = os.path.join(ROOT, "deploy", "sites", "pac-upc")
 OUT = os.path.join(ROOT, "out", "results")
 IMG = os.path.join(ROOT, "docs", "results")

@@ -28,7 +28,7 @@ export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$PWD/t
 FUZZERS=(site box gains gains_body state schedule operator modbus modbus_reply modbus_respond can scada)
 # test_identify (about 12 min under ASan at -O1: dense Eigen least squares) is left to a full run
 # (ACEQUIA_ASAN_ALL=1) to keep CI inside its time; its parsers and I/O are covered by the others.
-ASAN_TESTS=(test_reference test_files test_closed_loop test_sim_hal test_chain test_supervision test_codec
+ASAN_TESTS=(test_reference test_lifecycle test_files test_closed_loop test_sim_hal test_chain test_supervision test_codec
             test_runtime test_profiles test_plant test_saint_venant test_field_hal test_modbus_reply)
 [ "${ACEQUIA_ASAN_ALL:-0}" = "1" ] && ASAN_TESTS+=(test_identify test_real_conditions)
 stamp() { date +%s; }
@@ -86,7 +86,7 @@ fi
 if want tsan; then
   t=$(stamp)
   cmake --preset tsan > /dev/null
-  cmake --build build-tsan -j"$JOBS" --target test_field_hal test_modbus_reply test_supervision acequia acequiactl
+  cmake --build build-tsan -j"$JOBS" --target test_field_hal test_modbus_reply test_supervision acequia acequia-sitl acequiactl
   took "TSan build" "$t"
   t=$(stamp)
   for b in test_field_hal test_modbus_reply test_supervision; do
@@ -96,7 +96,7 @@ if want tsan; then
   # The firmware end to end, its SCADA server and its operator socket (concurrent clients), on the TSan
   # build of acequia and acequiactl (the python tests take the binaries from ACEQUIA_BIN).
   for py in firmware_test scada_test operator_socket_test; do
-    ACEQUIA_BIN="$PWD/build-tsan/firmware" ACEQUIA_SRC="$PWD" ACEQUIA_SANITIZER=tsan \
+    ACEQUIA_BIN="$PWD/build-tsan/bin" ACEQUIA_SRC="$PWD" ACEQUIA_SANITIZER=tsan \
       /usr/bin/python3 tests/$py.py > build-tsan/$py.log 2>&1 ||
       { echo "tsan: $py FAILED"; tail -80 build-tsan/$py.log; exit 1; }
     echo "tsan: $py passed ($(tail -1 build-tsan/$py.log))"

@@ -6,8 +6,9 @@
 #            restart, the package, the bench (firmware and rig over Modbus)
 #   vm       SocketCAN inside the project's qemu VM (vcan)
 # then clang-tidy over the sources and tests (scripts/tidy.sh: fails on any finding or on a
-# clang-tidy that did not run), then the sanitizer and fuzz tiers (scripts/sanitize.sh: ASan+UBSan,
-# libFuzzer, TSan).
+# clang-tidy that did not run), then
+#   sanitizer  ASan+UBSan and TSan builds of the tests (scripts/sanitize.sh asan, tsan)
+#   fuzz       every libFuzzer harness over its corpus and for ACEQUIA_FUZZ_SECONDS (sanitize.sh fuzz)
 #
 #   scripts/test.sh           everything (what CI runs: .ci/run)
 #   scripts/test.sh --quick   build, then the unit and sim tiers only: a few minutes, for a change
@@ -53,21 +54,29 @@ else
   run_tier process
   run_tier vm
   # Every test belongs to exactly one tier: a test without one would never run.
-  untiered=$(ctest --preset default -N -LE '^(unit|sim|process|vm)$' | grep -cE "^ +Test +#" || true)
+  tiers='^(unit|sim|process|vm|sanitizer|fuzz)$'
+  untiered=$(ctest --preset default -N -LE "$tiers" | grep -cE "^ +Test +#" || true)
   if [ "$untiered" -ne 0 ]; then
     echo "test: $untiered tests carry no tier label:" >&2
-    ctest --preset default -N -LE '^(unit|sim|process|vm)$' | grep -E "^ +Test +#" >&2
+    ctest --preset default -N -LE "$tiers" | grep -E "^ +Test +#" >&2
     status=1
   fi
 fi
 echo "test: ctest took $(($(date +%s) - t0)) s"
-python3 scripts/slowest.py "$RESULTS"/*.xml || status=1
-[ "$status" -eq 0 ] || { echo "test: FAILED" >&2; exit 1; }
-[ "$quick" -eq 1 ] && exit 0
+if [ "$quick" -eq 1 ] || [ "$status" -ne 0 ]; then
+  python3 scripts/slowest.py "$RESULTS"/*.xml || status=1
+  [ "$status" -eq 0 ] || { echo "test: FAILED" >&2; exit 1; }
+  exit 0
+fi
 if [ "${ACEQUIA_NO_TIDY:-0}" != "1" ]; then
   echo "test: clang-tidy (scripts/tidy.sh)"
-  bash scripts/tidy.sh
+  bash scripts/tidy.sh || status=1
 fi
 if [ "${ACEQUIA_NO_SANITIZE:-0}" != "1" ]; then
-  bash scripts/sanitize.sh
+  t1=$(date +%s)
+  run_tier sanitizer --output-on-failure
+  run_tier fuzz --output-on-failure
+  echo "test: sanitizer and fuzz tiers took $(($(date +%s) - t1)) s"
 fi
+python3 scripts/slowest.py "$RESULTS"/*.xml || status=1
+[ "$status" -eq 0 ] || { echo "test: FAILED" >&2; exit 1; }

@@ -3,7 +3,7 @@
 # database (cmake --preset default first). Prints the findings and a count per check. Fails (exit 1)
 # on any finding, and also when clang-tidy is missing, crashes or cannot compile a file: a check that
 # did not run never reports "0 findings".
-# Usage: scripts/tidy.sh [file ...]   (default: every .cpp of control, hal, sim_hal, firmware, tests)
+# Usage: scripts/tidy.sh [file ...]   (default: every .cpp of control, hal, sim_hal, formats, firmware, tools, rig, tests)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 TIDY=${CLANG_TIDY:-clang-tidy}
@@ -14,7 +14,7 @@ fi
 [ -f build/compile_commands.json ] || cmake --preset default > /dev/null
 files=("$@")
 if [ ${#files[@]} -eq 0 ]; then
-  mapfile -t files < <(git ls-files 'control/*.cpp' 'hal/*.cpp' 'sim_hal/*.cpp' 'firmware/*.cpp' 'tests/*.cpp')
+  mapfile -t files < <(git ls-files 'control/*.cpp' 'hal/*.cpp' 'sim_hal/*.cpp' 'formats/*.cpp' 'firmware/*.cpp' 'tools/*.cpp' 'rig/*.cpp' 'tests/*.cpp')
 fi
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT

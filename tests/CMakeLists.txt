@@ -1,3 +1,5 @@
+# Test, bench and fuzz programs stay in their own build folder (build/tests/); the product's programs are in build/bin/.
+set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR})
 find_package(GTest REQUIRED)
 include(GoogleTest)
 
@@ -28,6 +30,7 @@ acequia_test(test_sim_hal sim test_sim_hal.cpp)
 acequia_test(test_chain sim test_chain.cpp)
 acequia_test(test_supervision unit test_supervision.cpp)
 acequia_test(test_codec unit test_codec.cpp)
+acequia_test(test_lifecycle unit test_lifecycle.cpp)
 acequia_test(test_runtime unit test_runtime.cpp)
 acequia_test(test_profiles unit test_profiles.cpp)
 target_link_libraries(test_profiles PRIVATE acequia_device_profiles)
@@ -47,7 +50,7 @@ target_link_libraries(test_identify PRIVATE acequia_identify)
 # The Saint-Venant plant: solver verification and the PAC-UPC calibration (own operator new to
 # count allocations in step(); only the plant's libraries, not the loop).
 add_executable(test_saint_venant test_saint_venant.cpp)
-target_link_libraries(test_saint_venant PRIVATE acequia_hydraulics_file GTest::gtest GTest::gtest_main fmt::fmt
+target_link_libraries(test_saint_venant PRIVATE acequia_sim_files GTest::gtest GTest::gtest_main fmt::fmt
   acequia_warnings)
 target_compile_definitions(test_saint_venant PRIVATE ACEQUIA_SITE_DIR="${ACEQUIA_SITE_DIR}")
 gtest_discover_tests(test_saint_venant DISCOVERY_TIMEOUT 60 PROPERTIES LABELS sim)
@@ -108,7 +111,7 @@ set_tests_properties(cli_sim_id_steps_sv PROPERTIES PASS_REGULAR_EXPRESSION
 # identified from it, and the designer taking that model as it is; help, version, refusals and their exit
 # codes (1 refused, 2 bad input).
 add_executable(identify_trace_gen identify_trace_gen.cpp)
-target_link_libraries(identify_trace_gen PRIVATE acequia_identify acequia_site fmt::fmt)
+target_link_libraries(identify_trace_gen PRIVATE acequia_identify acequia_formats fmt::fmt)
 set(ID_DIR ${CMAKE_CURRENT_BINARY_DIR})
 add_test(NAME cli_identify_trace COMMAND identify_trace_gen ${S}/site.toml ${ID_DIR}/id_trace.csv)
 set_tests_properties(cli_identify_trace PROPERTIES FIXTURES_SETUP id_trace)
@@ -149,7 +152,7 @@ set_tests_properties(shipped_gains_up_to_date PROPERTIES DEPENDS cli_design_writ
 find_package(Python3 REQUIRED COMPONENTS Interpreter)
 add_test(NAME firmware_e2e COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/firmware_test.py)
 set_tests_properties(firmware_e2e PROPERTIES
-  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
+  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/bin;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
   RUN_SERIAL TRUE TIMEOUT 300 LABELS process)
 
 # The Debian package: contents, lintian, systemd-analyze verify/security, install into a throw-away
@@ -199,7 +202,7 @@ target_link_libraries(test_field_hal PRIVATE PkgConfig::MODBUS_T)
 # /usr/bin/python3 has pymodbus), on the simulated canal; ports 15020-15029.
 add_test(NAME scada COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/scada_test.py)
 set_tests_properties(scada PROPERTIES
-  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
+  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/bin;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}"
   LABELS process TIMEOUT 180)
 
 # acequia-rig (the simulated bench) against mbpoll, python3-pymodbus (Debian's /usr/bin/python3) and a
@@ -239,14 +242,14 @@ add_test(NAME cli_check_bench_config COMMAND acequia check --config ${CMAKE_SOUR
 set_tests_properties(cli_check_bench_config PROPERTIES PASS_REGULAR_EXPRESSION "field: sensors Modbus tcp:127.0.0.1:1502")
 # `acequia check` names the GPC reference trajectory the installed gains carry (the identified design's).
 add_test(NAME cli_check_reference_trajectory COMMAND sh -c
-  "sed -e 's|\\.\\./sites/pac-upc/site.toml|${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/identified/site.toml|' -e 's|\\.\\./sites/pac-upc/gains.toml|${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/identified/gains.toml|' ${CMAKE_SOURCE_DIR}/deploy/config/acequia-sim.toml > ${CMAKE_CURRENT_BINARY_DIR}/check-identified.toml && $<TARGET_FILE:acequia> check --config ${CMAKE_CURRENT_BINARY_DIR}/check-identified.toml")
+  "sed -e 's|\\.\\./sites/pac-upc/site.toml|${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/identified/site.toml|' -e 's|\\.\\./sites/pac-upc/gains.toml|${CMAKE_SOURCE_DIR}/deploy/sites/pac-upc/identified/gains.toml|' ${CMAKE_SOURCE_DIR}/deploy/config/acequia-sim.toml > ${CMAKE_CURRENT_BINARY_DIR}/check-identified.toml && $<TARGET_FILE:acequia-sitl> check --config ${CMAKE_CURRENT_BINARY_DIR}/check-identified.toml")
 set_tests_properties(cli_check_reference_trajectory PROPERTIES
   PASS_REGULAR_EXPRESSION "design 'identified'.*GPC reference trajectory[^\n]*pool 1 60 s, pool 2 120 s, pool 3 90 s\n  plain GPC disturbance model[^\n]*pool 1 180 s \\(T filter 20 s\\), pool 2 180 s \\(T filter 20 s\\), pool 3 180 s \\(T filter 20 s\\)")
 # The field HAL's configuration: bad [hal.sensors]/[hal.gates] refused naming the key; devices not
 # answering at start-up refuse the start (exit 3, nothing commanded). Port 15190.
 add_test(NAME field_config COMMAND /usr/bin/python3 ${CMAKE_SOURCE_DIR}/tests/field_config_test.py)
 set_tests_properties(field_config PROPERTIES LABELS process TIMEOUT 120
-  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/firmware;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
+  ENVIRONMENT "ACEQUIA_BIN=${CMAKE_BINARY_DIR}/bin;ACEQUIA_SRC=${CMAKE_SOURCE_DIR}")
 
 # The field-bus benchmark script itself (docs/BENCHMARKS.md) runs end to end: both parts complete
 # with no bus errors (its figures are printed, never asserted). Found broken once (a shell variable
@@ -262,6 +265,18 @@ endif()
 add_test(NAME link_boundary COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/link_boundary.py
          $<TARGET_FILE:acequia>)
 set_tests_properties(link_boundary PROPERTIES PASS_REGULAR_EXPRESSION "libraries, symbols, strings clean")
+# The check can fail: acequia-sitl carries the simulator, and the same check refuses it.
+add_test(NAME link_boundary_catches_the_simulator COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/link_boundary.py
+         $<TARGET_FILE:acequia-sitl>)
+set_tests_properties(link_boundary_catches_the_simulator PROPERTIES LABELS process
+  PASS_REGULAR_EXPRESSION "contains 'acequia::sim_hal::SimCanal'.*contains the offline tools' text 'the pool runs dry'")
+
+# The include graph is the layer diagram of docs/ARCHITECTURE.md (no arrow up, no cycle); the
+# checker's self-test shows it finds both.
+add_test(NAME include_layers COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/include_layers.py ${CMAKE_SOURCE_DIR})
+set_tests_properties(include_layers PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "none up, no cycle")
+add_test(NAME include_layers_self_test COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/include_layers.py --self-test)
+set_tests_properties(include_layers_self_test PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "self-test passed")
 
 # docs/CONFIG.md is generated from the parser's own descriptor tables; it must not go stale.
 add_test(NAME config_reference_generate COMMAND ${CMAKE_COMMAND} -E env sh -c
@@ -345,3 +360,19 @@ set_tests_properties(cli_design_help cli_sim_help cli_design_writes cli_sim_runs
   identify_sv_small_signal identified_model_small_signal identified_gains_design identified_gains_up_to_date
   PROPERTIES LABELS process)
 set_tests_properties(commission_targets PROPERTIES LABELS sim)
+
+# The sanitizer and fuzz tiers (labels "sanitizer", "fuzz"): scripts/sanitize.sh builds its own trees
+# (build-fuzz: clang ASan+UBSan with libFuzzer coverage; build-tsan: ThreadSanitizer) and runs there.
+# Registered here, in the default build only, so scripts/test.sh runs them as tiers with their
+# durations in build/test-results/ like every other test. ACEQUIA_FUZZ_SECONDS sets each harness's time.
+if(NOT ACEQUIA_SANITIZE)
+  add_test(NAME sanitizer_asan_ubsan COMMAND bash ${CMAKE_SOURCE_DIR}/scripts/sanitize.sh asan)
+  add_test(NAME fuzz_harnesses COMMAND bash ${CMAKE_SOURCE_DIR}/scripts/sanitize.sh fuzz)
+  add_test(NAME sanitizer_tsan COMMAND bash ${CMAKE_SOURCE_DIR}/scripts/sanitize.sh tsan)
+  set_tests_properties(sanitizer_asan_ubsan PROPERTIES LABELS sanitizer RUN_SERIAL TRUE TIMEOUT 2400
+    PASS_REGULAR_EXPRESSION "sanitize: ASan\\+UBSan tests took" FAIL_REGULAR_EXPRESSION "FAILED")
+  set_tests_properties(fuzz_harnesses PROPERTIES LABELS fuzz RUN_SERIAL TRUE TIMEOUT 2400
+    DEPENDS sanitizer_asan_ubsan PASS_REGULAR_EXPRESSION "sanitize: fuzzing .* took" FAIL_REGULAR_EXPRESSION "FAILED")
+  set_tests_properties(sanitizer_tsan PROPERTIES LABELS sanitizer RUN_SERIAL TRUE TIMEOUT 2400
+    PASS_REGULAR_EXPRESSION "sanitize: TSan tests took" FAIL_REGULAR_EXPRESSION "FAILED")
+endif()

@@ -8,7 +8,7 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from testlib import ACEQUIA, BIN, SITE, SRC  # noqa: E402,F401
+from testlib import ACEQUIA_FIELD as ACEQUIA, BIN, SITE, SRC  # noqa: E402,F401
 
 SENSORS = """transport = "tcp"
 host = "127.0.0.1"

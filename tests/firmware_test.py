@@ -16,7 +16,7 @@ import time
 import unittest
 
 sys.path.insert(0, os.path.dirname(__file__))
-from testlib import ACEQUIA, BIN, CTL, SITE, SRC, Box, check_config, sim_config  # noqa: E402,F401
+from testlib import ACEQUIA, ACEQUIA_FIELD, BIN, CTL, SITE, SRC, Box, check_config, sim_config  # noqa: E402,F401
 
 
 def base_config(d, extra="", scale=20.0, gates="", scenario=None):
@@ -45,6 +45,21 @@ class Firmware(unittest.TestCase):
         self.assertIn("valid", out)
         self.assertIn("3 pools, 3 gates", out)
         self.assertIn("fault action: hold position, stop motor", out)
+
+    def test_the_field_binary_carries_no_simulator(self):
+        # The simulated canal is acequia-sitl's (one more HAL backend); the field binary refuses it by
+        # name, check and run alike (exit 2, nothing started), and says which binary runs it.
+        p = os.path.join(self.d, "sim.toml")
+        with open(p, "w") as f:
+            f.write(base_config(self.d))
+        for cmd in (["check"], ["run", "--no-rt"]):
+            r = subprocess.run([ACEQUIA_FIELD] + cmd + ["--config", p], capture_output=True, text=True, timeout=30)
+            self.assertEqual(r.returncode, 2, r.stdout + r.stderr)
+            self.assertIn('hal.kind = "sim" is not carried by this binary', r.stderr)
+            self.assertIn("acequia-sitl", r.stderr)
+        self.assertFalse(os.path.exists(os.path.join(self.d, "state")), "nothing may start")
+        r = subprocess.run([ACEQUIA_FIELD, "--help"], capture_output=True, text=True, timeout=30)
+        self.assertIn("field devices only", r.stdout)
 
     def test_bad_configurations_are_refused_naming_file_and_key(self):
         good = base_config(self.d)

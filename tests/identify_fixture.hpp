@@ -15,7 +15,7 @@
 #include <vector>
 
 #include "acequia/control/chain_sim.hpp"
-#include "acequia/control/identify.hpp"
+#include "acequia/offline/identify.hpp"
 
 namespace acequia::test {
 

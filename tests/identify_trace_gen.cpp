@@ -7,8 +7,8 @@
 #include <cstdlib>
 #include <fstream>
 
-#include "acequia/config/site.hpp"
-#include "acequia/control/identify.hpp"
+#include "acequia/formats/site.hpp"
+#include "acequia/offline/identify.hpp"
 #include "identify_fixture.hpp"
 
 using namespace acequia;
@@ -18,7 +18,7 @@ static int run(int argc, char** argv) {
     std::fprintf(stderr, "usage: identify_trace_gen SITE.toml OUT.csv [SEED]\n");
     return 2;
   }
-  const control::PlantModel site = config::load_site(argv[1]);
+  const control::PlantModel site = formats::load_site(argv[1]);
   const auto seed = argc > 3 ? static_cast<std::uint64_t>(std::strtoull(argv[3], nullptr, 10)) : 42u;
   auto plan = test::steps_in_turn(site.n_gates, 100.0, 1200.0, 1200.0, 0.02);
   plan.back().step_m = 0.05;

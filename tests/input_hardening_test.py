@@ -12,9 +12,9 @@ import tempfile
 BUILD = os.environ.get("ACEQUIA_BUILD", "build")
 SRC = os.environ.get("ACEQUIA_SRC", os.getcwd())
 SITE = os.path.join(SRC, "deploy", "sites", "pac-upc")
-ACEQUIA = os.path.join(BUILD, "firmware", "acequia")
-SIM = os.path.join(BUILD, "firmware", "acequia-sim")
-DESIGN = os.path.join(BUILD, "firmware", "acequia-design")
+ACEQUIA = os.path.join(BUILD, "bin", "acequia-sitl")  # the simulated canal: the SITL build of the firmware
+SIM = os.path.join(BUILD, "bin", "acequia-sim")
+DESIGN = os.path.join(BUILD, "bin", "acequia-design")
 
 failures = []
 

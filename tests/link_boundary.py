@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The deployed firmware links only what it runs: no offline designer, no optimiser library, no
-identification, no virtual-time scenario runner, no libcrypto (docs/ARCHITECTURE.md, "Parts and
-dependencies"). Checks one binary; used on the build tree's acequia (symbols) and, from
+identification, no virtual-time scenario runner, no simulator (no simulated canal, no plant, no
+scenario or hydraulics reader: those are acequia-sitl's), no libcrypto (docs/ARCHITECTURE.md, "Parts
+and dependencies"). Checks one binary; used on the build tree's acequia (symbols) and, from
 package_test.py, on the installed (stripped) one (libraries and strings).
 
 usage: link_boundary.py BINARY"""
@@ -17,9 +18,17 @@ FORBIDDEN_SYMBOLS = [
     r"acequia::control::build_gpc_problem",
     r"acequia::control::tune_pi_itse",
     r"acequia::control::build_ts_model",
-    r"acequia::config::load_design_settings",
+    r"acequia::formats::load_design_settings",
     r"acequia::control::identify",
     r"acequia::sim::run_scenario",
+    # the simulator: acequia-sitl carries it, the field binary must not
+    r"acequia::sim_hal::SimCanal",
+    r"acequia::sim_hal::SaintVenant",
+    r"acequia::sim_hal::LinearPlant",
+    r"acequia::formats::load_scenario",
+    r"acequia::formats::load_hydraulics",
+    r"acequia::formats::make_sim_canal",
+    r"acequia::sitl::",
     r"nlopt",
 ]
 # Text only the offline code contains; survives stripping.
@@ -27,6 +36,8 @@ FORBIDDEN_STRINGS = [
     b"GPC Hessian is not positive definite",
     b"design too large: {} rows",
     b"does not respond to any gate within",
+    b"the pool runs dry",  # the Saint-Venant plant
+    b"unknown event kind",  # the scenario reader
 ]
 
 

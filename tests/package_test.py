@@ -41,9 +41,11 @@ class Package(unittest.TestCase):
         shutil.rmtree(cls.ctl, ignore_errors=True)
 
     def test_contents_and_maintainer_scripts(self):
-        for prog in ["acequia", "acequiactl", "acequia-design", "acequia-sim", "acequia-identify", "acequia-rig"]:
+        for prog in ["acequia", "acequia-sitl", "acequiactl", "acequia-design", "acequia-sim", "acequia-identify",
+                     "acequia-rig"]:
             self.assertTrue(os.path.exists(os.path.join(self.root, f"usr/share/man/man1/{prog}.1.gz")), prog)
-        for f in ["usr/bin/acequia", "usr/bin/acequiactl", "usr/bin/acequia-design", "usr/bin/acequia-sim",
+        for f in ["usr/bin/acequia", "usr/bin/acequia-sitl", "usr/bin/acequiactl", "usr/bin/acequia-design",
+                  "usr/bin/acequia-sim",
                   "etc/acequia/acequia.toml", "lib/systemd/system/acequia.service",
                   "usr/share/acequia/sites/pac-upc/site.toml", "usr/share/acequia/sites/pac-upc/gains.toml",
                   "usr/share/doc/acequia/OPERATIONS.md", "usr/share/doc/acequia/SAFETY.md",
@@ -157,7 +159,24 @@ class Package(unittest.TestCase):
             unit = f.read()
         cmd = re.search(r"^ExecStart=(.*)$", unit, re.M).group(1).split()
         cmd = [os.path.join(self.root, c.lstrip("/")) if c.startswith("/") else c for c in cmd]
-        self._rooted_config("\n")
+        # The installed field binary against the installed rig on loopback (the shipped configuration's
+        # devices are examples: the same hal section pointed at the rig, gates on its Modbus endpoint).
+        cfg = self._rooted_config("\n")
+        with open(cfg) as f:
+            text = f.read()
+        start, end = text.index("[hal]\n"), text.index("[logging]")
+        text = text[:start] + (
+            '[hal]\nkind = "field"\n[hal.sensors]\ntransport = "tcp"\nhost = "127.0.0.1"\nport = 15196\n'
+            'unit_ids = [11, 12, 13]\n[hal.gates]\nbus = "modbus"\ntransport = "tcp"\nhost = "127.0.0.1"\n'
+            'port = 15196\nunit_ids = [21, 22, 23]\n\n') + text[end:]
+        with open(cfg, "w") as f:
+            f.write(text)
+        rig = subprocess.Popen([os.path.join(self.root, "usr/bin/acequia-rig"), "--site",
+                                os.path.join(self.root, "usr/share/acequia/sites/pac-upc/site.toml"),
+                                "--modbus-tcp", "127.0.0.1:15196", "--gates", "modbus"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.addCleanup(lambda: (rig.kill(), rig.wait()))
+        time.sleep(0.5)
         for d in ("var/log/acequia", "var/lib/acequia", "run/acequia"):
             os.makedirs(os.path.join(self.root, d), exist_ok=True)
         ns = os.path.join(self.root, "notify.sock")

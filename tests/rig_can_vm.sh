@@ -2,7 +2,7 @@
 # acequia-rig's CAN gate actuators on a real vcan interface, checked with can-utils (cansend,
 # candump). Runs INSIDE tests/vm/vcan-vm (this host kernel has no AF_CAN), e.g.
 #   vcan-vm --share BUILD --share SRC --add /usr/bin/socat -- bash SRC/tests/rig_can_vm.sh \
-#       BUILD/sim_hal/acequia-rig SRC/deploy/sites/pac-upc/site.toml
+#       BUILD/bin/acequia-rig SRC/deploy/sites/pac-upc/site.toml
 # socat (copied in with --add) talks to the rig's control socket. Exit status non-zero on failure.
 set -u
 RIG=$1

@@ -22,7 +22,7 @@ import tomllib
 
 BUILD = os.environ.get("ACEQUIA_BUILD", "build")
 SRC = os.environ.get("ACEQUIA_SRC", os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-RIG = os.path.join(BUILD, "sim_hal", "acequia-rig")
+RIG = os.path.join(BUILD, "bin", "acequia-rig")
 SITE = os.path.join(SRC, "deploy", "sites", "pac-upc", "site.toml")
 PORT = 15110
 SCALE = 20.0

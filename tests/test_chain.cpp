@@ -6,11 +6,11 @@
 #include <filesystem>
 #include <fstream>
 
-#include "acequia/config/design_file.hpp"
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
-#include "acequia/config/toml_util.hpp"
-#include "acequia/control/design.hpp"
+#include "acequia/formats/design_file.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
+#include "acequia/formats/toml_util.hpp"
+#include "acequia/offline/design.hpp"
 #include "acequia/sim/runner.hpp"
 
 using namespace acequia;
@@ -68,19 +68,19 @@ TEST(Chain, FivePoolsFromTomlOnly) {
   write(dir() + "/step.toml",
         "[scenario]\nname = \"C3\"\nduration_s = 3600\nsite = \"site.toml\"\n"
         "[[events]]\nt_s = 60.0\nkind = \"setpoint_step\"\npool = 3\nvalue = 0.05\n");
-  const auto site = config::load_site(dir() + "/site.toml");
+  const auto site = formats::load_site(dir() + "/site.toml");
   ASSERT_EQ(site.n_pools, 5);
-  const auto settings = config::load_design_settings(dir() + "/controller.toml", site);
+  const auto settings = formats::load_design_settings(dir() + "/controller.toml", site);
   control::DesignReport rep;
   std::string err;
   auto gains = control::design(site, settings, &rep, &err);
   ASSERT_TRUE(gains) << err;
   EXPECT_LT(rep.spectral_radius, 1.0);
-  gains->model_hash = config::model_hash(site);
-  config::write_gains(dir() + "/gains.toml", *gains);
-  const auto loaded = config::load_gains(dir() + "/gains.toml", site);
+  gains->model_hash = formats::model_hash(site);
+  formats::write_gains(dir() + "/gains.toml", *gains);
+  const auto loaded = formats::load_gains(dir() + "/gains.toml", site);
   EXPECT_EQ(loaded->n_rows, 5 * 20);
-  const auto sc = sim::load_scenario(dir() + "/step.toml");
+  const auto sc = formats::load_scenario(dir() + "/step.toml");
   for (auto law : {control::Law::kGpcGpi, control::Law::kPi}) {
     const auto r = sim::run_scenario(site, *loaded, sc, law, false);
     EXPECT_LT(r.metrics[2].settling_2pct_s, 1800.0) << control::law_name(law);
@@ -92,9 +92,9 @@ TEST(Chain, FivePoolsFromTomlOnly) {
 TEST(Chain, BeyondCapacityRefused) {
   write(dir() + "/site9.toml", chain_site(control::kMaxPools + 1));
   try {
-    config::load_site(dir() + "/site9.toml");
+    formats::load_site(dir() + "/site9.toml");
     ADD_FAILURE() << "a 9-pool site was accepted";
-  } catch (const config::ConfigError& e) {
+  } catch (const formats::ConfigError& e) {
     EXPECT_NE(std::string(e.what()).find("gates must list 1..8 gates, got 9"), std::string::npos) << e.what();
   }
 }

@@ -5,8 +5,8 @@
 #include <cmath>
 #include <cstdio>
 
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/sim/runner.hpp"
 #include "test_util.hpp"
 
@@ -15,16 +15,16 @@ using control::Law;
 
 namespace {
 struct Fixture {
-  control::PlantModel site = config::load_site(test::site_path());
-  std::unique_ptr<control::Gains> tuned = config::load_gains(test::site_file("gains.toml"), site);
-  std::unique_ptr<control::Gains> paper = config::load_gains(test::site_file("gains-paper.toml"), site);
+  control::PlantModel site = formats::load_site(test::site_path());
+  std::unique_ptr<control::Gains> tuned = formats::load_gains(test::site_file("gains.toml"), site);
+  std::unique_ptr<control::Gains> paper = formats::load_gains(test::site_file("gains-paper.toml"), site);
 };
 Fixture& fx() {
   static Fixture f;
   return f;
 }
 sim::RunResult run(const char* scenario, Law law, bool paper = false, bool trace = false) {
-  const auto sc = sim::load_scenario(test::site_file(std::string("scenarios/") + scenario));
+  const auto sc = formats::load_scenario(test::site_file(std::string("scenarios/") + scenario));
   return sim::run_scenario(fx().site, paper ? *fx().paper : *fx().tuned, sc, law, trace);
 }
 void print(const sim::RunResult& r) {
@@ -119,8 +119,8 @@ TEST(ClosedLoop, OfftakeRejectedByGpiNotByPlainGpc) {
 TEST(ClosedLoop, ReferenceTrajectoryShapesTheStepAndNothingElse) {
   control::Gains slow = *fx().tuned;
   for (int p = 0; p < 3; ++p) slow.reference_tau_s[static_cast<std::size_t>(p)] = 60.0;
-  const auto sc1 = sim::load_scenario(test::site_file("scenarios/s1_pool1_step.toml"));
-  const auto sc4 = sim::load_scenario(test::site_file("scenarios/s4_pool2_offtake.toml"));
+  const auto sc1 = formats::load_scenario(test::site_file("scenarios/s1_pool1_step.toml"));
+  const auto sc4 = formats::load_scenario(test::site_file("scenarios/s4_pool2_offtake.toml"));
   for (Law law : {Law::kGpcGpi, Law::kGpc}) {
     const auto step = sim::run_scenario(fx().site, *fx().tuned, sc1, law, false);
     const auto path = sim::run_scenario(fx().site, slow, sc1, law, true);
@@ -162,7 +162,7 @@ TEST(ClosedLoop, PlainGpcDisturbanceModelFollowsARampingResidual) {
     dm.disturbance_tau_s[static_cast<std::size_t>(p)] = 600.0;
     dm.disturbance_filter_tau_s[static_cast<std::size_t>(p)] = 20.0;
   }
-  const auto sc4 = sim::load_scenario(test::site_file("scenarios/s4_pool2_offtake.toml"));
+  const auto sc4 = formats::load_scenario(test::site_file("scenarios/s4_pool2_offtake.toml"));
   const auto held = sim::run_scenario(fx().site, *fx().tuned, sc4, Law::kGpc, false);
   const auto followed = sim::run_scenario(fx().site, dm, sc4, Law::kGpc, false);
   print(held), print(followed);
@@ -181,7 +181,7 @@ TEST(ClosedLoop, PlainGpcDisturbanceModelFollowsARampingResidual) {
     EXPECT_EQ(a.metrics[i].max_abs_dev_m, b.metrics[i].max_abs_dev_m) << p;
     EXPECT_EQ(a.final_abs_dev_m[i], b.final_abs_dev_m[i]) << p;
   }
-  const auto sc1 = sim::load_scenario(test::site_file("scenarios/s1_pool1_step.toml"));
+  const auto sc1 = formats::load_scenario(test::site_file("scenarios/s1_pool1_step.toml"));
   const auto s1a = sim::run_scenario(fx().site, *fx().tuned, sc1, Law::kGpc, false);
   const auto s1b = sim::run_scenario(fx().site, dm, sc1, Law::kGpc, false);
   print(s1a), print(s1b);

@@ -6,13 +6,13 @@
 #include <map>
 #include <memory>
 
-#include "acequia/config/design_file.hpp"
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
+#include "acequia/formats/design_file.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/control/chain_sim.hpp"
 #include "acequia/control/closed_loop.hpp"
 #include "acequia/control/controller.hpp"
-#include "acequia/control/design.hpp"
+#include "acequia/offline/design.hpp"
 #include "test_util.hpp"
 
 using namespace acequia;
@@ -29,8 +29,8 @@ Designed& design_for(const std::string& controller_file) {
   auto it = cache.find(controller_file);
   if (it != cache.end()) return it->second;
   Designed& d = cache[controller_file];
-  d.site = config::load_site(test::site_path());
-  d.settings = config::load_design_settings(test::site_file(controller_file), d.site);
+  d.site = formats::load_site(test::site_path());
+  d.settings = formats::load_design_settings(test::site_file(controller_file), d.site);
   std::string err;
   d.gains = control::design(d.site, d.settings, &d.report, &err);
   EXPECT_TRUE(d.gains) << err;
@@ -204,8 +204,8 @@ void expect_the_firmware_agrees(const Designed& d, const char* file) {
 }
 
 TEST(Gpc, TheFirmwaresStabilityCheckAgreesWithTheDesignerOnTheIdentifiedCanal) {
-  const control::PlantModel id = config::load_site(test::site_file("identified/site.toml"));
-  const auto g = config::load_gains(test::site_file("identified/gains.toml"), id, 10.0);
+  const control::PlantModel id = formats::load_site(test::site_file("identified/site.toml"));
+  const auto g = formats::load_gains(test::site_file("identified/gains.toml"), id, 10.0);
   control::ClosedLoopRadii cl;
   std::string err;
   ASSERT_TRUE(control::closed_loop_radii(id, *g, &cl, &err)) << err;
@@ -310,9 +310,9 @@ TEST(Pi, PlainItseOptimumIsALocalMinimum) {
 // Ts/2 of dead time); the decentralised PIs, each tuned on its own loop, do not (on the hydraulic plant
 // at 70 % flow they limit-cycle, docs/RESULTS.md). 1 s simulation step here for speed (0.1 s shipped).
 TEST(Pi, SequentialTuningHoldsTheCoupledCanal) {
-  const control::PlantModel site = config::load_site(test::site_file("identified/site.toml"));
+  const control::PlantModel site = formats::load_site(test::site_file("identified/site.toml"));
   control::DesignSettings s =
-      config::load_design_settings(test::site_file("identified/controller.toml"), site);
+      formats::load_design_settings(test::site_file("identified/controller.toml"), site);
   ASSERT_TRUE(s.pi_sequential) << "the identified design is shipped with sequential PI tuning";
   s.pi_sim_step_s = 1.0;
   const control::PlantModel worst = control::perturbed(site, s.pi_robust_gain_scale, s.pi_robust_delay_scale);

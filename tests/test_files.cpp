@@ -7,13 +7,13 @@
 #include <fstream>
 #include <regex>
 
-#include "acequia/config/design_file.hpp"
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
-#include "acequia/config/toml_util.hpp"
+#include "acequia/formats/design_file.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
+#include "acequia/formats/toml_util.hpp"
 #include "acequia/control/closed_loop.hpp"
 #include "acequia/control/controller.hpp"
-#include "acequia/sim/scenario.hpp"
+#include "acequia/formats/scenario.hpp"
 #include "test_util.hpp"
 
 using namespace acequia;
@@ -34,7 +34,7 @@ std::string write_tmp(const std::string& name, const std::string& text) {
   return p;
 }
 std::string slurp(const std::string& p) {
-  return config::read_file(p);
+  return formats::read_file(p);
 }
 std::string replace_once(std::string s, const std::string& from, const std::string& to) {
   const auto pos = s.find(from);
@@ -48,7 +48,7 @@ void expect_refused(F f, std::initializer_list<std::string> fragments) {
   try {
     f();
     ADD_FAILURE() << "accepted, expected a refusal mentioning " << *fragments.begin();
-  } catch (const config::ConfigError& e) {
+  } catch (const formats::ConfigError& e) {
     const std::string m = e.what();
     for (const auto& frag : fragments) EXPECT_NE(m.find(frag), std::string::npos) << "message: " << m;
   }
@@ -57,7 +57,7 @@ void expect_refused(F f, std::initializer_list<std::string> fragments) {
 std::string reseal(const std::string& text) {
   const auto pos = text.rfind("\n[checksum]\n");
   const std::string body = text.substr(0, pos + 1);
-  return body + "[checksum]\nsha256 = \"" + config::sha256_hex(body) + "\"\n";
+  return body + "[checksum]\nsha256 = \"" + formats::sha256_hex(body) + "\"\n";
 }
 }  // namespace
 
@@ -67,14 +67,14 @@ TEST(Site, AGateListedTwiceWithTwoPolesLoads) {
       replace_once(slurp(test::site_path()), "{ gate = 2, b0 = -0.5, b1 = -0.0055, a = 0.0, tau_s = 4.0 },",
                    "{ gate = 2, b0 = -0.5, b1 = -0.0055, a = 0.0, tau_s = 4.0 },\n"
                    "  { gate = 2, b1 = -0.0001, a = 0.002, tau_s = 40.0 },");
-  const auto m = config::load_site(write_tmp("site_gate_twice.toml", text));
+  const auto m = formats::load_site(write_tmp("site_gate_twice.toml", text));
   ASSERT_EQ(m.pools[0].n_elements, 3);
   EXPECT_EQ(m.pools[0].elements[2].gate, 1);
   EXPECT_EQ(m.pools[0].elements[2].a, 0.002);
 }
 
 TEST(Site, ShippedSiteLoads) {
-  const auto m = config::load_site(test::site_path());
+  const auto m = formats::load_site(test::site_path());
   EXPECT_EQ(m.n_pools, 3);
   EXPECT_EQ(m.n_gates, 3);
   EXPECT_EQ(m.pools[1].elements[0].tau_s, 45.0);
@@ -92,7 +92,7 @@ TEST(Site, ShippedSiteLoads) {
 // site's own level_min_m / level_max_m. The band is not dynamics: it leaves the model hash alone, so
 // the gains designed for the site keep loading.
 TEST(Site, EveryPoolHasAnOperatingBandOutsideTheModelHash) {
-  const auto m = config::load_site(test::site_path());
+  const auto m = formats::load_site(test::site_path());
   for (int p = 0; p < 3; ++p) {
     const auto& pl = m.pools[static_cast<std::size_t>(p)];
     EXPECT_NEAR(pl.band_min_m(), 0.15, 1e-12);
@@ -100,17 +100,17 @@ TEST(Site, EveryPoolHasAnOperatingBandOutsideTheModelHash) {
   }
   const std::string text = replace_once(slurp(test::site_path()), "sensor_max_m = 1.5\n",
                                         "sensor_max_m = 1.5\nlevel_min_m = 0.6\nlevel_max_m = 1.0\n");
-  const auto b = config::load_site(write_tmp("site_band.toml", text));
+  const auto b = formats::load_site(write_tmp("site_band.toml", text));
   EXPECT_EQ(b.pools[0].band_min_m(), 0.6);
   EXPECT_EQ(b.pools[0].band_max_m(), 1.0);
   EXPECT_NEAR(b.pools[1].band_min_m(), 0.15, 1e-12);  // the others keep the default
-  EXPECT_EQ(config::model_hash(b), config::model_hash(m));
-  EXPECT_NO_THROW(config::parse_gains("gains.toml", slurp(test::site_file("gains.toml")), b));
+  EXPECT_EQ(formats::model_hash(b), formats::model_hash(m));
+  EXPECT_NO_THROW(formats::parse_gains("gains.toml", slurp(test::site_file("gains.toml")), b));
   // A sensor far wider than the canal (0..10 m, the pool run at 0.8 m): the default margin is at most
   // half the room between the operating level and the range's end, so the band still holds it.
   const std::string wide =
       replace_once(slurp(test::site_path()), "sensor_max_m = 1.5\n", "sensor_max_m = 10\n");
-  const auto w = config::load_site(write_tmp("site_wide.toml", wide));
+  const auto w = formats::load_site(write_tmp("site_wide.toml", wide));
   EXPECT_DOUBLE_EQ(w.pools[0].band_min_m(), 0.4);
   EXPECT_DOUBLE_EQ(w.pools[0].band_max_m(), 9.0);
 }
@@ -132,9 +132,9 @@ TEST_P(SiteErrors, RefusedNamingTheKey) {
   const std::string text = replace_once(slurp(test::site_path()), b.from, b.to);
   const std::string p = write_tmp(std::string("site_") + b.what + ".toml", text);
   try {
-    config::load_site(p);
+    formats::load_site(p);
     ADD_FAILURE() << b.what << ": accepted";
-  } catch (const config::ConfigError& e) {
+  } catch (const formats::ConfigError& e) {
     const std::string m = e.what();
     EXPECT_NE(m.find(p), std::string::npos) << m;
     for (const auto& f : b.expect) EXPECT_NE(m.find(f), std::string::npos) << b.what << ": " << m;
@@ -211,7 +211,7 @@ INSTANTIATE_TEST_SUITE_P(
     [](const auto& i) { return std::string(i.param.what); });
 
 TEST(Controller, BadSettingsRefused) {
-  const auto site = config::load_site(test::site_path());
+  const auto site = formats::load_site(test::site_path());
   const std::string base = slurp(test::site_file("controller.toml"));
   struct Case {
     const char* from;
@@ -259,16 +259,16 @@ TEST(Controller, BadSettingsRefused) {
   int i = 0;
   for (const auto& c : cases) {
     const std::string p = write_tmp("ctl_" + std::to_string(i++) + ".toml", replace_once(base, c.from, c.to));
-    expect_refused([&] { config::load_design_settings(p, site); }, {c.expect[0], c.expect[1], p});
+    expect_refused([&] { formats::load_design_settings(p, site); }, {c.expect[0], c.expect[1], p});
   }
 }
 
 TEST(Scenario, ShippedScenariosLoadAndFitTheSite) {
-  const auto site = config::load_site(test::site_path());
+  const auto site = formats::load_site(test::site_path());
   int n = 0;
   for (const auto& e : fs::directory_iterator(test::site_file("scenarios"))) {
-    const auto sc = sim::load_scenario(e.path().string());
-    EXPECT_NO_THROW(sim::check_scenario(sc, site)) << e.path();
+    const auto sc = formats::load_scenario(e.path().string());
+    EXPECT_NO_THROW(formats::check_scenario(sc, site)) << e.path();
     EXPECT_FALSE(sc.site_path.empty());
     ++n;
   }
@@ -276,21 +276,21 @@ TEST(Scenario, ShippedScenariosLoadAndFitTheSite) {
 }
 
 TEST(Scenario, BadScenariosRefused) {
-  const auto site = config::load_site(test::site_path());
+  const auto site = formats::load_site(test::site_path());
   const std::string base = slurp(test::site_file("scenarios/s1_pool1_step.toml"));
   const std::string p1 = write_tmp("sc_kind.toml", replace_once(base, "setpoint_step", "flood"));
-  expect_refused([&] { sim::load_scenario(p1); }, {"events[0].kind", "unknown event kind 'flood'"});
+  expect_refused([&] { formats::load_scenario(p1); }, {"events[0].kind", "unknown event kind 'flood'"});
   const std::string p2 = write_tmp("sc_time.toml", replace_once(base, "t_s = 60.0", "t_s = 99999.0"));
-  expect_refused([&] { sim::load_scenario(p2); }, {"events[0].t_s", "must be within"});
+  expect_refused([&] { formats::load_scenario(p2); }, {"events[0].t_s", "must be within"});
   // A pool number the format allows but the site does not have: refused against the site.
   const std::string p3 = write_tmp("sc_pool.toml", replace_once(base, "pool = 1", "pool = 4"));
-  const auto sc = sim::load_scenario(p3);
-  expect_refused([&] { sim::check_scenario(sc, site); }, {"pool 4 does not exist"});
+  const auto sc = formats::load_scenario(p3);
+  expect_refused([&] { formats::check_scenario(sc, site); }, {"pool 4 does not exist"});
   // Beyond any canal acequia supports: refused when the file is read.
   const std::string p3b = write_tmp("sc_pool9.toml", replace_once(base, "pool = 1", "pool = 9"));
-  expect_refused([&] { sim::load_scenario(p3b); }, {"events[0].pool", "1..8", "got 9"});
+  expect_refused([&] { formats::load_scenario(p3b); }, {"events[0].pool", "1..8", "got 9"});
   const std::string p4 = write_tmp("sc_dur.toml", replace_once(base, "duration_s = 1800", "duration_s = -5"));
-  expect_refused([&] { sim::load_scenario(p4); }, {"scenario.duration_s"});
+  expect_refused([&] { formats::load_scenario(p4); }, {"scenario.duration_s"});
 }
 
 // Issue 20, items 8 and 12: every value of a scenario is bounded by what the canal can do, and the
@@ -300,7 +300,7 @@ TEST(Scenario, BadScenariosRefused) {
 // that move a level faster than 0.1 m/s, spikes beyond the sensor range, fault and hang values, and
 // model mismatches beyond 0.1..10.
 TEST(Scenario, ValuesBeyondWhatTheCanalCanDoAreRefusedNamingTheKey) {
-  const auto site = config::load_site(test::site_path());
+  const auto site = formats::load_site(test::site_path());
   const std::string s1 = slurp(test::site_file("scenarios/s1_pool1_step.toml"));
   const std::string s4 = slurp(test::site_file("scenarios/s4_pool2_offtake.toml"));
   struct Case {
@@ -347,9 +347,9 @@ TEST(Scenario, ValuesBeyondWhatTheCanalCanDoAreRefusedNamingTheKey) {
     const std::string p =
         write_tmp("sc_bound_" + std::to_string(i++) + ".toml", replace_once(c.base, c.from, c.to));
     try {
-      sim::check_scenario(sim::load_scenario(p), site);
+      formats::check_scenario(formats::load_scenario(p), site);
       ADD_FAILURE() << "accepted: " << c.to;
-    } catch (const config::ConfigError& e) {
+    } catch (const formats::ConfigError& e) {
       const std::string m = e.what();
       EXPECT_NE(m.find(p), std::string::npos) << m;
       for (const auto& f : c.expect) EXPECT_NE(m.find(f), std::string::npos) << c.to << ": " << m;
@@ -362,7 +362,7 @@ TEST(Scenario, ValuesBeyondWhatTheCanalCanDoAreRefusedNamingTheKey) {
 class GainsFile : public ::testing::Test {
  protected:
   void SetUp() override {
-    site = config::load_site(test::site_path());
+    site = formats::load_site(test::site_path());
     path = test::site_file("gains.toml");
     text = slurp(path);
   }
@@ -377,17 +377,17 @@ class GainsFile : public ::testing::Test {
 };
 
 TEST_F(GainsFile, ShippedGainsLoadAndRoundTripExactly) {
-  auto g = config::load_gains(path, site, 10.0);
+  auto g = formats::load_gains(path, site, 10.0);
   EXPECT_EQ(g->n_pools, 3);
   EXPECT_EQ(g->n_rows, 70);
-  EXPECT_EQ(g->model_hash, config::model_hash(site));
+  EXPECT_EQ(g->model_hash, formats::model_hash(site));
   // Writing what was read reproduces the file byte for byte (%.17g round-trips doubles).
-  EXPECT_EQ(config::gains_to_text(*g), text);
+  EXPECT_EQ(formats::gains_to_text(*g), text);
 }
 
 TEST_F(GainsFile, TruncatedRefused) {
   const std::string t = text.substr(0, text.size() / 2);
-  expect_refused([&] { config::parse_gains("trunc.toml", t, site); },
+  expect_refused([&] { formats::parse_gains("trunc.toml", t, site); },
                  {"trunc.toml", "checksum", "truncated"});
 }
 
@@ -396,7 +396,7 @@ TEST_F(GainsFile, WrongChecksumRefused) {
   std::string t = text;
   const auto pos = t.find("k0 = [\n  [") + 10;
   t[pos] = t[pos] == '1' ? '2' : '1';
-  expect_refused([&] { config::parse_gains("edited.toml", t, site); }, {"checksum.sha256", "does not match"});
+  expect_refused([&] { formats::parse_gains("edited.toml", t, site); }, {"checksum.sha256", "does not match"});
 }
 
 TEST_F(GainsFile, NonFiniteValueRefused) {
@@ -404,89 +404,89 @@ TEST_F(GainsFile, NonFiniteValueRefused) {
   const auto pos = t.find("k0 = [\n  [") + 10;
   const auto end = t.find(',', pos);
   t.replace(pos, end - pos, "nan");
-  expect_refused([&] { config::parse_gains("nan.toml", reseal(t), site); }, {"gpc.k0[0][0]", "finite"});
+  expect_refused([&] { formats::parse_gains("nan.toml", reseal(t), site); }, {"gpc.k0[0][0]", "finite"});
 }
 
 TEST_F(GainsFile, WrongDimensionsRefused) {
   const std::string t = reseal(replace_once(text, "n_rows = 70", "n_rows = 71"));
-  expect_refused([&] { config::parse_gains("dims.toml", t, site); }, {"dimensions.n_rows", "71"});
+  expect_refused([&] { formats::parse_gains("dims.toml", t, site); }, {"dimensions.n_rows", "71"});
   // A site with one pool fewer: the gains do not fit it.
   control::PlantModel two = site;
   two.n_pools = 2;
-  expect_refused([&] { config::parse_gains("g.toml", text, two); }, {"provenance.model_hash"});
+  expect_refused([&] { formats::parse_gains("g.toml", text, two); }, {"provenance.model_hash"});
   const std::string t2 = reseal(replace_once(text, "n_pools = 3", "n_pools = 2"));
-  expect_refused([&] { config::parse_gains("g.toml", t2, site); },
+  expect_refused([&] { formats::parse_gains("g.toml", t2, site); },
                  {"dimensions.n_pools", "the site has 3 pools"});
 }
 
 TEST_F(GainsFile, WrongModelHashRefused) {
   control::PlantModel other = site;
   other.pools[1].elements[0].tau_s = 46.0;
-  expect_refused([&] { config::parse_gains("g.toml", text, other); },
+  expect_refused([&] { formats::parse_gains("g.toml", text, other); },
                  {"provenance.model_hash", "another plant model"});
 }
 
 TEST_F(GainsFile, WrongTsRefused) {
-  expect_refused([&] { config::parse_gains("g.toml", text, site, 5.0); }, {"dimensions.ts_s", "5 s"});
+  expect_refused([&] { formats::parse_gains("g.toml", text, site, 5.0); }, {"dimensions.ts_s", "5 s"});
 }
 
 TEST_F(GainsFile, WrongSchemaRefused) {
   const std::string t = reseal(replace_once(text, "schema_version = 2", "schema_version = 9"));
-  expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"provenance.schema_version", "is 9"});
+  expect_refused([&] { formats::parse_gains("g.toml", t, site); }, {"provenance.schema_version", "is 9"});
 }
 
 // The reference trajectory: absent from a design without one (the shipped file), written and read
 // back exactly when there is one, refused when negative or of the wrong length.
 TEST_F(GainsFile, ReferenceTrajectoryRoundTripsAndIsChecked) {
-  auto g = config::load_gains(path, site, 10.0);
+  auto g = formats::load_gains(path, site, 10.0);
   EXPECT_EQ(text.find("reference_tau_s"), std::string::npos);
   for (int p = 0; p < 3; ++p) EXPECT_EQ(g->reference_tau_s[static_cast<std::size_t>(p)], 0.0);
   const std::string t = with_gpc_keys("reference_tau_s = [60, 45.5, 0]\n");
-  auto r = config::parse_gains("ref.toml", t, site);
+  auto r = formats::parse_gains("ref.toml", t, site);
   EXPECT_EQ(r->reference_tau_s[0], 60.0);
   EXPECT_EQ(r->reference_tau_s[1], 45.5);
   EXPECT_EQ(r->reference_tau_s[2], 0.0);
-  const std::string back = config::gains_to_text(*r);
+  const std::string back = formats::gains_to_text(*r);
   EXPECT_NE(back.find("reference_tau_s = [60, 45.5, 0]"), std::string::npos) << back.substr(0, 2000);
-  EXPECT_EQ(config::parse_gains("back.toml", back, site)->reference_tau_s[1], 45.5);
+  EXPECT_EQ(formats::parse_gains("back.toml", back, site)->reference_tau_s[1], 45.5);
   const std::string neg = with_gpc_keys("reference_tau_s = [60, -1, 0]\n");
-  expect_refused([&] { config::parse_gains("neg.toml", neg, site); }, {"gpc.reference_tau_s[1]", ">= 0"});
+  expect_refused([&] { formats::parse_gains("neg.toml", neg, site); }, {"gpc.reference_tau_s[1]", ">= 0"});
   const std::string two = with_gpc_keys("reference_tau_s = [60, 60]\n");
-  expect_refused([&] { config::parse_gains("two.toml", two, site); }, {"gpc.reference_tau_s", "3 entries"});
+  expect_refused([&] { formats::parse_gains("two.toml", two, site); }, {"gpc.reference_tau_s", "3 entries"});
 }
 
 // Plain GPC's disturbance model: the same — absent from a design without it (the shipped file: the
 // residual held), written and read back exactly, refused when negative, a filter without it or not
 // faster than it, or of the wrong length. The controller refuses the same values handed to it directly.
 TEST_F(GainsFile, DisturbanceModelRoundTripsAndIsChecked) {
-  auto g = config::load_gains(path, site, 10.0);
+  auto g = formats::load_gains(path, site, 10.0);
   EXPECT_EQ(text.find("disturbance_tau_s"), std::string::npos);
   for (int p = 0; p < 3; ++p) EXPECT_EQ(g->disturbance_tau_s[static_cast<std::size_t>(p)], 0.0);
   auto with = [&](const std::string& keys) { return with_gpc_keys(keys); };
-  auto r = config::parse_gains(
+  auto r = formats::parse_gains(
       "d.toml", with("disturbance_tau_s = [180, 0, 300.5]\ndisturbance_filter_tau_s = [20, 0, 0]\n"), site);
   EXPECT_EQ(r->disturbance_tau_s[0], 180.0);
   EXPECT_EQ(r->disturbance_tau_s[1], 0.0);
   EXPECT_EQ(r->disturbance_tau_s[2], 300.5);
   EXPECT_EQ(r->disturbance_filter_tau_s[0], 20.0);
-  const std::string back = config::gains_to_text(*r);
+  const std::string back = formats::gains_to_text(*r);
   EXPECT_NE(back.find("disturbance_tau_s = [180, 0, 300.5]\ndisturbance_filter_tau_s = [20, 0, 0]"),
             std::string::npos)
       << back.substr(0, 2000);
-  EXPECT_EQ(config::parse_gains("back.toml", back, site)->disturbance_tau_s[2], 300.5);
-  expect_refused([&] { config::parse_gains("n.toml", with("disturbance_tau_s = [180, -1, 0]\n"), site); },
+  EXPECT_EQ(formats::parse_gains("back.toml", back, site)->disturbance_tau_s[2], 300.5);
+  expect_refused([&] { formats::parse_gains("n.toml", with("disturbance_tau_s = [180, -1, 0]\n"), site); },
                  {"gpc.disturbance_tau_s[1]", ">= 0"});
   expect_refused(
-      [&] { config::parse_gains("f.toml", with("disturbance_filter_tau_s = [0, 0, 20]\n"), site); },
+      [&] { formats::parse_gains("f.toml", with("disturbance_filter_tau_s = [0, 0, 20]\n"), site); },
       {"gpc.disturbance_filter_tau_s[2]", "needs disturbance_tau_s > 0"});
   expect_refused(
       [&] {
-        config::parse_gains("s.toml",
+        formats::parse_gains("s.toml",
                             with("disturbance_tau_s = [60, 60, 60]\ndisturbance_filter_tau_s = [0, 60, 0]\n"),
                             site);
       },
       {"gpc.disturbance_filter_tau_s[1]", "below disturbance_tau_s"});
-  expect_refused([&] { config::parse_gains("w.toml", with("disturbance_tau_s = [60, 60]\n"), site); },
+  expect_refused([&] { formats::parse_gains("w.toml", with("disturbance_tau_s = [60, 60]\n"), site); },
                  {"gpc.disturbance_tau_s", "3 entries"});
   control::Gains bad = *g;
   bad.disturbance_tau_s[1] = 60.0;
@@ -505,12 +505,12 @@ TEST_F(GainsFile, PiGainsOutsideTheirBoundsAreRefusedWhateverTheChecksum) {
   const std::string ti_line = "ti_s = [13.181863275860417, ";
   for (const char* kp : {"-0.77372440306113288", "0", "1e300"}) {
     const std::string t = reseal(replace_once(text, kp_line, std::string("kp = [") + kp + ", "));
-    expect_refused([&] { config::parse_gains("kp.toml", t, site); },
+    expect_refused([&] { formats::parse_gains("kp.toml", t, site); },
                    {"kp.toml", "pi.kp[0]", "must be in (0, 1000]"});
   }
   for (const char* ti : {"1e-300", "0.5", "1e9"}) {
     const std::string t = reseal(replace_once(text, ti_line, std::string("ti_s = [") + ti + ", "));
-    expect_refused([&] { config::parse_gains("ti.toml", t, site); },
+    expect_refused([&] { formats::parse_gains("ti.toml", t, site); },
                    {"ti.toml", "pi.ti_s[0]", "must be in [1, 86400]"});
   }
 }
@@ -546,9 +546,9 @@ TEST_F(GainsFile, OtherNumbersOutsideTheirBoundsAreRefused) {
   for (const auto& c : cases) {
     const std::string t = reseal(replace_once(text, c.from, c.to));
     try {
-      config::parse_gains("g.toml", t, site);
+      formats::parse_gains("g.toml", t, site);
       ADD_FAILURE() << "accepted: " << c.to;
-    } catch (const config::ConfigError& e) {
+    } catch (const formats::ConfigError& e) {
       const std::string m = e.what();
       for (const auto& f : c.expect) EXPECT_NE(m.find(f), std::string::npos) << c.to << ": " << m;
     }
@@ -557,7 +557,7 @@ TEST_F(GainsFile, OtherNumbersOutsideTheirBoundsAreRefused) {
   std::string t = text;
   const auto pos = t.find("k0 = [\n  [") + 10;
   t.replace(pos, t.find(',', pos) - pos, "2e6");
-  expect_refused([&] { config::parse_gains("big.toml", reseal(t), site); }, {"gpc.k0[0]", "1e+06"});
+  expect_refused([&] { formats::parse_gains("big.toml", reseal(t), site); }, {"gpc.k0[0]", "1e+06"});
 }
 
 // A gains file must stabilise its own model: the nominal closed loop of every law it carries, on the
@@ -568,8 +568,8 @@ TEST_F(GainsFile, EveryShippedFileStabilisesItsModel) {
   for (const auto& [site_file, gains_file] :
        {std::pair{"site.toml", "gains.toml"}, std::pair{"site.toml", "gains-paper.toml"},
         std::pair{"identified/site.toml", "identified/gains.toml"}}) {
-    const auto s = config::load_site(test::site_file(site_file));
-    const auto g = config::load_gains(test::site_file(gains_file), s, 10.0);
+    const auto s = formats::load_site(test::site_file(site_file));
+    const auto g = formats::load_gains(test::site_file(gains_file), s, 10.0);
     control::ClosedLoopRadii cl;
     std::string err;
     ASSERT_TRUE(control::closed_loop_radii(s, *g, &cl, &err)) << err;
@@ -584,16 +584,16 @@ TEST_F(GainsFile, EveryShippedFileStabilisesItsModel) {
   // six printed digits; tests/test_design.cpp compares with the designer's report at full precision.
   control::ClosedLoopRadii cl;
   std::string err;
-  ASSERT_TRUE(control::closed_loop_radii(site, *config::load_gains(path, site), &cl, &err)) << err;
+  ASSERT_TRUE(control::closed_loop_radii(site, *formats::load_gains(path, site), &cl, &err)) << err;
   EXPECT_NEAR(cl.gpc, 0.931457, 1e-6);
 }
 
 TEST_F(GainsFile, AFileThatDoesNotStabiliseItsModelIsRefusedWhateverTheChecksum) {
-  const auto good = config::load_gains(path, site, 10.0);
+  const auto good = formats::load_gains(path, site, 10.0);
   {  // pool 1's PI ten times as stiff: still within (0, 1000]
     control::Gains g = *good;
     g.pi_kp[0] *= 10.0;
-    expect_refused([&] { config::parse_gains("pi.toml", config::gains_to_text(g), site); },
+    expect_refused([&] { formats::parse_gains("pi.toml", formats::gains_to_text(g), site); },
                    {"pi.toml", "pi.kp", "does not stabilise the site's model", "PI", ">= 1"});
   }
   {  // the GPC's first-move gains (and pattern 0, which must equal them) twenty times as large
@@ -602,29 +602,29 @@ TEST_F(GainsFile, AFileThatDoesNotStabiliseItsModelIsRefusedWhateverTheChecksum)
     for (int gi = 0; gi < g.n_gates; ++gi)
       for (int r = 0; r < g.n_rows; ++r)
         g.k_pattern[static_cast<std::size_t>(gi * g.n_rows + r)] = g.k0(gi, r);
-    expect_refused([&] { config::parse_gains("gpc.toml", config::gains_to_text(g), site); },
+    expect_refused([&] { formats::parse_gains("gpc.toml", formats::gains_to_text(g), site); },
                    {"gpc.toml", "gpc.k0", "does not stabilise the site's model", "GPC", ">= 1"});
   }
   {  // pool 2's observer over-corrected: its error dynamics leave the unit circle
     control::Gains g = *good;
     g.obs_l[1] = Eigen::Vector3d(2.5, 0.0, 0.0);
-    expect_refused([&] { config::parse_gains("obs.toml", config::gains_to_text(g), site); },
+    expect_refused([&] { formats::parse_gains("obs.toml", formats::gains_to_text(g), site); },
                    {"obs.toml", "observer.l[1]", "pool 2's GPI observer", ">= 1"});
   }
 }
 
 TEST_F(GainsFile, UnknownKeyRefused) {
   const std::string t = reseal(replace_once(text, "[pi]\n", "[pi]\nkd = [1, 2, 3]\n"));
-  expect_refused([&] { config::parse_gains("g.toml", t, site); }, {"pi.kd", "not a known key"});
+  expect_refused([&] { formats::parse_gains("g.toml", t, site); }, {"pi.kd", "not a known key"});
 }
 
 // What a controller file leaves out takes the paper's values.
 TEST(Controller, PaperValuesAreTheDefaults) {
-  const auto site = config::load_site(test::site_path());
+  const auto site = formats::load_site(test::site_path());
   const std::string p =
       write_tmp("ctl_min.toml",
                 "[design]\nname = \"minimal\"\n[pi]\ngate = [1, 2, 3]\nitse_step_m = [0.1, 0.1, 0.05]\n");
-  const auto s = config::load_design_settings(p, site);
+  const auto s = formats::load_design_settings(p, site);
   EXPECT_EQ(s.ts_s, 10.0);
   EXPECT_EQ(s.sensor_period_s, 1.0);
   for (int i = 0; i < 3; ++i) {

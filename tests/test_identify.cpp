@@ -4,18 +4,19 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 #include "acequia/control/index.hpp"
+#include "acequia/formats/atomic_file.hpp"
 
 #include <chrono>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
 
-#include "acequia/config/design_file.hpp"
-#include "acequia/config/site.hpp"
-#include "acequia/config/toml_util.hpp"
+#include "acequia/formats/design_file.hpp"
+#include "acequia/formats/site.hpp"
+#include "acequia/formats/toml_util.hpp"
 #include "acequia/control/chain_sim.hpp"
-#include "acequia/control/design.hpp"
-#include "acequia/control/identify.hpp"
+#include "acequia/offline/design.hpp"
+#include "acequia/offline/identify.hpp"
 #include "identify_fixture.hpp"
 #include "test_util.hpp"
 
@@ -35,7 +36,7 @@ std::string tmpdir() {
 }
 
 const control::PlantModel& site() {
-  static const control::PlantModel m = config::load_site(test::site_path());
+  static const control::PlantModel m = formats::load_site(test::site_path());
   return m;
 }
 
@@ -269,8 +270,8 @@ TEST(Identify, FitsASecondTimeScaleForAGateListedTwice) {
   const std::string text = control::site_toml(id2.model, "two time scales", "test");
   EXPECT_NE(text.find("# G11' = "), std::string::npos) << text;
   const std::string path = tmpdir() + "/two.toml";
-  control::write_file_atomic(path, text);
-  const control::PlantModel back = config::load_site(path);
+  formats::write_file_atomic_or_throw(path, text);
+  const control::PlantModel back = formats::load_site(path);
   ASSERT_EQ(back.pools[0].n_elements, 2);
   EXPECT_EQ(back.pools[0].elements[1].a, slow.a);
   // ... and the designer's Ts model keeps the two poles as two states of the level.
@@ -460,10 +461,10 @@ TEST(Identify, TakesTheNamedControllersRows) {
 TEST(Identify, WritesASiteFileTheLoaderAndTheDesignerTake) {
   const auto& id = pac_upc_fit().id;
   const std::string path = tmpdir() + "/model.toml";
-  control::write_file_atomic(path, control::site_toml(id.model, "identified", "provenance line 1\nline 2"));
+  formats::write_file_atomic_or_throw(path, control::site_toml(id.model, "identified", "provenance line 1\nline 2"));
   for (const auto& f : fs::directory_iterator(tmpdir()))
     EXPECT_EQ(f.path().filename().string().find(".tmp"), std::string::npos) << "temporary file left behind";
-  const control::PlantModel m = config::load_site(path);
+  const control::PlantModel m = formats::load_site(path);
   ASSERT_EQ(m.n_pools, site().n_pools);
   ASSERT_EQ(m.n_gates, site().n_gates);
   EXPECT_EQ(m.site_name, site().site_name);
@@ -498,7 +499,7 @@ TEST(Identify, WritesASiteFileTheLoaderAndTheDesignerTake) {
   }
   // The designer's settings and its Ts-rate model take it (the full design, 15 s, runs in the CLI test
   // cli_identify_design).
-  EXPECT_NO_THROW(config::load_design_settings(test::site_file("controller.toml"), m));
+  EXPECT_NO_THROW(formats::load_design_settings(test::site_file("controller.toml"), m));
   const control::TsModel tm = control::build_ts_model(m, 10.0);
   EXPECT_EQ(tm.n_elements, 5);
   control::ChainSim sim;

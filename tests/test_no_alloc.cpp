@@ -9,8 +9,8 @@
 #include <cstdlib>
 #include <new>
 
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/hal/can_gates.hpp"
 #include "acequia/hal/field.hpp"
 #include "acequia/hal/modbus_link.hpp"
@@ -102,8 +102,8 @@ TEST(RealTime, NoAllocationAfterInit) {
   g_allocs = 0;
 
   const std::string dir = ACEQUIA_SITE_DIR;
-  const auto site = config::load_site(dir + "/site.toml");
-  const auto gains = config::load_gains(dir + "/gains.toml", site);
+  const auto site = formats::load_site(dir + "/site.toml");
+  const auto gains = formats::load_gains(dir + "/gains.toml", site);
   // With a reference trajectory on two pools, so the setpoint changes below go through it too.
   gains->reference_tau_s[0] = 60.0;
   gains->reference_tau_s[2] = 90.0;
@@ -263,8 +263,8 @@ struct EchoPort final : hal::CanPort {
 
 TEST(NoAlloc, FieldHalLoopAllocatesNothing) {
   const std::string dir = ACEQUIA_SITE_DIR;
-  const control::PlantModel site = config::load_site(dir + "/site.toml");
-  const auto gains = config::load_gains(dir + "/gains.toml", site, 10.0);
+  const control::PlantModel site = formats::load_site(dir + "/site.toml");
+  const auto gains = formats::load_gains(dir + "/gains.toml", site, 10.0);
   hal::ModbusLinkConfig mc;
   mc.n_sensors = 3;
   mc.sensor_unit = {11, 12, 13};

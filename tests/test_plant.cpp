@@ -18,17 +18,17 @@
 #include <string>
 #include <vector>
 
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
-#include "acequia/config/toml_util.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
+#include "acequia/formats/toml_util.hpp"
 #include "acequia/control/chain_sim.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/sim/runner.hpp"
-#include "acequia/sim/scenario.hpp"
-#include "acequia/sim_hal/hydraulics_file.hpp"
+#include "acequia/formats/scenario.hpp"
+#include "acequia/formats/hydraulics_file.hpp"
 #include "acequia/sim_hal/plant.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
-#include "acequia/sim_hal/sim_factory.hpp"
+#include "acequia/formats/sim_setup.hpp"
 #include "gvf_profile.hpp"
 #include "test_util.hpp"
 
@@ -59,18 +59,18 @@ using acequia::us;
 const std::string kSite = ACEQUIA_SITE_DIR;
 
 const control::PlantModel& site() {
-  static const control::PlantModel s = config::load_site(test::site_path());
+  static const control::PlantModel s = formats::load_site(test::site_path());
   return s;
 }
 const control::Gains& gains() {
-  static const std::unique_ptr<control::Gains> g = config::load_gains(test::site_file("gains.toml"), site());
+  static const std::unique_ptr<control::Gains> g = formats::load_gains(test::site_file("gains.toml"), site());
   return *g;
 }
 sim_hal::Hydraulics hydraulics() {
-  return sim_hal::load_hydraulics(kSite + "/hydraulics.toml");
+  return formats::load_hydraulics(kSite + "/hydraulics.toml");
 }
 std::string slurp(const std::string& p) {
-  return config::read_file(p);
+  return formats::read_file(p);
 }
 std::string write_tmp(const std::string& name, const std::string& text) {
   std::string p = ::testing::TempDir() + "plant_" + name;
@@ -273,18 +273,18 @@ TEST(PlantRegistry, NamesKindsAndRefusals) {
 }
 
 TEST(PlantRegistry, MakeSimCanalNamesTheFileAndKey) {
-  sim_hal::PlantSpec spec;
+  formats::PlantSpec spec;
   spec.kind = PlantKind::kSaintVenant;
   std::string err;
-  EXPECT_FALSE(sim_hal::make_sim_canal(site(), spec, {}, {}, &err));
+  EXPECT_FALSE(formats::make_sim_canal(site(), spec, {}, {}, &err));
   EXPECT_NE(err.find("needs a hydraulics file"), std::string::npos) << err;
   spec.hydraulics_path = "/nonexistent/hydraulics.toml";
-  EXPECT_FALSE(sim_hal::make_sim_canal(site(), spec, {}, {}, &err));
+  EXPECT_FALSE(formats::make_sim_canal(site(), spec, {}, {}, &err));
   EXPECT_NE(err.find("/nonexistent/hydraulics.toml"), std::string::npos) << err;
   spec.hydraulics_path = write_tmp(
       "bad_event.toml",
       replace_all(slurp(kSite + "/hydraulics.toml"), "offtake_event = \"flow\"", "offtake_event = \"pipe\""));
-  EXPECT_FALSE(sim_hal::make_sim_canal(site(), spec, {}, {}, &err));
+  EXPECT_FALSE(formats::make_sim_canal(site(), spec, {}, {}, &err));
   EXPECT_NE(err.find("pools[0].offtake_event must be one of flow, orifice, got 'pipe'"), std::string::npos)
       << err;
   spec.hydraulics_path = write_tmp(
@@ -293,22 +293,22 @@ TEST(PlantRegistry, MakeSimCanalNamesTheFileAndKey) {
                               "offtake_event = \"orifice\""),
                   "offtake = { mode = \"orifice\", width_m = 0.10, cd = 0.6, outlet_height_m = 0.0 }",
                   "offtake = { mode = \"none\" }"));
-  EXPECT_FALSE(sim_hal::make_sim_canal(site(), spec, {}, {}, &err));
+  EXPECT_FALSE(formats::make_sim_canal(site(), spec, {}, {}, &err));
   EXPECT_NE(
       err.find(
           "pools[0].offtake_event = \"orifice\" opens the pool's offtake orifice, but offtake.mode is not"),
       std::string::npos)
       << err;
-  spec.hydraulics_path = sim_hal::default_hydraulics_path(test::site_path());
+  spec.hydraulics_path = formats::default_hydraulics_path(test::site_path());
   EXPECT_EQ(spec.hydraulics_path, kSite + "/hydraulics.toml");
-  auto c = sim_hal::make_sim_canal(site(), spec, {}, {}, &err);
+  auto c = formats::make_sim_canal(site(), spec, {}, {}, &err);
   ASSERT_TRUE(c) << err;
   EXPECT_EQ(c->plant_substeps(), 10);
   EXPECT_EQ(c->fatal_error(), nullptr);
   // The linear plant from the same call is the one the simulated HAL always had.
   spec.kind = PlantKind::kLinear;
   spec.gain_scale = 1.3;
-  auto l = sim_hal::make_sim_canal(site(), spec, {}, {}, &err);
+  auto l = formats::make_sim_canal(site(), spec, {}, {}, &err);
   ASSERT_TRUE(l) << err;
   EXPECT_EQ(l->plant_substeps(), 1);
   EXPECT_NE(l->plant().describe().find("gains x1.3"), std::string::npos);
@@ -321,7 +321,7 @@ namespace {
 // The scenario through two loops in lockstep, one on the legacy HAL and one on make_sim_canal's
 // linear plant: every fine-step level and gate position, and every tick's snapshot, identical.
 void expect_bit_identical(const std::string& file, control::Law law, bool noisy = false) {
-  sim::Scenario sc = sim::load_scenario(test::site_file("scenarios/" + file));
+  formats::Scenario sc = formats::load_scenario(test::site_file("scenarios/" + file));
   if (noisy) {
     sc.sim.noise_std_m = 0.001;
     sc.sim.quantum_m = 0.0005;
@@ -331,7 +331,7 @@ void expect_bit_identical(const std::string& file, control::Law law, bool noisy 
   std::string err;
   LegacyCanal old;
   ASSERT_TRUE(old.configure(truth, sc.sim, sc.plant_events, &err)) << err;
-  auto neu = sim_hal::make_sim_canal(site(), sc.plant_spec(test::site_path()), sc.sim, sc.plant_events, &err);
+  auto neu = formats::make_sim_canal(site(), sc.plant_spec(test::site_path()), sc.sim, sc.plant_events, &err);
   ASSERT_TRUE(neu) << err;
   auto la = std::make_unique<loop::ControlLoop>(), lb = std::make_unique<loop::ControlLoop>();
   ASSERT_TRUE(la->init(site(), gains(), old, law, &err)) << err;
@@ -699,7 +699,7 @@ TEST(SaintVenantPlant, OfftakeAsPrescribedFlow) {
 // The same value as the opening of the pool's offtake orifice: the same flow at the operating level,
 // falling with the level afterwards.
 TEST(SaintVenantPlant, OfftakeAsOrificeOpening) {
-  const sim_hal::Hydraulics h = sim_hal::parse_hydraulics(
+  const sim_hal::Hydraulics h = formats::parse_hydraulics(
       "orifice.toml", replace_all(slurp(kSite + "/hydraulics.toml"), "offtake_event = \"flow\"",
                                   "offtake_event = \"orifice\""));
   const OfftakeRun r = offtake_run(h);
@@ -814,8 +814,8 @@ TEST(SaintVenantPlant, NoAllocationInAdvanceReadWrite) {
 // Scenarios and the runner on either plant
 
 namespace {
-sim::Scenario scenario(const std::string& file, PlantKind kind = PlantKind::kLinear) {
-  sim::Scenario sc = sim::load_scenario(test::site_file("scenarios/" + file));
+formats::Scenario scenario(const std::string& file, PlantKind kind = PlantKind::kLinear) {
+  formats::Scenario sc = formats::load_scenario(test::site_file("scenarios/" + file));
   sc.plant_kind = kind;
   return sc;
 }
@@ -840,19 +840,19 @@ t_s = 20.0
 kind = "gate_auto"
 gate = 2
 )");
-  const sim::Scenario sc = sim::load_scenario(ok);
+  const formats::Scenario sc = formats::load_scenario(ok);
   EXPECT_EQ(sc.plant_kind, PlantKind::kSaintVenant);
   EXPECT_EQ(sc.hydraulics_path, "/x/h.toml");
   EXPECT_EQ(sc.flow_scale, 0.7);
   ASSERT_EQ(sc.gate_commands.size(), 2U);
   EXPECT_EQ(sc.gate_commands[0].gate, 1);
   EXPECT_EQ(sc.gate_commands[0].opening_m, 0.33);
-  EXPECT_EQ(sc.gate_commands[1].kind, sim::GateCommandEvent::Kind::kAuto);
-  EXPECT_NO_THROW(sim::check_scenario(sc, site()));
-  const sim_hal::PlantSpec spec = sc.plant_spec(test::site_path());
+  EXPECT_EQ(sc.gate_commands[1].kind, formats::GateCommandEvent::Kind::kAuto);
+  EXPECT_NO_THROW(formats::check_scenario(sc, site()));
+  const formats::PlantSpec spec = sc.plant_spec(test::site_path());
   EXPECT_EQ(spec.hydraulics_path, "/x/h.toml");
   EXPECT_EQ(spec.flow_scale, 0.7);
-  sim::Scenario dflt = sim::load_scenario(test::site_file("scenarios/s1_pool1_step.toml"));
+  formats::Scenario dflt = formats::load_scenario(test::site_file("scenarios/s1_pool1_step.toml"));
   EXPECT_EQ(dflt.plant_kind, PlantKind::kLinear);
   EXPECT_EQ(dflt.plant_spec(test::site_path()).hydraulics_path, kSite + "/hydraulics.toml");
 
@@ -860,10 +860,10 @@ gate = 2
                            bool at_check) {
     const std::string p = write_tmp(name, text);
     try {
-      const sim::Scenario s2 = sim::load_scenario(p);
-      if (at_check) sim::check_scenario(s2, site());
+      const formats::Scenario s2 = formats::load_scenario(p);
+      if (at_check) formats::check_scenario(s2, site());
       ADD_FAILURE() << name << " accepted";
-    } catch (const config::ConfigError& e) {
+    } catch (const formats::ConfigError& e) {
       EXPECT_NE(std::string(e.what()).find(what), std::string::npos) << e.what();
     }
   };
@@ -881,11 +881,11 @@ gate = 2
 // gate_opening puts the gate in MANUAL through the loop's operator command; gate_auto gives it back to
 // the run's own law (PI runs: the PI mode).
 TEST(PlantScenario, GateCommandsDriveTheLoop) {
-  sim::Scenario sc = scenario("s1_pool1_step.toml");
+  formats::Scenario sc = scenario("s1_pool1_step.toml");
   sc.duration_s = 400.0;
   sc.setpoints.clear();
-  sc.gate_commands = {{10.0, sim::GateCommandEvent::Kind::kOpening, 1, 0.33},
-                      {200.0, sim::GateCommandEvent::Kind::kAuto, 1, 0.0}};
+  sc.gate_commands = {{10.0, formats::GateCommandEvent::Kind::kOpening, 1, 0.33},
+                      {200.0, formats::GateCommandEvent::Kind::kAuto, 1, 0.0}};
   for (control::Law law : {control::Law::kGpcGpi, control::Law::kPi}) {
     const sim::RunResult r = sim::run_scenario(site(), gains(), sc, law, true);
     std::string before, during, after;
@@ -933,7 +933,7 @@ TEST(PlantScenario, IdStepsRunOnBothPlants) {
 
 // A refusal of the plant stops the run with its message.
 TEST(PlantScenario, PlantRefusalStopsTheRun) {
-  sim::Scenario sc = scenario("s4_pool2_offtake.toml", PlantKind::kSaintVenant);
+  formats::Scenario sc = scenario("s4_pool2_offtake.toml", PlantKind::kSaintVenant);
   sc.plant_events[0].value = 40.0;
   try {
     (void)sim::run_scenario(site(), gains(), sc, control::Law::kGpcGpi, false);
@@ -944,14 +944,14 @@ TEST(PlantScenario, PlantRefusalStopsTheRun) {
     EXPECT_NE(m.find("pool 2 node"), std::string::npos) << m;
   }
   // And a plant that cannot be made is a configuration error naming the setting.
-  sim::Scenario lin = scenario("s1_pool1_step.toml");
+  formats::Scenario lin = scenario("s1_pool1_step.toml");
   lin.flow_scale = 1.3;
   try {
     (void)sim::run_scenario(site(), gains(), lin, control::Law::kGpcGpi, false);
     ADD_FAILURE() << "flow_scale accepted on the linear plant";
   } catch (const sim::PlantFailure&) {
     ADD_FAILURE() << "not a plant failure";
-  } catch (const config::ConfigError& e) {
+  } catch (const formats::ConfigError& e) {
     EXPECT_NE(std::string(e.what()).find("the linear plant has one operating point"), std::string::npos)
         << e.what();
   }
@@ -968,9 +968,9 @@ TEST(PlantScenario, PlantRefusalStopsTheRun) {
 // without a limit cycle; the shipped Eq. 10 gains limit-cycle on it, and a limit cycle's amplitude
 // is a property of the loop's nonlinearity, not a measure of the grid). Every level, every second.
 TEST(SaintVenantClosedLoop, S1ConvergesInNodeSpacingAndTimeStep) {
-  const control::PlantModel id_site = config::load_site(kSite + "/identified/site.toml");
-  const auto id_gains = config::load_gains(kSite + "/identified/gains.toml", id_site);
-  sim::Scenario sc = scenario("s1_pool1_step.toml", PlantKind::kSaintVenant);
+  const control::PlantModel id_site = formats::load_site(kSite + "/identified/site.toml");
+  const auto id_gains = formats::load_gains(kSite + "/identified/gains.toml", id_site);
+  formats::Scenario sc = scenario("s1_pool1_step.toml", PlantKind::kSaintVenant);
   const std::string half = write_tmp(
       "half.toml", replace_all(replace_all(slurp(kSite + "/hydraulics.toml"), "dx_m = 2.0", "dx_m = 1.0"),
                                "dt_s = 1.0", "dt_s = 0.5"));

@@ -8,8 +8,8 @@
 #include <map>
 #include <vector>
 
-#include "acequia/config/device_profile_file.hpp"
-#include "acequia/config/toml_util.hpp"
+#include "acequia/formats/device_profile_file.hpp"
+#include "acequia/formats/toml_util.hpp"
 #include "acequia/hal/device_profile.hpp"
 #include "acequia/hal/modbus_link.hpp"
 
@@ -51,25 +51,25 @@ struct MapIo final : hal::ModbusIo {
 }  // namespace
 
 TEST(DeviceProfiles, ShippedFilesAreTheBuiltInDefaults) {
-  const auto s = config::load_sensor_profile(kSrc + "/deploy/devices/acequia-level-sensor.toml");
-  const auto g = config::load_gate_profile(kSrc + "/deploy/devices/acequia-gate-actuator.toml");
-  EXPECT_TRUE(config::same_map(s, hal::SensorProfile{}));
-  EXPECT_TRUE(config::same_map(g, hal::GateProfile{}));
+  const auto s = formats::load_sensor_profile(kSrc + "/deploy/devices/acequia-level-sensor.toml");
+  const auto g = formats::load_gate_profile(kSrc + "/deploy/devices/acequia-gate-actuator.toml");
+  EXPECT_TRUE(formats::same_map(s, hal::SensorProfile{}));
+  EXPECT_TRUE(formats::same_map(g, hal::GateProfile{}));
   // ... and the comparison can fail.
-  auto other = config::load_gate_profile(kSrc + "/tests/data/devices/othervendor-gate-actuator.toml");
-  EXPECT_FALSE(config::same_map(other, hal::GateProfile{}));
+  auto other = formats::load_gate_profile(kSrc + "/tests/data/devices/othervendor-gate-actuator.toml");
+  EXPECT_FALSE(formats::same_map(other, hal::GateProfile{}));
 }
 
 TEST(DeviceProfiles, BadFilesAreRefusedNamingTheKey) {
   const std::string good =
       "[profile]\nname = \"x\"\nkind = \"level-sensor\"\n[level]\ntable = \"input\"\naddress = 0\ntype = "
       "\"int16\"\n";
-  EXPECT_NO_THROW(config::parse_sensor_profile("p.toml", good));
+  EXPECT_NO_THROW(formats::parse_sensor_profile("p.toml", good));
   auto refused = [](const std::string& text, const std::string& what) {
     try {
-      config::parse_sensor_profile("p.toml", text);
+      formats::parse_sensor_profile("p.toml", text);
       ADD_FAILURE() << "accepted: " << text;
-    } catch (const config::ConfigError& e) {
+    } catch (const formats::ConfigError& e) {
       EXPECT_NE(std::string(e.what()).find(what), std::string::npos) << e.what();
     }
   };
@@ -96,9 +96,9 @@ TEST(DeviceProfiles, OverlappingFieldsAreRefusedNamingBoth) {
       "\"float32\"\n";
   auto sensor_refused = [&](const std::string& more, const std::string& what) {
     try {
-      config::parse_sensor_profile("s.toml", sensor + more);
+      formats::parse_sensor_profile("s.toml", sensor + more);
       ADD_FAILURE() << "accepted: " << more;
-    } catch (const config::ConfigError& e) {
+    } catch (const formats::ConfigError& e) {
       EXPECT_NE(std::string(e.what()).find(what), std::string::npos) << e.what();
     }
   };
@@ -110,17 +110,17 @@ TEST(DeviceProfiles, OverlappingFieldsAreRefusedNamingBoth) {
   sensor_refused("[status]\naddress = 5\n[counter]\naddress = 5\n", "status and counter overlap");
   // The same registers in the other table are other registers.
   EXPECT_NO_THROW(
-      config::parse_sensor_profile("s.toml", sensor + "[status]\ntable = \"holding\"\naddress = 0\n"));
-  const std::string gate = config::read_file(kSrc + "/deploy/devices/acequia-gate-actuator.toml");
+      formats::parse_sensor_profile("s.toml", sensor + "[status]\ntable = \"holding\"\naddress = 0\n"));
+  const std::string gate = formats::read_file(kSrc + "/deploy/devices/acequia-gate-actuator.toml");
   auto gate_refused = [&](const std::string& from, const std::string& to, const std::string& what) {
     std::string t = gate;
     const auto pos = t.find(from);
     ASSERT_NE(pos, std::string::npos) << from;
     t.replace(pos, from.size(), to);
     try {
-      config::parse_gate_profile("g.toml", t);
+      formats::parse_gate_profile("g.toml", t);
       ADD_FAILURE() << "accepted: " << to;
-    } catch (const config::ConfigError& e) {
+    } catch (const formats::ConfigError& e) {
       EXPECT_NE(std::string(e.what()).find(what), std::string::npos) << e.what();
     }
   };
@@ -136,10 +136,10 @@ TEST(DeviceProfiles, OverlappingFieldsAreRefusedNamingBoth) {
   // The shipped and the other vendor's profiles have none.
   for (const char* f :
        {"/deploy/devices/acequia-level-sensor.toml", "/tests/data/devices/othervendor-level-sensor.toml"})
-    EXPECT_NO_THROW(config::load_sensor_profile(kSrc + f)) << f;
+    EXPECT_NO_THROW(formats::load_sensor_profile(kSrc + f)) << f;
   for (const char* f :
        {"/deploy/devices/acequia-gate-actuator.toml", "/tests/data/devices/othervendor-gate-actuator.toml"})
-    EXPECT_NO_THROW(config::load_gate_profile(kSrc + f)) << f;
+    EXPECT_NO_THROW(formats::load_gate_profile(kSrc + f)) << f;
 }
 
 TEST(DeviceProfiles, AnotherVendorsLayoutIsReadAndWrittenThroughTheProfile) {
@@ -155,8 +155,8 @@ TEST(DeviceProfiles, AnotherVendorsLayoutIsReadAndWrittenThroughTheProfile) {
   c.gate_unit[0] = 41;
   c.gate_min_m[0] = 0.05;
   c.gate_max_m[0] = 0.55;
-  c.sensor_profile = config::load_sensor_profile(kSrc + "/tests/data/devices/othervendor-level-sensor.toml");
-  c.gate_profile = config::load_gate_profile(kSrc + "/tests/data/devices/othervendor-gate-actuator.toml");
+  c.sensor_profile = formats::load_sensor_profile(kSrc + "/tests/data/devices/othervendor-level-sensor.toml");
+  c.gate_profile = formats::load_gate_profile(kSrc + "/tests/data/devices/othervendor-gate-actuator.toml");
   // The sensor: level 0.8123 m = 8123 tenths of a mm as int32 low word first in holding 40..41,
   // fault bit 3 of holding 50.
   const std::int32_t mm = 8123;

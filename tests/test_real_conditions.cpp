@@ -10,8 +10,8 @@
 #include <cstdio>
 #include <string>
 
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/sim/runner.hpp"
 #include "test_util.hpp"
 
@@ -22,17 +22,17 @@ using control::LimitMode;
 namespace {
 using acequia::us;
 struct Fixture {
-  control::PlantModel site = config::load_site(test::site_path());
-  std::unique_ptr<control::Gains> tuned = config::load_gains(test::site_file("gains.toml"), site);
+  control::PlantModel site = formats::load_site(test::site_path());
+  std::unique_ptr<control::Gains> tuned = formats::load_gains(test::site_file("gains.toml"), site);
 };
 Fixture& fx() {
   static Fixture f;
   return f;
 }
-sim::Scenario scenario(const char* file) {
-  return sim::load_scenario(test::site_file(std::string("scenarios/") + file));
+formats::Scenario scenario(const char* file) {
+  return formats::load_scenario(test::site_file(std::string("scenarios/") + file));
 }
-sim::RunResult run(const sim::Scenario& sc, Law law, LimitMode lim, bool trace = false) {
+sim::RunResult run(const formats::Scenario& sc, Law law, LimitMode lim, bool trace = false) {
   sim::RunOptions o;
   o.limits = lim;
   o.keep_trace = trace;
@@ -88,16 +88,16 @@ TEST(Limits, AGateOnItsLimitCostsTheFreePoolsNothing) {
 // opening: the law plans around the gate it cannot move, and every pool ends on its setpoint.
 TEST(Limits, AnUnavailableGateIsPlannedAround) {
   auto local = scenario("s7_gate2_local.toml");
-  sim::Scenario manual = local;
+  formats::Scenario manual = local;
   manual.name = "S7m";
   manual.plant_events.clear();
-  sim::GateCommandEvent hold;
+  formats::GateCommandEvent hold;
   hold.t_s = 60.0;
   hold.gate = 1;
   hold.opening_m = fx().site.gates[1].opening_op_m;
   manual.gate_commands.push_back(hold);
   hold.t_s = 160.0;
-  hold.kind = sim::GateCommandEvent::Kind::kAuto;
+  hold.kind = formats::GateCommandEvent::Kind::kAuto;
   manual.gate_commands.push_back(hold);
   for (const auto* sc : {&local, &manual})
     for (Law law : {Law::kGpcGpi, Law::kGpc}) {
@@ -124,8 +124,8 @@ TEST(Limits, AnUnavailableGateIsPlannedAround) {
 // planned only for a gate pushed at its rate (S6 above keeps that case).
 TEST(Limits, NoLimitCycleCloseToATravelLimit) {
   const std::string dir = test::site_file("identified/");
-  const auto site = config::load_site(dir + "site.toml");
-  auto gains = config::load_gains(dir + "gains.toml", site);
+  const auto site = formats::load_site(dir + "site.toml");
+  auto gains = formats::load_gains(dir + "gains.toml", site);
   for (int p = 0; p < 3; ++p) gains->reference_tau_s[us(p)] = 90.0;
   auto sc = scenario("s2_pool2_step.toml");
   sc.duration_s = 3600.0;
@@ -251,7 +251,7 @@ TEST(Grid, LateStepsOnEveryPoolWithEverySensorAndLaw) {
   for (int pool = 0; pool < 3; ++pool)
     for (const auto& sc_case : kSensorCases)
       for (Law law : {Law::kGpcGpi, Law::kGpc, Law::kPi}) {
-        sim::Scenario sc;
+        formats::Scenario sc;
         sc.path = "grid";
         sc.name = fmt_case(pool, sc_case.name);
         sc.duration_s = rest_s + 2400.0;
@@ -259,7 +259,7 @@ TEST(Grid, LateStepsOnEveryPoolWithEverySensorAndLaw) {
         sc.sim.quantum_m = sc_case.quantum_m;
         sc.sim.seed = 7;
         const double step = pool == 2 ? 0.05 : 0.10;
-        sc.setpoints.push_back(sim::SetpointEvent{rest_s, pool, step});
+        sc.setpoints.push_back(formats::SetpointEvent{rest_s, pool, step});
         const auto r = run(sc, law, LimitMode::kPatterns, true);
         // A latched fault (a level's or a gate's) hands the gate to its fault action: never here.
         unsigned faulted = 0;

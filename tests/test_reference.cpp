@@ -5,9 +5,9 @@
 
 #include <cmath>
 
-#include "acequia/config/site.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/control/chain_sim.hpp"
-#include "acequia/control/design.hpp"
+#include "acequia/offline/design.hpp"
 #include "acequia/control/discretize.hpp"
 #include "test_util.hpp"
 
@@ -21,7 +21,7 @@ struct Named {
 constexpr Named kElements[] = {{"G11", 0, 0}, {"G12", 0, 1}, {"G22", 1, 0}, {"G23", 1, 1}, {"G33", 2, 0}};
 
 control::Element from_site(const Named& n) {
-  static const control::PlantModel site = config::load_site(test::site_path());
+  static const control::PlantModel site = formats::load_site(test::site_path());
   return site.pools[static_cast<std::size_t>(n.pool)].elements[static_cast<std::size_t>(n.element)];
 }
 const std::string kRef = ACEQUIA_REFERENCE_DIR;
@@ -105,7 +105,7 @@ TEST(ZohReference, TransferFunctionCoefficients) {
     EXPECT_NEAR(tf.den[1], w.den1, w.tol) << w.n.name;
   }
   // Gd2: the offtake element of pool 2, no delay.
-  const control::PlantModel site = config::load_site(test::site_path());
+  const control::PlantModel site = formats::load_site(test::site_path());
   const auto tf = control::to_transfer_function(control::discretize(site.pools[1].offtake, 10.0));
   ASSERT_EQ(tf.num_len, 2);
   EXPECT_NEAR(tf.num[0], 0.0, 1e-15);

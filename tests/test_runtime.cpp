@@ -10,10 +10,10 @@
 #include <string>
 #include <vector>
 
-#include "acequia/config/site.hpp"
-#include "acequia/config/strict_number.hpp"
-#include "acequia/config/toml_util.hpp"
-#include "acequia/guarded_main.hpp"
+#include "acequia/formats/site.hpp"
+#include "acequia/formats/strict_number.hpp"
+#include "acequia/formats/toml_util.hpp"
+#include "acequia/hal/guarded_main.hpp"
 #include "acequia/runtime/log.hpp"
 #include "acequia/runtime/operator_command.hpp"
 #include "acequia/runtime/rotating_file.hpp"
@@ -23,7 +23,7 @@ using namespace acequia;
 
 namespace {
 const control::PlantModel& site() {
-  static const control::PlantModel m = config::load_site(std::string(ACEQUIA_SITE_DIR) + "/site.toml");
+  static const control::PlantModel m = formats::load_site(std::string(ACEQUIA_SITE_DIR) + "/site.toml");
   return m;
 }
 runtime::OperatorRequest parse(const std::string& line) {
@@ -33,17 +33,17 @@ runtime::OperatorRequest parse(const std::string& line) {
 
 TEST(StrictNumber, WholeTokensInRangeOnly) {
   long v = 0;
-  EXPECT_TRUE(config::parse_int("3", 1, 3, &v));
+  EXPECT_TRUE(formats::parse_int("3", 1, 3, &v));
   EXPECT_EQ(v, 3);
   for (const char* bad : {"", "4", "0", "1.9", "10abc", " 1", "1 ", "+1", "0x1", "1099511627777", "65537",
                           "-2147483648", "9223372036854775808"})
-    EXPECT_FALSE(config::parse_int(bad, 1, 3, &v)) << bad;
+    EXPECT_FALSE(formats::parse_int(bad, 1, 3, &v)) << bad;
   double d = 0;
-  EXPECT_TRUE(config::parse_real("0.85", &d));
+  EXPECT_TRUE(formats::parse_real("0.85", &d));
   EXPECT_DOUBLE_EQ(d, 0.85);
-  EXPECT_TRUE(config::parse_real("-1e-3", &d));
+  EXPECT_TRUE(formats::parse_real("-1e-3", &d));
   for (const char* bad : {"", "nan", "inf", "-inf", "0.8x", "1e999", "+1", " 1", "0x1p-1", "1,5"})
-    EXPECT_FALSE(config::parse_real(bad, &d)) << bad;
+    EXPECT_FALSE(formats::parse_real(bad, &d)) << bad;
 }
 
 TEST(OperatorCommand, ValidCommands) {
@@ -141,7 +141,7 @@ TEST(Schedule, BoundedInEntriesAndBytesAndInProportionInMemory) {
   try {
     (void)runtime::parse_schedule("many.csv", many, site(), 0.01);
     ADD_FAILURE() << "accepted " << runtime::kMaxScheduleEntries + 1 << " entries";
-  } catch (const config::ConfigError& e) {
+  } catch (const formats::ConfigError& e) {
     EXPECT_NE(std::string(e.what()).find("many.csv:20001: more than the 20000 entries"), std::string::npos)
         << e.what();
   }
@@ -149,7 +149,7 @@ TEST(Schedule, BoundedInEntriesAndBytesAndInProportionInMemory) {
   try {
     (void)runtime::parse_schedule("big.csv", big, site(), 0.01);
     ADD_FAILURE() << "accepted a schedule over the size limit";
-  } catch (const config::ConfigError& e) {
+  } catch (const formats::ConfigError& e) {
     EXPECT_NE(std::string(e.what()).find("big.csv: 1048577 bytes, more than the 1048576 bytes a schedule"),
               std::string::npos)
         << e.what();
@@ -157,7 +157,7 @@ TEST(Schedule, BoundedInEntriesAndBytesAndInProportionInMemory) {
   try {
     (void)runtime::parse_schedule("band.csv", "10,1,0.80\n20,2,0.05\n", site(), 0.01);
     ADD_FAILURE() << "accepted a level outside the operating band";
-  } catch (const config::ConfigError& e) {
+  } catch (const formats::ConfigError& e) {
     EXPECT_NE(std::string(e.what()).find(
                   "band.csv:2: level_m must lie in the sensor range [0, 1.5] and in pool 2's "
                   "operating band [0.15, 1.35]"),
@@ -359,7 +359,7 @@ TEST(PeriodicScheduler, ClockStepsForwardSkipAndBackwardReanchors) {
 }
 
 // ---- status tells the truth about a latched level fault (issue 10) ----
-#include "acequia/config/gains_file.hpp"
+#include "acequia/formats/gains_file.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/supervisor.hpp"
 #include "acequia/runtime/status_text.hpp"
@@ -367,7 +367,7 @@ TEST(PeriodicScheduler, ClockStepsForwardSkipAndBackwardReanchors) {
 
 TEST(StatusText, ALatchedFaultSaysWhetherItsCauseIsGone) {
   const control::PlantModel& site = ::site();
-  const auto gains = config::load_gains(std::string(ACEQUIA_SITE_DIR) + "/gains.toml", site);
+  const auto gains = formats::load_gains(std::string(ACEQUIA_SITE_DIR) + "/gains.toml", site);
   std::vector<sim_hal::PlantEvent> ev(2);
   ev[0].t_s = 20.0;
   ev[0].kind = sim_hal::EventKind::kSensorNan;

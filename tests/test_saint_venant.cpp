@@ -12,8 +12,8 @@
 #include <string>
 #include <vector>
 
-#include "acequia/config/toml_util.hpp"
-#include "acequia/sim_hal/hydraulics_file.hpp"
+#include "acequia/formats/toml_util.hpp"
+#include "acequia/formats/hydraulics_file.hpp"
 #include "acequia/sim_hal/saint_venant.hpp"
 #include "gvf_profile.hpp"
 
@@ -272,7 +272,7 @@ cd = 0.42
 std::string refused(const std::string& text) {
   try {
     (void)parse_hydraulics("hydraulics.toml", text);
-  } catch (const acequia::config::ConfigError& e) {
+  } catch (const acequia::formats::ConfigError& e) {
     return e.what();
   }
   return "(accepted)";

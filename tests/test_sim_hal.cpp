@@ -4,8 +4,8 @@
 
 #include <cmath>
 
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 #include "test_util.hpp"
@@ -15,7 +15,7 @@ using sim_hal::EventKind;
 
 namespace {
 control::PlantModel site() {
-  return config::load_site(test::site_path());
+  return formats::load_site(test::site_path());
 }
 void run_for(sim_hal::SimCanal& s, double seconds) {
   const long n = std::lround(seconds / s.step_s());
@@ -112,7 +112,7 @@ TEST(SimCanal, StalledGateDoesNotMove) {
 // nothing moves.
 TEST(Loop, StartMovesNoGate) {
   const auto st = site();
-  auto gains = config::load_gains(test::site_file("gains.toml"), st);
+  auto gains = formats::load_gains(test::site_file("gains.toml"), st);
   auto s = std::make_unique<sim_hal::SimCanal>();
   std::string err;
   ASSERT_TRUE(s->configure(st, {}, {}, &err));

@@ -21,8 +21,8 @@
 #include <random>
 #include <string>
 
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/supervisor.hpp"
 #include "acequia/runtime/operator_command.hpp"
@@ -65,8 +65,8 @@ enum class Episode { kOfftake, kSetpoint, kManual, kSensorFault, kGateFault, kAc
 TEST(Soak, MonthOfRandomOperationInVirtualTime) {
   const double days = env_or("ACEQUIA_SOAK_DAYS", 30.0);
   const auto seed = static_cast<std::uint64_t>(env_or("ACEQUIA_SOAK_SEED", 20261216.0));
-  const control::PlantModel site = config::load_site(test::site_path());
-  const auto gains = config::load_gains(test::site_file("gains.toml"), site);
+  const control::PlantModel site = formats::load_site(test::site_path());
+  const auto gains = formats::load_gains(test::site_file("gains.toml"), site);
 
   sim_hal::SimSettings st;
   st.noise_std_m = env_or("ACEQUIA_SOAK_NOISE_M", 0.001);
@@ -76,8 +76,8 @@ TEST(Soak, MonthOfRandomOperationInVirtualTime) {
   std::string err;
   ASSERT_TRUE(sim.configure(site, st, {}, &err)) << err;
   loop::LoopConfig cfg = loop::config_for_law(control::Law::kGpcGpi);
-  const loop::SensorSpec declared{st.noise_std_m, st.quantum_m};
-  loop::fit_to_sensors(&cfg.supervision, site, &declared);
+  cfg.has_actual_sensor = true;  // the supervision allowances follow the simulated sensors
+  cfg.actual_sensor = {st.noise_std_m, st.quantum_m};
   auto lp = std::make_unique<loop::ControlLoop>();
   ASSERT_TRUE(lp->init(site, *gains, sim, cfg, &err)) << err;
   ASSERT_TRUE(lp->start(sim.time_ns(), &err)) << err;

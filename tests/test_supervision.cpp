@@ -7,8 +7,8 @@
 #include <cmath>
 #include <functional>
 
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/site.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/supervisor.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
@@ -22,8 +22,8 @@ namespace {
 using acequia::us;
 
 struct Rig {
-  control::PlantModel site = config::load_site(test::site_path());
-  std::unique_ptr<control::Gains> gains = config::load_gains(test::site_file("gains.toml"), site);
+  control::PlantModel site = formats::load_site(test::site_path());
+  std::unique_ptr<control::Gains> gains = formats::load_gains(test::site_file("gains.toml"), site);
   std::unique_ptr<sim_hal::SimCanal> sim = std::make_unique<sim_hal::SimCanal>();
   std::unique_ptr<loop::ControlLoop> lp = std::make_unique<loop::ControlLoop>();
   int bad_writes = 0;
@@ -197,7 +197,7 @@ TEST(Supervision, ActuatorFaultAndLocalOverride) {
 // can look several times faster than its motor. A gate that really runs too fast trips within the
 // window, and a jump trips on the sample that shows it.
 TEST(Supervision, OverspeedJudgedOverAWindow) {
-  const control::PlantModel site = config::load_site(test::site_path());
+  const control::PlantModel site = formats::load_site(test::site_path());
   const double rate = site.gates[0].max_rate_m_s;
   loop::SupervisorConfig cfg;  // defaults: factor 1.5, window 4 s
   ASSERT_DOUBLE_EQ(cfg.gates[0].overspeed_factor, 1.5);
@@ -254,7 +254,7 @@ TEST(Supervision, OverspeedJudgedOverAWindow) {
 // device failed. That tick's sample is not used, but nothing latches; the next fresh sample is
 // used again. A sensor that really stays silent still latches after level_bad_after_s / stale_s.
 TEST(Supervision, AStalledLoopDoesNotLatchItsSensorsOnItsFirstTickBack) {
-  const control::PlantModel site = config::load_site(test::site_path());
+  const control::PlantModel site = formats::load_site(test::site_path());
   const auto ns = [](double t) { return static_cast<std::int64_t>(std::llround(t * 1e9)) + 1; };
   // new_counter: the I/O thread took a measurement just before the machine stalled (the sample is
   // new to the loop but old by the time it is read: bad by age), or it had not (nothing new).
@@ -311,7 +311,7 @@ TEST(Supervision, AStalledLoopDoesNotLatchItsSensorsOnItsFirstTickBack) {
 // nothing, so the cause stays gone (and status keeps saying so) until the sample is old enough to
 // be stale again. The bench met this under load: one re-arm, a tick without a new sample, refused.
 TEST(Supervision, RearmClearsOnATickThatBringsNoNewSample) {
-  const control::PlantModel site = config::load_site(test::site_path());
+  const control::PlantModel site = formats::load_site(test::site_path());
   const auto ns = [](double t) { return static_cast<std::int64_t>(std::llround(t * 1e9)) + 1; };
   loop::Supervisor sv;
   sv.init(site, loop::SupervisorConfig{});

@@ -13,11 +13,14 @@ import time
 SRC = os.environ.get("ACEQUIA_SRC", os.getcwd())
 BUILD = os.environ.get("ACEQUIA_BUILD") or (
     os.path.dirname(os.environ["ACEQUIA_BIN"]) if "ACEQUIA_BIN" in os.environ else os.path.join(SRC, "build"))
-BIN = os.environ.get("ACEQUIA_BIN", os.path.join(BUILD, "firmware"))
+BIN = os.environ.get("ACEQUIA_BIN", os.path.join(BUILD, "bin"))
 SITE = os.path.join(SRC, "deploy", "sites", "pac-upc")
-ACEQUIA = os.path.join(BIN, "acequia")
+# The firmware on the simulated canal is acequia-sitl (the field binary carries no simulator); the
+# field binary itself, for the tests of field devices and of what it refuses.
+ACEQUIA = os.path.join(BIN, "acequia-sitl")
+ACEQUIA_FIELD = os.path.join(BIN, "acequia")
 CTL = os.path.join(BIN, "acequiactl")
-RIG = os.path.join(BUILD, "sim_hal", "acequia-rig")
+RIG = os.path.join(BUILD, "bin", "acequia-rig")
 
 
 def wait_for(pred, timeout, step=0.05, what="condition"):

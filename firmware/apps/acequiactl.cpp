@@ -12,7 +12,7 @@
 #include <time.h>
 #include <unistd.h>
 #include <CLI/CLI.hpp>
-#include "acequia/guarded_main.hpp"
+#include "acequia/hal/guarded_main.hpp"
 
 #include <algorithm>
 #include <cerrno>

@@ -77,7 +77,7 @@ bool ControlLoop::init(const control::PlantModel& site, const control::Gains& ga
   m_ = ctl_.sensor_ticks_per_control();
   dt_s_ = gains.sensor_period_s;
   // Whatever the configuration says, no allowance is below what the site's declared sensors need.
-  fit_to_sensors(&cfg_.supervision, site, nullptr);
+  fit_to_sensors(&cfg_.supervision, site, cfg.has_actual_sensor ? &cfg.actual_sensor : nullptr);
   sup_.init(site, cfg_.supervision);
   snap_ = Snapshot{};
   snap_.n_pools = n_pools_;

@@ -8,18 +8,17 @@
 #include <array>
 #include <cmath>
 
-#include "acequia/config/device_profile_file.hpp"
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/params.hpp"
-#include "acequia/config/toml_util.hpp"
-#include "acequia/sim_hal/plant.hpp"
+#include "acequia/formats/device_profile_file.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/params.hpp"
+#include "acequia/formats/toml_util.hpp"
 
 namespace acequia::runtime {
 namespace {
-using config::ConfigError;
-using config::Param;
-using config::ParamType;
-using config::TomlReader;
+using formats::ConfigError;
+using formats::Param;
+using formats::ParamType;
+using formats::TomlReader;
 using C = BoxConfig;
 using P = Param<C>;
 using acequia::us;
@@ -426,7 +425,7 @@ std::span<const Param<T>> span_of(const Param<T> (&a)[N]) {
 }
 
 void load_scada(const TomlReader& r, const toml::table* t, const control::PlantModel& site, ScadaConfig* s) {
-  config::read_params(r, t, "scada", span_of(kScada), s);
+  formats::read_params(r, t, "scada", span_of(kScada), s);
   in_addr a{};
   if (::inet_pton(AF_INET, s->bind.c_str(), &a) != 1)
     r.fail("scada.bind", fmt::format("must be an IPv4 address literal (e.g. 127.0.0.1), got '{}'", s->bind));
@@ -446,8 +445,27 @@ const char* hal_kind_name(HalKind k) noexcept {
   return k == HalKind::kField ? "field" : "sim";
 }
 
+void check_sensor_allowances(const BoxConfig& c, const control::PlantModel& site, const loop::SensorSpec* actual,
+                             const char* whose) {
+  const loop::LevelSupervision& ls = c.loop.supervision.levels[0];
+  for (int p = 0; p < site.n_pools; ++p) {
+    const loop::SensorSpec sensor = loop::declared_sensor(site.pools[us(p)], actual);
+    const loop::LevelAllowances need = loop::required_allowances(sensor);
+    const std::string who =
+        fmt::format("pool {}'s sensor (noise {} m, quantum {} m, {})", p + 1, sensor.noise_std_m, sensor.quantum_m, whose);
+    if (c.level_noise_given && ls.noise_m < need.noise_m)
+      throw ConfigError(fmt::format("{}: supervision.level_noise_m is {} m, below the {:.4g} m that {} needs: a "
+                                    "healthy sensor's readings would be rejected as spikes",
+                                    c.path, ls.noise_m, need.noise_m, who));
+    if (c.level_stuck_change_given && ls.stuck_change_m < need.stuck_change_m)
+      throw ConfigError(fmt::format("{}: supervision.level_stuck_change_m is {} m, below the {:.4g} m that {} "
+                                    "needs: a healthy quantised sensor would latch as stuck",
+                                    c.path, ls.stuck_change_m, need.stuck_change_m, who));
+  }
+}
+
 Loaded load_box(const std::string& path) {
-  return parse_box(path, config::read_file(path));
+  return parse_box(path, formats::read_file(path));
 }
 
 Loaded parse_box(const std::string& path, std::string_view text) {
@@ -460,8 +478,8 @@ Loaded parse_box(const std::string& path, std::string_view text) {
   Loaded L;
   BoxConfig& c = L.cfg;
   c.path = path;
-  const std::string base = config::dir_of(path);
-  config::read_params(r, &r.table(root, "site", ""), "site", span_of(kSite), &c, base);
+  const std::string base = formats::dir_of(path);
+  formats::read_params(r, &r.table(root, "site", ""), "site", span_of(kSite), &c, base);
 
   const toml::table* hal = opt(r, root, "hal");
   {
@@ -469,7 +487,7 @@ Loaded parse_box(const std::string& path, std::string_view text) {
     toml::table own = hal != nullptr ? *hal : toml::table{};
     own.erase("sensors");
     own.erase("gates");
-    config::read_params(r, hal != nullptr ? &own : nullptr, "hal", span_of(kHal), &c, base);
+    formats::read_params(r, hal != nullptr ? &own : nullptr, "hal", span_of(kHal), &c, base);
   }
   if (c.hal_kind == HalKind::kSim && hal != nullptr && (hal->contains("sensors") || hal->contains("gates")))
     r.fail(hal->contains("sensors") ? "hal.sensors" : "hal.gates",
@@ -479,10 +497,8 @@ Loaded parse_box(const std::string& path, std::string_view text) {
   if (c.hal_kind == HalKind::kField && (!c.sim_plant.empty() || !c.sim_hydraulics.empty()))
     r.fail(c.sim_plant.empty() ? "hal.hydraulics" : "hal.plant",
            "is for the simulated canal (kind = \"sim\")");
-  if (sim_hal::PlantKind k{}; !c.sim_plant.empty() && !sim_hal::parse_plant_kind(c.sim_plant, &k))
-    r.fail("hal.plant", fmt::format("must be one of {}, got '{}'", sim_hal::plant_kind_names(), c.sim_plant));
 
-  config::read_params(r, opt(r, root, "loop"), "loop", span_of(kLoop), &c, base);
+  formats::read_params(r, opt(r, root, "loop"), "loop", span_of(kLoop), &c, base);
   {
     const double ratio = c.control_period_s / c.sensor_period_s;
     if (std::abs(ratio - std::round(ratio)) > 1e-9 || ratio < 1.0)
@@ -493,7 +509,7 @@ Loaded parse_box(const std::string& path, std::string_view text) {
   if (c.loop.default_ramp_m_s > c.loop.max_ramp_m_s)
     r.fail("loop.default_ramp_m_s", fmt::format("must be in [0, max_ramp_m_s = {}], got {}",
                                                 c.loop.max_ramp_m_s, c.loop.default_ramp_m_s));
-  config::read_params(r, opt(r, root, "realtime"), "realtime", span_of(kRealtime), &c, base);
+  formats::read_params(r, opt(r, root, "realtime"), "realtime", span_of(kRealtime), &c, base);
 
   // The site and gains: parsed here so a mismatch is refused before anything runs. A file that
   // cannot be read is reported with the key that named it.
@@ -509,25 +525,17 @@ Loaded parse_box(const std::string& path, std::string_view text) {
       throw;
     }
   };
-  L.site = named("site.file", c.site_path, [&] { return config::load_site(c.site_path); });
+  L.site = named("site.file", c.site_path, [&] { return formats::load_site(c.site_path); });
   L.gains = named("site.gains", c.gains_path,
-                  [&] { return config::load_gains(c.gains_path, L.site, c.control_period_s); });
+                  [&] { return formats::load_gains(c.gains_path, L.site, c.control_period_s); });
   if (std::abs(L.gains->sensor_period_s - c.sensor_period_s) > 1e-12)
     r.fail("loop.sensor_period_s", fmt::format("is {} s, the gains file {} was designed for {} s",
                                                c.sensor_period_s, c.gains_path, L.gains->sensor_period_s));
   if (!c.schedule.empty())
     L.schedule = named("loop.schedule", c.schedule,
                        [&] { return load_schedule(c.schedule, L.site, c.loop.max_ramp_m_s); });
-  if (!c.sim_scenario.empty()) {
-    L.scenario = named("hal.scenario", c.sim_scenario,
-                       [&] { return std::make_unique<sim::Scenario>(sim::load_scenario(c.sim_scenario)); });
-    sim::check_scenario(*L.scenario, L.site);
-    if (const std::string why = sim::check_scenario_timing(*L.scenario, L.site, c.sensor_period_s);
-        !why.empty())
-      throw ConfigError(fmt::format("{}: {}", c.sim_scenario, why));
-  }
 
-  config::read_params(r, opt(r, root, "supervision"), "supervision", span_of(kSupervision), &c, base);
+  formats::read_params(r, opt(r, root, "supervision"), "supervision", span_of(kSupervision), &c, base);
   {
     const loop::LevelSupervision& ls = c.loop.supervision.levels[0];
     const loop::GateSupervision& gs = c.loop.supervision.gates[0];
@@ -548,30 +556,12 @@ Loaded parse_box(const std::string& path, std::string_view text) {
              fmt::format("must be > 1 (a gate at its rated speed would trip), got {}", gs.overspeed_factor));
     for (int p = 1; p < control::kMaxPools; ++p) c.loop.supervision.levels[us(p)] = ls;
     for (int g = 1; g < control::kMaxGates; ++g) c.loop.supervision.gates[us(g)] = gs;
-    // The allowances follow each pool's declared sensor (the site's, or the simulated one's when it is
-    // noisier): a value set here below what that sensor needs would latch faults on a healthy sensor.
-    loop::SensorSpec simulated{};
-    if (L.scenario) simulated = {L.scenario->sim.noise_std_m, L.scenario->sim.quantum_m};
-    const loop::SensorSpec* actual = L.scenario ? &simulated : nullptr;
+    // A value set below what each pool's declared sensor needs would latch faults on a healthy sensor
+    // (the loop raises the defaults to it; a HAL backend with sensors of its own checks again).
     const toml::table* sup = opt(r, root, "supervision");
-    for (int p = 0; p < L.site.n_pools; ++p) {
-      const loop::SensorSpec sensor = loop::declared_sensor(L.site.pools[us(p)], actual);
-      const loop::LevelAllowances need = loop::required_allowances(sensor);
-      const std::string who = fmt::format(
-          "pool {}'s sensor (noise {} m, quantum {} m{})", p + 1, sensor.noise_std_m, sensor.quantum_m,
-          L.scenario ? ", the larger of the site's and the scenario's" : ", declared in the site");
-      if (sup != nullptr && sup->contains("level_noise_m") && ls.noise_m < need.noise_m)
-        r.fail("supervision.level_noise_m",
-               fmt::format("is {} m, below the {:.4g} m that {} needs: a healthy sensor's readings would be "
-                           "rejected as spikes",
-                           ls.noise_m, need.noise_m, who));
-      if (sup != nullptr && sup->contains("level_stuck_change_m") && ls.stuck_change_m < need.stuck_change_m)
-        r.fail("supervision.level_stuck_change_m",
-               fmt::format("is {} m, below the {:.4g} m that {} needs: a healthy quantised sensor would "
-                           "latch as stuck",
-                           ls.stuck_change_m, need.stuck_change_m, who));
-    }
-    loop::fit_to_sensors(&c.loop.supervision, L.site, actual);
+    c.level_noise_given = sup != nullptr && sup->contains("level_noise_m");
+    c.level_stuck_change_given = sup != nullptr && sup->contains("level_stuck_change_m");
+    check_sensor_allowances(c, L.site, nullptr, "declared in the site");
   }
 
   if (const toml::array* gates = r.opt_array(root, "gates", "")) {
@@ -583,23 +573,23 @@ Loaded parse_box(const std::string& path, std::string_view text) {
       if (!gates->get(g)->is_table()) r.fail(w, "must be a table");
       const toml::table& t = *gates->get(g)->as_table();
       auto& gc = c.loop.supervision.gates[g];
-      config::read_params(r, &t, w, span_of(kGateEntry), &gc, base);
+      formats::read_params(r, &t, w, span_of(kGateEntry), &gc, base);
       if (gc.action == loop::FaultAction::kPreset) {
         if (!t.contains("preset_opening_m"))
-          r.fail(config::join_key(w, "preset_opening_m"), "is missing (fault_action = \"preset\")");
+          r.fail(formats::join_key(w, "preset_opening_m"), "is missing (fault_action = \"preset\")");
         const auto& site_gate = L.site.gates[g];
         if (gc.preset_opening_m < site_gate.min_opening_m || gc.preset_opening_m > site_gate.max_opening_m)
-          r.fail(config::join_key(w, "preset_opening_m"),
+          r.fail(formats::join_key(w, "preset_opening_m"),
                  fmt::format("must lie within the gate's travel [{}, {}], got {}", site_gate.min_opening_m,
                              site_gate.max_opening_m, gc.preset_opening_m));
       } else if (t.contains("preset_opening_m")) {
-        r.fail(config::join_key(w, "preset_opening_m"), "applies to fault_action = \"preset\" only");
+        r.fail(formats::join_key(w, "preset_opening_m"), "applies to fault_action = \"preset\" only");
       }
     }
   }
 
-  config::read_params(r, opt(r, root, "logging"), "logging", span_of(kLogging), &c, base);
-  config::read_params(r, opt(r, root, "state"), "state", span_of(kState), &c, base);
+  formats::read_params(r, opt(r, root, "logging"), "logging", span_of(kLogging), &c, base);
+  formats::read_params(r, opt(r, root, "state"), "state", span_of(kState), &c, base);
   if (!(c.state_max_age_s > c.state_save_period_s))
     r.fail(
         "state.max_age_s",
@@ -607,7 +597,7 @@ Loaded parse_box(const std::string& path, std::string_view text) {
                     "old is never used after a crash), got {}",
                     c.state_save_period_s, c.state_max_age_s));
 
-  config::read_params(r, opt(r, root, "can"), "can", span_of(kCan), &c, base);
+  formats::read_params(r, opt(r, root, "can"), "can", span_of(kCan), &c, base);
   if (c.can_interface.empty() || c.can_interface.size() > 15 ||
       c.can_interface.find_first_not_of("abcdefghijklmnopqrstuvwxyz0123456789_-") != std::string::npos)
     r.fail("can.interface", fmt::format("must be a Linux interface name (up to 15 of a-z 0-9 _ -), got '{}'",
@@ -618,8 +608,8 @@ Loaded parse_box(const std::string& path, std::string_view text) {
     check_field(r, c.field, L.site, c.sensor_period_s, c.time_scale);
   }
 
-  config::read_params(r, opt(r, root, "control"), "control", span_of(kControl), &c, base);
-  c.socket_path = config::resolve(c.state_dir, c.socket_path);
+  formats::read_params(r, opt(r, root, "control"), "control", span_of(kControl), &c, base);
+  c.socket_path = formats::resolve(c.state_dir, c.socket_path);
   if ((c.socket_mode & 0007) != 0)
     r.fail("control.socket_mode",
            fmt::format("must give no access to others (e.g. 0660), got {:o}", c.socket_mode));
@@ -632,13 +622,13 @@ Loaded parse_box(const std::string& path, std::string_view text) {
 
   // Persisted state belongs to the canal and the controller (site and gains), not to paths,
   // log levels or time scales: only those two files enter its hash.
-  L.config_hash = config::sha256_hex(config::read_file(c.site_path) + config::read_file(c.gains_path));
+  L.config_hash = formats::sha256_hex(formats::read_file(c.site_path) + formats::read_file(c.gains_path));
   return L;
 }
 
 std::string config_reference_markdown() {
-  using config::describe_params;
-  std::vector<config::SectionDoc> s;
+  using formats::describe_params;
+  std::vector<formats::SectionDoc> s;
   s.push_back(describe_params<C>("site",
                                  "The canal and the controller's gains. Paths are relative to the "
                                  "configuration file.",
@@ -664,16 +654,16 @@ std::string config_reference_markdown() {
   s.push_back(describe_params<C>("can", "The CAN interface of the gate actuators.", span_of(kCan)));
   s.push_back(describe_params<S>("scada", "The SCADA Modbus TCP server (docs/SCADA.md). Off by default.",
                                  span_of(kScada)));
-  for (auto& d : config::gains_reference()) s.push_back(std::move(d));
-  for (auto& d : config::device_profile_reference()) {
+  for (auto& d : formats::gains_reference()) s.push_back(std::move(d));
+  for (auto& d : formats::device_profile_reference()) {
     d.heading = "Device profile files (`deploy/devices/*.toml`): `[" + d.name + "]`";
     s.push_back(std::move(d));
   }
-  return config::params_markdown(
+  return formats::params_markdown(
       "Configuration reference",
       "Generated by `acequia config-reference` from the descriptor tables the parser itself uses "
       "(`firmware/runtime/src/box_config.cpp`, `firmware/runtime/src/field_setup.cpp`, "
-      "`firmware/config/src/gains_file.cpp`, `firmware/config/src/device_profile_file.cpp`); a test fails "
+      "`formats/src/gains_file.cpp`, `formats/src/device_profile_file.cpp`); a test fails "
       "when "
       "this "
       "page is stale. Every key is optional unless marked required; unknown keys are refused. Check a "

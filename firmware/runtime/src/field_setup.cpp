@@ -10,15 +10,15 @@
 #include <span>
 
 #include <thread>
-#include "acequia/config/device_profile_file.hpp"
-#include "acequia/config/params.hpp"
+#include "acequia/formats/device_profile_file.hpp"
+#include "acequia/formats/params.hpp"
 
 namespace acequia::runtime {
 namespace {
 using acequia::us;
 
-using config::Param;
-using config::ParamType;
+using formats::Param;
+using formats::ParamType;
 using F = FieldConfig;
 
 // The Modbus settings of one side (sensors, or gates on Modbus): one descriptor table, instantiated
@@ -218,7 +218,7 @@ std::vector<Param<F>> modbus_gate_params() {
   return v;
 }
 
-void check_modbus(const config::TomlReader& r, const toml::table& t, const std::string& where,
+void check_modbus(const formats::TomlReader& r, const toml::table& t, const std::string& where,
                   const ModbusSide& m) {
   // Keys of the other transport are refused, not silently ignored.
   const bool rtu = m.endpoint.transport == hal::Transport::kRtu;
@@ -227,54 +227,48 @@ void check_modbus(const config::TomlReader& r, const toml::table& t, const std::
                                                     "data_bits", "stop_bits", "rs485"};
   for (const auto& k : rtu ? kTcpOnly : kRtuOnly)
     if (t.contains(k))
-      r.fail(config::join_key(where, k),
+      r.fail(formats::join_key(where, k),
              fmt::format("does not apply to transport = \"{}\"", rtu ? "rtu" : "tcp"));
   if (!rtu) {
     in_addr a{};
     if (inet_pton(AF_INET, m.endpoint.host.c_str(), &a) != 1)
-      r.fail(config::join_key(where, "host"),
+      r.fail(formats::join_key(where, "host"),
              fmt::format("must be an IPv4 address, got '{}'", m.endpoint.host));
   } else {
-    if (!t.contains("device")) r.fail(config::join_key(where, "device"), "is missing (transport = \"rtu\")");
+    if (!t.contains("device")) r.fail(formats::join_key(where, "device"), "is missing (transport = \"rtu\")");
     bool std_baud = false;
     for (int b : {1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200})
       std_baud = std_baud || b == m.endpoint.baud;
     if (!std_baud)
-      r.fail(config::join_key(where, "baud"),
+      r.fail(formats::join_key(where, "baud"),
              fmt::format("must be a standard rate (1200..115200), got {}", m.endpoint.baud));
   }
   for (std::size_t i = 0; i < m.unit_ids.size(); ++i)
     for (std::size_t j = 0; j < i; ++j)
       if (m.unit_ids[i] == m.unit_ids[j])
-        r.fail(config::join_key(where, "unit_ids"), fmt::format("unit {} is listed twice", m.unit_ids[i]));
+        r.fail(formats::join_key(where, "unit_ids"), fmt::format("unit {} is listed twice", m.unit_ids[i]));
   if (m.uncertain_after_s < m.poll_period_s)
-    r.fail(config::join_key(where, "uncertain_after_s"),
+    r.fail(formats::join_key(where, "uncertain_after_s"),
            fmt::format("{} s is shorter than poll_period_s ({} s): every sample would look old between polls",
                        m.uncertain_after_s, m.poll_period_s));
   if (m.bad_after_s < m.uncertain_after_s)
-    r.fail(config::join_key(where, "bad_after_s"), "must not be shorter than uncertain_after_s");
+    r.fail(formats::join_key(where, "bad_after_s"), "must not be shorter than uncertain_after_s");
 }
 
 hal::ModbusLinkConfig link_config(const ModbusSide& m) {
   hal::ModbusLinkConfig c;
-  c.endpoint = m.endpoint;
-  c.word_order = m.word_order;
-  c.poll_period_s = m.poll_period_s;
-  c.retries = m.retries;
-  c.reconnect_max_backoff_s = m.reconnect_max_backoff_s;
-  c.uncertain_after_s = m.uncertain_after_s;
-  c.bad_after_s = m.bad_after_s;
+  static_cast<hal::ModbusPolling&>(c) = m;  // the polling settings, one definition
   return c;
 }
 }  // namespace
 
 // A profile file's own errors, told as the configuration's key that named it.
 template <class Load>
-auto load_profile(const config::TomlReader& r, const char* key, Load&& load) {
+auto load_profile(const formats::TomlReader& r, const char* key, Load&& load) {
   try {
     return load();
-  } catch (const config::ConfigError& e) {
-    throw config::ConfigError(fmt::format("{}: {} names {}", r.path(), key, e.what()));
+  } catch (const formats::ConfigError& e) {
+    throw formats::ConfigError(fmt::format("{}: {} names {}", r.path(), key, e.what()));
   }
 }
 
@@ -282,28 +276,28 @@ const char* gate_bus_name(GateBus b) noexcept {
   return b == GateBus::kModbus ? "modbus" : "can";
 }
 
-FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
+FieldConfig parse_field(const formats::TomlReader& r, const toml::table& hal,
                         const std::string& can_interface) {
   FieldConfig f;
   const toml::table& s = r.table(hal, "sensors", "hal");
   const auto sp = modbus_params<&FieldConfig::sensors>();
-  config::read_params(r, &s, "hal.sensors", std::span<const Param<F>>(sp), &f);
+  formats::read_params(r, &s, "hal.sensors", std::span<const Param<F>>(sp), &f);
   check_modbus(r, s, "hal.sensors", f.sensors);
   if (!f.sensors.profile.empty())
     f.sensor_profile = load_profile(r, "hal.sensors.profile",
-                                    [&] { return config::load_sensor_profile(f.sensors.profile); });
+                                    [&] { return formats::load_sensor_profile(f.sensors.profile); });
   const toml::table& g = r.table(hal, "gates", "hal");
   // The bus says which table describes the rest (each table reads and checks `bus` itself).
   if (r.string_or(g, "bus", "hal.gates", "can") == "modbus") {
     const auto gp = modbus_gate_params();
-    config::read_params(r, &g, "hal.gates", std::span<const Param<F>>(gp), &f);
+    formats::read_params(r, &g, "hal.gates", std::span<const Param<F>>(gp), &f);
     check_modbus(r, g, "hal.gates", f.gates_modbus);
     if (!f.gates_modbus.profile.empty())
       f.gate_profile = load_profile(r, "hal.gates.profile",
-                                    [&] { return config::load_gate_profile(f.gates_modbus.profile); });
+                                    [&] { return formats::load_gate_profile(f.gates_modbus.profile); });
   } else {
     const auto gp = can_gate_params();
-    config::read_params(r, &g, "hal.gates", std::span<const Param<F>>(gp), &f);
+    formats::read_params(r, &g, "hal.gates", std::span<const Param<F>>(gp), &f);
     f.gates_can.interface = can_interface;
     for (std::size_t i = 0; i < f.node_ids.size(); ++i)
       for (std::size_t j = 0; j < i; ++j)
@@ -316,16 +310,16 @@ FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
   return f;
 }
 
-std::vector<config::SectionDoc> field_reference_sections() {
-  std::vector<config::SectionDoc> out;
+std::vector<formats::SectionDoc> field_reference_sections() {
+  std::vector<formats::SectionDoc> out;
   const auto sp = modbus_params<&FieldConfig::sensors>();
-  out.push_back(config::describe_params<F>(
+  out.push_back(formats::describe_params<F>(
       "hal.sensors",
       "kind = \"field\": the level sensors, one per pool, on one Modbus link (keys of the other "
       "transport are refused).",
       std::span<const Param<F>>(sp)));
   const auto cp = can_gate_params();
-  out.push_back(config::describe_params<F>(
+  out.push_back(formats::describe_params<F>(
       "hal.gates",
       "kind = \"field\", bus = \"can\" (the default): the gate actuators, CANopen-style, on the "
       "[can] interface.",
@@ -333,7 +327,7 @@ std::vector<config::SectionDoc> field_reference_sections() {
   const auto mp = modbus_gate_params();
   F modbus_default;
   modbus_default.gate_bus = GateBus::kModbus;
-  out.push_back(config::describe_params<F>(
+  out.push_back(formats::describe_params<F>(
       "hal.gates",
       "kind = \"field\", bus = \"modbus\": the gate actuators on Modbus (on the sensors' link "
       "when the endpoint is the same: then every link setting must match hal.sensors').",
@@ -341,7 +335,7 @@ std::vector<config::SectionDoc> field_reference_sections() {
   return out;
 }
 
-void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
+void check_field(const formats::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
                  double sensor_period_s, double time_scale) {
   // Every sensor period must find a new sample: poll at least once per period (of wall time).
   const double period_wall = sensor_period_s / time_scale;

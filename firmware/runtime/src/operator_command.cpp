@@ -4,7 +4,7 @@
 
 #include <array>
 
-#include "acequia/config/strict_number.hpp"
+#include "acequia/formats/strict_number.hpp"
 
 namespace acequia::runtime {
 namespace {
@@ -63,13 +63,13 @@ OperatorRequest parse_operator_line(std::string_view line, const control::PlantM
   const std::string_view verb = w[0];
   auto index = [&](std::string_view tok, int count, const char* what, std::int16_t* out) -> std::string {
     long v = 0;
-    if (!config::parse_int(tok, 1, count, &v))
+    if (!formats::parse_int(tok, 1, count, &v))
       return fmt::format("{} must be a whole number 1..{}, got '{}'", what, count, printable(tok));
     *out = static_cast<std::int16_t>(v - 1);
     return {};
   };
   auto real = [&](std::string_view tok, const char* what, double* out) -> std::string {
-    if (!config::parse_real(tok, out))
+    if (!formats::parse_real(tok, out))
       return fmt::format("{} must be a finite number, got '{}'", what, printable(tok));
     return {};
   };

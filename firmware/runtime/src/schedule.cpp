@@ -9,21 +9,21 @@
 #include <string_view>
 #include <thread>
 
-#include "acequia/config/strict_number.hpp"
-#include "acequia/config/toml_util.hpp"
+#include "acequia/formats/strict_number.hpp"
+#include "acequia/formats/toml_util.hpp"
 
 namespace acequia::runtime {
 
 std::vector<ScheduleEntry> load_schedule(const std::string& path, const control::PlantModel& site,
                                          double max_ramp_m_s) {
   // Regular files only, at most kMaxScheduleBytes: the text is read whole.
-  return parse_schedule(path, config::read_file(path, kMaxScheduleBytes), site, max_ramp_m_s);
+  return parse_schedule(path, formats::read_file(path, kMaxScheduleBytes), site, max_ramp_m_s);
 }
 
 std::vector<ScheduleEntry> parse_schedule(const std::string& path, std::string_view text,
                                           const control::PlantModel& site, double max_ramp_m_s) {
   if (text.size() > kMaxScheduleBytes)
-    throw config::ConfigError(
+    throw formats::ConfigError(
         fmt::format("{}: {} bytes, more than the {} bytes a schedule may have ({} entries)", path,
                     text.size(), kMaxScheduleBytes, kMaxScheduleEntries));
   // Sized once to the file's lines (at most kMaxScheduleEntries): no doubling, memory in proportion.
@@ -42,7 +42,7 @@ std::vector<ScheduleEntry> parse_schedule(const std::string& path, std::string_v
     if (!line.empty() && line.back() == '\r') line.remove_suffix(1);
     if (line.empty() || line[0] == '#' || line.rfind("t_s", 0) == 0) continue;
     auto bad = [&](const std::string& what) {
-      throw config::ConfigError(fmt::format("{}:{}: {}", path, n, what));
+      throw formats::ConfigError(fmt::format("{}:{}: {}", path, n, what));
     };
     std::vector<std::string_view> cells;
     for (std::size_t i = 0;;) {
@@ -59,13 +59,13 @@ std::vector<ScheduleEntry> parse_schedule(const std::string& path, std::string_v
       bad(fmt::format("more than the {} entries a schedule may have", kMaxScheduleEntries));
     ScheduleEntry e;
     long pool = 0;
-    if (!config::parse_real(cells[0], &e.t_s)) bad(fmt::format("t_s must be a number, got '{}'", cells[0]));
-    if (!config::parse_int(cells[1], 1, site.n_pools, &pool))
+    if (!formats::parse_real(cells[0], &e.t_s)) bad(fmt::format("t_s must be a number, got '{}'", cells[0]));
+    if (!formats::parse_int(cells[1], 1, site.n_pools, &pool))
       bad(fmt::format("pool must be a whole number 1..{}, got '{}'", site.n_pools, cells[1]));
     e.pool = static_cast<int>(pool - 1);
-    if (!config::parse_real(cells[2], &e.level_m))
+    if (!formats::parse_real(cells[2], &e.level_m))
       bad(fmt::format("level_m must be a number, got '{}'", cells[2]));
-    if (cells.size() == 4 && !config::parse_real(cells[3], &e.ramp_m_s))
+    if (cells.size() == 4 && !formats::parse_real(cells[3], &e.ramp_m_s))
       bad(fmt::format("ramp_m_s must be a number, got '{}'", cells[3]));
     if (e.t_s < 0.0) bad(fmt::format("t_s must be >= 0, got {}", e.t_s));
     if (e.t_s < last_t) bad(fmt::format("t_s must not go back in time ({} after {})", e.t_s, last_t));

@@ -9,9 +9,9 @@
 #include <fstream>
 #include <sstream>
 
-#include "acequia/config/atomic_file.hpp"
-#include "acequia/config/gains_file.hpp"
-#include "acequia/config/toml_util.hpp"
+#include "acequia/formats/atomic_file.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/toml_util.hpp"
 
 namespace acequia::runtime {
 namespace {
@@ -127,12 +127,12 @@ std::string state_to_text(const PersistedState& st) {
                    list(modes, st.n_gates, true), list(st.manual_m, st.n_gates, false),
                    list(st.last_opening_m, st.n_gates, false), list(st.gate_faults, st.n_gates, true),
                    list(st.gate_acked, st.n_gates, true));
-  t += fmt::format("{}sha256 = \"{}\"\n", kSum + 1, config::sha256_hex(t));
+  t += fmt::format("{}sha256 = \"{}\"\n", kSum + 1, formats::sha256_hex(t));
   return t;
 }
 
 bool write_state(const std::string& path, const PersistedState& st, std::string* err) {
-  return config::write_file_atomic(path, state_to_text(st), err, 0640);
+  return formats::write_file_atomic(path, state_to_text(st), err, 0640);
 }
 
 StateLoad read_state(const std::string& path, const std::string& config_hash, PersistedState* out,
@@ -155,10 +155,10 @@ StateLoad parse_state(const std::string& path, const std::string& text, const st
     return StateLoad::kTorn;
   }
   try {
-    config::TomlReader r(path, text);
+    formats::TomlReader r(path, text);
     const toml::table& root = r.root();
     const toml::table& ck = r.table(root, "checksum", "");
-    if (r.string(ck, "sha256", "checksum") != config::sha256_hex(text.substr(0, pos + 1))) {
+    if (r.string(ck, "sha256", "checksum") != formats::sha256_hex(text.substr(0, pos + 1))) {
       *why = "checksum does not match";
       return StateLoad::kTorn;
     }
@@ -232,7 +232,7 @@ StateLoad parse_state(const std::string& path, const std::string& text, const st
     *out = st;
     *why = v2 ? fmt::format("save #{}", st.seq) : std::string("version 1");
     return StateLoad::kOk;
-  } catch (const config::ConfigError& e) {
+  } catch (const formats::ConfigError& e) {
     *why = e.what();
     return StateLoad::kTorn;
   }

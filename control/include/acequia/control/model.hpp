@@ -38,7 +38,7 @@ struct Pool {
   // The operating band (absolute, not part of the dynamics, not in the model hash): every setpoint --
   // operator, SCADA, schedule, scenario -- lies in it. The site file's level_min_m / level_max_m,
   // by default the sensor range less a tenth of its span at each end (at most half the room to the
-  // operating level; config::parse_site);
+  // operating level; formats::parse_site);
   // a model built in code without one is bounded by the sensor range alone.
   double level_min_m = -std::numeric_limits<double>::infinity();
   double level_max_m = std::numeric_limits<double>::infinity();

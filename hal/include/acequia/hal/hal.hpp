@@ -86,6 +86,17 @@ class LoopClock {
   [[nodiscard]] virtual std::int64_t to_loop_ns(std::int64_t mono_ns) const noexcept = 0;
 };
 
+// A HAL whose time its owner advances: the simulated canal in virtual time. The one virtual-time
+// loop (loop::run_virtual_time) ticks the control loop every few of its steps; nothing above it
+// knows it is a simulation.
+class Stepped {
+ public:
+  virtual ~Stepped() = default;
+  [[nodiscard]] virtual std::int64_t time_ns() const noexcept = 0;  // its own clock
+  [[nodiscard]] virtual double step_s() const noexcept = 0;         // one advance()
+  virtual void advance() noexcept = 0;
+};
+
 class Hal {
  public:
   virtual ~Hal() = default;

@@ -36,8 +36,19 @@
 
 namespace acequia::hal {
 
-struct ModbusLinkConfig {
+// How one Modbus link is polled: the one definition of these settings and their defaults (the box
+// configuration's [hal.sensors] / [hal.gates] are read into it: runtime::ModbusSide).
+struct ModbusPolling {
   ModbusEndpoint endpoint{};
+  codec::WordOrder word_order = codec::WordOrder::kHighFirst;
+  double poll_period_s = 0.2;
+  int retries = 1;
+  double reconnect_max_backoff_s = 5.0;
+  double uncertain_after_s = 1.0;
+  double bad_after_s = 3.0;
+};
+
+struct ModbusLinkConfig : ModbusPolling {
   int n_sensors = 0;
   std::array<int, kMaxPools> sensor_unit{};
   int n_gates = 0;
@@ -46,12 +57,6 @@ struct ModbusLinkConfig {
   std::array<double, kMaxPools> sensor_min_m{}, sensor_max_m{};  // the sensors' ranges (site)
   SensorProfile sensor_profile{};
   GateProfile gate_profile{};
-  codec::WordOrder word_order = codec::WordOrder::kHighFirst;
-  double poll_period_s = 0.2;
-  int retries = 1;
-  double reconnect_max_backoff_s = 5.0;
-  double uncertain_after_s = 1.0;
-  double bad_after_s = 3.0;
   // A TCP link whose every request timed out for this many cycles in a row is reconnected (a
   // gateway or firewall that silently dropped the connection never resets it).
   int dead_cycles_reconnect = 3;

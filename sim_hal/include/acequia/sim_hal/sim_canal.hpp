@@ -71,7 +71,7 @@ struct SimSettings {
 
 inline constexpr int kMaxEvents = 256;
 
-class SimCanal final : public hal::Hal {
+class SimCanal final : public hal::Hal, public hal::Stepped {
  public:
   // Start-up over the linear plant: `plant` is the true Eq. 10 model (it may differ from the site
   // model the controller uses).
@@ -84,15 +84,15 @@ class SimCanal final : public hal::Hal {
                  const std::vector<PlantEvent>& events, std::string* err);
 
   // RT-safe. One fine step: due events, gate motors, and every m-th step the plant.
-  void advance() noexcept;
+  void advance() noexcept override;
   // RT-safe. An event now, beside the scheduled ones (its t_s is ignored): what a long test injects
   // as it goes, with no bound on how many over a run. An index the canal does not have is ignored.
   void inject(const PlantEvent& e) noexcept {
     if (e.index >= 0 && e.index < (is_gate_event(e.kind) ? site_.n_gates : site_.n_pools)) apply(e);
   }
   [[nodiscard]] double time_s() const noexcept { return static_cast<double>(k_) * h_; }
-  [[nodiscard]] std::int64_t time_ns() const noexcept { return k_ * h_ns_; }
-  [[nodiscard]] double step_s() const noexcept { return h_; }
+  [[nodiscard]] std::int64_t time_ns() const noexcept override { return k_ * h_ns_; }
+  [[nodiscard]] double step_s() const noexcept override { return h_; }
   [[nodiscard]] double true_level_m(int p) const noexcept;  // absolute, noise-free
   [[nodiscard]] double gate_position_m(int g) const noexcept { return pos_[idx(g)]; }
   [[nodiscard]] double gate_target_m(int g) const noexcept { return target_[idx(g)]; }

@@ -39,6 +39,11 @@ struct LoopConfig {
   bool monitor_only = false;
   double max_ramp_m_s = 0.01;  // operators may not ask for faster ramps
   SupervisorConfig supervision{};
+  // The sensors actually there when they are not (only) the site's declared ones: a simulated canal's
+  // noise and quantum. The supervision allowances follow the larger of the two (fit_to_sensors, in
+  // init(): the one place the policy is applied).
+  bool has_actual_sensor = false;
+  SensorSpec actual_sensor{};
   // How the GPC meets the gate limits (constraint patterns; clip and an external solver are the
   // baselines it is measured against, offline).
   control::LimitMode limits = control::LimitMode::kPatterns;

@@ -12,11 +12,10 @@
 #include "acequia/runtime/scada.hpp"
 #include "acequia/runtime/schedule.hpp"
 
-#include "acequia/config/site.hpp"
+#include "acequia/formats/site.hpp"
 #include "acequia/control/gains.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/loop/control_loop.hpp"
-#include "acequia/sim/scenario.hpp"
 
 namespace acequia::runtime {
 
@@ -70,20 +69,29 @@ struct BoxConfig {
   double control_client_timeout_s = 5.0;
   // SCADA Modbus TCP server ([scada], off by default; docs/SCADA.md)
   ScadaConfig scada{};
+  // Whether [supervision] set these itself (then they must suit the sensors: check_sensor_allowances).
+  bool level_noise_given = false, level_stuck_change_given = false;
 };
 
 // Loaded and cross-checked: the config, the site it names, the gains (validated against the site,
-// Ts and sensor period), the scenario if any.
+// Ts and sensor period), the schedule; a HAL backend adds what it needs (HalBackend::prepare).
 struct Loaded {
   BoxConfig cfg;
   control::PlantModel site;
   std::unique_ptr<control::Gains> gains;
-  std::unique_ptr<sim::Scenario> scenario;
+  // What the HAL backend loaded for itself (HalBackend::prepare: the simulated canal's scenario).
+  std::shared_ptr<const void> hal_data;
   std::vector<ScheduleEntry> schedule;
   std::string config_hash;  // sha256 over the site and gains texts (persisted state must match)
 };
 
-Loaded load_box(const std::string& path);  // throws config::ConfigError
+Loaded load_box(const std::string& path);  // throws formats::ConfigError
+
+// Refuses supervision allowances the configuration set below what a pool's sensor needs: the site's
+// declared sensor, or the larger of it and `actual` (a simulated canal's). Throws ConfigError naming
+// the file and key; `whose` says which sensor ("declared in the site").
+void check_sensor_allowances(const BoxConfig& c, const control::PlantModel& site, const loop::SensorSpec* actual,
+                             const char* whose);
 // The same with the configuration's text already read (`path` names it in messages and is the base
 // of its relative paths); the files it names are read from disk. Tests and the fuzzer.
 Loaded parse_box(const std::string& path, std::string_view text);

@@ -8,8 +8,8 @@
 #include <string>
 #include <vector>
 
-#include "acequia/config/params.hpp"
-#include "acequia/config/toml_util.hpp"
+#include "acequia/formats/params.hpp"
+#include "acequia/formats/toml_util.hpp"
 #include "acequia/control/model.hpp"
 #include "acequia/hal/can_gates.hpp"
 #include "acequia/hal/device_profile.hpp"
@@ -18,14 +18,10 @@
 
 namespace acequia::runtime {
 
-struct ModbusSide {
-  hal::ModbusEndpoint endpoint{};
+// One side's Modbus devices: how the link is polled (hal::ModbusPolling, defaults there), the units
+// and the device profile.
+struct ModbusSide : hal::ModbusPolling {
   std::vector<int> unit_ids;
-  hal::codec::WordOrder word_order = hal::codec::WordOrder::kHighFirst;
-  double poll_period_s = 0.2;
-  int retries = 1;
-  double reconnect_max_backoff_s = 5.0;
-  double uncertain_after_s = 1.0, bad_after_s = 3.0;
   std::string profile;  // device profile file (empty: acequia's built-in map)
 };
 
@@ -44,15 +40,15 @@ struct FieldConfig {
 };
 
 // [hal.sensors] and [hal.gates] of the box configuration.
-FieldConfig parse_field(const config::TomlReader& r, const toml::table& hal,
+FieldConfig parse_field(const formats::TomlReader& r, const toml::table& hal,
                         const std::string& can_interface);
 // After the site is known: one device per pool and per gate.
 // and the poll periods fit the loop's sensor period at the time scale.
-void check_field(const config::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
+void check_field(const formats::TomlReader& r, const FieldConfig& f, const control::PlantModel& site,
                  double sensor_period_s, double time_scale);
 std::string describe_field(const FieldConfig& f);
 // The [hal.sensors] and [hal.gates] tables of the configuration reference (docs/CONFIG.md).
-std::vector<config::SectionDoc> field_reference_sections();
+std::vector<formats::SectionDoc> field_reference_sections();
 // What is valid but unwise (printed by `acequia check`, logged at start-up): a link whose
 // worst-case cycle (every device timing out with its retries) exceeds the age at which its
 // samples turn bad, so one dead device makes the healthy ones on the link go bad too; CAN gates

@@ -33,7 +33,7 @@ struct ScheduleEntry {
   double level_m = 0.0, ramp_m_s = 0.0;
 };
 
-// Throws config::ConfigError naming the file and the line.
+// Throws formats::ConfigError naming the file and the line.
 std::vector<ScheduleEntry> load_schedule(const std::string& path, const control::PlantModel& site,
                                          double max_ramp_m_s);
 // The same from text already read (`path` names it in messages): tests and the fuzzer.

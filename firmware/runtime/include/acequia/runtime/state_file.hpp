@@ -1,7 +1,7 @@
 #pragma once
 // Persisted operator state: setpoints (and a ramp in progress), modes, manual openings, latched
 // faults and their acknowledgement, the last gate openings and disturbance estimates. Written
-// atomically (config::write_file_atomic: temp file, fsync, rename, fsync of the directory) with a
+// atomically (formats::write_file_atomic: temp file, fsync, rename, fsync of the directory) with a
 // version and a sha256, by the state keeper (runtime::StateKeeper) whenever the loop's state
 // generation moves, before a front end acknowledges the change.
 //

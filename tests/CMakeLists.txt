@@ -277,6 +277,12 @@ add_test(NAME include_layers COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/t
 set_tests_properties(include_layers PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "none up, no cycle")
 add_test(NAME include_layers_self_test COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/include_layers.py --self-test)
 set_tests_properties(include_layers_self_test PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "self-test passed")
+# No product source file over 800 lines (functions over 120 are clang-tidy's readability-function-size);
+# the same check with a limit every large file exceeds must fail, so it can.
+add_test(NAME file_sizes COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/file_sizes.py ${CMAKE_SOURCE_DIR})
+set_tests_properties(file_sizes PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "none over 800 lines")
+add_test(NAME file_sizes_can_fail COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/file_sizes.py ${CMAKE_SOURCE_DIR} --limit 300)
+set_tests_properties(file_sizes_can_fail PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "files over 300 lines")
 
 # docs/CONFIG.md is generated from the parser's own descriptor tables; it must not go stale.
 add_test(NAME config_reference_generate COMMAND ${CMAKE_COMMAND} -E env sh -c

@@ -7,7 +7,8 @@ target_include_directories(acequia_design PUBLIC include)
 target_link_libraries(acequia_design PUBLIC acequia_control Eigen3::Eigen PRIVATE NLopt::nlopt acequia_warnings)
 
 # Identification of Eq. 10 models from step tests (acequia-identify): its own small searches.
-add_library(acequia_identify src/identify.cpp)
+add_library(acequia_identify src/identify.cpp src/identify_fit.cpp src/identify_pool.cpp src/identify_report.cpp
+  src/identify_io.cpp)
 target_include_directories(acequia_identify PUBLIC include)
 target_link_libraries(acequia_identify PUBLIC acequia_control Eigen3::Eigen PRIVATE fmt::fmt acequia_warnings)
 

@@ -142,6 +142,35 @@ Answer classify(const std::string& reply, bool status) {
   }
   return Answer::kNotUnderstood;
 }
+
+// One command, asked until answered: a busy controller (its client limit reached) is asked again,
+// with a growing pause, until the deadline: 20 ms, 40 ms, ... at most 1 s between attempts. False
+// (with the reason on stderr) when no answer came.
+bool ask(const std::string& socket_path, const std::string& line, std::int64_t deadline, double timeout_s,
+         std::string* reply) {
+  std::string why;
+  std::int64_t pause_ms = 20;
+  int attempts = 0;
+  for (;;) {
+    ++attempts;
+    const Attempt a = attempt(socket_path, line, deadline, timeout_s, reply, &why);
+    if (a == Attempt::kAnswer) return true;
+    if (a == Attempt::kFail) {
+      fmt::print(stderr, "acequiactl: {}\n", why);
+      return false;
+    }
+    if (mono_ms() + pause_ms >= deadline) {
+      fmt::print(stderr, "acequiactl: {}: the controller stayed busy for {} s ({} attempts; last: {})\n",
+                 socket_path, timeout_s, attempts, why.empty() ? "too many operator clients" : why);
+      return false;
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(pause_ms));
+    pause_ms = std::min<std::int64_t>(pause_ms * 2, 1000);
+    why.clear();
+  }
+}
+
+int show(const std::string& reply, bool status, const std::string& socket_path);
 }  // namespace
 
 static int app_main(int argc, char** argv) {
@@ -182,34 +211,20 @@ static int app_main(int argc, char** argv) {
     return 2;
   }
   line += "\n";
-  // A busy controller (its client limit reached) is asked again, with a growing pause, until the
-  // deadline: 20 ms, 40 ms, ... at most 1 s between attempts.
-  std::string reply, why;
-  std::int64_t pause_ms = 20;
-  int attempts = 0;
-  for (;;) {
-    ++attempts;
-    const Attempt a = attempt(socket_path, line, deadline, timeout_s, &reply, &why);
-    if (a == Attempt::kAnswer) break;
-    if (a == Attempt::kFail) {
-      fmt::print(stderr, "acequiactl: {}\n", why);
-      return 2;
-    }
-    if (mono_ms() + pause_ms >= deadline) {
-      fmt::print(stderr, "acequiactl: {}: the controller stayed busy for {} s ({} attempts; last: {})\n",
-                 socket_path, timeout_s, attempts, why.empty() ? "too many operator clients" : why);
-      return 2;
-    }
-    std::this_thread::sleep_for(std::chrono::milliseconds(pause_ms));
-    pause_ms = std::min<std::int64_t>(pause_ms * 2, 1000);
-    why.clear();
-  }
+  std::string reply;
+  if (!ask(socket_path, line, deadline, timeout_s, &reply)) return 2;
   if (reply.empty() || reply.back() != '\n') {
     fmt::print(stderr, "acequiactl: {}: the controller closed without a whole answer ({} bytes, not shown)\n",
                socket_path, reply.size());
     return 2;
   }
-  const bool status = words.size() == 1 && words[0] == "status";
+  return show(reply, words.size() == 1 && words[0] == "status", socket_path);
+}
+
+namespace {
+// The answer on stdout (accepted, refused) or stderr (the controller's error); anything else is not
+// acequia's and is never shown.
+int show(const std::string& reply, bool status, const std::string& socket_path) {
   switch (classify(reply, status)) {
     case Answer::kOk:
     case Answer::kStatus:
@@ -231,6 +246,7 @@ static int app_main(int argc, char** argv) {
              socket_path, reply.size());
   return 2;
 }
+}  // namespace
 
 int main(int argc, char** argv) {
   return acequia::guarded_main("acequiactl", [&] { return app_main(argc, argv); });

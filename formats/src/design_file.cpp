@@ -15,14 +15,47 @@ namespace {
 std::size_t us(long i) {
   return static_cast<std::size_t>(i);
 }
-}  // namespace
 
-control::DesignSettings load_design_settings(const std::string& path, const control::PlantModel& site) {
-  TomlReader r(path);
-  const toml::table& root = r.root();
-  r.allowed(root, {"design", "gpc", "observer", "pi"}, "");
-  control::DesignSettings s;
-  const int np = site.n_pools, ng = site.n_gates;
+// What a gains file may carry (GainsBounds): settings beyond it would give a file the firmware refuses.
+using B = GainsBounds;
+
+// An optional table of the settings file, or an empty one (every key takes its default).
+const toml::table& table_or_empty(const TomlReader& r, const toml::table& root, std::string_view key) {
+  static const toml::table kEmpty;
+  const toml::table* p = r.opt_table(root, key, "");
+  return p != nullptr ? *p : kEmpty;
+}
+
+// Missing per-pool/per-gate arrays take the paper's values (def): N = 15, delta = 1111,
+// lambda = 4444, observer poles (s+0.8)^3. The paper's complete settings (N = 15/15/40,
+// (s+1)^3 on pool 3) are in deploy/sites/pac-upc/controller-paper.toml.
+// n is np (one entry per pool) or the number of gates; check(v, key) fails on a bad entry.
+struct PerArray {
+  const TomlReader& r;
+  int np;
+  template <class Check>
+  std::vector<double> operator()(const toml::table& t, const char* key, const std::string& w, int n,
+                                 Check check, double def = std::numeric_limits<double>::quiet_NaN()) const {
+    if (!t.contains(key) && !std::isnan(def)) return std::vector<double>(static_cast<std::size_t>(n), def);
+    std::vector<double> v = r.numbers(t, key, w);
+    if (static_cast<int>(v.size()) != n)
+      r.fail(join_key(w, key), fmt::format("must have {} entries (one per {}), got {}", n,
+                                           n == np ? "pool" : "gate", v.size()));
+    for (std::size_t i = 0; i < v.size(); ++i) check(v[i], fmt::format("{}[{}]", join_key(w, key), i));
+    return v;
+  }
+};
+
+// The check of an entry that must be >= 0 (gpc time constants, observer noise).
+struct NonNeg {
+  const TomlReader& r;
+  void operator()(double v, const std::string& k) const {
+    if (v < 0.0) r.fail(k, fmt::format("must be >= 0, got {}", v));
+  }
+};
+
+// [design]: the name, the control period and the sensor period.
+void read_design(const TomlReader& r, const toml::table& root, control::DesignSettings& s) {
   const toml::table& d = r.table(root, "design", "");
   r.allowed(d, {"name", "description", "ts_s", "sensor_period_s"}, "design");
   s.name = r.string(d, "name", "design");
@@ -36,20 +69,11 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   if (std::abs(ratio - std::round(ratio)) > 1e-9)
     r.fail("design.sensor_period_s",
            fmt::format("must divide ts_s = {} exactly, got {}", s.ts_s, s.sensor_period_s));
+}
 
-  // Missing per-pool/per-gate arrays take the paper's values (def): N = 15, delta = 1111,
-  // lambda = 4444, observer poles (s+0.8)^3. The paper's complete settings (N = 15/15/40,
-  // (s+1)^3 on pool 3) are in deploy/sites/pac-upc/controller-paper.toml.
-  auto per = [&](const toml::table& t, const char* key, const std::string& w, int n, auto check,
-                 double def = std::numeric_limits<double>::quiet_NaN()) {
-    if (!t.contains(key) && !std::isnan(def)) return std::vector<double>(static_cast<std::size_t>(n), def);
-    std::vector<double> v = r.numbers(t, key, w);
-    if (static_cast<int>(v.size()) != n)
-      r.fail(join_key(w, key), fmt::format("must have {} entries (one per {}), got {}", n,
-                                           n == np ? "pool" : "gate", v.size()));
-    for (std::size_t i = 0; i < v.size(); ++i) check(v[i], fmt::format("{}[{}]", join_key(w, key), i));
-    return v;
-  };
+// [gpc]: the predictive controller's horizons, weights and reference and disturbance models.
+void read_gpc(const TomlReader& r, const toml::table& root, int np, int ng, control::DesignSettings& s) {
+  const PerArray per{r, np};
   auto positive = [&](double v, const std::string& k) {
     if (!(v > 0.0)) r.fail(k, fmt::format("must be > 0, got {}", v));
   };
@@ -57,11 +81,7 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     if (v != std::floor(v) || v < 1 || v > control::kMaxHorizon)
       r.fail(k, fmt::format("must be a whole number of samples in 1..{}, got {}", control::kMaxHorizon, v));
   };
-  auto nonneg = [&](double v, const std::string& k) {
-    if (v < 0.0) r.fail(k, fmt::format("must be >= 0, got {}", v));
-  };
-  // What a gains file may carry (GainsBounds): settings beyond it would give a file the firmware refuses.
-  using B = GainsBounds;
+  const NonNeg nonneg{r};
   auto weight = [&](double v, const std::string& k) {
     positive(v, k);
     if (v > B::kMaxWeight) r.fail(k, fmt::format("must be at most {:g}, got {}", B::kMaxWeight, v));
@@ -72,9 +92,7 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
       r.fail(k, fmt::format("must be at most {:g} s (a day), got {}", B::kMaxTimeConstantS, v));
   };
 
-  static const toml::table kEmpty;
-  const toml::table* gpc_p = r.opt_table(root, "gpc", "");
-  const toml::table& gpc = gpc_p != nullptr ? *gpc_p : kEmpty;
+  const toml::table& gpc = table_or_empty(r, root, "gpc");
   r.allowed(gpc,
             {"horizon", "control_horizon", "delta", "lambda", "reference_tau_s", "disturbance_tau_s",
              "disturbance_filter_tau_s"},
@@ -102,13 +120,10 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     s.control_horizon[us(g)] = static_cast<int>(chz[us(g)]);
     s.lambda[us(g)] = lambda[us(g)];
   }
+}
 
-  const toml::table* obs_p = r.opt_table(root, "observer", "");
-  const toml::table& obs = obs_p != nullptr ? *obs_p : kEmpty;
-  r.allowed(obs,
-            {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "design", "noise_std_m",
-             "rate_step_m_s", "rate_step_interval_s"},
-            "observer");
+// observer.poles_rad_s: three stable real poles per pool, by default (s+0.8)^3.
+void read_observer_poles(const TomlReader& r, const toml::table& obs, int np, control::DesignSettings& s) {
   const toml::array* poles_p = r.opt_array(obs, "poles_rad_s", "observer");
   if (poles_p == nullptr)
     for (int p = 0; p < np; ++p) s.obs_poles[us(p)] = {-0.8, -0.8, -0.8};
@@ -131,6 +146,53 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
       s.obs_poles[us(p)][i] = v;
     }
   }
+}
+
+// The noise design's settings (observer.design = "noise").
+void read_observer_noise(const TomlReader& r, const toml::table& obs, const control::PlantModel& site,
+                         control::DesignSettings& s) {
+  const int np = site.n_pools;
+  const PerArray per{r, np};
+  const NonNeg nonneg{r};
+  auto noise = per(obs, "noise_std_m", "observer", np, nonneg, -1.0);
+  auto step = per(
+      obs, "rate_step_m_s", "observer", np,
+      [&](double v, const std::string& k) {
+        if (!(v > 0.0 && v <= B::kMaxRateStepMS))
+          r.fail(k, fmt::format("must be in (0, {:g}] m/s, got {}", B::kMaxRateStepMS, v));
+      },
+      1.6e-4);
+  for (int p = 0; p < np; ++p) {
+    const control::Pool& pl = site.pools[us(p)];
+    s.obs_noise_std_m[us(p)] = noise[us(p)] >= 0.0
+                                   ? noise[us(p)]
+                                   : std::sqrt(pl.sensor_noise_std_m * pl.sensor_noise_std_m +
+                                               pl.sensor_quantum_m * pl.sensor_quantum_m / 12.0);
+    s.obs_rate_step_m_s[us(p)] = step[us(p)];
+    const double most = B::kMaxNoiseSpanFraction * (pl.sensor_max_m - pl.sensor_min_m);
+    if (s.obs_noise_std_m[us(p)] > most)
+      r.fail(fmt::format("observer.noise_std_m[{}]", p),
+             fmt::format("must be in [0, {}] m (a tenth of pool {}'s sensor range), got {}", most, p + 1,
+                         s.obs_noise_std_m[us(p)]));
+  }
+  s.obs_rate_step_interval_s = r.number_or(obs, "rate_step_interval_s", "observer", 3600.0);
+  if (!(s.obs_rate_step_interval_s > 0.0 && s.obs_rate_step_interval_s <= B::kMaxRateStepIntervalS))
+    r.fail("observer.rate_step_interval_s",
+           fmt::format("must be in (0, {:g}] s (at most a year), got {}", B::kMaxRateStepIntervalS,
+                       s.obs_rate_step_interval_s));
+}
+
+// [observer]: the poles or the noise design, the residual poles, the estimate's filter.
+void read_observer(const TomlReader& r, const toml::table& root, const control::PlantModel& site,
+                   control::DesignSettings& s) {
+  const int np = site.n_pools;
+  const PerArray per{r, np};
+  const toml::table& obs = table_or_empty(r, root, "observer");
+  r.allowed(obs,
+            {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "design", "noise_std_m",
+             "rate_step_m_s", "rate_step_interval_s"},
+            "observer");
+  read_observer_poles(r, obs, np, s);
   if (obs.contains("residual_pole_rad_s")) {
     auto rp = per(obs, "residual_pole_rad_s", "observer", np, [&](double v, const std::string& k) {
       if (!(v >= 0.0 && v <= B::kMaxResidualPoleRadS))
@@ -150,40 +212,17 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   for (const char* k : {"noise_std_m", "rate_step_m_s", "rate_step_interval_s"})
     if (s.obs_kind != control::ObserverKind::kNoise && obs.contains(k))
       r.fail(join_key("observer", k), "applies to design = \"noise\" only");
-  if (s.obs_kind == control::ObserverKind::kNoise) {
-    auto noise = per(obs, "noise_std_m", "observer", np, nonneg, -1.0);
-    auto step = per(
-        obs, "rate_step_m_s", "observer", np,
-        [&](double v, const std::string& k) {
-          if (!(v > 0.0 && v <= B::kMaxRateStepMS))
-            r.fail(k, fmt::format("must be in (0, {:g}] m/s, got {}", B::kMaxRateStepMS, v));
-        },
-        1.6e-4);
-    for (int p = 0; p < np; ++p) {
-      const control::Pool& pl = site.pools[us(p)];
-      s.obs_noise_std_m[us(p)] = noise[us(p)] >= 0.0
-                                     ? noise[us(p)]
-                                     : std::sqrt(pl.sensor_noise_std_m * pl.sensor_noise_std_m +
-                                                 pl.sensor_quantum_m * pl.sensor_quantum_m / 12.0);
-      s.obs_rate_step_m_s[us(p)] = step[us(p)];
-      const double most = B::kMaxNoiseSpanFraction * (pl.sensor_max_m - pl.sensor_min_m);
-      if (s.obs_noise_std_m[us(p)] > most)
-        r.fail(fmt::format("observer.noise_std_m[{}]", p),
-               fmt::format("must be in [0, {}] m (a tenth of pool {}'s sensor range), got {}", most, p + 1,
-                           s.obs_noise_std_m[us(p)]));
-    }
-    s.obs_rate_step_interval_s = r.number_or(obs, "rate_step_interval_s", "observer", 3600.0);
-    if (!(s.obs_rate_step_interval_s > 0.0 && s.obs_rate_step_interval_s <= B::kMaxRateStepIntervalS))
-      r.fail("observer.rate_step_interval_s",
-             fmt::format("must be in (0, {:g}] s (at most a year), got {}", B::kMaxRateStepIntervalS,
-                         s.obs_rate_step_interval_s));
-  }
+  if (s.obs_kind == control::ObserverKind::kNoise) read_observer_noise(r, obs, site, s);
   s.estimate_lpf_tau_s = r.number_or(obs, "estimate_lpf_tau_s", "observer", 60.0);
   if (!(s.estimate_lpf_tau_s >= 0.0 && s.estimate_lpf_tau_s <= B::kMaxTimeConstantS))
     r.fail("observer.estimate_lpf_tau_s",
            fmt::format("must be in [0, {:g}] s (0: no filter; at most a day), got {}", B::kMaxTimeConstantS,
                        s.estimate_lpf_tau_s));
+}
 
+// [pi]: the PI controllers' gates, the ITSE tuning's step and simulation, the robustness margins.
+void read_pi(const TomlReader& r, const toml::table& root, int np, int ng, control::DesignSettings& s) {
+  const PerArray per{r, np};
   const toml::table& pi = r.table(root, "pi", "");
   r.allowed(pi, {"gate", "itse_step_m", "sim_step_s", "robust_gain_scale", "robust_delay_scale", "tuning"},
             "pi");
@@ -213,6 +252,19 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   s.pi_sequential = tuning == "sequential";
   if (!(s.pi_sim_step_s > 0.0) || s.pi_sim_step_s > s.ts_s)
     r.fail("pi.sim_step_s", fmt::format("must be in (0, ts_s], got {}", s.pi_sim_step_s));
+}
+}  // namespace
+
+control::DesignSettings load_design_settings(const std::string& path, const control::PlantModel& site) {
+  TomlReader r(path);
+  const toml::table& root = r.root();
+  r.allowed(root, {"design", "gpc", "observer", "pi"}, "");
+  control::DesignSettings s;
+  const int np = site.n_pools, ng = site.n_gates;
+  read_design(r, root, s);
+  read_gpc(r, root, np, ng, s);
+  read_observer(r, root, site, s);
+  read_pi(r, root, np, ng, s);
   // The same period checks the runtime makes, before the designer discretises anything.
   std::string why;
   const control::PlantModel worst = control::perturbed(site, 1.0, s.pi_robust_delay_scale);

@@ -162,27 +162,113 @@ std::unique_ptr<control::Gains> load_gains(const std::string& path, const contro
   return parse_gains(path, read_file(path), site, expected_ts_s);
 }
 
-std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::string& text,
-                                            const control::PlantModel& site, double expected_ts_s) {
-  auto bad = [&](const std::string& key, const std::string& what) {
-    throw ConfigError(fmt::format("{}: {} {}", path, key, what));
-  };
+namespace {
+// Refuses the gains file at `path`, naming the key and what is wrong with it.
+[[noreturn]] void refuse(const std::string& path, const std::string& key, const std::string& what) {
+  throw ConfigError(fmt::format("{}: {} {}", path, key, what));
+}
+
+// parse_gains' reader: one function per section (or per group of checks), called in the file's order,
+// each filling *g and relying on what the ones before it read. Every refusal names the file and key.
+struct GainsParser {
   using B = GainsBounds;
+  const std::string& path;
+  const TomlReader& r;
+  const toml::table& root;
+  const control::PlantModel& site;
+  control::Gains* g;
+
+  [[noreturn]] void bad(const std::string& key, const std::string& what) const { refuse(path, key, what); }
   // A plain number within [lo, hi] (an open end where asked), refused naming the key and the range.
-  auto within = [&](const std::string& key, double v, double lo, double hi, bool lo_open, bool hi_open,
-                    const char* unit, const char* why = "") {
+  void within(const std::string& key, double v, double lo, double hi, bool lo_open, bool hi_open,
+              const char* unit, const char* why = "") const {
     const bool ok = (lo_open ? v > lo : v >= lo) && (hi_open ? v < hi : v <= hi);
     if (!ok)
       bad(key, fmt::format("must be in {}{:g}, {:g}{}{}{}, got {}", lo_open ? "(" : "[", lo, hi,
                            hi_open ? ")" : "]", *unit != 0 ? std::string(" ") + unit : std::string(),
                            *why != 0 ? std::string(" (") + why + ")" : std::string(), v));
-  };
-  // Checksum first: a torn or edited file is refused before anything else is believed.
-  const auto pos = text.rfind(kChecksumHeader);
-  if (pos == std::string::npos) bad("checksum", "is missing (truncated file or not a gains file)");
-  const std::string body = text.substr(0, pos + 1);
-  TomlReader r(path, text);
-  const toml::table& root = r.root();
+  }
+  std::vector<long> ints(const toml::table& t, const char* key, const std::string& w, int n) const {
+    auto v = r.integers(t, key, w);
+    if (static_cast<int>(v.size()) != n)
+      bad(join_key(w, key), fmt::format("must have {} entries, got {}", n, v.size()));
+    return v;
+  }
+  std::vector<double> nums(const toml::table& t, const char* key, const std::string& w, int n) const {
+    auto v = r.numbers(t, key, w);  // numbers() refuses NaN and Inf
+    if (static_cast<int>(v.size()) != n)
+      bad(join_key(w, key), fmt::format("must have {} entries, got {}", n, v.size()));
+    return v;
+  }
+  template <typename Set>
+  void matrix(const toml::table& t, const char* key, const std::string& w, int rows, int cols,
+              Set set) const {
+    const toml::array& a = r.array(t, key, w);
+    const std::string k = join_key(w, key);
+    if (static_cast<int>(a.size()) != rows) bad(k, fmt::format("must have {} rows, got {}", rows, a.size()));
+    for (int i = 0; i < rows; ++i) {
+      const toml::node* row = a.get(us(i));
+      const std::string kr = fmt::format("{}[{}]", k, i);
+      if (!row->is_array() || static_cast<int>(row->as_array()->size()) != cols)
+        bad(kr, fmt::format("must be a row of {} numbers", cols));
+      for (int j = 0; j < cols; ++j) {
+        const double v = r.number_at(*row->as_array(), us(j), kr);
+        if (std::abs(v) > B::kMaxMatrixEntry)
+          bad(kr, fmt::format("column {} is {}, beyond the +-{:g} any design's entry stays within", j, v,
+                              B::kMaxMatrixEntry));
+        set(i, j, v);
+      }
+    }
+  }
+  // One pattern list of [constraints] (k_pattern, or k_total): n_patterns matrices of gates x rows.
+  void read_patterns(const toml::table& cs, const char* key, std::vector<double>* out, bool first) const {
+    const toml::array& a = r.array(cs, key, "constraints");
+    const std::string kk = join_key("constraints", key);
+    if (static_cast<int>(a.size()) != g->n_patterns)
+      bad(kk, fmt::format("must have {} matrices, got {}", g->n_patterns, a.size()));
+    out->assign(us(g->n_patterns * g->n_gates * g->n_rows), 0.0);
+    for (int mk = 0; mk < g->n_patterns; ++mk) {
+      const toml::node* m = a.get(us(mk));
+      const std::string k = fmt::format("{}[{}]", kk, mk);
+      if (!m->is_array() || static_cast<int>(m->as_array()->size()) != g->n_gates)
+        bad(k, fmt::format("must be a matrix of {} rows (one per gate)", g->n_gates));
+      for (int gi = 0; gi < g->n_gates; ++gi) {
+        const toml::node* row = m->as_array()->get(us(gi));
+        const std::string kr = fmt::format("{}[{}]", k, gi);
+        if (!row->is_array() || static_cast<int>(row->as_array()->size()) != g->n_rows)
+          bad(kr, fmt::format("must be a row of {} numbers", g->n_rows));
+        const bool held = ((mk >> gi) & 1) != 0;
+        for (int j = 0; j < g->n_rows; ++j) {
+          const double v = r.number_at(*row->as_array(), us(j), kr);
+          if (std::abs(v) > B::kMaxMatrixEntry)
+            bad(kr, fmt::format("column {} is {}, beyond the +-{:g} any design's entry stays within", j, v,
+                                B::kMaxMatrixEntry));
+          if (held && v != 0.0)
+            bad(kr, fmt::format("must be zero: gate {} is held in pattern {}, got {} in column {}", gi + 1,
+                                mk, v, j));
+          if (first && mk == 0 && v != g->k0(gi, j))
+            bad(kr, fmt::format("column {} is {}, but pattern 0 (nothing held) must equal gpc.k0 ({})", j, v,
+                                g->k0(gi, j)));
+          (*out)[us((mk * g->n_gates + gi) * g->n_rows + j)] = v;
+        }
+      }
+    }
+  }
+
+  void read_checksum(const std::string& body);
+  void read_provenance();
+  void read_dimensions(double expected_ts_s);
+  void read_state_layout(const toml::table& dm);
+  void read_gpc();
+  void read_gpc_rows(const toml::table& gp);
+  void read_observer();
+  void check_row_prediction();
+  void read_constraints();
+  void read_pi();
+  void check_closed_loop();
+};
+
+void GainsParser::read_checksum(const std::string& body) {
   r.allowed(root, {"provenance", "dimensions", "gpc", "observer", "constraints", "pi", "checksum"}, "");
   const toml::table& ck = r.table(root, "checksum", "");
   r.allowed(ck, {"sha256"}, "checksum");
@@ -191,8 +277,9 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   if (want != have)
     bad("checksum.sha256",
         fmt::format("does not match the contents (file says {}, contents hash to {})", want, have));
+}
 
-  auto g = std::make_unique<control::Gains>();
+void GainsParser::read_provenance() {
   const toml::table& pv = r.table(root, "provenance", "");
   r.allowed(pv, {"schema_version", "tool", "site", "design", "model_hash"}, "provenance");
   g->schema_version = static_cast<int>(r.integer(pv, "schema_version", "provenance"));
@@ -208,7 +295,9 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
     bad("provenance.model_hash", fmt::format("is {}, but the site '{}' hashes to {}: the gains were designed "
                                              "for another plant model; rerun acequia-design",
                                              g->model_hash, site.site_name, mh));
+}
 
+void GainsParser::read_dimensions(double expected_ts_s) {
   const toml::table& dm = r.table(root, "dimensions", "");
   r.allowed(dm,
             {"n_pools", "n_gates", "n_states", "n_rows", "ts_s", "sensor_period_s", "history_len", "n_groups",
@@ -237,6 +326,13 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   if (ratio < 1.0 - 1e-9 || std::abs(ratio - std::round(ratio)) > 1e-9)
     bad("dimensions.sensor_period_s", fmt::format("must divide ts_s = {} exactly (and not exceed it), got {}",
                                                   g->ts_s, g->sensor_period_s));
+  read_state_layout(dm);
+  g->n_rows = static_cast<int>(r.integer(dm, "n_rows", "dimensions"));
+  if (g->n_rows < 1 || g->n_rows > control::kMaxRows)
+    bad("dimensions.n_rows", fmt::format("must be in 1..{}, got {}", control::kMaxRows, g->n_rows));
+}
+
+void GainsParser::read_state_layout(const toml::table& dm) {
   // The state layout follows from the site discretised at Ts: recompute and compare.
   control::StateLayout tm;
   std::string over;
@@ -286,46 +382,14 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   if (g->n_states != n_states)
     bad("dimensions.n_states",
         fmt::format("is {}, the site's controller state has {}", g->n_states, n_states));
-  g->n_rows = static_cast<int>(r.integer(dm, "n_rows", "dimensions"));
-  if (g->n_rows < 1 || g->n_rows > control::kMaxRows)
-    bad("dimensions.n_rows", fmt::format("must be in 1..{}, got {}", control::kMaxRows, g->n_rows));
+}
 
+void GainsParser::read_gpc() {
   const toml::table& gp = r.table(root, "gpc", "");
   r.allowed(gp,
             {"n1", "horizon", "control_horizon", "delta", "lambda", "reference_tau_s", "disturbance_tau_s",
              "disturbance_filter_tau_s", "row_pool", "row_j", "row_decay", "row_ramp", "k0", "phi"},
             "gpc");
-  auto ints = [&](const toml::table& t, const char* key, const std::string& w, int n) {
-    auto v = r.integers(t, key, w);
-    if (static_cast<int>(v.size()) != n)
-      bad(join_key(w, key), fmt::format("must have {} entries, got {}", n, v.size()));
-    return v;
-  };
-  auto nums = [&](const toml::table& t, const char* key, const std::string& w, int n) {
-    auto v = r.numbers(t, key, w);  // numbers() refuses NaN and Inf
-    if (static_cast<int>(v.size()) != n)
-      bad(join_key(w, key), fmt::format("must have {} entries, got {}", n, v.size()));
-    return v;
-  };
-  auto matrix = [&](const toml::table& t, const char* key, const std::string& w, int rows, int cols,
-                    auto set) {
-    const toml::array& a = r.array(t, key, w);
-    const std::string k = join_key(w, key);
-    if (static_cast<int>(a.size()) != rows) bad(k, fmt::format("must have {} rows, got {}", rows, a.size()));
-    for (int i = 0; i < rows; ++i) {
-      const toml::node* row = a.get(us(i));
-      const std::string kr = fmt::format("{}[{}]", k, i);
-      if (!row->is_array() || static_cast<int>(row->as_array()->size()) != cols)
-        bad(kr, fmt::format("must be a row of {} numbers", cols));
-      for (int j = 0; j < cols; ++j) {
-        const double v = r.number_at(*row->as_array(), us(j), kr);
-        if (std::abs(v) > B::kMaxMatrixEntry)
-          bad(kr, fmt::format("column {} is {}, beyond the +-{:g} any design's entry stays within", j, v,
-                              B::kMaxMatrixEntry));
-        set(i, j, v);
-      }
-    }
-  };
   auto n1 = ints(gp, "n1", "gpc", g->n_pools);
   auto hz = ints(gp, "horizon", "gpc", g->n_pools);
   auto chz = ints(gp, "control_horizon", "gpc", g->n_gates);
@@ -387,6 +451,10 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
     within(fmt::format("gpc.disturbance_tau_s[{}]", p), tau, 0.0, B::kMaxTimeConstantS, false, false, "s",
            "0: the residual held; at most a day");
   }
+  read_gpc_rows(gp);
+}
+
+void GainsParser::read_gpc_rows(const toml::table& gp) {
   auto rp = ints(gp, "row_pool", "gpc", g->n_rows);
   auto rj = ints(gp, "row_j", "gpc", g->n_rows);
   auto rd = nums(gp, "row_decay", "gpc", g->n_rows);
@@ -416,7 +484,9 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   matrix(gp, "k0", "gpc", g->n_gates, g->n_rows, [&](int i, int j, double v) { g->k0(i, j) = v; });
   g->phi.resize(g->n_rows, g->n_states);
   matrix(gp, "phi", "gpc", g->n_rows, g->n_states, [&](int i, int j, double v) { g->phi(i, j) = v; });
+}
 
+void GainsParser::read_observer() {
   const toml::table& ob = r.table(root, "observer", "");
   r.allowed(ob,
             {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "design", "noise_std_m",
@@ -457,19 +527,7 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   g->estimate_lpf_tau_s = r.number(ob, "estimate_lpf_tau_s", "observer");
   within("observer.estimate_lpf_tau_s", g->estimate_lpf_tau_s, 0.0, B::kMaxTimeConstantS, false, false, "s",
          "0: no filter; at most a day");
-  // The rows' disturbance prediction follows from the residual pole: r e^(-a t), psi (1 - e^(-a t)) / a.
-  for (int i = 0; i < g->n_rows; ++i) {
-    const double a = g->residual_pole[us(g->row_pool[us(i)])], t = g->row_j[us(i)] * g->ts_s;
-    const double decay = std::exp(-a * t), ramp = a == 0.0 ? t : -std::expm1(-a * t) / a;
-    if (!(std::abs(g->row_decay[us(i)] - decay) <= 1e-9 * decay + 1e-15))
-      bad(fmt::format("gpc.row_decay[{}]", i),
-          fmt::format("is {}, the residual pole {} rad/s gives {} at j = {}", g->row_decay[us(i)], a, decay,
-                      g->row_j[us(i)]));
-    if (!(std::abs(g->row_ramp[us(i)] - ramp) <= 1e-9 * ramp + 1e-15))
-      bad(fmt::format("gpc.row_ramp[{}]", i),
-          fmt::format("is {}, the residual pole {} rad/s gives {} at j = {}", g->row_ramp[us(i)], a, ramp,
-                      g->row_j[us(i)]));
-  }
+  check_row_prediction();
   {
     const toml::array& a = r.array(ob, "phi", "observer");
     if (static_cast<int>(a.size()) != g->n_pools)
@@ -488,7 +546,25 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
     }
   }
   matrix(ob, "l", "observer", g->n_pools, 3, [&](int i, int j, double v) { g->obs_l[us(i)](j) = v; });
+}
 
+void GainsParser::check_row_prediction() {
+  // The rows' disturbance prediction follows from the residual pole: r e^(-a t), psi (1 - e^(-a t)) / a.
+  for (int i = 0; i < g->n_rows; ++i) {
+    const double a = g->residual_pole[us(g->row_pool[us(i)])], t = g->row_j[us(i)] * g->ts_s;
+    const double decay = std::exp(-a * t), ramp = a == 0.0 ? t : -std::expm1(-a * t) / a;
+    if (!(std::abs(g->row_decay[us(i)] - decay) <= 1e-9 * decay + 1e-15))
+      bad(fmt::format("gpc.row_decay[{}]", i),
+          fmt::format("is {}, the residual pole {} rad/s gives {} at j = {}", g->row_decay[us(i)], a, decay,
+                      g->row_j[us(i)]));
+    if (!(std::abs(g->row_ramp[us(i)] - ramp) <= 1e-9 * ramp + 1e-15))
+      bad(fmt::format("gpc.row_ramp[{}]", i),
+          fmt::format("is {}, the residual pole {} rad/s gives {} at j = {}", g->row_ramp[us(i)], a, ramp,
+                      g->row_j[us(i)]));
+  }
+}
+
+void GainsParser::read_constraints() {
   // Constraint patterns: one first-move gain matrix per set of held gates. Every dimension and value is
   // checked, and so is what the law relies on: a held gate's row is zero (it is never moved by its
   // pattern) and pattern 0 (nothing held) is the unconstrained k0.
@@ -498,45 +574,14 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
   if (g->n_patterns != (1 << g->n_gates))
     bad("constraints.n_patterns", fmt::format("is {}, {} gates need 2^{} = {}", g->n_patterns, g->n_gates,
                                               g->n_gates, 1 << g->n_gates));
-  auto patterns = [&](const char* key, std::vector<double>* out, bool first) {
-    const toml::array& a = r.array(cs, key, "constraints");
-    const std::string kk = join_key("constraints", key);
-    if (static_cast<int>(a.size()) != g->n_patterns)
-      bad(kk, fmt::format("must have {} matrices, got {}", g->n_patterns, a.size()));
-    out->assign(us(g->n_patterns * g->n_gates * g->n_rows), 0.0);
-    for (int mk = 0; mk < g->n_patterns; ++mk) {
-      const toml::node* m = a.get(us(mk));
-      const std::string k = fmt::format("{}[{}]", kk, mk);
-      if (!m->is_array() || static_cast<int>(m->as_array()->size()) != g->n_gates)
-        bad(k, fmt::format("must be a matrix of {} rows (one per gate)", g->n_gates));
-      for (int gi = 0; gi < g->n_gates; ++gi) {
-        const toml::node* row = m->as_array()->get(us(gi));
-        const std::string kr = fmt::format("{}[{}]", k, gi);
-        if (!row->is_array() || static_cast<int>(row->as_array()->size()) != g->n_rows)
-          bad(kr, fmt::format("must be a row of {} numbers", g->n_rows));
-        const bool held = ((mk >> gi) & 1) != 0;
-        for (int j = 0; j < g->n_rows; ++j) {
-          const double v = r.number_at(*row->as_array(), us(j), kr);
-          if (std::abs(v) > B::kMaxMatrixEntry)
-            bad(kr, fmt::format("column {} is {}, beyond the +-{:g} any design's entry stays within", j, v,
-                                B::kMaxMatrixEntry));
-          if (held && v != 0.0)
-            bad(kr, fmt::format("must be zero: gate {} is held in pattern {}, got {} in column {}", gi + 1,
-                                mk, v, j));
-          if (first && mk == 0 && v != g->k0(gi, j))
-            bad(kr, fmt::format("column {} is {}, but pattern 0 (nothing held) must equal gpc.k0 ({})", j, v,
-                                g->k0(gi, j)));
-          (*out)[us((mk * g->n_gates + gi) * g->n_rows + j)] = v;
-        }
-      }
-    }
-  };
-  patterns("k_pattern", &g->k_pattern, true);
-  patterns("k_total", &g->k_total, false);
+  read_patterns(cs, "k_pattern", &g->k_pattern, true);
+  read_patterns(cs, "k_total", &g->k_total, false);
   g->g_first.resize(g->n_rows, g->n_gates);
   matrix(cs, "g_first", "constraints", g->n_rows, g->n_gates,
          [&](int i, int j, double v) { g->g_first(i, j) = v; });
+}
 
+void GainsParser::read_pi() {
   const toml::table& pi = r.table(root, "pi", "");
   r.allowed(pi, {"gate", "kp", "ti_s", "itse"}, "pi");
   auto pg = ints(pi, "gate", "pi", g->n_pools);
@@ -559,7 +604,9 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
     g->pi_ti_s[us(p)] = ti[us(p)];
     g->pi_itse[us(p)] = itse[us(p)];
   }
+}
 
+void GainsParser::check_closed_loop() {
   // Whatever the checksum says, the file must stabilise the model it was made for: the nominal closed
   // loop of every law it carries, on the site's model (docs/SAFETY.md).
   control::ClosedLoopRadii cl;
@@ -581,6 +628,28 @@ std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::
               ">= 1 per sensor period; redesign with acequia-design",
               p + 1, cl.observer[us(p)]));
   unstable("pi.kp", "PI", cl.pi, "every pool's PI closed at once on the whole model at ts_s");
+}
+
+}  // namespace
+
+std::unique_ptr<control::Gains> parse_gains(const std::string& path, const std::string& text,
+                                            const control::PlantModel& site, double expected_ts_s) {
+  // Checksum first: a torn or edited file is refused before anything else is believed.
+  const auto pos = text.rfind(kChecksumHeader);
+  if (pos == std::string::npos) refuse(path, "checksum", "is missing (truncated file or not a gains file)");
+  const std::string body = text.substr(0, pos + 1);
+  TomlReader r(path, text);
+  const toml::table& root = r.root();
+  auto g = std::make_unique<control::Gains>();
+  GainsParser parser{path, r, root, site, g.get()};
+  parser.read_checksum(body);
+  parser.read_provenance();
+  parser.read_dimensions(expected_ts_s);
+  parser.read_gpc();
+  parser.read_observer();
+  parser.read_constraints();
+  parser.read_pi();
+  parser.check_closed_loop();
   return g;
 }
 

@@ -180,186 +180,210 @@ MbError ModbusLink::request(bool write, int unit, int addr, int n, std::uint16_t
   return e;
 }
 
-void ModbusLink::poll_once(std::int64_t now_ns) {
-  if (!connected_) {
-    if (now_ns < next_connect_ns_) return;
-    std::string err;
-    if (!io_->connect(&err)) {
-      {
-        std::lock_guard<std::mutex> g(err_mu_);
-        err_ = err;
-      }
-      reconnects_.fetch_add(1);
-      next_connect_ns_ = now_ns + to_ns(backoff_s_);
-      backoff_s_ = std::min(backoff_s_ * 2.0, cfg_.reconnect_max_backoff_s);
-      return;
-    }
-    backoff_s_ = 0.1;
-    if (lost_at_ns_ >= 0) last_outage_s_ = static_cast<double>(now_ns - lost_at_ns_) * 1e-9;
-    lost_at_ns_ = -1;
-    connected_ = true;
-  }
+// One poll_once cycle: its clock, what it asked and what was answered, whether the link was lost.
+struct ModbusLink::Cycle {
+  std::int64_t now_ns = 0;      // the cycle's start
+  std::int64_t cycle_mono = 0;  // mono_ns() then
+  bool loop_alive = true;
   bool lost = false;
   int answered = 0, asked = 0;
+  [[nodiscard]] std::int64_t stamp(std::int64_t sent) const noexcept { return now_ns + (sent - cycle_mono); }
+  bool link_lost(MbError e) noexcept {
+    if (e == MbError::kLinkLost) lost = true;
+    return lost;
+  }
+};
+
+bool ModbusLink::connect_if_due(std::int64_t now_ns) {
+  if (now_ns < next_connect_ns_) return false;
+  std::string err;
+  if (!io_->connect(&err)) {
+    {
+      std::lock_guard<std::mutex> g(err_mu_);
+      err_ = err;
+    }
+    reconnects_.fetch_add(1);
+    next_connect_ns_ = now_ns + to_ns(backoff_s_);
+    backoff_s_ = std::min(backoff_s_ * 2.0, cfg_.reconnect_max_backoff_s);
+    return false;
+  }
+  backoff_s_ = 0.1;
+  if (lost_at_ns_ >= 0) last_outage_s_ = static_cast<double>(now_ns - lost_at_ns_) * 1e-9;
+  lost_at_ns_ = -1;
+  connected_ = true;
+  return true;
+}
+
+void ModbusLink::write_pending(int g, Cycle& cy) {
+  AtomicHealth& h = gh_[us(g)];
+  BusCommand c;
+  if (cmds_.take(g, &c) && (cy.loop_alive || c.gen > cmds_.done_gen(g))) {
+    // A gate in local/manual at the actuator belongs to the operator there: it gets neither
+    // enable nor halt from us (control word 0), so a remote halt cannot fight the local controls.
+    GateRead last;
+    const bool local = gates_[us(g)].read(&last) && last.s.local;
+    BusCommand w = c;
+    constexpr auto kKeep = static_cast<std::uint16_t>(codec::kCtlFaultReset | codec::kCtlNoTarget);
+    if (local && (c.control & ~kKeep) == codec::kCtlHalt)
+      w.control = static_cast<std::uint16_t>(c.control & kKeep);
+    AtomicHealth::inc(h.writes);
+    ++cy.asked;
+    const MbError e = write_gate(g, w);
+    if (e == MbError::kOk) {
+      ++cy.answered;
+      cmds_.done(g, c.gen);
+      if (have_echo_[us(g)] && !echo_pending_[us(g)]) echo_pending_[us(g)] = true;
+    } else {
+      AtomicHealth::inc(h.write_errors);
+      (void)cy.link_lost(e);
+    }
+  }
+}
+
+void ModbusLink::read_gate(int g, Cycle& cy) {
+  AtomicHealth& h = gh_[us(g)];
+  const int unit = cfg_.gate_unit[us(g)];
+  const GateProfile& gp = cfg_.gate_profile;
+  std::array<std::uint16_t, 125> ir{}, hr{};
+  ++cy.asked;
+  std::int64_t sent = 0;
+  const MbError e = read_device(unit, gp, ir.data(), hr.data(), h, &sent);
+  if (e != MbError::kOk) {
+    (void)cy.link_lost(e);
+    return;  // keep the last sample; it ages to uncertain and bad
+  }
+  ++cy.answered;
+  const RegSpan gin = read_span(gp, RegTable::kInput), ghold = read_span(gp, RegTable::kHolding);
+  auto regs_of = [&](const RegField& f) { return f.table == RegTable::kInput ? ir.data() : hr.data(); };
+  auto span_of = [&](const RegField& f) { return f.table == RegTable::kInput ? gin : ghold; };
+  const std::uint16_t st =
+      canonical_gate_status(gp, field_u16(gp.status, regs_of(gp.status), span_of(gp.status)));
+  GateSample s;
+  const std::int64_t t_read = cy.stamp(sent);
+  s.opening_m = decode_field(gp.position, regs_of(gp.position), span_of(gp.position), cfg_.word_order);
+  s.stamp_ns = t_read;
+  s.moving = (st & codec::kStMoving) != 0;
+  s.fault = (st & codec::kStFault) != 0;
+  s.local = (st & codec::kStLocal) != 0;
+  s.quality = Quality::kGood;
+  // Echo: a write the actuator took advances its counter; one that it did not is reported.
+  if (gp.echo.present) {
+    const std::uint16_t echo = field_u16(gp.echo, regs_of(gp.echo), span_of(gp.echo));
+    if (echo_pending_[us(g)]) {
+      echo_missed_[us(g)] = echo == echo_ref_[us(g)];
+      if (echo_missed_[us(g)]) AtomicHealth::inc(h.echo_errors);
+      echo_pending_[us(g)] = false;
+    }
+    echo_ref_[us(g)] = echo;
+    have_echo_[us(g)] = true;
+    if (echo_missed_[us(g)]) s.quality = Quality::kUncertain;
+  }
+  const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
+  if (!std::isfinite(s.opening_m) || (hi > lo && (s.opening_m < lo - 0.01 || s.opening_m > hi + 0.01))) {
+    AtomicHealth::inc(h.bad_values);  // never passed on as a position
+    const double sw =
+        decode_field_swapped(gp.position, regs_of(gp.position), span_of(gp.position), cfg_.word_order);
+    set_problem(
+        &gate_problem_[us(g)],
+        std::isfinite(sw) && sw >= lo - 0.01 && sw <= hi + 0.01
+            ? fmt::format("gate {} reads {:.6g} m: check word_order (the other order reads {:.4f} m)", g + 1,
+                          s.opening_m, sw)
+            : fmt::format("gate {} reads {:.6g} m, outside its travel [{}, {}] m: check the profile's "
+                          "position type, scale and address",
+                          g + 1, s.opening_m, lo, hi));
+    GateRead prev;
+    if (gates_[us(g)].read(&prev)) {
+      prev.s.quality = Quality::kBad;
+      gates_[us(g)].publish(prev);
+    }
+    return;
+  }
+  AtomicHealth::inc(h.ok);
+  set_problem(&gate_problem_[us(g)], {});
+  gates_[us(g)].publish(GateRead{s, t_read});
+}
+
+void ModbusLink::read_sensor(int p, Cycle& cy) {
+  AtomicHealth& h = sh_[us(p)];
+  const SensorProfile& sp = cfg_.sensor_profile;
+  std::array<std::uint16_t, 125> ir{}, hr{};
+  ++cy.asked;
+  std::int64_t sent = 0;
+  const MbError e = read_device(cfg_.sensor_unit[us(p)], sp, ir.data(), hr.data(), h, &sent);
+  if (e != MbError::kOk) {
+    (void)cy.link_lost(e);
+    return;
+  }
+  ++cy.answered;
+  const RegSpan sin = read_span(sp, RegTable::kInput), shold = read_span(sp, RegTable::kHolding);
+  auto regs_of = [&](const RegField& f) { return f.table == RegTable::kInput ? ir.data() : hr.data(); };
+  auto span_of = [&](const RegField& f) { return f.table == RegTable::kInput ? sin : shold; };
+  LevelSample s;
+  const std::int64_t t_read = cy.stamp(sent);
+  s.level_m = decode_field(sp.level, regs_of(sp.level), span_of(sp.level), cfg_.word_order);
+  s.stamp_ns = t_read;
+  // Without a counter register every read is a new measurement (staleness is the link's age).
+  s.counter = sp.counter.present ? field_u16(sp.counter, regs_of(sp.counter), span_of(sp.counter))
+                                 : ++synth_counter_[us(p)];
+  const std::uint16_t st =
+      sp.status.present
+          ? canonical_sensor_status(sp, field_u16(sp.status, regs_of(sp.status), span_of(sp.status)))
+          : 0;
+  s.quality = Quality::kGood;
+  // A value no level sensor of this range can read (beyond the range by more than its width on
+  // either side) is a decoding error: a wrong word order, type, scale or address.
+  const double lo = cfg_.sensor_min_m[us(p)], hi = cfg_.sensor_max_m[us(p)], w = hi - lo;
+  const bool absurd = !std::isfinite(s.level_m) || (w > 0.0 && (s.level_m < lo - w || s.level_m > hi + w));
+  if (absurd && std::isfinite(s.level_m)) {
+    const double sw = decode_field_swapped(sp.level, regs_of(sp.level), span_of(sp.level), cfg_.word_order);
+    set_problem(
+        &sensor_problem_[us(p)],
+        std::isfinite(sw) && sw >= lo - w && sw <= hi + w
+            ? fmt::format("level {} reads {:.6g} m: check word_order (the other order reads {:.4f} m)", p + 1,
+                          s.level_m, sw)
+            : fmt::format("level {} reads {:.6g} m, far outside its range [{}, {}] m: check the profile's "
+                          "level type, scale and address",
+                          p + 1, s.level_m, lo, hi));
+  } else if (!absurd) {
+    set_problem(&sensor_problem_[us(p)], {});
+  }
+  if ((st & (kSensorFault | kSensorRange)) != 0 || absurd) {
+    AtomicHealth::inc(h.bad_values);
+    s.quality = Quality::kBad;  // the supervisor rejects it (and says why in its fault bits)
+  } else {
+    AtomicHealth::inc(h.ok);
+  }
+  levels_[us(p)].publish(LevelRead{s, t_read});
+}
+
+void ModbusLink::poll_once(std::int64_t now_ns) {
+  if (!connected_ && !connect_if_due(now_ns)) return;
+  Cycle cy;
+  cy.now_ns = now_ns;
   // Each sample is stamped when the request that it answered went out: the device's value is no
   // older than its last measurement before that and, for a gate, was read between the request and
   // the reply. Stamping on arrival would add the time the reply waited for this thread to run (a
   // busy machine), which shows a gate moving faster than it does. Per request, so a slow device
   // earlier in the cycle does not shift later samples; `now_ns` is the cycle's start.
-  const std::int64_t cycle_mono = mono_ns();
-  auto stamp = [&](std::int64_t sent) noexcept { return now_ns + (sent - cycle_mono); };
+  cy.cycle_mono = mono_ns();
   // A hung loop: stop rewriting its last commands, the actuators' loss-of-signal stop follows.
-  const bool loop_alive = cmds_.loop_alive(cfg_.loop_timeout_s);
-  auto link_lost = [&](MbError e) {
-    if (e == MbError::kLinkLost) lost = true;
-    return lost;
-  };
+  cy.loop_alive = cmds_.loop_alive(cfg_.loop_timeout_s);
   // Gates: the pending command first (then the read shows its echo), then the state.
-  for (int g = 0; g < cfg_.n_gates && !lost; ++g) {
-    AtomicHealth& h = gh_[us(g)];
-    const int unit = cfg_.gate_unit[us(g)];
-    BusCommand c;
-    if (cmds_.take(g, &c) && (loop_alive || c.gen > cmds_.done_gen(g))) {
-      // A gate in local/manual at the actuator belongs to the operator there: it gets neither
-      // enable nor halt from us (control word 0), so a remote halt cannot fight the local controls.
-      GateRead last;
-      const bool local = gates_[us(g)].read(&last) && last.s.local;
-      BusCommand w = c;
-      constexpr auto kKeep = static_cast<std::uint16_t>(codec::kCtlFaultReset | codec::kCtlNoTarget);
-      if (local && (c.control & ~kKeep) == codec::kCtlHalt)
-        w.control = static_cast<std::uint16_t>(c.control & kKeep);
-      AtomicHealth::inc(h.writes);
-      ++asked;
-      const MbError e = write_gate(g, w);
-      if (e == MbError::kOk) {
-        ++answered;
-        cmds_.done(g, c.gen);
-        if (have_echo_[us(g)] && !echo_pending_[us(g)]) echo_pending_[us(g)] = true;
-      } else {
-        AtomicHealth::inc(h.write_errors);
-        if (link_lost(e)) break;
-      }
-    }
-    const GateProfile& gp = cfg_.gate_profile;
-    std::array<std::uint16_t, 125> ir{}, hr{};
-    ++asked;
-    std::int64_t sent = 0;
-    const MbError e = read_device(unit, gp, ir.data(), hr.data(), h, &sent);
-    if (e != MbError::kOk) {
-      if (link_lost(e)) break;
-      continue;  // keep the last sample; it ages to uncertain and bad
-    }
-    ++answered;
-    const RegSpan gin = read_span(gp, RegTable::kInput), ghold = read_span(gp, RegTable::kHolding);
-    auto regs_of = [&](const RegField& f) { return f.table == RegTable::kInput ? ir.data() : hr.data(); };
-    auto span_of = [&](const RegField& f) { return f.table == RegTable::kInput ? gin : ghold; };
-    const std::uint16_t st =
-        canonical_gate_status(gp, field_u16(gp.status, regs_of(gp.status), span_of(gp.status)));
-    GateSample s;
-    const std::int64_t t_read = stamp(sent);
-    s.opening_m = decode_field(gp.position, regs_of(gp.position), span_of(gp.position), cfg_.word_order);
-    s.stamp_ns = t_read;
-    s.moving = (st & codec::kStMoving) != 0;
-    s.fault = (st & codec::kStFault) != 0;
-    s.local = (st & codec::kStLocal) != 0;
-    s.quality = Quality::kGood;
-    // Echo: a write the actuator took advances its counter; one that it did not is reported.
-    if (gp.echo.present) {
-      const std::uint16_t echo = field_u16(gp.echo, regs_of(gp.echo), span_of(gp.echo));
-      if (echo_pending_[us(g)]) {
-        echo_missed_[us(g)] = echo == echo_ref_[us(g)];
-        if (echo_missed_[us(g)]) AtomicHealth::inc(h.echo_errors);
-        echo_pending_[us(g)] = false;
-      }
-      echo_ref_[us(g)] = echo;
-      have_echo_[us(g)] = true;
-      if (echo_missed_[us(g)]) s.quality = Quality::kUncertain;
-    }
-    const double lo = cfg_.gate_min_m[us(g)], hi = cfg_.gate_max_m[us(g)];
-    if (!std::isfinite(s.opening_m) || (hi > lo && (s.opening_m < lo - 0.01 || s.opening_m > hi + 0.01))) {
-      AtomicHealth::inc(h.bad_values);  // never passed on as a position
-      const double sw =
-          decode_field_swapped(gp.position, regs_of(gp.position), span_of(gp.position), cfg_.word_order);
-      set_problem(
-          &gate_problem_[us(g)],
-          std::isfinite(sw) && sw >= lo - 0.01 && sw <= hi + 0.01
-              ? fmt::format("gate {} reads {:.6g} m: check word_order (the other order reads {:.4f} m)",
-                            g + 1, s.opening_m, sw)
-              : fmt::format("gate {} reads {:.6g} m, outside its travel [{}, {}] m: check the profile's "
-                            "position type, scale and address",
-                            g + 1, s.opening_m, lo, hi));
-      GateRead prev;
-      if (gates_[us(g)].read(&prev)) {
-        prev.s.quality = Quality::kBad;
-        gates_[us(g)].publish(prev);
-      }
-      continue;
-    }
-    AtomicHealth::inc(h.ok);
-    set_problem(&gate_problem_[us(g)], {});
-    gates_[us(g)].publish(GateRead{s, t_read});
+  for (int g = 0; g < cfg_.n_gates && !cy.lost; ++g) {
+    write_pending(g, cy);
+    if (cy.lost) break;
+    read_gate(g, cy);
   }
-  for (int p = 0; p < cfg_.n_sensors && !lost; ++p) {
-    AtomicHealth& h = sh_[us(p)];
-    const SensorProfile& sp = cfg_.sensor_profile;
-    std::array<std::uint16_t, 125> ir{}, hr{};
-    ++asked;
-    std::int64_t sent = 0;
-    const MbError e = read_device(cfg_.sensor_unit[us(p)], sp, ir.data(), hr.data(), h, &sent);
-    if (e != MbError::kOk) {
-      if (link_lost(e)) break;
-      continue;
-    }
-    ++answered;
-    const RegSpan sin = read_span(sp, RegTable::kInput), shold = read_span(sp, RegTable::kHolding);
-    auto regs_of = [&](const RegField& f) { return f.table == RegTable::kInput ? ir.data() : hr.data(); };
-    auto span_of = [&](const RegField& f) { return f.table == RegTable::kInput ? sin : shold; };
-    LevelSample s;
-    const std::int64_t t_read = stamp(sent);
-    s.level_m = decode_field(sp.level, regs_of(sp.level), span_of(sp.level), cfg_.word_order);
-    s.stamp_ns = t_read;
-    // Without a counter register every read is a new measurement (staleness is the link's age).
-    s.counter = sp.counter.present ? field_u16(sp.counter, regs_of(sp.counter), span_of(sp.counter))
-                                   : ++synth_counter_[us(p)];
-    const std::uint16_t st =
-        sp.status.present
-            ? canonical_sensor_status(sp, field_u16(sp.status, regs_of(sp.status), span_of(sp.status)))
-            : 0;
-    s.quality = Quality::kGood;
-    // A value no level sensor of this range can read (beyond the range by more than its width on
-    // either side) is a decoding error: a wrong word order, type, scale or address.
-    const double lo = cfg_.sensor_min_m[us(p)], hi = cfg_.sensor_max_m[us(p)], w = hi - lo;
-    const bool absurd = !std::isfinite(s.level_m) || (w > 0.0 && (s.level_m < lo - w || s.level_m > hi + w));
-    if (absurd && std::isfinite(s.level_m)) {
-      const double sw = decode_field_swapped(sp.level, regs_of(sp.level), span_of(sp.level), cfg_.word_order);
-      set_problem(
-          &sensor_problem_[us(p)],
-          std::isfinite(sw) && sw >= lo - w && sw <= hi + w
-              ? fmt::format("level {} reads {:.6g} m: check word_order (the other order reads {:.4f} m)",
-                            p + 1, s.level_m, sw)
-              : fmt::format("level {} reads {:.6g} m, far outside its range [{}, {}] m: check the profile's "
-                            "level type, scale and address",
-                            p + 1, s.level_m, lo, hi));
-    } else if (!absurd) {
-      set_problem(&sensor_problem_[us(p)], {});
-    }
-    if ((st & (kSensorFault | kSensorRange)) != 0 || absurd) {
-      AtomicHealth::inc(h.bad_values);
-      s.quality = Quality::kBad;  // the supervisor rejects it (and says why in its fault bits)
-    } else {
-      AtomicHealth::inc(h.ok);
-    }
-    levels_[us(p)].publish(LevelRead{s, t_read});
-  }
+  for (int p = 0; p < cfg_.n_sensors && !cy.lost; ++p) read_sensor(p, cy);
   // Nobody answered anything, cycle after cycle: on TCP the connection may be dead without
   // having been reset (a gateway or firewall dropped it); start a new one.
-  dead_cycles_ = (asked > 0 && answered == 0) ? dead_cycles_ + 1 : 0;
-  if (!lost && cfg_.endpoint.transport == Transport::kTcp && cfg_.dead_cycles_reconnect > 0 &&
+  dead_cycles_ = (cy.asked > 0 && cy.answered == 0) ? dead_cycles_ + 1 : 0;
+  if (!cy.lost && cfg_.endpoint.transport == Transport::kTcp && cfg_.dead_cycles_reconnect > 0 &&
       dead_cycles_ >= cfg_.dead_cycles_reconnect) {
-    lost = true;
+    cy.lost = true;
     dead_cycles_ = 0;
   }
-  if (lost) {
+  if (cy.lost) {
     io_->close();
     lost_at_ns_ = now_ns;
     losses_.fetch_add(1);

@@ -136,6 +136,133 @@ bool write_plot(const fs::path& dir, const std::vector<sim::RunResult>& runs, co
   const std::string cmd = fmt::format("cd '{}' && gnuplot plot.gp 2> gnuplot.err", dir.string());
   return std::system(cmd.c_str()) == 0;
 }
+// The command line.
+struct SimOptions {
+  std::string scenario_path, site_path, gains_path, controller = "all", out_dir, plant, hydraulics_path;
+  double flow_scale = 0.0;
+  bool no_plot = false;
+  std::string limits = "patterns";
+};
+
+void add_options(CLI::App& app, SimOptions& o) {
+  app.add_option("--scenario", o.scenario_path, "scenario file (TOML)")->required();
+  app.add_option("--site", o.site_path, "site file; default: the scenario's [scenario].site");
+  app.add_option("--gains", o.gains_path, "gains file; default: gains.toml beside the site file");
+  app.add_option("--controller", o.controller, "gpc-gpi, gpc, pi or all")->capture_default_str();
+  app.add_option("--out", o.out_dir, "output folder (created)")->required();
+  app.add_option("--plant", o.plant,
+                 "linear (default) or saint-venant; default: the scenario's [plant] kind");
+  app.add_option("--hydraulics", o.hydraulics_path,
+                 "hydraulics file of the saint-venant plant; default: the scenario's, else hydraulics.toml "
+                 "beside the site file");
+  app.add_option("--flow-scale", o.flow_scale,
+                 "operating flow as a multiple of the nominal one (saint-venant plant; default: the "
+                 "scenario's, else 1)");
+  app.add_flag("--no-plot", o.no_plot, "skip plot.png");
+  app.add_option(
+         "--limits", o.limits,
+         "how the GPC meets the gate limits: patterns (the constraint-aware law, default), clip (the old "
+         "clip-then-saturate) or qp (the online constrained QP baseline, offline only)")
+      ->capture_default_str();
+}
+
+// The scenario with the command line's plant settings over its [plant] table; fills in o.site_path.
+formats::Scenario load_scenario_for(SimOptions& o) {
+  formats::Scenario sc = formats::load_scenario(o.scenario_path);
+  if (o.site_path.empty()) o.site_path = sc.site_path;
+  if (o.site_path.empty())
+    throw formats::ConfigError(o.scenario_path + ": scenario.site is not set; pass --site");
+  if (!o.plant.empty() && !sim_hal::parse_plant_kind(o.plant, &sc.plant_kind))
+    throw formats::ConfigError(
+        fmt::format("--plant: '{}' is not one of {}", o.plant, sim_hal::plant_kind_names()));
+  if (!o.hydraulics_path.empty()) sc.hydraulics_path = o.hydraulics_path;
+  if (sc.hydraulics_path.empty()) sc.hydraulics_path = formats::default_hydraulics_path(o.site_path);
+  if (o.flow_scale != 0.0) {
+    if (!(o.flow_scale > 0.0 && o.flow_scale <= 3.0))
+      throw formats::ConfigError(fmt::format("--flow-scale: must be in (0, 3], got {}", o.flow_scale));
+    sc.flow_scale = o.flow_scale;
+  }
+  return sc;
+}
+
+std::vector<control::Law> parse_laws(const std::string& controller) {
+  std::vector<control::Law> laws;
+  if (controller == "all") {
+    laws = {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi};
+  } else {
+    control::Law l;
+    if (!control::parse_law(controller, &l) || l == control::Law::kHold)
+      throw formats::ConfigError(
+          fmt::format("--controller: '{}' is not one of gpc-gpi, gpc, pi, all", controller));
+    laws = {l};
+  }
+  return laws;
+}
+
+std::vector<sim::RunResult> run_laws(const control::PlantModel& site, const control::Gains& gains,
+                                     const formats::Scenario& sc, const std::vector<control::Law>& laws,
+                                     const sim::RunOptions& opt) {
+  std::vector<sim::RunResult> runs;
+  for (auto l : laws) {
+    fmt::print("  running {} over {:.0f} s of virtual time ...\n", control::law_name(l), sc.duration_s);
+    runs.push_back(sim::run_scenario(site, gains, sc, l, opt));
+    if (runs.size() == 1)
+      for (const auto& w : runs.back().warnings) fmt::print("  WARNING: {}\n", w);
+    if (runs.size() == 1 && sc.plant_kind != sim_hal::PlantKind::kLinear)
+      fmt::print("  plant: {}\n", runs.back().plant);
+    if (runs.back().plant_notices > 0)
+      fmt::print("  plant notices: {} (latest: {})\n", runs.back().plant_notices, runs.back().last_notice);
+  }
+  return runs;
+}
+
+void print_summary(const std::vector<sim::RunResult>& runs) {
+  fmt::print("\n  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10} {:>10} {:>14}\n", "ctrl", "pool",
+             "settle2% [s]", "settle5% [s]", "overshoot%", "max|dev| [m]", "max|du| m", "max|u| m",
+             "end|dev| [mm]");
+  for (const auto& r : runs)
+    for (int p = 0; p < r.n_pools; ++p) {
+      const auto& m = r.metrics[us(p)];
+      fmt::print("  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10.4f} {:>10.4f} {:>14.2f}\n",
+                 control::law_name(r.law), p + 1, fmt_or_empty(m.settling_2pct_s, m.stepped),
+                 fmt_or_empty(m.settling_5pct_s, m.stepped), fmt_or_empty(m.overshoot_pct, m.stepped),
+                 fmt_or_empty(m.max_abs_dev_m, !m.stepped), r.max_abs_du_m[us(p)], r.max_abs_u_m[us(p)],
+                 1000.0 * r.final_abs_dev_m[us(p)]);
+    }
+  fmt::print("  (end|dev|: mean |level - setpoint| over the last 5 min of the run)\n");
+}
+
+// Loads, runs every controller, writes the output folder. Throws on a bad input or a plant failure.
+int simulate(SimOptions& o) {
+  const formats::Scenario sc = load_scenario_for(o);
+  const control::PlantModel site = formats::load_site(o.site_path);
+  if (o.gains_path.empty()) o.gains_path = (fs::path(o.site_path).parent_path() / "gains.toml").string();
+  const auto gains = formats::load_gains(o.gains_path, site);
+  const std::vector<control::Law> laws = parse_laws(o.controller);
+  fs::create_directories(o.out_dir);
+  fmt::print("acequia-sim: scenario {} ({}), site '{}', gains '{}' ({})\n", sc.name, sc.description,
+             site.site_name, gains->design_name, o.gains_path);
+  if (sc.gain_scale != 1.0 || sc.delay_scale != 1.0)
+    fmt::print("  plant perturbed: gains x{}, delays x{} against the design model\n", sc.gain_scale,
+               sc.delay_scale);
+  sim::RunOptions opt;
+  opt.keep_trace = true;
+  if (!control::parse_limit_mode(o.limits, &opt.limits))
+    throw formats::ConfigError(fmt::format("--limits: '{}' is not one of patterns, clip, qp", o.limits));
+  const std::vector<sim::RunResult> runs = run_laws(site, *gains, sc, laws, opt);
+  const std::string& out_dir = o.out_dir;
+  write_trace((fs::path(out_dir) / "trace.csv").string(), runs);
+  write_metrics((fs::path(out_dir) / "metrics.csv").string(), runs, *gains);
+  print_summary(runs);
+  fmt::print("\n  wrote {}/trace.csv and {}/metrics.csv\n", out_dir, out_dir);
+  if (!o.no_plot) {
+    if (write_plot(out_dir, runs, site, *gains, sc.name + ": " + sc.description))
+      fmt::print("  wrote {}/plot.png\n", out_dir);
+    else
+      fmt::print("  WARNING: gnuplot failed (see {}/gnuplot.err); no plot written\n", out_dir);
+  }
+  return 0;
+}
 }  // namespace
 
 static int app_main(int argc, char** argv) {
@@ -158,102 +285,12 @@ static int app_main(int argc, char** argv) {
       "Exit status: 0 ran, 2 bad input (the message names the file and the key), 3 the plant refused to\n"
       "go on (a pool ran dry, near-critical flow, the solver failed: the message names pool, node, time)."};
   app.set_version_flag("--version", std::string("acequia-sim ") + ACEQUIA_VERSION_STRING);
-  std::string scenario_path, site_path, gains_path, controller = "all", out_dir, plant, hydraulics_path;
-  double flow_scale = 0.0;
-  bool no_plot = false;
-  app.add_option("--scenario", scenario_path, "scenario file (TOML)")->required();
-  app.add_option("--site", site_path, "site file; default: the scenario's [scenario].site");
-  app.add_option("--gains", gains_path, "gains file; default: gains.toml beside the site file");
-  app.add_option("--controller", controller, "gpc-gpi, gpc, pi or all")->capture_default_str();
-  app.add_option("--out", out_dir, "output folder (created)")->required();
-  app.add_option("--plant", plant, "linear (default) or saint-venant; default: the scenario's [plant] kind");
-  app.add_option("--hydraulics", hydraulics_path,
-                 "hydraulics file of the saint-venant plant; default: the scenario's, else hydraulics.toml "
-                 "beside the site file");
-  app.add_option("--flow-scale", flow_scale,
-                 "operating flow as a multiple of the nominal one (saint-venant plant; default: the "
-                 "scenario's, else 1)");
-  app.add_flag("--no-plot", no_plot, "skip plot.png");
-  std::string limits = "patterns";
-  app.add_option(
-         "--limits", limits,
-         "how the GPC meets the gate limits: patterns (the constraint-aware law, default), clip (the old "
-         "clip-then-saturate) or qp (the online constrained QP baseline, offline only)")
-      ->capture_default_str();
+  SimOptions o;
+  add_options(app, o);
   CLI11_PARSE(app, argc, argv);
 
   try {
-    formats::Scenario sc = formats::load_scenario(scenario_path);
-    if (site_path.empty()) site_path = sc.site_path;
-    if (site_path.empty())
-      throw formats::ConfigError(scenario_path + ": scenario.site is not set; pass --site");
-    if (!plant.empty() && !sim_hal::parse_plant_kind(plant, &sc.plant_kind))
-      throw formats::ConfigError(
-          fmt::format("--plant: '{}' is not one of {}", plant, sim_hal::plant_kind_names()));
-    if (!hydraulics_path.empty()) sc.hydraulics_path = hydraulics_path;
-    if (sc.hydraulics_path.empty()) sc.hydraulics_path = formats::default_hydraulics_path(site_path);
-    if (flow_scale != 0.0) {
-      if (!(flow_scale > 0.0 && flow_scale <= 3.0))
-        throw formats::ConfigError(fmt::format("--flow-scale: must be in (0, 3], got {}", flow_scale));
-      sc.flow_scale = flow_scale;
-    }
-    const control::PlantModel site = formats::load_site(site_path);
-    if (gains_path.empty()) gains_path = (fs::path(site_path).parent_path() / "gains.toml").string();
-    const auto gains = formats::load_gains(gains_path, site);
-    std::vector<control::Law> laws;
-    if (controller == "all") {
-      laws = {control::Law::kGpcGpi, control::Law::kGpc, control::Law::kPi};
-    } else {
-      control::Law l;
-      if (!control::parse_law(controller, &l) || l == control::Law::kHold)
-        throw formats::ConfigError(
-            fmt::format("--controller: '{}' is not one of gpc-gpi, gpc, pi, all", controller));
-      laws = {l};
-    }
-    fs::create_directories(out_dir);
-    fmt::print("acequia-sim: scenario {} ({}), site '{}', gains '{}' ({})\n", sc.name, sc.description,
-               site.site_name, gains->design_name, gains_path);
-    if (sc.gain_scale != 1.0 || sc.delay_scale != 1.0)
-      fmt::print("  plant perturbed: gains x{}, delays x{} against the design model\n", sc.gain_scale,
-                 sc.delay_scale);
-    sim::RunOptions opt;
-    opt.keep_trace = true;
-    if (!control::parse_limit_mode(limits, &opt.limits))
-      throw formats::ConfigError(fmt::format("--limits: '{}' is not one of patterns, clip, qp", limits));
-    std::vector<sim::RunResult> runs;
-    for (auto l : laws) {
-      fmt::print("  running {} over {:.0f} s of virtual time ...\n", control::law_name(l), sc.duration_s);
-      runs.push_back(sim::run_scenario(site, *gains, sc, l, opt));
-      if (runs.size() == 1)
-        for (const auto& w : runs.back().warnings) fmt::print("  WARNING: {}\n", w);
-      if (runs.size() == 1 && sc.plant_kind != sim_hal::PlantKind::kLinear)
-        fmt::print("  plant: {}\n", runs.back().plant);
-      if (runs.back().plant_notices > 0)
-        fmt::print("  plant notices: {} (latest: {})\n", runs.back().plant_notices, runs.back().last_notice);
-    }
-    write_trace((fs::path(out_dir) / "trace.csv").string(), runs);
-    write_metrics((fs::path(out_dir) / "metrics.csv").string(), runs, *gains);
-    fmt::print("\n  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10} {:>10} {:>14}\n", "ctrl", "pool",
-               "settle2% [s]", "settle5% [s]", "overshoot%", "max|dev| [m]", "max|du| m", "max|u| m",
-               "end|dev| [mm]");
-    for (const auto& r : runs)
-      for (int p = 0; p < r.n_pools; ++p) {
-        const auto& m = r.metrics[us(p)];
-        fmt::print("  {:<8} {:>4} {:>12} {:>12} {:>10} {:>12} {:>10.4f} {:>10.4f} {:>14.2f}\n",
-                   control::law_name(r.law), p + 1, fmt_or_empty(m.settling_2pct_s, m.stepped),
-                   fmt_or_empty(m.settling_5pct_s, m.stepped), fmt_or_empty(m.overshoot_pct, m.stepped),
-                   fmt_or_empty(m.max_abs_dev_m, !m.stepped), r.max_abs_du_m[us(p)], r.max_abs_u_m[us(p)],
-                   1000.0 * r.final_abs_dev_m[us(p)]);
-      }
-    fmt::print("  (end|dev|: mean |level - setpoint| over the last 5 min of the run)\n");
-    fmt::print("\n  wrote {}/trace.csv and {}/metrics.csv\n", out_dir, out_dir);
-    if (!no_plot) {
-      if (write_plot(out_dir, runs, site, *gains, sc.name + ": " + sc.description))
-        fmt::print("  wrote {}/plot.png\n", out_dir);
-      else
-        fmt::print("  WARNING: gnuplot failed (see {}/gnuplot.err); no plot written\n", out_dir);
-    }
-    return 0;
+    return simulate(o);
   } catch (const sim::PlantFailure& e) {
     fmt::print(stderr, "acequia-sim: {}\n", e.what());
     return 3;

@@ -486,6 +486,166 @@ Eigen::MatrixXd first_move_columns(const GpcProblem& pr, int ng) {
 
 // ---------------------------------------------------------------------------------------------
 
+namespace {
+// The dimensions and the unconstrained GPC law: k0 (each gate's first-move row of K), the free
+// response Phi and each row's disturbance prediction.
+void fill_gpc(const PlantModel& m, const DesignSettings& s, const TsModel& tm, const GpcProblem& pr,
+              const Eigen::MatrixXd& K, int n, int rows, Gains* out) {
+  Gains& G = *out;
+  G.design_name = s.name;
+  G.site_name = m.site_name;
+  G.n_pools = m.n_pools;
+  G.n_gates = m.n_gates;
+  G.n_states = n;
+  G.n_rows = rows;
+  G.n_groups = tm.n_groups;
+  G.n_elements = tm.n_elements;
+  for (int e = 0; e < tm.n_elements; ++e) {
+    G.element_group[us(e)] = tm.element_group[us(e)];
+    G.element_coef[us(e)] = tm.element_coef[us(e)];
+  }
+  G.ts_s = s.ts_s;
+  G.sensor_period_s = s.sensor_period_s;
+  for (int g = 0; g < m.n_gates; ++g) {
+    G.history_len[us(g)] = tm.hist_len[us(g)];
+    G.control_horizon[us(g)] = s.control_horizon[us(g)];
+    G.lambda[us(g)] = s.lambda[us(g)];
+  }
+  for (int p = 0; p < m.n_pools; ++p) {
+    G.n1[us(p)] = pr.n1[us(p)];
+    G.horizon[us(p)] = s.horizon[us(p)];
+    G.delta[us(p)] = s.delta[us(p)];
+  }
+  G.k0.resize(m.n_gates, rows);
+  int c = 0;
+  for (int g = 0; g < m.n_gates; ++g) {
+    G.k0.row(g) = K.row(c);  // l = 0 is the first move of gate g
+    c += s.control_horizon[us(g)];
+  }
+  G.phi = pr.Phi;
+  for (int r = 0; r < rows; ++r) {
+    const int p = pr.row_pool[us(r)];
+    G.row_pool[us(r)] = p;
+    G.row_j[us(r)] = pr.row_j[us(r)];
+    const double a = s.residual_pole[us(p)];
+    const double t = pr.row_j[us(r)] * s.ts_s;
+    G.row_decay[us(r)] = std::exp(-a * t);
+    G.row_ramp[us(r)] = a == 0.0 ? t : -std::expm1(-a * t) / a;
+  }
+}
+
+// The GPI observers, each pool's from its poles (or its noise model), into G and the report.
+void design_observers(const PlantModel& m, const DesignSettings& s, Gains* out, DesignReport* rep) {
+  Gains& G = *out;
+  G.obs_kind = static_cast<int>(s.obs_kind);
+  G.obs_rate_step_interval_s = s.obs_rate_step_interval_s;
+  for (int p = 0; p < m.n_pools; ++p) {
+    const std::size_t i = us(p);
+    G.obs_poles[i] = s.obs_poles[i];
+    G.residual_pole[i] = s.residual_pole[i];
+    G.obs_noise_std_m[i] = s.obs_noise_std_m[i];
+    G.obs_rate_step_m_s[i] = s.obs_rate_step_m_s[i];
+    if (s.obs_kind == ObserverKind::kNoise) {
+      const double q_psi = s.obs_rate_step_m_s[i] * s.obs_rate_step_m_s[i] / s.obs_rate_step_interval_s;
+      rep->obs_kalman[i] = design_observer_for_noise(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s,
+                                                     s.obs_noise_std_m[i] * s.obs_noise_std_m[i], q_psi,
+                                                     &G.obs_phi[i], &G.obs_l[i]);
+    } else {
+      design_observer(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s, &G.obs_phi[i], &G.obs_l[i]);
+      rep->obs_kalman[i] = false;
+    }
+    rep->obs_rates[i] = observer_rates(G.obs_phi[i], G.obs_l[i], s.sensor_period_s);
+  }
+  G.estimate_lpf_tau_s = s.estimate_lpf_tau_s;
+  G.reference_tau_s = s.reference_tau_s;
+  G.disturbance_tau_s = s.disturbance_tau_s;
+  G.disturbance_filter_tau_s = s.disturbance_filter_tau_s;
+}
+
+// The held-gate patterns' laws, pattern 0 being k0 itself.
+void fill_patterns(const PlantModel& m, const GpcProblem& pr, int rows, Gains* out) {
+  Gains& G = *out;
+  // Constraint patterns: one law per set of held gates (docs/ARCHITECTURE.md, "Limits").
+  G.n_patterns = 1 << m.n_gates;
+  PatternGains pg = pattern_gains(pr, m.n_gates);
+  G.k_pattern = std::move(pg.first);
+  G.k_total = std::move(pg.total);
+  for (int g = 0; g < m.n_gates; ++g)  // nothing held: exactly the unconstrained law
+    for (int r = 0; r < rows; ++r) G.k_pattern[us(g * rows + r)] = G.k0(g, r);
+  G.g_first = first_move_columns(pr, m.n_gates);
+}
+
+// The report's closed-loop radii, warnings and unit-step moves.
+void report_closed_loop(const PlantModel& m, const TsModel& tm, const GpcProblem& pr, const Gains& G, int n,
+                        int rows, DesignReport* rep) {
+  // Report: nominal closed loop of the unconstrained law, u(k) = u(k-1) + K0 (w - Phi z).
+  rep->warnings.clear();
+  Eigen::MatrixXd E = Eigen::MatrixXd::Zero(m.n_gates, n);
+  for (int g = 0; g < m.n_gates; ++g) E(g, tm.offset[us(g)]) = 1.0;
+  const Eigen::MatrixXd K0 = G.k0.topLeftCorner(m.n_gates, rows);
+  const Eigen::MatrixXd Acl = tm.A + tm.B * (E - K0 * pr.Phi);
+  Eigen::EigenSolver<Eigen::MatrixXd> es(Acl, false);
+  rep->spectral_radius = es.eigenvalues().cwiseAbs().maxCoeff();
+  if (rep->spectral_radius >= 1.0)
+    rep->warnings.push_back(
+        fmt::format("UNSTABLE: nominal closed-loop spectral radius {:.6f} >= 1", rep->spectral_radius));
+  else if (rep->spectral_radius > 0.995)
+    rep->warnings.push_back(
+        fmt::format("marginal: nominal closed-loop spectral radius {:.6f} > 0.995", rep->spectral_radius));
+  rep->pattern_radius.assign(us(G.n_patterns), 0.0);
+  for (int mask = 0; mask < G.n_patterns; ++mask) {
+    Eigen::MatrixXd Km(m.n_gates, rows);
+    for (int g = 0; g < m.n_gates; ++g)
+      for (int r = 0; r < rows; ++r) Km(g, r) = G.k_pattern[us((mask * m.n_gates + g) * rows + r)];
+    const Eigen::MatrixXd Am = tm.A + tm.B * (E - Km * pr.Phi);
+    rep->pattern_radius[us(mask)] =
+        Eigen::EigenSolver<Eigen::MatrixXd>(Am, false).eigenvalues().cwiseAbs().maxCoeff();
+    if (rep->pattern_radius[us(mask)] > 1.0 + 1e-9)
+      rep->warnings.push_back(fmt::format("UNSTABLE with held-gate pattern {:#x}: spectral radius {:.6f}",
+                                          mask, rep->pattern_radius[us(mask)]));
+  }
+  rep->unit_step_moves = Eigen::MatrixXd::Zero(m.n_gates, m.n_pools);
+  for (int p = 0; p < m.n_pools; ++p)
+    for (int r = 0; r < rows; ++r)
+      if (pr.row_pool[us(r)] == p) rep->unit_step_moves.col(p) += K0.col(r);
+}
+
+// Each pool's PI, tuned by ITSE. False and *err on a PI gate that does not exist.
+bool tune_pis(const PlantModel& m, const DesignSettings& s, Gains* out, DesignReport* rep, std::string* err) {
+  Gains& G = *out;
+  PiLoops closed_pis;
+  for (int p = 0; p < m.n_pools; ++p) {
+    const auto& po = s.obs_poles[us(p)];
+    // (s - p1)(s - p2)(s - p3) = s^3 + l2 s^2 + l1 s + l0 (with the residual pole folded in).
+    rep->obs_lambda[us(p)] = {-(po[0] + po[1] + po[2]) - s.residual_pole[us(p)],
+                              po[0] * po[1] + po[0] * po[2] + po[1] * po[2], -po[0] * po[1] * po[2]};
+    if (s.pi_gate[us(p)] < 0 || s.pi_gate[us(p)] >= m.n_gates) {
+      *err = fmt::format("pool {}: PI gate {} does not exist", p + 1, s.pi_gate[us(p)] + 1);
+      return false;
+    }
+    // Sequential loop closing: pool p's PI is tuned with the PIs of pools 0..p-1 already closed, on
+    // every element of the canal; decentralised: on its own loop alone (the paper's baseline).
+    PiResult pi = tune_pi_itse(m, p, s.pi_gate[us(p)], s.pi_step_m[us(p)], s.ts_s, s.pi_sim_step_s,
+                               s.pi_robust_gain_scale, s.pi_robust_delay_scale,
+                               s.pi_sequential ? &closed_pis : nullptr);
+    if (s.pi_sequential && pi.itse < 1e29) {
+      const auto i = us(closed_pis.n++);
+      closed_pis.pool[i] = p;
+      closed_pis.gate[i] = s.pi_gate[us(p)];
+      closed_pis.kp[i] = pi.kp;
+      closed_pis.ti_s[i] = pi.ti_s;
+    }
+    rep->pi[us(p)] = pi;
+    G.pi_gate[us(p)] = s.pi_gate[us(p)];
+    G.pi_kp[us(p)] = pi.kp;
+    G.pi_ti_s[us(p)] = pi.ti_s;
+    G.pi_itse[us(p)] = pi.itse;
+    if (pi.itse >= 1e29) rep->warnings.push_back(fmt::format("pool {}: no stabilising PI found", p + 1));
+  }
+  return true;
+}
+}  // namespace
+
 std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, DesignReport* rep,
                               std::string* err) {
   if (!(s.ts_s > 0.0) || !(s.sensor_period_s > 0.0)) {
@@ -532,137 +692,11 @@ std::unique_ptr<Gains> design(const PlantModel& m, const DesignSettings& s, Desi
   const Eigen::MatrixXd K = llt.solve(GtQ);
   auto gains = std::make_unique<Gains>();
   Gains& G = *gains;
-  G.design_name = s.name;
-  G.site_name = m.site_name;
-  G.n_pools = m.n_pools;
-  G.n_gates = m.n_gates;
-  G.n_states = n;
-  G.n_rows = rows;
-  G.n_groups = tm.n_groups;
-  G.n_elements = tm.n_elements;
-  for (int e = 0; e < tm.n_elements; ++e) {
-    G.element_group[us(e)] = tm.element_group[us(e)];
-    G.element_coef[us(e)] = tm.element_coef[us(e)];
-  }
-  G.ts_s = s.ts_s;
-  G.sensor_period_s = s.sensor_period_s;
-  for (int g = 0; g < m.n_gates; ++g) {
-    G.history_len[us(g)] = tm.hist_len[us(g)];
-    G.control_horizon[us(g)] = s.control_horizon[us(g)];
-    G.lambda[us(g)] = s.lambda[us(g)];
-  }
-  for (int p = 0; p < m.n_pools; ++p) {
-    G.n1[us(p)] = pr.n1[us(p)];
-    G.horizon[us(p)] = s.horizon[us(p)];
-    G.delta[us(p)] = s.delta[us(p)];
-  }
-  G.k0.resize(m.n_gates, rows);
-  int c = 0;
-  for (int g = 0; g < m.n_gates; ++g) {
-    G.k0.row(g) = K.row(c);  // l = 0 is the first move of gate g
-    c += s.control_horizon[us(g)];
-  }
-  G.phi = pr.Phi;
-  for (int r = 0; r < rows; ++r) {
-    const int p = pr.row_pool[us(r)];
-    G.row_pool[us(r)] = p;
-    G.row_j[us(r)] = pr.row_j[us(r)];
-    const double a = s.residual_pole[us(p)];
-    const double t = pr.row_j[us(r)] * s.ts_s;
-    G.row_decay[us(r)] = std::exp(-a * t);
-    G.row_ramp[us(r)] = a == 0.0 ? t : -std::expm1(-a * t) / a;
-  }
-  G.obs_kind = static_cast<int>(s.obs_kind);
-  G.obs_rate_step_interval_s = s.obs_rate_step_interval_s;
-  for (int p = 0; p < m.n_pools; ++p) {
-    const std::size_t i = us(p);
-    G.obs_poles[i] = s.obs_poles[i];
-    G.residual_pole[i] = s.residual_pole[i];
-    G.obs_noise_std_m[i] = s.obs_noise_std_m[i];
-    G.obs_rate_step_m_s[i] = s.obs_rate_step_m_s[i];
-    if (s.obs_kind == ObserverKind::kNoise) {
-      const double q_psi = s.obs_rate_step_m_s[i] * s.obs_rate_step_m_s[i] / s.obs_rate_step_interval_s;
-      rep->obs_kalman[i] = design_observer_for_noise(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s,
-                                                     s.obs_noise_std_m[i] * s.obs_noise_std_m[i], q_psi,
-                                                     &G.obs_phi[i], &G.obs_l[i]);
-    } else {
-      design_observer(s.residual_pole[i], s.obs_poles[i], s.sensor_period_s, &G.obs_phi[i], &G.obs_l[i]);
-      rep->obs_kalman[i] = false;
-    }
-    rep->obs_rates[i] = observer_rates(G.obs_phi[i], G.obs_l[i], s.sensor_period_s);
-  }
-  G.estimate_lpf_tau_s = s.estimate_lpf_tau_s;
-  G.reference_tau_s = s.reference_tau_s;
-  G.disturbance_tau_s = s.disturbance_tau_s;
-  G.disturbance_filter_tau_s = s.disturbance_filter_tau_s;
-  // Constraint patterns: one law per set of held gates (docs/ARCHITECTURE.md, "Limits").
-  G.n_patterns = 1 << m.n_gates;
-  PatternGains pg = pattern_gains(pr, m.n_gates);
-  G.k_pattern = std::move(pg.first);
-  G.k_total = std::move(pg.total);
-  for (int g = 0; g < m.n_gates; ++g)  // nothing held: exactly the unconstrained law
-    for (int r = 0; r < rows; ++r) G.k_pattern[us(g * rows + r)] = G.k0(g, r);
-  G.g_first = first_move_columns(pr, m.n_gates);
-
-  // Report: nominal closed loop of the unconstrained law, u(k) = u(k-1) + K0 (w - Phi z).
-  rep->warnings.clear();
-  Eigen::MatrixXd E = Eigen::MatrixXd::Zero(m.n_gates, n);
-  for (int g = 0; g < m.n_gates; ++g) E(g, tm.offset[us(g)]) = 1.0;
-  const Eigen::MatrixXd K0 = G.k0.topLeftCorner(m.n_gates, rows);
-  const Eigen::MatrixXd Acl = tm.A + tm.B * (E - K0 * pr.Phi);
-  Eigen::EigenSolver<Eigen::MatrixXd> es(Acl, false);
-  rep->spectral_radius = es.eigenvalues().cwiseAbs().maxCoeff();
-  if (rep->spectral_radius >= 1.0)
-    rep->warnings.push_back(
-        fmt::format("UNSTABLE: nominal closed-loop spectral radius {:.6f} >= 1", rep->spectral_radius));
-  else if (rep->spectral_radius > 0.995)
-    rep->warnings.push_back(
-        fmt::format("marginal: nominal closed-loop spectral radius {:.6f} > 0.995", rep->spectral_radius));
-  rep->pattern_radius.assign(us(G.n_patterns), 0.0);
-  for (int mask = 0; mask < G.n_patterns; ++mask) {
-    Eigen::MatrixXd Km(m.n_gates, rows);
-    for (int g = 0; g < m.n_gates; ++g)
-      for (int r = 0; r < rows; ++r) Km(g, r) = G.k_pattern[us((mask * m.n_gates + g) * rows + r)];
-    const Eigen::MatrixXd Am = tm.A + tm.B * (E - Km * pr.Phi);
-    rep->pattern_radius[us(mask)] =
-        Eigen::EigenSolver<Eigen::MatrixXd>(Am, false).eigenvalues().cwiseAbs().maxCoeff();
-    if (rep->pattern_radius[us(mask)] > 1.0 + 1e-9)
-      rep->warnings.push_back(fmt::format("UNSTABLE with held-gate pattern {:#x}: spectral radius {:.6f}",
-                                          mask, rep->pattern_radius[us(mask)]));
-  }
-  rep->unit_step_moves = Eigen::MatrixXd::Zero(m.n_gates, m.n_pools);
-  for (int p = 0; p < m.n_pools; ++p)
-    for (int r = 0; r < rows; ++r)
-      if (pr.row_pool[us(r)] == p) rep->unit_step_moves.col(p) += K0.col(r);
-  PiLoops closed_pis;
-  for (int p = 0; p < m.n_pools; ++p) {
-    const auto& po = s.obs_poles[us(p)];
-    // (s - p1)(s - p2)(s - p3) = s^3 + l2 s^2 + l1 s + l0 (with the residual pole folded in).
-    rep->obs_lambda[us(p)] = {-(po[0] + po[1] + po[2]) - s.residual_pole[us(p)],
-                              po[0] * po[1] + po[0] * po[2] + po[1] * po[2], -po[0] * po[1] * po[2]};
-    if (s.pi_gate[us(p)] < 0 || s.pi_gate[us(p)] >= m.n_gates) {
-      *err = fmt::format("pool {}: PI gate {} does not exist", p + 1, s.pi_gate[us(p)] + 1);
-      return nullptr;
-    }
-    // Sequential loop closing: pool p's PI is tuned with the PIs of pools 0..p-1 already closed, on
-    // every element of the canal; decentralised: on its own loop alone (the paper's baseline).
-    PiResult pi = tune_pi_itse(m, p, s.pi_gate[us(p)], s.pi_step_m[us(p)], s.ts_s, s.pi_sim_step_s,
-                               s.pi_robust_gain_scale, s.pi_robust_delay_scale,
-                               s.pi_sequential ? &closed_pis : nullptr);
-    if (s.pi_sequential && pi.itse < 1e29) {
-      const auto i = us(closed_pis.n++);
-      closed_pis.pool[i] = p;
-      closed_pis.gate[i] = s.pi_gate[us(p)];
-      closed_pis.kp[i] = pi.kp;
-      closed_pis.ti_s[i] = pi.ti_s;
-    }
-    rep->pi[us(p)] = pi;
-    G.pi_gate[us(p)] = s.pi_gate[us(p)];
-    G.pi_kp[us(p)] = pi.kp;
-    G.pi_ti_s[us(p)] = pi.ti_s;
-    G.pi_itse[us(p)] = pi.itse;
-    if (pi.itse >= 1e29) rep->warnings.push_back(fmt::format("pool {}: no stabilising PI found", p + 1));
-  }
+  fill_gpc(m, s, tm, pr, K, n, rows, &G);
+  design_observers(m, s, &G, rep);
+  fill_patterns(m, pr, rows, &G);
+  report_closed_loop(m, tm, pr, G, n, rows, rep);
+  if (!tune_pis(m, s, &G, rep, err)) return nullptr;
   return gains;
 }
 

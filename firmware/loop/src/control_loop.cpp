@@ -379,14 +379,49 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
   progress_rearm();
   const std::int64_t t_read = clk();
   // validate and supervise
+  supervise_gates();
+  // The internal model first advances over the period that just ended, so the stuck check judges
+  // each level against what the model expects now (the observers only see the samples after).
+  ctl_.advance_model();
+  supervise_levels();
+  latch_new_gate_faults();
+  // estimate
+  ctl_.on_sensor(y_dev_.data(), valid_.data());
+  // What drives each gate now: fault response, local, or the operator's mode.
+  for (int g = 0; g < n_gates_; ++g) decide_gate(g);
+  const std::int64_t t_est = clk();
+  // control + limit, every Ts
+  const bool control_tick = (snap_.tick % static_cast<std::uint64_t>(m_)) == 0;
+  if (control_tick) ctl_.on_control(w_dev_.data(), dir_.data(), u_dev_.data());
+  const std::int64_t t_ctl = clk();
+  // write: every tick, so an actuator with a loss-of-signal timer keeps seeing us
+  write_gates(control_tick);
+  if (phase_clock_ != nullptr) {
+    const std::int64_t t_end = clk();
+    const std::int64_t ph[4] = {t_read - t_start, t_est - t_read, t_ctl - t_est, t_end - t_ctl};
+    for (int i = 0; i < 4; ++i)
+      snap_.timing.max_phase_s[i] = std::max(snap_.timing.max_phase_s[i], static_cast<double>(ph[i]) * 1e-9);
+  }
+  // snapshot
+  for (int p = 0; p < n_pools_; ++p) {
+    snap_.pools[idx(p)].residual_m = ctl_.residual(p);
+    snap_.pools[idx(p)].disturbance_rate_m_s = ctl_.disturbance_rate(p);
+  }
+  snap_.stamp_ns = now_ns_;
+  snap_.control_tick = control_tick;
+  snap_.events_dropped = events_.dropped();
+  ++snap_.tick;
+}
+
+void ControlLoop::supervise_gates() noexcept {
   for (int g = 0; g < n_gates_; ++g) {
     const std::size_t i = idx(g);
     sup_.check_gate(g, in_.gates[i], out_.gates[i].target_m, out_.gates[i].enable && snap_.tick > 0, now_ns_);
     if (std::isfinite(in_.gates[i].opening_m)) snap_.gates[i].position_m = in_.gates[i].opening_m;
   }
-  // The internal model first advances over the period that just ended, so the stuck check judges
-  // each level against what the model expects now (the observers only see the samples after).
-  ctl_.advance_model();
+}
+
+void ControlLoop::supervise_levels() noexcept {
   for (int p = 0; p < n_pools_; ++p) {
     const std::size_t i = idx(p);
     valid_[i] = sup_.check_level(p, in_.levels[i], now_ns_, LevelExpectation{ctl_.model_level(p), true});
@@ -415,70 +450,66 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
       w_dev_[i] = ps.setpoint_m - site_->pools[i].level_op_m;
     }
   }
+}
+
+void ControlLoop::latch_new_gate_faults() noexcept {
   for (int g = 0; g < n_gates_; ++g) {
     if (const std::uint16_t nf = sup_.take_new_gate_faults(g)) {
       ++snap_.state_gen;
       emit(EventKind::kFaultLatched, 100 + g, nf, in_.gates[idx(g)].opening_m);
     }
   }
-  // estimate
-  ctl_.on_sensor(y_dev_.data(), valid_.data());
-  // What drives each gate now: fault response, local, or the operator's mode.
-  for (int g = 0; g < n_gates_; ++g) {
-    const std::size_t i = idx(g);
-    GateSnapshot& gsn = snap_.gates[i];
-    const GateSupervision& gc = cfg_.supervision.gates[i];
-    const control::Gate& gate = site_->gates[i];
-    bool pool_bad = false;
-    for (int p = 0; p < n_pools_; ++p)
-      pool_bad = pool_bad || (gains_->pi_gate[idx(p)] == g && sup_.pool_bad(p));
-    const double meas_dev = snap_.gates[i].position_m - gate.opening_op_m;
-    control::GateDirective& d = dir_[i];
-    gsn.local = sup_.gate(g).local;
-    gsn.faults = sup_.gate(g).latched;
-    gsn.acked = sup_.gate(g).acked;
-    if (stopped_) {
-      gsn.reason = GateReason::kStop;
+}
+
+void ControlLoop::decide_gate(int g) noexcept {
+  const std::size_t i = idx(g);
+  GateSnapshot& gsn = snap_.gates[i];
+  const GateSupervision& gc = cfg_.supervision.gates[i];
+  const control::Gate& gate = site_->gates[i];
+  bool pool_bad = false;
+  for (int p = 0; p < n_pools_; ++p) pool_bad = pool_bad || (gains_->pi_gate[idx(p)] == g && sup_.pool_bad(p));
+  const double meas_dev = snap_.gates[i].position_m - gate.opening_op_m;
+  control::GateDirective& d = dir_[i];
+  gsn.local = sup_.gate(g).local;
+  gsn.faults = sup_.gate(g).latched;
+  gsn.acked = sup_.gate(g).acked;
+  if (stopped_) {
+    gsn.reason = GateReason::kStop;
+    d = {control::GateDirective::Kind::kFollow, control::Law::kHold, meas_dev};
+  } else if (sup_.gate_faulted(g) || pool_bad || snap_.box_faults != 0) {
+    if (gc.action == FaultAction::kPreset && !sup_.gate_faulted(g)) {
+      gsn.reason = GateReason::kFaultPreset;
+      d = {control::GateDirective::Kind::kTowards, control::Law::kHold, gc.preset_opening_m - gate.opening_op_m};
+    } else {  // a faulted gate itself is never driven anywhere: stop it
+      gsn.reason = GateReason::kFaultHold;
       d = {control::GateDirective::Kind::kFollow, control::Law::kHold, meas_dev};
-    } else if (sup_.gate_faulted(g) || pool_bad || snap_.box_faults != 0) {
-      if (gc.action == FaultAction::kPreset && !sup_.gate_faulted(g)) {
-        gsn.reason = GateReason::kFaultPreset;
-        d = {control::GateDirective::Kind::kTowards, control::Law::kHold,
-             gc.preset_opening_m - gate.opening_op_m};
-      } else {  // a faulted gate itself is never driven anywhere: stop it
-        gsn.reason = GateReason::kFaultHold;
-        d = {control::GateDirective::Kind::kFollow, control::Law::kHold, meas_dev};
-      }
-    } else if (gsn.local) {
-      gsn.reason = GateReason::kLocal;
-      d = {control::GateDirective::Kind::kFollow, control::Law::kHold, meas_dev};
-    } else {
-      switch (gsn.mode) {
-        case Mode::kAuto:
-          gsn.reason = GateReason::kControl;
-          d = {control::GateDirective::Kind::kLaw, cfg_.auto_law, 0.0};
-          break;
-        case Mode::kPi:
-          gsn.reason = GateReason::kControl;
-          d = {control::GateDirective::Kind::kLaw, control::Law::kPi, 0.0};
-          break;
-        case Mode::kManual:
-          gsn.reason = GateReason::kManual;
-          d = {control::GateDirective::Kind::kTowards, control::Law::kHold, gsn.manual_m - gate.opening_op_m};
-          break;
-        case Mode::kHold:
-          gsn.reason = GateReason::kHold;
-          d = {control::GateDirective::Kind::kLaw, control::Law::kHold, 0.0};
-          break;
-      }
+    }
+  } else if (gsn.local) {
+    gsn.reason = GateReason::kLocal;
+    d = {control::GateDirective::Kind::kFollow, control::Law::kHold, meas_dev};
+  } else {
+    switch (gsn.mode) {
+      case Mode::kAuto:
+        gsn.reason = GateReason::kControl;
+        d = {control::GateDirective::Kind::kLaw, cfg_.auto_law, 0.0};
+        break;
+      case Mode::kPi:
+        gsn.reason = GateReason::kControl;
+        d = {control::GateDirective::Kind::kLaw, control::Law::kPi, 0.0};
+        break;
+      case Mode::kManual:
+        gsn.reason = GateReason::kManual;
+        d = {control::GateDirective::Kind::kTowards, control::Law::kHold, gsn.manual_m - gate.opening_op_m};
+        break;
+      case Mode::kHold:
+        gsn.reason = GateReason::kHold;
+        d = {control::GateDirective::Kind::kLaw, control::Law::kHold, 0.0};
+        break;
     }
   }
-  const std::int64_t t_est = clk();
-  // control + limit, every Ts
-  const bool control_tick = (snap_.tick % static_cast<std::uint64_t>(m_)) == 0;
-  if (control_tick) ctl_.on_control(w_dev_.data(), dir_.data(), u_dev_.data());
-  const std::int64_t t_ctl = clk();
-  // write: every tick, so an actuator with a loss-of-signal timer keeps seeing us
+}
+
+void ControlLoop::write_gates(bool control_tick) noexcept {
   out_.stamp_ns = now_ns_;
   for (int g = 0; g < n_gates_; ++g) {
     const std::size_t i = idx(g);
@@ -503,21 +534,6 @@ void ControlLoop::tick(std::int64_t now_ns) noexcept {
       emit(EventKind::kGateCommand, g, static_cast<std::uint32_t>(gsn.reason), gsn.command_m, gsn.position_m);
   }
   if (!cfg_.monitor_only && hal_->write_outputs(out_) == hal::Status::kError) ++snap_.hal_errors;
-  if (phase_clock_ != nullptr) {
-    const std::int64_t t_end = clk();
-    const std::int64_t ph[4] = {t_read - t_start, t_est - t_read, t_ctl - t_est, t_end - t_ctl};
-    for (int i = 0; i < 4; ++i)
-      snap_.timing.max_phase_s[i] = std::max(snap_.timing.max_phase_s[i], static_cast<double>(ph[i]) * 1e-9);
-  }
-  // snapshot
-  for (int p = 0; p < n_pools_; ++p) {
-    snap_.pools[idx(p)].residual_m = ctl_.residual(p);
-    snap_.pools[idx(p)].disturbance_rate_m_s = ctl_.disturbance_rate(p);
-  }
-  snap_.stamp_ns = now_ns_;
-  snap_.control_tick = control_tick;
-  snap_.events_dropped = events_.dropped();
-  ++snap_.tick;
 }
 
 const char* gate_label(const GateSnapshot& g, control::Law auto_law) noexcept {

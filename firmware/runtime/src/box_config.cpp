@@ -468,19 +468,10 @@ Loaded load_box(const std::string& path) {
   return parse_box(path, formats::read_file(path));
 }
 
-Loaded parse_box(const std::string& path, std::string_view text) {
-  TomlReader r(path, text);
-  const toml::table& root = r.root();
-  r.allowed(root,
-            {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control", "can",
-             "scada"},
-            "");
-  Loaded L;
-  BoxConfig& c = L.cfg;
-  c.path = path;
-  const std::string base = formats::dir_of(path);
-  formats::read_params(r, &r.table(root, "site", ""), "site", span_of(kSite), &c, base);
+namespace {
 
+// The parts of parse_box, in the order it reads them (an error names the first key that is wrong).
+const toml::table* read_hal_section(TomlReader& r, const toml::table& root, BoxConfig& c, const std::string& base) {
   const toml::table* hal = opt(r, root, "hal");
   {
     // [hal] holds the field tables too; they are read below, with their own descriptors.
@@ -497,7 +488,10 @@ Loaded parse_box(const std::string& path, std::string_view text) {
   if (c.hal_kind == HalKind::kField && (!c.sim_plant.empty() || !c.sim_hydraulics.empty()))
     r.fail(c.sim_plant.empty() ? "hal.hydraulics" : "hal.plant",
            "is for the simulated canal (kind = \"sim\")");
+  return hal;
+}
 
+void read_loop_sections(TomlReader& r, const toml::table& root, BoxConfig& c, const std::string& base) {
   formats::read_params(r, opt(r, root, "loop"), "loop", span_of(kLoop), &c, base);
   {
     const double ratio = c.control_period_s / c.sensor_period_s;
@@ -510,9 +504,12 @@ Loaded parse_box(const std::string& path, std::string_view text) {
     r.fail("loop.default_ramp_m_s", fmt::format("must be in [0, max_ramp_m_s = {}], got {}",
                                                 c.loop.max_ramp_m_s, c.loop.default_ramp_m_s));
   formats::read_params(r, opt(r, root, "realtime"), "realtime", span_of(kRealtime), &c, base);
+}
 
-  // The site and gains: parsed here so a mismatch is refused before anything runs. A file that
-  // cannot be read is reported with the key that named it.
+// The site and gains: parsed here so a mismatch is refused before anything runs. A file that
+// cannot be read is reported with the key that named it.
+void load_site_gains_schedule(TomlReader& r, const std::string& path, Loaded& L) {
+  const BoxConfig& c = L.cfg;
   auto named = [&](const char* key, const std::string& file, auto&& load) {
     try {
       return load();
@@ -534,7 +531,10 @@ Loaded parse_box(const std::string& path, std::string_view text) {
   if (!c.schedule.empty())
     L.schedule = named("loop.schedule", c.schedule,
                        [&] { return load_schedule(c.schedule, L.site, c.loop.max_ramp_m_s); });
+}
 
+void read_supervision(TomlReader& r, const toml::table& root, BoxConfig& c, const control::PlantModel& site,
+                      const std::string& base) {
   formats::read_params(r, opt(r, root, "supervision"), "supervision", span_of(kSupervision), &c, base);
   {
     const loop::LevelSupervision& ls = c.loop.supervision.levels[0];
@@ -561,12 +561,16 @@ Loaded parse_box(const std::string& path, std::string_view text) {
     const toml::table* sup = opt(r, root, "supervision");
     c.level_noise_given = sup != nullptr && sup->contains("level_noise_m");
     c.level_stuck_change_given = sup != nullptr && sup->contains("level_stuck_change_m");
-    check_sensor_allowances(c, L.site, nullptr, "declared in the site");
+    check_sensor_allowances(c, site, nullptr, "declared in the site");
   }
 
+}
+
+void read_gate_entries(TomlReader& r, const toml::table& root, BoxConfig& c, const control::PlantModel& site,
+                       const std::string& base) {
   if (const toml::array* gates = r.opt_array(root, "gates", "")) {
-    if (static_cast<int>(gates->size()) != L.site.n_gates)
-      r.fail("gates", fmt::format("must have one entry per gate of the site ({}), got {}", L.site.n_gates,
+    if (static_cast<int>(gates->size()) != site.n_gates)
+      r.fail("gates", fmt::format("must have one entry per gate of the site ({}), got {}", site.n_gates,
                                   gates->size()));
     for (std::size_t g = 0; g < gates->size(); ++g) {
       const std::string w = fmt::format("gates[{}]", g);
@@ -577,7 +581,7 @@ Loaded parse_box(const std::string& path, std::string_view text) {
       if (gc.action == loop::FaultAction::kPreset) {
         if (!t.contains("preset_opening_m"))
           r.fail(formats::join_key(w, "preset_opening_m"), "is missing (fault_action = \"preset\")");
-        const auto& site_gate = L.site.gates[g];
+        const auto& site_gate = site.gates[g];
         if (gc.preset_opening_m < site_gate.min_opening_m || gc.preset_opening_m > site_gate.max_opening_m)
           r.fail(formats::join_key(w, "preset_opening_m"),
                  fmt::format("must lie within the gate's travel [{}, {}], got {}", site_gate.min_opening_m,
@@ -588,6 +592,9 @@ Loaded parse_box(const std::string& path, std::string_view text) {
     }
   }
 
+}
+
+void read_storage_and_can(TomlReader& r, const toml::table& root, BoxConfig& c, const std::string& base) {
   formats::read_params(r, opt(r, root, "logging"), "logging", span_of(kLogging), &c, base);
   formats::read_params(r, opt(r, root, "state"), "state", span_of(kState), &c, base);
   if (!(c.state_max_age_s > c.state_save_period_s))
@@ -602,12 +609,9 @@ Loaded parse_box(const std::string& path, std::string_view text) {
       c.can_interface.find_first_not_of("abcdefghijklmnopqrstuvwxyz0123456789_-") != std::string::npos)
     r.fail("can.interface", fmt::format("must be a Linux interface name (up to 15 of a-z 0-9 _ -), got '{}'",
                                         c.can_interface));
-  // The field HAL (after [can]: CAN gates use its interface).
-  if (c.hal_kind == HalKind::kField) {
-    c.field = parse_field(r, hal != nullptr ? *hal : toml::table{}, c.can_interface);
-    check_field(r, c.field, L.site, c.sensor_period_s, c.time_scale);
-  }
+}
 
+void read_control_socket(TomlReader& r, const toml::table& root, BoxConfig& c, const std::string& base) {
   formats::read_params(r, opt(r, root, "control"), "control", span_of(kControl), &c, base);
   c.socket_path = formats::resolve(c.state_dir, c.socket_path);
   if ((c.socket_mode & 0007) != 0)
@@ -618,6 +622,34 @@ Loaded parse_box(const std::string& path, std::string_view text) {
            fmt::format("resolves to {} ({} characters); a Unix socket path has at most {}", c.socket_path,
                        c.socket_path.size(), sizeof(sockaddr_un::sun_path) - 1));
 
+}
+
+}  // namespace
+
+Loaded parse_box(const std::string& path, std::string_view text) {
+  TomlReader r(path, text);
+  const toml::table& root = r.root();
+  r.allowed(root,
+            {"site", "hal", "loop", "realtime", "supervision", "gates", "logging", "state", "control", "can",
+             "scada"},
+            "");
+  Loaded L;
+  BoxConfig& c = L.cfg;
+  c.path = path;
+  const std::string base = formats::dir_of(path);
+  formats::read_params(r, &r.table(root, "site", ""), "site", span_of(kSite), &c, base);
+  const toml::table* hal = read_hal_section(r, root, c, base);
+  read_loop_sections(r, root, c, base);
+  load_site_gains_schedule(r, path, L);
+  read_supervision(r, root, c, L.site, base);
+  read_gate_entries(r, root, c, L.site, base);
+  read_storage_and_can(r, root, c, base);
+  // The field HAL (after [can]: CAN gates use its interface).
+  if (c.hal_kind == HalKind::kField) {
+    c.field = parse_field(r, hal != nullptr ? *hal : toml::table{}, c.can_interface);
+    check_field(r, c.field, L.site, c.sensor_period_s, c.time_scale);
+  }
+  read_control_socket(r, root, c, base);
   load_scada(r, opt(r, root, "scada"), L.site, &c.scada);
 
   // Persisted state belongs to the canal and the controller (site and gains), not to paths,

@@ -23,8 +23,9 @@ using F = FieldConfig;
 
 // The Modbus settings of one side (sensors, or gates on Modbus): one descriptor table, instantiated
 // for each side of FieldConfig.
+// The wire: where the devices are and how to reach them.
 template <ModbusSide FieldConfig::*Side>
-std::vector<Param<F>> modbus_params() {
+std::vector<Param<F>> modbus_endpoint_params() {
   using P = Param<F>;
   return {
       P{.key = "transport",
@@ -82,6 +83,14 @@ std::vector<Param<F>> modbus_params() {
         .type = ParamType::kBool,
         .doc = "rtu: put the port in RS-485 mode (TIOCSRS485)",
         .boolean = [](F& f) -> bool& { return (f.*Side).endpoint.rs485; }},
+  };
+}
+
+// The devices on that wire and how they are polled.
+template <ModbusSide FieldConfig::*Side>
+std::vector<Param<F>> modbus_device_params() {
+  using P = Param<F>;
+  return {
       P{.key = "unit_ids",
         .type = ParamType::kIntList,
         .min = 1,
@@ -148,6 +157,14 @@ std::vector<Param<F>> modbus_params() {
         .doc = "... older than this: quality bad",
         .real = [](F& f) -> double& { return (f.*Side).bad_after_s; }},
   };
+}
+
+template <ModbusSide FieldConfig::*Side>
+std::vector<Param<F>> modbus_params() {
+  std::vector<Param<F>> all = modbus_endpoint_params<Side>();
+  std::vector<Param<F>> devices = modbus_device_params<Side>();
+  all.insert(all.end(), devices.begin(), devices.end());
+  return all;
 }
 
 const Param<F> kGateBus = {.key = "bus",

@@ -126,6 +126,15 @@ class ModbusLink final : public LevelSource, public GateBackend {
                       std::int64_t* sent);
   MbError write_gate(int g, const BusCommand& c);
   void set_problem(std::string* slot, std::string text);
+  // poll_once's parts, in its order. One cycle's state (clock, asked/answered, link lost) is a Cycle.
+  struct Cycle;
+  // Connects if the backoff allows; false while the link stays down.
+  bool connect_if_due(std::int64_t now_ns);
+  // Gate g's pending command, if any (a hung loop's only until written); a lost link sets cy.lost.
+  void write_pending(int g, Cycle& cy);
+  // Gate g's state and sensor p's level: read, checked, published (a lost link sets cy.lost).
+  void read_gate(int g, Cycle& cy);
+  void read_sensor(int p, Cycle& cy);
 
   ModbusLinkConfig cfg_;
   std::unique_ptr<ModbusIo> io_;

@@ -235,6 +235,14 @@ class SaintVenant {
   int march_up(double head_m, const double* open, const double* off, double* z_res_needed) noexcept;
   bool solve_band(int n) noexcept;
   double assemble(double dt, const double* open, const double* off, double zres) noexcept;
+  // step()'s parts, in order (saint_venant_newton.cpp); a false return follows a fail_at().
+  bool check_step_inputs(double dt, const double* open, const double* off, double t_s) noexcept;
+  bool newton(double dt, const double* open, const double* off, double zres, double t_s,
+              int* iterations) noexcept;
+  double line_search(double dt, const double* open, const double* off, double zres, double alpha,
+                     double norm) noexcept;
+  bool check_iterate(double t_s) noexcept;
+  void accept(double dt, const double* open, const double* off, double zres, double t_s) noexcept;
   int pool_of(int node) const noexcept { return pool_[us(node)]; }
 
   // Configuration.

@@ -11,7 +11,7 @@
 // (variable projection); the delays and poles are searched (grids, then golden sections per coordinate,
 // then a Levenberg-Marquardt polish of all parameters, whose Jacobian gives the standard errors).
 // Sampled with a ZOH, an element with a feed-through (b0 != 0) fixes only the whole-sample part of its
-// delay: the fraction trades exactly against b0 (see search_tau in identify.cpp), so such delays are
+// delay: the fraction trades exactly against b0 (see search_tau in identify_fit.cpp), so such delays are
 // searched by whole samples and reported at a fixed fraction of their cell; without b0 the delay is a
 // continuous parameter.
 #include <iosfwd>

@@ -230,6 +230,12 @@ class ControlLoop {
   void apply(const Command& c) noexcept;
   void record(std::uint32_t id, CommandError e, std::uint32_t detail) noexcept;
   void progress_rearm() noexcept;
+  // The phases of tick(), in its order.
+  void supervise_gates() noexcept;
+  void supervise_levels() noexcept;
+  void latch_new_gate_faults() noexcept;
+  void decide_gate(int g) noexcept;
+  void write_gates(bool control_tick) noexcept;
   void finish_rearm() noexcept;
   void emit(EventKind k, int index, std::uint32_t code, double a = 0.0, double b = 0.0) noexcept;
 

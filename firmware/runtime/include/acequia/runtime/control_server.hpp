@@ -47,8 +47,23 @@ class ControlServer {
 
  private:
   struct Client;
+  struct Serving;  // run()'s state: its clients, poll set and refusal-log window
   void run();
   void on_line(Client& c, std::int64_t now);
+  // run()'s parts. The poll set (true if a client waits for the loop or the disk); one client's
+  // turn (false: done with, close it), by state; a newcomer at the client limit (false: it was
+  // refused or queued for refusal, else room was made); accept every pending connection.
+  bool poll_set(Serving& s);
+  bool serve_client(Serving& s, Client& c, short rev, bool have_snap, std::int64_t now);
+  bool read_refusing(Client& c, short rev, std::int64_t now);
+  bool read_line(Serving& s, Client& c, short rev, std::int64_t now);
+  void await_verdict(Serving& s, Client& c, bool have_snap, std::int64_t now);
+  void await_durable(Client& c, std::int64_t now);
+  bool write_answer(Client& c, std::int64_t now);
+  bool make_room(Serving& s, int fd, std::int64_t now);
+  void accept_clients(Serving& s, std::int64_t now);
+  // Logs a refused command, at most kRefusalsLoggedPerWindow per window (the rest are counted).
+  void log_refusal(Serving& s, const Client& c, const std::string& why);
   const Loaded& box_;
   loop::ControlLoop& lp_;
   const SnapshotBus& bus_;

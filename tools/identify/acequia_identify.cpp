@@ -288,7 +288,8 @@ int write_outputs(const CommandLine& a, const std::string& text, const std::stri
                e.what());
     return 2;
   }
-  fs::rename(check, a.out_path);
+  fs::remove(check);
+  formats::write_file_atomic_or_throw(a.out_path, text);
   fmt::print("{}", report);
   if (!a.report_path.empty()) {
     formats::write_file_atomic_or_throw(a.report_path, report);

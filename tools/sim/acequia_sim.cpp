@@ -9,8 +9,9 @@
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
-#include <fstream>
+#include <sstream>
 
+#include "acequia/formats/atomic_file.hpp"
 #include "acequia/formats/gains_file.hpp"
 #include "acequia/formats/site.hpp"
 #include "acequia/formats/toml_util.hpp"
@@ -33,7 +34,7 @@ std::string fmt_or_empty(double v, bool show) {
 // the pool (the design's PI gate: gate k for pool k on PAC-UPC).
 void write_metrics(const std::string& path, const std::vector<sim::RunResult>& runs,
                    const control::Gains& g) {
-  std::ofstream f(path);
+  std::ostringstream f;
   f << "scenario,controller,pool,settling_2pct_s,settling_5pct_s,overshoot_pct,max_abs_dev_m,iae,itse,max_"
        "abs_du_m,"
        "max_abs_u_m,itae,rms_err_m,final_abs_dev_m,gate,gate_travel_m_per_h,gate_reversals,limits\n";
@@ -49,6 +50,7 @@ void write_metrics(const std::string& path, const std::vector<sim::RunResult>& r
           r.max_abs_u_m[us(p)], m.itae, m.rms_m, r.final_abs_dev_m[us(p)], gate + 1,
           r.gate_travel_m_per_h[us(gate)], r.gate_reversals[us(gate)], control::limit_mode_name(r.limits));
     }
+  formats::write_file_atomic_or_throw(path, f.str(), 0644);
 }
 
 // Trace columns, grouped by index k = 1, 2, ...: pool k's measured level and setpoint, gate k's
@@ -74,7 +76,7 @@ int column_of(const std::vector<std::string>& cols, const std::string& name) {  
 }
 
 void write_trace(const std::string& path, const std::vector<sim::RunResult>& runs) {
-  std::ofstream f(path);
+  std::ostringstream f;
   const int np = runs.front().n_pools, ng = runs.front().n_gates;
   const auto cols = trace_columns(np, ng);
   for (std::size_t i = 0; i < cols.size(); ++i) f << (i ? "," : "") << cols[i];
@@ -90,6 +92,7 @@ void write_trace(const std::string& path, const std::vector<sim::RunResult>& run
       }
       f << "\n";
     }
+  formats::write_file_atomic_or_throw(path, f.str(), 0644);
 }
 
 // One panel per pool (level and setpoint) and per gate (opening), every controller on the same axes.
@@ -97,7 +100,7 @@ bool write_plot(const fs::path& dir, const std::vector<sim::RunResult>& runs, co
                 const control::Gains& g, const std::string& title) {
   const int np = site.n_pools;
   const auto cols = trace_columns(site.n_pools, site.n_gates);
-  std::ofstream f(dir / "plot.gp");
+  std::ostringstream f;
   f << "set terminal pngcairo size 1400," << 300 * np << " font 'sans,10'\n";
   f << "set output 'plot.png'\n";
   f << "set datafile separator ','\nset key top right\nset grid\n";
@@ -132,7 +135,7 @@ bool write_plot(const fs::path& dir, const std::vector<sim::RunResult>& runs, co
     }
   }
   f << "unset multiplot\n";
-  f.close();
+  formats::write_file_atomic_or_throw((dir / "plot.gp").string(), f.str(), 0644);
   const std::string cmd = fmt::format("cd '{}' && gnuplot plot.gp 2> gnuplot.err", dir.string());
   return std::system(cmd.c_str()) == 0;
 }

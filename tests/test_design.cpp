@@ -36,7 +36,6 @@ Designed& design_for(const std::string& controller_file) {
   EXPECT_TRUE(d.gains) << err;
   return d;
 }
-using acequia::us;
 }  // namespace
 
 // With limits that never bind, the runtime move equals the first move of the GPC cost minimised

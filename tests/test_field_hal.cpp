@@ -76,7 +76,7 @@ struct FakeIo final : hal::ModbusIo {
     if (it->second.reply_ms > 0) std::this_thread::sleep_for(std::chrono::milliseconds(it->second.reply_ms));
     const MbError e = next(it->second, exc);
     if (e != MbError::kOk) return e;
-    for (int i = 0; i < n; ++i) out[i] = it->second.ir[static_cast<std::size_t>(addr + i)];
+    for (int i = 0; i < n; ++i) out[i] = it->second.ir[static_cast<std::size_t>(addr) + static_cast<std::size_t>(i)];
     return e;
   }
   MbError write_registers(int unit, int addr, int n, const std::uint16_t* v, int* exc) override {
@@ -87,7 +87,7 @@ struct FakeIo final : hal::ModbusIo {
     it->second.last_write_n = n;
     const MbError e = next(it->second, exc);
     if (e != MbError::kOk) return e;
-    for (int i = 0; i < n; ++i) it->second.hr[static_cast<std::size_t>(addr + i)] = v[i];
+    for (int i = 0; i < n; ++i) it->second.hr[static_cast<std::size_t>(addr) + static_cast<std::size_t>(i)] = v[i];
     if (it->second.echo_on_write) ++it->second.ir[3];
     return e;
   }

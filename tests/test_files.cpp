@@ -29,7 +29,7 @@ std::string tmp_dir() {
   return d;
 }
 std::string write_tmp(const std::string& name, const std::string& text) {
-  const std::string p = tmp_dir() + "/" + name;
+  std::string p = tmp_dir() + "/" + name;
   std::ofstream(p) << text;
   return p;
 }
@@ -601,7 +601,7 @@ TEST_F(GainsFile, AFileThatDoesNotStabiliseItsModelIsRefusedWhateverTheChecksum)
     g.k0 *= 20.0;
     for (int gi = 0; gi < g.n_gates; ++gi)
       for (int r = 0; r < g.n_rows; ++r)
-        g.k_pattern[static_cast<std::size_t>(gi * g.n_rows + r)] = g.k0(gi, r);
+        g.k_pattern[(static_cast<std::size_t>(gi) * static_cast<std::size_t>(g.n_rows)) + static_cast<std::size_t>(r)] = g.k0(gi, r);
     expect_refused([&] { config::parse_gains("gpc.toml", config::gains_to_text(g), site); },
                    {"gpc.toml", "gpc.k0", "does not stabilise the site's model", "GPC", ">= 1"});
   }

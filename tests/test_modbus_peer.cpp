@@ -10,6 +10,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <thread>
 
 #include <time.h>
@@ -40,7 +41,13 @@ struct Peer {
     posix_spawn_file_actions_destroy(&fa);
     close(fds[1]);
     FILE* f = fdopen(fds[0], "r");
-    if (f == nullptr || std::fscanf(f, "%d", &port) != 1) port = 0;
+    char line[32] = {};
+    if (f == nullptr || std::fgets(line, sizeof line, f) == nullptr) port = 0;
+    else {
+      char* end = nullptr;
+      const long v = std::strtol(line, &end, 10);
+      port = (end != line && v > 0 && v < 65536) ? static_cast<int>(v) : 0;
+    }
     if (f != nullptr) std::fclose(f);
     std::this_thread::sleep_for(std::chrono::milliseconds(700));  // let the server bind
   }

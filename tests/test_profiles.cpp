@@ -31,7 +31,7 @@ struct MapIo final : hal::ModbusIo {
   void flush() override {}
   MbError read(std::vector<std::uint16_t>& t, int unit, int addr, int n, std::uint16_t* out) {
     if (dev->count(unit) == 0) return MbError::kTimeout;
-    for (int i = 0; i < n; ++i) out[i] = t[static_cast<std::size_t>(addr + i)];
+    for (int i = 0; i < n; ++i) out[i] = t[static_cast<std::size_t>(addr) + static_cast<std::size_t>(i)];
     return MbError::kOk;
   }
   MbError read_input_registers(int unit, int addr, int n, std::uint16_t* out, int*) override {
@@ -44,7 +44,7 @@ struct MapIo final : hal::ModbusIo {
     if (dev->count(unit) == 0) return MbError::kTimeout;
     auto& d = (*dev)[unit];
     ++d.writes;
-    for (int i = 0; i < n; ++i) d.hr[static_cast<std::size_t>(addr + i)] = v[i];
+    for (int i = 0; i < n; ++i) d.hr[static_cast<std::size_t>(addr) + static_cast<std::size_t>(i)] = v[i];
     return MbError::kOk;
   }
 };

@@ -231,6 +231,7 @@ namespace {
 std::vector<std::vector<std::string>> g_sent;
 int fake_send(const struct iovec* iov, int n) {
   std::vector<std::string> m;
+  m.reserve(static_cast<std::size_t>(n));
   for (int i = 0; i < n; ++i) m.emplace_back(static_cast<const char*>(iov[i].iov_base), iov[i].iov_len);
   g_sent.push_back(m);
   return 0;

@@ -106,7 +106,7 @@ if(HELP2MAN)
   set(ACEQUIA_MAN_PAGES)
   foreach(pair
       "acequia|the gate-controller firmware: check, run, safe-stop, install-gains"
-      "acequia-sitl|the gate-controller firmware on the simulated canal (software in the loop)"
+      "acequia-sitl|the gate-controller firmware on the simulated canal, software in the loop"
       "acequiactl|talk to a running acequia over its operator socket"
       "acequia-design|design GPC, GPI observer and PI gains offline from a site and controller settings"
       "acequia-sim|run a scenario against the simulated canal in virtual time"

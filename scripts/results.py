@@ -9,6 +9,7 @@ Run from the repository root after a build:  python3 scripts/results.py
 import csv
 import os
 import re
+import tomllib
 import shutil
 import subprocess
 import sys
@@ -83,7 +84,12 @@ HYD_SCEN = SCEN[:4]
 FLOWS = ["0.7", "1.0", "1.3"]
 LAWS = ["gpc-gpi", "gpc", "pi"]
 HYD_IMG = os.path.join(IMG, "hydraulic")
-GATE_MIN, GATE_MAX, GATE_RATE = 0.05, 0.55, 0.0015  # site.toml
+
+
+def site_gate_limits():
+    """Each gate's (min_opening_m, max_opening_m, max_rate_m_s) as the shipped site file says."""
+    with open(os.path.join(SITE, "site.toml"), "rb") as f:
+        return [(g["min_opening_m"], g["max_opening_m"], g["max_rate_m_s"]) for g in tomllib.load(f)["gates"]]
 
 
 def sim(args, out):
@@ -121,11 +127,11 @@ def run_hyd(sc, fs):
             m = [x for x in metrics if x["controller"] == law and x["pool"] == str(p)][0]
             d["pools"][p] = {"offset": sum(e) / len(e), "swing": max(e) - min(e), "m": m}
         ok = True
-        for g in (1, 2, 3):
+        for g, (gate_min, gate_max, gate_rate) in enumerate(site_gate_limits(), start=1):
             pos = [float(r[f"u{g}_pos_m"]) for r in rows]
             speed = max(abs(b - a) for a, b in zip(pos, pos[1:]))  # per 1 s sensor period
-            at_limit = any(x >= GATE_MAX - 1e-9 or x <= GATE_MIN + 1e-9 for x in pos)
-            ok = ok and speed <= GATE_RATE + 1e-9 and min(pos) >= GATE_MIN - 1e-12 and max(pos) <= GATE_MAX + 1e-12
+            at_limit = any(x >= gate_max - 1e-9 or x <= gate_min + 1e-9 for x in pos)
+            ok = ok and speed <= gate_rate + 1e-9 and min(pos) >= gate_min - 1e-12 and max(pos) <= gate_max + 1e-12
             tp = [float(r[f"u{g}_pos_m"]) for r in tail]
             d["gates"][g] = {"swing": max(tp) - min(tp), "at_limit": at_limit, "min": min(pos), "max": max(pos)}
         d["limits_ok"] = ok

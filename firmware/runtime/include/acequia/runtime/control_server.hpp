@@ -22,14 +22,13 @@
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/state_keeper.hpp"
+#include "acequia/runtime/snapshot_bus.hpp"
 
 namespace spdlog {
 class logger;
 }
 
 namespace acequia::runtime {
-
-using SnapshotBus = loop::Seqlock<loop::Snapshot>;
 
 class ControlServer {
  public:

@@ -22,14 +22,13 @@
 #include "acequia/runtime/rotating_file.hpp"
 #include "acequia/runtime/state_keeper.hpp"
 #include "acequia/runtime/telemetry.hpp"
+#include "acequia/runtime/snapshot_bus.hpp"
 
 namespace spdlog {
 class logger;
 }
 
 namespace acequia::runtime {
-
-using SnapshotBus = loop::Seqlock<loop::Snapshot>;
 
 // What to log about the field links, from one look at the HAL's diagnostics (the logger looks once
 // a second). A link seen down is logged down, and back with how long; a link that was lost and

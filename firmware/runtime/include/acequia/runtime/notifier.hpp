@@ -6,10 +6,9 @@
 
 #include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
+#include "acequia/runtime/snapshot_bus.hpp"
 
 namespace acequia::runtime {
-
-using SnapshotBus = loop::Seqlock<loop::Snapshot>;
 
 class Notifier {
  public:

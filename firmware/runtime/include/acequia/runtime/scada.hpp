@@ -22,6 +22,7 @@
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/spsc.hpp"
 #include "acequia/runtime/state_keeper.hpp"
+#include "acequia/runtime/snapshot_bus.hpp"
 
 namespace spdlog {
 class logger;
@@ -30,7 +31,6 @@ class logger;
 namespace acequia::runtime {
 
 struct Loaded;
-using SnapshotBus = loop::Seqlock<loop::Snapshot>;
 
 struct ScadaConfig {
   bool enabled = false;

@@ -16,14 +16,13 @@
 
 #include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
+#include "acequia/runtime/snapshot_bus.hpp"
 
 namespace spdlog {
 class logger;
 }
 
 namespace acequia::runtime {
-
-using SnapshotBus = loop::Seqlock<loop::Snapshot>;
 
 class StateKeeper {
  public:

@@ -500,3 +500,53 @@ TEST(LinkWatch, AnOutageShorterThanTheLookIsStillLogged) {
   dev[0].link = false;
   EXPECT_TRUE(w.look(dev, 9 * s).empty());
 }
+
+// ---- Seqlock readers that may wait (the non-RT threads) ------------------------------------------
+#include <array>
+#include <chrono>
+#include <thread>
+
+#include "acequia/hal/seqlock.hpp"
+
+namespace {
+struct BigValue {
+  std::array<double, 512> v{};
+};
+// A writer preempted in the middle of a publish: the sequence is left odd until it runs again.
+struct HeldSeqlock : acequia::hal::Seqlock<BigValue> {
+  void hold_open() { seq_.store(seq_.load() + 1); }
+  void let_go() { seq_.store(seq_.load() + 1); }
+};
+}  // namespace
+
+// Found by the load test (issue 20): under two CPU hogs a running controller answered `status`
+// with "error: no snapshot yet", because read() gave up within its 64 tries while the loop sat
+// preempted in the middle of a publish. The non-RT readers now use read_waiting.
+TEST(SeqlockReader, AWriterHeldMidPublishMakesReadGiveUpAndReadWaitingWait) {
+  HeldSeqlock q;
+  BigValue b;
+  b.v[0] = 1.0;
+  b.v[511] = 2.0;
+  q.publish(b);
+  q.hold_open();
+  BigValue out;
+  EXPECT_FALSE(q.read(&out));  // what the operator socket did before
+  std::thread writer([&] {
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    q.let_go();
+  });
+  EXPECT_TRUE(q.read_waiting(&out, std::chrono::seconds(10)));
+  writer.join();
+  EXPECT_EQ(out.v[0], 1.0);
+  EXPECT_EQ(out.v[511], 2.0);
+}
+
+TEST(SeqlockReader, NothingPublishedIsNotASnapshot) {
+  acequia::hal::Seqlock<BigValue> q;
+  BigValue out;
+  EXPECT_FALSE(q.published());
+  EXPECT_FALSE(q.read_waiting(&out, std::chrono::milliseconds(1)));
+  q.publish(out);
+  EXPECT_TRUE(q.published());
+  EXPECT_TRUE(q.read_waiting(&out, std::chrono::milliseconds(1)));
+}

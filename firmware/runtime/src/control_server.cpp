@@ -1,5 +1,6 @@
 #include "acequia/runtime/control_server.hpp"
 
+#include <chrono>
 #include <fcntl.h>
 #include <fmt/format.h>
 #include <poll.h>
@@ -21,6 +22,10 @@
 #include "acequia/runtime/status_text.hpp"
 
 namespace acequia::runtime {
+namespace {
+// A reader waits up to this long for a consistent copy of the loop's snapshot (Seqlock::read_waiting).
+constexpr std::chrono::milliseconds kSnapshotWait{100};
+}  // namespace
 namespace {
 constexpr std::int64_t kAnswerTimeoutNs = 10'000'000'000;  // the loop must have applied a command by then
 constexpr std::int64_t kWriteTimeoutNs = 5'000'000'000;    // a client must take its answer within this
@@ -123,8 +128,9 @@ void ControlServer::on_line(Client& c, std::int64_t now) {
   c.deadline_ns = now + kWriteTimeoutNs;
   if (r.kind == OperatorRequest::Kind::kStatus) {
     c.snap = std::make_unique<loop::Snapshot>();
-    if (!bus_.read(c.snap.get())) {
-      c.out = "error: no snapshot yet\n";
+    if (!bus_.read_waiting(c.snap.get(), kSnapshotWait)) {
+      c.out = bus_.published() ? "error: the loop's state could not be read in time; try again\n"
+                               : "error: no snapshot yet\n";
       return;
     }
     // What status shows (latched faults, setpoints) is on disk first.
@@ -194,7 +200,7 @@ void ControlServer::run() {
       continue;
     }
     const std::int64_t now = mono_ns();
-    const bool have_snap = waiting && bus_.read(&snap);
+    const bool have_snap = waiting && bus_.read_waiting(&snap, kSnapshotWait);
     std::vector<std::size_t> gone;
     for (std::size_t k = 0; k < clients.size(); ++k) {
       Client& c = clients[k];

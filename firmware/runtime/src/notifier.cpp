@@ -8,6 +8,10 @@
 #include <thread>
 
 namespace acequia::runtime {
+namespace {
+// A reader waits up to this long for a consistent copy of the loop's snapshot (Seqlock::read_waiting).
+constexpr std::chrono::milliseconds kSnapshotWait{100};
+}  // namespace
 
 Notifier::~Notifier() {
   stop_ = true;
@@ -30,7 +34,7 @@ void Notifier::start_watchdog(double sensor_period_real_s, int max_consecutive_o
       loop::Snapshot s;
       const auto now = std::chrono::steady_clock::now();
       bool keeping_time = true;
-      if (bus_.read(&s)) {
+      if (bus_.read_waiting(&s, kSnapshotWait)) {
         if (s.tick != last_tick) {
           last_tick = s.tick;
           last_change = now;

@@ -1,6 +1,7 @@
 #include "acequia/runtime/scada.hpp"
 #include "acequia/control/index.hpp"
 
+#include <chrono>
 #include <arpa/inet.h>
 #include <fmt/format.h>
 #include <netinet/in.h>
@@ -21,6 +22,10 @@
 #include "acequia/runtime/status_text.hpp"
 
 namespace acequia::runtime {
+namespace {
+// A reader waits up to this long for a consistent copy of the loop's snapshot (Seqlock::read_waiting).
+constexpr std::chrono::milliseconds kSnapshotWait{100};
+}  // namespace
 namespace {
 using hal::codec::WordOrder;
 namespace m = scada_map;
@@ -444,7 +449,7 @@ void ScadaServer::stop() {
 
 // Latest snapshot and whether the loop is alive (its tick advanced recently).
 void ScadaServer::refresh() {
-  if (!bus_.read(&tmp_)) return;
+  if (!bus_.read_waiting(&tmp_, kSnapshotWait)) return;
   if (tmp_.tick != last_tick_) {
     last_tick_ = tmp_.tick;
     last_change_ns_ = mono_ns();

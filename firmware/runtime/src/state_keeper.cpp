@@ -10,6 +10,10 @@
 
 namespace acequia::runtime {
 namespace {
+// A reader waits up to this long for a consistent copy of the loop's snapshot (Seqlock::read_waiting).
+constexpr std::chrono::milliseconds kSnapshotWait{100};
+}  // namespace
+namespace {
 // How often the keeper looks at the snapshot when nobody nudges it: a fault latched by the loop is
 // on disk within about this (plus the disk's sync).
 constexpr auto kLookPeriod = std::chrono::milliseconds(5);
@@ -111,8 +115,8 @@ bool StateKeeper::save(const loop::Snapshot& s, std::string* err) {
 
 bool StateKeeper::save_now(std::string* err) {
   loop::Snapshot s;
-  if (!bus_.read(&s)) {
-    *err = "no snapshot yet";
+  if (!bus_.read_waiting(&s, kSnapshotWait)) {
+    *err = bus_.published() ? "the loop's state could not be read in time" : "no snapshot yet";
     return false;
   }
   return save(s, err);
@@ -133,7 +137,7 @@ void StateKeeper::run() {
       failing = stats_.failing;
       last_save = last_save_ns_;
     }
-    if (!bus_.read(&s)) continue;
+    if (!bus_.read_waiting(&s, kSnapshotWait)) continue;
     const std::int64_t now = mono_ns();
     const bool changed = s.state_gen > durable_gen_.load(std::memory_order_relaxed);
     const bool periodic = static_cast<double>(now - last_save) * 1e-9 >= period_s_;

@@ -4,8 +4,10 @@
 // (snapshot), and between the field-bus I/O threads and the loop (samples, commands).
 #include <array>
 #include <atomic>
+#include <chrono>
 #include <cstddef>
 #include <cstdint>
+#include <thread>
 #include <type_traits>
 
 namespace acequia::hal {
@@ -35,8 +37,23 @@ class Seqlock {
     }
     return false;
   }
+  // True once anything was published.
+  [[nodiscard]] bool published() const noexcept { return seq_.load(std::memory_order_acquire) != 0; }
+  // For readers that may wait (the non-RT threads: operator socket, SCADA, state keeper, logger,
+  // notifier), never for the loop: read() again, pausing 50 us between tries, for up to max_wait.
+  // A writer preempted in the middle of a publish leaves the sequence odd, and read() alone gives
+  // up within a microsecond (seen under CPU load: `status` answered "no snapshot yet" to a running
+  // controller). False only if nothing was ever published or no consistent copy came in max_wait.
+  bool read_waiting(T* out, std::chrono::microseconds max_wait) const noexcept {
+    const auto deadline = std::chrono::steady_clock::now() + max_wait;
+    for (;;) {
+      if (read(out)) return true;
+      if (!published() || std::chrono::steady_clock::now() >= deadline) return false;
+      std::this_thread::sleep_for(std::chrono::microseconds(50));
+    }
+  }
 
- private:
+ protected:  // a test holds a publish open (test_runtime: SeqlockReader.*)
   // Word-wise relaxed atomic copies keep the data race defined.
   static constexpr std::size_t kWords = (sizeof(T) + 7) / 8;
   void copy_in(const T& v) noexcept {

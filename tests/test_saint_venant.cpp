@@ -35,6 +35,8 @@ void operator delete(void* p, std::size_t) noexcept {
 #include "alloc_forms.hpp"  // the other new/delete forms, paired with the counting ones above
 
 using namespace acequia::sim_hal;
+using acequia::formats::load_hydraulics;
+using acequia::formats::parse_hydraulics;
 
 namespace {
 

@@ -44,7 +44,7 @@ std::string params_markdown(const std::string& title, const std::string& intro,
     for (char c : s) o += c == '|' ? std::string("\\|") : std::string(1, c);
     return o;
   };
-  std::string o = "# " + title + "\n\n" + intro + "\n";
+  std::string o = title.empty() ? std::string() : "# " + title + "\n\n" + intro + "\n";
   for (const auto& s : sections) {
     o += s.heading.empty() ? fmt::format("\n## `[{}]`\n\n{}\n\n", s.name, s.doc)
                            : fmt::format("\n## {}\n\n{}\n\n", s.heading, s.doc);

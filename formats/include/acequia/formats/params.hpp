@@ -6,6 +6,7 @@
 // parser (unknown keys, types, ranges, messages naming file and key), `acequia check` (which is
 // the parser), and the generated reference `docs/CONFIG.md` (`acequia config-reference`; a test
 // fails when the checked-in page is stale). Rules between keys stay code, after the table is read.
+#include <array>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -20,7 +21,25 @@
 
 namespace acequia::formats {
 
-enum class ParamType : std::uint8_t { kBool, kInt, kReal, kString, kPath, kChoice, kIntList, kStringList };
+enum class ParamType : std::uint8_t {
+  kBool,
+  kInt,
+  kReal,
+  kString,
+  kPath,
+  kChoice,
+  kIntList,
+  kStringList,
+  kRealList,  // a list of numbers of any length (rules on its length stay code)
+  kRealEach,  // one number per pool or per gate (`each`): a list of exactly that many
+  kIntEach,   // one integer per pool or per gate
+};
+
+// What a kRealEach/kIntEach list has one entry for; read_params is told how many of each.
+enum class Each : std::uint8_t { kPool, kGate };
+struct Counts {
+  int pools = 0, gates = 0;
+};
 
 inline constexpr double kNoLimit = std::numeric_limits<double>::infinity();
 
@@ -45,6 +64,18 @@ struct Param {
   int (*get_choice)(const T&) = nullptr;
   void (*set_choice)(T&, int) = nullptr;
   bool required = false;  // no default: the key must be given
+  std::vector<double>& (*reals)(T&) = nullptr;  // kRealList
+  // kRealEach/kIntEach: the first of the struct's per-pool (per-gate) entries, which entry it has
+  // one of, and the value every entry takes when the key is absent (NaN: the struct's own).
+  double* (*each_real)(T&) = nullptr;
+  int* (*each_int)(T&) = nullptr;
+  Each each = Each::kPool;
+  double each_default = std::numeric_limits<double>::quiet_NaN();
+  // A default that depends on the other keys of the section: when the key is absent, fill_default
+  // sets it after every given key is read, and the reference page shows default_text. default_text
+  // alone documents a default the reader sets before the table is read (say "pool-N").
+  void (*fill_default)(T&) = nullptr;
+  std::string_view default_text{};
 };
 
 struct SectionDoc {
@@ -65,10 +96,12 @@ bool in_range(double v, double min, double max, bool min_open);
 }  // namespace detail
 
 // Reads `t` (nullptr: the section is absent, every key keeps its default) into *out. `where` is the
-// section's dotted name for messages; `base_dir` resolves kPath values. Throws ConfigError.
+// section's dotted name for messages; `base_dir` resolves kPath values; `counts` sizes the
+// per-pool and per-gate lists. Throws ConfigError.
 template <class T>
 void read_params(const TomlReader& r, const toml::table* t, const std::string& where,
-                 std::span<const Param<T>> params, T* out, const std::string& base_dir = ".") {
+                 std::span<const Param<T>> params, T* out, const std::string& base_dir = ".",
+                 Counts counts = {}) {
   if (t != nullptr)
     for (const auto& [k, v] : *t) {
       (void)v;
@@ -83,11 +116,21 @@ void read_params(const TomlReader& r, const toml::table* t, const std::string& w
   for (const auto& p : params) {
     const std::string key = join_key(where, p.key);
     const bool given = t != nullptr && t->contains(p.key);
+    const bool each = p.type == ParamType::kRealEach || p.type == ParamType::kIntEach;
+    const int n_each = p.each == Each::kPool ? counts.pools : counts.gates;
     if (!given) {
       if (p.required) r.fail(key, "is missing");
+      if (each && !std::isnan(p.each_default))
+        for (int i = 0; i < n_each; ++i) {
+          if (p.each_real != nullptr)
+            p.each_real(*out)[i] = p.each_default;
+          else
+            p.each_int(*out)[i] = static_cast<int>(p.each_default);
+        }
       continue;
     }
-    const bool integer = p.type == ParamType::kInt || p.type == ParamType::kIntList;
+    const bool integer =
+        p.type == ParamType::kInt || p.type == ParamType::kIntList || p.type == ParamType::kIntEach;
     auto check = [&](double v, const std::string& k) {
       if (!detail::in_range(v, p.min, p.max, p.min_open))
         r.fail(k, fmt::format("must be {}{}, got {}", detail::range_text(p.min, p.max, p.min_open, integer),
@@ -157,8 +200,42 @@ void read_params(const TomlReader& r, const toml::table* t, const std::string& w
         }
         break;
       }
+      case ParamType::kRealList: {
+        std::vector<double>& dst = p.reals(*out);
+        dst.clear();
+        const toml::array& a = r.array(*t, p.key, where);
+        for (std::size_t i = 0; i < a.size(); ++i) {
+          const double v = r.number_at(a, i, key);
+          check(v, fmt::format("{}[{}]", key, i));
+          dst.push_back(v);
+        }
+        break;
+      }
+      case ParamType::kRealEach:
+      case ParamType::kIntEach: {
+        const toml::array& a = r.array(*t, p.key, where);
+        if (static_cast<int>(a.size()) != n_each)
+          r.fail(key, fmt::format("must have {} entries (one per {}), got {}", n_each,
+                                  p.each == Each::kPool ? "pool" : "gate", a.size()));
+        for (std::size_t i = 0; i < a.size(); ++i) {
+          const std::string k = fmt::format("{}[{}]", key, i);
+          if (p.type == ParamType::kRealEach) {
+            const double v = r.number_at(a, i, key);
+            check(v, k);
+            p.each_real(*out)[i] = v;
+          } else {
+            const long v = r.integer_at(a, i, key);
+            check(static_cast<double>(v), k);
+            p.each_int(*out)[i] = static_cast<int>(v);
+          }
+        }
+        break;
+      }
     }
   }
+  // Defaults that depend on the keys just read.
+  for (const auto& p : params)
+    if (p.fill_default != nullptr && !(t != nullptr && t->contains(p.key))) p.fill_default(*out);
 }
 
 // The reference page's view of a table: defaults are read off a default-constructed T.
@@ -172,7 +249,8 @@ SectionDoc describe_params(std::string name, std::string doc, std::span<const Pa
     row.key = std::string(p.key);
     row.unit = std::string(p.unit);
     row.doc = std::string(p.doc);
-    const bool integer = p.type == ParamType::kInt || p.type == ParamType::kIntList;
+    const bool integer =
+        p.type == ParamType::kInt || p.type == ParamType::kIntList || p.type == ParamType::kIntEach;
     const bool ranged = std::isfinite(p.min) || std::isfinite(p.max);
     switch (p.type) {
       case ParamType::kBool:
@@ -203,18 +281,39 @@ SectionDoc describe_params(std::string name, std::string doc, std::span<const Pa
       }
       case ParamType::kIntList:
       case ParamType::kStringList:
-        row.type = p.type == ParamType::kIntList ? "integer list" : "string list";
+      case ParamType::kRealList:
+        row.type = p.type == ParamType::kIntList    ? "integer list"
+                   : p.type == ParamType::kRealList ? "number list"
+                                                    : "string list";
         row.def = "[]";
         break;
+      case ParamType::kRealEach:
+      case ParamType::kIntEach: {
+        row.type = fmt::format("{} per {}", p.type == ParamType::kIntEach ? "integer" : "number",
+                               p.each == Each::kPool ? "pool" : "gate");
+        const double v = !std::isnan(p.each_default) ? p.each_default
+                         : p.each_real != nullptr    ? p.each_real(def)[0]
+                                                     : static_cast<double>(p.each_int(def)[0]);
+        row.def = detail::number_text(v) + " each";
+        break;
+      }
     }
     if (p.required) row.def = "(required)";
+    if (!p.default_text.empty()) row.def = std::string(p.default_text);
     if (ranged) row.range = detail::range_text(p.min, p.max, p.min_open, integer);
     d.rows.push_back(std::move(row));
   }
   return d;
 }
 
-// Markdown for a list of sections (the generated reference page).
+// A descriptor table as the span read_params and describe_params take.
+template <class T, std::size_t N>
+std::span<const Param<T>> params_of(const Param<T> (&table)[N]) {
+  return std::span<const Param<T>>(table, N);
+}
+
+// Markdown for a list of sections (the generated reference page); an empty title gives the
+// sections alone, for a page assembled from several programs' references.
 std::string params_markdown(const std::string& title, const std::string& intro,
                             const std::vector<SectionDoc>& sections);
 

@@ -19,6 +19,31 @@ SIM = os.path.join(ROOT, "build", "bin", "acequia-sim")
 SITE = os.path.join(ROOT, "deploy", "sites", "pac-upc")
 OUT = os.path.join(ROOT, "out", "results")
 IMG = os.path.join(ROOT, "docs", "results")
+PROSE = os.path.join(IMG, "prose")
+
+
+def prose(name):
+    """A hand-written reading of the tables (docs/results/prose/NAME.md), inserted as it is between
+    markers: the tables come from the runs, the prose from an engineer; tests/results_prose.py checks
+    that every number the prose quotes is one the tables beside it hold."""
+    with open(os.path.join(PROSE, name + ".md")) as f:
+        return f"<!-- BEGIN prose {name} (docs/results/prose/{name}.md) -->\n{f.read()}<!-- END prose {name} -->\n"
+
+
+def reinsert_prose():
+    """--prose-only: put the prose files into docs/RESULTS.md between their markers, tables untouched."""
+    path = os.path.join(ROOT, "docs", "RESULTS.md")
+    text = open(path).read()
+    for f in sorted(os.listdir(PROSE)):
+        name = f[:-3]
+        begin, end = f"<!-- BEGIN prose {name} ", f"<!-- END prose {name} -->\n"
+        if begin not in text or end not in text:
+            sys.exit(f"docs/RESULTS.md has no markers for prose '{name}': regenerate the page (python3 scripts/results.py)")
+        a, b = text.index(begin), text.index(end) + len(end)
+        text = text[:a] + prose(name) + text[b:]
+    with open(path, "w") as out:
+        out.write(text)
+    print("put docs/results/prose/*.md into docs/RESULTS.md")
 SCEN = ["s1_pool1_step", "s2_pool2_step", "s3_pool3_step", "s4_pool2_offtake",
         "s5_1_pool1_step_mismatch", "s5_2_pool2_step_mismatch", "s5_3_pool3_step_mismatch",
         "s5_4_pool2_offtake_mismatch"]
@@ -51,32 +76,7 @@ def run(design, gains, sc):
     return metrics, end
 
 
-FINDINGS = """## Reading the results
-
-- **Paper weights.** Pools 1 and 2 settle in about 3 min, as the paper says, and the couplings of its
-  Fig. 3 appear (pool 2 moves by about 2 cm when pool 1 steps, because the GPC also moves gate 2,
-  which reaches level 1 in 4 s instead of 24 s). Pool 3 does not settle in 7 min but in about
-  14 min: with λ = 4444 the move weight on gate 3 is too heavy for a first-order pool with a
-  375 s time constant (as `CONTROL-NOTES.md` found).
-- **Tuned design** (the shipped default): level weight on pool 3 doubled (δ3 = 2222), move weights
-  3000, gate 3 planning over 12 moves. It meets the targets: S1 and S2 within about 3 min in the
-  2 % band with overshoot under 3 %, S3 within 7 min in the 5 % band. The weights were chosen by
-  sweeping S1–S3 and S5-3 (a few dozen designs); the sweep is not automated in this repository.
-- **GPC+GPI vs plain GPC.** On the exact model the two are nearly the same; the small differences
-  come from the gate motors, whose ramps the internal model (fed the commanded openings) does not
-  see. Under the unmeasured offtake (S4) plain GPC keeps a steady offset on pool 2 (and smaller
-  ones on pools 1 and 3); GPC+GPI removes it and its rate estimate settles on the offtake's
-  −1.6·10⁻⁴ m/s.
-- **PI baseline.** ITSE-optimal per pool with the gate limits in force, and robust: only PIs that
-  also settle on the S5 plant qualify (the unconstrained ITSE optimum limit-cycles there; see
-  `docs/ARCHITECTURE.md`). On pools 1 and 2 it overshoots by about 18 % and settles in about 7 min:
-  the overshoot the paper reports, though less than its "> 25 %", and faster than its 12–13.5 min.
-  On pool 3 the ITSE optimum with rate limits is a high-gain, rate-saturated law (Kp ≈ 17.5) that
-  is faster than the paper's PI (20.5 min) and than the GPC; the paper's pool-3 PI comparison does
-  not reproduce on this model with these limits.
-- **Model error (S5).** Every controller stays stable and returns to its setpoint. GPC+GPI slows
-  down and overshoots more (about 6 %); the PI degrades most (pool 2 takes over 40 min to settle).
-"""
+FINDINGS = prose("linear")
 
 
 # ---- The Saint-Venant plant -------------------------------------------------------------------
@@ -326,256 +326,19 @@ def hydraulic_section(hyd, ol, tiny):
     return L
 
 
-HYD_FINDINGS = """### What happens
+HYD_FINDINGS = prose("hydraulic")
 
-- **GPC+GPI, the shipped law, is unstable on the hydraulic plant at every flow.** Every run ends in a
-  limit cycle of about 2 min period: the worst gate swings 95–109 mm peak to peak at its full 1.5 mm/s
-  (the rate limit is what bounds the cycle), the worst pool 27–52 mm. A 1 mm step grows into the same cycle
-  (second table below), and so does S4's 7 l/s offtake: it is the loop, not the size of the
-  disturbance. The cycle's mean stays within 9 mm of the setpoints at the nominal and the high flow
-  and drifts up to 20 mm at 70 % (pool 3). The one run that stops cycling, S3 at 130 %, does so with gate 3
-  on its 0.55 m limit.
-- **Plain GPC is stable and settles, but off its setpoints**: 5–52 mm in the worst pool, the more the
-  larger the steady opening change a step needs (worst at 130 %: 50–52 mm on pool 2 in S2 and S3).
-- **PI: pools 1 and 2 stable, pool 3 not.** Pool 3's PI (Kp = 17.5) cycles with a 20 s period, gate 3
-  reversing every control period (three 1.5 cm moves, 45 mm peak to peak), and the swing reaches pool 2
-  (10–18 mm) and pool 1 (2–4 mm) through gate 3. The cycle's mean leaves pool 3 up to 13 mm off its
-  setpoint. S1's pool 1 overshoots 13–24 % (21 % at the nominal flow; 18 % on the linear plant).
-- **Flow.** The lower the flow, the larger the level cycles (GPC+GPI: worst pool 36–52 mm at 70 %,
-  29–42 mm at 130 %; the worst gate 103–109 mm and 95–109 mm).
-  At 130 % the gates run out of travel: S3 (+5 cm on pool 3) needs more spill than gate 3 at 0.55 m
-  passes from a reservoir at a fixed level, so pool 3 stays 3–25 mm short with gate 3 on its limit;
-  in S1 and S2 gates 1 and 2 touch 0.55 m on the way.
-- **Gate limits were respected in every case**: no 1 s sample moved faster than 1.5 mm/s or left
-  [0.05, 0.55] m. No run was refused by the plant (no pool ran dry, the flow stayed subcritical).
-- **Against the linear plant** (the tables above): there the same gains settle S1 in 2.8 min with 1.6 %
-  overshoot and reject S4's offtake with no offset; that is the price of commissioning on Eq. 10 without
-  identifying the canal.
-"""
-
-HYD_WHY = """**Why.** The read-offs above are a plant the gains never saw:
-
-- *Self-regulation, not integration.* Every element settles to a finite gain within minutes, where
-  Eq. 10 integrates. On Eq. 10 a pool held at a new level needs its gates back at their operating
-  openings; on the canal it needs a new flow and so a new opening for good (S1: gate 1 stays about
-  6.5 cm open; the plot's right column). The controller's internal model, fed that opening, predicts
-  the level ramping away for as long as it is held, so the residual between model and canal grows like
-  a ramp. Plain GPC treats the residual as a constant disturbance and lags the ramp by a steady offset
-  (the mechanism of its S4 offset on the linear plant, here after every step), and stays stable.
-  GPC+GPI estimates the residual's rate and plans against the ramp: that removes the offset but closes
-  a second loop through the observer (an opening change makes a residual ramp, which the observer reads
-  as a disturbance to compensate with more opening change). With the observer and weights designed for
-  exogenous disturbances on an exact model, that loop is unstable here; the rate limit bounds it.
-- *Couplings Eq. 10 does not have.* A gate's flow depends on the levels on both sides, so every move
-  travels along the chain: upstream gates act on downstream pools (G21 = +0.72, G31 = +0.20 after
-  20 min at the nominal flow) and downstream gates on upstream pools (G13 = −0.42). The design takes
-  G21 = G31 = G32 = G13 = 0.
-- *Pool 3.* Eq. 10 has 0.45/(375 s + 1) e^−25s, no immediate answer. The canal's pool 3 jumps by about
-  0.28 within a minute and falls back to 0.14 (gate 3 and the weir drain it with a time constant of
-  about 26 s, docs/HYDRAULICS.md). PI's Kp = 17.5 was tuned on the slow first order; on a pool that
-  answers at once with 0.28 it is a loop gain of about 5 and the PI bang-bangs at the rate limit.
-- *Flow.* A submerged gate's self-regulation dQ/dZ = Q/(2 Δh) is proportional to the flow: at 70 % the
-  pools keep integrating longer (G22's t½ 105 s against 49 s) and their gains are about 1.5 times the
-  nominal ones (G11 after 20 min 1.76 against 1.20), so the same gains cycle harder; at 130 % the gains
-  are about 0.7 times, the cycles smaller, and the gates near their travel.
-"""
+HYD_WHY = prose("hydraulic-why")
 
 
 
-ID_INTRO = """The commissioning path of issue 9 on the hydraulic plant (`python3 scripts/commission.py identify`,
-`design`, `cases`; the steps for a real canal are in docs/OPERATIONS.md):
+ID_INTRO = prose("identified-intro")
 
-1. **Step test** (`deploy/sites/pac-upc/scenarios/id_steps_hydraulic.toml`): open loop at the nominal flow,
-   every gate in MANUAL, each stepped in turn +2 cm, back, −2 cm, back, held 1200 s; 1 mm sensor noise;
-   4 h 5 min of canal.
-2. **Identify** (`acequia-identify --gates 1:1,2,2,3 --gates 2:1,2,3 --gates 3:1,2,3 --min-snr 3`): every
-   gate on every pool, and gate 2 twice on pool 1 (a second time scale, G12', below): ten elements (the
-   schema allows up to four per pool, a gate at most twice with two poles), structure chosen per element
-   by fit quality, written as `deploy/sites/pac-upc/identified/site.toml` (the site schema; gates, levels
-   and offtakes are the site's) with the report `identified/identification-report.txt`.
-3. **Small-signal test** (`--check` on `id_check_hydraulic.toml`: ±1 cm steps in another order and with
-   other holds, noise-free): every pool R² ≥ 0.99 (`--min-r2 0.99`, ctest `identify_sv_small_signal`).
-4. **Design** from the identified site with `identified/controller.toml` → `identified/gains.toml` (ctest
-   `identified_gains_up_to_date`), then S1–S4 on the plant at 70/100/130 % flow (ctest `commission_targets`).
+ID_READING = prose("identified-reading")
 
-Why every gate on every pool: with Eq. 10's five elements the identifier refuses the record (pools 1 and 2
-answer gates 3 and 1, which Eq. 10 leaves out; the residual stays at 4–6 mm), and with G33 alone pool 3
-reaches R² 0.77: the canal's gates couple every pool (G21 +0.77, G31 +0.21, G32 +0.20, G13 −0.50 per metre
-in steady state). Why ±2 cm: pool 3 answers gates 1 and 2 with 4 mm for 2 cm, against 1 mm of noise; with
-±1 cm those elements peak at 2 mm and the identifier's excitation check (response peak ≥ `--min-snr`
-residual RMS) refuses them. `--min-snr 3` rather than the default 5 admits G31 and G32 (4.3 and 4.0 mm
-peaks against 1.02 mm): their standard errors (3 % and 5 % of b1) say they are determined. Both signs: the
-fit is the plant's tangent at the operating point.
-"""
+ID_DESIGN = prose("identified-design")
 
-ID_READING = """**What the table says.**
-
-- *Every element is self-regulating* (a > 0): a submerged gate's flow falls as the level behind it rises.
-  Eq. 10's integrators are the wrong structure for this canal; the identifier chose first order by fit
-  quality for all nine (each lowered the pool's residual RMS by 4–32 % and its BIC by 1 000–11 000 against an
-  integrator), except G12 — see below.
-- *Immediate gains and delays* are Eq. 10's where Eq. 10 has the element: G11 b0 0.47 (0.5), G22 0.30
-  (0.6), G23 −0.24 (−0.4), G12 −0.21 (−0.5); delays 17.5 s (24), 31.5 s (45), 0.5 s (4), 0.5 s (4) — short
-  by the c = √(g h) bound of docs/HYDRAULICS.md; the 4 s of Eq. 10's G12/G23 is a gate ramp here, in the
-  measured openings rather than in the model.
-- *Pool 3*: 0.367 (s + 0.0020)/(s + 0.0044) e^−20.5s — it jumps by 0.37 with the wave and falls back to
-  0.17 in about 230 s as pool 2 drains through gate 3; Eq. 10's 0.45/(375 s + 1) rises slowly instead.
-- *Couplings Eq. 10 lacks*: G21, G31, G32 (upstream gates filling downstream pools, 36–67 s later) and G13
-  (gate 3 draining pool 1 through pool 2).
-- *G12 and the right-half-plane rule*: the best single element for gate 2 on pool 1 by residual RMS was
-  an integrator −0.595 (s − 7e−5)/s — a jump, then a slow ramp the *other* way (pool 1 recovering over
-  ~20 min as pool 2 refills). Its zero at s = +7e−5 is in the right half plane and its pole at z = 1 with a
-  tiny b1 is all but uncontrollable: the design on it had a closed-loop spectral radius of 1.0002
-  (unstable). `acequia-identify` now refits such an integrator as first order with its zero in the left
-  half plane (grid starts with a right-half-plane zero excluded): −0.21 (s + 0.137)/(s + 0.048), the fast
-  answer the controller needs; its fit is 0.2 % worse on the record (1.305 against 1.302 mm) and better
-  on the small-signal test (pool 1 R² 0.9964 against 0.9949, max residual 1.3 against 3.6 mm). With the
-  second time scale G12' (next) taking the slow recovery, the joint fit moves G12 to the table's
-  −0.26 (s + 0.040)/(s + 0.011).
-- *G12', pool 1's second time scale*: with gate 2 listed twice for pool 1, `acequia-identify` fits a
-  second element for it after the first pass, first order without b0: +0.41/(136 s + 1) e^−87s, the
-  recovery of pool 1 as pool 2 refills behind gate 2. It lowers pool 1's residual RMS from 1.305 to
-  1.212 mm (−7 %, BIC −2144) and on the small-signal record the fit did not see R² 0.9964 → 0.9987, the
-  largest residual 1.27 → 0.88 mm. Second elements were tried for every gate on every pool (one at a time,
-  the schema holds four elements per pool): only G12' stands out; the others lowered their pool's
-  residual by under 1 % or peaked under 3× the residual RMS, and the identifier refuses them (the
-  message names which and why).
-- *What limits the fit now*: the sharp-fronted wave the exact ZOH element smooths (the largest
-  residuals sit in the first minute after a gate move) and the canal's nonlinearity (the ±2 cm steps
-  are fitted by one tangent; pool 1's rest of 0.8 mm RMS above the 1 mm noise is of that size). The model
-  is the tangent at one flow: at 70 % and 130 % the plant's gains are about 1.5× and 0.7× (the open-loop
-  table above).
-"""
-
-ID_DESIGN = """### The design
-
-`identified/controller.toml` is the shipped tuned settings (`controller.toml`: Ts 10 s, N = 15/15/40,
-δ = 1111/1111/2222, λ = 3000, observers (s+0.8)³, (s+0.8)³, (s+1)³) with six changes for this model:
-
-- **A reference trajectory of 60/120/90 s on pools 1/2/3** (`[gpc] reference_tau_s`): the GPC approaches
-  a new setpoint along w_f(k+1) = a w_f(k) + (1 − a) w, a = e^(−Ts/τ), and plans for that path (row j's
-  target w − a^j (w − w_f)) instead of for a step. It is a setpoint prefilter — w_f never sees the
-  levels — so the feedback, the closed-loop poles and the designer's checks are unchanged, and with no
-  setpoint change a run is the same to the last bit (test
-  `ClosedLoop.ReferenceTrajectoryShapesTheStepAndNothingElse`). What it buys: the fast approach drove
-  the canal hard where the linear model is wrong (the wave's front; the orifice law over a 10 cm step,
-  for which the plant needs 7.4 cm of gate 1 where the model says 5.3), and the error came back as a
-  2–5 mm tail. What it costs: on the model S1/S2/S3 settle in 220/458/342 s instead of 103/165/208 s
-  (the paper's 3/5/7 min: S1 and S2 slower), on the plant at the nominal flow in 215/452/309 s instead
-  of 169/295/186 s — still faster than PI (576/537/530 s), and now what the model says is what the
-  canal does, within 1.2×, at every flow. The coupled pools' excursions halve (S1 on Eq. 10: pool 2
-  8 mm instead of 16). Tried (settling ratio of GPC+GPI): 30 s on every pool 1.21–2.80× in S1; 45 s
-  1.17–2.39× in S1; 60 s faster (214–248 s on the model) and within 1.2× in S1 at every flow and
-  S1–S3 at the nominal flow, but 1.33–2.13× in S2 and S3 off it; 90 s within 1.2× except S2 at 70 %
-  (1.31×); 60/100/90 s 1.20× there, on the edge. Before the fix in the law's limit planning (below,
-  and docs/HYDRAULICS.md) 90 s on pool 2 made GPC+GPI limit-cycle in S2 at 130 % flow.
-- **Plain GPC with a disturbance model of 180 s and a T filter of 20 s** (`[gpc] disturbance_tau_s`,
-  `disturbance_filter_tau_s`; GPC+GPI, with its observer, does not use it). Held constant over the
-  horizon — the default, CARIMA noise 1/Δ with T = A — the residual after a step lags the model's
-  error, which grows at the canal's pace (the plant needs more gate than the model says), and plain GPC
-  settled 1.48–2.25× slower than on the model in S1 at 100/130 % and S2 at 130 % flow, with a tail of
-  1–4 mm over minutes. With the model the residual's change over the last period (of the period-mean
-  residual) continues over the horizon, decaying with τ: CARIMA noise T/((1 − p z⁻¹)Δ), p = e^(−Ts/τ),
-  T = 1 − t z⁻¹, t = e^(−Ts/τ_f), predicted r + v (1 − p^j)/(1 − p) with v = t v + (p − t) Δr̄ (test
-  `Gpc.RuntimeLawEqualsDirectUnconstrainedOptimum` checks the move against a direct solve with it).
-  180 s is about the identified pools' time constants (94–230 s). The grid (`python3
-  scripts/commission.py disturbance-sweep`, a minute; worst settling ratio of plain GPC over the eight
-  reachable cases): 180–300 s with 15–30 s filters 1.10–1.15× (240–300 s also with 40 s, 1.15–1.17×);
-  600 s 1.18–1.23×, within 1.2× with 20–30 s; faster models need faster filters and still miss S1 at
-  130 % flow (90 s 1.21–1.57×; 120 s within only with 0–15 s); no filter (T = 1) hunts from 180 s on
-  (S2 at 130 %, S3 at 100 % flow: 9–85 mm of gate travel in 30 min). The price is noise: with 1 mm sensor noise and a
-  1 mm quantum (S1 at the nominal flow on the plant, an hour) its gates travel 0.34/0.33/0.26 m against
-  0.25/0.23/0.20 m with the residual held. And where plain GPC was faster on the plant than on the
-  model (S2 and S3 at 70 % flow, 0.61× and 0.85×) it now goes at the model's pace (0.98×, 1.10×): the
-  model's error is followed whichever way it goes. On Eq. 10 it also removes most of S4's ramp offset (pool 2
-  0.5 mm instead of 6.7 with 600 s; test `ClosedLoop.PlainGpcDisturbanceModelFollowsARampingResidual`).
-- **PI tuning step on pool 3 2 cm instead of 5 cm**: gate 3 alone moves pool 3 by only 0.17 per metre in
-  steady state, so 5 cm needs 29 cm of gate 3 — beyond its ±25 cm — and the ITSE optimum degenerates
-  (Kp 0.05, Ti 1 s, ITSE 1.5·10⁶).
-- **PI robust to +60 % gain** (`robust_gain_scale` 1.6, was 1.3): at 70 % flow the canal's gains are
-  about 1.5× the nominal ones.
-- **PI tuned sequentially** (`[pi] tuning = "sequential"`): pool 1's PI on its own loop, pool 2's on the
-  whole canal with pool 1's PI closed, pool 3's with both — the ITSE, the robust settling and the
-  small-signal radius are those of all the loops closed so far. Every gate acts on every pool here;
-  tuned each on its own loop (the paper's decentralised baseline) the three PIs are stable one by one
-  and unstable together: on the robustness plant (gains +60 %, delays +20 %, the gate ramp as Ts/2 of
-  dead time) their joint small-signal radius is 1.038, and on the hydraulic plant at 70 % flow they
-  limit-cycled (gates travelling 0.2–0.9 m in 30 min); sequentially 0.981 (test
-  `Pi.SequentialTuningHoldsTheCoupledCanal`). Raising the robustness instead did not do it: 1.8 kept the
-  limit cycle (15 mm of gate 2 travel in 30 min); 2.0 and 2.2 removed it but left slow oscillations of
-  5–17 mm of gate travel in 30 min in S2 and S3.
-- **Estimate low-pass 20 s instead of 60 s**: the model's errors are slow, and a faster estimate
-  removes them sooner: S1 on the plant settles in 270 s against 317 s with 60 s, S3 in 172 s against
-  353 s (figures of the nine-element model); 10 s makes GPC+GPI oscillate at every flow.
-
-Not settled: sensor noise. The cases below are noise-free, like the paper's. With 1 mm sensor noise and
-a 1 mm quantum (S1 and S4 at the nominal flow on the plant, an hour) this design's GPC+GPI — observers
-placed at the paper's poles, designed for no noise — moves its gates 0.84–1.00 m per hour each, plain
-GPC 0.26–0.34 m. The noise-designed observer of the shipped tuned design (`[observer] design =
-"noise"`, the same offtake model) brings GPC+GPI to 0.13–0.22 m/h, but S1 then settles 2.28× and 1.97×
-slower than on the model at 70 % and 130 % flow (S3 at 70 % 1.25×); a faster offtake model (rate
-steps every 10–60 s, or 1 mm/s steps) 1.40–1.48× and 1.71–1.80×. Slower placed poles trade the
-same way: (s+0.3)³ on every pool 0.43–0.54 m/h with settling at most 1.20× (S3 at 70 % flow, on the
-edge of the target), (s+0.15)³ 0.27–0.38 m/h and 1.33× in S1 at 70 %. Not adopted: a design that is
-both quiet and clearly within 1.2× off the nominal flow is open.
-
-Nominal closed-loop spectral radius 0.964; PI Kp/Ti 0.80/15 s, 0.99/47 s, 0.58/7.0 s. The design takes
-about a minute, most of it the sequential PI search on the whole canal. Heavier move weights (λ 10⁴,
-3·10⁴) slowed the plant as much as the linear model and did not bring the ratio below 2.
-"""
-
-ID_RESULTS = """**Targets, met and missed.**
-
-- **No instability, no limit cycle: met by every law in every case** (S1–S4 × 70/100/130 %, GPC+GPI,
-  GPC and PI): after 30 min the levels are still to 0.01 mm and no gate travels more than 2 mm in 30 min
-  (GPC+GPI in S1 at 70 % flow, the most: 0.8/1.9/0.8 mm). Against the shipped Eq. 10 gains (above:
-  GPC+GPI limit-cycles in all but one case with the worst gate swinging 95–109 mm) this is what identifying the canal
-  buys. PI meets it since its tuning is sequential (the design, above); decentralised, it limit-cycled in
-  S1 at 70 % flow and was at the limit in S3 at the nominal flow.
-- **Zero steady offset under the offtake (S4): met by every law at every flow** (|offset| < 0.01 mm).
-  Plain GPC too: on a self-regulating model the offtake's effect settles to a constant, which plain
-  GPC removes, its residual's predicted change dying out with it (on Eq. 10's integrators it is a ramp,
-  hence the 8 mm offset of the shipped gains, with the residual held, on the linear plant above).
-- **Gate limits: met in every case** (no 1 s sample faster than 1.5 mm/s or outside [0.05, 0.55] m).
-- **Settling within 1.2× of the identified linear model: met by every law in every case the canal can
-  reach** — GPC+GPI 0.78–1.17×, plain GPC 0.98–1.10×, PI 0.65–1.15×; asserted by `commission_targets`.
-  Before the reference trajectory GPC+GPI met it only in S3 at the nominal flow (1.49–3.67× elsewhere);
-  before its disturbance model plain GPC missed it in three cases (S1 at 100 % and 130 % flow, 1.54× and
-  2.25×; S2 at 130 %, 1.48×). Why: (1) holding the residual constant over the horizon, plain GPC
-  followed the model's error after a step — a slowly growing one, the plant needing more gate than the
-  model says — only at the canal's own pace (a time constant of 130–180 s), hence a tail of 1–4 mm over
-  minutes; the GPI observer's rate estimate follows it, and so does the disturbance model (the design,
-  above). Slower references did not cure it (120 s on pool 1: still 1.17× and 1.38× in S1 at
-  100/130 %). (2) *Off the nominal flow* the canal's gains are 1.5× (70 %) and 0.7× (130 %) the model's; the reference
-  trajectory is what copes with it, not a model per flow, which does not fix it: identified at 70 % and 130 % flow and designed each on its own (the same settings,
-  before the reference trajectory), GPC+GPI came to 1.28–3.15× at 70 % (S1 3.15×: that model settles
-  S1 in 96 s), no better than the nominal model there (1.49–2.21×), and 1.40–1.78× at 130 % (S1, S2;
-  against 2.64–3.67×): better, still above 1.2×. (3) What is left at small
-  steps is the wave: at 70 % flow a +2 cm step on pool 1 overshoots by 2 mm on the plant, a resonance
-  the first-order elements do not have. Tried as an experiment and not kept: ideal discharge-controlled
-  gates (each gate passing exactly the flow its opening gives at the operating heads, whatever the
-  heads: a perfect inversion of the orifice law, put into the plant for the test). The identified
-  model then has Eq. 10's structure (integrators, G13/G21/G31/G32 too small to identify), but GPC+GPI
-  designed on it settled at 0.81–1.76× and PI limit-cycled: the head dependence of the orifice law is
-  also what damps the pools' waves.
-- **S3 at 130 % flow: the +5 cm is not reachable** — the gates end on their travel limits (gates 2 and 3
-  at 0.55 m) with pool 2 3 mm above and pool 3 2–3 mm below their setpoints: at that flow the spill needed
-  for 0.85 m on pool 3 needs more than gate 3 can pass with pool 2 held at 0.80 m from a reservoir at a
-  fixed level (the same run with the Eq. 10 gains ends the same way). A bound shows it, independent of
-  any controller (test `SaintVenantPlant.PoolThreeAtPlusFiveCmIsOutOfReachAtOneThirtyPercentFlow`): in
-  that steady state every gate passes the spill, and gate 3 fully open, with pool 2 at 0.802 m and
-  pool 3 as low as its band and the friction profile allow, passes at most 0.2313 m³/s where the spill
-  at 0.849 m is 0.2335 m³/s; at the nominal flow the same bound gives 0.2439 against 0.1854 (gates 1
-  and 2: 0.2562 and 0.2423 at 130 %). Counted as a settling miss; it is a limit of the canal, not of
-  the design.
-
-**Why the shipped Eq. 10 gains fail, one law at a time** (the section above): *GPC+GPI* — its observer
-reads the canal's self-regulation (an opening held makes the model ramp away) as a disturbance and
-compensates it with more opening: a second loop, unstable here, bounded by the gate rate; *plain GPC* —
-stable, but it treats that ramping residual as a constant and lags it by a steady offset after every step
-(6–56 mm); *PI* — pool 3's Kp = 17.5 was tuned on a slow 375 s first order, the canal's pool 3 answers at
-once with 0.28–0.37, a loop gain of about 5: gate 3 bang-bangs at its rate limit.
-"""
+ID_RESULTS = prose("identified-results")
 
 # ---- Gains designed from the model identified on the Saint-Venant plant (scripts/commission.py) ----
 import commission  # noqa: E402  (same folder)
@@ -748,6 +511,8 @@ def f0(v):
 
 
 def main():
+    if "--prose-only" in sys.argv:
+        return reinsert_prose()
     if not os.path.exists(SIM):
         sys.exit("build first: cmake --preset default && cmake --build --preset default")
     res = {}

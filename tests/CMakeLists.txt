@@ -284,12 +284,23 @@ set_tests_properties(file_sizes PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "
 add_test(NAME file_sizes_can_fail COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/file_sizes.py ${CMAKE_SOURCE_DIR} --limit 300)
 set_tests_properties(file_sizes_can_fail PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "files over 300 lines")
 
-# docs/CONFIG.md is generated from the parser's own descriptor tables; it must not go stale.
+# docs/CONFIG.md is generated from the parsers' own descriptor tables, each program documenting the
+# files it reads (the field binary carries no designer or simulator strings): the box, site, gains
+# and device profiles from `acequia config-reference`, the controller design file from
+# `acequia-design --config-reference`, scenarios and hydraulics from `acequia-sim --config-reference`
+# (scripts/config_reference.sh writes the page). It must not go stale.
 add_test(NAME config_reference_generate COMMAND ${CMAKE_COMMAND} -E env sh -c
-         "$<TARGET_FILE:acequia> config-reference > ${CMAKE_CURRENT_BINARY_DIR}/CONFIG.md")
+         "{ $<TARGET_FILE:acequia> config-reference && $<TARGET_FILE:acequia-design> --config-reference && $<TARGET_FILE:acequia-sim> --config-reference; } > ${CMAKE_CURRENT_BINARY_DIR}/CONFIG.md")
 add_test(NAME config_reference_up_to_date COMMAND ${CMAKE_COMMAND} -E compare_files
          ${CMAKE_CURRENT_BINARY_DIR}/CONFIG.md ${CMAKE_SOURCE_DIR}/docs/CONFIG.md)
 set_tests_properties(config_reference_up_to_date PROPERTIES DEPENDS config_reference_generate)
+
+# docs/RESULTS.md's hand-written prose (docs/results/prose/) quotes only numbers the generated tables
+# beside it hold, or declares them (tests/results_prose.py); the check must fail on a changed figure.
+add_test(NAME results_prose COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/results_prose.py ${CMAKE_SOURCE_DIR})
+set_tests_properties(results_prose PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "prose files quote")
+add_test(NAME results_prose_can_fail COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/results_prose.py ${CMAKE_SOURCE_DIR} --can-fail)
+set_tests_properties(results_prose_can_fail PROPERTIES LABELS unit PASS_REGULAR_EXPRESSION "fails with one result changed")
 
 # Bad input never crashes or hangs the tools: FIFOs, /dev/zero and directories as paths, tiny steps.
 add_test(NAME input_hardening COMMAND ${Python3_EXECUTABLE} ${CMAKE_SOURCE_DIR}/tests/input_hardening_test.py)

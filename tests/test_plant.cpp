@@ -285,7 +285,7 @@ TEST(PlantRegistry, MakeSimCanalNamesTheFileAndKey) {
       "bad_event.toml",
       replace_all(slurp(kSite + "/hydraulics.toml"), "offtake_event = \"flow\"", "offtake_event = \"pipe\""));
   EXPECT_FALSE(formats::make_sim_canal(site(), spec, {}, {}, &err));
-  EXPECT_NE(err.find("pools[0].offtake_event must be one of flow, orifice, got 'pipe'"), std::string::npos)
+  EXPECT_NE(err.find("pools[0].offtake_event must be flow or orifice, got 'pipe'"), std::string::npos)
       << err;
   spec.hydraulics_path = write_tmp(
       "no_orifice.toml",
@@ -868,7 +868,7 @@ gate = 2
     }
   };
   refused("sc_kind.toml", base + "[plant]\nkind = \"hydraulic\"\n",
-          "plant.kind must be one of linear, saint-venant, got 'hydraulic'", false);
+          "plant.kind must be linear or saint-venant, got 'hydraulic'", false);
   refused("sc_fs.toml", base + "[plant]\nflow_scale = 0\n", "plant.flow_scale must be in (0, 3]", false);
   refused("sc_auto.toml", base + "[[events]]\nt_s = 1.0\nkind = \"gate_auto\"\ngate = 1\nvalue = 0.3\n",
           "value is not used by gate_auto", false);

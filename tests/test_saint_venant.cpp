@@ -291,7 +291,7 @@ std::string with(const std::string& from, const std::string& to) {
 TEST(HydraulicsFile, RefusesEachKindOfBadKeyNamingFileAndKey) {
   EXPECT_EQ(refused(kGood), "(accepted)");
   EXPECT_EQ(refused(with("length_m = 50.0", "length_m = -1")),
-            "hydraulics.toml: pools[0].length_m must be > 0, got -1");
+            "hydraulics.toml: pools[0].length_m must be in (0, 100000] m, got -1");
   EXPECT_NE(refused(with("length_m = 50.0", "length_m = 50.0\nlenght_m = 3"))
                 .find("pools[0].lenght_m is not a known key"),
             std::string::npos);
@@ -299,7 +299,8 @@ TEST(HydraulicsFile, RefusesEachKindOfBadKeyNamingFileAndKey) {
             std::string::npos);
   EXPECT_NE(refused(with("width_m = 0.44\ncd = 0.42", "cd = 0.42")).find("spillway.width_m is missing"),
             std::string::npos);
-  EXPECT_NE(refused(with("manning_n = 0.016", "manning_n = 0.5")).find("pools[0].manning_n must be <= 0.2"),
+  EXPECT_NE(refused(with("manning_n = 0.016", "manning_n = 0.5"))
+                .find("pools[0].manning_n must be in (0, 0.2]"),
             std::string::npos);
   EXPECT_NE(refused(with("[[gates]]", "[[gates]]\nwidth_m = 0.44\ncd = 0.6\n[[gates]]"))
                 .find("hydraulics.toml: gates must list one gate per pool"),
@@ -312,7 +313,7 @@ TEST(HydraulicsFile, RefusesEachKindOfBadKeyNamingFileAndKey) {
                 .find("reservoir.schedule_level_m is missing"),
             std::string::npos);
   EXPECT_NE(refused(with("bed_elevation_m = 0.0", "bed_elevation_m = 0.0\nofftake = { mode = \"pipe\" }"))
-                .find("pools[0].offtake.mode must be one of none, orifice, flow, got 'pipe'"),
+                .find("pools[0].offtake.mode must be none, orifice or flow, got 'pipe'"),
             std::string::npos);
   EXPECT_NE(
       refused(with("bed_elevation_m = 0.0", "bed_elevation_m = 0.0\nofftake = { mode = \"flow\", cd = 0.6 }"))
@@ -322,7 +323,7 @@ TEST(HydraulicsFile, RefusesEachKindOfBadKeyNamingFileAndKey) {
                 .find("solver.theta must be in [0.5, 1], got 0.4"),
             std::string::npos);
   EXPECT_NE(refused(std::string(kGood) + "[solver]\nmax_iterations = 0\n")
-                .find("solver.max_iterations must be in [1, 1000]"),
+                .find("solver.max_iterations must be in 1..1000"),
             std::string::npos);
   EXPECT_NE(refused(std::string(kGood) + "[solver]\ndx_m = 30\n")
                 .find("pools[0].length_m must be at least 2 * solver.dx_m"),

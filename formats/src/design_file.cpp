@@ -2,8 +2,9 @@
 
 #include <fmt/format.h>
 
+#include <array>
 #include <cmath>
-#include <limits>
+#include <span>
 
 #include "acequia/formats/gains_file.hpp"
 #include "acequia/formats/toml_util.hpp"
@@ -19,50 +20,240 @@ std::size_t us(long i) {
 // What a gains file may carry (GainsBounds): settings beyond it would give a file the firmware refuses.
 using B = GainsBounds;
 
-// An optional table of the settings file, or an empty one (every key takes its default).
-const toml::table& table_or_empty(const TomlReader& r, const toml::table& root, std::string_view key) {
-  static const toml::table kEmpty;
-  const toml::table* p = r.opt_table(root, key, "");
-  return p != nullptr ? *p : kEmpty;
-}
+// What the file fills: the settings, and the few values the file holds otherwise than DesignSettings.
+struct DesignFile {
+  control::DesignSettings s;
+  std::string description;                        // [design] description: for the reader only
+  std::array<int, control::kMaxPools> pi_gate{};  // pi.gate as written: gate numbers from 1
+  std::vector<double> poles_unused;               // never filled (observer.poles_rad_s: see kObserver)
+  int n_pools = 0;                                // the defaults filled per pool fill this many
+};
+using F = DesignFile;
+using P = Param<F>;
 
-// Missing per-pool/per-gate arrays take the paper's values (def): N = 15, delta = 1111,
-// lambda = 4444, observer poles (s+0.8)^3. The paper's complete settings (N = 15/15/40,
-// (s+1)^3 on pool 3) are in deploy/sites/pac-upc/controller-paper.toml.
-// n is np (one entry per pool) or the number of gates; check(v, key) fails on a bad entry.
-struct PerArray {
-  const TomlReader& r;
-  int np;
-  template <class Check>
-  std::vector<double> operator()(const toml::table& t, const char* key, const std::string& w, int n,
-                                 Check check, double def = std::numeric_limits<double>::quiet_NaN()) const {
-    if (!t.contains(key) && !std::isnan(def)) return std::vector<double>(static_cast<std::size_t>(n), def);
-    std::vector<double> v = r.numbers(t, key, w);
-    if (static_cast<int>(v.size()) != n)
-      r.fail(join_key(w, key), fmt::format("must have {} entries (one per {}), got {}", n,
-                                           n == np ? "pool" : "gate", v.size()));
-    for (std::size_t i = 0; i < v.size(); ++i) check(v[i], fmt::format("{}[{}]", join_key(w, key), i));
-    return v;
-  }
+// ---- the descriptor tables, one per section (docs/CONFIG.md is generated from them) ----
+// Missing per-pool/per-gate lists take the paper's values: N = 15, delta = 1111, lambda = 4444,
+// observer poles (s+0.8)^3. The paper's complete settings (N = 15/15/40, (s+1)^3 on pool 3) are in
+// deploy/sites/pac-upc/controller-paper.toml.
+
+const P kDesign[] = {
+    {.key = "name",
+     .type = ParamType::kString,
+     .doc = "the design's name (the design report, the gains file's provenance)",
+     .string = [](F& f) -> std::string& { return f.s.name; },
+     .required = true},
+    {.key = "description",
+     .type = ParamType::kString,
+     .doc = "what the design is for (for the reader; not used)",
+     .string = [](F& f) -> std::string& { return f.description; }},
+    {.key = "ts_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .min_open = true,
+     .doc = "Ts, the control period: the gates are moved this often (the box's loop.control_period_s)",
+     .real = [](F& f) -> double& { return f.s.ts_s; }},
+    {.key = "sensor_period_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .min_open = true,
+     .doc = "the observers' period, the loop's tick (the box's loop.sensor_period_s); at most ts_s, which "
+            "it divides exactly",
+     .real = [](F& f) -> double& { return f.s.sensor_period_s; }},
 };
 
-// The check of an entry that must be >= 0 (gpc time constants, observer noise).
-struct NonNeg {
-  const TomlReader& r;
-  void operator()(double v, const std::string& k) const {
-    if (v < 0.0) r.fail(k, fmt::format("must be >= 0, got {}", v));
-  }
+const P kGpc[] = {
+    {.key = "horizon",
+     .type = ParamType::kIntEach,
+     .unit = "samples",
+     .min = 1,
+     .max = control::kMaxHorizon,
+     .doc = "prediction horizon N, in samples of ts_s (a TOML integer)",
+     .each_int = [](F& f) { return f.s.horizon.data(); },
+     .each = Each::kPool,
+     .each_default = 15},
+    {.key = "control_horizon",
+     .type = ParamType::kIntEach,
+     .unit = "samples",
+     .min = 1,
+     .max = control::kMaxHorizon,
+     .doc = "control horizon Nu, in samples of ts_s (a TOML integer)",
+     .each_int = [](F& f) { return f.s.control_horizon.data(); },
+     .each = Each::kGate,
+     .each_default = 15},
+    {.key = "delta",
+     .type = ParamType::kRealEach,
+     .min = 0.0,
+     .max = B::kMaxWeight,
+     .min_open = true,
+     .doc = "output weight: the cost of a level error",
+     .each_real = [](F& f) { return f.s.delta.data(); },
+     .each = Each::kPool,
+     .each_default = 1111.0},
+    {.key = "lambda",
+     .type = ParamType::kRealEach,
+     .min = 0.0,
+     .max = B::kMaxWeight,
+     .min_open = true,
+     .doc = "move weight: the cost of a gate move",
+     .each_real = [](F& f) { return f.s.lambda.data(); },
+     .each = Each::kGate,
+     .each_default = 4444.0},
+    {.key = "reference_tau_s",
+     .type = ParamType::kRealEach,
+     .unit = "s",
+     .min = 0.0,
+     .max = B::kMaxTimeConstantS,
+     .doc = "approach a new setpoint along a first-order path of this time constant, a setpoint prefilter "
+            "(0: a step target, the paper's)",
+     .each_real = [](F& f) { return f.s.reference_tau_s.data(); },
+     .each = Each::kPool,
+     .each_default = 0.0},
+    {.key = "disturbance_tau_s",
+     .type = ParamType::kRealEach,
+     .unit = "s",
+     .min = 0.0,
+     .max = B::kMaxTimeConstantS,
+     .doc = "plain GPC only: continue the residual's change over the horizon, decaying with this time "
+            "constant (0: the residual held constant, the paper's GPC)",
+     .each_real = [](F& f) { return f.s.disturbance_tau_s.data(); },
+     .each = Each::kPool,
+     .each_default = 0.0},
+    {.key = "disturbance_filter_tau_s",
+     .type = ParamType::kRealEach,
+     .unit = "s",
+     .min = 0.0,
+     .max = B::kMaxTimeConstantS,
+     .doc = "the T filter that change is seen through (0: none); needs disturbance_tau_s > 0 and is below "
+            "it",
+     .each_real = [](F& f) { return f.s.disturbance_filter_tau_s.data(); },
+     .each = Each::kPool,
+     .each_default = 0.0},
+};
+
+const P kObserver[] = {
+    // A list of three-pole lists, which no descriptor type reads: read_observer_poles reads it and
+    // read_params gets the section without it. Listed here so that the key is known (the unknown-key
+    // message names it) and documented; design_settings_reference() completes its row by hand.
+    {.key = "poles_rad_s",
+     .type = ParamType::kRealList,
+     .unit = "rad/s",
+     .doc = "three stable real poles per pool, [[p1, p2, p3], ...]: the observer's error dynamics "
+            "(design = \"noise\": the fastest it may be); faster is a deadbeat estimator",
+     .reals = [](F& f) -> std::vector<double>& { return f.poles_unused; },
+     .default_text = "[-0.8, -0.8, -0.8] each"},
+    {.key = "residual_pole_rad_s",
+     .type = ParamType::kRealEach,
+     .unit = "rad/s",
+     .min = 0.0,
+     .max = B::kMaxResidualPoleRadS,
+     .doc = "the residual model's pole a in dr/dt = -a r + psi: 0 for an integrator pool, a self-regulating "
+            "pool's own pole (a canal pool's pole)",
+     .each_real = [](F& f) { return f.s.residual_pole.data(); },
+     .each = Each::kPool,
+     .each_default = 0.0},
+    {.key = "estimate_lpf_tau_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .max = B::kMaxTimeConstantS,
+     .doc = "low-pass on the period-averaged rate estimate (0: no filter; at most a day)",
+     .real = [](F& f) -> double& { return f.s.estimate_lpf_tau_s; }},
+    {.key = "design",
+     .type = ParamType::kChoice,
+     .doc =
+         "poles: the observer gain places poles_rad_s; noise: the steady-state Kalman gain of the residual "
+         "and its rate for the declared measurement noise and offtake model, no faster than poles_rad_s",
+     .choices = "poles|noise",
+     .get_choice = [](const F& f) { return static_cast<int>(f.s.obs_kind); },
+     .set_choice = [](F& f, int i) { f.s.obs_kind = static_cast<control::ObserverKind>(i); }},
+    {.key = "noise_std_m",
+     .type = ParamType::kRealEach,
+     .unit = "m",
+     .min = 0.0,
+     .doc = "design = \"noise\" only: the measurement noise designed for (white-equivalent standard "
+            "deviation); at most a tenth of the pool's sensor range",
+     .each_real = [](F& f) { return f.s.obs_noise_std_m.data(); },
+     .each = Each::kPool,
+     .default_text = "the site's sensor: sqrt(sensor_noise_std_m^2 + sensor_quantum_m^2 / 12)"},
+    {.key = "rate_step_m_s",
+     .type = ParamType::kRealEach,
+     .unit = "m/s",
+     .min = 0.0,
+     .max = B::kMaxRateStepMS,
+     .min_open = true,
+     .doc = "design = \"noise\" only: the offtake model, the residual's rate steps by this much ...",
+     .each_real = [](F& f) { return f.s.obs_rate_step_m_s.data(); },
+     .each = Each::kPool,
+     // The S4 offtake; only for design = "noise" (a poles design records 0: the key is not its own).
+     .fill_default =
+         [](F& f) {
+           if (f.s.obs_kind != control::ObserverKind::kNoise) return;
+           for (int p = 0; p < f.n_pools; ++p) f.s.obs_rate_step_m_s[us(p)] = 1.6e-4;
+         },
+     .default_text = "1.6e-4 each"},
+    {.key = "rate_step_interval_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .max = B::kMaxRateStepIntervalS,
+     .min_open = true,
+     .doc = "design = \"noise\" only: ... about once per this interval (at most a year)",
+     .real = [](F& f) -> double& { return f.s.obs_rate_step_interval_s; }},
+};
+
+const P kPi[] = {
+    {.key = "gate",
+     .type = ParamType::kIntEach,
+     .min = 1,
+     .max = control::kMaxGates,
+     .doc = "the gate each pool's PI drives (gate numbers from 1, at most the site's gates)",
+     .required = true,
+     .each_int = [](F& f) { return f.pi_gate.data(); },
+     .each = Each::kPool},
+    {.key = "itse_step_m",
+     .type = ParamType::kRealEach,
+     .unit = "m",
+     .min = -1.0,
+     .max = 1.0,
+     .doc = "the setpoint step the ITSE tuning simulates; non-zero",
+     .required = true,
+     .each_real = [](F& f) { return f.s.pi_step_m.data(); },
+     .each = Each::kPool},
+    {.key = "sim_step_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .min_open = true,
+     .doc = "the tuning simulation's step; at most ts_s",
+     .real = [](F& f) -> double& { return f.s.pi_sim_step_s; }},
+    {.key = "robust_gain_scale",
+     .type = ParamType::kReal,
+     .min = 1.0,
+     .max = 3.0,
+     .doc = "robust ITSE: only PIs that also settle on the plant with its gains this many times larger ...",
+     .real = [](F& f) -> double& { return f.s.pi_robust_gain_scale; }},
+    {.key = "robust_delay_scale",
+     .type = ParamType::kReal,
+     .min = 1.0,
+     .max = 3.0,
+     .doc = "... and its delays this many times longer qualify (1, 1: plain ITSE)",
+     .real = [](F& f) -> double& { return f.s.pi_robust_delay_scale; }},
+    {.key = "tuning",
+     .type = ParamType::kChoice,
+     .doc = "decentralised: each PI on its own loop (the paper's); sequential: pool by pool on the whole "
+            "canal with the upstream PIs closed",
+     .choices = "decentralised|sequential",
+     .get_choice = [](const F& f) { return f.s.pi_sequential ? 1 : 0; },
+     .set_choice = [](F& f, int i) { f.s.pi_sequential = i == 1; }},
 };
 
 // [design]: the name, the control period and the sensor period.
-void read_design(const TomlReader& r, const toml::table& root, control::DesignSettings& s) {
-  const toml::table& d = r.table(root, "design", "");
-  r.allowed(d, {"name", "description", "ts_s", "sensor_period_s"}, "design");
-  s.name = r.string(d, "name", "design");
-  s.ts_s = r.number_or(d, "ts_s", "design", 10.0);
-  s.sensor_period_s = r.number_or(d, "sensor_period_s", "design", 1.0);
-  if (!(s.ts_s > 0.0)) r.fail("design.ts_s", fmt::format("must be > 0, got {}", s.ts_s));
-  if (!(s.sensor_period_s > 0.0) || s.sensor_period_s > s.ts_s)
+void read_design(const TomlReader& r, const toml::table& root, F& f) {
+  read_params(r, &r.table(root, "design", ""), "design", params_of(kDesign), &f);
+  const control::DesignSettings& s = f.s;
+  if (s.sensor_period_s > s.ts_s)
     r.fail("design.sensor_period_s",
            fmt::format("must be in (0, ts_s = {}], got {}", s.ts_s, s.sensor_period_s));
   const double ratio = s.ts_s / s.sensor_period_s;
@@ -72,59 +263,21 @@ void read_design(const TomlReader& r, const toml::table& root, control::DesignSe
 }
 
 // [gpc]: the predictive controller's horizons, weights and reference and disturbance models.
-void read_gpc(const TomlReader& r, const toml::table& root, int np, int ng, control::DesignSettings& s) {
-  const PerArray per{r, np};
-  auto positive = [&](double v, const std::string& k) {
-    if (!(v > 0.0)) r.fail(k, fmt::format("must be > 0, got {}", v));
-  };
-  auto horizon = [&](double v, const std::string& k) {
-    if (v != std::floor(v) || v < 1 || v > control::kMaxHorizon)
-      r.fail(k, fmt::format("must be a whole number of samples in 1..{}, got {}", control::kMaxHorizon, v));
-  };
-  const NonNeg nonneg{r};
-  auto weight = [&](double v, const std::string& k) {
-    positive(v, k);
-    if (v > B::kMaxWeight) r.fail(k, fmt::format("must be at most {:g}, got {}", B::kMaxWeight, v));
-  };
-  auto tau = [&](double v, const std::string& k) {
-    nonneg(v, k);
-    if (v > B::kMaxTimeConstantS)
-      r.fail(k, fmt::format("must be at most {:g} s (a day), got {}", B::kMaxTimeConstantS, v));
-  };
-
-  const toml::table& gpc = table_or_empty(r, root, "gpc");
-  r.allowed(gpc,
-            {"horizon", "control_horizon", "delta", "lambda", "reference_tau_s", "disturbance_tau_s",
-             "disturbance_filter_tau_s"},
-            "gpc");
-  auto hz = per(gpc, "horizon", "gpc", np, horizon, 15.0);
-  auto chz = per(gpc, "control_horizon", "gpc", ng, horizon, 15.0);
-  auto delta = per(gpc, "delta", "gpc", np, weight, 1111.0);
-  auto lambda = per(gpc, "lambda", "gpc", ng, weight, 4444.0);
-  auto ref_tau = per(gpc, "reference_tau_s", "gpc", np, tau, 0.0);  // 0: a step target (paper)
-  // Plain GPC's disturbance model: 0, the residual held constant (the paper's GPC here).
-  auto dist_tau = per(gpc, "disturbance_tau_s", "gpc", np, tau, 0.0);
-  auto dist_ftau = per(gpc, "disturbance_filter_tau_s", "gpc", np, tau, 0.0);
-  for (int p = 0; p < np; ++p) {
-    s.horizon[us(p)] = static_cast<int>(hz[us(p)]);
-    s.delta[us(p)] = delta[us(p)];
-    s.reference_tau_s[us(p)] = ref_tau[us(p)];
-    s.disturbance_tau_s[us(p)] = dist_tau[us(p)];
-    s.disturbance_filter_tau_s[us(p)] = dist_ftau[us(p)];
+void read_gpc(const TomlReader& r, const toml::table& root, Counts n, F& f) {
+  read_params(r, r.opt_table(root, "gpc", ""), "gpc", params_of(kGpc), &f, ".", n);
+  const control::DesignSettings& s = f.s;
+  for (int p = 0; p < n.pools; ++p) {
+    const double tau = s.disturbance_tau_s[us(p)], ftau = s.disturbance_filter_tau_s[us(p)];
     bool fk = false;
-    if (const char* why = control::disturbance_model_error(dist_tau[us(p)], dist_ftau[us(p)], &fk))
+    if (const char* why = control::disturbance_model_error(tau, ftau, &fk))
       r.fail(fmt::format("gpc.disturbance_{}tau_s[{}]", fk ? "filter_" : "", p),
-             fmt::format("{}, got {}", why, fk ? dist_ftau[us(p)] : dist_tau[us(p)]));
-  }
-  for (int g = 0; g < ng; ++g) {
-    s.control_horizon[us(g)] = static_cast<int>(chz[us(g)]);
-    s.lambda[us(g)] = lambda[us(g)];
+             fmt::format("{}, got {}", why, fk ? ftau : tau));
   }
 }
 
 // observer.poles_rad_s: three stable real poles per pool, by default (s+0.8)^3.
-void read_observer_poles(const TomlReader& r, const toml::table& obs, int np, control::DesignSettings& s) {
-  const toml::array* poles_p = r.opt_array(obs, "poles_rad_s", "observer");
+void read_observer_poles(const TomlReader& r, const toml::table* obs, int np, control::DesignSettings& s) {
+  const toml::array* poles_p = obs != nullptr ? r.opt_array(*obs, "poles_rad_s", "observer") : nullptr;
   if (poles_p == nullptr)
     for (int p = 0; p < np; ++p) s.obs_poles[us(p)] = {-0.8, -0.8, -0.8};
   if (poles_p != nullptr && static_cast<int>(poles_p->size()) != np)
@@ -148,110 +301,65 @@ void read_observer_poles(const TomlReader& r, const toml::table& obs, int np, co
   }
 }
 
-// The noise design's settings (observer.design = "noise").
-void read_observer_noise(const TomlReader& r, const toml::table& obs, const control::PlantModel& site,
-                         control::DesignSettings& s) {
-  const int np = site.n_pools;
-  const PerArray per{r, np};
-  const NonNeg nonneg{r};
-  auto noise = per(obs, "noise_std_m", "observer", np, nonneg, -1.0);
-  auto step = per(
-      obs, "rate_step_m_s", "observer", np,
-      [&](double v, const std::string& k) {
-        if (!(v > 0.0 && v <= B::kMaxRateStepMS))
-          r.fail(k, fmt::format("must be in (0, {:g}] m/s, got {}", B::kMaxRateStepMS, v));
-      },
-      1.6e-4);
-  for (int p = 0; p < np; ++p) {
+// The noise design's measurement noise: by default each pool's sensor as the site declares it (the
+// quantum folded in as q^2/12); at most a tenth of the pool's sensor range.
+void observer_noise(const TomlReader& r, const toml::table* obs, const control::PlantModel& site,
+                    control::DesignSettings& s) {
+  const bool given = obs != nullptr && obs->contains("noise_std_m");
+  for (int p = 0; p < site.n_pools; ++p) {
     const control::Pool& pl = site.pools[us(p)];
-    s.obs_noise_std_m[us(p)] = noise[us(p)] >= 0.0
-                                   ? noise[us(p)]
-                                   : std::sqrt(pl.sensor_noise_std_m * pl.sensor_noise_std_m +
-                                               pl.sensor_quantum_m * pl.sensor_quantum_m / 12.0);
-    s.obs_rate_step_m_s[us(p)] = step[us(p)];
+    double& noise = s.obs_noise_std_m[us(p)];
+    if (!given)
+      noise = std::sqrt(pl.sensor_noise_std_m * pl.sensor_noise_std_m +
+                        pl.sensor_quantum_m * pl.sensor_quantum_m / 12.0);
     const double most = B::kMaxNoiseSpanFraction * (pl.sensor_max_m - pl.sensor_min_m);
-    if (s.obs_noise_std_m[us(p)] > most)
+    if (noise > most)
       r.fail(fmt::format("observer.noise_std_m[{}]", p),
              fmt::format("must be in [0, {}] m (a tenth of pool {}'s sensor range), got {}", most, p + 1,
-                         s.obs_noise_std_m[us(p)]));
+                         noise));
   }
-  s.obs_rate_step_interval_s = r.number_or(obs, "rate_step_interval_s", "observer", 3600.0);
-  if (!(s.obs_rate_step_interval_s > 0.0 && s.obs_rate_step_interval_s <= B::kMaxRateStepIntervalS))
-    r.fail("observer.rate_step_interval_s",
-           fmt::format("must be in (0, {:g}] s (at most a year), got {}", B::kMaxRateStepIntervalS,
-                       s.obs_rate_step_interval_s));
 }
 
 // [observer]: the poles or the noise design, the residual poles, the estimate's filter.
-void read_observer(const TomlReader& r, const toml::table& root, const control::PlantModel& site,
-                   control::DesignSettings& s) {
-  const int np = site.n_pools;
-  const PerArray per{r, np};
-  const toml::table& obs = table_or_empty(r, root, "observer");
-  r.allowed(obs,
-            {"poles_rad_s", "residual_pole_rad_s", "estimate_lpf_tau_s", "design", "noise_std_m",
-             "rate_step_m_s", "rate_step_interval_s"},
-            "observer");
-  read_observer_poles(r, obs, np, s);
-  if (obs.contains("residual_pole_rad_s")) {
-    auto rp = per(obs, "residual_pole_rad_s", "observer", np, [&](double v, const std::string& k) {
-      if (!(v >= 0.0 && v <= B::kMaxResidualPoleRadS))
-        r.fail(k, fmt::format("must be in [0, {:g}] rad/s (a canal pool's pole), got {}",
-                              B::kMaxResidualPoleRadS, v));
-    });
-    for (int p = 0; p < np; ++p) s.residual_pole[us(p)] = rp[us(p)];
+void read_observer(const TomlReader& r, const toml::table& root, const control::PlantModel& site, F& f) {
+  const toml::table* obs = r.opt_table(root, "observer", "");
+  {
+    toml::table rest = obs != nullptr ? *obs : toml::table{};
+    rest.erase("poles_rad_s");  // read below (kObserver says why)
+    read_params(r, obs != nullptr ? &rest : nullptr, "observer", params_of(kObserver), &f, ".",
+                Counts{site.n_pools, site.n_gates});
   }
-  // design = "noise": the Kalman gain for the declared measurement noise (default: each pool's
-  // sensor as the site declares it, the quantum folded in as q^2/12) and an offtake model, no faster
-  // than the poles above.
-  const std::string kind = r.string_or(obs, "design", "observer", "poles");
-  if (kind == "noise")
-    s.obs_kind = control::ObserverKind::kNoise;
-  else if (kind != "poles")
-    r.fail("observer.design", fmt::format("must be \"poles\" or \"noise\", got '{}'", kind));
+  control::DesignSettings& s = f.s;
+  read_observer_poles(r, obs, site.n_pools, s);
   for (const char* k : {"noise_std_m", "rate_step_m_s", "rate_step_interval_s"})
-    if (s.obs_kind != control::ObserverKind::kNoise && obs.contains(k))
+    if (s.obs_kind != control::ObserverKind::kNoise && obs != nullptr && obs->contains(k))
       r.fail(join_key("observer", k), "applies to design = \"noise\" only");
-  if (s.obs_kind == control::ObserverKind::kNoise) read_observer_noise(r, obs, site, s);
-  s.estimate_lpf_tau_s = r.number_or(obs, "estimate_lpf_tau_s", "observer", 60.0);
-  if (!(s.estimate_lpf_tau_s >= 0.0 && s.estimate_lpf_tau_s <= B::kMaxTimeConstantS))
-    r.fail("observer.estimate_lpf_tau_s",
-           fmt::format("must be in [0, {:g}] s (0: no filter; at most a day), got {}", B::kMaxTimeConstantS,
-                       s.estimate_lpf_tau_s));
+  if (s.obs_kind == control::ObserverKind::kNoise) observer_noise(r, obs, site, s);
 }
 
 // [pi]: the PI controllers' gates, the ITSE tuning's step and simulation, the robustness margins.
-void read_pi(const TomlReader& r, const toml::table& root, int np, int ng, control::DesignSettings& s) {
-  const PerArray per{r, np};
-  const toml::table& pi = r.table(root, "pi", "");
-  r.allowed(pi, {"gate", "itse_step_m", "sim_step_s", "robust_gain_scale", "robust_delay_scale", "tuning"},
-            "pi");
-  auto gate = per(pi, "gate", "pi", np, [&](double v, const std::string& k) {
-    if (v != std::floor(v) || v < 1 || v > ng)
-      r.fail(k, fmt::format("must be a gate number 1..{}, got {}", ng, v));
-  });
-  auto step = per(pi, "itse_step_m", "pi", np, [&](double v, const std::string& k) {
-    if (v == 0.0 || std::abs(v) > 1.0) r.fail(k, fmt::format("must be non-zero and within +-1 m, got {}", v));
-  });
-  for (int p = 0; p < np; ++p) {
-    s.pi_gate[us(p)] = static_cast<int>(gate[us(p)]) - 1;
-    s.pi_step_m[us(p)] = step[us(p)];
+void read_pi(const TomlReader& r, const toml::table& root, Counts n, F& f) {
+  read_params(r, &r.table(root, "pi", ""), "pi", params_of(kPi), &f, ".", n);
+  control::DesignSettings& s = f.s;
+  for (int p = 0; p < n.pools; ++p) {
+    const int gate = f.pi_gate[us(p)];
+    if (gate > n.gates)
+      r.fail(fmt::format("pi.gate[{}]", p),
+             fmt::format("must be a gate number 1..{}, got {}", n.gates, gate));
+    s.pi_gate[us(p)] = gate - 1;
+    if (s.pi_step_m[us(p)] == 0.0)
+      r.fail(fmt::format("pi.itse_step_m[{}]", p),
+             fmt::format("must be non-zero and within +-1 m, got {}", s.pi_step_m[us(p)]));
   }
-  s.pi_sim_step_s = r.number_or(pi, "sim_step_s", "pi", 1.0);
-  s.pi_robust_gain_scale = r.number_or(pi, "robust_gain_scale", "pi", 1.0);
-  s.pi_robust_delay_scale = r.number_or(pi, "robust_delay_scale", "pi", 1.0);
-  if (s.pi_robust_gain_scale < 1.0 || s.pi_robust_gain_scale > 3.0)
-    r.fail("pi.robust_gain_scale", fmt::format("must be in [1, 3], got {}", s.pi_robust_gain_scale));
-  if (s.pi_robust_delay_scale < 1.0 || s.pi_robust_delay_scale > 3.0)
-    r.fail("pi.robust_delay_scale", fmt::format("must be in [1, 3], got {}", s.pi_robust_delay_scale));
-  const std::string tuning = r.string_or(pi, "tuning", "pi", "decentralised");
-  if (tuning != "decentralised" && tuning != "sequential")
-    r.fail("pi.tuning", fmt::format("must be \"decentralised\" (each PI on its own loop, the paper's) or "
-                                    "\"sequential\" (pool by pool with the upstream PIs closed), got \"{}\"",
-                                    tuning));
-  s.pi_sequential = tuning == "sequential";
-  if (!(s.pi_sim_step_s > 0.0) || s.pi_sim_step_s > s.ts_s)
+  if (s.pi_sim_step_s > s.ts_s)
     r.fail("pi.sim_step_s", fmt::format("must be in (0, ts_s], got {}", s.pi_sim_step_s));
+}
+
+SectionDoc section_doc(const char* name, std::string doc, std::span<const P> params) {
+  SectionDoc d = describe_params<F>(name, std::move(doc), params);
+  d.heading =
+      fmt::format("Controller design files (`controller.toml`, read by acequia-design): `[{}]`", name);
+  return d;
 }
 }  // namespace
 
@@ -259,12 +367,14 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
   TomlReader r(path);
   const toml::table& root = r.root();
   r.allowed(root, {"design", "gpc", "observer", "pi"}, "");
-  control::DesignSettings s;
-  const int np = site.n_pools, ng = site.n_gates;
-  read_design(r, root, s);
-  read_gpc(r, root, np, ng, s);
-  read_observer(r, root, site, s);
-  read_pi(r, root, np, ng, s);
+  F f;
+  f.n_pools = site.n_pools;
+  const Counts n{site.n_pools, site.n_gates};
+  read_design(r, root, f);
+  read_gpc(r, root, n, f);
+  read_observer(r, root, site, f);
+  read_pi(r, root, n, f);
+  const control::DesignSettings& s = f.s;
   // The same period checks the runtime makes, before the designer discretises anything.
   std::string why;
   const control::PlantModel worst = control::perturbed(site, 1.0, s.pi_robust_delay_scale);
@@ -273,7 +383,43 @@ control::DesignSettings load_design_settings(const std::string& path, const cont
     r.fail("design.sensor_period_s", why);
   if (!control::check_period(worst, s.pi_sim_step_s, control::kMaxHistoryFine, "sim_step_s", &why))
     r.fail("pi.sim_step_s", why);
-  return s;
+  return f.s;
+}
+
+std::vector<SectionDoc> design_settings_reference() {
+  std::vector<SectionDoc> out;
+  out.push_back(section_doc(
+      "design",
+      "Required. The design's name and periods. Beyond the table: sensor_period_s is at most ts_s and "
+      "divides it exactly, and ts_s, sensor_period_s and pi.sim_step_s are checked against the site's "
+      "dead times as the runtime checks them, before anything is discretised.",
+      params_of(kDesign)));
+  out.push_back(section_doc(
+      "gpc",
+      "The predictive controller: one entry per pool, or per gate where the type says so; a missing "
+      "list takes the paper's values. Beyond the table: the disturbance model's filter needs "
+      "disturbance_tau_s > 0 and is below it (the controller refuses the same values in a gains file).",
+      params_of(kGpc)));
+  out.push_back(section_doc(
+      "observer",
+      "The GPI observers, one entry per pool. Beyond the table: poles_rad_s is read as a list of "
+      "three-pole lists, each pole stable and at most as fast as the bound; noise_std_m, rate_step_m_s "
+      "and rate_step_interval_s apply to design = \"noise\" only; noise_std_m, given or taken from the "
+      "site's declared sensor, is at most a tenth of the pool's sensor range.",
+      params_of(kObserver)));
+  // observer.poles_rad_s: its type and range are what read_observer_poles reads, not a descriptor's.
+  for (auto& row : out.back().rows)
+    if (row.key == "poles_rad_s") {
+      row.type = "three numbers per pool";
+      row.range = fmt::format("in [{}, 0)", detail::number_text(B::kMinObserverPoleRadS));
+    }
+  out.push_back(section_doc(
+      "pi",
+      "Required. The PI baseline, one entry per pool, tuned ITSE-optimal with the gate limits in force. "
+      "Beyond the table: each gate is one of the site's, each step non-zero, sim_step_s at most "
+      "design.ts_s.",
+      params_of(kPi)));
+  return out;
 }
 
 }  // namespace acequia::formats

@@ -2,6 +2,7 @@
 
 #include <fmt/format.h>
 
+#include "acequia/formats/params.hpp"
 #include "acequia/formats/toml_util.hpp"
 
 namespace acequia::formats {
@@ -10,51 +11,239 @@ namespace {
 using formats::join_key;
 using formats::TomlReader;
 
-// Range checks with the reader's message convention ("<file>: <key> must be ..., got ...").
-struct Checked {
-  const TomlReader& r;
-  double in(const toml::table& t, std::string_view key, const std::string& w, double lo, double hi) const {
-    const double v = r.number(t, key, w);
-    check_in(join_key(w, key), v, lo, hi);
-    return v;
-  }
-  double in_or(const toml::table& t, std::string_view key, const std::string& w, double lo, double hi,
-               double def) const {
-    return t.contains(key) ? in(t, key, w, lo, hi) : def;
-  }
-  // lo < v <= hi
-  double pos(const toml::table& t, std::string_view key, const std::string& w, double hi) const {
-    const double v = r.number(t, key, w);
-    if (!(v > 0.0)) r.fail(join_key(w, key), fmt::format("must be > 0, got {}", v));
-    if (v > hi) r.fail(join_key(w, key), fmt::format("must be <= {}, got {}", hi, v));
-    return v;
-  }
-  double pos_or(const toml::table& t, std::string_view key, const std::string& w, double hi,
-                double def) const {
-    return t.contains(key) ? pos(t, key, w, hi) : def;
-  }
-  void check_in(const std::string& key, double v, double lo, double hi) const {
-    if (v < lo || v > hi) r.fail(key, fmt::format("must be in [{}, {}], got {}", lo, hi, v));
-  }
+// ---- the descriptor tables, one per section (docs/CONFIG.md is generated from them) ----
+
+// [canal]; the description is read (a string) and not kept.
+struct Canal {
+  std::string name, description;
+  double g_m_s2 = Hydraulics{}.g_m_s2;
+};
+const Param<Canal> kCanal[] = {
+    {.key = "name",
+     .type = ParamType::kString,
+     .doc = "the canal's name (the plant's description)",
+     .string = [](Canal& c) -> std::string& { return c.name; },
+     .required = true},
+    {.key = "description",
+     .type = ParamType::kString,
+     .doc = "free text",
+     .string = [](Canal& c) -> std::string& { return c.description; }},
+    {.key = "g_m_s2",
+     .type = ParamType::kReal,
+     .unit = "m/s^2",
+     .min = 9.7,
+     .max = 9.9,
+     .doc = "gravity (the site's latitude and height)",
+     .real = [](Canal& c) -> double& { return c.g_m_s2; }},
 };
 
-OfftakeSpec read_offtake(const TomlReader& r, const Checked& c, const toml::table& t, const std::string& w) {
-  r.allowed(t, {"mode", "width_m", "cd", "outlet_height_m"}, w);
-  OfftakeSpec o;
-  const std::string mode = r.string(t, "mode", w);
-  if (mode == "none") {
-    o.mode = OfftakeMode::kNone;
-  } else if (mode == "orifice") {
-    o.mode = OfftakeMode::kOrifice;
-  } else if (mode == "flow") {
-    o.mode = OfftakeMode::kFlow;
-  } else {
-    r.fail(join_key(w, "mode"), fmt::format("must be one of none, orifice, flow, got '{}'", mode));
+using RS = ReservoirSpec;
+const Param<RS> kReservoir[] = {
+    {.key = "level_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = -1e4,
+     .max = 1e4,
+     .doc = "the water surface of the tank feeding gate 1 (elevation, the file's datum), when no schedule is "
+            "given",
+     .real = [](RS& r) -> double& { return r.level_m; },
+     .required = true},
+    {.key = "schedule_t_s",
+     .type = ParamType::kRealList,
+     .unit = "s",
+     .min = 0.0,
+     .doc = "a level schedule's times, increasing (with schedule_level_m: the level piecewise linear through "
+            "them, held outside)",
+     .reals = [](RS& r) -> std::vector<double>& { return r.schedule_t_s; }},
+    {.key = "schedule_level_m",
+     .type = ParamType::kRealList,
+     .unit = "m",
+     .min = -1e4,
+     .max = 1e4,
+     .doc = "the level at each of schedule_t_s (as many entries)",
+     .reals = [](RS& r) -> std::vector<double>& { return r.schedule_level_m; }},
+};
+
+// A number in (0, max] with its unit.
+#define ACQ_POS(T, k, field, unit_, max_, doc_)                                                         \
+  Param<T> {                                                                                            \
+    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .max = (max_), .min_open = true, \
+    .doc = (doc_), .real = [](T& s) -> double& { return s.field; }                                      \
   }
+#define ACQ_POS_REQ(T, k, field, unit_, max_, doc_)                                                     \
+  Param<T> {                                                                                            \
+    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .max = (max_), .min_open = true, \
+    .doc = (doc_), .real = [](T& s) -> double& { return s.field; }, .required = true                    \
+  }
+
+using SS = SolverSpec;
+const Param<SS> kSolver[] = {
+    {.key = "theta",
+     .type = ParamType::kReal,
+     .min = 0.5,
+     .max = 1.0,
+     .doc = "Preissmann time weight (0.5: second order, no damping; more damps the scheme's short waves)",
+     .real = [](SS& s) -> double& { return s.theta; }},
+    ACQ_POS(SS, "dx_m", dx_m, "m", 1000.0,
+            "target node spacing: each pool gets round(length / dx) reaches (at least two)"),
+    ACQ_POS(SS, "dt_s", dt_s, "s", 600.0,
+            "the plant's time step (a whole multiple of the scenario's sensors.fine_step_s)"),
+    ACQ_POS(SS, "newton_tol_m", newton_tol_m, "m", 1e-3,
+            "Newton converged when every level update is below this ..."),
+    ACQ_POS(SS, "newton_tol_m3_s", newton_tol_m3_s, "m3/s", 1e-3, "... and every flow update below this"),
+    {.key = "max_iterations",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = 1000,
+     .doc = "Newton iterations per step before the step is refused",
+     .int32 = [](SS& s) -> int& { return s.max_iterations; }},
+    ACQ_POS(SS, "min_depth_m", min_depth_m, "m", 1.0,
+            "a depth below this anywhere stops the run (a pool runs dry)"),
+    ACQ_POS(SS, "max_froude", max_froude, "", 0.99,
+            "a Froude number above this stops the run (the scheme is subcritical)"),
+    {.key = "smooth_head_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .max = 0.1,
+     .doc = "below this head the square root of the gate law is smoothed (C1 at zero flow)",
+     .real = [](SS& s) -> double& { return s.smooth_head_m; }},
+};
+
+using PS = PoolSpec;
+const Param<PS> kPool[] = {
+    {.key = "name",
+     .type = ParamType::kString,
+     .doc = "the pool's name (messages)",
+     .string = [](PS& p) -> std::string& { return p.name; },
+     .default_text = "pool-N"},
+    ACQ_POS_REQ(PS, "length_m", length_m, "m", 1e5, "length; at least 2 * solver.dx_m (two reaches)"),
+    ACQ_POS_REQ(PS, "bottom_width_m", bottom_width_m, "m", 100.0, "bottom width of the trapezoidal section"),
+    {.key = "side_slope",
+     .type = ParamType::kReal,
+     .min = 0.0,
+     .max = 10.0,
+     .doc = "horizontal per vertical of each bank (0: rectangular)",
+     .real = [](PS& p) -> double& { return p.side_slope; }},
+    ACQ_POS_REQ(PS, "manning_n", manning_n, "s/m^(1/3)", 0.2, "Manning's roughness"),
+    {.key = "bed_elevation_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = -1e4,
+     .max = 1e4,
+     .doc = "the bed at the pool's upstream end (the file's datum)",
+     .real = [](PS& p) -> double& { return p.bed_elevation_m; },
+     .required = true},
+    {.key = "bed_slope",
+     .type = ParamType::kReal,
+     .min = -0.1,
+     .max = 0.1,
+     .doc = "positive when the bed falls downstream",
+     .real = [](PS& p) -> double& { return p.bed_slope; }},
+    {.key = "offtake_event",
+     .type = ParamType::kChoice,
+     .doc = "how the simulated HAL applies a scenario's offtake event: flow (a prescribed outflow) or "
+            "orifice (opens the offtake orifice, which needs offtake.mode = \"orifice\")",
+     .choices = "flow|orifice",
+     .get_choice = [](const PS& p) { return static_cast<int>(p.offtake_event); },
+     .set_choice = [](PS& p, int i) { p.offtake_event = static_cast<OfftakeEvent>(i); }},
+};
+
+// pools[i].offtake (an inline table of the pool).
+using OS = OfftakeSpec;
+const Param<OS> kOfftake[] = {
+    {.key = "mode",
+     .type = ParamType::kChoice,
+     .doc = "none; orifice (Q = cd width opening sqrt(2 g head), input = its opening, m); flow (Q = input, "
+            "m3/s, whatever the level)",
+     .choices = "none|orifice|flow",
+     .get_choice = [](const OS& o) { return static_cast<int>(o.mode); },
+     .set_choice = [](OS& o, int i) { o.mode = static_cast<OfftakeMode>(i); },
+     .required = true},
+    {.key = "width_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .max = 10.0,
+     .min_open = true,
+     .doc = "orifice only: its width",
+     .real = [](OS& o) -> double& { return o.width_m; },
+     .default_text = "(orifice: required)"},
+    {.key = "cd",
+     .type = ParamType::kReal,
+     .min = 0.0,
+     .max = 1.5,
+     .min_open = true,
+     .doc = "orifice only: its discharge coefficient",
+     .real = [](OS& o) -> double& { return o.cd; },
+     .default_text = "(orifice: required)"},
+    {.key = "outlet_height_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = -10.0,
+     .max = 10.0,
+     .doc = "orifice only: the free-outfall level above the local bed (the head's datum)",
+     .real = [](OS& o) -> double& { return o.outlet_height_m; }},
+};
+
+using GS = GateSpec;
+const Param<GS> kGate[] = {
+    {.key = "name",
+     .type = ParamType::kString,
+     .doc = "the gate's name (messages)",
+     .string = [](GS& g) -> std::string& { return g.name; },
+     .default_text = "gate-N"},
+    ACQ_POS_REQ(GS, "width_m", width_m, "m", 100.0, "the gate's width"),
+    ACQ_POS_REQ(GS, "cd", cd, "", 1.5, "discharge coefficient of the orifice law, free and submerged"),
+    ACQ_POS(GS, "cc", cc, "", 1.0, "jet contraction: free flow while the tailwater is below cc x opening"),
+};
+
+using SW = SpillwaySpec;
+const Param<SW> kSpillway[] = {
+    {.key = "crest_height_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .max = 100.0,
+     .doc = "the crest above the last pool's bed at its downstream end",
+     .real = [](SW& s) -> double& { return s.crest_height_m; },
+     .required = true},
+    ACQ_POS_REQ(SW, "width_m", width_m, "m", 100.0, "crest width"),
+    ACQ_POS_REQ(SW, "cd", cd, "", 1.5, "weir coefficient: Q = cd width sqrt(2 g) (Z - crest)^1.5"),
+};
+#undef ACQ_POS
+#undef ACQ_POS_REQ
+
+using OP = OperatingPoint;
+const Param<OP> kOperatingPoint[] = {
+    {.key = "gate_opening_m",
+     .type = ParamType::kRealList,
+     .unit = "m",
+     .min = 0.0,
+     .max = 10.0,
+     .min_open = true,
+     .doc = "one opening per gate, in gate order",
+     .required = true,
+     .reals = [](OP& o) -> std::vector<double>& { return o.gate_opening_m; }},
+    {.key = "level_m",
+     .type = ParamType::kRealList,
+     .unit = "m",
+     .min = 0.0,
+     .max = 100.0,
+     .min_open = true,
+     .doc = "one level per pool, the depth at its sensor (its downstream end), in pool order",
+     .required = true,
+     .reals = [](OP& o) -> std::vector<double>& { return o.level_m; }},
+};
+
+// ---- the rules between keys, after each table is read ----
+
+OfftakeSpec read_offtake(const TomlReader& r, const toml::table& t, const std::string& w) {
+  OfftakeSpec o;
+  read_params(r, &t, w, params_of(kOfftake), &o);
   if (o.mode == OfftakeMode::kOrifice) {
-    o.width_m = c.pos(t, "width_m", w, 10.0);
-    o.cd = c.pos(t, "cd", w, 1.5);
-    o.outlet_height_m = c.in_or(t, "outlet_height_m", w, -10.0, 10.0, 0.0);
+    for (const char* k : {"width_m", "cd"})
+      if (!t.contains(k)) r.fail(join_key(w, k), "is missing (a number is required)");
   } else {
     for (const char* k : {"width_m", "cd", "outlet_height_m"})
       if (t.contains(k)) r.fail(join_key(w, k), fmt::format("is only used with mode = \"orifice\""));
@@ -62,146 +251,82 @@ OfftakeSpec read_offtake(const TomlReader& r, const Checked& c, const toml::tabl
   return o;
 }
 
-void read_solver(const TomlReader& r, const Checked& c, const toml::table& sv, SolverSpec& s) {
-  const std::string w = "solver";
-  r.allowed(sv,
-            {"theta", "dx_m", "dt_s", "newton_tol_m", "newton_tol_m3_s", "max_iterations", "min_depth_m",
-             "max_froude", "smooth_head_m"},
-            w);
-  s.theta = c.in_or(sv, "theta", w, 0.5, 1.0, s.theta);
-  s.dx_m = c.pos_or(sv, "dx_m", w, 1000.0, s.dx_m);
-  s.dt_s = c.pos_or(sv, "dt_s", w, 600.0, s.dt_s);
-  s.newton_tol_m = c.pos_or(sv, "newton_tol_m", w, 1e-3, s.newton_tol_m);
-  s.newton_tol_m3_s = c.pos_or(sv, "newton_tol_m3_s", w, 1e-3, s.newton_tol_m3_s);
-  const long it = r.integer_or(sv, "max_iterations", w, s.max_iterations);
-  if (it < 1 || it > 1000)
-    r.fail(join_key(w, "max_iterations"), fmt::format("must be in [1, 1000], got {}", it));
-  s.max_iterations = static_cast<int>(it);
-  s.min_depth_m = c.pos_or(sv, "min_depth_m", w, 1.0, s.min_depth_m);
-  s.max_froude = c.pos_or(sv, "max_froude", w, 0.99, s.max_froude);
-  s.smooth_head_m = c.in_or(sv, "smooth_head_m", w, 0.0, 0.1, s.smooth_head_m);
-}
-
 // pools[p]; dx_m is the solver's node spacing (a pool holds at least two reaches).
-PoolSpec read_pool(const TomlReader& r, const Checked& c, const toml::array& pools, std::size_t p,
-                   double dx_m) {
+PoolSpec read_pool(const TomlReader& r, const toml::array& pools, std::size_t p, double dx_m) {
   const std::string w = fmt::format("pools[{}]", p);
   if (!pools.get(p)->is_table()) r.fail(w, "must be a table");
   const toml::table& t = *pools.get(p)->as_table();
-  r.allowed(t,
-            {"name", "length_m", "bottom_width_m", "side_slope", "manning_n", "bed_elevation_m", "bed_slope",
-             "offtake", "offtake_event"},
-            w);
+  // The offtake is a table of its own, read with its own descriptors.
+  toml::table own = t;
+  own.erase("offtake");
   PoolSpec ps;
-  ps.name = r.string_or(t, "name", w, fmt::format("pool-{}", p + 1));
-  ps.length_m = c.pos(t, "length_m", w, 1e5);
+  ps.name = fmt::format("pool-{}", p + 1);
+  read_params(r, &own, w, params_of(kPool), &ps);
   if (ps.length_m < 2.0 * dx_m)
     r.fail(join_key(w, "length_m"),
            fmt::format("must be at least 2 * solver.dx_m = {} m (two reaches), got {}", 2.0 * dx_m,
                        ps.length_m));
-  ps.bottom_width_m = c.pos(t, "bottom_width_m", w, 100.0);
-  ps.side_slope = c.in_or(t, "side_slope", w, 0.0, 10.0, 0.0);
-  ps.manning_n = c.pos(t, "manning_n", w, 0.2);
-  ps.bed_elevation_m = c.in(t, "bed_elevation_m", w, -1e4, 1e4);
-  ps.bed_slope = c.in_or(t, "bed_slope", w, -0.1, 0.1, 0.0);
   if (const toml::table* o = r.opt_table(t, "offtake", w))
-    ps.offtake = read_offtake(r, c, *o, join_key(w, "offtake"));
-  const std::string ev = r.string_or(t, "offtake_event", w, "flow");
-  if (ev == "flow") {
-    ps.offtake_event = OfftakeEvent::kFlow;
-  } else if (ev == "orifice") {
-    ps.offtake_event = OfftakeEvent::kOrifice;
-    if (ps.offtake.mode != OfftakeMode::kOrifice)
-      r.fail(join_key(w, "offtake_event"),
-             "= \"orifice\" opens the pool's offtake orifice, but offtake.mode is not \"orifice\"");
-  } else {
-    r.fail(join_key(w, "offtake_event"), fmt::format("must be one of flow, orifice, got '{}'", ev));
-  }
+    ps.offtake = read_offtake(r, *o, join_key(w, "offtake"));
+  if (ps.offtake_event == OfftakeEvent::kOrifice && ps.offtake.mode != OfftakeMode::kOrifice)
+    r.fail(join_key(w, "offtake_event"),
+           "= \"orifice\" opens the pool's offtake orifice, but offtake.mode is not \"orifice\"");
   return ps;
 }
 
-GateSpec read_gate(const TomlReader& r, const Checked& c, const toml::array& gates, std::size_t g) {
+GateSpec read_gate(const TomlReader& r, const toml::array& gates, std::size_t g) {
   const std::string w = fmt::format("gates[{}]", g);
   if (!gates.get(g)->is_table()) r.fail(w, "must be a table");
-  const toml::table& t = *gates.get(g)->as_table();
-  r.allowed(t, {"name", "width_m", "cd", "cc"}, w);
   GateSpec gs;
-  gs.name = r.string_or(t, "name", w, fmt::format("gate-{}", g + 1));
-  gs.width_m = c.pos(t, "width_m", w, 100.0);
-  gs.cd = c.pos(t, "cd", w, 1.5);
-  gs.cc = c.pos_or(t, "cc", w, 1.0, gs.cc);
+  gs.name = fmt::format("gate-{}", g + 1);
+  read_params(r, gates.get(g)->as_table(), w, params_of(kGate), &gs);
   return gs;
 }
 
-void read_spillway(const TomlReader& r, const Checked& c, const toml::table& root, SpillwaySpec& sw) {
-  const toml::table& sp = r.table(root, "spillway", "");
-  r.allowed(sp, {"crest_height_m", "width_m", "cd"}, "spillway");
-  sw.crest_height_m = c.in(sp, "crest_height_m", "spillway", 0.0, 100.0);
-  sw.width_m = c.pos(sp, "width_m", "spillway", 100.0);
-  sw.cd = c.pos(sp, "cd", "spillway", 1.5);
-}
-
-void read_reservoir(const TomlReader& r, const Checked& c, const toml::table& root, ReservoirSpec& rs) {
+void read_reservoir(const TomlReader& r, const toml::table& root, ReservoirSpec& rs) {
   const toml::table& res = r.table(root, "reservoir", "");
-  r.allowed(res, {"level_m", "schedule_t_s", "schedule_level_m"}, "reservoir");
-  rs.level_m = c.in(res, "level_m", "reservoir", -1e4, 1e4);
+  read_params(r, &res, "reservoir", params_of(kReservoir), &rs);
   const bool has_t = res.contains("schedule_t_s"), has_z = res.contains("schedule_level_m");
   if (has_t != has_z)
     r.fail(has_t ? "reservoir.schedule_level_m" : "reservoir.schedule_t_s",
            "is missing (schedule_t_s and schedule_level_m go together)");
   if (has_t) {
-    rs.schedule_t_s = r.numbers(res, "schedule_t_s", "reservoir");
-    rs.schedule_level_m = r.numbers(res, "schedule_level_m", "reservoir");
     const auto& ts = rs.schedule_t_s;
     if (ts.empty()) r.fail("reservoir.schedule_t_s", "must not be empty");
     if (rs.schedule_level_m.size() != ts.size())
       r.fail("reservoir.schedule_level_m",
              fmt::format("must have as many entries as schedule_t_s ({}), got {}", ts.size(),
                          rs.schedule_level_m.size()));
-    if (ts[0] < 0.0) r.fail("reservoir.schedule_t_s[0]", fmt::format("must be >= 0, got {}", ts[0]));
     for (std::size_t i = 1; i < ts.size(); ++i)
       if (!(ts[i] > ts[i - 1]))
         r.fail(fmt::format("reservoir.schedule_t_s[{}]", i),
                fmt::format("must be greater than the previous time {}, got {}", ts[i - 1], ts[i]));
-    for (std::size_t i = 0; i < ts.size(); ++i)
-      c.check_in(fmt::format("reservoir.schedule_level_m[{}]", i), rs.schedule_level_m[i], -1e4, 1e4);
   }
 }
 
 // operating_point, for np pools (and gates).
 void read_operating_point(const TomlReader& r, const toml::table& op, std::size_t np, OperatingPoint& o) {
   const std::string w = "operating_point";
-  r.allowed(op, {"gate_opening_m", "level_m"}, w);
-  o.gate_opening_m = r.numbers(op, "gate_opening_m", w);
-  o.level_m = r.numbers(op, "level_m", w);
+  read_params(r, &op, w, params_of(kOperatingPoint), &o);
   if (o.gate_opening_m.size() != np)
     r.fail(join_key(w, "gate_opening_m"),
            fmt::format("must list one opening per gate ({}), got {}", np, o.gate_opening_m.size()));
   if (o.level_m.size() != np)
     r.fail(join_key(w, "level_m"),
            fmt::format("must list one level per pool ({}), got {}", np, o.level_m.size()));
-  for (std::size_t i = 0; i < np; ++i) {
-    const double a = o.gate_opening_m[i], l = o.level_m[i];
-    if (!(a > 0.0) || a > 10.0)
-      r.fail(fmt::format("{}.gate_opening_m[{}]", w, i), fmt::format("must be in (0, 10], got {}", a));
-    if (!(l > 0.0) || l > 100.0)
-      r.fail(fmt::format("{}.level_m[{}]", w, i), fmt::format("must be in (0, 100], got {}", l));
-  }
 }
 }  // namespace
 
 Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
   const TomlReader r(path, text);
-  const Checked c{r};
   const toml::table& root = r.root();
   r.allowed(root, {"canal", "reservoir", "solver", "pools", "gates", "spillway", "operating_point"}, "");
   Hydraulics h;
 
-  const toml::table& canal = r.table(root, "canal", "");
-  r.allowed(canal, {"name", "description", "g_m_s2"}, "canal");
-  h.name = r.string(canal, "name", "canal");
-  (void)r.string_or(canal, "description", "canal", "");
-  h.g_m_s2 = c.in_or(canal, "g_m_s2", "canal", 9.7, 9.9, kGravity_m_s2);
+  Canal canal;
+  read_params(r, &r.table(root, "canal", ""), "canal", params_of(kCanal), &canal);
+  h.name = canal.name;
+  h.g_m_s2 = canal.g_m_s2;
 
   const toml::array& pools = r.array(root, "pools", "");
   const toml::array& gates = r.array(root, "gates", "");
@@ -212,11 +337,11 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
     r.fail("gates", fmt::format("must list one gate per pool (gate k feeds pool k): {} pools, got {} gates",
                                 np, gates.size()));
 
-  if (const toml::table* sv = r.opt_table(root, "solver", "")) read_solver(r, c, *sv, h.solver);
-  for (std::size_t p = 0; p < np; ++p) h.pools.push_back(read_pool(r, c, pools, p, h.solver.dx_m));
-  for (std::size_t g = 0; g < np; ++g) h.gates.push_back(read_gate(r, c, gates, g));
-  read_spillway(r, c, root, h.spillway);
-  read_reservoir(r, c, root, h.reservoir);
+  read_params(r, r.opt_table(root, "solver", ""), "solver", params_of(kSolver), &h.solver);
+  for (std::size_t p = 0; p < np; ++p) h.pools.push_back(read_pool(r, pools, p, h.solver.dx_m));
+  for (std::size_t g = 0; g < np; ++g) h.gates.push_back(read_gate(r, gates, g));
+  read_params(r, &r.table(root, "spillway", ""), "spillway", params_of(kSpillway), &h.spillway);
+  read_reservoir(r, root, h.reservoir);
   if (const toml::table* op = r.opt_table(root, "operating_point", ""))
     read_operating_point(r, *op, np, h.operating);
   return h;
@@ -224,6 +349,70 @@ Hydraulics parse_hydraulics(const std::string& path, std::string_view text) {
 
 Hydraulics load_hydraulics(const std::string& path) {
   return parse_hydraulics(path, formats::read_file(path));
+}
+
+namespace {
+// what: the section as the heading names it ("`[solver]`").
+SectionDoc section(SectionDoc d, const char* what) {
+  d.heading = fmt::format("Hydraulics files (`hydraulics.toml`, the Saint-Venant plant): {}", what);
+  return d;
+}
+}  // namespace
+
+std::vector<SectionDoc> hydraulics_reference() {
+  std::vector<SectionDoc> out;
+  out.push_back(section(
+      describe_params<Canal>(
+          "canal",
+          "The canal as physics for the saint-venant plant (docs/HYDRAULICS.md): elevations (beds, "
+          "reservoir) "
+          "in one datum, levels the controller sees are depths at each pool's downstream end. The file has "
+          "[canal], [reservoir], [[pools]], [[gates]] and [spillway] (required) and [solver] and "
+          "[operating_point] (optional); array indices in messages are 0-based as written.",
+          params_of(kCanal)),
+      "`[canal]`"));
+  out.push_back(section(
+      describe_params<RS>("reservoir",
+                          "The upstream tank feeding gate 1 (required). schedule_t_s and schedule_level_m go "
+                          "together, with as many entries, the times strictly increasing.",
+                          params_of(kReservoir)),
+      "`[reservoir]`"));
+  out.push_back(section(
+      describe_params<SS>("solver", "The Preissmann scheme (optional).", params_of(kSolver)), "`[solver]`"));
+  SectionDoc pools = describe_params<PS>(
+      "pools",
+      "The pools of the chain in order, 1 to 8, pool k fed by gate k: each at least 2 * solver.dx_m long. "
+      "offtake_event = \"orifice\" needs offtake.mode = \"orifice\".",
+      params_of(kPool));
+  pools.rows.push_back(SectionDoc::Row{"offtake", "table", "mode = \"none\"", "", "",
+                                       "the offtake at the pool's downstream end (below)"});
+  out.push_back(section(pools, "`[[pools]]`"));
+  out.push_back(
+      section(describe_params<OS>(
+                  "pools.offtake",
+                  "An inline table of a pool (offtake = { mode = \"orifice\", ... }): width_m and cd are "
+                  "required with mode = \"orifice\", and width_m, cd and outlet_height_m are refused "
+                  "with the other modes.",
+                  params_of(kOfftake)),
+              "`pools.offtake`"));
+  out.push_back(
+      section(describe_params<GS>(
+                  "gates",
+                  "One gate per pool, in order (gate k feeds pool k; its sill is the bed just upstream "
+                  "of it).",
+                  params_of(kGate)),
+              "`[[gates]]`"));
+  out.push_back(section(describe_params<SW>("spillway", "The free overfall ending the last pool (required).",
+                                            params_of(kSpillway)),
+                        "`[spillway]`"));
+  out.push_back(section(
+      describe_params<OP>("operating_point",
+                          "The operating point the file was calibrated for (optional; a start-up check: the "
+                          "steady state at these openings gives these levels). When the table is given, both "
+                          "lists are, gate_opening_m with one entry per gate and level_m one per pool.",
+                          params_of(kOperatingPoint)),
+      "`[operating_point]`"));
+  return out;
 }
 
 }  // namespace acequia::formats

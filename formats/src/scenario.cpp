@@ -4,27 +4,245 @@
 
 #include <cmath>
 
-#include "acequia/formats/toml_util.hpp"
 #include "acequia/control/discretize.hpp"
+#include "acequia/formats/params.hpp"
+#include "acequia/formats/toml_util.hpp"
 
 namespace acequia::formats {
 namespace {
 using formats::ConfigError;
 using formats::dir_of;
 using formats::join_key;
-using formats::resolve;
 using formats::TomlReader;
 std::size_t us(long i) {
   return static_cast<std::size_t>(i);
 }
+
+// ---- the descriptor tables, one per section (docs/CONFIG.md is generated from them) ----
+
+using S = Scenario;
+const Param<S> kScenarioKeys[] = {
+    {.key = "name",
+     .type = ParamType::kString,
+     .doc = "the scenario's name (the output, the plot's title)",
+     .string = [](S& s) -> std::string& { return s.name; },
+     .required = true},
+    {.key = "description",
+     .type = ParamType::kString,
+     .doc = "what it tests, one line",
+     .string = [](S& s) -> std::string& { return s.description; }},
+    {.key = "duration_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .max = 7 * 86400.0,
+     .min_open = true,
+     .doc = "virtual time simulated (at most a week)",
+     .real = [](S& s) -> double& { return s.duration_s; },
+     .required = true},
+    {.key = "site",
+     .type = ParamType::kPath,
+     .doc = "the site file the scenario is written for (empty: the runner's --site)",
+     .string = [](S& s) -> std::string& { return s.site_path; }},
+};
+
+const Param<S> kPlant[] = {
+    {.key = "kind",
+     .type = ParamType::kChoice,
+     .doc = "the canal's physics: linear (the site's Eq. 10 model) or saint-venant (the hydraulics file's "
+            "Saint-Venant plant); the runner's --plant wins",
+     .choices = "linear|saint-venant",  // sim_hal::PlantKind, in enum order
+     .get_choice = [](const S& s) { return static_cast<int>(s.plant_kind); },
+     .set_choice = [](S& s, int i) { s.plant_kind = static_cast<sim_hal::PlantKind>(i); }},
+    {.key = "hydraulics",
+     .type = ParamType::kPath,
+     .doc = "saint-venant only: the hydraulics file (empty: hydraulics.toml beside the site file)",
+     .string = [](S& s) -> std::string& { return s.hydraulics_path; }},
+    {.key = "flow_scale",
+     .type = ParamType::kReal,
+     .min = 0.0,
+     .max = 3.0,
+     .min_open = true,
+     .doc = "saint-venant only: the operating flow as a multiple of the nominal one",
+     .real = [](S& s) -> double& { return s.flow_scale; }},
+    {.key = "gain_scale",
+     .type = ParamType::kReal,
+     .min = 0.1,
+     .max = 10.0,
+     .doc = "linear only: the true plant's gains as a multiple of the site's (a model mismatch)",
+     .real = [](S& s) -> double& { return s.gain_scale; }},
+    {.key = "delay_scale",
+     .type = ParamType::kReal,
+     .min = 0.1,
+     .max = 10.0,
+     .doc = "linear only: the true plant's dead times as a multiple of the site's (a model mismatch)",
+     .real = [](S& s) -> double& { return s.delay_scale; }},
+};
+
+// [sensors]: the simulated HAL's settings; the seed is read as an integer and kept unsigned.
+struct Sensors {
+  sim_hal::SimSettings sim;
+  long seed = static_cast<long>(sim_hal::SimSettings{}.seed);
+};
+const Param<Sensors> kSensors[] = {
+    {.key = "noise_std_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .doc = "standard deviation of the level sensors' white noise (at most 5 % of each pool's sensor "
+            "range)",
+     .real = [](Sensors& s) -> double& { return s.sim.noise_std_m; }},
+    {.key = "quantum_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .doc = "the level sensors' resolution (0: none; at most 5 % of each pool's sensor range)",
+     .real = [](Sensors& s) -> double& { return s.sim.quantum_m; }},
+    {.key = "seed",
+     .type = ParamType::kInt,
+     .doc = "the noise generator's seed (the same seed, the same run)",
+     .int64 = [](Sensors& s) -> long& { return s.seed; }},
+    {.key = "fine_step_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .max = 1.0,
+     .min_open = true,
+     .doc = "the simulated canal's step: divides the loop's sensor period, fine enough for the plant's dead "
+            "times",
+     .real = [](Sensors& s) -> double& { return s.sim.fine_step_s; }},
+};
+
+// One [[events]] entry: the union of every kind's keys (which kind uses which is checked below).
+struct EventEntry {
+  double t_s = 0.0;
+  std::string kind;
+  long pool = 0, gate = 0;
+  double value = 0.0;
+};
+using E = EventEntry;
+const Param<E> kEvent[] = {
+    {.key = "t_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .doc = "when, within [0, scenario.duration_s]",
+     .real = [](E& e) -> double& { return e.t_s; },
+     .required = true},
+    {.key = "kind",
+     .type = ParamType::kString,
+     .doc = "setpoint_step, gate_opening, gate_auto (operator commands); offtake, sensor_stuck, sensor_nan, "
+            "sensor_spike, sensor_stale, sensor_ok, hal_hang (a pool's); gate_stall, gate_ok, gate_drift, "
+            "gate_fault, gate_local, gate_remote (a gate's)",
+     .string = [](E& e) -> std::string& { return e.kind; },
+     .required = true},
+    {.key = "pool",
+     .type = ParamType::kInt,
+     .doc = "the pool (1-based) of setpoint_step and the pool events",
+     .int64 = [](E& e) -> long& { return e.pool; },
+     .default_text = "(pool events: required)"},
+    {.key = "gate",
+     .type = ParamType::kInt,
+     .doc = "the gate (1-based) of gate_opening, gate_auto and the gate events",
+     .int64 = [](E& e) -> long& { return e.gate; },
+     .default_text = "(gate events: required)"},
+    {.key = "value",
+     .type = ParamType::kReal,
+     .doc = "setpoint_step: m from the operating level; gate_opening: the opening, m; offtake: its input in "
+            "the site's units; sensor_spike: m; gate_drift: m/s; gate_fault: 0 or 1 (whether the cause "
+            "persists); hal_hang: s of wall time",
+     .real = [](E& e) -> double& { return e.value; },
+     .default_text = "0"},
+};
+
+// ---- the rules between keys, after each table is read ----
+
 // A pool or gate number (1-based in the file) as a 0-based index, never truncated: anything outside
 // 1..capacity is refused here (the site's own count is checked by check_scenario).
-int index_of(const TomlReader& r, const toml::table& t, const char* key, const std::string& where) {
-  const long v = r.integer(t, key, where);
+int index_of(const TomlReader& r, const toml::table& t, const E& e, const char* key, const std::string& w) {
+  if (!t.contains(key)) r.fail(join_key(w, key), "is missing (an integer is required)");
+  const long v = std::string_view(key) == "pool" ? e.pool : e.gate;
   if (v < 1 || v > control::kMaxPools || v > control::kMaxGates)
-    r.fail(join_key(where, key),
-           fmt::format("must be a {} number 1..{}, got {}", key, control::kMaxPools, v));
+    r.fail(join_key(w, key), fmt::format("must be a {} number 1..{}, got {}", key, control::kMaxPools, v));
   return static_cast<int>(v - 1);
+}
+
+// The value of a kind that needs one.
+double value_of(const TomlReader& r, const toml::table& t, const E& e, const std::string& w) {
+  if (!t.contains("value")) r.fail(join_key(w, "value"), "is missing (a number is required)");
+  return e.value;
+}
+
+// A device fault or an offtake (the kinds of sim_hal::EventKind).
+void read_plant_event(const TomlReader& r, const toml::table& t, const E& e, std::size_t i,
+                      const std::string& w, Scenario* s) {
+  sim_hal::PlantEvent pe;
+  if (!sim_hal::parse_event_kind(e.kind, &pe.kind))
+    r.fail(join_key(w, "kind"),
+           fmt::format("unknown event kind '{}' (setpoint_step, gate_opening, gate_auto, offtake, "
+                       "sensor_stuck, sensor_nan, sensor_spike, sensor_stale, sensor_ok, gate_stall, "
+                       "gate_ok, gate_drift, gate_fault, gate_local, gate_remote, hal_hang)",
+                       e.kind));
+  pe.t_s = e.t_s;
+  const bool gate_ev = sim_hal::is_gate_event(pe.kind);
+  pe.index = index_of(r, t, e, gate_ev ? "gate" : "pool", w);
+  pe.value = e.value;
+  // The value of each kind (those of the site's numbers are checked by check_scenario).
+  switch (pe.kind) {
+    case sim_hal::EventKind::kGateFault:
+      if (pe.value != 0.0 && pe.value != 1.0)
+        r.fail(
+            join_key(w, "value"),
+            fmt::format("must be 0 (a reset clears the fault) or 1 (the cause persists), got {}", pe.value));
+      break;
+    case sim_hal::EventKind::kHalHang:
+      if (!(pe.value >= 0.0 && pe.value <= 60.0))
+        r.fail(join_key(w, "value"), fmt::format("must be in [0, 60] s of wall time, got {}", pe.value));
+      break;
+    case sim_hal::EventKind::kGateDrift:
+      if (!(std::abs(pe.value) <= 0.1))
+        r.fail(join_key(w, "value"),
+               fmt::format("must be within +-0.1 m/s (a slipping gate), got {}", pe.value));
+      break;
+    case sim_hal::EventKind::kOfftake:
+    case sim_hal::EventKind::kSensorSpike:
+      break;
+    default:
+      if (t.contains("value")) r.fail(join_key(w, "value"), fmt::format("is not used by {}", e.kind));
+  }
+  s->plant_events.push_back(pe);
+  s->plant_event_at.push_back(i);
+}
+
+// events[i]: its kind decides which keys it needs.
+void read_event(const TomlReader& r, const toml::array& ev, std::size_t i, Scenario* s) {
+  const std::string w = fmt::format("events[{}]", i);
+  if (!ev.get(i)->is_table()) r.fail(w, "must be a table");
+  const toml::table& t = *ev.get(i)->as_table();
+  E e;
+  read_params(r, &t, w, params_of(kEvent), &e);
+  if (e.t_s < 0.0 || e.t_s > s->duration_s)
+    r.fail(join_key(w, "t_s"),
+           fmt::format("must be within [0, duration_s = {}], got {}", s->duration_s, e.t_s));
+  if (e.kind == "setpoint_step") {
+    const int pool = index_of(r, t, e, "pool", w);
+    s->setpoints.push_back(SetpointEvent{e.t_s, pool, value_of(r, t, e, w)});
+    s->setpoint_at.push_back(i);
+  } else if (e.kind == "gate_opening" || e.kind == "gate_auto") {
+    GateCommandEvent gc;
+    gc.t_s = e.t_s;
+    gc.gate = index_of(r, t, e, "gate", w);
+    if (e.kind == "gate_opening") {
+      gc.kind = GateCommandEvent::Kind::kOpening;
+      gc.opening_m = value_of(r, t, e, w);
+    } else {
+      gc.kind = GateCommandEvent::Kind::kAuto;
+      if (t.contains("value")) r.fail(join_key(w, "value"), "is not used by gate_auto");
+    }
+    s->gate_commands.push_back(gc);
+    s->gate_command_at.push_back(i);
+  } else {
+    read_plant_event(r, t, e, i, w, s);
+  }
 }
 }  // namespace
 
@@ -34,119 +252,59 @@ Scenario load_scenario(const std::string& path) {
   r.allowed(root, {"scenario", "plant", "sensors", "events"}, "");
   Scenario s;
   s.path = path;
-  const toml::table& sc = r.table(root, "scenario", "");
-  r.allowed(sc, {"name", "description", "duration_s", "site"}, "scenario");
-  s.name = r.string(sc, "name", "scenario");
-  s.description = r.string_or(sc, "description", "scenario", "");
-  s.duration_s = r.number(sc, "duration_s", "scenario");
-  if (!(s.duration_s > 0.0) || s.duration_s > 7 * 86400.0)
-    r.fail("scenario.duration_s", fmt::format("must be in (0, 604800] s, got {}", s.duration_s));
-  const std::string site = r.string_or(sc, "site", "scenario", "");
-  if (!site.empty()) s.site_path = resolve(dir_of(path), site);
-  if (const toml::table* pl = r.opt_table(root, "plant", "")) {
-    r.allowed(*pl, {"kind", "hydraulics", "flow_scale", "gain_scale", "delay_scale"}, "plant");
-    const std::string kind = r.string_or(*pl, "kind", "plant", "linear");
-    if (!sim_hal::parse_plant_kind(kind, &s.plant_kind))
-      r.fail("plant.kind", fmt::format("must be one of {}, got '{}'", sim_hal::plant_kind_names(), kind));
-    const std::string hyd = r.string_or(*pl, "hydraulics", "plant", "");
-    if (!hyd.empty()) s.hydraulics_path = resolve(dir_of(path), hyd);
-    s.flow_scale = r.number_or(*pl, "flow_scale", "plant", 1.0);
-    if (!(s.flow_scale > 0.0 && s.flow_scale <= 3.0))
-      r.fail("plant.flow_scale", fmt::format("must be in (0, 3], got {}", s.flow_scale));
-    s.gain_scale = r.number_or(*pl, "gain_scale", "plant", 1.0);
-    s.delay_scale = r.number_or(*pl, "delay_scale", "plant", 1.0);
-    // A model mismatch (the robustness cases scale by 1.3 and 1.2): a tenth to ten times the site's.
-    if (!(s.gain_scale >= 0.1 && s.gain_scale <= 10.0))
-      r.fail("plant.gain_scale",
-             fmt::format("must be in [0.1, 10] (a mismatch of the site's gains), got {}", s.gain_scale));
-    if (!(s.delay_scale >= 0.1 && s.delay_scale <= 10.0))
-      r.fail(
-          "plant.delay_scale",
-          fmt::format("must be in [0.1, 10] (a mismatch of the site's dead times), got {}", s.delay_scale));
-  }
-  if (const toml::table* se = r.opt_table(root, "sensors", "")) {
-    r.allowed(*se, {"noise_std_m", "quantum_m", "seed", "fine_step_s"}, "sensors");
-    s.sim.noise_std_m = r.number_or(*se, "noise_std_m", "sensors", 0.0);
-    s.sim.quantum_m = r.number_or(*se, "quantum_m", "sensors", 0.0);
-    s.sim.seed = static_cast<std::uint64_t>(r.integer_or(*se, "seed", "sensors", 1));
-    s.sim.fine_step_s = r.number_or(*se, "fine_step_s", "sensors", 0.1);
-    if (s.sim.noise_std_m < 0.0)
-      r.fail("sensors.noise_std_m", fmt::format("must be >= 0, got {}", s.sim.noise_std_m));
-    if (s.sim.quantum_m < 0.0)
-      r.fail("sensors.quantum_m", fmt::format("must be >= 0, got {}", s.sim.quantum_m));
-    if (!(s.sim.fine_step_s > 0.0) || s.sim.fine_step_s > 1.0)
-      r.fail("sensors.fine_step_s", fmt::format("must be in (0, 1] s, got {}", s.sim.fine_step_s));
-  }
-  if (const toml::array* ev = r.opt_array(root, "events", "")) {
-    for (std::size_t i = 0; i < ev->size(); ++i) {
-      const std::string w = fmt::format("events[{}]", i);
-      if (!ev->get(i)->is_table()) r.fail(w, "must be a table");
-      const toml::table& t = *ev->get(i)->as_table();
-      r.allowed(t, {"t_s", "kind", "pool", "gate", "value"}, w);
-      const double ts = r.number(t, "t_s", w);
-      if (ts < 0.0 || ts > s.duration_s)
-        r.fail(join_key(w, "t_s"),
-               fmt::format("must be within [0, duration_s = {}], got {}", s.duration_s, ts));
-      const std::string kind = r.string(t, "kind", w);
-      if (kind == "setpoint_step") {
-        s.setpoints.push_back(SetpointEvent{ts, index_of(r, t, "pool", w), r.number(t, "value", w)});
-        s.setpoint_at.push_back(i);
-        continue;
-      }
-      if (kind == "gate_opening" || kind == "gate_auto") {
-        GateCommandEvent gc;
-        gc.t_s = ts;
-        gc.gate = index_of(r, t, "gate", w);
-        if (kind == "gate_opening") {
-          gc.kind = GateCommandEvent::Kind::kOpening;
-          gc.opening_m = r.number(t, "value", w);
-        } else {
-          gc.kind = GateCommandEvent::Kind::kAuto;
-          if (t.contains("value")) r.fail(join_key(w, "value"), "is not used by gate_auto");
-        }
-        s.gate_commands.push_back(gc);
-        s.gate_command_at.push_back(i);
-        continue;
-      }
-      sim_hal::PlantEvent pe;
-      if (!sim_hal::parse_event_kind(kind, &pe.kind))
-        r.fail(join_key(w, "kind"),
-               fmt::format("unknown event kind '{}' (setpoint_step, gate_opening, gate_auto, offtake, "
-                           "sensor_stuck, sensor_nan, sensor_spike, sensor_stale, sensor_ok, gate_stall, "
-                           "gate_ok, gate_drift, gate_fault, gate_local, gate_remote, hal_hang)",
-                           kind));
-      pe.t_s = ts;
-      const bool gate_ev = sim_hal::is_gate_event(pe.kind);
-      pe.index = index_of(r, t, gate_ev ? "gate" : "pool", w);
-      pe.value = r.number_or(t, "value", w, 0.0);
-      // The value of each kind (those of the site's numbers are checked by check_scenario).
-      switch (pe.kind) {
-        case sim_hal::EventKind::kGateFault:
-          if (pe.value != 0.0 && pe.value != 1.0)
-            r.fail(join_key(w, "value"),
-                   fmt::format("must be 0 (a reset clears the fault) or 1 (the cause persists), got {}",
-                               pe.value));
-          break;
-        case sim_hal::EventKind::kHalHang:
-          if (!(pe.value >= 0.0 && pe.value <= 60.0))
-            r.fail(join_key(w, "value"), fmt::format("must be in [0, 60] s of wall time, got {}", pe.value));
-          break;
-        case sim_hal::EventKind::kGateDrift:
-          if (!(std::abs(pe.value) <= 0.1))
-            r.fail(join_key(w, "value"),
-                   fmt::format("must be within +-0.1 m/s (a slipping gate), got {}", pe.value));
-          break;
-        case sim_hal::EventKind::kOfftake:
-        case sim_hal::EventKind::kSensorSpike:
-          break;
-        default:
-          if (t.contains("value")) r.fail(join_key(w, "value"), fmt::format("is not used by {}", kind));
-      }
-      s.plant_events.push_back(pe);
-      s.plant_event_at.push_back(i);
-    }
-  }
+  const std::string base = dir_of(path);
+  read_params(r, &r.table(root, "scenario", ""), "scenario", params_of(kScenarioKeys), &s, base);
+  read_params(r, r.opt_table(root, "plant", ""), "plant", params_of(kPlant), &s, base);
+  Sensors se;
+  read_params(r, r.opt_table(root, "sensors", ""), "sensors", params_of(kSensors), &se);
+  s.sim = se.sim;
+  s.sim.seed = static_cast<std::uint64_t>(se.seed);
+  if (const toml::array* ev = r.opt_array(root, "events", ""))
+    for (std::size_t i = 0; i < ev->size(); ++i) read_event(r, *ev, i, &s);
   return s;
+}
+
+std::vector<SectionDoc> scenario_reference() {
+  auto section = [](SectionDoc d, const char* what) {
+    d.heading = fmt::format("Scenario files (`scenarios/*.toml`, acequia-sim and acequia-sitl): {}", what);
+    return d;
+  };
+  std::vector<SectionDoc> out;
+  out.push_back(section(describe_params<S>("scenario",
+                                           "What happens to the simulated canal (required). The file has "
+                                           "[scenario], [plant], [sensors] and [[events]]; paths are "
+                                           "relative to the scenario file.",
+                                           params_of(kScenarioKeys)),
+                        "`[scenario]`"));
+  out.push_back(section(
+      describe_params<S>("plant",
+                         "Which plant, and how it differs from the site model the controller was designed "
+                         "on (optional). The runner's --plant, --hydraulics and --flow-scale win over it.",
+                         params_of(kPlant)),
+      "`[plant]`"));
+  out.push_back(section(
+      describe_params<Sensors>(
+          "sensors",
+          "The simulated level sensors and the canal's step (optional). Checked against the site: "
+          "noise_std_m and quantum_m at most 5 % of every pool's sensor range (what a site may declare of "
+          "its own sensors), fine_step_s a divisor of the loop's sensor period and fine enough for the "
+          "plant's dead times.",
+          params_of(kSensors)),
+      "`[sensors]`"));
+  out.push_back(section(
+      describe_params<E>(
+          "events",
+          "One entry per event, any order. kind decides the keys: setpoint_step needs pool and value (a "
+          "step from the pool's operating level to a setpoint within its operating band); gate_opening "
+          "needs gate and value (MANUAL at that opening, within the gate's travel); gate_auto needs gate "
+          "and takes no value (back to the run's controller); the pool events need pool, the gate events "
+          "gate, and value only where it means something: offtake (its input, moving the level at most "
+          "0.1 m/s), sensor_spike (within the sensor range), gate_drift (within +-0.1 m/s), gate_fault (0 "
+          "or 1), hal_hang (in [0, 60] s); the other kinds refuse it. t_s is within [0, "
+          "scenario.duration_s]; pool and gate numbers are 1..8 in the file and must exist in the site.",
+          params_of(kEvent)),
+      "`[[events]]`"));
+  return out;
 }
 
 void check_scenario(const Scenario& s, const control::PlantModel& site) {

@@ -17,29 +17,168 @@ std::size_t us(long i) {
   return static_cast<std::size_t>(i);
 }
 
+// ---- the descriptor tables (docs/CONFIG.md is generated from them); rules between keys are code ----
+
+struct SiteHeader {
+  std::string name, description;
+};
+const Param<SiteHeader> kSiteHeader[] = {
+    {.key = "name",
+     .type = ParamType::kString,
+     .doc = "the site's name (messages; a gains file records the site it was designed for)",
+     .string = [](SiteHeader& h) -> std::string& { return h.name; },
+     .required = true},
+    {.key = "description",
+     .type = ParamType::kString,
+     .doc = "free text (the identifier carries it into the site files it writes)",
+     .string = [](SiteHeader& h) -> std::string& { return h.description; }},
+};
+
+using control::Gate;
+const Param<Gate> kGate[] = {
+    {.key = "name",
+     .type = ParamType::kString,
+     .doc = "the gate's name (logs, operator interface)",
+     .string = [](Gate& g) -> std::string& { return g.name; },
+     .default_text = "\"gate-N\" (N: its place in the list, from 1)"},
+    {.key = "opening_op_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .doc = "the operating opening (absolute): the elements act on deviations from it; within "
+            "[min_opening_m, max_opening_m]",
+     .real = [](Gate& g) -> double& { return g.opening_op_m; },
+     .required = true},
+    {.key = "min_opening_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .doc = "the travel's lower limit (absolute)",
+     .real = [](Gate& g) -> double& { return g.min_opening_m; },
+     .required = true},
+    {.key = "max_opening_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .doc = "the travel's upper limit (absolute); more than min_opening_m",
+     .real = [](Gate& g) -> double& { return g.max_opening_m; },
+     .required = true},
+    {.key = "max_rate_m_s",
+     .type = ParamType::kReal,
+     .unit = "m/s",
+     .min = 0.0,
+     .min_open = true,
+     .doc = "the motor's travel rate",
+     .real = [](Gate& g) -> double& { return g.max_rate_m_s; },
+     .required = true},
+};
+
+using control::Pool;
+const Param<Pool> kPool[] = {
+    {.key = "name",
+     .type = ParamType::kString,
+     .doc = "the pool's name (logs, operator interface)",
+     .string = [](Pool& p) -> std::string& { return p.name; },
+     .default_text = "\"pool-N\" (N: its place in the list, from 1)"},
+    {.key = "level_op_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .doc = "the operating level (absolute): the elements act on deviations from it; inside the sensor "
+            "range and the operating band",
+     .real = [](Pool& p) -> double& { return p.level_op_m; },
+     .required = true},
+    {.key = "sensor_min_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .doc = "the level sensor's valid range (absolute): its lower end",
+     .real = [](Pool& p) -> double& { return p.sensor_min_m; },
+     .required = true},
+    {.key = "sensor_max_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .doc = "... its upper end; more than sensor_min_m",
+     .real = [](Pool& p) -> double& { return p.sensor_max_m; },
+     .required = true},
+    // The operating band: every setpoint lies in it (docs/OPERATIONS.md). Inside the sensor range, the
+    // operating level inside it; by default the sensor range less 10 % of its span at each end (at most
+    // half the room between the operating level and that end: the default always holds it).
+    {.key = "level_min_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .doc = "the operating band's lower end: every setpoint (operator, SCADA, schedule, scenario) lies in "
+            "the band; inside the sensor range",
+     .real = [](Pool& p) -> double& { return p.level_min_m; },
+     .fill_default = [](Pool& p) { p.level_min_m = control::default_band_min_m(p); },
+     .default_text = "sensor_min_m + min(span / 10, (level_op_m - sensor_min_m) / 2)"},
+    {.key = "level_max_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .doc = "... its upper end; in (level_min_m, sensor_max_m)",
+     .real = [](Pool& p) -> double& { return p.level_max_m; },
+     .fill_default = [](Pool& p) { p.level_max_m = control::default_band_max_m(p); },
+     .default_text = "sensor_max_m - min(span / 10, (sensor_max_m - level_op_m) / 2)"},
+    // The declared sensor: noise and quantum size the supervision allowances (docs/SAFETY.md).
+    {.key = "sensor_noise_std_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .doc = "the installed sensor's white noise, standard deviation (0: not declared); sizes the "
+            "supervision allowances (docs/SAFETY.md); at most 5 % of the sensor span",
+     .real = [](Pool& p) -> double& { return p.sensor_noise_std_m; }},
+    {.key = "sensor_quantum_m",
+     .type = ParamType::kReal,
+     .unit = "m",
+     .min = 0.0,
+     .doc = "the sensor reading's quantum (0: not declared); at most 5 % of the sensor span",
+     .real = [](Pool& p) -> double& { return p.sensor_quantum_m; }},
+};
+
+// An element (b0 s + b1)/(s + a) e^(-tau_s s). The offtake's table is this one without its first
+// entry, `gate`.
+using control::Element;
+const Param<Element> kElement[] = {
+    {.key = "gate",
+     .type = ParamType::kInt,
+     .min = 1,
+     .max = kMaxGates,
+     .doc = "the gate it answers, numbered from 1 (at most the site's number of gates); elements only",
+     .int32 = [](Element& e) -> int& { return e.gate; },
+     .required = true},
+    {.key = "b0",
+     .type = ParamType::kReal,
+     .unit = "m/m",
+     .doc = "numerator, s coefficient: the level's immediate answer (a feed-through; needs tau_s > 0)",
+     .real = [](Element& e) -> double& { return e.b0; }},
+    {.key = "b1",
+     .type = ParamType::kReal,
+     .unit = "m/(m s)",
+     .doc = "numerator, constant coefficient (b1 / a: the static gain; with a = 0, the integrator's)",
+     .real = [](Element& e) -> double& { return e.b1; },
+     .required = true},
+    {.key = "a",
+     .type = ParamType::kReal,
+     .unit = "1/s",
+     .min = 0.0,
+     .doc = "the pole: a stable pole, or 0 for an integrator",
+     .real = [](Element& e) -> double& { return e.a; }},
+    {.key = "tau_s",
+     .type = ParamType::kReal,
+     .unit = "s",
+     .min = 0.0,
+     .max = 3600.0,
+     .doc = "the dead time",
+     .real = [](Element& e) -> double& { return e.tau_s; }},
+};
+
 control::Element read_element(const TomlReader& r, const toml::table& t, const std::string& where,
                               int n_gates, bool offtake) {
-  if (offtake)
-    r.allowed(t, {"b0", "b1", "a", "tau_s"}, where);
-  else
-    r.allowed(t, {"gate", "b0", "b1", "a", "tau_s"}, where);
   control::Element e;
+  read_params(r, &t, where, offtake ? params_of(kElement).subspan(1) : params_of(kElement), &e);
   if (!offtake) {
-    const long g = r.integer(t, "gate", where);
-    if (g < 1 || g > n_gates)
-      r.fail(join_key(where, "gate"), fmt::format("must be a gate number 1..{}, got {}", n_gates, g));
-    e.gate = static_cast<int>(g - 1);
+    if (e.gate < 1 || e.gate > n_gates)
+      r.fail(join_key(where, "gate"), fmt::format("must be a gate number 1..{}, got {}", n_gates, e.gate));
+    e.gate -= 1;
   } else {
     e.gate = -1;
   }
-  e.b0 = r.number_or(t, "b0", where, 0.0);
-  e.b1 = r.number(t, "b1", where);
-  e.a = r.number_or(t, "a", where, 0.0);
-  e.tau_s = r.number_or(t, "tau_s", where, 0.0);
-  if (e.a < 0.0)
-    r.fail(join_key(where, "a"), fmt::format("must be >= 0 (a stable pole or an integrator), got {}", e.a));
-  if (e.tau_s < 0.0) r.fail(join_key(where, "tau_s"), fmt::format("must be >= 0, got {}", e.tau_s));
-  if (e.tau_s > 3600.0) r.fail(join_key(where, "tau_s"), fmt::format("must be <= 3600 s, got {}", e.tau_s));
   if (e.b0 == 0.0 && e.b1 == 0.0) r.fail(where, "has zero gain (b0 = b1 = 0)");
   if (e.b0 != 0.0 && e.tau_s == 0.0)
     r.fail(join_key(where, "b0"), "needs a dead time: a feed-through with tau_s = 0 is not supported");
@@ -49,23 +188,14 @@ control::Element read_element(const TomlReader& r, const toml::table& t, const s
 void read_gate(const TomlReader& r, const toml::array& gates, std::size_t g, control::Gate& gt) {
   const std::string w = fmt::format("gates[{}]", g);
   if (!gates.get(g)->is_table()) r.fail(w, "must be a table");
-  const toml::table& t = *gates.get(g)->as_table();
-  r.allowed(t, {"name", "opening_op_m", "min_opening_m", "max_opening_m", "max_rate_m_s"}, w);
-  gt.name = r.string_or(t, "name", w, fmt::format("gate-{}", g + 1));
-  gt.opening_op_m = r.number(t, "opening_op_m", w);
-  gt.min_opening_m = r.number(t, "min_opening_m", w);
-  gt.max_opening_m = r.number(t, "max_opening_m", w);
-  gt.max_rate_m_s = r.number(t, "max_rate_m_s", w);
-  if (gt.min_opening_m < 0.0)
-    r.fail(join_key(w, "min_opening_m"), fmt::format("must be >= 0, got {}", gt.min_opening_m));
+  gt.name = fmt::format("gate-{}", g + 1);
+  read_params(r, gates.get(g)->as_table(), w, params_of(kGate), &gt);
   if (!(gt.max_opening_m > gt.min_opening_m))
     r.fail(join_key(w, "max_opening_m"),
            fmt::format("must be > min_opening_m = {}, got {}", gt.min_opening_m, gt.max_opening_m));
   if (gt.opening_op_m < gt.min_opening_m || gt.opening_op_m > gt.max_opening_m)
     r.fail(join_key(w, "opening_op_m"), fmt::format("must lie within [{}, {}], got {}", gt.min_opening_m,
                                                     gt.max_opening_m, gt.opening_op_m));
-  if (!(gt.max_rate_m_s > 0.0))
-    r.fail(join_key(w, "max_rate_m_s"), fmt::format("must be > 0, got {}", gt.max_rate_m_s));
 }
 
 // The elements of pools[p] (`w`), on the site's n_gates gates.
@@ -104,25 +234,20 @@ void read_pool(const TomlReader& r, const toml::array& pools, std::size_t p, int
   const std::string w = fmt::format("pools[{}]", p);
   if (!pools.get(p)->is_table()) r.fail(w, "must be a table");
   const toml::table& t = *pools.get(p)->as_table();
-  r.allowed(t,
-            {"name", "level_op_m", "sensor_min_m", "sensor_max_m", "level_min_m", "level_max_m",
-             "sensor_noise_std_m", "sensor_quantum_m", "elements", "offtake"},
-            w);
-  pl.name = r.string_or(t, "name", w, fmt::format("pool-{}", p + 1));
-  pl.level_op_m = r.number(t, "level_op_m", w);
-  pl.sensor_min_m = r.number(t, "sensor_min_m", w);
-  pl.sensor_max_m = r.number(t, "sensor_max_m", w);
+  pl.name = fmt::format("pool-{}", p + 1);
+  {
+    // pools[p] holds its elements and its offtake too: they are read below, with their own table.
+    toml::table own = t;
+    own.erase("elements");
+    own.erase("offtake");
+    read_params(r, &own, w, params_of(kPool), &pl);
+  }
   if (!(pl.sensor_max_m > pl.sensor_min_m))
     r.fail(join_key(w, "sensor_max_m"),
            fmt::format("must be > sensor_min_m = {}, got {}", pl.sensor_min_m, pl.sensor_max_m));
   if (pl.level_op_m <= pl.sensor_min_m || pl.level_op_m >= pl.sensor_max_m)
     r.fail(join_key(w, "level_op_m"), fmt::format("must lie inside the sensor range ({}, {}), got {}",
                                                   pl.sensor_min_m, pl.sensor_max_m, pl.level_op_m));
-  // The operating band: every setpoint lies in it (docs/OPERATIONS.md). Inside the sensor range, the
-  // operating level inside it; by default the sensor range less 10 % of its span at each end (at most
-  // half the room between the operating level and that end: the default always holds it).
-  pl.level_min_m = r.number_or(t, "level_min_m", w, control::default_band_min_m(pl));
-  pl.level_max_m = r.number_or(t, "level_max_m", w, control::default_band_max_m(pl));
   if (pl.level_min_m <= pl.sensor_min_m || pl.level_min_m >= pl.sensor_max_m)
     r.fail(join_key(w, "level_min_m"), fmt::format("must lie inside the sensor range ({}, {}), got {}",
                                                    pl.sensor_min_m, pl.sensor_max_m, pl.level_min_m));
@@ -134,15 +259,12 @@ void read_pool(const TomlReader& r, const toml::array& pools, std::size_t p, int
     r.fail(join_key(w, "level_op_m"),
            fmt::format("must lie in the operating band [level_min_m = {}, level_max_m = {}], got {}",
                        pl.level_min_m, pl.level_max_m, pl.level_op_m));
-  // The declared sensor: noise and quantum size the supervision allowances (docs/SAFETY.md).
-  pl.sensor_noise_std_m = r.number_or(t, "sensor_noise_std_m", w, 0.0);
-  pl.sensor_quantum_m = r.number_or(t, "sensor_quantum_m", w, 0.0);
   const double span = pl.sensor_max_m - pl.sensor_min_m;
-  if (pl.sensor_noise_std_m < 0.0 || pl.sensor_noise_std_m > 0.05 * span)
+  if (pl.sensor_noise_std_m > 0.05 * span)
     r.fail(join_key(w, "sensor_noise_std_m"),
            fmt::format("must be in [0, {}] m (5 % of the sensor range), got {}", 0.05 * span,
                        pl.sensor_noise_std_m));
-  if (pl.sensor_quantum_m < 0.0 || pl.sensor_quantum_m > 0.05 * span)
+  if (pl.sensor_quantum_m > 0.05 * span)
     r.fail(join_key(w, "sensor_quantum_m"),
            fmt::format("must be in [0, {}] m (5 % of the sensor range), got {}", 0.05 * span,
                        pl.sensor_quantum_m));
@@ -163,9 +285,9 @@ control::PlantModel parse_site(const std::string& path, std::string_view text) {
   const toml::table& root = r.root();
   r.allowed(root, {"site", "gates", "pools"}, "");
   control::PlantModel m;
-  const toml::table& site = r.table(root, "site", "");
-  r.allowed(site, {"name", "description"}, "site");
-  m.site_name = r.string(site, "name", "site");
+  SiteHeader header;
+  read_params(r, &r.table(root, "site", ""), "site", params_of(kSiteHeader), &header);
+  m.site_name = header.name;
   const toml::array& gates = r.array(root, "gates", "");
   const toml::array& pools = r.array(root, "pools", "");
   if (gates.empty() || gates.size() > us(kMaxGates))
@@ -203,6 +325,50 @@ std::string model_hash(const control::PlantModel& m) {
                      gt.min_opening_m, gt.max_opening_m, gt.max_rate_m_s);
   }
   return "sha256:" + sha256_hex(c);
+}
+
+std::vector<SectionDoc> site_reference() {
+  std::vector<SectionDoc> out;
+  out.push_back(describe_params<SiteHeader>(
+      "site",
+      fmt::format("The canal as the controller knows it -- its pools, its gates, their dynamics and limits "
+                  "-- read and validated whole at start-up by the controller, the designer, the simulator "
+                  "and the identifier. Besides `[site]` the file holds 1..{} `[[gates]]` and 1..{} "
+                  "`[[pools]]`, nothing else; checked after the tables are read: every gate acts on some "
+                  "pool (an element names it).",
+                  kMaxGates, kMaxPools),
+      params_of(kSiteHeader)));
+  out.back().heading = "Site files (`site.toml`): `[site]`";
+  out.push_back(describe_params<Gate>(
+      "[gates]",
+      "One entry per gate, in gate order (gates are numbered from 1). Openings are absolute; the travel "
+      "limits and the rate enter the model hash the gains are designed for. Checked after the table is "
+      "read: max_opening_m > min_opening_m, and opening_op_m within [min_opening_m, max_opening_m].",
+      params_of(kGate)));
+  out.back().heading = "Site files: `[[gates]]`";
+  out.push_back(describe_params<Pool>(
+      "[pools]",
+      fmt::format("One entry per pool, in pool order, each with its `elements` (1..{}) and optionally its "
+                  "`offtake` (below). Levels are absolute. Checked after the table is read: sensor_max_m > "
+                  "sensor_min_m; level_op_m inside the sensor range (sensor_min_m, sensor_max_m); the "
+                  "operating band inside the sensor range, level_min_m < level_max_m, with level_op_m in "
+                  "[level_min_m, level_max_m]; sensor_noise_std_m and sensor_quantum_m at most 5 % of the "
+                  "sensor span (sensor_max_m - sensor_min_m).",
+                  kMaxElementsPerPool),
+      params_of(kPool)));
+  out.back().heading = "Site files: `[[pools]]`";
+  out.push_back(describe_params<Element>(
+      "pools.elements",
+      "A pool's level answers its gates through the sum of its `elements = [{ gate = 1, ... }, ...]`, "
+      "each (b0 s + b1)/(s + a) e^(-tau_s s), m of level per m of opening, on deviations from the operating "
+      "point; `offtake = { ... }` is its answer to the pool's unmeasured offtake (per unit of offtake), the "
+      "same keys without `gate`. Checked after the "
+      "table is read: gate is one of the site's gates (1..the number of `[[gates]]`); a gate appears at "
+      "most twice in one pool, its two elements with different poles a (two time scales of one answer); "
+      "no element has zero gain (b0 = b1 = 0); a feed-through (b0 != 0) needs a dead time (tau_s > 0).",
+      params_of(kElement)));
+  out.back().heading = "Site files: `pools.elements` and `pools.offtake`";
+  return out;
 }
 
 }  // namespace acequia::formats

@@ -8,6 +8,7 @@
 
 #include "acequia/formats/design_file.hpp"
 #include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/params.hpp"
 #include "acequia/formats/site.hpp"
 #include "acequia/formats/toml_util.hpp"
 #include "acequia/offline/design.hpp"
@@ -87,6 +88,7 @@ static int app_main(int argc, char** argv) {
       "  acequia-design --site deploy/sites/pac-upc/site.toml \\\n"
       "                 --controller deploy/sites/pac-upc/controller.toml \\\n"
       "                 --out deploy/sites/pac-upc/gains.toml\n\n"
+      "--config-reference prints the controller settings file's keys (Markdown, as in docs/CONFIG.md).\n\n"
       "Exit status: 0 design written, 1 design unstable (written only with --force), 2 bad input."};
   app.set_version_flag("--version", std::string("acequia-design ") + ACEQUIA_VERSION_STRING);
   std::string site_path, ctl_path, out_path;
@@ -95,6 +97,13 @@ static int app_main(int argc, char** argv) {
   app.add_option("--controller", ctl_path, "controller design settings (TOML)")->required();
   app.add_option("--out", out_path, "gains file to write")->required();
   app.add_flag("--force", force, "write the gains even if the nominal closed loop is unstable");
+  app.add_flag_callback(
+      "--config-reference",
+      [] {
+        fmt::print("{}", formats::params_markdown("", "", formats::design_settings_reference()));
+        throw CLI::Success();
+      },
+      "print the controller design file's reference (Markdown, docs/CONFIG.md) and exit");
   CLI11_PARSE(app, argc, argv);
 
   try {

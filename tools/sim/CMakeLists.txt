@@ -5,5 +5,5 @@ target_include_directories(acequia_simrun PUBLIC include)
 target_link_libraries(acequia_simrun PUBLIC acequia_sim_files acequia_loop PRIVATE acequia_qp fmt::fmt acequia_warnings)
 
 add_executable(acequia-sim acequia_sim.cpp)
-target_link_libraries(acequia-sim PRIVATE acequia_app acequia_simrun CLI11::CLI11 fmt::fmt acequia_warnings)
+target_link_libraries(acequia-sim PRIVATE acequia_app acequia_simrun acequia_sim_files CLI11::CLI11 fmt::fmt acequia_warnings)
 install(TARGETS acequia-sim RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

@@ -13,6 +13,9 @@
 
 #include "acequia/formats/atomic_file.hpp"
 #include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/hydraulics_file.hpp"
+#include "acequia/formats/params.hpp"
+#include "acequia/formats/scenario.hpp"
 #include "acequia/formats/site.hpp"
 #include "acequia/formats/toml_util.hpp"
 #include "acequia/sim/runner.hpp"
@@ -147,7 +150,23 @@ struct SimOptions {
   std::string limits = "patterns";
 };
 
+// The reference of the files acequia-sim reads besides the site and the gains (docs/CONFIG.md, after
+// `acequia config-reference` and `acequia-design --config-reference`).
+std::string config_reference() {
+  std::vector<formats::SectionDoc> sections = formats::scenario_reference();
+  for (auto& d : formats::hydraulics_reference()) sections.push_back(std::move(d));
+  return formats::params_markdown("", "", sections);
+}
+
 void add_options(CLI::App& app, SimOptions& o) {
+  // Before the required options are checked (CLI11 runs callbacks first), as --version.
+  app.add_flag_callback(
+      "--config-reference",
+      [] {
+        fmt::print("{}", config_reference());
+        throw CLI::Success();
+      },
+      "print the scenario and hydraulics files' reference (Markdown, docs/CONFIG.md) and exit");
   app.add_option("--scenario", o.scenario_path, "scenario file (TOML)")->required();
   app.add_option("--site", o.site_path, "site file; default: the scenario's [scenario].site");
   app.add_option("--gains", o.gains_path, "gains file; default: gains.toml beside the site file");

@@ -95,6 +95,117 @@ std::string number_text(double v);
 bool in_range(double v, double min, double max, bool min_open);
 }  // namespace detail
 
+namespace detail {
+// One given key of a table: its value read, range-checked and stored (read_params' inner step).
+template <class T>
+void read_param(const TomlReader& r, const toml::table* t, const std::string& where, const std::string& key,
+                const Param<T>& p, T* out, const std::string& base_dir, int n_each) {
+  const bool integer =
+      p.type == ParamType::kInt || p.type == ParamType::kIntList || p.type == ParamType::kIntEach;
+  auto check = [&](double v, const std::string& k) {
+    if (!detail::in_range(v, p.min, p.max, p.min_open))
+      r.fail(k, fmt::format("must be {}{}, got {}", detail::range_text(p.min, p.max, p.min_open, integer),
+                            p.unit.empty() ? "" : " " + std::string(p.unit), detail::number_text(v)));
+  };
+  switch (p.type) {
+    case ParamType::kBool:
+      p.boolean(*out) = r.boolean_or(*t, p.key, where, false);
+      break;
+    case ParamType::kInt: {
+      const long v = r.integer(*t, p.key, where);
+      check(static_cast<double>(v), key);
+      if (p.int32 != nullptr)
+        p.int32(*out) = static_cast<int>(v);
+      else
+        p.int64(*out) = v;
+      break;
+    }
+    case ParamType::kReal: {
+      const double v = r.number(*t, p.key, where);
+      check(v, key);
+      p.real(*out) = v;
+      break;
+    }
+    case ParamType::kString:
+      p.string(*out) = r.string(*t, p.key, where);
+      break;
+    case ParamType::kPath: {
+      const std::string v = r.string(*t, p.key, where);
+      p.string(*out) = v.empty() ? v : resolve(base_dir, v);
+      break;
+    }
+    case ParamType::kChoice: {
+      const std::string v = r.string(*t, p.key, where);
+      const auto names = detail::split_choices(p.choices);
+      int found = -1;
+      for (std::size_t i = 0; i < names.size(); ++i)
+        if (names[i] == v) found = static_cast<int>(i);
+      if (found < 0) {
+        std::string list;
+        for (std::size_t i = 0; i < names.size(); ++i)
+          list += (i == 0 ? "" : i + 1 == names.size() ? " or " : ", ") + std::string(names[i]);
+        r.fail(key, fmt::format("must be {}, got '{}'", list, v));
+      }
+      p.set_choice(*out, found);
+      break;
+    }
+    case ParamType::kIntList: {
+      std::vector<int>& dst = p.ints(*out);
+      dst.clear();
+      const toml::array& a = r.array(*t, p.key, where);
+      for (std::size_t i = 0; i < a.size(); ++i) {
+        const long v = r.integer_at(a, i, key);
+        check(static_cast<double>(v), fmt::format("{}[{}]", key, i));
+        dst.push_back(static_cast<int>(v));
+      }
+      break;
+    }
+    case ParamType::kStringList: {
+      std::vector<std::string>& dst = p.strings(*out);
+      dst.clear();
+      const toml::array& a = r.array(*t, p.key, where);
+      for (std::size_t i = 0; i < a.size(); ++i) {
+        const auto* s = a.get(i)->as_string();
+        if (s == nullptr) r.fail(fmt::format("{}[{}]", key, i), "must be a string");
+        dst.push_back(s->get());
+      }
+      break;
+    }
+    case ParamType::kRealList: {
+      std::vector<double>& dst = p.reals(*out);
+      dst.clear();
+      const toml::array& a = r.array(*t, p.key, where);
+      for (std::size_t i = 0; i < a.size(); ++i) {
+        const double v = r.number_at(a, i, key);
+        check(v, fmt::format("{}[{}]", key, i));
+        dst.push_back(v);
+      }
+      break;
+    }
+    case ParamType::kRealEach:
+    case ParamType::kIntEach: {
+      const toml::array& a = r.array(*t, p.key, where);
+      if (static_cast<int>(a.size()) != n_each)
+        r.fail(key, fmt::format("must have {} entries (one per {}), got {}", n_each,
+                                p.each == Each::kPool ? "pool" : "gate", a.size()));
+      for (std::size_t i = 0; i < a.size(); ++i) {
+        const std::string k = fmt::format("{}[{}]", key, i);
+        if (p.type == ParamType::kRealEach) {
+          const double v = r.number_at(a, i, key);
+          check(v, k);
+          p.each_real(*out)[i] = v;
+        } else {
+          const long v = r.integer_at(a, i, key);
+          check(static_cast<double>(v), k);
+          p.each_int(*out)[i] = static_cast<int>(v);
+        }
+      }
+      break;
+    }
+  }
+}
+}  // namespace detail
+
 // Reads `t` (nullptr: the section is absent, every key keeps its default) into *out. `where` is the
 // section's dotted name for messages; `base_dir` resolves kPath values; `counts` sizes the
 // per-pool and per-gate lists. Throws ConfigError.
@@ -129,109 +240,7 @@ void read_params(const TomlReader& r, const toml::table* t, const std::string& w
         }
       continue;
     }
-    const bool integer =
-        p.type == ParamType::kInt || p.type == ParamType::kIntList || p.type == ParamType::kIntEach;
-    auto check = [&](double v, const std::string& k) {
-      if (!detail::in_range(v, p.min, p.max, p.min_open))
-        r.fail(k, fmt::format("must be {}{}, got {}", detail::range_text(p.min, p.max, p.min_open, integer),
-                              p.unit.empty() ? "" : " " + std::string(p.unit), detail::number_text(v)));
-    };
-    switch (p.type) {
-      case ParamType::kBool:
-        p.boolean(*out) = r.boolean_or(*t, p.key, where, false);
-        break;
-      case ParamType::kInt: {
-        const long v = r.integer(*t, p.key, where);
-        check(static_cast<double>(v), key);
-        if (p.int32 != nullptr)
-          p.int32(*out) = static_cast<int>(v);
-        else
-          p.int64(*out) = v;
-        break;
-      }
-      case ParamType::kReal: {
-        const double v = r.number(*t, p.key, where);
-        check(v, key);
-        p.real(*out) = v;
-        break;
-      }
-      case ParamType::kString:
-        p.string(*out) = r.string(*t, p.key, where);
-        break;
-      case ParamType::kPath: {
-        const std::string v = r.string(*t, p.key, where);
-        p.string(*out) = v.empty() ? v : resolve(base_dir, v);
-        break;
-      }
-      case ParamType::kChoice: {
-        const std::string v = r.string(*t, p.key, where);
-        const auto names = detail::split_choices(p.choices);
-        int found = -1;
-        for (std::size_t i = 0; i < names.size(); ++i)
-          if (names[i] == v) found = static_cast<int>(i);
-        if (found < 0) {
-          std::string list;
-          for (std::size_t i = 0; i < names.size(); ++i)
-            list += (i == 0 ? "" : i + 1 == names.size() ? " or " : ", ") + std::string(names[i]);
-          r.fail(key, fmt::format("must be {}, got '{}'", list, v));
-        }
-        p.set_choice(*out, found);
-        break;
-      }
-      case ParamType::kIntList: {
-        std::vector<int>& dst = p.ints(*out);
-        dst.clear();
-        const toml::array& a = r.array(*t, p.key, where);
-        for (std::size_t i = 0; i < a.size(); ++i) {
-          const long v = r.integer_at(a, i, key);
-          check(static_cast<double>(v), fmt::format("{}[{}]", key, i));
-          dst.push_back(static_cast<int>(v));
-        }
-        break;
-      }
-      case ParamType::kStringList: {
-        std::vector<std::string>& dst = p.strings(*out);
-        dst.clear();
-        const toml::array& a = r.array(*t, p.key, where);
-        for (std::size_t i = 0; i < a.size(); ++i) {
-          const auto* s = a.get(i)->as_string();
-          if (s == nullptr) r.fail(fmt::format("{}[{}]", key, i), "must be a string");
-          dst.push_back(s->get());
-        }
-        break;
-      }
-      case ParamType::kRealList: {
-        std::vector<double>& dst = p.reals(*out);
-        dst.clear();
-        const toml::array& a = r.array(*t, p.key, where);
-        for (std::size_t i = 0; i < a.size(); ++i) {
-          const double v = r.number_at(a, i, key);
-          check(v, fmt::format("{}[{}]", key, i));
-          dst.push_back(v);
-        }
-        break;
-      }
-      case ParamType::kRealEach:
-      case ParamType::kIntEach: {
-        const toml::array& a = r.array(*t, p.key, where);
-        if (static_cast<int>(a.size()) != n_each)
-          r.fail(key, fmt::format("must have {} entries (one per {}), got {}", n_each,
-                                  p.each == Each::kPool ? "pool" : "gate", a.size()));
-        for (std::size_t i = 0; i < a.size(); ++i) {
-          const std::string k = fmt::format("{}[{}]", key, i);
-          if (p.type == ParamType::kRealEach) {
-            const double v = r.number_at(a, i, key);
-            check(v, k);
-            p.each_real(*out)[i] = v;
-          } else {
-            const long v = r.integer_at(a, i, key);
-            check(static_cast<double>(v), k);
-            p.each_int(*out)[i] = static_cast<int>(v);
-          }
-        }
-        break;
-      }
-    }
+    detail::read_param(r, t, where, key, p, out, base_dir, n_each);
   }
   // Defaults that depend on the keys just read.
   for (const auto& p : params)

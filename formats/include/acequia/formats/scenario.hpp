@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "acequia/control/model.hpp"
+#include "acequia/formats/params.hpp"
 #include "acequia/sim_hal/sim_canal.hpp"
 #include "acequia/formats/sim_setup.hpp"
 
@@ -54,8 +55,13 @@ struct Scenario {
   [[nodiscard]] formats::PlantSpec plant_spec(const std::string& site_path) const;
 };
 
-// Throws formats::ConfigError naming file and key.
+// Throws formats::ConfigError naming file and key. Each section is read through its descriptor table
+// (params.hpp); the rules between keys (each event kind's keys, t_s within the duration, pool and gate
+// numbers 1..8) are checked after it.
 Scenario load_scenario(const std::string& path);
+// The reference page's sections for the file (docs/CONFIG.md, `acequia-sim --config-reference`),
+// from the descriptor tables load_scenario uses.
+std::vector<SectionDoc> scenario_reference();
 // Checks the scenario against a site, naming file and key: pool and gate indices, setpoints within
 // each pool's operating band, openings within the travel, offtakes, spikes and drifts within what the
 // canal can do, the simulated sensor no worse than a site may declare. Throws formats::ConfigError.

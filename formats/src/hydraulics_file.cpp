@@ -64,17 +64,20 @@ const Param<RS> kReservoir[] = {
      .reals = [](RS& r) -> std::vector<double>& { return r.schedule_level_m; }},
 };
 
-// A number in (0, max] with its unit.
-#define ACQ_POS(T, k, field, unit_, max_, doc_)                                                         \
-  Param<T> {                                                                                            \
-    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .max = (max_), .min_open = true, \
-    .doc = (doc_), .real = [](T& s) -> double& { return s.field; }                                      \
-  }
-#define ACQ_POS_REQ(T, k, field, unit_, max_, doc_)                                                     \
-  Param<T> {                                                                                            \
-    .key = (k), .type = ParamType::kReal, .unit = (unit_), .min = 0.0, .max = (max_), .min_open = true, \
-    .doc = (doc_), .real = [](T& s) -> double& { return s.field; }, .required = true                    \
-  }
+// A number in (0, max] with its unit, bound to the field F of T.
+template <class T, double T::*F>
+Param<T> positive(std::string_view key, std::string_view unit, double max, std::string_view doc,
+                  bool required = false) {
+  return Param<T>{.key = key,
+                  .type = ParamType::kReal,
+                  .unit = unit,
+                  .min = 0.0,
+                  .max = max,
+                  .min_open = true,
+                  .doc = doc,
+                  .real = [](T& s) -> double& { return s.*F; },
+                  .required = required};
+}
 
 using SS = SolverSpec;
 const Param<SS> kSolver[] = {
@@ -84,23 +87,24 @@ const Param<SS> kSolver[] = {
      .max = 1.0,
      .doc = "Preissmann time weight (0.5: second order, no damping; more damps the scheme's short waves)",
      .real = [](SS& s) -> double& { return s.theta; }},
-    ACQ_POS(SS, "dx_m", dx_m, "m", 1000.0,
-            "target node spacing: each pool gets round(length / dx) reaches (at least two)"),
-    ACQ_POS(SS, "dt_s", dt_s, "s", 600.0,
-            "the plant's time step (a whole multiple of the scenario's sensors.fine_step_s)"),
-    ACQ_POS(SS, "newton_tol_m", newton_tol_m, "m", 1e-3,
-            "Newton converged when every level update is below this ..."),
-    ACQ_POS(SS, "newton_tol_m3_s", newton_tol_m3_s, "m3/s", 1e-3, "... and every flow update below this"),
+    positive<SS, &SS::dx_m>("dx_m", "m", 1000.0,
+                            "target node spacing: each pool gets round(length / dx) reaches (at least two)"),
+    positive<SS, &SS::dt_s>("dt_s", "s", 600.0,
+                            "the plant's time step (a whole multiple of the scenario's sensors.fine_step_s)"),
+    positive<SS, &SS::newton_tol_m>("newton_tol_m", "m", 1e-3,
+                                    "Newton converged when every level update is below this ..."),
+    positive<SS, &SS::newton_tol_m3_s>("newton_tol_m3_s", "m3/s", 1e-3,
+                                       "... and every flow update below this"),
     {.key = "max_iterations",
      .type = ParamType::kInt,
      .min = 1,
      .max = 1000,
      .doc = "Newton iterations per step before the step is refused",
      .int32 = [](SS& s) -> int& { return s.max_iterations; }},
-    ACQ_POS(SS, "min_depth_m", min_depth_m, "m", 1.0,
-            "a depth below this anywhere stops the run (a pool runs dry)"),
-    ACQ_POS(SS, "max_froude", max_froude, "", 0.99,
-            "a Froude number above this stops the run (the scheme is subcritical)"),
+    positive<SS, &SS::min_depth_m>("min_depth_m", "m", 1.0,
+                                   "a depth below this anywhere stops the run (a pool runs dry)"),
+    positive<SS, &SS::max_froude>("max_froude", "", 0.99,
+                                  "a Froude number above this stops the run (the scheme is subcritical)"),
     {.key = "smooth_head_m",
      .type = ParamType::kReal,
      .unit = "m",
@@ -117,15 +121,16 @@ const Param<PS> kPool[] = {
      .doc = "the pool's name (messages)",
      .string = [](PS& p) -> std::string& { return p.name; },
      .default_text = "pool-N"},
-    ACQ_POS_REQ(PS, "length_m", length_m, "m", 1e5, "length; at least 2 * solver.dx_m (two reaches)"),
-    ACQ_POS_REQ(PS, "bottom_width_m", bottom_width_m, "m", 100.0, "bottom width of the trapezoidal section"),
+    positive<PS, &PS::length_m>("length_m", "m", 1e5, "length; at least 2 * solver.dx_m (two reaches)", true),
+    positive<PS, &PS::bottom_width_m>("bottom_width_m", "m", 100.0, "bottom width of the trapezoidal section",
+                                      true),
     {.key = "side_slope",
      .type = ParamType::kReal,
      .min = 0.0,
      .max = 10.0,
      .doc = "horizontal per vertical of each bank (0: rectangular)",
      .real = [](PS& p) -> double& { return p.side_slope; }},
-    ACQ_POS_REQ(PS, "manning_n", manning_n, "s/m^(1/3)", 0.2, "Manning's roughness"),
+    positive<PS, &PS::manning_n>("manning_n", "s/m^(1/3)", 0.2, "Manning's roughness", true),
     {.key = "bed_elevation_m",
      .type = ParamType::kReal,
      .unit = "m",
@@ -193,9 +198,11 @@ const Param<GS> kGate[] = {
      .doc = "the gate's name (messages)",
      .string = [](GS& g) -> std::string& { return g.name; },
      .default_text = "gate-N"},
-    ACQ_POS_REQ(GS, "width_m", width_m, "m", 100.0, "the gate's width"),
-    ACQ_POS_REQ(GS, "cd", cd, "", 1.5, "discharge coefficient of the orifice law, free and submerged"),
-    ACQ_POS(GS, "cc", cc, "", 1.0, "jet contraction: free flow while the tailwater is below cc x opening"),
+    positive<GS, &GS::width_m>("width_m", "m", 100.0, "the gate's width", true),
+    positive<GS, &GS::cd>("cd", "", 1.5, "discharge coefficient of the orifice law, free and submerged",
+                          true),
+    positive<GS, &GS::cc>("cc", "", 1.0,
+                          "jet contraction: free flow while the tailwater is below cc x opening"),
 };
 
 using SW = SpillwaySpec;
@@ -208,11 +215,9 @@ const Param<SW> kSpillway[] = {
      .doc = "the crest above the last pool's bed at its downstream end",
      .real = [](SW& s) -> double& { return s.crest_height_m; },
      .required = true},
-    ACQ_POS_REQ(SW, "width_m", width_m, "m", 100.0, "crest width"),
-    ACQ_POS_REQ(SW, "cd", cd, "", 1.5, "weir coefficient: Q = cd width sqrt(2 g) (Z - crest)^1.5"),
+    positive<SW, &SW::width_m>("width_m", "m", 100.0, "crest width", true),
+    positive<SW, &SW::cd>("cd", "", 1.5, "weir coefficient: Q = cd width sqrt(2 g) (Z - crest)^1.5", true),
 };
-#undef ACQ_POS
-#undef ACQ_POS_REQ
 
 using OP = OperatingPoint;
 const Param<OP> kOperatingPoint[] = {

@@ -10,8 +10,6 @@
 
 namespace acequia::formats {
 namespace {
-using formats::ConfigError;
-using formats::dir_of;
 using formats::join_key;
 using formats::TomlReader;
 std::size_t us(long i) {

@@ -6,10 +6,10 @@
 #include <cmath>
 #include <span>
 
-#include "acequia/formats/gains_file.hpp"
-#include "acequia/formats/toml_util.hpp"
 #include "acequia/control/controller.hpp"
 #include "acequia/control/discretize.hpp"
+#include "acequia/formats/gains_file.hpp"
+#include "acequia/formats/toml_util.hpp"
 
 namespace acequia::formats {
 namespace {
@@ -25,7 +25,6 @@ struct DesignFile {
   control::DesignSettings s;
   std::string description;                        // [design] description: for the reader only
   std::array<int, control::kMaxPools> pi_gate{};  // pi.gate as written: gate numbers from 1
-  std::vector<double> poles_unused;               // never filled (observer.poles_rad_s: see kObserver)
   int n_pools = 0;                                // the defaults filled per pool fill this many
 };
 using F = DesignFile;
@@ -133,16 +132,16 @@ const P kGpc[] = {
 };
 
 const P kObserver[] = {
-    // A list of three-pole lists, which no descriptor type reads: read_observer_poles reads it and
-    // read_params gets the section without it. Listed here so that the key is known (the unknown-key
-    // message names it) and documented; design_settings_reference() completes its row by hand.
+    // A list of three-pole lists, which no descriptor type reads: read_observer_poles reads it.
     {.key = "poles_rad_s",
-     .type = ParamType::kRealList,
+     .type = ParamType::kReadByCode,
      .unit = "rad/s",
-     .doc = "three stable real poles per pool, [[p1, p2, p3], ...]: the observer's error dynamics "
+     .min = B::kMinObserverPoleRadS,
+     .max = 0.0,
+     .doc = "three stable real poles (< 0) per pool, [[p1, p2, p3], ...]: the observer's error dynamics "
             "(design = \"noise\": the fastest it may be); faster is a deadbeat estimator",
-     .reals = [](F& f) -> std::vector<double>& { return f.poles_unused; },
-     .default_text = "[-0.8, -0.8, -0.8] each"},
+     .default_text = "[-0.8, -0.8, -0.8] each",
+     .type_text = "three numbers per pool"},
     {.key = "residual_pole_rad_s",
      .type = ParamType::kRealEach,
      .unit = "rad/s",
@@ -323,12 +322,7 @@ void observer_noise(const TomlReader& r, const toml::table* obs, const control::
 // [observer]: the poles or the noise design, the residual poles, the estimate's filter.
 void read_observer(const TomlReader& r, const toml::table& root, const control::PlantModel& site, F& f) {
   const toml::table* obs = r.opt_table(root, "observer", "");
-  {
-    toml::table rest = obs != nullptr ? *obs : toml::table{};
-    rest.erase("poles_rad_s");  // read below (kObserver says why)
-    read_params(r, obs != nullptr ? &rest : nullptr, "observer", params_of(kObserver), &f, ".",
-                Counts{site.n_pools, site.n_gates});
-  }
+  read_params(r, obs, "observer", params_of(kObserver), &f, ".", Counts{site.n_pools, site.n_gates});
   control::DesignSettings& s = f.s;
   read_observer_poles(r, obs, site.n_pools, s);
   for (const char* k : {"noise_std_m", "rate_step_m_s", "rate_step_interval_s"})
@@ -407,12 +401,6 @@ std::vector<SectionDoc> design_settings_reference() {
       "and rate_step_interval_s apply to design = \"noise\" only; noise_std_m, given or taken from the "
       "site's declared sensor, is at most a tenth of the pool's sensor range.",
       params_of(kObserver)));
-  // observer.poles_rad_s: its type and range are what read_observer_poles reads, not a descriptor's.
-  for (auto& row : out.back().rows)
-    if (row.key == "poles_rad_s") {
-      row.type = "three numbers per pool";
-      row.range = fmt::format("in [{}, 0)", detail::number_text(B::kMinObserverPoleRadS));
-    }
   out.push_back(section_doc(
       "pi",
       "Required. The PI baseline, one entry per pool, tuned ITSE-optimal with the gate limits in force. "

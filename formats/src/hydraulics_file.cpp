@@ -116,6 +116,11 @@ const Param<SS> kSolver[] = {
 
 using PS = PoolSpec;
 const Param<PS> kPool[] = {
+    {.key = "offtake",
+     .type = ParamType::kReadByCode,
+     .doc = "the offtake at the pool's downstream end (below)",
+     .default_text = "mode = \"none\"",
+     .type_text = "table"},
     {.key = "name",
      .type = ParamType::kString,
      .doc = "the pool's name (messages)",
@@ -261,12 +266,9 @@ PoolSpec read_pool(const TomlReader& r, const toml::array& pools, std::size_t p,
   const std::string w = fmt::format("pools[{}]", p);
   if (!pools.get(p)->is_table()) r.fail(w, "must be a table");
   const toml::table& t = *pools.get(p)->as_table();
-  // The offtake is a table of its own, read with its own descriptors.
-  toml::table own = t;
-  own.erase("offtake");
   PoolSpec ps;
   ps.name = fmt::format("pool-{}", p + 1);
-  read_params(r, &own, w, params_of(kPool), &ps);
+  read_params(r, &t, w, params_of(kPool), &ps);
   if (ps.length_m < 2.0 * dx_m)
     r.fail(join_key(w, "length_m"),
            fmt::format("must be at least 2 * solver.dx_m = {} m (two reaches), got {}", 2.0 * dx_m,
@@ -384,13 +386,11 @@ std::vector<SectionDoc> hydraulics_reference() {
       "`[reservoir]`"));
   out.push_back(section(
       describe_params<SS>("solver", "The Preissmann scheme (optional).", params_of(kSolver)), "`[solver]`"));
-  SectionDoc pools = describe_params<PS>(
+  const SectionDoc pools = describe_params<PS>(
       "pools",
       "The pools of the chain in order, 1 to 8, pool k fed by gate k: each at least 2 * solver.dx_m long. "
       "offtake_event = \"orifice\" needs offtake.mode = \"orifice\".",
       params_of(kPool));
-  pools.rows.push_back(SectionDoc::Row{"offtake", "table", "mode = \"none\"", "", "",
-                                       "the offtake at the pool's downstream end (below)"});
   out.push_back(section(pools, "`[[pools]]`"));
   out.push_back(
       section(describe_params<OS>(

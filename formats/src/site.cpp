@@ -73,6 +73,16 @@ const Param<Gate> kGate[] = {
 
 using control::Pool;
 const Param<Pool> kPool[] = {
+    {.key = "elements",
+     .type = ParamType::kReadByCode,
+     .doc = "the pool's answer to its gates, one element per gate and time scale (`pools.elements`, below)",
+     .default_text = "(required)",
+     .type_text = "list of tables"},
+    {.key = "offtake",
+     .type = ParamType::kReadByCode,
+     .doc = "the pool's answer to its offtake (`pools.offtake`, below; absent: none modelled)",
+     .default_text = "(none)",
+     .type_text = "table"},
     {.key = "name",
      .type = ParamType::kString,
      .doc = "the pool's name (logs, operator interface)",
@@ -235,13 +245,7 @@ void read_pool(const TomlReader& r, const toml::array& pools, std::size_t p, int
   if (!pools.get(p)->is_table()) r.fail(w, "must be a table");
   const toml::table& t = *pools.get(p)->as_table();
   pl.name = fmt::format("pool-{}", p + 1);
-  {
-    // pools[p] holds its elements and its offtake too: they are read below, with their own table.
-    toml::table own = t;
-    own.erase("elements");
-    own.erase("offtake");
-    read_params(r, &own, w, params_of(kPool), &pl);
-  }
+  read_params(r, &t, w, params_of(kPool), &pl);
   if (!(pl.sensor_max_m > pl.sensor_min_m))
     r.fail(join_key(w, "sensor_max_m"),
            fmt::format("must be > sensor_min_m = {}, got {}", pl.sensor_min_m, pl.sensor_max_m));

@@ -41,6 +41,16 @@ const P kSite[] = {
 };
 
 const P kHal[] = {
+    {.key = "sensors",
+     .type = ParamType::kReadByCode,
+     .doc = "kind = \"field\": the level sensors ([hal.sensors], below)",
+     .default_text = "(none)",
+     .type_text = "table"},
+    {.key = "gates",
+     .type = ParamType::kReadByCode,
+     .doc = "kind = \"field\": the gate actuators ([hal.gates], below)",
+     .default_text = "(none)",
+     .type_text = "table"},
     {.key = "kind",
      .type = ParamType::kChoice,
      .doc =
@@ -445,22 +455,24 @@ const char* hal_kind_name(HalKind k) noexcept {
   return k == HalKind::kField ? "field" : "sim";
 }
 
-void check_sensor_allowances(const BoxConfig& c, const control::PlantModel& site, const loop::SensorSpec* actual,
-                             const char* whose) {
+void check_sensor_allowances(const BoxConfig& c, const control::PlantModel& site,
+                             const loop::SensorSpec* actual, const char* whose) {
   const loop::LevelSupervision& ls = c.loop.supervision.levels[0];
   for (int p = 0; p < site.n_pools; ++p) {
     const loop::SensorSpec sensor = loop::declared_sensor(site.pools[us(p)], actual);
     const loop::LevelAllowances need = loop::required_allowances(sensor);
-    const std::string who =
-        fmt::format("pool {}'s sensor (noise {} m, quantum {} m, {})", p + 1, sensor.noise_std_m, sensor.quantum_m, whose);
+    const std::string who = fmt::format("pool {}'s sensor (noise {} m, quantum {} m, {})", p + 1,
+                                        sensor.noise_std_m, sensor.quantum_m, whose);
     if (c.level_noise_given && ls.noise_m < need.noise_m)
-      throw ConfigError(fmt::format("{}: supervision.level_noise_m is {} m, below the {:.4g} m that {} needs: a "
-                                    "healthy sensor's readings would be rejected as spikes",
-                                    c.path, ls.noise_m, need.noise_m, who));
+      throw ConfigError(
+          fmt::format("{}: supervision.level_noise_m is {} m, below the {:.4g} m that {} needs: a "
+                      "healthy sensor's readings would be rejected as spikes",
+                      c.path, ls.noise_m, need.noise_m, who));
     if (c.level_stuck_change_given && ls.stuck_change_m < need.stuck_change_m)
-      throw ConfigError(fmt::format("{}: supervision.level_stuck_change_m is {} m, below the {:.4g} m that {} "
-                                    "needs: a healthy quantised sensor would latch as stuck",
-                                    c.path, ls.stuck_change_m, need.stuck_change_m, who));
+      throw ConfigError(
+          fmt::format("{}: supervision.level_stuck_change_m is {} m, below the {:.4g} m that {} "
+                      "needs: a healthy quantised sensor would latch as stuck",
+                      c.path, ls.stuck_change_m, need.stuck_change_m, who));
   }
 }
 
@@ -471,15 +483,10 @@ Loaded load_box(const std::string& path) {
 namespace {
 
 // The parts of parse_box, in the order it reads them (an error names the first key that is wrong).
-const toml::table* read_hal_section(TomlReader& r, const toml::table& root, BoxConfig& c, const std::string& base) {
+const toml::table* read_hal_section(TomlReader& r, const toml::table& root, BoxConfig& c,
+                                    const std::string& base) {
   const toml::table* hal = opt(r, root, "hal");
-  {
-    // [hal] holds the field tables too; they are read below, with their own descriptors.
-    toml::table own = hal != nullptr ? *hal : toml::table{};
-    own.erase("sensors");
-    own.erase("gates");
-    formats::read_params(r, hal != nullptr ? &own : nullptr, "hal", span_of(kHal), &c, base);
-  }
+  formats::read_params(r, hal, "hal", span_of(kHal), &c, base);
   if (c.hal_kind == HalKind::kSim && hal != nullptr && (hal->contains("sensors") || hal->contains("gates")))
     r.fail(hal->contains("sensors") ? "hal.sensors" : "hal.gates",
            "belongs to kind = \"field\" (this configuration runs the simulated canal)");
@@ -563,7 +570,6 @@ void read_supervision(TomlReader& r, const toml::table& root, BoxConfig& c, cons
     c.level_stuck_change_given = sup != nullptr && sup->contains("level_stuck_change_m");
     check_sensor_allowances(c, site, nullptr, "declared in the site");
   }
-
 }
 
 void read_gate_entries(TomlReader& r, const toml::table& root, BoxConfig& c, const control::PlantModel& site,
@@ -591,7 +597,6 @@ void read_gate_entries(TomlReader& r, const toml::table& root, BoxConfig& c, con
       }
     }
   }
-
 }
 
 void read_storage_and_can(TomlReader& r, const toml::table& root, BoxConfig& c, const std::string& base) {
@@ -621,7 +626,6 @@ void read_control_socket(TomlReader& r, const toml::table& root, BoxConfig& c, c
     r.fail("control.socket",
            fmt::format("resolves to {} ({} characters); a Unix socket path has at most {}", c.socket_path,
                        c.socket_path.size(), sizeof(sockaddr_un::sun_path) - 1));
-
 }
 
 }  // namespace

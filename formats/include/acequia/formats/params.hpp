@@ -33,6 +33,9 @@ enum class ParamType : std::uint8_t {
   kRealList,  // a list of numbers of any length (rules on its length stay code)
   kRealEach,  // one number per pool or per gate (`each`): a list of exactly that many
   kIntEach,   // one integer per pool or per gate
+  // A key whose value no descriptor type reads (a sub-table, a list of lists): read_params knows the
+  // key and leaves it to the code after it; the reference row shows type_text.
+  kReadByCode,
 };
 
 // What a kRealEach/kIntEach list has one entry for; read_params is told how many of each.
@@ -63,7 +66,7 @@ struct Param {
   std::vector<std::string>& (*strings)(T&) = nullptr;
   int (*get_choice)(const T&) = nullptr;
   void (*set_choice)(T&, int) = nullptr;
-  bool required = false;  // no default: the key must be given
+  bool required = false;                        // no default: the key must be given
   std::vector<double>& (*reals)(T&) = nullptr;  // kRealList
   // kRealEach/kIntEach: the first of the struct's per-pool (per-gate) entries, which entry it has
   // one of, and the value every entry takes when the key is absent (NaN: the struct's own).
@@ -76,6 +79,7 @@ struct Param {
   // alone documents a default the reader sets before the table is read (say "pool-N").
   void (*fill_default)(T&) = nullptr;
   std::string_view default_text{};
+  std::string_view type_text{};  // kReadByCode: the reference page's type column
 };
 
 struct SectionDoc {
@@ -182,6 +186,8 @@ void read_param(const TomlReader& r, const toml::table* t, const std::string& wh
       }
       break;
     }
+    case ParamType::kReadByCode:
+      break;
     case ParamType::kRealEach:
     case ParamType::kIntEach: {
       const toml::array& a = r.array(*t, p.key, where);
@@ -306,6 +312,9 @@ SectionDoc describe_params(std::string name, std::string doc, std::span<const Pa
         row.def = detail::number_text(v) + " each";
         break;
       }
+      case ParamType::kReadByCode:
+        row.type = std::string(p.type_text);
+        break;
     }
     if (p.required) row.def = "(required)";
     if (!p.default_text.empty()) row.def = std::string(p.default_text);

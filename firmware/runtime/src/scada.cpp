@@ -1,7 +1,6 @@
 #include "acequia/runtime/scada.hpp"
 #include "acequia/control/index.hpp"
 
-#include <chrono>
 #include <arpa/inet.h>
 #include <fmt/format.h>
 #include <netinet/in.h>
@@ -9,6 +8,7 @@
 #include <spdlog/spdlog.h>
 #include <sys/socket.h>
 #include <unistd.h>
+#include <chrono>
 
 #include <algorithm>
 #include <cerrno>
@@ -32,7 +32,8 @@ namespace m = scada_map;
 constexpr WordOrder kOrder = WordOrder::kHighFirst;
 constexpr std::uint32_t kIdBase = 0x80000000U;
 // A write is answered within this (applied by the loop and saved), or with exception 0x04.
-constexpr std::int64_t kWriteAnswerTimeoutNs = 5'000'000'000;  // SCADA command ids (the operator socket counts from 1)
+constexpr std::int64_t kWriteAnswerTimeoutNs =
+    5'000'000'000;  // SCADA command ids (the operator socket counts from 1)
 
 using acequia::us;
 std::uint16_t u16(std::uint64_t v) {  // saturating
@@ -472,7 +473,8 @@ void ScadaServer::refresh() {
 // within kWriteAnswerTimeoutNs.
 std::size_t ScadaServer::resume(std::uint64_t ticket, std::uint8_t* out) {
   const auto it = pending_.find(ticket);
-  if (it == pending_.end()) return out == nullptr ? 0 : hal::mb::exception_pdu(0, hal::mb::kExServerFailure, out);
+  if (it == pending_.end())
+    return out == nullptr ? 0 : hal::mb::exception_pdu(0, hal::mb::kExServerFailure, out);
   Pending& p = it->second;
   if (out == nullptr) {  // the client is gone
     pending_.erase(it);
@@ -497,12 +499,15 @@ std::size_t ScadaServer::resume(std::uint64_t ticket, std::uint8_t* out) {
         continue;
       }
       if (res.error != loop::CommandError::kOk)
-        return fail(fmt::format("the loop refused it: {}{}", loop::command_error_name(res.error),
-                                res.error == loop::CommandError::kStillLatched
-                                    ? " (" + loop::describe_still_latched(res.detail, tmp_.n_pools, tmp_.n_gates) + ")"
-                                    : std::string()));
+        return fail(fmt::format(
+            "the loop refused it: {}{}", loop::command_error_name(res.error),
+            res.error == loop::CommandError::kStillLatched
+                ? " (" + loop::describe_still_latched(res.detail, tmp_.n_pools, tmp_.n_gates) + ")"
+                : std::string()));
     }
-    if (!all) return now > p.deadline_ns ? fail("the loop did not apply it in time") : hal::mb::ModbusTcpServer::kDeferReply;
+    if (!all)
+      return now > p.deadline_ns ? fail("the loop did not apply it in time")
+                                 : hal::mb::ModbusTcpServer::kDeferReply;
     p.need_gen = std::max<std::uint64_t>(tmp_.state_gen, 1);
     if (keeper_ != nullptr) keeper_->nudge();
   }

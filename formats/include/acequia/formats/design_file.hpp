@@ -4,9 +4,9 @@
 #include <string>
 #include <vector>
 
+#include "acequia/control/model.hpp"
 #include "acequia/formats/params.hpp"
 #include "acequia/offline/design.hpp"
-#include "acequia/control/model.hpp"
 
 namespace acequia::formats {
 

@@ -9,8 +9,8 @@
 
 #include "acequia/control/model.hpp"
 #include "acequia/formats/params.hpp"
-#include "acequia/sim_hal/sim_canal.hpp"
 #include "acequia/formats/sim_setup.hpp"
+#include "acequia/sim_hal/sim_canal.hpp"
 
 namespace acequia::formats {
 

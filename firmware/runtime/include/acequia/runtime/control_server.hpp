@@ -21,8 +21,8 @@
 #include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
-#include "acequia/runtime/state_keeper.hpp"
 #include "acequia/runtime/snapshot_bus.hpp"
+#include "acequia/runtime/state_keeper.hpp"
 
 namespace spdlog {
 class logger;

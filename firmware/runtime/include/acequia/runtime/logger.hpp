@@ -20,9 +20,9 @@
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/runtime/box_config.hpp"
 #include "acequia/runtime/rotating_file.hpp"
+#include "acequia/runtime/snapshot_bus.hpp"
 #include "acequia/runtime/state_keeper.hpp"
 #include "acequia/runtime/telemetry.hpp"
-#include "acequia/runtime/snapshot_bus.hpp"
 
 namespace spdlog {
 class logger;

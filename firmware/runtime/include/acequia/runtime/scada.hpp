@@ -21,8 +21,8 @@
 #include "acequia/hal/thread.hpp"
 #include "acequia/loop/control_loop.hpp"
 #include "acequia/loop/spsc.hpp"
-#include "acequia/runtime/state_keeper.hpp"
 #include "acequia/runtime/snapshot_bus.hpp"
+#include "acequia/runtime/state_keeper.hpp"
 
 namespace spdlog {
 class logger;
@@ -142,7 +142,7 @@ class ScadaServer {
   // A write waiting for the loop's verdict on its commands, then for the keeper.
   struct Pending {
     std::vector<std::uint32_t> ids;
-    std::vector<std::string> what;  // each command, for the log
+    std::vector<std::string> what;                      // each command, for the log
     std::array<std::uint8_t, hal::mb::kMaxPdu> echo{};  // the normal answer, sent once durable
     std::size_t echo_len = 0;
     std::uint8_t fc = 0;
